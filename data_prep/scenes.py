@@ -1,0 +1,122 @@
+"""Segmentation of long trajectory tables into fixed windows, and the Parquet scene contract.
+
+Contract: one row per (scene, agent), sorted by scene_id then slot; agents of a scene are
+scored-first, then by agent_id (the trainable graph is indexed by slot). Columns:
+scene_id int64, source string, start_frame int64, agent_id int64, agent_type int8,
+scored bool (present at the last observed step), x, y, heading: fixed-size float32 lists
+of history + future steps (NaN where absent), valid: fixed-size bool list. Metres, world frame.
+No padding on disk: padding is a batching concern.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+
+SCHEMA_VERSION = 1
+
+#: Columns a long table must have for :func:`segment`.
+LONG_COLUMNS = ("source", "frame", "agent_id", "agent_type", "x", "y", "heading")
+
+
+def segment(rows: pl.DataFrame, windows: pl.DataFrame, steps: int, history: int) -> pa.Table:
+    """Cut ``rows`` into the scenes listed in ``windows`` and return a contract table.
+
+    rows: LONG_COLUMNS, one row per (source, frame, agent); frame ids step by 1 per time
+    step. windows: source, start_frame, scene_id; a scene covers frames
+    start_frame .. start_frame + steps - 1. An agent belongs to a scene when it is present
+    in any of its frames.
+    """
+    offsets = pl.DataFrame({"t": np.arange(steps, dtype=np.int64)})
+    hits = (
+        rows.join(offsets, how="cross")
+        .with_columns((pl.col("frame") - pl.col("t")).alias("start_frame"))
+        .join(windows, on=["source", "start_frame"], how="inner")
+    )
+    last_obs = history - 1
+    agents = (
+        hits.group_by("scene_id", "agent_id")
+        .agg(
+            pl.col("source").first(),
+            pl.col("start_frame").first(),
+            (pl.col("t") == last_obs).any().alias("scored"),
+            # type at the latest observed step if any, else at the first step seen
+            pl.col("agent_type")
+            .sort_by(pl.when(pl.col("t") <= last_obs).then(-pl.col("t")).otherwise(pl.col("t")))
+            .first(),
+        )
+        .sort("scene_id", pl.col("scored").not_(), "agent_id")
+        .with_row_index("row")
+    )
+    n = agents.height
+    placed = hits.join(agents.select("scene_id", "agent_id", "row"), on=["scene_id", "agent_id"])
+    row = placed["row"].to_numpy().astype(np.int64)
+    t = placed["t"].to_numpy()
+    arrays = {}
+    for name in ("x", "y", "heading"):
+        a = np.full((n, steps), np.nan, dtype=np.float32)
+        a[row, t] = placed[name].to_numpy().astype(np.float32)
+        arrays[name] = a
+    valid = np.zeros((n, steps), dtype=bool)
+    valid[row, t] = True
+    return contract_table(
+        scene_id=agents["scene_id"].to_numpy(),
+        source=agents["source"].to_list(),
+        start_frame=agents["start_frame"].to_numpy(),
+        agent_id=agents["agent_id"].to_numpy(),
+        agent_type=agents["agent_type"].to_numpy(),
+        scored=agents["scored"].to_numpy(),
+        x=arrays["x"],
+        y=arrays["y"],
+        heading=arrays["heading"],
+        valid=valid,
+    )
+
+
+def _fixed(a: np.ndarray, typ: pa.DataType) -> pa.FixedSizeListArray:
+    return pa.FixedSizeListArray.from_arrays(pa.array(a.reshape(-1), type=typ), a.shape[1])
+
+
+def contract_table(
+    *,
+    scene_id: np.ndarray,
+    source: list[str],
+    start_frame: np.ndarray,
+    agent_id: np.ndarray,
+    agent_type: np.ndarray,
+    scored: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    heading: np.ndarray,
+    valid: np.ndarray,
+) -> pa.Table:
+    """Assemble the contract's Arrow table (types fixed here, in one place)."""
+    return pa.table(
+        {
+            "scene_id": pa.array(np.asarray(scene_id, dtype=np.int64)),
+            "source": pa.array(source, type=pa.string()).dictionary_encode(),
+            "start_frame": pa.array(np.asarray(start_frame, dtype=np.int64)),
+            "agent_id": pa.array(np.asarray(agent_id, dtype=np.int64)),
+            "agent_type": pa.array(np.asarray(agent_type, dtype=np.int8)),
+            "scored": pa.array(np.asarray(scored, dtype=bool)),
+            "x": _fixed(x, pa.float32()),
+            "y": _fixed(y, pa.float32()),
+            "heading": _fixed(heading, pa.float32()),
+            "valid": _fixed(valid, pa.bool_()),
+        }
+    )
+
+
+def split_counts(table: pa.Table) -> dict[str, int]:
+    """Scenes, agents and scored agents of a contract table (for the manifest)."""
+    scored = table.column("scored").to_numpy(zero_copy_only=False)
+    return {
+        "scenes": len(np.unique(table.column("scene_id").to_numpy())),
+        "agents": table.num_rows,
+        "scored_agents": int(scored.sum()),
+        "max_agents_per_scene": int(
+            np.bincount(np.unique(table.column("scene_id").to_numpy(), return_inverse=True)[1])
+            .max(initial=0)
+        ),
+    }

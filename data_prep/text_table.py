@@ -1,0 +1,106 @@
+"""Whitespace-separated numeric tables read with Polars, validated with line numbers.
+
+Why our own reader and not ``pl.read_csv`` with a schema: Polars reports a ragged or
+non-numeric row without its line number. Here each line is split once in Polars (vectorised)
+and every check names the first offending line, 1-based as an editor shows it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import polars as pl
+
+from data_prep.errors import PrepareError
+
+
+def read_numeric_table(
+    path: str | Path,
+    columns: list[str],
+    integer_columns: tuple[str, ...] = (),
+    min_columns: int | None = None,
+) -> pl.DataFrame:
+    """Read one headerless whitespace table of numbers; see :func:`read_numeric_tables`."""
+    return read_numeric_tables([path], columns, integer_columns, min_columns).drop("file")
+
+
+def _read_lines(path: Path, columns: list[str]) -> pl.DataFrame:
+    if not path.is_file():
+        raise PrepareError(path, "file not found")
+    if path.stat().st_size == 0:
+        raise PrepareError(path, "file is empty (expected rows of " + " ".join(columns) + ")")
+    return pl.read_csv(
+        path,
+        has_header=False,
+        separator="\x1f",
+        quote_char=None,
+        new_columns=["text"],
+        schema_overrides={"text": pl.String},
+    ).with_row_index("line", offset=1)
+
+
+def read_numeric_tables(
+    paths: list[str | Path],
+    columns: list[str],
+    integer_columns: tuple[str, ...] = (),
+    min_columns: int | None = None,
+) -> pl.DataFrame:
+    """Read headerless whitespace tables of numbers, validated together in one pass.
+
+    Returns the columns plus ``file`` (index into ``paths``) and ``line`` (1-based).
+    Blank lines are skipped (but counted for line numbers). ``min_columns`` allows extra
+    trailing columns (ignored); by default the count must equal ``len(columns)``.
+    Raises PrepareError on an empty file, a wrong field count, a non-numeric, NaN or
+    infinite field, or a non-integer value in ``integer_columns``.
+    """
+    paths = [Path(p) for p in paths]
+    parts = []
+    for i, path in enumerate(paths):
+        lines = _read_lines(path, columns)
+        lines = lines.with_columns(pl.col("text").str.strip_chars()).filter(pl.col("text") != "")
+        if lines.height == 0:
+            raise PrepareError(path, "file has no data rows (expected " + " ".join(columns) + ")")
+        parts.append(lines.with_columns(pl.lit(i, dtype=pl.Int32).alias("file")))
+    df = pl.concat(parts)
+
+    def fail(row_index: int, message: str) -> PrepareError:
+        return PrepareError(
+            paths[int(df["file"][row_index])], message, int(df["line"][row_index])
+        )
+
+    df = df.with_columns(
+        pl.col("text").str.replace_all(r"\s+", " ").str.split(" ").alias("f")
+    ).with_columns(pl.col("f").list.len().alias("n"))
+    want = len(columns)
+    bad = (pl.col("n") < min_columns) if min_columns is not None else (pl.col("n") != want)
+    bad_mask = df.select(bad.alias("b"))["b"]
+    if bad_mask.any():
+        i = int(bad_mask.arg_max())
+        expected = f"at least {min_columns}" if min_columns is not None else str(want)
+        raise fail(
+            i,
+            f"expected {expected} whitespace-separated fields ({' '.join(columns)}), "
+            f"got {df['n'][i]}",
+        )
+    df = df.select(
+        "file",
+        "line",
+        *[pl.col("f").list.get(i).alias(c) for i, c in enumerate(columns)],
+    )
+    parsed = df.with_columns(pl.col(c).cast(pl.Float64, strict=False) for c in columns)
+    checks = parsed.select(
+        *[(pl.col(c).is_null() | pl.col(c).is_nan() | pl.col(c).is_infinite()).alias(c)
+          for c in columns],
+        *[(pl.col(c) != pl.col(c).floor()).alias(f"int:{c}") for c in integer_columns],
+    )
+    flags = checks.select(pl.all().any()).row(0, named=True)
+    for c in columns:
+        if flags[c]:
+            i = int(checks[c].arg_max())
+            what = "NaN or infinite" if parsed[c][i] is not None else "not a number"
+            raise fail(i, f"column {c} is {what}: {df[c][i]!r} (expected a finite number)")
+    for c in integer_columns:
+        if flags[f"int:{c}"]:
+            i = int(checks[f"int:{c}"].arg_max())
+            raise fail(i, f"column {c} must be an integer, got {df[c][i]!r}")
+    return parsed.with_columns(pl.col(c).cast(pl.Int64) for c in integer_columns)

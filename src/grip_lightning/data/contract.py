@@ -1,0 +1,104 @@
+"""Reading the Parquet scene contract (written by ``data_prep``) into contiguous arrays.
+
+A split is read once into CSR-style arrays: all agents of all scenes stacked, with per-scene
+offsets, so batching is pure indexing with no per-item Parquet reads.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow.parquet as pq
+
+REQUIRED = ("scene_id", "source", "start_frame", "agent_id", "agent_type", "scored", "x", "y",
+            "valid")
+
+
+class ContractError(Exception):
+    """A prepared folder that is missing or does not follow the scene contract."""
+
+
+@dataclass
+class SceneArrays:
+    """One split: A agents of S scenes, T steps. ``pos`` is world metres, 0 where invalid."""
+
+    pos: np.ndarray  # (A, T, 2) float32
+    valid: np.ndarray  # (A, T) bool
+    agent_type: np.ndarray  # (A,) int64
+    agent_id: np.ndarray  # (A,) int64
+    scored: np.ndarray  # (A,) bool
+    offsets: np.ndarray  # (S + 1,) int64: agents of scene s are offsets[s]:offsets[s+1]
+    scene_id: np.ndarray  # (S,) int64
+    start_frame: np.ndarray  # (S,) int64
+    source: list[str]  # (S,)
+    history: int
+    dt_seconds: float
+
+    @property
+    def num_scenes(self) -> int:
+        return len(self.scene_id)
+
+    @property
+    def steps(self) -> int:
+        return self.pos.shape[1]
+
+
+def read_manifest(folder: str | Path) -> dict[str, Any]:
+    path = Path(folder) / "manifest.json"
+    if not path.is_file():
+        raise ContractError(
+            f"{path}: not found (expected a prepared dataset folder; run `grip prepare` first)"
+        )
+    return json.loads(path.read_text())
+
+
+def _fixed_list(table: Any, name: str, dtype: type) -> np.ndarray:
+    col = table.column(name).combine_chunks()
+    width = col.type.list_size
+    flat = col.values.to_numpy(zero_copy_only=False).astype(dtype, copy=False)
+    return flat.reshape(len(col), width)
+
+
+def load_split(folder: str | Path, split: str) -> SceneArrays:
+    """Load ``folder/{split}.parquet`` (contract v1) into :class:`SceneArrays`."""
+    folder = Path(folder)
+    manifest = read_manifest(folder)
+    path = folder / f"{split}.parquet"
+    if not path.is_file():
+        have = sorted(p.stem for p in folder.glob("*.parquet"))
+        raise ContractError(f"{path}: split {split!r} not found (this folder has {have})")
+    table = pq.read_table(path)
+    missing = [c for c in REQUIRED if c not in table.column_names]
+    if missing:
+        raise ContractError(f"{path}: missing contract columns {missing}")
+    x = _fixed_list(table, "x", np.float32)
+    y = _fixed_list(table, "y", np.float32)
+    valid = _fixed_list(table, "valid", bool)
+    pos = np.stack([x, y], axis=-1)
+    pos[~valid] = 0.0
+    if not np.isfinite(pos).all():
+        raise ContractError(f"{path}: non-finite positions at valid steps")
+    scene = table.column("scene_id").to_numpy()
+    if len(scene) and (np.diff(scene) < 0).any():
+        raise ContractError(f"{path}: rows not sorted by scene_id")
+    change = np.flatnonzero(np.diff(scene)) + 1 if len(scene) else np.array([], dtype=np.int64)
+    starts = np.concatenate([[0], change]).astype(np.int64) if len(scene) else np.zeros(0, np.int64)
+    offsets = np.concatenate([starts, [len(scene)]]).astype(np.int64)
+    source = table.column("source").to_pylist()
+    return SceneArrays(
+        pos=pos,
+        valid=valid,
+        agent_type=table.column("agent_type").to_numpy().astype(np.int64),
+        agent_id=table.column("agent_id").to_numpy().astype(np.int64),
+        scored=table.column("scored").to_numpy(zero_copy_only=False).astype(bool),
+        offsets=offsets,
+        scene_id=scene[starts] if len(scene) else scene,
+        start_frame=table.column("start_frame").to_numpy()[starts] if len(scene) else scene,
+        source=[source[i] for i in starts],
+        history=int(manifest["history"]),
+        dt_seconds=float(manifest["dt_seconds"]),
+    )

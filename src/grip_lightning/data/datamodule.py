@@ -1,0 +1,196 @@
+"""ScenesDataModule: prepared Parquet scenes -> padded SceneBatch with the fixed graph.
+
+Batches are cut by index arithmetic on the contiguous split arrays (no per-item Python), the
+graph is built for the whole batch in one vectorised call, and a whole batch is one dataset
+item, so worker processes hand over finished batches.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import BatchSampler, DataLoader, Dataset, RandomSampler, SequentialSampler
+
+from grip_lightning.data.batch import SceneBatch
+from grip_lightning.data.contract import SceneArrays, load_split
+from grip_lightning.data.graph import GraphNorm, fixed_adjacency
+
+
+class SceneCollator:
+    """Builds a SceneBatch from scene indices of one split."""
+
+    def __init__(
+        self,
+        arrays: SceneArrays,
+        d_close: float = 10.0,
+        hops: int = 1,
+        graph_norm: GraphNorm = "paper",
+        alpha: float = 0.001,
+        max_agents: int | None = 120,
+        rotate_p: float = 0.0,
+    ) -> None:
+        self.a = arrays
+        self.d_close = d_close
+        self.hops = hops
+        self.graph_norm: GraphNorm = graph_norm
+        self.alpha = alpha
+        self.max_agents = max_agents
+        self.rotate_p = rotate_p
+
+    def __call__(self, indices: list[int] | np.ndarray) -> SceneBatch:
+        a = self.a
+        idx = np.asarray(indices, dtype=np.int64)
+        start = a.offsets[idx]
+        n = a.offsets[idx + 1] - start
+        if self.max_agents is not None:
+            # scored agents come first on disk, so a cap drops unscored neighbours only
+            n = np.minimum(n, self.max_agents)
+        width = max(int(n.max(initial=0)), 1)
+        slot = np.arange(width)
+        mask = slot[None, :] < n[:, None]
+        src = np.where(mask, start[:, None] + slot[None, :], 0)
+
+        valid = torch.from_numpy(a.valid[src] & mask[:, :, None])
+        pos = torch.from_numpy(a.pos[src]).double()
+        h = a.history
+        last = valid[:, :, h - 1]
+        # origin: mean of agents seen at the last observed step (else of all valid points)
+        w_last = last.double()
+        w_any = valid.double()
+        sum_last = (pos[:, :, h - 1] * w_last[..., None]).sum(1)
+        sum_any = (pos * w_any[..., None]).sum((1, 2))
+        cnt_last = w_last.sum(1, keepdim=True)
+        cnt_any = w_any.sum((1, 2))[:, None]
+        origin = torch.where(
+            cnt_last > 0, sum_last / cnt_last.clamp_min(1), sum_any / cnt_any.clamp_min(1)
+        )
+        rel = (pos - origin[:, None, None, :]) * valid[..., None]
+        b = len(idx)
+        rotation = torch.zeros(b, dtype=torch.float32)
+        if self.rotate_p > 0:
+            on = torch.rand(b) < self.rotate_p
+            rotation = torch.where(on, torch.rand(b) * (2 * math.pi), rotation)
+            c = torch.cos(rotation.double())[:, None, None]
+            s = torch.sin(rotation.double())[:, None, None]
+            x, y = rel[..., 0], rel[..., 1]
+            rel = torch.stack([c * x - s * y, s * x + c * y], dim=-1)
+        rel = rel.float()
+        mask_t = torch.from_numpy(mask)
+        adjacency = fixed_adjacency(
+            rel[:, :, h - 1], last, self.d_close, self.hops, self.graph_norm, self.alpha,
+            real=mask_t,
+        )
+        return SceneBatch(
+            pos=rel,
+            valid=valid,
+            agent_mask=mask_t,
+            scored=torch.from_numpy(a.scored[src] & mask),
+            agent_type=torch.from_numpy(np.where(mask, a.agent_type[src], 0)),
+            agent_id=torch.from_numpy(np.where(mask, a.agent_id[src], -1)),
+            adjacency=adjacency,
+            origin=origin,
+            rotation=rotation,
+            scene_id=torch.from_numpy(a.scene_id[idx]),
+            history=h,
+        )
+
+
+class SceneBatches(Dataset):
+    """Dataset whose item is a whole batch: ``ds[list_of_scene_indices] -> SceneBatch``."""
+
+    def __init__(self, collator: SceneCollator) -> None:
+        self.collator = collator
+
+    def __len__(self) -> int:
+        return self.collator.a.num_scenes
+
+    def __getitem__(self, indices: list[int]) -> SceneBatch:
+        return self.collator(indices)
+
+
+def _collate_identity(batch: SceneBatch) -> SceneBatch:
+    return batch
+
+
+class ScenesDataModule(L.LightningDataModule):
+    """Serves a prepared dataset folder (``grip prepare`` output) as padded scene batches.
+
+    Args:
+        data_dir: prepared folder holding ``{split}.parquet`` + ``manifest.json``.
+        d_close: neighbour threshold in metres at the last observed step (0 = no neighbours).
+        hops: graph hops (paper 1, authors' code 2).
+        graph_norm: ``paper`` (Λ^-1/2 A Λ^-1/2, α) or ``column`` (the authors').
+        max_agents: slots kept per scene (the trainable graph's size).
+        rotate_p: probability of a random rotation of a training scene about its centre.
+    """
+
+    def __init__(
+        self,
+        data_dir: str = "data/processed/apolloscape",
+        batch_size: int = 64,
+        eval_batch_size: int = 128,
+        num_workers: int = 0,
+        d_close: float = 10.0,
+        hops: int = 1,
+        graph_norm: GraphNorm = "paper",
+        alpha: float = 0.001,
+        max_agents: int = 120,
+        rotate_p: float = 0.0,
+        seed: int = 0,
+        train_split: str = "train",
+        val_split: str = "val",
+        test_split: str = "test",
+        predict_split: str = "test",
+    ) -> None:
+        super().__init__()
+        self.save_hyperparameters()
+        self.data_dir = Path(data_dir)
+        self._arrays: dict[str, SceneArrays] = {}
+
+    def arrays(self, split: str) -> SceneArrays:
+        """The split's arrays, loaded once."""
+        if split not in self._arrays:
+            self._arrays[split] = load_split(self.data_dir, split)
+        return self._arrays[split]
+
+    def collator(self, split: str, train: bool = False) -> SceneCollator:
+        hp = self.hparams
+        return SceneCollator(
+            self.arrays(split), hp.d_close, hp.hops, hp.graph_norm, hp.alpha, hp.max_agents,
+            hp.rotate_p if train else 0.0,
+        )
+
+    def _loader(self, split: str, train: bool) -> DataLoader:
+        hp = self.hparams
+        ds = SceneBatches(self.collator(split, train))
+        if train:
+            sampler = RandomSampler(ds, generator=torch.Generator().manual_seed(hp.seed))
+        else:
+            sampler = SequentialSampler(ds)
+        batches = BatchSampler(
+            sampler, hp.batch_size if train else hp.eval_batch_size, drop_last=False
+        )
+        return DataLoader(
+            ds,
+            sampler=batches,
+            batch_size=None,
+            collate_fn=_collate_identity,
+            num_workers=hp.num_workers,
+            persistent_workers=hp.num_workers > 0,
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader(self.hparams.train_split, train=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader(self.hparams.val_split, train=False)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader(self.hparams.test_split, train=False)
+
+    def predict_dataloader(self) -> DataLoader:
+        return self._loader(self.hparams.predict_split, train=False)

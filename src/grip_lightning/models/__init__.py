@@ -1,0 +1,31 @@
+"""Trajectory predictors: GRIP++ and its baselines, all with one forward signature.
+
+``forward(hist_pos, hist_valid, adjacency, agent_mask) -> (B, N, future, 2)`` positions in
+the scene frame (see ``grip_lightning.data.batch.SceneBatch``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from torch import nn
+
+from grip_lightning.models.baselines import ConstantVelocity
+from grip_lightning.models.grip_pp import GripPP, build_features
+
+MODELS: dict[str, type[nn.Module]] = {
+    "grip_pp": GripPP,
+    "constant_velocity": ConstantVelocity,
+}
+
+
+def build_model(name: str, **kwargs: Any) -> nn.Module:
+    """Instantiate a model by registry name with its constructor keyword arguments."""
+    try:
+        cls = MODELS[name]
+    except KeyError:
+        raise ValueError(f"unknown model {name!r}; choose one of {sorted(MODELS)}") from None
+    return cls(**kwargs)
+
+
+__all__ = ["MODELS", "ConstantVelocity", "GripPP", "build_features", "build_model"]

@@ -1,0 +1,38 @@
+"""Parameter-free reference predictors with the same forward signature as ``GripPP``."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from grip_lightning.models.grip_pp import last_observed_position
+
+
+class ConstantVelocity(nn.Module):
+    """Extrapolate the last observed velocity from the last observed position.
+
+    Velocity = p[Th-1] - p[Th-2] when both steps are valid, else 0 (the same definition as
+    GRIP++'s decoder start). The anchor is the position at the latest valid history step.
+    It has no parameters, so "training" it is a no-op; the empty buffer only lets ``.to()``
+    and Lightning's device bookkeeping treat it like any other model.
+    """
+
+    def __init__(self, history: int = 6, future: int = 6) -> None:
+        super().__init__()
+        self.history = history
+        self.future = future
+        self.register_buffer("_device_anchor", torch.zeros(0), persistent=False)
+
+    def forward(
+        self, hist_pos: Tensor, hist_valid: Tensor, adjacency: Tensor, agent_mask: Tensor
+    ) -> Tensor:
+        """(B, N, Th, 2), (B, N, Th), (B, K, N, N) unused, (B, N) -> (B, N, Tf, 2)."""
+        anchor = last_observed_position(hist_pos, hist_valid)
+        if hist_pos.shape[2] >= 2:
+            both = (hist_valid[:, :, -1] & hist_valid[:, :, -2]).to(hist_pos.dtype)
+            vel = (hist_pos[:, :, -1] - hist_pos[:, :, -2]) * both.unsqueeze(-1)
+        else:
+            vel = torch.zeros_like(anchor)
+        steps = torch.arange(1, self.future + 1, dtype=hist_pos.dtype, device=hist_pos.device)
+        out = anchor.unsqueeze(2) + steps[None, None, :, None] * vel.unsqueeze(2)
+        return out * agent_mask.to(out.dtype)[:, :, None, None]

@@ -1,0 +1,361 @@
+"""Tests for GRIP++ and the baselines: shapes, padding invariance, switches, learning."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import Tensor, nn
+
+from grip_lightning.data.graph import fixed_adjacency
+from grip_lightning.models import ConstantVelocity, GripPP, build_features, build_model
+
+TH, TF = 6, 6
+D_CLOSE = 10.0
+
+# small but complete configuration so the file stays fast; defaults are tested for shape
+SMALL = dict(hidden_channels=16, r=4, num_seq2seq=2, max_agents=32)
+
+
+def make_scene(n: int, seed: int = 0, holes: bool = False) -> tuple[Tensor, Tensor]:
+    """One scene of n straight-line tracks: pos (n, TH+TF, 2), valid (n, TH+TF)."""
+    g = torch.Generator().manual_seed(seed)
+    start = torch.rand(n, 2, generator=g) * 40.0
+    vel = torch.randn(n, 2, generator=g)
+    t = torch.arange(TH + TF, dtype=torch.float32)
+    pos = start[:, None] + vel[:, None] * t[None, :, None]
+    valid = torch.ones(n, TH + TF, dtype=torch.bool)
+    if holes:
+        valid &= torch.rand(n, TH + TF, generator=g) > 0.3
+        valid[0, :3] = False  # appears late
+        if n > 1:
+            valid[1, 3:] = False  # vanishes
+    return pos * valid[..., None], valid
+
+
+def collate(
+    scenes: list[tuple[Tensor, Tensor]], n_slots: int, garbage: bool = False, hops: int = 1
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Pad scenes to n_slots; returns hist_pos, hist_valid, adjacency, agent_mask.
+
+    With ``garbage`` the padded slots get random positions, validity and graph entries,
+    which the model must ignore.
+    """
+    b = len(scenes)
+    pos = torch.zeros(b, n_slots, TH + TF, 2)
+    valid = torch.zeros(b, n_slots, TH + TF, dtype=torch.bool)
+    mask = torch.zeros(b, n_slots, dtype=torch.bool)
+    for i, (p, v) in enumerate(scenes):
+        pos[i, : len(p)] = p
+        valid[i, : len(p)] = v
+        mask[i, : len(p)] = True
+    adj = fixed_adjacency(pos[:, :, TH - 1], valid[:, :, TH - 1], D_CLOSE, hops, real=mask)
+    if garbage:
+        pad = ~mask
+        pos[pad] = torch.randn(int(pad.sum()), TH + TF, 2) * 100
+        valid[pad] = torch.rand(int(pad.sum()), TH + TF) > 0.5
+        pair_pad = (pad[:, :, None] | pad[:, None, :])[:, None].expand_as(adj)
+        adj = torch.where(pair_pad, torch.rand_like(adj) * 5, adj)
+    return pos[:, :, :TH], valid[:, :, :TH], adj, mask
+
+
+def warm_batchnorm(model: nn.Module, n: int = 5) -> None:
+    """A few train-mode passes so running statistics are not the trivial 0/1."""
+    model.train()
+    with torch.no_grad():
+        for s in range(n):
+            model(*collate([make_scene(9, 100 + s), make_scene(4, 200 + s)], 12))
+    model.eval()
+
+
+def perturb_graph(model: GripPP, seed: int = 0) -> None:
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for block in model.blocks:
+            block.graph.g_train.copy_(torch.randn(block.graph.g_train.shape, generator=g) * 0.3)
+
+
+# ---------------------------------------------------------------- shapes
+
+
+@pytest.mark.parametrize("n", [1, 80])
+def test_output_shape_default_model(n: int) -> None:
+    model = GripPP().eval()
+    with torch.no_grad():
+        out = model(*collate([make_scene(n)], n + 3))
+    assert out.shape == (1, n + 3, TF, 2)
+    assert torch.isfinite(out).all()
+    assert (out[:, n:] == 0).all()
+
+
+def test_output_shape_with_validity_holes() -> None:
+    model = GripPP(**SMALL).eval()
+    batch = collate([make_scene(7, 1, holes=True), make_scene(3, 2, holes=True)], 9)
+    with torch.no_grad():
+        out = model(*batch)
+    assert out.shape == (2, 9, TF, 2)
+    assert torch.isfinite(out).all()
+    assert (out[1, 3:] == 0).all()
+
+
+# ---------------------------------------------------------------- padding invariance
+
+
+@pytest.mark.parametrize("trainable_graph", [True, False])
+def test_extra_padding_and_garbage_do_not_change_predictions(trainable_graph: bool) -> None:
+    torch.manual_seed(0)
+    model = GripPP(**SMALL, trainable_graph=trainable_graph)
+    if trainable_graph:
+        perturb_graph(model)
+    warm_batchnorm(model)
+    a, b = make_scene(6, 3, holes=True), make_scene(10, 4)
+    with torch.no_grad():
+        alone = model(*collate([a], 6))
+        batched = model(*collate([a, b], 17, garbage=True))
+        batched_b = model(*collate([b, a], 25, garbage=True))
+    torch.testing.assert_close(batched[0, :6], alone[0], atol=1e-5, rtol=0)
+    torch.testing.assert_close(batched_b[1, :6], alone[0], atol=1e-5, rtol=0)
+    assert (batched[0, 6:] == 0).all()
+
+
+def test_padding_does_not_change_train_mode_statistics() -> None:
+    """BatchNorm statistics come from real agents only, so padding is invisible in training."""
+    torch.manual_seed(0)
+    model = GripPP(**SMALL, dropout=0.0).train()
+    perturb_graph(model)
+    scenes = [make_scene(6, 5), make_scene(9, 6)]
+    with torch.no_grad():
+        tight = model(*collate(scenes, 9))
+        loose = model(*collate(scenes, 20, garbage=True))
+    torch.testing.assert_close(loose[:, :9], tight, atol=1e-5, rtol=0)
+
+
+def test_far_agent_does_not_change_fixed_graph_predictions() -> None:
+    torch.manual_seed(0)
+    model = GripPP(**SMALL, trainable_graph=False)
+    warm_batchnorm(model)
+    pos, valid = make_scene(5, 7)
+    far = torch.full((1, TH + TF, 2), 1000.0)  # far beyond D_CLOSE from everyone
+    pos2 = torch.cat([pos, far + torch.arange(TH + TF)[None, :, None]], dim=0)
+    valid2 = torch.ones(6, TH + TF, dtype=torch.bool)
+    with torch.no_grad():
+        base = model(*collate([(pos, valid)], 8))
+        more = model(*collate([(pos2, valid2)], 8))
+    torch.testing.assert_close(more[0, :5], base[0, :5], atol=1e-5, rtol=0)
+
+
+def test_near_agent_changes_predictions() -> None:
+    """Sanity check of the test above: a close agent does influence its neighbours."""
+    torch.manual_seed(0)
+    model = GripPP(**SMALL, trainable_graph=False)
+    warm_batchnorm(model)
+    pos, valid = make_scene(5, 7)
+    near = pos[:1] + torch.tensor([1.0, 1.0])
+    pos2 = torch.cat([pos, near], dim=0)
+    valid2 = torch.ones(6, TH + TF, dtype=torch.bool)
+    with torch.no_grad():
+        base = model(*collate([(pos, valid)], 8))
+        more = model(*collate([(pos2, valid2)], 8))
+    assert not torch.allclose(more[0, 0], base[0, 0], atol=1e-4)
+
+
+def test_too_many_agents_for_trainable_graph_raises() -> None:
+    batch = collate([make_scene(5)], 40)
+    with pytest.raises(ValueError, match="max_agents"):
+        GripPP(**SMALL)(*batch)
+    out = GripPP(**{**SMALL, "trainable_graph": False}).eval()(*batch)
+    assert out.shape == (1, 40, TF, 2)
+
+
+def test_wrong_number_of_graph_matrices_raises() -> None:
+    batch = collate([make_scene(5)], 8, hops=2)
+    with pytest.raises(ValueError, match="K="):
+        GripPP(**SMALL, hops=1)(*batch)
+    assert GripPP(**SMALL, hops=2).eval()(*batch).shape == (1, 8, TF, 2)
+
+
+# ---------------------------------------------------------------- switches
+
+
+def n_params(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def test_rnn_switch_builds_gru_or_lstm() -> None:
+    gru, lstm = GripPP(**SMALL, rnn="gru"), GripPP(**SMALL, rnn="lstm")
+    assert all(isinstance(s.encoder, nn.GRU) and isinstance(s.decoder, nn.GRU) for s in gru.seq2seq)
+    assert all(isinstance(s.encoder, nn.LSTM) for s in lstm.seq2seq)
+    assert not any(isinstance(m, nn.LSTM) for m in gru.modules())
+    assert n_params(lstm) > n_params(gru)
+    out = lstm.eval()(*collate([make_scene(4)], 5))
+    assert out.shape == (1, 5, TF, 2)
+
+
+def test_block_seq2seq_and_hidden_counts() -> None:
+    m = GripPP(**{**SMALL, "num_blocks": 5, "num_seq2seq": 1, "r": 7})
+    assert len(m.blocks) == 5 and len(m.seq2seq) == 1
+    assert m.seq2seq[0].encoder.hidden_size == 14 and m.seq2seq[0].decoder.hidden_size == 14
+    assert m.seq2seq[0].encoder.num_layers == 2
+    default = GripPP()
+    assert len(default.blocks) == 3 and len(default.seq2seq) == 3
+    assert default.seq2seq[0].encoder.hidden_size == 60
+    assert default.seq2seq[0].encoder.input_size == 64
+    assert n_params(GripPP(**{**SMALL, "num_blocks": 4})) > n_params(GripPP(**SMALL))
+
+
+def test_batchnorm_and_residual_switches() -> None:
+    with_bn, no_bn = GripPP(**SMALL), GripPP(**SMALL, batchnorm=False)
+    assert any(isinstance(m, nn.BatchNorm1d) for m in with_bn.modules())
+    assert not any(isinstance(m, nn.modules.batchnorm._BatchNorm) for m in no_bn.modules())
+    torch.manual_seed(0)
+    res = GripPP(**SMALL).eval()
+    nores = GripPP(**SMALL, residual=False).eval()
+    nores.load_state_dict(res.state_dict())
+    assert all(b.residual for b in res.blocks) and not any(b.residual for b in nores.blocks)
+    batch = collate([make_scene(5)], 5)
+    with torch.no_grad():
+        assert not torch.allclose(res(*batch), nores(*batch))
+
+
+def test_temporal_kernel_switch() -> None:
+    m = GripPP(**SMALL, temporal_kernel=5)
+    assert all(b.temporal.kernel_size == (5,) for b in m.blocks)
+    assert all(b.temporal.kernel_size == (3,) for b in GripPP(**SMALL).blocks)
+    assert m.eval()(*collate([make_scene(3)], 3)).shape == (1, 3, TF, 2)
+    with pytest.raises(ValueError):
+        GripPP(temporal_kernel=4)
+
+
+def test_trainable_graph_switch() -> None:
+    on, off = GripPP(**SMALL), GripPP(**SMALL, trainable_graph=False)
+    for b in on.blocks:
+        assert isinstance(b.graph.g_train, nn.Parameter)
+        assert b.graph.g_train.shape == (2, 32, 32)
+    assert all(b.graph.g_train is None for b in off.blocks)
+    assert n_params(on) - n_params(off) == 3 * 2 * 32 * 32
+    assert GripPP(**SMALL, hops=2).blocks[0].graph.g_train.shape == (3, 32, 32)
+
+
+def test_trainable_graph_starts_as_fixed_graph() -> None:
+    """Zero init: an untrained model with the trainable graph equals the fixed-graph one."""
+    torch.manual_seed(0)
+    on = GripPP(**SMALL).eval()
+    off = GripPP(**SMALL, trainable_graph=False).eval()
+    off.load_state_dict({k: v for k, v in on.state_dict().items() if "g_train" not in k})
+    batch = collate([make_scene(6, 1), make_scene(3, 2)], 7)
+    with torch.no_grad():
+        torch.testing.assert_close(on(*batch), off(*batch))
+        perturb_graph(on)
+        assert not torch.allclose(on(*batch), off(*batch))
+
+
+def test_decoder_residual_switch_changes_output() -> None:
+    torch.manual_seed(0)
+    a = GripPP(**SMALL).eval()
+    b = GripPP(**SMALL, decoder_residual=False).eval()
+    b.load_state_dict(a.state_dict())
+    batch = collate([make_scene(5)], 5)
+    with torch.no_grad():
+        assert not torch.allclose(a(*batch), b(*batch))
+
+
+def test_velocity_features_of_straight_track_are_constant() -> None:
+    pos, valid = make_scene(3, 9)
+    f = build_features(pos[None, :, :TH], valid[None, :, :TH], "velocity")
+    assert f.shape == (1, 3, TH, 3)
+    vel = pos[:, 1] - pos[:, 0]
+    torch.testing.assert_close(f[0, :, 1:, :2], vel[:, None].expand(3, TH - 1, 2))
+    assert (f[0, :, 0, :2] == 0).all()
+    assert (f[..., 2] == 1).all()
+
+
+def test_velocity_features_zero_where_an_end_is_missing() -> None:
+    pos, valid = make_scene(1, 9)
+    valid[0, 3] = False
+    pos = pos * valid[..., None]
+    f = build_features(pos[None, :, :TH], valid[None, :, :TH], "velocity")[0, 0]
+    assert (f[3:5, :2] == 0).all() and f[3, 2] == 0 and f[4, 2] == 1
+    assert (f[2, :2] != 0).any() and (f[5, :2] != 0).any()
+
+
+def test_position_features_are_scaled_positions() -> None:
+    pos, valid = make_scene(4, 9, holes=True)
+    hp, hv = pos[None, :, :TH], valid[None, :, :TH]
+    f = build_features(hp, hv, "position", position_scale=50.0)
+    torch.testing.assert_close(f[..., :2], hp / 50.0)
+    torch.testing.assert_close(f[..., 2], hv.float())
+    assert not torch.allclose(f, build_features(hp, hv, "velocity"))
+
+
+def test_position_mode_model_runs() -> None:
+    m = GripPP(**SMALL, input="position", batchnorm=False, residual=False, rnn="lstm")
+    out = m.eval()(*collate([make_scene(4)], 6))
+    assert out.shape == (1, 6, TF, 2) and torch.isfinite(out).all()
+
+
+# ---------------------------------------------------------------- constant velocity
+
+
+def test_constant_velocity_exact_on_straight_track() -> None:
+    pos, valid = make_scene(4, 11)
+    batch = collate([(pos, valid)], 6)
+    out = ConstantVelocity()(*batch)
+    torch.testing.assert_close(out[0, :4], pos[:, TH:], atol=1e-4, rtol=0)
+    assert (out[0, 4:] == 0).all()
+    assert list(ConstantVelocity().parameters()) == []
+
+
+def test_constant_velocity_missing_second_to_last_step() -> None:
+    pos, valid = make_scene(2, 12)
+    valid[0, TH - 2] = False
+    valid[1, TH - 1] = False  # absent at the last step: anchored where last seen
+    pos = pos * valid[..., None]
+    out = ConstantVelocity()(*collate([(pos, valid)], 2))
+    torch.testing.assert_close(out[0, 0], pos[0, TH - 1].expand(TF, 2))
+    torch.testing.assert_close(out[0, 1], pos[1, TH - 2].expand(TF, 2))
+
+
+def test_build_model() -> None:
+    assert isinstance(build_model("grip_pp", **SMALL), GripPP)
+    cv = build_model("constant_velocity", future=3)
+    assert isinstance(cv, ConstantVelocity) and cv.future == 3
+    with pytest.raises(ValueError, match="unknown model"):
+        build_model("nope")
+
+
+# ---------------------------------------------------------------- learning
+
+
+def test_gradients_flow_to_every_parameter() -> None:
+    torch.manual_seed(0)
+    model = GripPP(**SMALL).train()
+    pos, valid = make_scene(7, 13, holes=True)
+    hp, hv, adj, mask = collate([(pos, valid)], 9)
+    pred = model(hp, hv, adj, mask)
+    target = torch.zeros(1, 9, TF, 2)
+    target[0, :7] = pos[:, TH:]
+    loss = (pred - target).norm(dim=-1)[mask].mean()
+    loss.backward()
+    for name, p in model.named_parameters():
+        assert p.grad is not None, name
+        assert torch.isfinite(p.grad).all(), name
+        assert p.grad.abs().sum() > 0, name
+
+
+def test_adam_steps_reduce_loss_on_constant_velocity_data() -> None:
+    torch.manual_seed(0)
+    model = GripPP(**SMALL, dropout=0.0)
+    scenes = [make_scene(5, 20 + i) for i in range(8)]
+    hp, hv, adj, mask = collate(scenes, 5)
+    target = torch.stack([p[:, TH:] for p, _ in scenes])
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+
+    def loss_fn() -> Tensor:
+        return (model(hp, hv, adj, mask) - target).norm(dim=-1)[mask].mean()
+
+    first = loss_fn().item()
+    for _ in range(25):
+        opt.zero_grad()
+        loss = loss_fn()
+        loss.backward()
+        opt.step()
+    assert loss_fn().item() < 0.7 * first
