@@ -74,14 +74,9 @@ def read_raw(paths: list[Path]) -> pl.DataFrame:
     """Read and validate raw files together; COLUMNS plus ``file`` (index) and ``line``."""
     df = read_numeric_tables(paths, COLUMNS, INT_COLUMNS)
 
-    def first_bad(mask: pl.Expr, pick_second: bool = False) -> dict[str, Any] | None:
+    def first_bad(mask: pl.Expr) -> dict[str, Any] | None:
         hits = df.filter(mask)
-        if not hits.height:
-            return None
-        if pick_second:  # report the repeat, not the first occurrence
-            hits = hits.filter(pl.col("file") == hits["file"][0])
-            return hits.row(1 if hits.height > 1 else 0, named=True)
-        return hits.row(0, named=True)
+        return hits.row(0, named=True) if hits.height else None
 
     r = first_bad(~pl.col("object_type").is_in(OBJECT_TYPES))
     if r:
@@ -95,7 +90,8 @@ def read_raw(paths: list[Path]) -> pl.DataFrame:
             f"frame_id {r['frame_id']} goes backwards (expected non-decreasing frame ids)",
             r["line"],
         )
-    r = first_bad(pl.struct("file", "frame_id", "object_id").is_duplicated(), pick_second=True)
+    # the first repeat in file order (not a first occurrence of some duplicated pair)
+    r = first_bad(~pl.struct("file", "frame_id", "object_id").is_first_distinct())
     if r:
         raise PrepareError(
             paths[r["file"]],
@@ -231,7 +227,7 @@ def prepare(
         sub_win = sub_win.with_row_index("scene_id").with_columns(
             pl.col("scene_id").cast(pl.Int64)
         )
-        splits["submit"] = segment(sub_rows, sub_win, HISTORY + FUTURE, HISTORY)
+        splits["submit"] = segment(sub_rows, sub_win, HISTORY + FUTURE, HISTORY, filled=HISTORY)
         bar.update(1)
 
     manifest = {

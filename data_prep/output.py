@@ -22,7 +22,7 @@ import pyarrow.parquet as pq
 from data_prep.scenes import SCHEMA_VERSION, split_counts
 
 #: Bump when the prepared output for the same inputs and options changes.
-PREP_VERSION = "1"
+PREP_VERSION = "2"
 MANIFEST = "manifest.json"
 
 

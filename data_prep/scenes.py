@@ -20,15 +20,18 @@ SCHEMA_VERSION = 1
 LONG_COLUMNS = ("source", "frame", "agent_id", "agent_type", "x", "y", "heading")
 
 
-def segment(rows: pl.DataFrame, windows: pl.DataFrame, steps: int, history: int) -> pa.Table:
+def segment(
+    rows: pl.DataFrame, windows: pl.DataFrame, steps: int, history: int, filled: int | None = None
+) -> pa.Table:
     """Cut ``rows`` into the scenes listed in ``windows`` and return a contract table.
 
     rows: LONG_COLUMNS, one row per (source, frame, agent); frame ids step by 1 per time
     step. windows: source, start_frame, scene_id; a scene covers frames
     start_frame .. start_frame + steps - 1. An agent belongs to a scene when it is present
-    in any of its frames.
+    in any of its frames. ``filled`` < steps takes rows for the first ``filled`` steps only
+    (the official test input: observed frames only, however close the next sequence is).
     """
-    offsets = pl.DataFrame({"t": np.arange(steps, dtype=np.int64)})
+    offsets = pl.DataFrame({"t": np.arange(steps if filled is None else filled, dtype=np.int64)})
     hits = (
         rows.join(offsets, how="cross")
         .with_columns((pl.col("frame") - pl.col("t")).alias("start_frame"))

@@ -4,16 +4,27 @@ from __future__ import annotations
 
 import pytest
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from grip_lightning.data.graph import fixed_adjacency
 from grip_lightning.models import ConstantVelocity, GripPP, build_features, build_model
+from grip_lightning.models.grip_pp import FastDropout, Seq2Seq, TemporalConv, fused_seq2seq
 
 TH, TF = 6, 6
 D_CLOSE = 10.0
 
 # small but complete configuration so the file stays fast; defaults are tested for shape
 SMALL = dict(hidden_channels=16, r=4, num_seq2seq=2, max_agents=32)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _single_thread():
+    """Tiny tensors: one thread is fastest, and immune to OpenMP stalls on a busy machine."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def make_scene(n: int, seed: int = 0, holes: bool = False) -> tuple[Tensor, Tensor]:
@@ -359,3 +370,40 @@ def test_adam_steps_reduce_loss_on_constant_velocity_data() -> None:
         loss.backward()
         opt.step()
     assert loss_fn().item() < 0.7 * first
+
+
+# ---------------------------------------------------------------- fast paths = references
+
+
+@pytest.mark.parametrize("rnn", ["gru", "lstm"])
+def test_fused_seq2seq_equals_separate_nets(rnn: str) -> None:
+    torch.manual_seed(0)
+    nets = [Seq2Seq(16, 10, 2, rnn, True) for _ in range(3)]  # type: ignore[arg-type]
+    feat = torch.randn(20, TH, 16, requires_grad=True)
+    start = torch.randn(20, 2)
+    ref = sum(net(feat, start, TF) for net in nets) / 3
+    fused = fused_seq2seq(nets, feat, start, TF)
+    torch.testing.assert_close(fused, ref, atol=1e-5, rtol=1e-5)
+    params = [p for net in nets for p in net.parameters()] + [feat]
+    g_ref = torch.autograd.grad(ref.square().sum(), params)
+    g_fused = torch.autograd.grad(fused.square().sum(), params)
+    for a, b in zip(g_fused, g_ref, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+
+
+def test_temporal_conv_equals_conv1d() -> None:
+    torch.manual_seed(0)
+    for k in (1, 3, 5):
+        conv = TemporalConv(8, k)
+        x = torch.randn(4, TH, 8)
+        ref = F.conv1d(x.transpose(1, 2), conv.weight, conv.bias, padding=k // 2)
+        torch.testing.assert_close(conv(x), ref.transpose(1, 2))
+
+
+def test_fast_dropout() -> None:
+    drop = FastDropout(0.5)
+    x = torch.ones(200, 100)
+    y = drop(x)
+    assert set(y.unique().tolist()) <= {0.0, 2.0}
+    assert abs(y.mean().item() - 1.0) < 0.05
+    assert torch.equal(drop.eval()(x), x)

@@ -13,7 +13,8 @@ from pathlib import Path
 import lightning as L
 import numpy as np
 import torch
-from torch.utils.data import BatchSampler, DataLoader, Dataset, RandomSampler, SequentialSampler
+import torch.distributed as dist
+from torch.utils.data import DataLoader, Dataset, Sampler
 
 from grip_lightning.data.batch import SceneBatch
 from grip_lightning.data.contract import SceneArrays, load_split
@@ -112,6 +113,51 @@ class SceneBatches(Dataset):
         return self.collator(indices)
 
 
+class SceneBatchSampler(Sampler[list[int]]):
+    """Batches of scene indices; shuffled per epoch from (seed, epoch), sharded across ranks.
+
+    Why not RandomSampler + DistributedSampler: the order must depend only on (seed, epoch)
+    so a run resumed from a checkpoint replays exactly the batches an uninterrupted run sees,
+    and a whole batch is one dataset item. Under DDP each rank takes every world-th batch;
+    training drops the remainder so every rank steps the same number of times.
+    """
+
+    def __init__(self, num_scenes: int, batch_size: int, shuffle: bool, seed: int = 0) -> None:
+        self.num_scenes = num_scenes
+        self.batch_size = batch_size
+        self.shuffle = shuffle
+        self.seed = seed
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def _shard(self) -> tuple[int, int]:
+        if dist.is_available() and dist.is_initialized():
+            return dist.get_rank(), dist.get_world_size()
+        return 0, 1
+
+    def _batches(self) -> list[list[int]]:
+        if self.shuffle:
+            g = torch.Generator().manual_seed(self.seed * 100_003 + self.epoch)
+            order = torch.randperm(self.num_scenes, generator=g).tolist()
+        else:
+            order = list(range(self.num_scenes))
+        batches = [order[i : i + self.batch_size] for i in range(0, len(order), self.batch_size)]
+        rank, world = self._shard()
+        if world > 1:
+            if self.shuffle:
+                batches = batches[: len(batches) - len(batches) % world]
+            batches = batches[rank::world]
+        return batches
+
+    def __iter__(self):
+        return iter(self._batches())
+
+    def __len__(self) -> int:
+        return len(self._batches())
+
+
 def _collate_identity(batch: SceneBatch) -> SceneBatch:
     return batch
 
@@ -167,12 +213,8 @@ class ScenesDataModule(L.LightningDataModule):
     def _loader(self, split: str, train: bool) -> DataLoader:
         hp = self.hparams
         ds = SceneBatches(self.collator(split, train))
-        if train:
-            sampler = RandomSampler(ds, generator=torch.Generator().manual_seed(hp.seed))
-        else:
-            sampler = SequentialSampler(ds)
-        batches = BatchSampler(
-            sampler, hp.batch_size if train else hp.eval_batch_size, drop_last=False
+        batches = SceneBatchSampler(
+            len(ds), hp.batch_size if train else hp.eval_batch_size, shuffle=train, seed=hp.seed
         )
         return DataLoader(
             ds,

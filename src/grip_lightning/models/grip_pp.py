@@ -1,16 +1,19 @@
 """GRIP++ (Li et al.): a graph convolutional feature extractor + averaged Seq2Seq decoders.
 
 Layout. Every per-agent operation (1x1 lift, temporal convs, BatchNorm, RNNs) runs on a
-compact tensor of the M *real* agents of the batch, shape (M, C, T), gathered once from the
-padded (B, N) slots. Only the graph operation needs the scene structure: it scatters the
-compact features back to (B, N, ...) for one batched matmul and gathers them again. This
-has three effects:
+compact channels-last tensor of the M *real* agents of the batch, shape (M, T, C), gathered
+once from the padded (B, N) slots. Only the graph operation needs the scene structure: it
+scatters the compact features back to (B, N, ...) for one batched matmul and gathers them
+again. Consequences:
 
-* padding never reaches a real agent: the effective graph is masked on rows and columns,
-  and BatchNorm statistics are computed over real agents only (a padded BatchNorm would
-  let the amount of padding shift the normalisation of real agents during training);
-* the result is independent of how many padded slots a batch carries;
-* the convolutions do ~N/M times less work (typically 40 slots for 12 real agents).
+* padding never reaches a real agent: padded slots carry zero features into the graph
+  matmul, the effective graph is masked on rows and columns as well, and BatchNorm
+  statistics come from real agents only (a padded BatchNorm would let the amount of
+  padding shift the normalisation of real agents during training);
+* results do not depend on how many padded slots a batch carries;
+* per-agent layers do ~N/M times less work (typically 40 slots for 12 real agents), and
+  channels-last lets 1x1 / temporal convs run as single GEMMs (3x faster than Conv1d
+  with T = 6 on CPU).
 
 Graph operation (paper eq. 4): ``f_graph = Σ_k (G_fixed_k + G_train_k) f_k`` where ``f_k``
 is the k-th slice of a 1x1 conv to K*C channels (the ST-GCN / authors' way: each hop gets
@@ -21,13 +24,21 @@ elementwise by a ones-initialised "edge importance", which can only reweight exi
 edges. Aggregation convention: ``out[w] = Σ_v G[v, w] f[v]`` (as in the authors' einsum),
 so the ``column`` normalisation of ``grip_lightning.data.graph`` is a mean over neighbours;
 the paper's normalisation is symmetric, where the convention does not matter.
+
+Seq2Seq ensemble. The ``num_seq2seq`` nets keep their own ``nn.GRU`` / ``nn.LSTM`` modules
+(standard parameters and state dicts), but are *run* together by ``fused_seq2seq``: their
+weights are stacked and every gate op covers all nets at once (batched matmuls). That is
+the same function as running them one by one (``Seq2Seq.forward``, kept as the reference
+and tested against), at a fraction of the per-op overhead that dominates small RNNs on CPU.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 InputMode = Literal["velocity", "position"]
@@ -73,22 +84,77 @@ def last_observed_position(hist_pos: Tensor, hist_valid: Tensor) -> Tensor:
     return pos * hist_valid.any(dim=-1, keepdim=True).to(pos.dtype)
 
 
-class GraphOperation(nn.Module):
-    """``Σ_k (G_fixed_k + G_train_k) W_k f`` on compact node features (M, C, T).
+class FastDropout(nn.Module):
+    """Inverted dropout, same distribution as ``nn.Dropout``.
 
-    ``W_k`` is a 1x1 conv producing K*C channels. ``G_train`` (K, max_agents, max_agents)
-    is indexed by agent slot, as in the paper ("same shape as the fixed graph"), and sliced
-    to the batch's N.
+    Draws the keep mask with ``rand_like`` + compare: on CPU ``nn.Dropout``'s
+    ``bernoulli_`` is ~3x slower and was a top cost of the training step.
     """
 
-    def __init__(
-        self, channels: int, k: int, trainable_graph: bool, max_agents: int
-    ) -> None:
+    def __init__(self, p: float = 0.5) -> None:
+        super().__init__()
+        if not 0.0 <= p <= 1.0:
+            raise ValueError(f"dropout probability must be in [0, 1], got {p}")
+        self.p = p
+
+    def forward(self, x: Tensor) -> Tensor:
+        if not self.training or self.p == 0.0:
+            return x
+        if self.p == 1.0:
+            return torch.zeros_like(x)
+        keep = (torch.rand_like(x) >= self.p).to(x.dtype)
+        return x * keep * (1.0 / (1.0 - self.p))
+
+    def extra_repr(self) -> str:
+        return f"p={self.p}"
+
+
+class TemporalConv(nn.Conv1d):
+    """Conv along time with same padding, applied to channels-last input (M, T, C).
+
+    Holds a standard ``nn.Conv1d`` weight (C_out, C_in, k) and init, but runs as one GEMM
+    on the unfolded input; ``unfold`` yields (C_in, k) per step, the weight's own order.
+    """
+
+    def __init__(self, channels: int, kernel_size: int) -> None:
+        if kernel_size < 1 or kernel_size % 2 == 0:
+            raise ValueError(f"temporal_kernel must be odd (same padding), got {kernel_size}")
+        super().__init__(channels, channels, kernel_size, padding=kernel_size // 2)
+
+    def forward(self, x: Tensor) -> Tensor:  # (M, T, C) -> (M, T, C)
+        k = self.kernel_size[0]
+        if k == 1:
+            return F.linear(x, self.weight.squeeze(-1), self.bias)
+        m, t, c = x.shape
+        xp = F.pad(x, (0, 0, k // 2, k // 2))  # pad time
+        cols = xp.unfold(1, k, 1).reshape(m, t, c * k)
+        return F.linear(cols, self.weight.reshape(self.out_channels, c * k), self.bias)
+
+
+class ChannelBatchNorm(nn.BatchNorm1d):
+    """BatchNorm over the channel (last) dim of (M, T, C): statistics over real agents x time.
+
+    The 2-D (M*T, C) call is ~3x faster on CPU than BatchNorm1d on (M, C, T) with small T.
+    """
+
+    def forward(self, x: Tensor) -> Tensor:
+        return super().forward(x.reshape(-1, x.shape[-1])).view(x.shape)
+
+
+class GraphOperation(nn.Module):
+    """``Σ_k (G_fixed_k + G_train_k) W_k f`` on compact node features (M, T, C).
+
+    ``W_k`` is a 1x1 conv (a Linear on channels-last) producing K*C channels. ``G_train``
+    (K, max_agents, max_agents) is indexed by agent slot, as in the paper ("same shape as the
+    fixed graph"), and sliced to the batch's N.
+    """
+
+    def __init__(self, channels: int, k: int, trainable_graph: bool, max_agents: int) -> None:
         super().__init__()
         self.k = k
         self.channels = channels
         self.max_agents = max_agents
-        self.conv = nn.Conv1d(channels, k * channels, kernel_size=1)
+        self.conv = nn.Linear(channels, k * channels)
         self.g_train: nn.Parameter | None
         if trainable_graph:
             self.g_train = nn.Parameter(torch.zeros(k, max_agents, max_agents))
@@ -103,20 +169,20 @@ class GraphOperation(nn.Module):
             g = g + self.g_train[:, :n, :n].unsqueeze(0)
         return g * pair_mask
 
-    def forward(self, x: Tensor, graph_t: Tensor, idx: Tensor, b: int, n: int) -> Tensor:
-        """x: (M, C, T) compact; graph_t: (B, N_w, N_v * K) prepared by ``prepare``."""
-        m, c, t = x.shape
-        y = self.conv(x).reshape(m, self.k * c * t)
-        buf = y.new_zeros(b * n, self.k * c * t).index_copy(0, idx, y)
-        # rows of buf.view(B, N*K, C*T) are ordered (v, k): matches graph_t's columns
-        out = torch.bmm(graph_t, buf.view(b, n * self.k, c * t))  # (B, N_w, C*T)
-        return out.view(b * n, c, t).index_select(0, idx)
-
     def prepare(self, adjacency: Tensor, pair_mask: Tensor) -> Tensor:
         """Effective graph rearranged to (B, N_w, N_v * K) for a single bmm."""
         g = self.effective_graph(adjacency, pair_mask)
         b, k, n, _ = g.shape
         return g.permute(0, 3, 2, 1).reshape(b, n, n * k)
+
+    def forward(self, x: Tensor, graph_t: Tensor, idx: Tensor, b: int, n: int) -> Tensor:
+        """x: (M, T, C) compact; graph_t from ``prepare``; idx: (M,) flat real slots."""
+        m, t, c = x.shape
+        y = self.conv(x).view(m, t, self.k, c).transpose(1, 2).reshape(m, self.k * t * c)
+        buf = y.new_zeros(b * n, self.k * t * c).index_copy(0, idx, y)
+        # rows of buf.view(B, N*K, T*C) are ordered (v, k): matches graph_t's columns
+        out = torch.bmm(graph_t, buf.view(b, n * self.k, t * c))  # (B, N_w, T*C)
+        return out.view(b * n, t, c).index_select(0, idx)
 
 
 class GraphConvBlock(nn.Module):
@@ -139,12 +205,10 @@ class GraphConvBlock(nn.Module):
     ) -> None:
         super().__init__()
         self.graph = GraphOperation(channels, k, trainable_graph, max_agents)
-        self.bn_graph: nn.Module = nn.BatchNorm1d(channels) if batchnorm else nn.Identity()
-        self.dropout = nn.Dropout(dropout)
-        self.temporal = nn.Conv1d(
-            channels, channels, kernel_size=temporal_kernel, padding=temporal_kernel // 2
-        )
-        self.bn_temporal: nn.Module = nn.BatchNorm1d(channels) if batchnorm else nn.Identity()
+        self.bn_graph: nn.Module = ChannelBatchNorm(channels) if batchnorm else nn.Identity()
+        self.dropout = FastDropout(dropout)
+        self.temporal = TemporalConv(channels, temporal_kernel)
+        self.bn_temporal: nn.Module = ChannelBatchNorm(channels) if batchnorm else nn.Identity()
         self.residual = residual
 
     def forward(self, x: Tensor, graph_t: Tensor, idx: Tensor, b: int, n: int) -> Tensor:
@@ -160,7 +224,8 @@ class Seq2Seq(nn.Module):
 
     The decoder starts from the last observed motion value (velocity, or normalised position)
     and feeds each output back as the next input. With ``decoder_residual`` each output is
-    ``input + delta`` (the net learns the change of velocity, paper B6).
+    ``input + delta`` (the net learns the change of velocity, paper B6). ``forward`` is the
+    plain reference; ``GripPP`` runs its nets through the equivalent ``fused_seq2seq``.
     """
 
     def __init__(
@@ -177,6 +242,7 @@ class Seq2Seq(nn.Module):
         self.decoder = cls(2, hidden, num_layers=layers, batch_first=True)
         self.head = nn.Linear(hidden, 2)
         self.decoder_residual = decoder_residual
+        self.lstm = rnn == "lstm"
 
     def forward(self, feat: Tensor, start: Tensor, future: int) -> Tensor:
         """feat: (M, T, C); start: (M, 2) -> (M, future, 2)."""
@@ -193,6 +259,92 @@ class Seq2Seq(nn.Module):
         return torch.stack(outs, dim=1)
 
 
+def _rnn_cell(gi: Tensor, gh: Tensor, h: Tensor, c: Tensor, lstm: bool) -> tuple[Tensor, Tensor]:
+    """One GRU / LSTM step with PyTorch's gate order and equations (r,z,n / i,f,g,o)."""
+    # split/unbind rather than slicing: their backward is one cat/stack, where each slice's
+    # backward would zero-fill and copy a full-size gradient
+    hid = h.shape[-1]
+    if lstm:
+        i, f, g, o = (gi + gh).split(hid, dim=-1)
+        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+        return torch.sigmoid(o) * torch.tanh(c), c
+    gi_rz, gi_n = gi.split([2 * hid, hid], dim=-1)
+    gh_rz, gh_n = gh.split([2 * hid, hid], dim=-1)
+    r, z = torch.sigmoid(gi_rz + gh_rz).split(hid, dim=-1)
+    n = torch.tanh(gi_n + r * gh_n)
+    return n + z * (h - n), c  # = (1 - z) * n + z * h
+
+
+def _stacked(rnns: list[nn.Module], name: str) -> Tensor:
+    return torch.stack([getattr(r, name) for r in rnns])
+
+
+def fused_seq2seq(nets: list[Seq2Seq], feat: Tensor, start: Tensor, future: int) -> Tensor:
+    """Average of ``net(feat, start, future)`` over ``nets``, computed for all nets at once.
+
+    feat: (M, T, C); start: (M, 2) -> (M, future, 2). Weights are stacked along a leading
+    net dimension S, so each gate op / matmul serves every net (``bmm`` over S).
+    """
+    s = len(nets)
+    m, t, _ = feat.shape
+    first = nets[0]
+    lstm, residual = first.lstm, first.decoder_residual
+    layers, hid = first.encoder.num_layers, first.encoder.hidden_size
+    encs = [net.encoder for net in nets]
+    decs = [net.decoder for net in nets]
+
+    # encoder, layer by layer: input projections for all steps in one (b)mm
+    hs: list[Tensor] = []
+    cs: list[Tensor] = []
+    x = feat
+    for layer in range(layers):
+        w_ih = _stacked(encs, f"weight_ih_l{layer}")  # (S, G*H, In)
+        b_ih = _stacked(encs, f"bias_ih_l{layer}")
+        w_hh = _stacked(encs, f"weight_hh_l{layer}").transpose(1, 2)  # (S, H, G*H)
+        b_hh = _stacked(encs, f"bias_hh_l{layer}")[:, None]
+        gsz = w_ih.shape[1]
+        if layer == 0:  # input shared by all nets: one GEMM
+            gi = F.linear(x, w_ih.reshape(s * gsz, -1), b_ih.reshape(-1))
+            gi = gi.view(m, t, s, gsz).permute(2, 0, 1, 3)  # (S, M, T, G*H)
+        else:
+            gi = torch.baddbmm(b_ih[:, None], x.reshape(s, m * t, hid), w_ih.transpose(1, 2))
+            gi = gi.view(s, m, t, gsz)
+        h = feat.new_zeros(s, m, hid)
+        c = feat.new_zeros(s, m, hid)
+        outs = []
+        for gi_t in gi.unbind(2):
+            gh = torch.baddbmm(b_hh, h, w_hh)
+            h, c = _rnn_cell(gi_t, gh, h, c, lstm)
+            outs.append(h)
+        if layer < layers - 1:
+            x = torch.stack(outs, dim=2)  # (S, M, T, H)
+        hs.append(h)
+        cs.append(c)
+
+    # decoder, autoregressive, all layers per step
+    dw_ih = [_stacked(decs, f"weight_ih_l{k}").transpose(1, 2) for k in range(layers)]
+    db_ih = [_stacked(decs, f"bias_ih_l{k}")[:, None] for k in range(layers)]
+    dw_hh = [_stacked(decs, f"weight_hh_l{k}").transpose(1, 2) for k in range(layers)]
+    db_hh = [_stacked(decs, f"bias_hh_l{k}")[:, None] for k in range(layers)]
+    head_w = torch.stack([net.head.weight for net in nets]).transpose(1, 2)  # (S, H, 2)
+    head_b = torch.stack([net.head.bias for net in nets])[:, None]
+    prev = start.unsqueeze(0).expand(s, m, 2)
+    preds = []
+    for _ in range(future):
+        inp = prev
+        for k in range(layers):
+            gi = torch.baddbmm(db_ih[k], inp, dw_ih[k])
+            gh = torch.baddbmm(db_hh[k], hs[k], dw_hh[k])
+            hs[k], cs[k] = _rnn_cell(gi, gh, hs[k], cs[k], lstm)
+            inp = hs[k]
+        out = torch.baddbmm(head_b, inp, head_w)
+        if residual:
+            out = prev + out
+        preds.append(out)
+        prev = out
+    return torch.stack(preds, dim=2).mean(dim=0)
+
+
 class GripPP(nn.Module):
     """GRIP++ trajectory predictor; defaults are the paper's final model.
 
@@ -205,7 +357,7 @@ class GripPP(nn.Module):
     the adjacency itself is an input. ``max_agents`` bounds N when the trainable graph is
     on. ``position_scale`` (metres) normalises positions in ``position`` mode. ``history``
     is nominal: any Th works (the convs and RNNs do not depend on it), ``future`` is the
-    number of decoded steps.
+    number of decoded steps. Encoder/decoder hidden size is ``2 * r``.
     """
 
     def __init__(
@@ -234,10 +386,10 @@ class GripPP(nn.Module):
             raise ValueError(f"input must be 'velocity' or 'position', got {input!r}")
         if rnn not in ("gru", "lstm"):
             raise ValueError(f"rnn must be 'gru' or 'lstm', got {rnn!r}")
-        if temporal_kernel < 1 or temporal_kernel % 2 == 0:
-            raise ValueError(f"temporal_kernel must be odd (same padding), got {temporal_kernel}")
         if min(history, future, num_seq2seq, r, rnn_layers) < 1 or num_blocks < 0 or hops < 0:
             raise ValueError("history, future, num_seq2seq, r, rnn_layers must be >= 1")
+        if not math.isfinite(position_scale) or position_scale <= 0:
+            raise ValueError(f"position_scale must be > 0, got {position_scale}")
         self.history = history
         self.future = future
         self.input = input
@@ -245,7 +397,7 @@ class GripPP(nn.Module):
         self.trainable_graph = trainable_graph
         self.max_agents = max_agents
         self.k = hops + 1
-        self.lift = nn.Conv1d(3, hidden_channels, kernel_size=1)
+        self.lift = nn.Linear(3, hidden_channels)  # the paper's Conv2D (1x1), channels-last
         self.blocks = nn.ModuleList(
             GraphConvBlock(
                 hidden_channels,
@@ -288,24 +440,17 @@ class GripPP(nn.Module):
         x = feats.reshape(b * n, th, 3).index_select(0, idx)  # (M, Th, 3)
         anchor = last_observed_position(hist_pos, hist_valid).reshape(b * n, 2)
         anchor = anchor.index_select(0, idx)  # (M, 2) metres
-        if self.input == "velocity":
-            start = x[:, -1, :2]  # last observed velocity (0 if either end missing)
-        else:
-            start = anchor / self.position_scale
+        # decoder start: last observed velocity (0 if either end missing) / norm. position
+        start = x[:, -1, :2] if self.input == "velocity" else anchor / self.position_scale
 
         maskf = agent_mask.to(adjacency.dtype)
         pair_mask = (maskf[:, :, None] * maskf[:, None, :]).unsqueeze(1)  # (B, 1, N, N)
-        h = self.lift(x.transpose(1, 2))  # (M, C, Th)
+        h = self.lift(x)  # (M, Th, C)
         for block in self.blocks:
-            graph_t = block.graph.prepare(adjacency, pair_mask)
-            h = block(h, graph_t, idx, b, n)
-        enc_in = h.transpose(1, 2)  # (M, Th, C)
+            h = block(h, block.graph.prepare(adjacency, pair_mask), idx, b, n)
 
-        pred = self.seq2seq[0](enc_in, start, self.future)
-        for net in self.seq2seq[1:]:
-            pred = pred + net(enc_in, start, self.future)
-        pred = pred / len(self.seq2seq)  # (M, Tf, 2) averaged velocities / norm. positions
-
+        # (M, Tf, 2) averaged velocities / normalised positions
+        pred = fused_seq2seq(list(self.seq2seq), h, start, self.future)
         if self.input == "velocity":
             pos = anchor.unsqueeze(1) + pred.cumsum(dim=1)
         else:

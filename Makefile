@@ -1,0 +1,49 @@
+# grip-lightning — `make help` lists every target.
+SHELL := /bin/bash
+VENV ?= .venv
+PY := $(VENV)/bin/python
+GRIP := $(VENV)/bin/grip
+# The torch build to install first. The default is the CPU wheel; for a GPU, install your CUDA
+# build of torch into the venv yourself and run `make install TORCH=` (empty: keep it).
+TORCH ?= torch==2.13.0
+# Raw ApolloScape folder: the shared copy beside the project when present, else data/raw.
+RAW ?= $(if $(wildcard ../shared/data/apolloscape/prediction_train),../shared/data/apolloscape,data/raw/apolloscape)
+OUT ?= data/processed
+CONFIG ?= configs/apolloscape_grip_pp.yaml
+RUNS ?= runs
+PYTEST_ARGS ?= -n 2
+
+.PHONY: help install prepare train test lint bench clean
+
+help: ## list the targets
+	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sort | \
+		awk 'BEGIN {FS = ":.*## "}; {printf "  make %-10s %s\n", $$1, $$2}'
+
+$(VENV)/.installed: pyproject.toml
+	python3 -m venv $(VENV)
+	$(VENV)/bin/pip install -q --upgrade pip
+	$(if $(TORCH),$(VENV)/bin/pip install -q "$(TORCH)")
+	$(VENV)/bin/pip install -q -e '.[dev]'
+	touch $@
+
+install: $(VENV)/.installed ## create .venv and install the project (+ dev tools)
+
+prepare: install ## ApolloScape raw -> Parquet scenes in $(OUT)/apolloscape (skips if up to date)
+	$(GRIP) prepare apolloscape --raw $(RAW) --out $(OUT)
+
+train: prepare ## fit GRIP++ with $(CONFIG), then test on the held-out split
+	$(GRIP) fit --config $(CONFIG)
+	$(GRIP) test --config $(CONFIG) --ckpt_path best
+
+test: install ## run the test suite
+	$(PY) -m pytest $(PYTEST_ARGS)
+
+lint: install ## ruff
+	$(VENV)/bin/ruff check .
+
+bench: install ## speed benchmarks (table beside the authors' figures)
+	$(GRIP) bench prepare --raw $(RAW)
+
+clean: ## remove the venv, prepared data, runs and caches
+	rm -rf $(VENV) $(OUT) $(RUNS) .pytest_cache .ruff_cache wandb lightning_logs
+	find . -name __pycache__ -type d -prune -exec rm -rf {} +

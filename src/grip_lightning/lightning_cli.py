@@ -1,0 +1,191 @@
+"""``grip fit|validate|test|predict``: LightningCLI with the run conventions of this project.
+
+Each run lives in ``<run.dir>/<run.name>/``: ``metrics.csv`` (CSV logger, always),
+``wandb/`` (offline unless WANDB_MODE=online), ``checkpoints/`` (best on val/wsade + last),
+``config.yaml`` (the resolved config), ``versions.json`` and ``figures/``. The run name is
+also the wandb id, so ``--ckpt_path last`` continues the same curves.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import re
+import shutil
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import torch
+from lightning.pytorch.callbacks import Callback, ModelCheckpoint
+from lightning.pytorch.cli import LightningCLI
+
+from grip_lightning.csvlog import ResumableCSVLogger
+from grip_lightning.data.datamodule import ScenesDataModule
+from grip_lightning.module import GripModule
+
+
+@dataclass
+class RunOptions:
+    """Where and how a run is recorded.
+
+    Args:
+        name: run name = folder name = wandb id (stable, so a resume continues its curves).
+        dir: root folder of all runs.
+        wandb: also log to Weights & Biases (offline unless WANDB_MODE=online).
+        wandb_project: wandb project.
+        wandb_group: wandb group (sweeps put the study name here).
+        overwrite: allow a fresh fit into an existing run folder (its old files are removed).
+        test_after_fit: after fit, test the best checkpoint on the test split and print it.
+    """
+
+    name: str = "grip_pp"
+    dir: str = "runs"
+    wandb: bool = True
+    wandb_project: str = "grip-lightning"
+    wandb_group: str | None = None
+    overwrite: bool = False
+    test_after_fit: bool = False
+
+
+class RunInfo(Callback):
+    """Writes versions.json (packages, platform, threads) into the run folder at fit start."""
+
+    def __init__(self, run_dir: Path) -> None:
+        self.run_dir = run_dir
+
+    def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if not trainer.is_global_zero:
+            return
+        from importlib.metadata import PackageNotFoundError, version
+
+        pkgs = {}
+        for name in ("grip-lightning", "torch", "lightning", "torchmetrics", "polars",
+                     "pyarrow", "numpy", "wandb", "optuna", "jsonargparse"):
+            try:
+                pkgs[name] = version(name)
+            except PackageNotFoundError:
+                pkgs[name] = None
+        info = {
+            "python": sys.version.split()[0],
+            "platform": platform.platform(),
+            "torch_threads": torch.get_num_threads(),
+            "cuda": torch.cuda.is_available(),
+            "packages": pkgs,
+            "argv": sys.argv,
+        }
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        (self.run_dir / "versions.json").write_text(json.dumps(info, indent=2) + "\n")
+
+
+def _is_rank_zero_launch() -> bool:
+    # DDP's subprocess launcher re-runs this command with LOCAL_RANK set in the children
+    return os.environ.get("LOCAL_RANK", "0") == "0" and os.environ.get("NODE_RANK", "0") == "0"
+
+
+def _resumed_epoch(run_dir: Path, ckpt_path: str) -> int | None:
+    """The epoch stored in the checkpoint a fit resumes from (``last`` = this run's)."""
+    path = run_dir / "checkpoints" / "last.ckpt" if ckpt_path == "last" else Path(ckpt_path)
+    if not path.is_file():
+        return None
+    return int(torch.load(path, map_location="cpu", weights_only=True).get("epoch", -1))
+
+
+def run_dir_of(opts: RunOptions) -> Path:
+    return Path(opts.dir) / opts.name
+
+
+class GripCLI(LightningCLI):
+    def add_arguments_to_parser(self, parser: Any) -> None:
+        parser.add_class_arguments(RunOptions, "run")
+
+    def _run_options(self) -> RunOptions:
+        cfg = self.config[self.subcommand] if self.subcommand else self.config
+        return RunOptions(**dict(cfg["run"]))
+
+    def instantiate_trainer(self, **kwargs: Any) -> L.Trainer:
+        opts = self._run_options()
+        if not re.fullmatch(r"[A-Za-z0-9._-]+", opts.name):
+            raise SystemExit(f"grip: error: run.name {opts.name!r}: use letters, digits, . _ -")
+        run_dir = run_dir_of(opts)
+        cfg = self.config[self.subcommand] if self.subcommand else self.config
+        resuming = self.subcommand == "fit" and cfg.get("ckpt_path")
+        if self.subcommand == "fit" and not resuming and _is_rank_zero_launch():
+            if (run_dir / "checkpoints").exists():
+                if not opts.overwrite:
+                    raise SystemExit(
+                        f"grip: error: run folder {run_dir} already holds a run; resume it with "
+                        "--ckpt_path last, pick another --run.name, or pass --run.overwrite true"
+                    )
+                shutil.rmtree(run_dir)
+        keep = _resumed_epoch(run_dir, cfg.get("ckpt_path")) if resuming else None
+        loggers: list[Any] = [
+            ResumableCSVLogger(
+                save_dir=opts.dir, name=opts.name, version="", keep_through_epoch=keep
+            )
+        ]
+        if opts.wandb and self.subcommand in ("fit", "validate", "test"):
+            os.environ.setdefault("WANDB_MODE", "offline")
+            os.environ.setdefault("WANDB_SILENT", "true")
+            from lightning.pytorch.loggers import WandbLogger
+
+            run_dir.mkdir(parents=True, exist_ok=True)
+            loggers.append(
+                WandbLogger(
+                    project=opts.wandb_project, name=opts.name, id=opts.name,
+                    group=opts.wandb_group, save_dir=str(run_dir), resume="allow",
+                )
+            )
+        callbacks = [
+            ModelCheckpoint(
+                dirpath=run_dir / "checkpoints", filename="best-epoch{epoch:03d}",
+                monitor="val/wsade", mode="min", save_last=True, auto_insert_metric_name=False,
+            ),
+            RunInfo(run_dir),
+        ]
+        kwargs.setdefault("logger", loggers)
+        kwargs.setdefault("default_root_dir", str(run_dir))
+        trainer = super().instantiate_trainer(**kwargs)
+        trainer.callbacks.extend(callbacks)
+        return trainer
+
+    def after_fit(self) -> None:
+        opts = self._run_options()
+        if opts.test_after_fit:
+            best = self.trainer.checkpoint_callback.best_model_path or None
+            results = self.trainer.test(self.model, datamodule=self.datamodule,
+                                        ckpt_path=best, weights_only=True)
+            print_summary(results[0] if results else {}, best)
+
+    def after_test(self) -> None:
+        print_summary(self.trainer.callback_metrics, None)
+
+
+def print_summary(metrics: Any, ckpt: str | None) -> None:
+    """The official-rule figures, one line each (what `make train` ends with)."""
+    vals = {k: float(v) for k, v in dict(metrics).items() if k.startswith("test/")}
+    if not vals:
+        return
+    if ckpt:
+        print(f"checkpoint: {ckpt}")
+    keys = ["wsade", "wsfde", "ade_vehicle", "ade_pedestrian", "ade_bicycle", "fde_vehicle",
+            "fde_pedestrian", "fde_bicycle"]
+    print("test (official rule): " + "  ".join(
+        f"{k.upper() if k.startswith('ws') else k}={vals[f'test/{k}']:.4f}"
+        for k in keys if f"test/{k}" in vals
+    ))
+
+
+def run_lightning_cli(argv: list[str]) -> GripCLI:
+    if torch.cuda.is_available():
+        torch.set_float32_matmul_precision("high")
+    return GripCLI(
+        GripModule,
+        ScenesDataModule,
+        args=argv,
+        save_config_kwargs={"overwrite": True},
+        trainer_defaults={"use_distributed_sampler": False},
+    )

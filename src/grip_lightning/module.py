@@ -1,0 +1,258 @@
+"""GripModule: loss, optimiser, metrics and logging around any trajectory model.
+
+The model is a plain ``nn.Module`` with the forward signature
+``(hist_pos, hist_valid, adjacency, agent_mask) -> future positions``; this module never
+looks inside it, so GRIP++ and the baselines run through the same training, evaluation and
+prediction code. The network's constructor config is kept in ``hparams["net"]`` as plain
+data (class path + init args), so checkpoints load in weights-only mode.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import math
+from pathlib import Path
+from typing import Any, Literal
+
+import lightning as L
+import torch
+from torch import Tensor, nn
+
+from grip_lightning.data.batch import SceneBatch
+from grip_lightning.metrics import ApolloMetrics, RMSEPerStep
+
+LossName = Literal["distance", "velocity_l1"]
+
+
+class NonFiniteLossError(RuntimeError):
+    """Training produced a NaN/inf loss: stop rather than train on garbage."""
+
+
+def net_config(net: nn.Module) -> dict[str, Any]:
+    """Plain-data description of ``net``: its class path and constructor arguments.
+
+    Networks record their arguments in ``init_args`` (see ``grip_lightning.models``); the
+    signature's defaults fill anything missing.
+    """
+    cls = type(net)
+    recorded = dict(getattr(net, "init_args", {}))
+    args: dict[str, Any] = {}
+    for name, p in inspect.signature(cls.__init__).parameters.items():
+        if name == "self" or p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD):
+            continue
+        if name in recorded:
+            args[name] = recorded[name]
+        elif p.default is not inspect.Parameter.empty:
+            args[name] = p.default
+    return {"class_path": f"{cls.__module__}.{cls.__qualname__}", "init_args": args}
+
+
+def _plain(value: Any) -> Any:
+    """jsonargparse Namespaces / nested configs -> plain dicts (weights-only loadable)."""
+    if hasattr(value, "as_dict"):
+        value = value.as_dict()
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def build_net(config: dict[str, Any]) -> nn.Module:
+    """Inverse of :func:`net_config`."""
+    module, _, name = config["class_path"].rpartition(".")
+    cls = getattr(importlib.import_module(module), name)
+    return cls(**config.get("init_args", {}))
+
+
+def masked_distance(pred: Tensor, target: Tensor, mask: Tensor) -> Tensor:
+    """Paper loss: mean Euclidean error over the (agent, future step) pairs in ``mask``."""
+    err = torch.linalg.vector_norm(pred - target, dim=-1)
+    return (err * mask).sum() / mask.sum().clamp_min(1)
+
+
+def masked_velocity_l1(pred: Tensor, batch: SceneBatch, mask: Tensor) -> Tensor:
+    """The authors' loss: masked L1 on per-step displacements (first from the last observed)."""
+    h = batch.history
+    last = batch.pos[:, :, h - 1 : h]
+    pred_full = torch.cat([last, pred], dim=2)
+    true_full = batch.pos[:, :, h - 1 :]
+    vmask = mask & batch.valid[:, :, h - 1 : -1]  # both ends of the displacement exist
+    dv = (pred_full.diff(dim=2) - true_full.diff(dim=2)).abs().sum(-1)
+    return (dv * vmask).sum() / vmask.sum().clamp_min(1)
+
+
+class GripModule(L.LightningModule):
+    """Trains and evaluates a trajectory network on SceneBatches.
+
+    Args:
+        net: the network (GripPP, ConstantVelocity, ...).
+        lr: Adam learning rate.
+        weight_decay: Adam weight decay.
+        loss: ``distance`` (the paper's mean Euclidean error) or ``velocity_l1`` (the authors').
+        lr_schedule: ``none``, ``cosine`` (to 0 over max_epochs) or ``step`` (×0.1 at 2/3).
+        plot_scenes: validation scenes drawn into a figure each epoch (0: none).
+        seed: the global RNG (dropout, augmentation) is reseeded from (seed, epoch) at each
+            training epoch, so a run resumed from an epoch checkpoint replays exactly.
+    """
+
+    def __init__(
+        self,
+        net: nn.Module,
+        lr: float = 1e-3,
+        weight_decay: float = 0.0,
+        loss: LossName = "distance",
+        lr_schedule: Literal["none", "cosine", "step"] = "none",
+        plot_scenes: int = 4,
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        self.net = net
+        # Under LightningCLI the given config (class_path + init_args) is saved as is;
+        # otherwise the network describes itself. Either way: plain data only.
+        self.save_hyperparameters()
+        given = self.hparams.get("net")
+        self.hparams["net"] = net_config(net) if isinstance(given, nn.Module) else _plain(given)
+        if loss not in ("distance", "velocity_l1"):
+            raise ValueError(f"loss must be 'distance' or 'velocity_l1', got {loss!r}")
+        self.val_metrics = ApolloMetrics()
+        self.test_metrics = ApolloMetrics()
+        self.val_rmse: RMSEPerStep | None = None
+        self.test_rmse: RMSEPerStep | None = None
+        self._plot_batch: tuple[SceneBatch, Tensor] | None = None
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, map_location: str = "cpu") -> GripModule:
+        """Rebuild from a checkpoint, unpickling nothing but tensors and plain data."""
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+        hp = dict(ckpt["hyper_parameters"])
+        net = build_net(hp.pop("net"))
+        module = cls(net=net, **{k: v for k, v in hp.items() if not k.startswith("_")})
+        module.load_state_dict(ckpt["state_dict"], strict=False)
+        return module
+
+    # -- forward / loss ----------------------------------------------------------------------
+    def forward(self, batch: SceneBatch) -> Tensor:
+        return self.net(batch.hist_pos, batch.hist_valid, batch.adjacency, batch.agent_mask)
+
+    def loss_mask(self, batch: SceneBatch) -> Tensor:
+        # agents seen at the last observed step, at future steps where the truth exists
+        return batch.fut_valid & batch.scored[:, :, None]
+
+    def compute_loss(self, pred: Tensor, batch: SceneBatch) -> Tensor:
+        mask = self.loss_mask(batch)
+        if self.hparams.loss == "velocity_l1":
+            return masked_velocity_l1(pred, batch, mask)
+        return masked_distance(pred, batch.fut_pos, mask)
+
+    @property
+    def trainable(self) -> bool:
+        return any(p.requires_grad for p in self.parameters())
+
+    def on_train_epoch_start(self) -> None:
+        torch.manual_seed(self.hparams.seed * 100_003 + self.current_epoch)
+
+    def training_step(self, batch: SceneBatch, batch_idx: int) -> Tensor | None:
+        pred = self(batch)
+        loss = self.compute_loss(pred, batch)
+        if not torch.isfinite(loss):
+            raise NonFiniteLossError(
+                f"non-finite training loss ({loss.item()}) at epoch {self.current_epoch}, "
+                f"step {self.global_step}: stopping. Lower model.lr, check the data, or resume "
+                "from the last good checkpoint."
+            )
+        self.log("train/loss", loss, prog_bar=True, on_step=True, on_epoch=True,
+                 batch_size=batch.pos.shape[0])
+        return loss if self.trainable else None
+
+    # -- evaluation --------------------------------------------------------------------------
+    def _eval_step(self, batch: SceneBatch, stage: str) -> Tensor:
+        pred = self(batch)
+        metrics = self.val_metrics if stage == "val" else self.test_metrics
+        metrics.update_from_batch(pred, batch)
+        rmse = self._rmse(stage, batch.future, pred.device)
+        rmse.update_from_batch(pred, batch)
+        loss = self.compute_loss(pred, batch)
+        self.log(f"{stage}/loss", loss, on_epoch=True, batch_size=batch.pos.shape[0])
+        return pred
+
+    def _rmse(self, stage: str, steps: int, device: torch.device) -> RMSEPerStep:
+        attr = f"{stage}_rmse"
+        m = getattr(self, attr)
+        if m is None or m.num_steps != steps:
+            m = RMSEPerStep(steps).to(device)
+            setattr(self, attr, m)
+        return m
+
+    def _log_epoch(self, stage: str) -> dict[str, float]:
+        metrics = self.val_metrics if stage == "val" else self.test_metrics
+        values = {f"{stage}/{k}": v.float() for k, v in metrics.compute().items()}
+        rmse = getattr(self, f"{stage}_rmse")
+        if rmse is not None:
+            for t, v in enumerate(rmse.compute().tolist(), start=1):
+                values[f"{stage}/rmse_t{t}"] = torch.tensor(v, dtype=torch.float32)
+            rmse.reset()
+        metrics.reset()
+        headline = f"{stage}/wsade"
+        self.log(headline, values[headline], prog_bar=True)
+        self.log_dict({k: v for k, v in values.items() if k != headline})
+        return {k: float(v) for k, v in values.items()}
+
+    def validation_step(self, batch: SceneBatch, batch_idx: int) -> None:
+        pred = self._eval_step(batch, "val")
+        if batch_idx == 0 and self.hparams.plot_scenes > 0:
+            self._plot_batch = (batch, pred.detach())
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_epoch("val")
+        if self._plot_batch is not None and not self.trainer.sanity_checking:
+            self._log_figure(*self._plot_batch)
+        self._plot_batch = None
+
+    def test_step(self, batch: SceneBatch, batch_idx: int) -> None:
+        self._eval_step(batch, "test")
+
+    def on_test_epoch_end(self) -> None:
+        self._log_epoch("test")
+
+    def predict_step(self, batch: SceneBatch, batch_idx: int) -> dict[str, Tensor]:
+        pred = self(batch)
+        return {"pred_world": batch.to_world(pred), "batch": batch}  # type: ignore[dict-item]
+
+    def _log_figure(self, batch: SceneBatch, pred: Tensor) -> None:
+        if self.trainer.is_global_zero is False:
+            return
+        from grip_lightning.plots import scenes_figure
+
+        fig = scenes_figure(batch, pred, n=self.hparams.plot_scenes)
+        log_dir = self.trainer.log_dir or self.trainer.default_root_dir
+        out = Path(log_dir) / "figures"
+        out.mkdir(parents=True, exist_ok=True)
+        path = out / f"val_scenes_epoch{self.current_epoch:03d}.png"
+        fig.savefig(path, dpi=90)
+        for logger in self.loggers:
+            if type(logger).__name__ == "WandbLogger":
+                logger.log_image("val/scenes", [str(path)], step=self.global_step)
+        import matplotlib.pyplot as plt
+
+        plt.close(fig)
+
+    # -- optimisation ------------------------------------------------------------------------
+    def configure_optimizers(self) -> Any:
+        params = [p for p in self.parameters() if p.requires_grad]
+        if not params:
+            return None  # parameter-free baselines: fit is evaluation only
+        opt = torch.optim.Adam(params, lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
+        sched = self.hparams.lr_schedule
+        if sched == "none":
+            return opt
+        epochs = max(int(self.trainer.max_epochs or 1), 1)
+        if sched == "cosine":
+            s = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=epochs)
+        elif sched == "step":
+            s = torch.optim.lr_scheduler.StepLR(opt, step_size=max(math.ceil(epochs * 2 / 3), 1),
+                                                gamma=0.1)
+        else:
+            raise ValueError(f"lr_schedule must be none, cosine or step, got {sched!r}")
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": s, "interval": "epoch"}}

@@ -1,0 +1,70 @@
+"""Figures people would rather look at than read: scenes with history, truth and prediction.
+
+Style of the paper's figure: observed history solid black, ground truth red dashed,
+prediction yellow dashed, one marker per agent type, equal axis scale, metres.
+"""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+from torch import Tensor  # noqa: E402
+
+from grip_lightning.data.batch import SceneBatch  # noqa: E402
+
+TYPE_NAMES = {1: "small vehicle", 2: "big vehicle", 3: "pedestrian", 4: "bicycle", 5: "other"}
+TYPE_MARKERS = {1: "s", 2: "D", 3: "o", 4: "^", 5: "x"}
+
+
+def scenes_figure(batch: SceneBatch, pred: Tensor, n: int = 4, cols: int = 2) -> Figure:
+    """Draw the first ``n`` scenes of ``batch`` with ``pred`` (B, N, F, 2, scene frame)."""
+    n = min(n, batch.pos.shape[0])
+    rows = max(1, int(np.ceil(n / cols)))
+    fig, axes = plt.subplots(rows, cols, figsize=(5.5 * cols, 5 * rows), squeeze=False)
+    pos = batch.pos.detach().cpu().numpy()
+    valid = batch.valid.detach().cpu().numpy()
+    scored = batch.scored.detach().cpu().numpy()
+    types = batch.agent_type.detach().cpu().numpy()
+    p = pred.detach().cpu().numpy()
+    h = batch.history
+    for k in range(rows * cols):
+        ax = axes[k // cols][k % cols]
+        if k >= n:
+            ax.axis("off")
+            continue
+        seen_types = set()
+        for a in np.flatnonzero(batch.agent_mask[k].cpu().numpy()):
+            hv = valid[k, a, :h]
+            if hv.any():
+                ax.plot(pos[k, a, :h, 0][hv], pos[k, a, :h, 1][hv], "-", color="black", lw=1.2)
+            if not scored[k, a]:
+                continue
+            t = int(types[k, a])
+            seen_types.add(t)
+            last = pos[k, a, h - 1]
+            ax.plot(last[0], last[1], TYPE_MARKERS.get(t, "."), color="black", ms=4)
+            fv = valid[k, a, h:]
+            if fv.any():
+                gt = np.vstack([last, pos[k, a, h:][fv]])
+                ax.plot(gt[:, 0], gt[:, 1], "--", color="red", lw=1.2)
+            pr = np.vstack([last, p[k, a]])
+            ax.plot(pr[:, 0], pr[:, 1], "--", color="gold", lw=1.5)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.set_title(f"scene {int(batch.scene_id[k])}", fontsize=9)
+        handles = [
+            plt.Line2D([], [], color="black", lw=1.2, label="history"),
+            plt.Line2D([], [], color="red", ls="--", label="ground truth"),
+            plt.Line2D([], [], color="gold", ls="--", label="prediction"),
+        ] + [
+            plt.Line2D([], [], color="black", marker=TYPE_MARKERS[t], ls="", label=TYPE_NAMES[t])
+            for t in sorted(seen_types) if t in TYPE_MARKERS
+        ]
+        ax.legend(handles=handles, fontsize=7, loc="best")
+    fig.tight_layout()
+    return fig

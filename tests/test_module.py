@@ -1,0 +1,100 @@
+"""GripModule: losses against direct computations, NaN guard, weights-only checkpoints."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from grip_lightning.data import SceneCollator, load_split
+from grip_lightning.models import ConstantVelocity, GripPP
+from grip_lightning.module import (
+    GripModule,
+    NonFiniteLossError,
+    build_net,
+    masked_distance,
+    masked_velocity_l1,
+    net_config,
+)
+
+
+@pytest.fixture(scope="module")
+def batch(prepared_apollo):
+    return SceneCollator(load_split(prepared_apollo, "val"))(list(range(8)))
+
+
+def test_masked_distance_matches_numpy(batch):
+    rng = np.random.default_rng(0)
+    pred = batch.fut_pos + torch.from_numpy(rng.normal(size=batch.fut_pos.shape)).float()
+    mask = batch.fut_valid & batch.scored[:, :, None]
+    got = float(masked_distance(pred, batch.fut_pos, mask))
+    errs = []
+    p, t, m = pred.numpy(), batch.fut_pos.numpy(), mask.numpy()
+    for b, n, s in zip(*np.nonzero(m)):
+        errs.append(np.hypot(*(p[b, n, s] - t[b, n, s])))
+    assert got == pytest.approx(np.mean(errs), rel=1e-5)
+
+
+def test_velocity_l1_matches_numpy(batch):
+    rng = np.random.default_rng(1)
+    pred = batch.fut_pos + torch.from_numpy(rng.normal(size=batch.fut_pos.shape)).float()
+    mask = batch.fut_valid & batch.scored[:, :, None]
+    got = float(masked_velocity_l1(pred, batch, mask))
+    h = batch.history
+    pos, val = batch.pos.numpy(), batch.valid.numpy()
+    p, m = pred.numpy(), mask.numpy()
+    terms = []
+    for b in range(pos.shape[0]):
+        for n in range(pos.shape[1]):
+            for s in range(batch.future):
+                prev_ok = val[b, n, h - 1 + s]
+                if not (m[b, n, s] and prev_ok):
+                    continue
+                prev_p = pos[b, n, h - 1] if s == 0 else p[b, n, s - 1]
+                dv_pred = p[b, n, s] - prev_p
+                dv_true = pos[b, n, h + s] - pos[b, n, h + s - 1]
+                terms.append(np.abs(dv_pred - dv_true).sum())
+    assert got == pytest.approx(np.mean(terms), rel=1e-5)
+
+
+def test_nonfinite_loss_stops_with_message(batch):
+    module = GripModule(GripPP(hidden_channels=8, r=2, num_seq2seq=1))
+    bad = SceneCollator.__new__(SceneCollator)  # noqa: F841 - only the batch is corrupted
+    broken = batch.to("cpu")
+    broken.pos = broken.pos.clone()
+    broken.pos[0, 0, :] = float("nan")
+    broken.valid = broken.valid.clone()
+    with pytest.raises(NonFiniteLossError, match="non-finite training loss"):
+        module.training_step(broken, 0)
+
+
+def test_net_config_roundtrip():
+    net = GripPP(num_blocks=2, r=4, rnn="lstm", trainable_graph=False, hidden_channels=16)
+    rebuilt = build_net(net_config(net))
+    assert net_config(rebuilt) == net_config(net)
+    assert sum(p.numel() for p in rebuilt.parameters()) == sum(
+        p.numel() for p in net.parameters()
+    )
+    cv = build_net(net_config(ConstantVelocity(future=4)))
+    assert isinstance(cv, ConstantVelocity) and cv.future == 4
+
+
+def test_checkpoint_loads_weights_only(tmp_path, batch):
+    module = GripModule(GripPP(hidden_channels=8, r=2, num_seq2seq=2), lr=3e-4)
+    with torch.no_grad():
+        for p in module.parameters():
+            p.add_(torch.randn_like(p) * 0.01)
+    path = tmp_path / "m.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, path)
+    loaded = GripModule.from_checkpoint(path)
+    assert loaded.hparams.lr == 3e-4
+    module.eval()
+    loaded.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(batch), module(batch))
+
+
+def test_constant_velocity_trains_as_noop(batch):
+    module = GripModule(ConstantVelocity())
+    assert module.configure_optimizers() is None
+    assert module.training_step(batch, 0) is None
