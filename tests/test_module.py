@@ -30,7 +30,7 @@ def test_masked_distance_matches_numpy(batch):
     got = float(masked_distance(pred, batch.fut_pos, mask))
     errs = []
     p, t, m = pred.numpy(), batch.fut_pos.numpy(), mask.numpy()
-    for b, n, s in zip(*np.nonzero(m)):
+    for b, n, s in zip(*np.nonzero(m), strict=True):
         errs.append(np.hypot(*(p[b, n, s] - t[b, n, s])))
     assert got == pytest.approx(np.mean(errs), rel=1e-5)
 
@@ -59,7 +59,6 @@ def test_velocity_l1_matches_numpy(batch):
 
 def test_nonfinite_loss_stops_with_message(batch):
     module = GripModule(GripPP(hidden_channels=8, r=2, num_seq2seq=1))
-    bad = SceneCollator.__new__(SceneCollator)  # noqa: F841 - only the batch is corrupted
     broken = batch.to("cpu")
     broken.pos = broken.pos.clone()
     broken.pos[0, 0, :] = float("nan")

@@ -44,7 +44,8 @@ def bench_prepare(raw: str, repeats: int) -> list[dict[str, Any]]:
     med = statistics.median(times)
     return [
         {"metric": "prepare wall (s, median)", "ours": round(med, 3),
-         "authors": AUTHORS["prepare_seconds"], "speedup": round(AUTHORS["prepare_seconds"] / med, 1)},
+         "authors": AUTHORS["prepare_seconds"],
+         "speedup": round(AUTHORS["prepare_seconds"] / med, 1)},
         {"metric": "prepare output (MB)", "ours": round(size / 1e6, 2),
          "authors": AUTHORS["prepare_output_mb"],
          "speedup": round(AUTHORS["prepare_output_mb"] / (size / 1e6), 1)},

@@ -102,6 +102,11 @@ class GripCLI(LightningCLI):
     def add_arguments_to_parser(self, parser: Any) -> None:
         parser.add_class_arguments(RunOptions, "run")
 
+    def after_instantiate_classes(self) -> None:
+        cfg = self.config_init[self.subcommand] if self.subcommand else self.config_init
+        if "weights_only" in cfg and cfg["weights_only"] is None:
+            cfg["weights_only"] = True  # checkpoints never unpickle arbitrary objects
+
     def _run_options(self) -> RunOptions:
         cfg = self.config[self.subcommand] if self.subcommand else self.config
         return RunOptions(**dict(cfg["run"]))
@@ -113,14 +118,14 @@ class GripCLI(LightningCLI):
         run_dir = run_dir_of(opts)
         cfg = self.config[self.subcommand] if self.subcommand else self.config
         resuming = self.subcommand == "fit" and cfg.get("ckpt_path")
-        if self.subcommand == "fit" and not resuming and _is_rank_zero_launch():
-            if (run_dir / "checkpoints").exists():
-                if not opts.overwrite:
-                    raise SystemExit(
-                        f"grip: error: run folder {run_dir} already holds a run; resume it with "
-                        "--ckpt_path last, pick another --run.name, or pass --run.overwrite true"
-                    )
-                shutil.rmtree(run_dir)
+        fresh = self.subcommand == "fit" and not resuming and _is_rank_zero_launch()
+        if fresh and (run_dir / "checkpoints").exists():
+            if not opts.overwrite:
+                raise SystemExit(
+                    f"grip: error: run folder {run_dir} already holds a run; resume it with "
+                    "--ckpt_path last, pick another --run.name, or pass --run.overwrite true"
+                )
+            shutil.rmtree(run_dir)
         keep = _resumed_epoch(run_dir, cfg.get("ckpt_path")) if resuming else None
         loggers: list[Any] = [
             ResumableCSVLogger(
@@ -146,11 +151,13 @@ class GripCLI(LightningCLI):
             ),
             RunInfo(run_dir),
         ]
+        configured = self._get(self.config_init, "trainer", default={}).get("callbacks") or []
+        if not isinstance(configured, list):
+            configured = [configured]
+        kwargs.setdefault("callbacks", [*configured, *callbacks])
         kwargs.setdefault("logger", loggers)
         kwargs.setdefault("default_root_dir", str(run_dir))
-        trainer = super().instantiate_trainer(**kwargs)
-        trainer.callbacks.extend(callbacks)
-        return trainer
+        return super().instantiate_trainer(**kwargs)
 
     def after_fit(self) -> None:
         opts = self._run_options()

@@ -93,8 +93,8 @@ class GripModule(L.LightningModule):
         loss: ``distance`` (the paper's mean Euclidean error) or ``velocity_l1`` (the authors').
         lr_schedule: ``none``, ``cosine`` (to 0 over max_epochs) or ``step`` (×0.1 at 2/3).
         plot_scenes: validation scenes drawn into a figure each epoch (0: none).
-        seed: the global RNG (dropout, augmentation) is reseeded from (seed, epoch) at each
-            training epoch, so a run resumed from an epoch checkpoint replays exactly.
+        seed: the global RNG (dropout) is reseeded from (seed, step) before each training
+            step, so a run resumed from a checkpoint replays exactly.
     """
 
     def __init__(
@@ -150,8 +150,9 @@ class GripModule(L.LightningModule):
     def trainable(self) -> bool:
         return any(p.requires_grad for p in self.parameters())
 
-    def on_train_epoch_start(self) -> None:
-        torch.manual_seed(self.hparams.seed * 100_003 + self.current_epoch)
+    def on_train_batch_start(self, batch: SceneBatch, batch_idx: int) -> None:
+        # dropout draws depend on (seed, step) only: a resumed run replays them exactly
+        torch.manual_seed(self.hparams.seed * 1_000_003 + self.global_step)
 
     def training_step(self, batch: SceneBatch, batch_idx: int) -> Tensor | None:
         pred = self(batch)

@@ -42,7 +42,8 @@ class SceneCollator:
         self.max_agents = max_agents
         self.rotate_p = rotate_p
 
-    def __call__(self, indices: list[int] | np.ndarray) -> SceneBatch:
+    def __call__(self, indices: list[int] | np.ndarray, seed: int | None = None) -> SceneBatch:
+        """Collate scenes ``indices``; ``seed`` fixes this batch's augmentation draws."""
         a = self.a
         idx = np.asarray(indices, dtype=np.int64)
         start = a.offsets[idx]
@@ -73,8 +74,13 @@ class SceneCollator:
         b = len(idx)
         rotation = torch.zeros(b, dtype=torch.float32)
         if self.rotate_p > 0:
-            on = torch.rand(b) < self.rotate_p
-            rotation = torch.where(on, torch.rand(b) * (2 * math.pi), rotation)
+            g = torch.Generator()
+            if seed is None:
+                g.seed()
+            else:
+                g.manual_seed(seed)
+            on = torch.rand(b, generator=g) < self.rotate_p
+            rotation = torch.where(on, torch.rand(b, generator=g) * (2 * math.pi), rotation)
             c = torch.cos(rotation.double())[:, None, None]
             s = torch.sin(rotation.double())[:, None, None]
             x, y = rel[..., 0], rel[..., 1]
@@ -101,7 +107,7 @@ class SceneCollator:
 
 
 class SceneBatches(Dataset):
-    """Dataset whose item is a whole batch: ``ds[list_of_scene_indices] -> SceneBatch``."""
+    """Dataset whose item is a whole batch: ``ds[(batch_seed, scene_indices)] -> SceneBatch``."""
 
     def __init__(self, collator: SceneCollator) -> None:
         self.collator = collator
@@ -109,17 +115,19 @@ class SceneBatches(Dataset):
     def __len__(self) -> int:
         return self.collator.a.num_scenes
 
-    def __getitem__(self, indices: list[int]) -> SceneBatch:
-        return self.collator(indices)
+    def __getitem__(self, item: tuple[int, list[int]]) -> SceneBatch:
+        seed, indices = item
+        return self.collator(indices, seed=seed)
 
 
-class SceneBatchSampler(Sampler[list[int]]):
-    """Batches of scene indices; shuffled per epoch from (seed, epoch), sharded across ranks.
+class SceneBatchSampler(Sampler[tuple[int, list[int]]]):
+    """(batch seed, scene indices) per batch; shuffled from (seed, epoch), sharded by rank.
 
-    Why not RandomSampler + DistributedSampler: the order must depend only on (seed, epoch)
-    so a run resumed from a checkpoint replays exactly the batches an uninterrupted run sees,
-    and a whole batch is one dataset item. Under DDP each rank takes every world-th batch;
-    training drops the remainder so every rank steps the same number of times.
+    Why not RandomSampler + DistributedSampler: the order and each batch's augmentation
+    seed must depend only on (seed, epoch, batch number), so a run resumed from a checkpoint
+    replays exactly what an uninterrupted run sees, whatever the worker count. A whole batch
+    is one dataset item. Under DDP each rank takes every world-th batch; training drops the
+    remainder so every rank steps the same number of times.
     """
 
     def __init__(self, num_scenes: int, batch_size: int, shuffle: bool, seed: int = 0) -> None:
@@ -137,13 +145,17 @@ class SceneBatchSampler(Sampler[list[int]]):
             return dist.get_rank(), dist.get_world_size()
         return 0, 1
 
-    def _batches(self) -> list[list[int]]:
+    def _batches(self) -> list[tuple[int, list[int]]]:
+        epoch_seed = self.seed * 100_003 + self.epoch
         if self.shuffle:
-            g = torch.Generator().manual_seed(self.seed * 100_003 + self.epoch)
+            g = torch.Generator().manual_seed(epoch_seed)
             order = torch.randperm(self.num_scenes, generator=g).tolist()
         else:
             order = list(range(self.num_scenes))
-        batches = [order[i : i + self.batch_size] for i in range(0, len(order), self.batch_size)]
+        batches = [
+            (epoch_seed * 1_000_003 + k, order[i : i + self.batch_size])
+            for k, i in enumerate(range(0, len(order), self.batch_size))
+        ]
         rank, world = self._shard()
         if world > 1:
             if self.shuffle:
@@ -152,7 +164,9 @@ class SceneBatchSampler(Sampler[list[int]]):
         return batches
 
     def __iter__(self):
-        return iter(self._batches())
+        # a generator: the order is drawn at the first next(), after Lightning's set_epoch
+        # (on resume Lightning creates the iterator before it sets the epoch)
+        yield from self._batches()
 
     def __len__(self) -> int:
         return len(self._batches())

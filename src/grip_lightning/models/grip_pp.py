@@ -179,7 +179,7 @@ class GraphOperation(nn.Module):
         """x: (M, T, C) compact; graph_t from ``prepare``; idx: (M,) flat real slots."""
         m, t, c = x.shape
         y = self.conv(x).view(m, t, self.k, c).transpose(1, 2).reshape(m, self.k * t * c)
-        buf = y.new_zeros(b * n, self.k * t * c).index_copy(0, idx, y)
+        buf = y.new_zeros(b * n, self.k * t * c).index_copy_(0, idx, y)
         # rows of buf.view(B, N*K, T*C) are ordered (v, k): matches graph_t's columns
         out = torch.bmm(graph_t, buf.view(b, n * self.k, t * c))  # (B, N_w, T*C)
         return out.view(b * n, t, c).index_select(0, idx)
@@ -259,24 +259,92 @@ class Seq2Seq(nn.Module):
         return torch.stack(outs, dim=1)
 
 
-def _rnn_cell(gi: Tensor, gh: Tensor, h: Tensor, c: Tensor, lstm: bool) -> tuple[Tensor, Tensor]:
-    """One GRU / LSTM step with PyTorch's gate order and equations (r,z,n / i,f,g,o)."""
-    # split/unbind rather than slicing: their backward is one cat/stack, where each slice's
-    # backward would zero-fill and copy a full-size gradient
+def _gru_math(gi: Tensor, gh: Tensor, b_hn: Tensor, h: Tensor) -> tuple[Tensor, ...]:
+    """PyTorch's GRU step; ``gi`` holds b_ih and b_hr/b_hz, ``gh`` = h W_hh^T without bias.
+
+    r, z = σ(gi_rz + gh_rz); n = tanh(gi_n + r (gh_n + b_hn)); h' = n + z (h - n).
+    """
     hid = h.shape[-1]
-    if lstm:
-        i, f, g, o = (gi + gh).split(hid, dim=-1)
-        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
-        return torch.sigmoid(o) * torch.tanh(c), c
-    gi_rz, gi_n = gi.split([2 * hid, hid], dim=-1)
-    gh_rz, gh_n = gh.split([2 * hid, hid], dim=-1)
-    r, z = torch.sigmoid(gi_rz + gh_rz).split(hid, dim=-1)
-    n = torch.tanh(gi_n + r * gh_n)
-    return n + z * (h - n), c  # = (1 - z) * n + z * h
+    rz = torch.add(gi[..., : 2 * hid], gh[..., : 2 * hid]).sigmoid_()
+    ghn = gh[..., 2 * hid :] + b_hn
+    n = torch.addcmul(gi[..., 2 * hid :], rz[..., :hid], ghn).tanh_()
+    return torch.lerp(n, h, rz[..., hid:]), rz, ghn, n
 
 
-def _stacked(rnns: list[nn.Module], name: str) -> Tensor:
-    return torch.stack([getattr(r, name) for r in rnns])
+class _GRUCell(torch.autograd.Function):
+    """GRU step with a hand-written backward: ~half the kernels of autograd's version.
+
+    Small RNNs on CPU are bound by per-kernel cost, and autograd's backward of the sliced
+    gates adds zero-fills and concatenations; this writes the gate gradients straight into
+    one buffer. Same math as ``_gru_math`` (checked against ``nn.GRU`` in the tests).
+    """
+
+    @staticmethod
+    def forward(ctx, gi: Tensor, gh: Tensor, b_hn: Tensor, h: Tensor) -> Tensor:  # type: ignore[override]
+        h_new, rz, ghn, n = _gru_math(gi, gh, b_hn, h)
+        ctx.save_for_backward(rz, ghn, n, h)
+        return h_new
+
+    @staticmethod
+    def backward(ctx, g: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # type: ignore[override]
+        rz, ghn, n, h = ctx.saved_tensors
+        hid = h.shape[-1]
+        r, z = rz[..., :hid], rz[..., hid:]
+        d_gi = g.new_empty(*g.shape[:-1], 3 * hid)
+        d_ar, d_az, d_an = d_gi.split(hid, dim=-1)
+        gz = g * z  # dh' / dh through the update gate
+        aten = torch.ops.aten
+        aten.tanh_backward.grad_input(g - gz, n, grad_input=d_an)
+        aten.sigmoid_backward.grad_input(g * (h - n), z, grad_input=d_az)
+        aten.sigmoid_backward.grad_input(d_an * ghn, r, grad_input=d_ar)
+        d_gh = torch.empty_like(d_gi)
+        d_gh[..., : 2 * hid] = d_gi[..., : 2 * hid]
+        d_ghn = torch.mul(d_an, r, out=d_gh[..., 2 * hid :])
+        return d_gi, d_gh, d_ghn.sum(dim=-2, keepdim=True), gz
+
+
+def _gru_cell(gi: Tensor, gh: Tensor, b_hn: Tensor, h: Tensor) -> Tensor:
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (gi, gh, b_hn, h)):
+        return _GRUCell.apply(gi, gh, b_hn, h)
+    return _gru_math(gi, gh, b_hn, h)[0]  # inference / export: plain ops
+
+
+def _lstm_cell(gates: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
+    """PyTorch's LSTM step (gate order i, f, g, o); ``gates`` include both biases."""
+    i, f, g, o = gates.chunk(4, dim=-1)
+    c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+    return torch.sigmoid(o) * torch.tanh(c), c
+
+
+class _StackedRNN:
+    """One RNN layer's weights stacked over S nets, in the layout the fused loop needs.
+
+    GRU: ``bias_i`` = b_ih + (b_hr, b_hz, 0) and ``b_hn`` separate (it sits inside r * ...),
+    so the recurrent matmul needs no bias. LSTM: ``bias_i`` = b_ih + b_hh.
+    """
+
+    def __init__(self, rnns: list[nn.Module], layer: int, lstm: bool) -> None:
+        def stacked(name: str) -> Tensor:
+            return torch.stack([getattr(r, f"{name}_l{layer}") for r in rnns])
+
+        self.lstm = lstm
+        self.w_ih = stacked("weight_ih")  # (S, G*H, In)
+        self.w_hh_t = stacked("weight_hh").transpose(1, 2)  # (S, H, G*H)
+        b_ih, b_hh = stacked("bias_ih"), stacked("bias_hh")  # (S, G*H)
+        if lstm:
+            self.bias_i = b_ih + b_hh
+            self.b_hn = b_ih.new_zeros(0)
+        else:
+            hid = self.w_hh_t.shape[1]
+            zeros = b_hh.new_zeros(b_hh.shape[0], hid)
+            self.bias_i = b_ih + torch.cat([b_hh[:, : 2 * hid], zeros], dim=1)
+            self.b_hn = b_hh[:, None, 2 * hid :]  # (S, 1, H)
+
+    def step(self, gi: Tensor, h: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
+        gh = torch.bmm(h, self.w_hh_t)
+        if self.lstm:
+            return _lstm_cell(gi + gh, c)
+        return _gru_cell(gi, gh, self.b_hn, h), c
 
 
 def fused_seq2seq(nets: list[Seq2Seq], feat: Tensor, start: Tensor, future: int) -> Tensor:
@@ -290,52 +358,43 @@ def fused_seq2seq(nets: list[Seq2Seq], feat: Tensor, start: Tensor, future: int)
     first = nets[0]
     lstm, residual = first.lstm, first.decoder_residual
     layers, hid = first.encoder.num_layers, first.encoder.hidden_size
-    encs = [net.encoder for net in nets]
-    decs = [net.decoder for net in nets]
+    enc = [_StackedRNN([net.encoder for net in nets], k, lstm) for k in range(layers)]
+    dec = [_StackedRNN([net.decoder for net in nets], k, lstm) for k in range(layers)]
 
-    # encoder, layer by layer: input projections for all steps in one (b)mm
+    # encoder, layer by layer: input projections for all steps in one (b)mm, laid out
+    # (S, T, M, G*H) so that each step's slice is a contiguous block per net
     hs: list[Tensor] = []
     cs: list[Tensor] = []
     x = feat
-    for layer in range(layers):
-        w_ih = _stacked(encs, f"weight_ih_l{layer}")  # (S, G*H, In)
-        b_ih = _stacked(encs, f"bias_ih_l{layer}")
-        w_hh = _stacked(encs, f"weight_hh_l{layer}").transpose(1, 2)  # (S, H, G*H)
-        b_hh = _stacked(encs, f"bias_hh_l{layer}")[:, None]
-        gsz = w_ih.shape[1]
-        if layer == 0:  # input shared by all nets: one GEMM
-            gi = F.linear(x, w_ih.reshape(s * gsz, -1), b_ih.reshape(-1))
-            gi = gi.view(m, t, s, gsz).permute(2, 0, 1, 3)  # (S, M, T, G*H)
+    for k, rnn in enumerate(enc):
+        gsz = rnn.w_ih.shape[1]
+        if k == 0:  # input shared by all nets: one GEMM
+            gi = F.linear(x, rnn.w_ih.reshape(s * gsz, -1), rnn.bias_i.reshape(-1))
+            gi = gi.view(m, t, s, gsz).permute(2, 1, 0, 3).contiguous()  # (S, T, M, G*H)
         else:
-            gi = torch.baddbmm(b_ih[:, None], x.reshape(s, m * t, hid), w_ih.transpose(1, 2))
-            gi = gi.view(s, m, t, gsz)
+            gi = torch.baddbmm(rnn.bias_i[:, None], x.reshape(s, t * m, hid), rnn.w_ih.mT)
+            gi = gi.view(s, t, m, gsz)
         h = feat.new_zeros(s, m, hid)
-        c = feat.new_zeros(s, m, hid)
+        c = feat.new_zeros(s, m, hid) if lstm else h
         outs = []
-        for gi_t in gi.unbind(2):
-            gh = torch.baddbmm(b_hh, h, w_hh)
-            h, c = _rnn_cell(gi_t, gh, h, c, lstm)
+        for gi_t in gi.unbind(1):
+            h, c = rnn.step(gi_t, h, c)
             outs.append(h)
-        if layer < layers - 1:
-            x = torch.stack(outs, dim=2)  # (S, M, T, H)
+        if k < layers - 1:
+            x = torch.stack(outs, dim=1)  # (S, T, M, H)
         hs.append(h)
         cs.append(c)
 
     # decoder, autoregressive, all layers per step
-    dw_ih = [_stacked(decs, f"weight_ih_l{k}").transpose(1, 2) for k in range(layers)]
-    db_ih = [_stacked(decs, f"bias_ih_l{k}")[:, None] for k in range(layers)]
-    dw_hh = [_stacked(decs, f"weight_hh_l{k}").transpose(1, 2) for k in range(layers)]
-    db_hh = [_stacked(decs, f"bias_hh_l{k}")[:, None] for k in range(layers)]
-    head_w = torch.stack([net.head.weight for net in nets]).transpose(1, 2)  # (S, H, 2)
+    head_w = torch.stack([net.head.weight for net in nets]).mT  # (S, H, 2)
     head_b = torch.stack([net.head.bias for net in nets])[:, None]
     prev = start.unsqueeze(0).expand(s, m, 2)
     preds = []
     for _ in range(future):
         inp = prev
-        for k in range(layers):
-            gi = torch.baddbmm(db_ih[k], inp, dw_ih[k])
-            gh = torch.baddbmm(db_hh[k], hs[k], dw_hh[k])
-            hs[k], cs[k] = _rnn_cell(gi, gh, hs[k], cs[k], lstm)
+        for k, rnn in enumerate(dec):
+            gi = torch.baddbmm(rnn.bias_i[:, None], inp, rnn.w_ih.mT)
+            hs[k], cs[k] = rnn.step(gi, hs[k], cs[k])
             inp = hs[k]
         out = torch.baddbmm(head_b, inp, head_w)
         if residual:

@@ -1,0 +1,120 @@
+"""`grip fit/test` end to end on real prepared data with a tiny model: run folder contents,
+resume after SIGKILL replays exactly, DDP (gloo, 2 CPU processes) equals one process."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+TINY = {
+    "seed_everything": 0,
+    "run": {"name": "tiny", "wandb": False},
+    "trainer": {
+        "accelerator": "cpu", "devices": 1, "max_epochs": 2, "limit_train_batches": 6,
+        "limit_val_batches": 2, "limit_test_batches": 3, "log_every_n_steps": 2,
+        "enable_model_summary": False, "enable_progress_bar": False,
+    },
+    "model": {
+        "net": {
+            "class_path": "grip_lightning.models.GripPP",
+            "init_args": {"hidden_channels": 8, "r": 2, "num_seq2seq": 1, "num_blocks": 1},
+        },
+        "lr": 0.003, "plot_scenes": 2,
+    },
+    "data": {"batch_size": 16, "eval_batch_size": 32, "rotate_p": 0.5},
+}
+
+
+def _config(tmp_path: Path, data_dir: Path, **trainer) -> Path:
+    cfg = yaml.safe_load(yaml.safe_dump(TINY))
+    cfg["run"]["dir"] = str(tmp_path / "runs")
+    cfg["data"]["data_dir"] = str(data_dir)
+    cfg["trainer"].update(trainer)
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def _grip(*args: str, check: bool = True, **kw) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "WANDB_MODE": "offline"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "grip_lightning.cli", *args], capture_output=True, text=True,
+        env=env, timeout=600, **kw,
+    )
+    if check and proc.returncode != 0:
+        raise AssertionError(f"grip {' '.join(args)} failed:\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+def _last_row_with(path: Path, key: str) -> dict[str, str]:
+    with open(path, newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r.get(key)]
+    assert rows, f"no {key} in {path}"
+    return rows[-1]
+
+
+def test_fit_writes_run_folder_and_tests_best(tmp_path, prepared_apollo):
+    cfg = _config(tmp_path, prepared_apollo)
+    out = _grip("fit", "--config", str(cfg), "--run.test_after_fit", "true")
+    run = tmp_path / "runs" / "tiny"
+    assert (run / "checkpoints" / "last.ckpt").is_file()
+    assert list((run / "checkpoints").glob("best-epoch*.ckpt"))
+    assert (run / "config.yaml").is_file() and (run / "versions.json").is_file()
+    assert list((run / "figures").glob("val_scenes_epoch*.png"))
+    row = _last_row_with(run / "metrics.csv", "test/wsade")
+    assert float(row["test/wsade"]) > 0
+    assert "test (official rule): WSADE=" in out.stdout
+    # a fresh fit into the same run folder is refused (no earlier run is lost silently)
+    again = _grip("fit", "--config", str(cfg), check=False)
+    assert again.returncode != 0 and "already holds a run" in (again.stderr + again.stdout)
+
+
+def test_resume_after_sigkill_ends_like_uninterrupted(tmp_path, prepared_apollo):
+    kw = {"max_epochs": 4, "limit_train_batches": 25}
+    cfg = _config(tmp_path, prepared_apollo, **kw)
+    _grip("fit", "--config", str(cfg), "--run.name", "straight", "--run.test_after_fit", "true")
+
+    env = {**os.environ, "WANDB_MODE": "offline"}
+    args = [sys.executable, "-m", "grip_lightning.cli", "fit", "--config", str(cfg),
+            "--run.name", "killed"]
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    last = tmp_path / "runs" / "killed" / "checkpoints" / "last.ckpt"
+    deadline = time.time() + 300
+    while not last.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    assert last.exists(), "no epoch checkpoint appeared"
+    time.sleep(0.3)  # into the next epoch
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    _grip("fit", "--config", str(cfg), "--run.name", "killed", "--ckpt_path", "last",
+          "--run.test_after_fit", "true")
+
+    a = _last_row_with(tmp_path / "runs" / "straight" / "metrics.csv", "test/wsade")
+    b = _last_row_with(tmp_path / "runs" / "killed" / "metrics.csv", "test/wsade")
+    for key in ("test/wsade", "test/wsfde", "test/ade_vehicle", "test/ade_pedestrian"):
+        assert float(a[key]) == pytest.approx(float(b[key]), rel=1e-6, abs=1e-7), key
+    # the resumed curve continues the same file: one val row per epoch, no duplicates
+    with open(tmp_path / "runs" / "killed" / "metrics.csv", newline="") as f:
+        epochs = [r["epoch"] for r in csv.DictReader(f) if r.get("val/wsade")]
+    assert epochs == ["0", "1", "2", "3"]
+
+
+def test_ddp_two_cpu_processes_equal_single_process(tmp_path, prepared_apollo):
+    cfg = _config(tmp_path, prepared_apollo, max_epochs=1, limit_test_batches=1.0)
+    _grip("fit", "--config", str(cfg), "--run.name", "base")
+    ckpt = tmp_path / "runs" / "base" / "checkpoints" / "last.ckpt"
+    _grip("test", "--config", str(cfg), "--run.name", "single", "--ckpt_path", str(ckpt))
+    _grip("test", "--config", str(cfg), "--run.name", "ddp", "--ckpt_path", str(ckpt),
+          "--trainer.strategy", "ddp", "--trainer.devices", "2")
+    a = _last_row_with(tmp_path / "runs" / "single" / "metrics.csv", "test/wsade")
+    b = _last_row_with(tmp_path / "runs" / "ddp" / "metrics.csv", "test/wsade")
+    for key in ("test/wsade", "test/wsfde", "test/ade_vehicle", "test/fde_bicycle"):
+        assert float(a[key]) == pytest.approx(float(b[key]), rel=1e-6), key
