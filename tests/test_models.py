@@ -9,7 +9,13 @@ from torch import Tensor, nn
 
 from grip_lightning.data.graph import fixed_adjacency
 from grip_lightning.models import ConstantVelocity, GripPP, build_features, build_model
-from grip_lightning.models.grip_pp import FastDropout, Seq2Seq, TemporalConv, fused_seq2seq
+from grip_lightning.models.grip_pp import (
+    FastDropout,
+    Seq2Seq,
+    TemporalConv,
+    _GRUCell,
+    fused_seq2seq,
+)
 
 TH, TF = 6, 6
 D_CLOSE = 10.0
@@ -407,3 +413,29 @@ def test_fast_dropout() -> None:
     assert set(y.unique().tolist()) <= {0.0, 2.0}
     assert abs(y.mean().item() - 1.0) < 0.05
     assert torch.equal(drop.eval()(x), x)
+
+
+def test_gru_cell_backward_gradcheck() -> None:
+    torch.manual_seed(0)
+    s, m, h = 2, 3, 4
+    args = (
+        torch.randn(s, m, 3 * h, dtype=torch.float64, requires_grad=True),
+        torch.randn(s, m, 3 * h, dtype=torch.float64, requires_grad=True),
+        torch.randn(s, 1, h, dtype=torch.float64, requires_grad=True),
+        torch.randn(s, m, h, dtype=torch.float64, requires_grad=True),
+    )
+    assert torch.autograd.gradcheck(_GRUCell.apply, args)
+
+
+# ---------------------------------------------------------------- export
+
+
+def test_export_with_data_dependent_agent_count() -> None:
+    """Tensor-only forward: torch.export works and generalises over M (real agents)."""
+    torch.manual_seed(0)
+    model = GripPP(**SMALL).eval()
+    batch = collate([make_scene(6, 1), make_scene(3, 2)], 8)
+    exported = torch.export.export(model, batch).module()
+    other = collate([make_scene(7, 3), make_scene(2, 4)], 8)
+    with torch.no_grad():
+        torch.testing.assert_close(exported(*other), model(*other), atol=1e-5, rtol=0)

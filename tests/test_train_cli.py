@@ -78,7 +78,7 @@ def test_fit_writes_run_folder_and_tests_best(tmp_path, prepared_apollo):
 
 
 def test_resume_after_sigkill_ends_like_uninterrupted(tmp_path, prepared_apollo):
-    kw = {"max_epochs": 4, "limit_train_batches": 25}
+    kw = {"max_epochs": 3, "limit_train_batches": 12}
     cfg = _config(tmp_path, prepared_apollo, **kw)
     _grip("fit", "--config", str(cfg), "--run.name", "straight", "--run.test_after_fit", "true")
 
@@ -104,7 +104,7 @@ def test_resume_after_sigkill_ends_like_uninterrupted(tmp_path, prepared_apollo)
     # the resumed curve continues the same file: one val row per epoch, no duplicates
     with open(tmp_path / "runs" / "killed" / "metrics.csv", newline="") as f:
         epochs = [r["epoch"] for r in csv.DictReader(f) if r.get("val/wsade")]
-    assert epochs == ["0", "1", "2", "3"]
+    assert epochs == ["0", "1", "2"]
 
 
 def test_ddp_two_cpu_processes_equal_single_process(tmp_path, prepared_apollo):

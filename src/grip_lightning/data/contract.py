@@ -46,6 +46,30 @@ class SceneArrays:
     def steps(self) -> int:
         return self.pos.shape[1]
 
+    @property
+    def sizes(self) -> np.ndarray:
+        """Agents per scene, (S,)."""
+        return np.diff(self.offsets)
+
+    def with_history_only(self) -> SceneArrays:
+        """Drop agents with no observed step (present only in the future part).
+
+        The model cannot see them (no features, no edges), they are never scored, and they
+        would only widen the padding; scored agents keep their slots (they come first).
+        """
+        keep = self.valid[:, : self.history].any(axis=1)
+        if keep.all():
+            return self
+        scene_of = np.repeat(np.arange(self.num_scenes), self.sizes)
+        counts = np.bincount(scene_of[keep], minlength=self.num_scenes)
+        return SceneArrays(
+            pos=self.pos[keep], valid=self.valid[keep], agent_type=self.agent_type[keep],
+            agent_id=self.agent_id[keep], scored=self.scored[keep],
+            offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+            scene_id=self.scene_id, start_frame=self.start_frame, source=self.source,
+            history=self.history, dt_seconds=self.dt_seconds,
+        )
+
 
 def read_manifest(folder: str | Path) -> dict[str, Any]:
     path = Path(folder) / "manifest.json"

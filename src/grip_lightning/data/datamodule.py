@@ -130,11 +130,21 @@ class SceneBatchSampler(Sampler[tuple[int, list[int]]]):
     remainder so every rank steps the same number of times.
     """
 
-    def __init__(self, num_scenes: int, batch_size: int, shuffle: bool, seed: int = 0) -> None:
+    def __init__(
+        self,
+        num_scenes: int,
+        batch_size: int,
+        shuffle: bool,
+        seed: int = 0,
+        sizes: np.ndarray | None = None,
+        bucket_batches: int = 0,
+    ) -> None:
         self.num_scenes = num_scenes
         self.batch_size = batch_size
         self.shuffle = shuffle
         self.seed = seed
+        self.sizes = sizes
+        self.bucket_batches = bucket_batches
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
@@ -147,15 +157,27 @@ class SceneBatchSampler(Sampler[tuple[int, list[int]]]):
 
     def _batches(self) -> list[tuple[int, list[int]]]:
         epoch_seed = self.seed * 100_003 + self.epoch
+        g = torch.Generator().manual_seed(epoch_seed)
         if self.shuffle:
-            g = torch.Generator().manual_seed(epoch_seed)
-            order = torch.randperm(self.num_scenes, generator=g).tolist()
+            order = torch.randperm(self.num_scenes, generator=g).numpy()
         else:
-            order = list(range(self.num_scenes))
-        batches = [
-            (epoch_seed * 1_000_003 + k, order[i : i + self.batch_size])
-            for k, i in enumerate(range(0, len(order), self.batch_size))
-        ]
+            order = np.arange(self.num_scenes)
+        bs = self.batch_size
+        if self.shuffle and self.bucket_batches > 1 and self.sizes is not None:
+            # size buckets: within each chunk of `bucket_batches` batches, sort by agent
+            # count so a batch pads to similar sizes (dense graph cost ~ B·N²), then shuffle
+            # the batch order again
+            chunk = bs * self.bucket_batches
+            parts = []
+            for i in range(0, len(order), chunk):
+                c = order[i : i + chunk]
+                parts.append(c[np.argsort(self.sizes[c], kind="stable")])
+            order = np.concatenate(parts)
+        cuts = [order[i : i + bs].tolist() for i in range(0, len(order), bs)]
+        if self.shuffle and self.bucket_batches > 1 and self.sizes is not None:
+            perm = torch.randperm(len(cuts), generator=g).tolist()
+            cuts = [cuts[j] for j in perm]
+        batches = [(epoch_seed * 1_000_003 + k, c) for k, c in enumerate(cuts)]
         rank, world = self._shard()
         if world > 1:
             if self.shuffle:
@@ -186,6 +208,9 @@ class ScenesDataModule(L.LightningDataModule):
         graph_norm: ``paper`` (Λ^-1/2 A Λ^-1/2, α) or ``column`` (the authors').
         max_agents: slots kept per scene (the trainable graph's size).
         rotate_p: probability of a random rotation of a training scene about its centre.
+        bucket_batches: training batches are drawn from size-sorted chunks of this many
+            batches (0/1: plain shuffle); cuts the padding, and so the graph cost, ~5x.
+        history_only: drop agents never observed in the history (invisible to the model).
     """
 
     def __init__(
@@ -201,6 +226,8 @@ class ScenesDataModule(L.LightningDataModule):
         max_agents: int = 120,
         rotate_p: float = 0.0,
         seed: int = 0,
+        bucket_batches: int = 20,
+        history_only: bool = True,
         train_split: str = "train",
         val_split: str = "val",
         test_split: str = "test",
@@ -214,7 +241,8 @@ class ScenesDataModule(L.LightningDataModule):
     def arrays(self, split: str) -> SceneArrays:
         """The split's arrays, loaded once."""
         if split not in self._arrays:
-            self._arrays[split] = load_split(self.data_dir, split)
+            a = load_split(self.data_dir, split)
+            self._arrays[split] = a.with_history_only() if self.hparams.history_only else a
         return self._arrays[split]
 
     def collator(self, split: str, train: bool = False) -> SceneCollator:
@@ -228,7 +256,8 @@ class ScenesDataModule(L.LightningDataModule):
         hp = self.hparams
         ds = SceneBatches(self.collator(split, train))
         batches = SceneBatchSampler(
-            len(ds), hp.batch_size if train else hp.eval_batch_size, shuffle=train, seed=hp.seed
+            len(ds), hp.batch_size if train else hp.eval_batch_size, shuffle=train, seed=hp.seed,
+            sizes=ds.collator.a.sizes, bucket_batches=hp.bucket_batches,
         )
         return DataLoader(
             ds,

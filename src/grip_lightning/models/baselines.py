@@ -18,7 +18,10 @@ class ConstantVelocity(nn.Module):
     """
 
     def __init__(self, history: int = 6, future: int = 6) -> None:
+        # constructor arguments as plain data: checkpoints rebuild the net from them
+        self_args = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
         super().__init__()
+        self.init_args = self_args
         self.history = history
         self.future = future
         self.register_buffer("_device_anchor", torch.zeros(0), persistent=False)

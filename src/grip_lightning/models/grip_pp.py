@@ -12,7 +12,7 @@ again. Consequences:
   padding shift the normalisation of real agents during training);
 * results do not depend on how many padded slots a batch carries;
 * per-agent layers do ~N/M times less work (typically 40 slots for 12 real agents), and
-  channels-last lets 1x1 / temporal convs run as single GEMMs (3x faster than Conv1d
+  channels-last lets 1x1 / temporal convs run as single GEMMs (2-3x faster than Conv1d
   with T = 6 on CPU).
 
 Graph operation (paper eq. 4): ``f_graph = Σ_k (G_fixed_k + G_train_k) f_k`` where ``f_k``
@@ -138,7 +138,8 @@ class ChannelBatchNorm(nn.BatchNorm1d):
     """
 
     def forward(self, x: Tensor) -> Tensor:
-        return super().forward(x.reshape(-1, x.shape[-1])).view(x.shape)
+        m, t, c = x.shape  # explicit sizes (not -1): keeps torch.export happy with dynamic M
+        return super().forward(x.reshape(m * t, c)).view(m, t, c)
 
 
 class GraphOperation(nn.Module):
@@ -264,6 +265,8 @@ def _gru_math(gi: Tensor, gh: Tensor, b_hn: Tensor, h: Tensor) -> tuple[Tensor, 
 
     r, z = σ(gi_rz + gh_rz); n = tanh(gi_n + r (gh_n + b_hn)); h' = n + z (h - n).
     """
+    dt = gh.dtype  # the matmul's dtype: under autocast, gi / h / b_hn may differ
+    gi, b_hn, h = gi.to(dt), b_hn.to(dt), h.to(dt)
     hid = h.shape[-1]
     rz = torch.add(gi[..., : 2 * hid], gh[..., : 2 * hid]).sigmoid_()
     ghn = gh[..., 2 * hid :] + b_hn
@@ -281,6 +284,7 @@ class _GRUCell(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, gi: Tensor, gh: Tensor, b_hn: Tensor, h: Tensor) -> Tensor:  # type: ignore[override]
+        h = h.to(gh.dtype)
         h_new, rz, ghn, n = _gru_math(gi, gh, b_hn, h)
         ctx.save_for_backward(rz, ghn, n, h)
         return h_new
@@ -440,7 +444,10 @@ class GripPP(nn.Module):
         max_agents: int = 120,
         position_scale: float = 100.0,
     ) -> None:
+        # constructor arguments as plain data: checkpoints rebuild the net from them
+        self_args = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
         super().__init__()
+        self.init_args = self_args
         if input not in ("velocity", "position"):
             raise ValueError(f"input must be 'velocity' or 'position', got {input!r}")
         if rnn not in ("gru", "lstm"):
@@ -496,6 +503,8 @@ class GripPP(nn.Module):
         feats = build_features(hist_pos, hist_valid, self.input, self.position_scale)
         idx = agent_mask.reshape(-1).nonzero().squeeze(1)  # (M,) flat indices of real slots
         m = idx.shape[0]
+        if not torch.jit.is_tracing():  # also tells torch.export the data-dependent M is > 0
+            torch._check(m > 0, lambda: "GripPP needs at least one real agent in the batch")
         x = feats.reshape(b * n, th, 3).index_select(0, idx)  # (M, Th, 3)
         anchor = last_observed_position(hist_pos, hist_valid).reshape(b * n, 2)
         anchor = anchor.index_select(0, idx)  # (M, 2) metres
@@ -508,11 +517,20 @@ class GripPP(nn.Module):
         for block in self.blocks:
             h = block(h, block.graph.prepare(adjacency, pair_mask), idx, b, n)
 
-        # (M, Tf, 2) averaged velocities / normalised positions
-        pred = fused_seq2seq(list(self.seq2seq), h, start, self.future)
+        # Decode only agents present at the last observed step (the scored set). The others
+        # have no current position to predict from; they are held where last seen. This
+        # skips ~25% of the RNN work, the largest cost of a training step.
+        present = hist_valid[:, :, -1].reshape(b * n).index_select(0, idx)
+        sel = present.nonzero().squeeze(1)
+        pos = anchor.unsqueeze(1).expand(m, self.future, 2)
+        # (S, Tf, 2) averaged velocities / normalised positions; S may be 0
+        pred = fused_seq2seq(
+            list(self.seq2seq), h.index_select(0, sel), start.index_select(0, sel), self.future
+        )
         if self.input == "velocity":
-            pos = anchor.unsqueeze(1) + pred.cumsum(dim=1)
+            dec = anchor.index_select(0, sel).unsqueeze(1) + pred.cumsum(dim=1)
         else:
-            pos = pred * self.position_scale
+            dec = pred * self.position_scale
+        pos = pos.index_copy(0, sel, dec)
         out = pos.new_zeros(b * n, self.future * 2).index_copy(0, idx, pos.reshape(m, -1))
         return out.view(b, n, self.future, 2)
