@@ -31,9 +31,8 @@ install: $(VENV)/.installed ## create .venv and install the project (+ dev tools
 prepare: install ## ApolloScape raw -> Parquet scenes in $(OUT)/apolloscape (skips if up to date)
 	$(GRIP) prepare apolloscape --raw $(RAW) --out $(OUT)
 
-train: prepare ## fit GRIP++ with $(CONFIG), then test on the held-out split
-	$(GRIP) fit --config $(CONFIG)
-	$(GRIP) test --config $(CONFIG) --ckpt_path best
+train: prepare ## fit GRIP++ with $(CONFIG), then test the best checkpoint on the held-out split
+	$(GRIP) fit --config $(CONFIG) --run.overwrite true --run.test_after_fit true $(ARGS)
 
 test: install ## run the test suite
 	$(PY) -m pytest $(PYTEST_ARGS)

@@ -33,7 +33,7 @@ model:
       hops: 1
       max_agents: 120
   lr: 0.001
-  loss: distance
+  loss: wsade        # the per-class weighting of the official score (README: why)
   lr_schedule: cosine
   plot_scenes: 4
 data:

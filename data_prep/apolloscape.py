@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import random
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -70,9 +71,9 @@ class Options:
             raise PrepareError(None, "--val-frac + --test-frac must be < 1 (train would be empty)")
 
 
-def read_raw(paths: list[Path]) -> pl.DataFrame:
+def read_raw(paths: list[Path], on_file: Callable[[Path], None] | None = None) -> pl.DataFrame:
     """Read and validate raw files together; COLUMNS plus ``file`` (index) and ``line``."""
-    df = read_numeric_tables(paths, COLUMNS, INT_COLUMNS)
+    df = read_numeric_tables(paths, COLUMNS, INT_COLUMNS, on_file=on_file)
 
     def first_bad(mask: pl.Expr) -> dict[str, Any] | None:
         hits = df.filter(mask)
@@ -213,8 +214,7 @@ def prepare(
 
     names = [p.name for p in files]
     with tqdm(total=len(files) + 1, desc="apolloscape", unit="file", disable=not progress) as bar:
-        df = read_raw(files)
-        bar.update(len(files))
+        df = read_raw(files, on_file=lambda _: bar.update(1))
         rows = long_table(df, names)
         win = recording_windows(df, names, opts.stride).with_row_index("scene_id")
         win = win.with_columns(pl.col("scene_id").cast(pl.Int64))

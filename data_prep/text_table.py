@@ -7,6 +7,7 @@ and every check names the first offending line, 1-based as an editor shows it.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import polars as pl
@@ -44,6 +45,7 @@ def read_numeric_tables(
     columns: list[str],
     integer_columns: tuple[str, ...] = (),
     min_columns: int | None = None,
+    on_file: Callable[[Path], None] | None = None,
 ) -> pl.DataFrame:
     """Read headerless whitespace tables of numbers, validated together in one pass.
 
@@ -51,7 +53,8 @@ def read_numeric_tables(
     Blank lines are skipped (but counted for line numbers). ``min_columns`` allows extra
     trailing columns (ignored); by default the count must equal ``len(columns)``.
     Raises PrepareError on an empty file, a wrong field count, a non-numeric, NaN or
-    infinite field, or a non-integer value in ``integer_columns``.
+    infinite field, or a non-integer value in ``integer_columns``. ``on_file`` is called
+    after each file is read (progress bars).
     """
     paths = [Path(p) for p in paths]
     parts = []
@@ -61,6 +64,8 @@ def read_numeric_tables(
         if lines.height == 0:
             raise PrepareError(path, "file has no data rows (expected " + " ".join(columns) + ")")
         parts.append(lines.with_columns(pl.lit(i, dtype=pl.Int32).alias("file")))
+        if on_file is not None:
+            on_file(path)
     df = pl.concat(parts)
 
     def fail(row_index: int, message: str) -> PrepareError:

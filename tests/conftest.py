@@ -2,10 +2,17 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
-import pytest
+# One compute thread per test process (and the `grip` subprocesses tests start): pytest -n 2
+# on 2 cores with 2 threads each oversubscribes, and OpenMP then stalls small ops badly.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+os.environ.setdefault("WANDB_MODE", "offline")
+
+import pytest  # noqa: E402
 
 # =====================================================================================
 # Real data under ../shared/data (ApolloScape): raw folder, one prepared output per session
@@ -21,6 +28,8 @@ APOLLO_RAW = SHARED_DATA / "apolloscape"
 def apollo_raw() -> Path:
     """The real ApolloScape raw folder (prediction_train/, prediction_test/, the two zips)."""
     if not (APOLLO_RAW / "prediction_train").is_dir():
+        if os.environ.get("CI"):
+            pytest.fail(f"CI: real ApolloScape data missing at {APOLLO_RAW}")
         pytest.skip(f"real ApolloScape data not found at {APOLLO_RAW} (expected ../shared/data "
                     "beside the repository)")
     return APOLLO_RAW

@@ -97,3 +97,41 @@ def test_constant_velocity_trains_as_noop(batch):
     module = GripModule(ConstantVelocity())
     assert module.configure_optimizers() is None
     assert module.training_step(batch, 0) is None
+
+
+def test_train_all_splits_views_and_loss(batch):
+    module = GripModule(GripPP(hidden_channels=8, r=2, num_seq2seq=1), train_all_splits=True)
+    views = module.split_views(batch)
+    assert [v.history for v in views] == list(range(2, 12))
+    for v in views:
+        assert v.pos.shape[2] == v.history + batch.future
+        # the scored set and the graph follow the new last observed step
+        assert torch.equal(v.scored, v.valid[:, :, v.history - 1] & batch.agent_mask)
+        assert v.adjacency.shape == batch.adjacency.shape
+        # steps past the window are padding, never ground truth
+        assert not v.valid[:, :, 12:].any()
+    # at the native split point the view is the batch itself (same graph, same scored set)
+    native = views[batch.history - 2]
+    torch.testing.assert_close(native.adjacency, batch.adjacency)
+    assert torch.equal(native.scored, batch.scored)
+    torch.manual_seed(0)
+    all_splits = module.training_step(batch, 0)
+    module.hparams.train_all_splits = False
+    torch.manual_seed(0)
+    single = module.training_step(batch, 0)
+    assert torch.isfinite(all_splits) and not torch.isclose(all_splits, single)
+
+
+def test_wsade_loss_equals_metric_on_the_batch(batch):
+    """The wsade loss is the official WSADE of the batch (every class present here)."""
+    from grip_lightning.metrics import ApolloMetrics
+
+    rng = np.random.default_rng(2)
+    pred = batch.fut_pos + torch.from_numpy(rng.normal(size=batch.fut_pos.shape)).float()
+    module = GripModule(ConstantVelocity(), loss="wsade")
+    m = ApolloMetrics()
+    m.update_from_batch(pred, batch)
+    ref = m.compute()
+    present = [ref[f"ade_{c}"] for c in ("vehicle", "pedestrian", "bicycle")]
+    assert all(torch.isfinite(v) for v in present)
+    assert float(module.compute_loss(pred, batch)) == pytest.approx(float(ref["wsade"]), rel=1e-5)

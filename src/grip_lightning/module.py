@@ -12,6 +12,7 @@ from __future__ import annotations
 import importlib
 import inspect
 import math
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -20,9 +21,10 @@ import torch
 from torch import Tensor, nn
 
 from grip_lightning.data.batch import SceneBatch
-from grip_lightning.metrics import ApolloMetrics, RMSEPerStep
+from grip_lightning.data.graph import fixed_adjacency
+from grip_lightning.metrics import CLASS_WEIGHTS, ApolloMetrics, RMSEPerStep, agent_class
 
-LossName = Literal["distance", "velocity_l1"]
+LossName = Literal["distance", "wsade", "velocity_l1"]
 
 
 class NonFiniteLossError(RuntimeError):
@@ -72,6 +74,24 @@ def masked_distance(pred: Tensor, target: Tensor, mask: Tensor) -> Tensor:
     return (err * mask).sum() / mask.sum().clamp_min(1)
 
 
+def wsade_weighted_distance(
+    pred: Tensor, target: Tensor, mask: Tensor, agent_type: Tensor
+) -> Tensor:
+    """The official rule's shape as a loss: Σ_c w_c · mean error of class c in the batch.
+
+    Plain mean error lets vehicles (large errors, many agents) dominate, while WSADE puts
+    0.58 of its weight on pedestrians; this aligns the objective with the score. Type 5 and
+    padding carry no weight; a class absent from the batch contributes nothing.
+    """
+    err = torch.linalg.vector_norm(pred - target, dim=-1) * mask
+    cls = agent_class(agent_type)[:, :, None].expand_as(err)
+    loss = err.new_zeros(())
+    for c, w in enumerate(CLASS_WEIGHTS):
+        sel = (cls == c) & mask
+        loss = loss + w * (err * sel).sum() / sel.sum().clamp_min(1)
+    return loss
+
+
 def masked_velocity_l1(pred: Tensor, batch: SceneBatch, mask: Tensor) -> Tensor:
     """The authors' loss: masked L1 on per-step displacements (first from the last observed)."""
     h = batch.history
@@ -90,11 +110,15 @@ class GripModule(L.LightningModule):
         net: the network (GripPP, ConstantVelocity, ...).
         lr: Adam learning rate.
         weight_decay: Adam weight decay.
-        loss: ``distance`` (the paper's mean Euclidean error) or ``velocity_l1`` (the authors').
+        loss: ``distance`` (the paper's mean Euclidean error), ``wsade`` (the same error
+            weighted per class as the official score) or ``velocity_l1`` (the authors').
         lr_schedule: ``none``, ``cosine`` (to 0 over max_epochs) or ``step`` (×0.1 at 2/3).
         plot_scenes: validation scenes drawn into a figure each epoch (0: none).
         seed: the global RNG (dropout) is reseeded from (seed, step) before each training
             step, so a run resumed from a checkpoint replays exactly.
+        train_all_splits: the authors' trick: train each batch at every split point of its
+            window (history 2..T-1, the rest as future, graph rebuilt at the new last
+            observed step) and average the losses; ~T-2 times the work per step.
     """
 
     def __init__(
@@ -106,6 +130,7 @@ class GripModule(L.LightningModule):
         lr_schedule: Literal["none", "cosine", "step"] = "none",
         plot_scenes: int = 4,
         seed: int = 0,
+        train_all_splits: bool = False,
     ) -> None:
         super().__init__()
         self.net = net
@@ -114,8 +139,8 @@ class GripModule(L.LightningModule):
         self.save_hyperparameters()
         given = self.hparams.get("net")
         self.hparams["net"] = net_config(net) if isinstance(given, nn.Module) else _plain(given)
-        if loss not in ("distance", "velocity_l1"):
-            raise ValueError(f"loss must be 'distance' or 'velocity_l1', got {loss!r}")
+        if loss not in ("distance", "wsade", "velocity_l1"):
+            raise ValueError(f"loss must be distance, wsade or velocity_l1, got {loss!r}")
         self.val_metrics = ApolloMetrics()
         self.test_metrics = ApolloMetrics()
         self.val_rmse: RMSEPerStep | None = None
@@ -144,6 +169,8 @@ class GripModule(L.LightningModule):
         mask = self.loss_mask(batch)
         if self.hparams.loss == "velocity_l1":
             return masked_velocity_l1(pred, batch, mask)
+        if self.hparams.loss == "wsade":
+            return wsade_weighted_distance(pred, batch.fut_pos, mask, batch.agent_type)
         return masked_distance(pred, batch.fut_pos, mask)
 
     @property
@@ -154,9 +181,34 @@ class GripModule(L.LightningModule):
         # dropout draws depend on (seed, step) only: a resumed run replays them exactly
         torch.manual_seed(self.hparams.seed * 1_000_003 + self.global_step)
 
+    def split_views(self, batch: SceneBatch) -> list[SceneBatch]:
+        """The batch re-split at every history length 2..T-1 (``train_all_splits``)."""
+        dm = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
+        graph = dict(getattr(dm, "hparams", {}) or {})
+        future = batch.future
+        steps = batch.pos.shape[2]
+        views = []
+        for h in range(2, steps):
+            end = h + future
+            pad = max(end - steps, 0)
+            pos = torch.nn.functional.pad(batch.pos[:, :, :end], (0, 0, 0, pad))
+            valid = torch.nn.functional.pad(batch.valid[:, :, :end], (0, pad))
+            present = valid[:, :, h - 1] & batch.agent_mask
+            adjacency = fixed_adjacency(
+                pos[:, :, h - 1], present, graph.get("d_close", 10.0), graph.get("hops", 1),
+                graph.get("graph_norm", "paper"), graph.get("alpha", 0.001),
+                real=batch.agent_mask,
+            )
+            views.append(replace(batch, pos=pos, valid=valid, scored=present,
+                                 adjacency=adjacency, history=h))
+        return views
+
     def training_step(self, batch: SceneBatch, batch_idx: int) -> Tensor | None:
-        pred = self(batch)
-        loss = self.compute_loss(pred, batch)
+        if self.hparams.train_all_splits:
+            views = self.split_views(batch)
+            loss = torch.stack([self.compute_loss(self(v), v) for v in views]).mean()
+        else:
+            loss = self.compute_loss(self(batch), batch)
         if not torch.isfinite(loss):
             raise NonFiniteLossError(
                 f"non-finite training loss ({loss.item()}) at epoch {self.current_epoch}, "

@@ -21,8 +21,12 @@ TYPE_MARKERS = {1: "s", 2: "D", 3: "o", 4: "^", 5: "x"}
 
 
 def scenes_figure(batch: SceneBatch, pred: Tensor, n: int = 4, cols: int = 2) -> Figure:
-    """Draw the first ``n`` scenes of ``batch`` with ``pred`` (B, N, F, 2, scene frame)."""
+    """Draw ``n`` scenes spread over ``batch`` with ``pred`` (B, N, F, 2, scene frame).
+
+    Spread, not the first n: neighbouring scenes are overlapping windows and look alike.
+    """
     n = min(n, batch.pos.shape[0])
+    picks = np.linspace(0, batch.pos.shape[0] - 1, n).round().astype(int)
     rows = max(1, int(np.ceil(n / cols)))
     fig, axes = plt.subplots(rows, cols, figsize=(5.5 * cols, 5 * rows), squeeze=False)
     pos = batch.pos.detach().cpu().numpy()
@@ -31,11 +35,12 @@ def scenes_figure(batch: SceneBatch, pred: Tensor, n: int = 4, cols: int = 2) ->
     types = batch.agent_type.detach().cpu().numpy()
     p = pred.detach().cpu().numpy()
     h = batch.history
-    for k in range(rows * cols):
-        ax = axes[k // cols][k % cols]
-        if k >= n:
+    for slot in range(rows * cols):
+        ax = axes[slot // cols][slot % cols]
+        if slot >= n:
             ax.axis("off")
             continue
+        k = int(picks[slot])
         seen_types = set()
         for a in np.flatnonzero(batch.agent_mask[k].cpu().numpy()):
             hv = valid[k, a, :h]
