@@ -22,7 +22,7 @@ import pyarrow.parquet as pq
 from data_prep.scenes import SCHEMA_VERSION, split_counts
 
 #: Bump when the prepared output for the same inputs and options changes.
-PREP_VERSION = "2"
+PREP_VERSION = "3"
 MANIFEST = "manifest.json"
 
 
@@ -71,8 +71,11 @@ def up_to_date(folder: Path, fp: str) -> bool:
 
 
 def write_parquet(table: pa.Table, path: Path) -> None:
-    # zstd + dictionary + stable row groups: small and byte-reproducible
-    pq.write_table(table, path, compression="zstd", compression_level=3, row_group_size=1 << 20)
+    # zstd + stable row groups: small and byte-reproducible
+    pq.write_table(
+        table, path, compression="zstd", compression_level=3, row_group_size=1 << 20,
+        use_dictionary=["source"],  # dictionary-encoding float arrays costs time, saves little
+    )
 
 
 def write_dataset(

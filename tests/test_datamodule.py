@@ -101,9 +101,21 @@ def test_max_agents_cap_keeps_scored_first():
     assert b.pos.shape[1] == 7 and b.scored.all()
 
 
+def test_history_only_drops_future_only_agents(prepared_apollo):
+    full = load_split(prepared_apollo, "val")
+    kept = full.with_history_only()
+    has_hist = full.valid[:, : full.history].any(1)
+    assert kept.pos.shape[0] == int(has_hist.sum()) < full.pos.shape[0]
+    assert kept.num_scenes == full.num_scenes and kept.scored.sum() == full.scored.sum()
+    for s in range(0, full.num_scenes, 37):
+        a, b = full.offsets[s], full.offsets[s + 1]
+        ids = full.agent_id[a:b][has_hist[a:b]]
+        np.testing.assert_array_equal(kept.agent_id[kept.offsets[s] : kept.offsets[s + 1]], ids)
+
+
 def test_real_split_loads_and_matches_parquet(prepared_apollo):
-    arr = load_split(prepared_apollo, "val")
     dm = ScenesDataModule(str(prepared_apollo), eval_batch_size=64)
+    arr = dm.arrays("val")
     b = next(iter(dm.val_dataloader()))
     assert b.pos.shape[0] == 64 and b.history == 6 and b.future == 6
     n0 = int(arr.offsets[1] - arr.offsets[0])
@@ -116,6 +128,26 @@ def test_real_split_loads_and_matches_parquet(prepared_apollo):
         assert not np.any(np.diff(sc.astype(int)) > 0)
     total = sum(x.pos.shape[0] for x in dm.val_dataloader())
     assert total == arr.num_scenes
+
+
+def test_size_buckets_cover_every_scene_once_and_cut_padding(prepared_apollo):
+    from grip_lightning.data.datamodule import SceneBatchSampler
+
+    sizes = load_split(prepared_apollo, "train").sizes
+    plain = SceneBatchSampler(len(sizes), 64, shuffle=True, seed=0)
+    bucketed = SceneBatchSampler(len(sizes), 64, shuffle=True, seed=0, sizes=sizes,
+                                 bucket_batches=20)
+    for s in (plain, bucketed):
+        seen = sorted(i for _, b in s for i in b)
+        assert seen == list(range(len(sizes)))
+    padded = {name: sum(len(b) * sizes[b].max() for _, b in s)
+              for name, s in (("plain", plain), ("bucketed", bucketed))}
+    assert padded["bucketed"] < 0.7 * padded["plain"]
+    bucketed.set_epoch(1)
+    again = SceneBatchSampler(len(sizes), 64, shuffle=True, seed=0, sizes=sizes,
+                              bucket_batches=20)
+    again.set_epoch(1)
+    assert list(bucketed) == list(again)
 
 
 def test_train_order_is_seeded_and_workers_agree(prepared_apollo):

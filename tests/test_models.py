@@ -439,3 +439,19 @@ def test_export_with_data_dependent_agent_count() -> None:
     other = collate([make_scene(7, 3), make_scene(2, 4)], 8)
     with torch.no_grad():
         torch.testing.assert_close(exported(*other), model(*other), atol=1e-5, rtol=0)
+
+
+def test_agents_absent_at_last_step_are_held_where_last_seen():
+    """Only agents present at the last observed step are decoded; the others stay put."""
+    torch.manual_seed(0)
+    pos = torch.randn(1, 3, 6, 2) * 5
+    valid = torch.ones(1, 3, 6, dtype=torch.bool)
+    valid[0, 2, 4:] = False  # vanished two steps before the end
+    pos[~valid] = 0
+    mask = torch.ones(1, 3, dtype=torch.bool)
+    adj = fixed_adjacency(pos[:, :, -1], valid[:, :, -1], 10.0, 1, real=mask)
+    net = GripPP().eval()
+    with torch.no_grad():
+        out = net(pos, valid, adj, mask)
+    torch.testing.assert_close(out[0, 2], pos[0, 2, 3].expand(6, 2))
+    assert not torch.allclose(out[0, 0], pos[0, 0, -1].expand(6, 2))
