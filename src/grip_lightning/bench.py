@@ -18,6 +18,7 @@ from typing import Any
 AUTHORS = {
     "prepare_seconds": 15.4,
     "prepare_output_mb": 1290.0,
+    "train_scenes_per_s": 44.5,
 }
 
 
@@ -54,7 +55,49 @@ def bench_prepare(raw: str, repeats: int) -> list[dict[str, Any]]:
     ]
 
 
-PARTS = {"prepare": bench_prepare}
+def bench_train(raw: str, repeats: int, steps: int = 20) -> list[dict[str, Any]]:
+    """Training throughput: batch 64, history 6 / future 6, GRIP++ defaults, forward +
+    loss + backward + Adam step, batches served by the DataModule (collate included)."""
+    import torch
+
+    from data_prep import apolloscape
+    from grip_lightning.data import ScenesDataModule
+    from grip_lightning.models import GripPP
+    from grip_lightning.module import GripModule
+
+    with tempfile.TemporaryDirectory() as tmp:
+        apolloscape.prepare(raw, tmp, progress=False)
+        dm = ScenesDataModule(str(Path(tmp) / "apolloscape"), batch_size=64, rotate_p=0.5)
+        torch.manual_seed(0)
+        module = GripModule(GripPP())
+        opt = torch.optim.Adam(module.parameters(), lr=1e-3)
+        loader = iter(dm.train_dataloader())
+
+        def run(n: int) -> tuple[int, float]:
+            nonlocal loader
+            scenes, t0 = 0, time.perf_counter()
+            for _ in range(n):
+                try:
+                    batch = next(loader)
+                except StopIteration:
+                    loader = iter(dm.train_dataloader())
+                    batch = next(loader)
+                loss = module.compute_loss(module(batch), batch)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                scenes += batch.pos.shape[0]
+            return scenes, time.perf_counter() - t0
+
+        run(3)  # warm-up
+        rates = [s / dt for s, dt in (run(steps) for _ in range(repeats))]
+    med = statistics.median(rates)
+    return [{"metric": "train scenes/s (batch 64)", "ours": round(med, 1),
+             "authors": AUTHORS["train_scenes_per_s"],
+             "speedup": round(med / AUTHORS["train_scenes_per_s"], 1)}]
+
+
+PARTS = {"prepare": bench_prepare, "train": bench_train}
 
 
 def run(what: list[str], raw: str, repeats: int = 5, threads: int = 2) -> dict[str, Any]:

@@ -34,7 +34,8 @@ def _prepare(args: argparse.Namespace) -> int:
         print(f"{folder}: up to date (same inputs and options), nothing rebuilt")
     else:
         print(f"{folder}: written in {m['seconds']:.2f} s")
-    for split, c in m["splits"].items():
+    order = ["train", "val", "test", "submit"]
+    for split, c in sorted(m["splits"].items(), key=lambda kv: order.index(kv[0])):
         size = m["files"][f"{split}.parquet"]["bytes"]
         print(
             f"  {split:<7} {c['scenes']:>6} scenes {c['agents']:>7} agents "
@@ -85,7 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
     apo.set_defaults(func=_prepare)
 
     bench = sub.add_parser("bench", help="speed benchmarks (prints a table)")
-    bench.add_argument("what", nargs="*", default=["prepare"], help="parts to run: prepare")
+    bench.add_argument("what", nargs="*", default=["prepare", "train"],
+                       help="parts to run: prepare, train (default: both)")
     bench.add_argument("--raw", default="../shared/data/apolloscape")
     bench.add_argument("--repeats", type=int, default=5)
     bench.add_argument("--threads", type=int, default=2)
