@@ -8,7 +8,7 @@ run:
 trainer:
   accelerator: auto
   devices: 1
-  max_epochs: 30
+  max_epochs: 45
   log_every_n_steps: 20
   gradient_clip_val: 5.0
   enable_model_summary: true
