@@ -192,7 +192,7 @@ def run_lightning_cli(argv: list[str]) -> GripCLI:
     return GripCLI(
         GripModule,
         ScenesDataModule,
-        args=argv,
+        args=None if argv == sys.argv[1:] else argv,  # None: LightningCLI reads sys.argv
         save_config_kwargs={"overwrite": True},
         trainer_defaults={"use_distributed_sampler": False},
     )
