@@ -114,12 +114,10 @@ def contract_table(
 def split_counts(table: pa.Table) -> dict[str, int]:
     """Scenes, agents and scored agents of a contract table (for the manifest)."""
     scored = table.column("scored").to_numpy(zero_copy_only=False)
+    _, per_scene = np.unique(table.column("scene_id").to_numpy(), return_counts=True)
     return {
-        "scenes": len(np.unique(table.column("scene_id").to_numpy())),
+        "scenes": len(per_scene),
         "agents": table.num_rows,
         "scored_agents": int(scored.sum()),
-        "max_agents_per_scene": int(
-            np.bincount(np.unique(table.column("scene_id").to_numpy(), return_inverse=True)[1])
-            .max(initial=0)
-        ),
+        "max_agents_per_scene": int(per_scene.max(initial=0)),
     }

@@ -274,7 +274,7 @@ class GripModule(L.LightningModule):
         return {"pred_world": batch.to_world(pred), "batch": batch}  # type: ignore[dict-item]
 
     def _log_figure(self, batch: SceneBatch, pred: Tensor) -> None:
-        if self.trainer.is_global_zero is False:
+        if not self.trainer.is_global_zero:
             return
         from grip_lightning.plots import scenes_figure
 

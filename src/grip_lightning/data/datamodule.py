@@ -163,7 +163,8 @@ class SceneBatchSampler(Sampler[tuple[int, list[int]]]):
         else:
             order = np.arange(self.num_scenes)
         bs = self.batch_size
-        if self.shuffle and self.bucket_batches > 1 and self.sizes is not None:
+        bucketed = self.shuffle and self.bucket_batches > 1 and self.sizes is not None
+        if bucketed:
             # size buckets: within each chunk of `bucket_batches` batches, sort by agent
             # count so a batch pads to similar sizes (dense graph cost ~ B·N²), then shuffle
             # the batch order again
@@ -174,7 +175,7 @@ class SceneBatchSampler(Sampler[tuple[int, list[int]]]):
                 parts.append(c[np.argsort(self.sizes[c], kind="stable")])
             order = np.concatenate(parts)
         cuts = [order[i : i + bs].tolist() for i in range(0, len(order), bs)]
-        if self.shuffle and self.bucket_batches > 1 and self.sizes is not None:
+        if bucketed:
             perm = torch.randperm(len(cuts), generator=g).tolist()
             cuts = [cuts[j] for j in perm]
         batches = [(epoch_seed * 1_000_003 + k, c) for k, c in enumerate(cuts)]
