@@ -1,8 +1,9 @@
 """The ``grip`` command: one entry point for preparing, training, benchmarking and more.
 
-``grip fit|validate|test|predict`` go to LightningCLI (configs/*.yaml); the other verbs are
-plain argparse commands. Expected failures (bad input, missing folders) print one line and
-exit with status 2; nothing else is caught, so real bugs keep their traceback.
+``grip fit|validate|test`` go to LightningCLI (configs/*.yaml); the other verbs are plain
+argparse commands (handlers in ``commands.py``). Expected failures (bad input, missing
+folders) print one line and exit with status 2; nothing else is caught, so real bugs keep
+their traceback.
 """
 
 from __future__ import annotations
@@ -16,7 +17,8 @@ from collections.abc import Sequence
 from data_prep import PrepareError
 from grip_lightning.data.contract import ContractError
 
-LIGHTNING_VERBS = ("fit", "validate", "test", "predict")
+LIGHTNING_VERBS = ("fit", "validate", "test")
+BASELINES = ["constant_velocity"]  # parameter-free models usable without a checkpoint
 
 
 def _prepare(args: argparse.Namespace) -> int:
@@ -93,7 +95,113 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--threads", type=int, default=2)
     bench.add_argument("--json", help="also write the results as JSON here")
     bench.set_defaults(func=_bench)
+    _add_model_commands(sub)
     return p
+
+
+def _model_args(p: argparse.ArgumentParser, split: str = "test") -> None:
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--ckpt", help="checkpoint of grip fit (or a run folder: its best one)")
+    which.add_argument("--model", choices=BASELINES,
+                       help="a parameter-free baseline instead of a checkpoint")
+    _data_args(p, split)
+    p.add_argument("--batch-size", type=int, default=128, help="scenes per forward pass")
+
+
+def _data_args(p: argparse.ArgumentParser, split: str = "test") -> None:
+    p.add_argument("--data", default="data/processed/apolloscape", help="prepared dataset folder")
+    p.add_argument("--split", default=split, help="split name (train, val, test, submit)")
+
+
+class _Lazy:
+    """A handler of ``commands`` imported on use: ``grip prepare`` need not import torch."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+
+    def __call__(self, args: argparse.Namespace) -> int:
+        from grip_lightning import commands
+
+        return getattr(commands, self.name)(args)
+
+
+def _add_model_commands(sub: argparse._SubParsersAction) -> None:
+    commands = argparse.Namespace(**{n: _Lazy(n) for n in (
+        "predict", "export_gt", "evaluate", "check", "plot_scenes", "plot_errors", "compare")})
+
+    pr = sub.add_parser("predict", help="predictions for every scored agent -> Parquet or "
+                        "an ApolloScape submission file")
+    _model_args(pr)
+    pr.add_argument("--out", required=True, help="output file (.parquet, or .txt = apolloscape)")
+    pr.add_argument("--format", choices=["parquet", "apolloscape"],
+                    help="default: apolloscape for .txt, else parquet")
+    pr.set_defaults(func=commands.predict)
+
+    gt = sub.add_parser("export-gt", help="a prepared split's future as official ground-truth "
+                        "and scored-objects files")
+    _data_args(gt)
+    gt.add_argument("--out", required=True, help="folder for SPLIT_gt.txt and SPLIT_objects.txt")
+    gt.set_defaults(func=commands.export_gt)
+
+    ev = sub.add_parser("evaluate", help="the official ApolloScape rule, on files or a model")
+    files = ev.add_argument_group("on files")
+    files.add_argument("--pred", help="submission file (frame_id object_id object_type x y) "
+                       "or grip predict Parquet")
+    files.add_argument("--gt", help="ground-truth file (grip export-gt)")
+    files.add_argument("--objects", help="scored-objects file, one line per sequence")
+    files.add_argument("--future", type=int, default=6, help="frames per sequence")
+    model = ev.add_argument_group("on a model (instead of --pred)")
+    model.add_argument("--ckpt", help="checkpoint or run folder")
+    model.add_argument("--model", choices=BASELINES, help="a baseline instead of --ckpt")
+    _data_args(model)
+    model.add_argument("--batch-size", type=int, default=128)
+    ev.add_argument("--json", help="also write the figures as JSON here")
+    ev.set_defaults(func=_evaluate_checked(ev, commands.evaluate))
+
+    ch = sub.add_parser("check-submission", help="check a submission covers a split exactly")
+    ch.add_argument("file")
+    _data_args(ch, split="submit")
+    ch.set_defaults(func=commands.check)
+
+    plot = sub.add_parser("plot", help="PNG figures: scenes, errors per step")
+    plot_sub = plot.add_subparsers(dest="figure", required=True)
+    ps = plot_sub.add_parser("scenes", help="history (black), truth (red --), prediction "
+                             "(yellow --), in metres")
+    _model_args(ps)
+    ps.add_argument("--n", type=int, default=8, help="scenes, spread over the split")
+    ps.add_argument("--cols", type=int, default=4)
+    ps.add_argument("--out", default="figures", help="output folder")
+    ps.set_defaults(func=commands.plot_scenes)
+    pe = plot_sub.add_parser("errors", help="ADE per future step per class, models side by side")
+    pe.add_argument("--ckpt", action="append", help="checkpoint or run folder (repeatable)")
+    pe.add_argument("--model", action="append", choices=BASELINES,
+                    help="baseline name (repeatable)")
+    _data_args(pe)
+    pe.add_argument("--batch-size", type=int, default=128)
+    pe.add_argument("--out", default="figures/errors_per_step.png", help="output PNG")
+    pe.set_defaults(func=commands.plot_errors)
+
+    cmp_ = sub.add_parser("compare", help="best val/test metrics, differing config keys and "
+                          "validation curves of runs")
+    cmp_.add_argument("runs", nargs="+", help="run folders (runs/NAME)")
+    cmp_.add_argument("--out", help="folder for compare.md, compare.csv, val_curves.png")
+    cmp_.set_defaults(func=commands.compare)
+
+
+def _evaluate_checked(parser: argparse.ArgumentParser, func):  # noqa: ANN001, ANN202
+    """``evaluate`` takes either the three files or a model; say which is missing."""
+
+    def run(args: argparse.Namespace) -> int:
+        on_files = [args.pred, args.gt, args.objects]
+        if any(on_files) and (args.ckpt or args.model):
+            parser.error("give either --pred/--gt/--objects or --ckpt/--model, not both")
+        if any(on_files) and not all(on_files):
+            parser.error("evaluating files needs --pred, --gt and --objects")
+        if not any(on_files) and not (args.ckpt or args.model):
+            parser.error("give --pred/--gt/--objects, or --ckpt/--model with --data/--split")
+        return func(args)
+
+    return run
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -106,7 +214,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
-    except (PrepareError, ContractError) as e:
+    except (PrepareError, ContractError, FileNotFoundError) as e:
         print(f"grip: error: {e}", file=sys.stderr)
         return 2
 

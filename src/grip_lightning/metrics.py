@@ -52,6 +52,7 @@ __all__ = [
     "MISSING_PENALTY_M",
     "ApolloMetrics",
     "ApolloStats",
+    "ClassErrorPerStep",
     "RMSEPerStep",
     "agent_class",
     "apollo_stats",
@@ -148,7 +149,8 @@ def apollo_stats(
     agent_type:   (B, N) int, ApolloScape type (0 = padding).
     missing:      optional (B, N) bool, "scored but absent from the predictions": such objects
                   are charged ``missing_penalty`` metres at every valid future step (their
-                  ``pred`` is ignored). Only applies where ``scored`` is also True.
+                  ``pred`` is ignored). (B, N, Tf) marks single missing steps (a submission
+                  that lacks some frames). Only applies where ``scored`` is also True.
     """
     _check_shapes(pred, target, valid)
     valid = valid.bool()
@@ -157,7 +159,8 @@ def apollo_stats(
     mask = valid & use[..., None]  # (B, N, Tf)
     err = _step_errors(pred, target, mask)
     if missing is not None:
-        miss = (missing.bool() & use)[..., None] & mask
+        miss = missing.bool()
+        miss = (miss[..., None] if miss.dim() == 2 else miss) & mask
         err = torch.where(miss, torch.full_like(err, float(missing_penalty)), err)
     onehot = torch.nn.functional.one_hot(cls.clamp(min=0), 3).double() * use[..., None].double()
     # per-object sums, then scatter to classes with a (B*N, 3) one-hot matmul
@@ -352,6 +355,58 @@ class RMSEPerStep(_Float64Metric):
     def compute(self) -> Tensor:
         nan = torch.full_like(self.sq_sum, float("nan"))
         return torch.where(self.count > 0, (self.sq_sum / self.count.clamp(min=1)).sqrt(), nan)
+
+
+class ClassErrorPerStep(_Float64Metric):
+    """Official-rule error per class at each future step (the "errors per step" plot).
+
+    Step t's value is the pooled ADE of class c over the (object, step t) pairs alone, i.e.
+    :func:`apollo_stats` applied to that one step; states (Tf, 3) sums and counts.
+    """
+
+    is_differentiable = False
+    higher_is_better = False
+    full_state_update = False
+
+    err_sum: Tensor
+    count: Tensor
+
+    def __init__(self, num_steps: int, missing_penalty: float = MISSING_PENALTY_M,
+                 **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.num_steps = int(num_steps)
+        self.missing_penalty = float(missing_penalty)
+        shape = (self.num_steps, 3)
+        self.add_state("err_sum", torch.zeros(shape, dtype=torch.float64), dist_reduce_fx="sum")
+        self.add_state("count", torch.zeros(shape, dtype=torch.float64), dist_reduce_fx="sum")
+
+    def update(self, pred: Tensor, target: Tensor, valid: Tensor, scored: Tensor,
+               agent_type: Tensor, missing: Tensor | None = None) -> None:
+        """Shapes as in :func:`apollo_stats` (``missing`` (B, N) or (B, N, Tf))."""
+        if pred.shape[2] != self.num_steps:
+            raise ValueError(f"expected {self.num_steps} future steps, got {pred.shape[2]}")
+        if missing is not None and missing.dim() == 2:
+            missing = missing[..., None].expand(valid.shape)
+        for t in range(self.num_steps):
+            one = slice(t, t + 1)
+            st = apollo_stats(pred[:, :, one], target[:, :, one], valid[:, :, one], scored,
+                              agent_type, None if missing is None else missing[:, :, one],
+                              self.missing_penalty)
+            self.err_sum[t] += st.ade_sum.to(self.err_sum)
+            self.count[t] += st.ade_count.to(self.count)
+
+    def update_from_batch(self, pred: Tensor, batch: SceneBatch) -> None:
+        self.update(pred, batch.fut_pos, batch.fut_valid, batch.scored, batch.agent_type)
+
+    def compute(self) -> Tensor:
+        """(Tf, 3) error per step and class (columns :data:`CLASS_NAMES`); ``nan`` if empty."""
+        nan = torch.full_like(self.err_sum, float("nan"))
+        return torch.where(self.count > 0, self.err_sum / self.count.clamp(min=1), nan)
+
+    def as_dict(self) -> dict[str, list[float]]:
+        """class name -> error at steps 1..Tf."""
+        v = self.compute()
+        return {c: v[:, i].tolist() for i, c in enumerate(CLASS_NAMES)}
 
 
 class ADEFDE(_Float64Metric):

@@ -12,6 +12,7 @@ from __future__ import annotations
 import importlib
 import inspect
 import math
+import warnings
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, Literal
@@ -22,7 +23,13 @@ from torch import Tensor, nn
 
 from grip_lightning.data.batch import SceneBatch
 from grip_lightning.data.graph import fixed_adjacency
-from grip_lightning.metrics import CLASS_WEIGHTS, ApolloMetrics, RMSEPerStep, agent_class
+from grip_lightning.metrics import (
+    CLASS_WEIGHTS,
+    ApolloMetrics,
+    ClassErrorPerStep,
+    RMSEPerStep,
+    agent_class,
+)
 
 LossName = Literal["distance", "wsade", "velocity_l1"]
 
@@ -135,8 +142,11 @@ class GripModule(L.LightningModule):
         super().__init__()
         self.net = net
         # Under LightningCLI the given config (class_path + init_args) is saved as is;
-        # otherwise the network describes itself. Either way: plain data only.
-        self.save_hyperparameters()
+        # otherwise the network describes itself. Either way: plain data only (so Lightning's
+        # warning about saving an nn.Module does not apply: it is replaced just below).
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*is an instance of `nn.Module`")
+            self.save_hyperparameters()
         given = self.hparams.get("net")
         self.hparams["net"] = net_config(net) if isinstance(given, nn.Module) else _plain(given)
         if loss not in ("distance", "wsade", "velocity_l1"):
@@ -145,6 +155,7 @@ class GripModule(L.LightningModule):
         self.test_metrics = ApolloMetrics()
         self.val_rmse: RMSEPerStep | None = None
         self.test_rmse: RMSEPerStep | None = None
+        self.test_steps: ClassErrorPerStep | None = None
         self._plot_batch: tuple[SceneBatch, Tensor] | None = None
 
     @classmethod
@@ -226,6 +237,10 @@ class GripModule(L.LightningModule):
         metrics.update_from_batch(pred, batch)
         rmse = self._rmse(stage, batch.future, pred.device)
         rmse.update_from_batch(pred, batch)
+        if stage == "test":
+            if self.test_steps is None or self.test_steps.num_steps != batch.future:
+                self.test_steps = ClassErrorPerStep(batch.future).to(pred.device)
+            self.test_steps.update_from_batch(pred, batch)
         loss = self.compute_loss(pred, batch)
         self.log(f"{stage}/loss", loss, on_epoch=True, batch_size=batch.pos.shape[0])
         return pred
@@ -268,27 +283,40 @@ class GripModule(L.LightningModule):
 
     def on_test_epoch_end(self) -> None:
         self._log_epoch("test")
+        if self.test_steps is not None:
+            per_step = self.test_steps.as_dict()  # synced across processes
+            self.test_steps.reset()
+            if self.hparams.plot_scenes > 0:
+                from grip_lightning.plots import errors_figure
+
+                self._save_figure(errors_figure({"test": per_step}), "test/ade_per_step",
+                                  "test_ade_per_step.png")
 
     def predict_step(self, batch: SceneBatch, batch_idx: int) -> dict[str, Tensor]:
         pred = self(batch)
         return {"pred_world": batch.to_world(pred), "batch": batch}  # type: ignore[dict-item]
 
     def _log_figure(self, batch: SceneBatch, pred: Tensor) -> None:
-        if not self.trainer.is_global_zero:
-            return
         from grip_lightning.plots import scenes_figure
 
         fig = scenes_figure(batch, pred, n=self.hparams.plot_scenes)
-        log_dir = self.trainer.log_dir or self.trainer.default_root_dir
-        out = Path(log_dir) / "figures"
-        out.mkdir(parents=True, exist_ok=True)
-        path = out / f"val_scenes_epoch{self.current_epoch:03d}.png"
-        fig.savefig(path, dpi=90)
-        for logger in self.loggers:
-            if type(logger).__name__ == "WandbLogger":
-                logger.log_image("val/scenes", [str(path)], step=self.global_step)
+        self._save_figure(fig, "val/scenes", f"val_scenes_epoch{self.current_epoch:03d}.png")
+
+    def _save_figure(self, fig: Any, key: str, name: str) -> None:
+        """PNG under the run's ``figures/``, and to wandb when the run logs there.
+
+        Called on every process: ``trainer.log_dir`` is a collective (broadcast) under DDP.
+        """
         import matplotlib.pyplot as plt
 
+        log_dir = self.trainer.log_dir or self.trainer.default_root_dir
+        if self.trainer.is_global_zero:
+            out = Path(log_dir) / "figures"
+            out.mkdir(parents=True, exist_ok=True)
+            fig.savefig(out / name, dpi=90)
+            for logger in self.loggers:
+                if type(logger).__name__ == "WandbLogger":
+                    logger.log_image(key, [str(out / name)], step=self.global_step)
         plt.close(fig)
 
     # -- optimisation ------------------------------------------------------------------------

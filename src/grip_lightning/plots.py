@@ -73,3 +73,29 @@ def scenes_figure(batch: SceneBatch, pred: Tensor, n: int = 4, cols: int = 2) ->
         ax.legend(handles=handles, fontsize=7, loc="best")
     fig.tight_layout()
     return fig
+
+
+def errors_figure(
+    ade_per_step: dict[str, dict[str, list[float]]], dt_seconds: float = 0.5
+) -> Figure:
+    """ADE per future step, one panel per scoring class, one line per model.
+
+    ``ade_per_step``: model label -> class -> ADE at steps 1..F (``Evaluation.ade_per_step``).
+    """
+    classes = list(next(iter(ade_per_step.values())).keys()) if ade_per_step else []
+    fig, axes = plt.subplots(1, max(len(classes), 1), figsize=(4.6 * max(len(classes), 1), 3.8),
+                             squeeze=False, sharey=False)
+    for ax, cls in zip(axes[0], classes, strict=False):
+        for label, per_class in ade_per_step.items():
+            vals = np.asarray(per_class[cls], dtype=float)
+            t = dt_seconds * np.arange(1, len(vals) + 1)
+            ax.plot(t, vals, marker="o", ms=3.5, label=label)
+        ax.set_title(cls)
+        ax.set_xlabel("prediction horizon (s)")
+        ax.set_ylabel("ADE at step (m)")
+        ax.grid(alpha=0.3)
+        ax.set_ylim(bottom=0)
+    if classes:
+        axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    return fig

@@ -1,0 +1,151 @@
+"""Handlers of the ``grip`` verbs that work on trained models and their outputs.
+
+predict, export-gt, evaluate, check-submission, plot and compare: each takes the parsed
+arguments, prints what it did, and returns an exit status. Bad input raises the project's
+one-line errors (caught in ``cli.main``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from grip_lightning.data.contract import SceneArrays, load_split, read_manifest
+from grip_lightning.predictor import Predictor
+from grip_lightning.submission import atomic_write
+
+
+def load_predictor(args: argparse.Namespace, arrays: SceneArrays) -> Predictor:
+    """``--ckpt PATH`` or ``--model NAME`` (a parameter-free baseline)."""
+    if getattr(args, "model", None):
+        return Predictor.from_model(args.model, arrays.history, arrays.steps - arrays.history)
+    return Predictor.from_checkpoint(args.ckpt)
+
+
+def _split(args: argparse.Namespace) -> SceneArrays:
+    return load_split(args.data, args.split)
+
+
+def predict(args: argparse.Namespace) -> int:
+    from grip_lightning.submission import check_submission, write_submission
+
+    arrays = _split(args)
+    predictor = load_predictor(args, arrays)
+    fmt = args.format or ("apolloscape" if Path(args.out).suffix == ".txt" else "parquet")
+    rows = predictor.predict_split(arrays, args.batch_size)
+    if fmt == "apolloscape":
+        path = write_submission(rows, args.out)
+        c = check_submission(path, arrays, arrays.steps - arrays.history)
+        print(f"{path}: {c['lines']} lines, {c['sequences']} sequences, {c['objects']} scored "
+              f"objects x {arrays.steps - arrays.history} frames (format check passed)")
+    else:
+        path = atomic_write(args.out, lambda tmp: rows.write_parquet(tmp))
+        print(f"{path}: {rows.height} rows ({arrays.num_scenes} scenes, "
+              f"{rows.select('scene_id', 'agent_id').n_unique()} agents)")
+    return 0
+
+
+def export_gt(args: argparse.Namespace) -> int:
+    from grip_lightning.submission import export_ground_truth
+
+    arrays = _split(args)
+    gt, objects = export_ground_truth(arrays, args.out, args.split)
+    print(f"{gt}: ground truth of {arrays.num_scenes} sequences "
+          f"x {arrays.steps - arrays.history} frames")
+    print(f"{objects}: {int(arrays.scored.sum())} scored objects, one line per sequence")
+    return 0
+
+
+def evaluate(args: argparse.Namespace) -> int:
+    from grip_lightning.evaluate import evaluate_files, evaluate_predictor, format_evaluation
+
+    if args.pred:
+        ev = evaluate_files(args.pred, args.gt, args.objects, future=args.future)
+    else:
+        arrays = _split(args)
+        ev = evaluate_predictor(load_predictor(args, arrays), arrays, args.batch_size)
+    print(format_evaluation(ev))
+    if args.json:
+        text = json.dumps(ev.as_dict(), indent=2)
+        atomic_write(args.json, lambda tmp: tmp.write_text(text))
+        print(f"wrote {args.json}")
+    return 0
+
+
+def check(args: argparse.Namespace) -> int:
+    from grip_lightning.submission import check_submission
+
+    arrays = _split(args)
+    c = check_submission(args.file, arrays, arrays.steps - arrays.history)
+    print(f"{args.file}: format check passed: {c['sequences']} sequences, {c['objects']} "
+          f"scored objects, {c['frames']} frames, {c['lines']} lines")
+    return 0
+
+
+def _save(fig, path: Path) -> Path:  # noqa: ANN001 (matplotlib Figure)
+    import matplotlib.pyplot as plt
+
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    plt.close(fig)
+    return path
+
+
+def plot_scenes(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from grip_lightning.plots import scenes_figure
+
+    arrays = _split(args)
+    predictor = load_predictor(args, arrays)
+    n = min(args.n, arrays.num_scenes)
+    # spread over the split: neighbouring windows overlap and look alike
+    idx = np.unique(np.linspace(0, arrays.num_scenes - 1, n).round().astype(int))
+    batch = predictor.collator(predictor.layout(arrays))(idx)
+    pred = predictor.predict_batch(batch)
+    fig = scenes_figure(batch, pred, n=len(idx), cols=args.cols)
+    fig.suptitle(f"{predictor.name} on {args.split} ({Path(args.data).name})", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
+    out = _save(fig, Path(args.out) / f"scenes_{predictor.name}_{args.split}.png")
+    print(f"{out}: {len(idx)} scenes")
+    return 0
+
+
+def plot_errors(args: argparse.Namespace) -> int:
+    from grip_lightning.evaluate import evaluate_predictor
+    from grip_lightning.plots import errors_figure
+
+    arrays = _split(args)
+    specs = [*(args.ckpt or []), *(args.model or [])]
+    if not specs:
+        raise SystemExit("grip plot errors: error: give at least one --ckpt or --model")
+    curves = {}
+    for spec in specs:
+        p = Predictor.load(spec, arrays.history, arrays.steps - arrays.history)
+        label = p.name if p.name not in curves else f"{p.name} ({spec})"
+        curves[label] = evaluate_predictor(p, arrays, args.batch_size).ade_per_step
+    dt = float(read_manifest(args.data).get("dt_seconds", 0.5))
+    fig = errors_figure(curves, dt)
+    fig.suptitle(f"ADE per future step, {args.split} split", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.94))
+    out = _save(fig, Path(args.out))
+    print(f"{out}: {', '.join(curves)}")
+    for label, per in curves.items():
+        print(f"  {label}: " + "  ".join(
+            f"{c} " + "/".join(f"{v:.2f}" for v in vals) for c, vals in per.items()
+        ))
+    return 0
+
+
+def compare(args: argparse.Namespace) -> int:
+    import sys
+
+    from grip_lightning.compare import CompareError
+    from grip_lightning.compare import compare as run_compare
+
+    try:
+        print(run_compare(args.runs, args.out))
+    except CompareError as e:
+        print(f"grip: error: {e}", file=sys.stderr)
+        return 2
+    return 0

@@ -1,0 +1,474 @@
+"""``grip compare``: several training runs side by side, so nobody diffs YAML and CSV by eye.
+
+A run folder (``runs/<name>/``, written by ``grip fit``/``grip test``) holds the Lightning
+CSV log ``metrics.csv`` and the resolved ``config.yaml``. From each we take the validation
+metrics at the epoch with the lowest ``val/wsade`` (the metric the checkpoints are chosen
+by), the metrics of the last test row, and the config keys in which the runs differ: the
+differences are usually what the comparison is about.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import tempfile
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import polars as pl  # noqa: E402
+import yaml  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
+
+EXPECTED_RUN = "expected a run folder written by grip fit/test"
+BEST_BY = "val/wsade"
+TRAIN_LOSS = "train/loss_epoch"
+
+#: Config keys that differ between any two runs without saying anything about them
+#: (names, output folders, loggers and callbacks the CLI fills in). A key also covers
+#: everything below it, e.g. ``trainer.logger.init_args.save_dir``.
+IGNORED_KEYS = (
+    "run.name",
+    "run.dir",
+    "run.overwrite",
+    "ckpt_path",
+    "trainer.logger",
+    "trainer.callbacks",
+    "trainer.default_root_dir",
+)
+
+#: Summary columns: (header, where the value comes from).
+_SUMMARY = (
+    ("val/wsade", "best_val"),
+    ("val/wsfde", "best_val"),
+    ("test/wsade", "test"),
+    ("test/wsfde", "test"),
+    ("test/ade_vehicle", "test"),
+    ("test/ade_pedestrian", "test"),
+    ("test/ade_bicycle", "test"),
+)
+_MAX_VALUE = 24
+MISSING = "-"
+
+
+class CompareError(Exception):
+    """An expected failure (missing folder, no or unreadable metrics.csv): one line for users."""
+
+
+@dataclass
+class RunSummary:
+    """What one run folder says, reduced to what a comparison needs."""
+
+    name: str
+    path: Path
+    best_val: dict[str, float] = field(default_factory=dict)
+    best_epoch: int | None = None
+    test: dict[str, float] = field(default_factory=dict)
+    epochs: int = 0
+    config: dict[str, Any] = field(default_factory=dict)
+    #: (epoch, val/wsade) per validated epoch, sorted; the last row wins for a repeated epoch.
+    val_curve: list[tuple[int, float]] = field(default_factory=list)
+    #: (epoch, train/loss_epoch) per epoch, sorted, same rule.
+    train_curve: list[tuple[int, float]] = field(default_factory=list)
+
+
+def flatten(d: dict, prefix: str = "") -> dict[str, Any]:
+    """Nested dicts to ``"a.b.c" -> value``, so configs can be compared key by key.
+
+    Lists stay whole values (a list of callbacks is one setting); an empty dict is kept as a
+    value so that it is not silently lost.
+    """
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}.{k}" if prefix else str(k)
+        if isinstance(v, dict) and v:
+            out.update(flatten(v, key))
+        else:
+            out[key] = v
+    return out
+
+
+def _first_line(e: BaseException) -> str:
+    lines = [s.strip() for s in str(e).splitlines() if s.strip()]
+    return lines[0] if lines else type(e).__name__
+
+
+def _read_metrics(csv_path: Path) -> pl.DataFrame:
+    """All of metrics.csv as Float64 (empty cells null), whatever polars would infer.
+
+    Read as text first: a column that is empty in the first rows (test/* before the test
+    row) would otherwise be typed wrongly; a cell that is not a number is an error, not a
+    silent null.
+    """
+    try:
+        raw = pl.read_csv(csv_path, infer_schema=False)
+    except pl.exceptions.NoDataError:
+        raise CompareError(f"{csv_path}: empty (expected a CSV header and metric rows)") from None
+    except (pl.exceptions.PolarsError, OSError, UnicodeDecodeError) as e:
+        raise CompareError(f"{csv_path}: cannot be read as CSV ({_first_line(e)})") from None
+    if raw.height == 0:
+        raise CompareError(f"{csv_path}: no rows (expected at least one row of logged metrics)")
+    if "epoch" not in raw.columns:
+        raise CompareError(f"{csv_path}: no 'epoch' column (expected a Lightning CSV log)")
+    text = raw.with_columns(pl.all().str.strip_chars())
+    num = text.select(pl.all().cast(pl.Float64, strict=False))
+    for c in raw.columns:
+        bad = text[c].is_not_null() & (text[c] != "") & num[c].is_null()
+        if bad.any():
+            value = text[c].filter(bad)[0]
+            raise CompareError(f"{csv_path}: column {c!r} holds {value!r} (expected numbers)")
+    return num
+
+
+def _last_per_epoch(df: pl.DataFrame, column: str) -> pl.DataFrame:
+    """Rows that have ``column``, the last one for each epoch (a resumed run repeats epochs)."""
+    if column not in df.columns:
+        return df.clear()
+    rows = df.filter(pl.col(column).is_not_null() & pl.col("epoch").is_not_null())
+    return rows.group_by("epoch", maintain_order=True).last().sort("epoch")
+
+
+def _curve(rows: pl.DataFrame, column: str) -> list[tuple[int, float]]:
+    if column not in rows.columns:
+        return []
+    return [(int(e), float(v)) for e, v in rows.select("epoch", column).iter_rows()]
+
+
+def _row_dict(row: dict[str, Any], prefix: str) -> dict[str, float]:
+    return {k: float(v) for k, v in row.items() if k.startswith(prefix) and v is not None}
+
+
+def _read_config(path: Path) -> dict[str, Any]:
+    cfg_path = path / "config.yaml"
+    if not cfg_path.is_file():
+        return {}  # an older or hand-made run: compare its metrics, know nothing of its config
+    try:
+        cfg = yaml.safe_load(cfg_path.read_text())
+    except (yaml.YAMLError, OSError, UnicodeDecodeError) as e:
+        raise CompareError(f"{cfg_path}: cannot be read as YAML ({_first_line(e)})") from None
+    if cfg is None:
+        return {}
+    if not isinstance(cfg, dict):
+        raise CompareError(f"{cfg_path}: not a mapping (expected the config LightningCLI saved)")
+    return flatten(cfg)
+
+
+def read_run(path: str | os.PathLike[str]) -> RunSummary:
+    """Summarise one run folder; :class:`CompareError` when it is not one."""
+    p = Path(path)
+    if not p.exists():
+        raise CompareError(f"{p}: no such folder ({EXPECTED_RUN})")
+    if not p.is_dir():
+        raise CompareError(f"{p}: not a folder ({EXPECTED_RUN})")
+    csv_path = p / "metrics.csv"
+    if not csv_path.is_file():
+        raise CompareError(f"{p}: no metrics.csv ({EXPECTED_RUN})")
+    df = _read_metrics(csv_path)
+
+    val_cols = [c for c in df.columns if c.startswith("val/")]
+    val = df.clear()
+    if val_cols:
+        has_val = pl.any_horizontal([pl.col(c).is_not_null() for c in val_cols])
+        val = (
+            df.filter(has_val & pl.col("epoch").is_not_null())
+            .group_by("epoch", maintain_order=True)
+            .last()
+            .sort("epoch")
+        )
+    best_val: dict[str, float] = {}
+    best_epoch: int | None = None
+    if BEST_BY in val.columns:
+        # NaN (a diverged epoch) is never the best; polars would sort it last anyway, be explicit
+        scored = val.filter(pl.col(BEST_BY).is_not_null() & pl.col(BEST_BY).is_not_nan())
+        if scored.height:
+            row = scored.row(int(scored[BEST_BY].arg_min()), named=True)
+            best_val = _row_dict(row, "val/")
+            best_epoch = int(row["epoch"])
+
+    test: dict[str, float] = {}
+    test_cols = [c for c in df.columns if c.startswith("test/")]
+    if test_cols:
+        tested = df.filter(pl.any_horizontal([pl.col(c).is_not_null() for c in test_cols]))
+        if tested.height:
+            test = _row_dict(tested.row(-1, named=True), "test/")
+
+    name = p.resolve().name or str(p)
+    return RunSummary(
+        name=name,
+        path=p,
+        best_val=best_val,
+        best_epoch=best_epoch,
+        test=test,
+        epochs=val.height,
+        config=_read_config(p),
+        val_curve=_curve(_last_per_epoch(df, BEST_BY), BEST_BY),
+        train_curve=_curve(_last_per_epoch(df, TRAIN_LOSS), TRAIN_LOSS),
+    )
+
+
+def run_labels(runs: Sequence[RunSummary]) -> list[str]:
+    """One distinct label per run: the folder name, with parents added only where names clash.
+
+    ``a/run`` and ``b/run`` become ``a/run`` and ``b/run``; the same folder given twice gets
+    ``name (2)``.
+    """
+    parts = [r.path.resolve().parts for r in runs]
+    depth = [1] * len(runs)
+
+    def label(i: int) -> str:
+        return "/".join(parts[i][-depth[i]:]) if parts[i][-depth[i]:] else runs[i].name
+
+    while True:
+        labels = [label(i) for i in range(len(runs))]
+        grew = False
+        for i, lab in enumerate(labels):
+            clash = [j for j, other in enumerate(labels) if other == lab and parts[j] != parts[i]]
+            if clash and depth[i] < len(parts[i]):
+                depth[i] += 1
+                grew = True
+        if not grew:
+            break
+    seen: dict[str, int] = {}
+    out = []
+    for lab in labels:
+        seen[lab] = seen.get(lab, 0) + 1
+        out.append(lab if seen[lab] == 1 else f"{lab} ({seen[lab]})")
+    return out
+
+
+def _ignored(key: str) -> bool:
+    return any(key == k or key.startswith(k + ".") for k in IGNORED_KEYS)
+
+
+def _same(a: Any, b: Any) -> bool:
+    # 1 == True in Python; a config that says `true` where another says `1` differs
+    return a == b and isinstance(a, bool) == isinstance(b, bool)
+
+
+def differing_keys(runs: Sequence[RunSummary]) -> list[str]:
+    """Flattened config keys whose values differ, or that only some runs have; sorted.
+
+    Runs without a config.yaml are left out: their config is unknown, not empty, and would
+    otherwise make every key look different. Keys in :data:`IGNORED_KEYS` never count.
+    """
+    configs = [r.config for r in runs if r.config]
+    if len(configs) < 2:
+        return []
+    keys: set[str] = set().union(*configs)
+    out = []
+    for k in keys:
+        if _ignored(k):
+            continue
+        missing = any(k not in c for c in configs)
+        if missing or any(not _same(c[k], configs[0][k]) for c in configs[1:]):
+            out.append(k)
+    return sorted(out)
+
+
+def _fmt_num(v: float | int | None) -> str:
+    if v is None:
+        return MISSING
+    if isinstance(v, int):
+        return str(v)
+    return "nan" if math.isnan(v) else f"{v:.4f}"
+
+
+def _fmt_value(v: Any) -> str:
+    """A config value as YAML would show it (null, true), compound values as compact JSON."""
+    if v is None:
+        return "null"
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (list, dict)):
+        return json.dumps(v, separators=(",", ":"), default=str)
+    return str(v)
+
+
+def _shorten(s: str, n: int = _MAX_VALUE) -> str:
+    """At most ``n`` characters; dotted names and paths keep their informative end."""
+    if len(s) <= n:
+        return s
+    if not any(ch.isspace() for ch in s) and ("." in s or "/" in s):
+        return "…" + s[-(n - 1):]
+    return s[: n - 1] + "…"
+
+
+def _summary_rows(runs: Sequence[RunSummary], labels: list[str]) -> list[list[Any]]:
+    rows = []
+    for r, lab in zip(runs, labels, strict=True):
+        src = {"best_val": r.best_val, "test": r.test}
+        rows.append(
+            [lab, r.epochs, r.best_epoch] + [src[where].get(key) for key, where in _SUMMARY]
+        )
+    return rows
+
+
+_SUMMARY_HEADER = ["run", "epochs", "best_epoch"] + [key for key, _ in _SUMMARY]
+_SUMMARY_NOTE = "val/* at the epoch with the lowest val/wsade; test/* from the last test row"
+
+
+def _config_rows(runs: Sequence[RunSummary], keys: list[str]) -> list[list[str]]:
+    return [
+        [k] + [_fmt_value(r.config[k]) if k in r.config else MISSING for r in runs] for k in keys
+    ]
+
+
+def _text_table(header: list[str], rows: list[list[str]], left: int = 1) -> str:
+    """Monospace table: the first ``left`` columns left-aligned, the rest right-aligned."""
+    widths = [max(len(str(x)) for x in col) for col in zip(header, *rows, strict=True)]
+
+    def line(cells: list[str]) -> str:
+        out = [
+            c.ljust(w) if i < left else c.rjust(w)
+            for i, (c, w) in enumerate(zip(cells, widths, strict=True))
+        ]
+        return "  ".join(out).rstrip()
+
+    return "\n".join([line(header), line(["-" * w for w in widths])] + [line(r) for r in rows])
+
+
+def _md_cell(s: str) -> str:
+    return s.replace("|", "\\|")
+
+
+def _md_table(header: list[str], rows: list[list[str]], left: int = 1) -> str:
+    align = [":--" if i < left else "--:" for i in range(len(header))]
+    lines = [header, align] + rows
+    return "\n".join("| " + " | ".join(_md_cell(c) for c in cells) + " |" for cells in lines)
+
+
+def _tables(runs: Sequence[RunSummary], markdown: bool) -> str:
+    labels = run_labels(runs)
+    summary = [[row[0]] + [_fmt_num(v) for v in row[1:]] for row in _summary_rows(runs, labels)]
+    keys = differing_keys(runs)
+    cfg = [[k] + [_shorten(v) for v in vals] for k, *vals in _config_rows(runs, keys)]
+    if markdown:
+        parts = ["## Runs", "", f"{_SUMMARY_NOTE}.", "", _md_table(_SUMMARY_HEADER, summary), ""]
+        parts.append("## Config keys that differ")
+        parts.append("")
+        if keys:
+            cfg = [[f"`{row[0]}`"] + row[1:] for row in cfg]
+            parts.append(_md_table(["key"] + labels, cfg, left=len(labels) + 1))
+        else:
+            parts.append("None: the runs' configs are the same (names and paths aside).")
+        return "\n".join(parts) + "\n"
+    parts = [f"runs ({_SUMMARY_NOTE})", _text_table(_SUMMARY_HEADER, summary), ""]
+    if keys:
+        parts.append("config keys that differ")
+        parts.append(_text_table(["key"] + labels, cfg, left=len(labels) + 1))
+    else:
+        parts.append("config keys that differ: none (names and paths aside)")
+    return "\n".join(parts)
+
+
+def compare_table(runs: Sequence[RunSummary]) -> str:
+    """The summary table (one row per run) and the table of differing config keys, as text."""
+    return _tables(runs, markdown=False)
+
+
+def curves_figure(runs: Sequence[RunSummary]) -> Figure:
+    """val/wsade and train/loss_epoch against epoch, one line per run, to see how runs learn."""
+    labels = run_labels(runs)
+    fig, (ax_val, ax_train) = plt.subplots(1, 2, figsize=(12, 4.5))
+    panels = (
+        (ax_val, "val_curve", BEST_BY, "val/wsade (m)", "no val rows"),
+        (ax_train, "train_curve", TRAIN_LOSS, "train/loss_epoch", "no train/loss_epoch"),
+    )
+    for ax, attr, title, ylabel, none_note in panels:
+        missing = []
+        for i, (r, lab) in enumerate(zip(runs, labels, strict=True)):
+            curve = getattr(r, attr)
+            if not curve:
+                missing.append(lab)
+                continue
+            xs, ys = zip(*curve, strict=True)
+            # colour by run, not by line, so a run has the same colour in both panels
+            ax.plot(xs, ys, color=f"C{i % 10}", marker="o", markersize=3, label=lab)
+        if missing:
+            # an invisible entry, so the legend says why a run has no line here
+            ax.plot([], [], " ", label=f"({none_note}: {', '.join(missing)})")
+        ax.set_title(title)
+        ax.set_xlabel("epoch")
+        ax.set_ylabel(ylabel)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def _csv_text(runs: Sequence[RunSummary]) -> str:
+    """One row per run: summary metrics at full precision, then the differing config keys."""
+    labels = run_labels(runs)
+    keys = differing_keys(runs)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(_SUMMARY_HEADER[:1] + ["path"] + _SUMMARY_HEADER[1:] + keys)
+    for r, row in zip(runs, _summary_rows(runs, labels), strict=True):
+        metrics = ["" if v is None else repr(v) if isinstance(v, float) else v for v in row[1:]]
+        cfg = [_fmt_value(r.config[k]) if k in r.config else "" for k in keys]
+        w.writerow([row[0], str(r.path)] + metrics + cfg)
+    return buf.getvalue()
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _write_atomic(path: Path, write: Callable[[Any], None], binary: bool = False) -> None:
+    """``write(file)`` into a temp file beside ``path``, then rename: never a half-written file."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"newline": ""})) as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual permissions
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def compare(paths: Sequence[str | os.PathLike[str]], out: str | None = None) -> str:
+    """Read the runs, return both tables as text; with ``out``, also write md, csv and png."""
+    if not paths:
+        raise CompareError("no run folders given (expected one or more runs/<name> folders)")
+    runs = [read_run(p) for p in paths]
+    text = compare_table(runs)
+    if out is None:
+        return text
+    out_dir = Path(out)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise CompareError(f"{out_dir}: cannot create the output folder ({e.strerror})") from None
+    # render everything before writing anything, so a failing figure leaves no partial set
+    md = _tables(runs, markdown=True)
+    table_csv = _csv_text(runs)
+    fig = curves_figure(runs)
+    try:
+        png = io.BytesIO()
+        fig.savefig(png, format="png", dpi=120)
+    finally:
+        plt.close(fig)
+    files = [
+        (out_dir / "compare.md", lambda f: f.write(md), False),
+        (out_dir / "compare.csv", lambda f: f.write(table_csv), False),
+        (out_dir / "val_curves.png", lambda f: f.write(png.getvalue()), True),
+    ]
+    for target, write, binary in files:
+        _write_atomic(target, write, binary=binary)
+    return text + "\n\n" + "\n".join(f"wrote {target}" for target, _, _ in files)

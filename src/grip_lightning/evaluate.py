@@ -1,0 +1,190 @@
+"""The official ApolloScape scoring as a command: on files, or straight from a model.
+
+Both paths reduce to :func:`grip_lightning.metrics.apollo_stats` (one home for the rule), so
+a file round trip (export-gt + predict + evaluate) and ``grip test`` agree to the files'
+0.1 mm rounding.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+import torch
+
+from data_prep.errors import PrepareError
+from grip_lightning.data.contract import SceneArrays
+from grip_lightning.metrics import (
+    METRIC_KEYS,
+    ApolloMetrics,
+    ClassErrorPerStep,
+    RMSEPerStep,
+    apollo_stats,
+    combine,
+)
+from grip_lightning.predictor import Predictor
+from grip_lightning.submission import FrameFile, read_frames, read_objects
+
+
+@dataclass
+class Evaluation:
+    """Official figures plus the bookkeeping a user needs to trust them."""
+
+    metrics: dict[str, float]  # METRIC_KEYS (+ rmse_t* for model evaluation)
+    ade_per_step: dict[str, list[float]]  # class -> ADE at future step 1..F (nan if empty)
+    counts: dict[str, int] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"metrics": self.metrics, "ade_per_step": self.ade_per_step, "counts": self.counts}
+
+
+def evaluate_predictor(
+    predictor: Predictor, arrays: SceneArrays, batch_size: int = 128
+) -> Evaluation:
+    """Score ``predictor`` on a prepared split (the same metric objects ``grip test`` uses)."""
+    metrics = ApolloMetrics()
+    rmse = RMSEPerStep(arrays.steps - arrays.history)
+    steps = ClassErrorPerStep(arrays.steps - arrays.history)
+    scored = scenes = no_truth = 0
+    for p in predictor.iter_split(arrays, batch_size):
+        metrics.update_from_batch(p.pred, p.batch)
+        rmse.update_from_batch(p.pred, p.batch)
+        b = p.batch
+        steps.update_from_batch(p.pred, b)
+        scored += int(b.scored.sum())
+        no_truth += int((b.scored & ~b.fut_valid.any(-1)).sum())
+        scenes += b.pos.shape[0]
+    values = {k: float(v) for k, v in metrics.compute().items()}
+    values.update({f"rmse_t{t}": float(v) for t, v in enumerate(rmse.compute(), start=1)})
+    return Evaluation(values, steps.as_dict(),
+                      {"sequences": scenes, "scored_objects": scored,
+                       "scored_without_ground_truth": no_truth})
+
+
+def _read_predictions(path: Path) -> FrameFile:
+    """A submission text file, or the Parquet ``grip predict`` writes (rows in file order)."""
+    if path.suffix == ".parquet":
+        if not path.is_file():
+            raise PrepareError(path, "file not found")
+        df = pl.read_parquet(path)
+        need = {"frame_id", "agent_id", "agent_type", "x", "y"}
+        if not need <= set(df.columns):
+            raise PrepareError(path, f"missing columns {sorted(need - set(df.columns))} "
+                               "(expected the Parquet written by grip predict)")
+        rows = df.select(
+            pl.int_range(1, df.height + 1, dtype=pl.Int64).alias("line"),
+            "frame_id", pl.col("agent_id").alias("object_id"),
+            pl.col("agent_type").cast(pl.Int64).alias("object_type"), "x", "y",
+        ).with_columns(
+            (pl.col("frame_id").diff().fill_null(0) != 0).cum_sum().cast(pl.Int64).alias("run")
+        )
+        return FrameFile(path, rows)
+    return read_frames(path)
+
+
+def evaluate_files(
+    pred_path: str | Path, gt_path: str | Path, objects_path: str | Path, future: int = 6
+) -> Evaluation:
+    """The official rule on files: submission vs ground truth, scoring the listed objects.
+
+    The k-th frame of the submission is paired with the k-th frame of the ground truth (and
+    must carry the same frame id); sequence s is ground-truth frames s·F .. s·F+F-1. A scored
+    object without a prediction at a frame costs 100 m there; predictions of objects that are
+    not scored (or not in the ground truth at that frame) are ignored and counted.
+    """
+    gt = read_frames(gt_path, extra_columns_ok=True)
+    objects = read_objects(objects_path)
+    n_seq = len(objects)
+    if gt.num_frames != n_seq * future:
+        raise PrepareError(
+            gt.path, f"{gt.num_frames} frames, expected {future} per sequence x {n_seq} "
+            f"sequences of {objects_path} = {n_seq * future}",
+        )
+    pred = _read_predictions(Path(pred_path))
+    gt_ids, p_ids = gt.frame_ids(), pred.frame_ids()
+    if len(p_ids) > len(gt_ids):
+        k = len(gt_ids)
+        raise PrepareError(
+            pred.path, f"frame {p_ids[k]} belongs to no sequence: the ground truth has only "
+            f"{k} frames", pred.first_line_of_run(k),
+        )
+    bad = np.flatnonzero(p_ids != gt_ids[: len(p_ids)])
+    if len(bad):
+        k = int(bad[0])
+        raise PrepareError(
+            pred.path, f"frame {p_ids[k]} belongs to no sequence here: frame {k + 1} of the "
+            f"ground truth is {gt_ids[k]} (sequence {k // future + 1}, step {k % future + 1}); "
+            "frames must come in the ground truth's order", pred.first_line_of_run(k),
+        )
+    lens = np.array([len(o) for o in objects])
+    listed = pl.DataFrame({
+        "seq": np.repeat(np.arange(n_seq), lens),
+        "object_id": np.concatenate(objects) if n_seq else np.zeros(0, np.int64),
+    })
+    g = gt.rows.with_columns((pl.col("run") // future).alias("seq"),
+                             (pl.col("run") % future).alias("step"))
+    g_scored = g.join(listed, on=["seq", "object_id"], how="inner")
+    p = pred.rows.select("run", "object_id", pl.col("x").alias("px"), pl.col("y").alias("py"))
+    joined = g_scored.join(p, on=["run", "object_id"], how="left")
+    ignored = p.join(g_scored.select("run", "object_id"), on=["run", "object_id"], how="anti")
+
+    # one slot per scored object with ground truth: (1, N, F) tensors for apollo_stats
+    objs = joined.select("seq", "object_id").unique(maintain_order=True).with_row_index("obj")
+    joined = joined.join(objs, on=["seq", "object_id"])
+    obj_type = joined.group_by("obj").agg(pl.col("object_type").first()).sort("obj")
+    n = objs.height
+    oi = joined["obj"].to_numpy().astype(np.int64)
+    st = joined["step"].to_numpy()
+    target = torch.zeros(1, n, future, 2, dtype=torch.float64)
+    pred_t = torch.zeros_like(target)
+    valid = torch.zeros(1, n, future, dtype=torch.bool)
+    miss = torch.zeros_like(valid)
+    target[0, oi, st] = torch.from_numpy(np.array(joined.select("x", "y").to_numpy()))
+    has = joined["px"].is_not_null().to_numpy()
+    pxy = joined.select(pl.col("px").fill_null(0.0), pl.col("py").fill_null(0.0)).to_numpy()
+    pred_t[0, oi, st] = torch.from_numpy(np.array(pxy))
+    valid[0, oi, st] = True
+    miss[0, oi, st] = torch.from_numpy(~has)
+    agent_type = torch.from_numpy(np.array(obj_type["object_type"].to_numpy(), np.int64))[None]
+    scored = torch.ones(1, n, dtype=torch.bool)
+    total = apollo_stats(pred_t, target, valid, scored, agent_type, miss)
+    steps = ClassErrorPerStep(future)
+    steps.update(pred_t, target, valid, scored, agent_type, miss)
+    values = {k: float(v) for k, v in combine(total).items()}
+    missing_objects = int(miss.any(-1).sum())
+    return Evaluation(values, steps.as_dict(), {
+        "sequences": n_seq,
+        "scored_objects": int(lens.sum()),
+        "scored_without_ground_truth": int(lens.sum()) - n,
+        "missing_objects": missing_objects,
+        "missing_object_frames": int(miss.sum()),
+        "ignored_prediction_lines": ignored.height,
+        "prediction_frames": len(p_ids),
+    })
+
+
+def format_evaluation(ev: Evaluation) -> str:
+    """The figures as a few aligned lines (what ``grip evaluate`` prints)."""
+    m = ev.metrics
+    lines = ["official rule: " + "  ".join(
+        f"{k.upper() if k.startswith('ws') else k}={m[k]:.4f}" for k in METRIC_KEYS if k in m
+    )]
+    rmse = [m[k] for k in sorted(m, key=lambda s: int(s[6:]) if s.startswith("rmse_t") else 0)
+            if k.startswith("rmse_t")]
+    if rmse:
+        lines.append("RMSE per step: " + " ".join(f"{v:.4f}" for v in rmse))
+    steps = len(next(iter(ev.ade_per_step.values()), []))
+    if steps:
+        lines.append("ADE per step  " + " ".join(f"{f't{t}':>7}" for t in range(1, steps + 1)))
+        for c, vals in ev.ade_per_step.items():
+            lines.append(f"  {c:<11} " + " ".join(f"{v:7.4f}" for v in vals))
+    if ev.counts:
+        lines.append("counts: " + ", ".join(f"{k.replace('_', ' ')} {v}"
+                                            for k, v in ev.counts.items()))
+    return "\n".join(lines)
+
+
+__all__ = ["Evaluation", "evaluate_files", "evaluate_predictor", "format_evaluation"]

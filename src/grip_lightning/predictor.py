@@ -1,0 +1,194 @@
+"""Predictor: a trained network plus the graph options it was trained with, outside Lightning.
+
+One path from "model + scenes" to "future positions", shared by ``grip predict``,
+``grip evaluate --ckpt``, the plots and on-line use: the checkpoint carries both the network
+config (``hyper_parameters``) and the data module's graph options
+(``datamodule_hyper_parameters``), so a prediction uses exactly the graph of training.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+import torch
+from torch import Tensor, nn
+
+from grip_lightning.data.batch import SceneBatch
+from grip_lightning.data.contract import SceneArrays
+from grip_lightning.data.datamodule import SceneCollator
+from grip_lightning.data.graph import GraphNorm
+from grip_lightning.models import MODELS, build_model
+
+
+@dataclass(frozen=True)
+class GraphOptions:
+    """How scenes are laid out into slots and how the fixed graph is built (as in training)."""
+
+    d_close: float = 10.0
+    hops: int = 1
+    graph_norm: GraphNorm = "paper"
+    alpha: float = 0.001
+    max_agents: int | None = 120
+    history_only: bool = True  # drop agents unseen in the history (slot layout of training)
+
+    @classmethod
+    def from_hparams(cls, hp: dict[str, Any] | None) -> GraphOptions:
+        """Pick the graph keys out of ``ScenesDataModule`` hyper-parameters."""
+        hp = hp or {}
+        return cls(**{f.name: hp[f.name] for f in fields(cls) if f.name in hp})
+
+
+@dataclass
+class SplitPrediction:
+    """Predictions for the scenes ``indices`` of a split, in the batch's scene frame."""
+
+    indices: np.ndarray  # (B,) scene indices into the SceneArrays
+    batch: SceneBatch
+    pred: Tensor  # (B, N, future, 2)
+
+
+class Predictor:
+    """Runs a trajectory network on scenes: eval mode, no gradients, the training graph.
+
+    Args:
+        net: any network with the shared forward signature (``grip_lightning.models``).
+        graph: graph options; take them from the checkpoint to match training.
+        name: a label for tables and plot legends.
+    """
+
+    def __init__(self, net: nn.Module, graph: GraphOptions | None = None, name: str = "model"):
+        self.net = net.eval()
+        self.graph = graph or GraphOptions()
+        self.name = name
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, map_location: str = "cpu") -> Predictor:
+        """Load a ``grip fit`` checkpoint (weights-only: nothing but tensors and plain data).
+
+        ``path`` may also be a run folder: its best checkpoint is used.
+        """
+        from grip_lightning.module import GripModule
+
+        path = best_checkpoint(Path(path)) if Path(path).is_dir() else Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: checkpoint not found")
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+        module = GripModule.from_checkpoint(path, map_location=map_location)
+        graph = GraphOptions.from_hparams(ckpt.get("datamodule_hyper_parameters"))
+        run = path.parent.parent.name if path.parent.name == "checkpoints" else path.stem
+        return cls(module.net, graph, name=run)
+
+    @classmethod
+    def from_model(
+        cls, name: str, history: int, future: int, graph: GraphOptions | None = None
+    ) -> Predictor:
+        """A parameter-free model by registry name (``constant_velocity``)."""
+        if name not in MODELS:
+            raise ValueError(f"unknown model {name!r}; choose one of {sorted(MODELS)}")
+        kwargs = {"history": history, "future": future}
+        return cls(build_model(name, **kwargs), graph, name=name)
+
+    @classmethod
+    def load(cls, spec: str, history: int = 6, future: int = 6) -> Predictor:
+        """A checkpoint path, or a model name from the registry."""
+        if spec in MODELS:
+            return cls.from_model(spec, history, future)
+        return cls.from_checkpoint(spec)
+
+    @property
+    def future(self) -> int | None:
+        return getattr(self.net, "future", None)
+
+    def layout(self, arrays: SceneArrays) -> SceneArrays:
+        """The split with the agent layout of training (scene-level arrays unchanged)."""
+        return arrays.with_history_only() if self.graph.history_only else arrays
+
+    def collator(self, arrays: SceneArrays) -> SceneCollator:
+        g = self.graph
+        return SceneCollator(arrays, g.d_close, g.hops, g.graph_norm, g.alpha, g.max_agents)
+
+    @torch.no_grad()
+    def predict_batch(self, batch: SceneBatch) -> Tensor:
+        """(B, N, future, 2) positions in the batch's scene frame."""
+        return self.net(batch.hist_pos, batch.hist_valid, batch.adjacency, batch.agent_mask)
+
+    def iter_split(self, arrays: SceneArrays, batch_size: int = 128) -> Iterator[SplitPrediction]:
+        """Every scene of ``arrays`` in order, ``batch_size`` scenes at a time."""
+        self._check_horizon(arrays)
+        collate = self.collator(self.layout(arrays))
+        for lo in range(0, arrays.num_scenes, batch_size):
+            idx = np.arange(lo, min(lo + batch_size, arrays.num_scenes))
+            batch = collate(idx)
+            yield SplitPrediction(idx, batch, self.predict_batch(batch))
+
+    def _check_horizon(self, arrays: SceneArrays) -> None:
+        hist = getattr(self.net, "history", None)
+        if hist is not None and hist != arrays.history:
+            raise ValueError(
+                f"{self.name} observes {hist} steps but the data has history {arrays.history}"
+            )
+
+    def predict_split(self, arrays: SceneArrays, batch_size: int = 128) -> pl.DataFrame:
+        """World-coordinate predictions of every scored agent, one row per (agent, step).
+
+        Columns: scene_id, source, frame_id (last observed frame + step), step (1..F),
+        agent_id, agent_type, x, y (float64, metres). Rows are ordered by scene, then step,
+        then agent slot: the order of an ApolloScape submission.
+        """
+        parts = [prediction_rows(arrays, p) for p in self.iter_split(arrays, batch_size)]
+        if not parts:
+            return empty_predictions()
+        return pl.concat(parts)
+
+
+def best_checkpoint(run_dir: Path) -> Path:
+    """The ``best-*.ckpt`` of a run folder (the newest, should there be several)."""
+    found = sorted((run_dir / "checkpoints").glob("best-*.ckpt"), key=lambda p: p.stat().st_mtime)
+    if not found:
+        raise FileNotFoundError(f"{run_dir}: no checkpoints/best-*.ckpt (not a trained run?)")
+    return found[-1]
+
+
+PREDICTION_SCHEMA: dict[str, Any] = {
+    "scene_id": pl.Int64, "source": pl.String, "frame_id": pl.Int64, "step": pl.Int32,
+    "agent_id": pl.Int64, "agent_type": pl.Int8, "x": pl.Float64, "y": pl.Float64,
+}
+
+
+def empty_predictions() -> pl.DataFrame:
+    return pl.DataFrame(schema=PREDICTION_SCHEMA)
+
+
+def prediction_rows(arrays: SceneArrays, p: SplitPrediction) -> pl.DataFrame:
+    """One batch of predictions as long rows (see :meth:`Predictor.predict_split`)."""
+    batch = p.batch
+    world = batch.to_world(p.pred).cpu().numpy()  # (B, N, F, 2)
+    scored = batch.scored.cpu().numpy()
+    b_idx, slot = np.nonzero(scored)
+    steps = world.shape[2]
+    b_rep = np.repeat(b_idx, steps)
+    slot_rep = np.repeat(slot, steps)
+    step_rep = np.tile(np.arange(steps), len(b_idx))
+    order = np.lexsort((slot_rep, step_rep, b_rep))  # scene -> step -> slot
+    scene_rep, slot_rep, step_rep = b_rep[order], slot_rep[order], step_rep[order]
+    scenes = p.indices[scene_rep]
+    last_frame = arrays.start_frame[scenes] + arrays.history - 1
+    xy = world[scene_rep, slot_rep, step_rep]
+    return pl.DataFrame(
+        {
+            "scene_id": arrays.scene_id[scenes],
+            "source": [arrays.source[s] for s in scenes],
+            "frame_id": last_frame + step_rep + 1,
+            "step": (step_rep + 1).astype(np.int32),
+            "agent_id": batch.agent_id.cpu().numpy()[scene_rep, slot_rep],
+            "agent_type": batch.agent_type.cpu().numpy()[scene_rep, slot_rep].astype(np.int8),
+            "x": xy[:, 0],
+            "y": xy[:, 1],
+        },
+        schema=PREDICTION_SCHEMA,
+    )
