@@ -137,7 +137,7 @@ def evaluate_files(
     obj_type = joined.group_by("obj").agg(pl.col("object_type").first()).sort("obj")
     n = objs.height
     oi = joined["obj"].to_numpy().astype(np.int64)
-    st = joined["step"].to_numpy()
+    st = np.array(joined["step"].to_numpy(), np.int64)
     target = torch.zeros(1, n, future, 2, dtype=torch.float64)
     pred_t = torch.zeros_like(target)
     valid = torch.zeros(1, n, future, dtype=torch.bool)

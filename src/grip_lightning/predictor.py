@@ -19,8 +19,8 @@ import torch
 from torch import Tensor, nn
 
 from grip_lightning.data.batch import SceneBatch
+from grip_lightning.data.collate import SceneCollator
 from grip_lightning.data.contract import SceneArrays
-from grip_lightning.data.datamodule import SceneCollator
 from grip_lightning.data.graph import GraphNorm
 from grip_lightning.models import MODELS, build_model
 
