@@ -72,6 +72,18 @@ def test_fit_writes_run_folder_and_tests_best(tmp_path, prepared_apollo):
     row = _last_row_with(run / "metrics.csv", "test/wsade")
     assert float(row["test/wsade"]) > 0
     assert "test (official rule): WSADE=" in out.stdout
+    assert (run / "figures" / "test_ade_per_step.png").is_file()
+    # testing the run again adds a test row: its training curves and config stay
+    fit_config = (run / "config.yaml").read_text()
+    _grip("test", "--config", str(cfg), "--ckpt_path", str(run / "checkpoints" / "last.ckpt"))
+    with open(run / "metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert sum(bool(r.get("val/wsade")) for r in rows) == 2  # both epochs still there
+    assert sum(bool(r.get("test/wsade")) for r in rows) == 2
+    assert (run / "config.yaml").read_text() == fit_config
+    assert (run / "config_test.yaml").is_file()
+    table = _grip("compare", str(run)).stdout
+    assert "tiny" in table and "val/wsade" in table
     # a fresh fit into the same run folder is refused (no earlier run is lost silently)
     again = _grip("fit", "--config", str(cfg), check=False)
     assert again.returncode != 0 and "already holds a run" in (again.stderr + again.stdout)

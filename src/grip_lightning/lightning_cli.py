@@ -94,6 +94,9 @@ def _resumed_epoch(run_dir: Path, ckpt_path: str) -> int | None:
     return int(torch.load(path, map_location="cpu", weights_only=True).get("epoch", -1))
 
 
+KEEP_ALL = 1 << 62
+
+
 def run_dir_of(opts: RunOptions) -> Path:
     return Path(opts.dir) / opts.name
 
@@ -127,6 +130,8 @@ class GripCLI(LightningCLI):
                 )
             shutil.rmtree(run_dir)
         keep = _resumed_epoch(run_dir, cfg.get("ckpt_path")) if resuming else None
+        if self.subcommand in ("validate", "test"):
+            keep = KEEP_ALL  # evaluating a trained run adds rows, never wipes its curves
         loggers: list[Any] = [
             ResumableCSVLogger(
                 save_dir=opts.dir, name=opts.name, version="", keep_through_epoch=keep
@@ -186,6 +191,11 @@ def print_summary(metrics: Any, ckpt: str | None) -> None:
     ))
 
 
+def _config_name(argv: list[str]) -> str:
+    verb = argv[0] if argv else "fit"
+    return "config.yaml" if verb == "fit" else f"config_{verb}.yaml"
+
+
 def run_lightning_cli(argv: list[str]) -> GripCLI:
     if torch.cuda.is_available():
         torch.set_float32_matmul_precision("high")
@@ -193,6 +203,7 @@ def run_lightning_cli(argv: list[str]) -> GripCLI:
         GripModule,
         ScenesDataModule,
         args=None if argv == sys.argv[1:] else argv,  # None: LightningCLI reads sys.argv
-        save_config_kwargs={"overwrite": True},
+        # fit owns config.yaml; validate/test of the same run keep theirs beside it
+        save_config_kwargs={"overwrite": True, "config_filename": _config_name(argv)},
         trainer_defaults={"use_distributed_sampler": False},
     )
