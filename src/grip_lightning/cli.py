@@ -127,7 +127,8 @@ class _Lazy:
 
 def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     commands = argparse.Namespace(**{n: _Lazy(n) for n in (
-        "predict", "export_gt", "evaluate", "check", "plot_scenes", "plot_errors", "compare")})
+        "predict", "export_gt", "evaluate", "check", "plot_scenes", "plot_errors", "compare",
+        "ablation")})
 
     pr = sub.add_parser("predict", help="predictions for every scored agent -> Parquet or "
                         "an ApolloScape submission file")
@@ -186,6 +187,20 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     cmp_.add_argument("runs", nargs="+", help="run folders (runs/NAME)")
     cmp_.add_argument("--out", help="folder for compare.md, compare.csv, val_curves.png")
     cmp_.set_defaults(func=commands.compare)
+
+    ab = sub.add_parser("ablation", help="train + score the paper's ablation rows B1..B13, "
+                        "write ablation.md and a bar chart")
+    ab.add_argument("--schedule", choices=["short", "full"], default="short",
+                    help="short: 7 epochs per row (< 45 min on 2 CPU cores); full: 45")
+    ab.add_argument("--rows", help="comma-separated subset, e.g. b01,b05,b13")
+    ab.add_argument("--configs", default="configs/ablation", help="folder of bNN_*.yaml")
+    ab.add_argument("--runs", default="runs", help="runs folder")
+    ab.add_argument("--out", default="ablation", help="folder for ablation.md / ablation.png")
+    ab.add_argument("--epochs", type=int, help="override the schedule's epochs per row")
+    ab.add_argument("--force", action="store_true", help="retrain rows that are already done")
+    ab.add_argument("fit_args", nargs=argparse.REMAINDER,
+                    help="after --: extra grip fit options for every row")
+    ab.set_defaults(func=commands.ablation)
 
 
 def _evaluate_checked(parser: argparse.ArgumentParser, func):  # noqa: ANN001, ANN202

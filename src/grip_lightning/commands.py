@@ -149,3 +149,19 @@ def compare(args: argparse.Namespace) -> int:
         print(f"grip: error: {e}", file=sys.stderr)
         return 2
     return 0
+
+
+def ablation(args: argparse.Namespace) -> int:
+    import sys
+
+    from grip_lightning import ablation as ab
+
+    extra = [a for a in (args.fit_args or []) if a != "--"]
+    rows = [r.strip().lower() for r in args.rows.split(",")] if args.rows else None
+    try:
+        ab.run(args.configs, args.schedule, rows, args.runs, args.out, args.epochs, extra,
+               args.force)
+    except ab.AblationError as e:
+        print(f"grip: error: {e}", file=sys.stderr)
+        return 2
+    return 0

@@ -126,3 +126,48 @@ def load_split(folder: str | Path, split: str) -> SceneArrays:
         history=int(manifest["history"]),
         dt_seconds=float(manifest["dt_seconds"]),
     )
+
+
+def concat_arrays(parts: list[SceneArrays]) -> SceneArrays:
+    """Stack splits with the same steps into one (scene ids kept; offsets rebased)."""
+    first = parts[0]
+    if any(p.steps != first.steps or p.history != first.history for p in parts):
+        raise ContractError("cannot stack splits with different history/future lengths")
+    sizes = np.concatenate([p.sizes for p in parts])
+    return SceneArrays(
+        pos=np.concatenate([p.pos for p in parts]),
+        valid=np.concatenate([p.valid for p in parts]),
+        agent_type=np.concatenate([p.agent_type for p in parts]),
+        agent_id=np.concatenate([p.agent_id for p in parts]),
+        scored=np.concatenate([p.scored for p in parts]),
+        offsets=np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64),
+        scene_id=np.concatenate([p.scene_id for p in parts]),
+        start_frame=np.concatenate([p.start_frame for p in parts]),
+        source=[s for p in parts for s in p.source],
+        history=first.history,
+        dt_seconds=first.dt_seconds,
+    )
+
+
+def observed_as_windows(arrays: SceneArrays, history: int) -> SceneArrays:
+    """Re-split scenes whose future is unknown (a test input) into trainable windows.
+
+    The ``arrays.history`` observed steps become ``history`` steps of history (placed at the
+    end of the history slots, earlier slots invalid) and the remaining observed steps the
+    first future steps: the transductive use of a test input's observed frames. Scored
+    agents are those present at the new last observed step; other agents keep their order.
+    """
+    h = arrays.history
+    if not 1 <= history < h:
+        raise ValueError(f"history must be in 1..{h - 1}, got {history}")
+    shift = h - history
+    pos = np.zeros_like(arrays.pos)
+    valid = np.zeros_like(arrays.valid)
+    pos[:, shift : shift + h] = arrays.pos[:, :h]
+    valid[:, shift : shift + h] = arrays.valid[:, :h]
+    return SceneArrays(
+        pos=pos, valid=valid, agent_type=arrays.agent_type, agent_id=arrays.agent_id,
+        scored=valid[:, h - 1].copy(), offsets=arrays.offsets, scene_id=arrays.scene_id,
+        start_frame=arrays.start_frame - shift, source=arrays.source, history=h,
+        dt_seconds=arrays.dt_seconds,
+    )

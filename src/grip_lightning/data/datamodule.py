@@ -18,7 +18,12 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from grip_lightning.data.batch import SceneBatch
 from grip_lightning.data.collate import SceneCollator
-from grip_lightning.data.contract import SceneArrays, load_split
+from grip_lightning.data.contract import (
+    SceneArrays,
+    concat_arrays,
+    load_split,
+    observed_as_windows,
+)
 from grip_lightning.data.graph import GraphNorm, fixed_adjacency
 
 
@@ -128,6 +133,11 @@ class ScenesDataModule(L.LightningDataModule):
         bucket_batches: training batches are drawn from size-sorted chunks of this many
             batches (0/1: plain shuffle); cuts the padding, and so the graph cost, ~5x.
         history_only: drop agents never observed in the history (invisible to the model).
+        transductive: also train on the observed frames of ``transductive_split`` (the
+            official test input; its future is unknown): each of its scenes is re-split into
+            ``transductive_history`` steps of history and the rest of its observed steps as
+            future (see ``observed_as_windows``). The paper's "data augmentation" includes
+            this; off by default, as it trains on the test input.
     """
 
     def __init__(
@@ -149,6 +159,9 @@ class ScenesDataModule(L.LightningDataModule):
         val_split: str = "val",
         test_split: str = "test",
         predict_split: str = "test",
+        transductive: bool = False,
+        transductive_split: str = "submit",
+        transductive_history: int = 3,
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
@@ -158,8 +171,14 @@ class ScenesDataModule(L.LightningDataModule):
     def arrays(self, split: str) -> SceneArrays:
         """The split's arrays, loaded once."""
         if split not in self._arrays:
+            hp = self.hparams
             a = load_split(self.data_dir, split)
-            self._arrays[split] = a.with_history_only() if self.hparams.history_only else a
+            if hp.transductive and split == hp.train_split:
+                extra = observed_as_windows(
+                    load_split(self.data_dir, hp.transductive_split), hp.transductive_history
+                )
+                a = concat_arrays([a, extra])
+            self._arrays[split] = a.with_history_only() if hp.history_only else a
         return self._arrays[split]
 
     def collator(self, split: str, train: bool = False) -> SceneCollator:

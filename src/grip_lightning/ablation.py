@@ -1,0 +1,237 @@
+"""The paper's ablation table (B1 GRIP ... B13 GRIP++), trained and scored row by row.
+
+Each row is an ordinary run of ``configs/ablation/bNN_*.yaml`` (``grip fit``, then a test of
+its best checkpoint), all with the same seed, split and schedule. Finished rows are reused
+when the command is run again (same config file, same epochs), so an interrupted ablation
+continues where it stopped. The table and chart are rewritten after every row.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import yaml
+
+from grip_lightning.compare import read_run
+from grip_lightning.submission import atomic_write
+
+#: epochs per row: ``short`` fits the whole table in under 45 min on a 2-core CPU
+SCHEDULES = {"short": 7, "full": 45}
+#: The paper's WSADE per row (ApolloScape leaderboard, REFERENCE.md §2).
+PAPER_WSADE = {
+    "b01": 7.2352, "b02": 6.9971, "b03": 2.6679, "b04": 2.0743, "b05": 2.0034, "b06": 1.5207,
+    "b07": 1.4839, "b08": 1.3936, "b09": 1.3863, "b10": 1.3245, "b11": 1.3227, "b12": 1.2803,
+    "b13": 1.2588,
+}
+
+
+class AblationError(Exception):
+    """A missing/odd ablation config folder or a row whose training failed."""
+
+
+@dataclass
+class Row:
+    key: str  # b01 ... b13, b13t
+    config: Path
+    label: str  # the changed setting, from the file's header comment
+    change: str  # "model.net.init_args.batchnorm = True" or "" for the first row
+
+    @property
+    def paper(self) -> float | None:
+        return PAPER_WSADE.get(self.key)
+
+
+def discover(config_dir: str | Path) -> list[Row]:
+    """The rows in ``config_dir`` (``bNN_*.yaml``), in file-name order."""
+    folder = Path(config_dir)
+    files = sorted(folder.glob("b*.yaml"))
+    if not files:
+        raise AblationError(f"{folder}: no b*.yaml ablation configs found")
+    rows = []
+    for f in files:
+        header = [ln[2:] for ln in f.read_text().splitlines() if ln.startswith("# ")]
+        label = header[0].split(": ", 1)[1].rstrip(".") if header and ": " in header[0] else f.stem
+        change = next((h.split(": ", 1)[1].rstrip(".") for h in header
+                       if h.startswith("Changed from the previous row")), "")
+        rows.append(Row(f.stem.split("_")[0], f, label, change))
+    return rows
+
+
+def _fingerprint(row: Row, epochs: int, extra: list[str]) -> str:
+    h = hashlib.sha256(row.config.read_bytes())
+    h.update(json.dumps([epochs, extra]).encode())
+    return h.hexdigest()
+
+
+def run_name(row: Row, schedule: str) -> str:
+    return f"ablation_{schedule}_{row.config.stem}"
+
+
+def _done(run_dir: Path, fingerprint: str) -> bool:
+    marker = run_dir / "ablation.json"
+    if not marker.is_file():
+        return False
+    try:
+        return json.loads(marker.read_text()).get("fingerprint") == fingerprint
+    except json.JSONDecodeError:
+        return False
+
+
+def train_row(row: Row, schedule: str, epochs: int, runs_dir: Path, extra: list[str],
+              force: bool = False) -> tuple[dict[str, float], float, bool]:
+    """Fit + test one row (or reuse a finished run); returns (test metrics, seconds, reused)."""
+    name = run_name(row, schedule)
+    run_dir = runs_dir / name
+    fp = _fingerprint(row, epochs, extra)
+    if not force and _done(run_dir, fp):
+        info = json.loads((run_dir / "ablation.json").read_text())
+        return read_run(run_dir).test, float(info.get("seconds", 0.0)), True
+    cmd = [sys.executable, "-m", "grip_lightning.cli", "fit", "--config", str(row.config),
+           "--trainer.max_epochs", str(epochs), "--run.name", name, "--run.dir", str(runs_dir),
+           "--run.overwrite", "true", "--run.test_after_fit", "true",
+           "--trainer.enable_progress_bar", "false", "--trainer.enable_model_summary", "false",
+           *extra]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    seconds = time.perf_counter() - t0
+    if proc.returncode != 0:
+        tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["(no output)"]
+        raise AblationError(f"{row.config}: training failed (exit {proc.returncode}): {tail[0]}")
+    test = read_run(run_dir).test
+    if "test/wsade" not in test:
+        raise AblationError(f"{run_dir}: finished without test metrics")
+    text = json.dumps({"fingerprint": fp, "seconds": seconds, "epochs": epochs})
+    atomic_write(run_dir / "ablation.json", lambda tmp: tmp.write_text(text))
+    return test, seconds, False
+
+
+def changed_keys(rows: list[Row]) -> list[set[str]]:
+    """Flattened config keys each row changes from the previous one (run.name excluded)."""
+    from grip_lightning.compare import flatten
+
+    out: list[set[str]] = []
+    prev: dict | None = None
+    for r in rows:
+        cfg = flatten(yaml.safe_load(r.config.read_text()))
+        cfg.pop("run.name", None)
+        if prev is None:
+            out.append(set())
+        else:
+            keys = set(cfg) | set(prev)
+            out.append({k for k in keys if cfg.get(k, "<absent>") != prev.get(k, "<absent>")})
+        prev = cfg
+    return out
+
+
+def table_markdown(rows: list[Row], results: dict[str, dict[str, float]], schedule: str,
+                   epochs: int, seconds: dict[str, float]) -> str:
+    lines = [
+        f"# Ablation, {schedule} schedule ({epochs} epochs per row, same seed and by-file "
+        "split; test split, official rule)",
+        "",
+        "| row | change from the previous row | paper WSADE | our WSADE | our WSFDE "
+        "| ours Δ vs prev | paper Δ vs prev | train+test (s) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    prev_ours = prev_paper = None
+    for r in rows:
+        res = results.get(r.key, {})
+        ours, fde = res.get("test/wsade"), res.get("test/wsfde")
+        paper = r.paper if r.key != "b13t" else PAPER_WSADE["b13"]
+
+        def f(v: float | None) -> str:
+            return "-" if v is None else f"{v:.4f}"
+
+        def d(a: float | None, b: float | None) -> str:
+            return "-" if a is None or b is None else f"{a - b:+.4f}"
+
+        base_ours = results.get("b13", {}).get("test/wsade") if r.key == "b13t" else prev_ours
+        base_paper = PAPER_WSADE["b12"] if r.key == "b13t" else prev_paper
+        lines.append(
+            f"| {r.key.upper()} | {r.label} | {f(paper)} | {f(ours)} | {f(fde)} | "
+            f"{d(ours, base_ours)} | {d(paper, base_paper) if r.key != 'b13t' else '-'} | "
+            f"{seconds.get(r.key, 0):.0f} |"
+        )
+        if r.key != "b13t":
+            prev_ours, prev_paper = ours, paper
+    lines += ["", "B13T (transductive: also trained on the official test input's observed "
+              "frames) is compared with B13; the paper's B13 includes that step, ours by "
+              "default does not.", ""]
+    return "\n".join(lines)
+
+
+def chart(rows: list[Row], results: dict[str, dict[str, float]], schedule: str):  # noqa: ANN201
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    keys = [r.key for r in rows]
+    ours = [results.get(k, {}).get("test/wsade", np.nan) for k in keys]
+    paper = [PAPER_WSADE.get(k if k != "b13t" else "b13", np.nan) for k in keys]
+    x = np.arange(len(keys))
+    fig, ax = plt.subplots(figsize=(max(8, 0.8 * len(keys)), 4.2))
+    ax.bar(x - 0.2, paper, 0.4, label="paper (leaderboard)", color="#9aa7b8")
+    ax.bar(x + 0.2, ours, 0.4, label=f"ours ({schedule}, held-out test)", color="#d9822b")
+    ax.set_yscale("log")
+    ax.set_xticks(x, [k.upper() for k in keys])
+    ax.set_ylabel("WSADE (m, log scale)")
+    ax.set_title("GRIP -> GRIP++ ablation: WSADE per row")
+    for xi, v in zip(x, ours, strict=True):
+        if np.isfinite(v):
+            ax.text(xi + 0.2, v * 1.03, f"{v:.2f}", ha="center", fontsize=7)
+    ax.legend(fontsize=8)
+    ax.grid(axis="y", alpha=0.3, which="both")
+    fig.tight_layout()
+    return fig
+
+
+def run(config_dir: str | Path = "configs/ablation", schedule: str = "short",
+        rows: list[str] | None = None, runs_dir: str | Path = "runs", out: str | Path = "ablation",
+        epochs: int | None = None, extra: list[str] | None = None, force: bool = False) -> Path:
+    """Train and score every row; write ``out/ablation.md`` and ``out/ablation.png``."""
+    if schedule not in SCHEDULES:
+        raise AblationError(f"schedule must be one of {sorted(SCHEDULES)}, got {schedule!r}")
+    all_rows = discover(config_dir)
+    chosen = all_rows
+    if rows:
+        unknown = sorted(set(rows) - {r.key for r in all_rows})
+        if unknown:
+            raise AblationError(f"{config_dir}: no rows {unknown} (have "
+                                f"{[r.key for r in all_rows]})")
+        chosen = [r for r in all_rows if r.key in rows]
+    epochs = epochs or SCHEDULES[schedule]
+    extra = list(extra or [])
+    runs_dir, out = Path(runs_dir), Path(out)
+    results: dict[str, dict[str, float]] = {}
+    seconds: dict[str, float] = {}
+    t_all = time.perf_counter()
+    for i, r in enumerate(chosen, start=1):
+        print(f"[{i}/{len(chosen)}] {r.key.upper()} {r.label} ...", flush=True)
+        test, secs, reused = train_row(r, schedule, epochs, runs_dir, extra, force)
+        results[r.key], seconds[r.key] = test, secs
+        print(f"    WSADE {test['test/wsade']:.4f}  WSFDE {test['test/wsfde']:.4f}  "
+              f"({'reused' if reused else f'{secs:.0f} s'})", flush=True)
+        write_outputs(chosen, results, schedule, epochs, seconds, out)
+    total = time.perf_counter() - t_all
+    print(f"ablation: {len(chosen)} rows in {total / 60:.1f} min -> {out / 'ablation.md'}, "
+          f"{out / 'ablation.png'}")
+    return out / "ablation.md"
+
+
+def write_outputs(rows: list[Row], results: dict[str, dict[str, float]], schedule: str,
+                  epochs: int, seconds: dict[str, float], out: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    md = table_markdown(rows, results, schedule, epochs, seconds)
+    atomic_write(out / "ablation.md", lambda tmp: tmp.write_text(md))
+    fig = chart(rows, results, schedule)
+    atomic_write(out / "ablation.png", lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    plt.close(fig)
