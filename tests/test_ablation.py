@@ -1,0 +1,176 @@
+"""The ablation rows: each config changes exactly its named setting, and each switch changes
+what it claims; the transductive option; the table/chart writer and resuming (no training)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from torch import nn
+
+from grip_lightning import ablation as ab
+from grip_lightning.compare import flatten
+from grip_lightning.data.contract import concat_arrays, load_split, observed_as_windows
+from grip_lightning.data.datamodule import ScenesDataModule
+from grip_lightning.models import GripPP
+from grip_lightning.models.grip_pp import ChannelBatchNorm, build_features
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = ROOT / "configs" / "ablation"
+ORDER = ["b01", "b02", "b03", "b04", "b05", "b06", "b07", "b08", "b09", "b10", "b11", "b12",
+         "b13", "b13t"]
+EXPECTED_CHANGE = {
+    "b02": ("model.net.init_args.batchnorm", True),
+    "b03": ("model.net.init_args.input", "velocity"),
+    "b04": ("model.net.init_args.rnn", "gru"),
+    "b05": ("model.net.init_args.num_blocks", 3),
+    "b06": ("model.net.init_args.decoder_residual", True),
+    "b07": ("model.net.init_args.trainable_graph", True),
+    "b08": ("model.net.init_args.num_seq2seq", 3),
+    "b09": ("model.net.init_args.r", 4),
+    "b10": ("model.net.init_args.r", 10),
+    "b11": ("model.net.init_args.r", 40),
+    "b12": ("model.net.init_args.r", 30),
+    "b13": ("data.rotate_p", 0.5),
+    "b13t": ("data.transductive", True),
+}
+
+
+def cfg(key: str) -> dict:
+    row = next(r for r in ab.discover(CONFIGS) if r.key == key)
+    return yaml.safe_load(row.config.read_text())
+
+
+def net(key: str, **over) -> GripPP:
+    args = {**cfg(key)["model"]["net"]["init_args"], **over}
+    return GripPP(**args)
+
+
+def test_rows_in_order_with_paper_values():
+    rows = ab.discover(CONFIGS)
+    assert [r.key for r in rows] == ORDER
+    assert rows[0].paper == 7.2352 and rows[12].paper == 1.2588
+
+
+def test_each_row_changes_exactly_its_setting():
+    rows = ab.discover(CONFIGS)
+    changes = ab.changed_keys(rows)
+    assert changes[0] == set()
+    for r, changed in zip(rows[1:], changes[1:], strict=True):
+        key, value = EXPECTED_CHANGE[r.key]
+        assert changed == {key}, r.key
+        assert flatten(cfg(r.key))[key] == value
+        assert r.change.startswith(key)  # the header comment names it
+
+
+def test_b01_is_grip_and_b13_is_the_default_grip_pp():
+    b1 = cfg("b01")["model"]["net"]["init_args"]
+    assert (b1["input"], b1["rnn"], b1["num_blocks"], b1["batchnorm"], b1["trainable_graph"],
+            b1["num_seq2seq"], b1["r"], b1["decoder_residual"]) == (
+        "position", "lstm", 10, False, False, 1, 2, False)
+    assert cfg("b01")["data"]["rotate_p"] == 0.0
+    default = yaml.safe_load((ROOT / "configs" / "apolloscape_grip_pp.yaml").read_text())
+    b13 = cfg("b13")
+    assert b13["model"]["net"] == default["model"]["net"]
+    for k in ("loss", "lr", "lr_schedule"):
+        assert b13["model"][k] == default["model"][k]
+    assert b13["data"]["rotate_p"] == default["data"]["rotate_p"]
+    assert all(cfg(k)["seed_everything"] == 0 and cfg(k)["data"]["seed"] == 0 for k in ORDER)
+
+
+def _count(model: nn.Module, kind: type) -> int:
+    return sum(isinstance(m, kind) for m in model.modules())
+
+
+def test_switches_change_what_they_claim():
+    # two per block (around the graph operation and the temporal conv)
+    assert _count(net("b01"), ChannelBatchNorm) == 0 < _count(net("b02"), ChannelBatchNorm) == 20
+    assert _count(net("b03"), nn.LSTM) == 2 and _count(net("b04"), nn.GRU) == 2
+    assert _count(net("b04"), nn.LSTM) == 0
+    assert len(net("b04").blocks) == 10 and len(net("b05").blocks) == 3
+    assert not net("b05").seq2seq[0].decoder_residual and net("b06").seq2seq[0].decoder_residual
+    n6, n7 = net("b06"), net("b07")
+    extra = sum(p.numel() for p in n7.parameters()) - sum(p.numel() for p in n6.parameters())
+    assert extra == 3 * (1 + 1) * 120 * 120  # one K x N x N graph per block
+    assert len(net("b07").seq2seq) == 1 and len(net("b08").seq2seq) == 3
+    for key, r in (("b08", 2), ("b09", 4), ("b10", 10), ("b11", 40), ("b12", 30)):
+        assert net(key).seq2seq[0].encoder.hidden_size == 2 * r
+
+
+def test_input_switch_changes_features():
+    t = torch.arange(6, dtype=torch.float32)
+    pos = torch.stack([10 + 2 * t, 5 + t], -1)[None, None]  # straight line, 1 agent
+    valid = torch.ones(1, 1, 6, dtype=torch.bool)
+    f_pos = build_features(pos, valid, "position", 100.0)
+    f_vel = build_features(pos, valid, "velocity", 100.0)
+    assert not torch.allclose(f_pos, f_vel)
+    torch.testing.assert_close(f_vel[0, 0, 1:, :2], torch.tensor([[2.0, 1.0]]).expand(5, 2))
+
+
+def test_rotation_switch_rotates_training_scenes(prepared_apollo):
+    for key, rotated in (("b12", False), ("b13", True)):
+        d = cfg(key)["data"]
+        dm = ScenesDataModule(str(prepared_apollo), rotate_p=d["rotate_p"])
+        batch = dm.collator("train", train=True)(list(range(32)), seed=1)
+        assert bool((batch.rotation != 0).any()) is rotated
+
+
+def test_transductive_adds_the_test_inputs_observed_frames(prepared_apollo):
+    train = load_split(prepared_apollo, "train")
+    submit = load_split(prepared_apollo, "submit")
+    win = observed_as_windows(submit, history=3)
+    # observed steps 0..5 now sit at 3..8: history 3..5, future 6..8
+    np.testing.assert_array_equal(win.pos[:, 3:9], submit.pos[:, :6])
+    assert not win.valid[:, :3].any() and not win.valid[:, 9:].any()
+    np.testing.assert_array_equal(win.scored, submit.valid[:, 2])
+    both = concat_arrays([train, win])
+    assert both.num_scenes == train.num_scenes + submit.num_scenes
+    assert both.offsets[-1] == len(both.pos)
+    on = ScenesDataModule(str(prepared_apollo), transductive=True, history_only=False)
+    assert on.arrays("train").num_scenes == both.num_scenes
+    assert on.arrays("test").num_scenes == load_split(prepared_apollo, "test").num_scenes
+    off = ScenesDataModule(str(prepared_apollo))
+    assert off.arrays("train").num_scenes == train.num_scenes
+    batch = on.collator("train")(list(range(both.num_scenes - 4, both.num_scenes)))
+    assert batch.fut_valid[..., :3].any() and not batch.fut_valid[..., 3:].any()
+    with pytest.raises(ValueError, match="history must be in"):
+        observed_as_windows(submit, history=6)
+
+
+def _fake_run(runs: Path, row: ab.Row, schedule: str, epochs: int, wsade: float) -> None:
+    run = runs / ab.run_name(row, schedule)
+    run.mkdir(parents=True)
+    (run / "metrics.csv").write_text(
+        "epoch,step,test/wsade,test/wsfde,val/wsade\n0,10,,,2.0\n0,10,"
+        f"{wsade},{2 * wsade},\n")
+    fp = ab._fingerprint(row, epochs, [])
+    (run / "ablation.json").write_text(json.dumps({"fingerprint": fp, "seconds": 12.0}))
+
+
+def test_finished_rows_are_reused_and_table_written(tmp_path, monkeypatch):
+    rows = ab.discover(CONFIGS)
+    for i, r in enumerate(rows):
+        _fake_run(tmp_path / "runs", r, "short", 7, 3.0 - 0.1 * i)
+    monkeypatch.setattr(ab.subprocess, "run", lambda *a, **k: pytest.fail("trained again"))
+    md = ab.run(CONFIGS, "short", runs_dir=tmp_path / "runs", out=tmp_path / "out")
+    text = md.read_text()
+    assert "| B01 |" in text and "| 7.2352 | 3.0000 | 6.0000 | - | - | 12 |" in text
+    assert "| B02 |" in text and "-0.1000 | -0.2381 |" in text
+    assert (tmp_path / "out" / "ablation.png").stat().st_size > 5_000
+    # a changed schedule is not reused
+    with pytest.raises(pytest.fail.Exception, match="trained again"):
+        ab.run(CONFIGS, "short", rows=["b01"], runs_dir=tmp_path / "runs",
+               out=tmp_path / "out", epochs=3)
+
+
+def test_unknown_rows_and_schedule():
+    with pytest.raises(ab.AblationError, match=r"no rows \['b99'\]"):
+        ab.run(CONFIGS, rows=["b99"])
+    with pytest.raises(ab.AblationError, match="schedule must be"):
+        ab.run(CONFIGS, schedule="medium")
+    with pytest.raises(ab.AblationError, match="no b\\*.yaml"):
+        ab.discover(ROOT / "tests")
