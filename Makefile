@@ -12,8 +12,10 @@ OUT ?= data/processed
 CONFIG ?= configs/apolloscape_grip_pp.yaml
 RUNS ?= runs
 PYTEST_ARGS ?= -n 2
+SWEEP ?= sweeps/apolloscape_grip_pp.yaml
+SCHEDULE ?= short
 
-.PHONY: help install prepare train test lint bench clean
+.PHONY: help install prepare train test lint bench sweep sweep-report ablation clean
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sort | \
@@ -33,6 +35,15 @@ prepare: install ## ApolloScape raw -> Parquet scenes in $(OUT)/apolloscape (ski
 
 train: prepare ## fit GRIP++ with $(CONFIG), then test the best checkpoint on the held-out split
 	$(GRIP) fit --config $(CONFIG) --run.overwrite true --run.test_after_fit true $(ARGS)
+
+sweep: prepare ## Optuna sweep $(SWEEP) (resumable; run it in several shells to parallelise)
+	$(GRIP) sweep $(SWEEP) $(ARGS)
+
+sweep-report: install ## best trial, importances and plots of $(SWEEP)'s study
+	$(GRIP) sweep $(SWEEP) --report --out $(RUNS)/sweep_report $(ARGS)
+
+ablation: prepare ## the paper's ablation B1..B13, SCHEDULE=short (< 45 min) or full
+	$(GRIP) ablation --schedule $(SCHEDULE) $(ARGS)
 
 test: install ## run the test suite
 	$(PY) -m pytest $(PYTEST_ARGS)

@@ -128,7 +128,7 @@ class _Lazy:
 def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     commands = argparse.Namespace(**{n: _Lazy(n) for n in (
         "predict", "export_gt", "evaluate", "check", "plot_scenes", "plot_errors", "compare",
-        "ablation")})
+        "ablation", "sweep")})
 
     pr = sub.add_parser("predict", help="predictions for every scored agent -> Parquet or "
                         "an ApolloScape submission file")
@@ -187,6 +187,20 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     cmp_.add_argument("runs", nargs="+", help="run folders (runs/NAME)")
     cmp_.add_argument("--out", help="folder for compare.md, compare.csv, val_curves.png")
     cmp_.set_defaults(func=commands.compare)
+
+    sw = sub.add_parser("sweep", help="Optuna hyper-parameter search (sweeps/*.yaml); "
+                        "--report summarises a study")
+    sw.add_argument("sweep", help="sweep file, e.g. sweeps/apolloscape_grip_pp.yaml")
+    sw.add_argument("--storage", help="SQLAlchemy URL (default: sqlite file in runs/STUDY/); "
+                    "postgresql://... lets many workers share one study")
+    sw.add_argument("--study", help="study name (default: the file's)")
+    sw.add_argument("--n-trials", type=int, help="finished trials the study should reach "
+                    "(default: the file's n_trials), counted over all workers")
+    sw.add_argument("--timeout", type=float, help="stop starting trials after this many s")
+    sw.add_argument("--report", action="store_true", help="print best trial, importances, "
+                    "per-choice summaries (no training)")
+    sw.add_argument("--out", help="with --report: folder for the PNG plots")
+    sw.set_defaults(func=commands.sweep)
 
     ab = sub.add_parser("ablation", help="train + score the paper's ablation rows B1..B13, "
                         "write ablation.md and a bar chart")

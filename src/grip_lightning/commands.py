@@ -165,3 +165,9 @@ def ablation(args: argparse.Namespace) -> int:
         print(f"grip: error: {e}", file=sys.stderr)
         return 2
     return 0
+
+
+def sweep(args: argparse.Namespace) -> int:
+    from grip_lightning.sweep import main_entry
+
+    return main_entry(args)

@@ -102,6 +102,17 @@ def run_dir_of(opts: RunOptions) -> Path:
 
 
 class GripCLI(LightningCLI):
+    """LightningCLI with run folders, loggers and checkpoints set up from ``run.*``.
+
+    ``extra_callbacks`` (objects, not config) join the trainer's callbacks: how a sweep
+    hands its pruning callback to an ordinary run.
+    """
+
+    def __init__(self, *args: Any, extra_callbacks: list[Callback] | None = None,
+                 **kwargs: Any) -> None:
+        self.extra_callbacks = list(extra_callbacks or [])
+        super().__init__(*args, **kwargs)
+
     def add_arguments_to_parser(self, parser: Any) -> None:
         parser.add_class_arguments(RunOptions, "run")
 
@@ -159,7 +170,7 @@ class GripCLI(LightningCLI):
         configured = self._get(self.config_init, "trainer", default={}).get("callbacks") or []
         if not isinstance(configured, list):
             configured = [configured]
-        kwargs.setdefault("callbacks", [*configured, *callbacks])
+        kwargs.setdefault("callbacks", [*configured, *callbacks, *self.extra_callbacks])
         kwargs.setdefault("logger", loggers)
         kwargs.setdefault("default_root_dir", str(run_dir))
         return super().instantiate_trainer(**kwargs)
@@ -196,7 +207,7 @@ def _config_name(argv: list[str]) -> str:
     return "config.yaml" if verb == "fit" else f"config_{verb}.yaml"
 
 
-def run_lightning_cli(argv: list[str]) -> GripCLI:
+def run_lightning_cli(argv: list[str], extra_callbacks: list[Callback] | None = None) -> GripCLI:
     if torch.cuda.is_available():
         torch.set_float32_matmul_precision("high")
     return GripCLI(
@@ -206,4 +217,5 @@ def run_lightning_cli(argv: list[str]) -> GripCLI:
         # fit owns config.yaml; validate/test of the same run keep theirs beside it
         save_config_kwargs={"overwrite": True, "config_filename": _config_name(argv)},
         trainer_defaults={"use_distributed_sampler": False},
+        extra_callbacks=extra_callbacks,
     )

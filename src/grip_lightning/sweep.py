@@ -1,0 +1,582 @@
+"""Optuna sweeps: a search space over any config key, each trial an ordinary ``grip fit`` run.
+
+A sweep file (``sweeps/*.yaml``) names the base config, the objective, the sampler/pruner,
+the budget and the space; everything is checked before the first trial. Trials write their
+own run folder under ``runs/<study>/trial_NNNN`` (resolved config, CSV + wandb logs grouped
+by study), so ``grip compare`` and dashboards line them up. Storage is any SQLAlchemy URL:
+by default an SQLite file in the study's folder; PostgreSQL lets many workers on many
+machines share one study.
+
+Robustness: a trial that raises is recorded as FAIL and the study goes on; a worker killed
+mid-trial leaves a RUNNING trial that the next worker on the same host marks FAIL at once
+(its process is gone), and that any worker marks FAIL after the heartbeat grace period.
+"""
+
+from __future__ import annotations
+
+import inspect
+import logging
+import math
+import os
+import socket
+import sys
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+SAMPLERS = ("tpe", "random", "grid")
+PRUNERS = ("median", "threshold", "none")
+TYPES = ("float", "int", "categorical")
+SECTION_CLASSES = {
+    "data": "grip_lightning.data.datamodule.ScenesDataModule",
+    "model": "grip_lightning.module.GripModule",
+    "trainer": "lightning.pytorch.Trainer",
+}
+
+
+class SweepError(Exception):
+    """A bad sweep file or storage: one line, ``file:line: what was expected``."""
+
+
+@dataclass
+class Param:
+    path: str  # dotted config key, e.g. data.d_close
+    type: str
+    low: float | None = None
+    high: float | None = None
+    log: bool = False
+    step: float | None = None
+    choices: list[Any] | None = None
+
+
+@dataclass
+class SweepSpec:
+    file: Path
+    study: str
+    base_config: Path
+    metric: str
+    direction: str
+    epochs: int
+    n_trials: int
+    sampler: dict[str, Any]
+    pruner: dict[str, Any]
+    params: list[Param]
+    fit_args: list[str] = field(default_factory=list)
+    runs_dir: Path = Path("runs")
+    heartbeat_s: int = 30
+
+    @property
+    def study_dir(self) -> Path:
+        return self.runs_dir / self.study
+
+    def default_storage(self) -> str:
+        return f"sqlite:///{(self.study_dir / 'optuna.db').as_posix()}"
+
+
+# -- reading and checking a sweep file --------------------------------------------------------
+def _key_lines(text: str) -> dict[str, int]:
+    """1-based line of every mapping key, by dotted path (``space.data.d_close``)."""
+    lines: dict[str, int] = {}
+
+    def walk(node: yaml.Node, prefix: str) -> None:
+        if isinstance(node, yaml.MappingNode):
+            for k, v in node.value:
+                path = f"{prefix}{k.value}"
+                lines[path] = k.start_mark.line + 1
+                walk(v, path + ".")
+
+    try:
+        root = yaml.compose(text)
+    except yaml.YAMLError:
+        return lines
+    if root is not None:
+        walk(root, "")
+    return lines
+
+
+def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    if isinstance(d, dict):
+        for k, v in d.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+    else:
+        out[prefix[:-1]] = d
+    return out
+
+
+def _signature_params(class_path: str) -> set[str]:
+    import importlib
+
+    module, _, name = class_path.rpartition(".")
+    cls = getattr(importlib.import_module(module), name)
+    return {n for n in inspect.signature(cls.__init__).parameters if n != "self"}
+
+
+def _known(path: str, base: dict[str, Any]) -> bool:
+    """A path exists in the base config or is a constructor argument of its section."""
+    flat = _flatten(base)
+    if path in flat:
+        return True
+    head, _, rest = path.partition(".")
+    if head == "model" and rest.startswith("net.init_args."):
+        cp = flat.get("model.net.class_path")
+        return bool(cp) and rest.split(".", 2)[2] in _signature_params(cp)
+    if head in SECTION_CLASSES and rest and "." not in rest:
+        return rest in _signature_params(SECTION_CLASSES[head])
+    return False
+
+
+def load_spec(path: str | Path) -> SweepSpec:
+    """Read and check a sweep file; every problem is a one-line ``SweepError``."""
+    path = Path(path)
+    if not path.is_file():
+        raise SweepError(f"{path}: sweep file not found")
+    text = path.read_text()
+    lines = _key_lines(text)
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f"{path}:{mark.line + 1}" if mark else str(path)
+        raise SweepError(f"{where}: not valid YAML ({getattr(e, 'problem', e)})") from None
+
+    def fail(key: str, msg: str) -> SweepError:
+        line = lines.get(key)
+        return SweepError(f"{path}:{line}: {msg}" if line else f"{path}: {msg}")
+
+    if not isinstance(raw, dict):
+        raise SweepError(f"{path}: expected a mapping with study, base_config, space, ...")
+    for key in ("study", "base_config", "space"):
+        if key not in raw:
+            raise SweepError(f"{path}: missing required key {key!r}")
+    base_path = Path(raw["base_config"])
+    if not base_path.is_file():
+        raise fail("base_config", f"base_config {str(base_path)!r} not found")
+    base = yaml.safe_load(base_path.read_text()) or {}
+    objective = raw.get("objective", {}) or {}
+    direction = objective.get("direction", "minimize")
+    if direction not in ("minimize", "maximize"):
+        raise fail("objective.direction", f"direction must be minimize or maximize, got "
+                   f"{direction!r}")
+    metric = objective.get("metric", "val/wsade")
+    if not str(metric).startswith("val/"):
+        raise fail("objective.metric", f"metric must be a validation metric (val/...), got "
+                   f"{metric!r}")
+    sampler = dict(raw.get("sampler", {}) or {"name": "tpe"})
+    if sampler.get("name", "tpe") not in SAMPLERS:
+        raise fail("sampler.name", f"sampler must be one of {list(SAMPLERS)}, got "
+                   f"{sampler.get('name')!r}")
+    pruner = dict(raw.get("pruner", {}) or {"name": "median"})
+    if pruner.get("name", "median") not in PRUNERS:
+        raise fail("pruner.name", f"pruner must be one of {list(PRUNERS)}, got "
+                   f"{pruner.get('name')!r}")
+    for key in ("epochs", "n_trials"):
+        v = raw.get(key, 1)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise fail(key, f"{key} must be a positive integer, got {v!r}")
+    space = raw["space"]
+    if not isinstance(space, dict) or not space:
+        raise fail("space", "space must map config keys to ranges (at least one)")
+    flat_space = {}
+    for k, v in space.items():  # nested (data: {d_close: ...}) or dotted keys
+        if isinstance(v, dict) and "type" not in v:
+            flat_space.update(_nested_params(k, v))
+        else:
+            flat_space[k] = v
+    params = [_param(name, spec, base, lambda m, n=name: fail(f"space.{n}", m))
+              for name, spec in flat_space.items()]
+    if sampler.get("name") == "grid" and any(p.type != "categorical" for p in params):
+        raise fail("sampler.name", "the grid sampler needs categorical parameters only")
+    fit_args = raw.get("fit_args", []) or []
+    if not isinstance(fit_args, list) or not all(isinstance(a, str) for a in fit_args):
+        raise fail("fit_args", "fit_args must be a list of strings (grip fit options)")
+    study = str(raw["study"])
+    if not study.replace("-", "").replace("_", "").replace(".", "").isalnum():
+        raise fail("study", f"study {study!r}: use letters, digits, . _ -")
+    return SweepSpec(
+        file=path, study=study, base_config=base_path, metric=str(metric), direction=direction,
+        epochs=int(raw.get("epochs", 1)), n_trials=int(raw.get("n_trials", 1)),
+        sampler=sampler, pruner=pruner, params=params, fit_args=list(fit_args),
+        runs_dir=Path(raw.get("runs_dir", "runs")),
+        heartbeat_s=int(raw.get("heartbeat_s", 30)),
+    )
+
+
+def _nested_params(prefix: str, d: dict[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict) and "type" not in v:
+            out.update(_nested_params(f"{prefix}.{k}", v))
+        else:
+            out[f"{prefix}.{k}"] = v
+    return out
+
+
+def _param(name: str, spec: Any, base: dict[str, Any], fail: Any) -> Param:
+    if not _known(name, base):
+        raise fail(f"unknown parameter {name!r} (not in the base config nor an argument of "
+                   "its section)")
+    if not isinstance(spec, dict) or spec.get("type") not in TYPES:
+        raise fail(f"{name}: expected type: float|int|categorical with low/high or choices")
+    kind = spec["type"]
+    current = _flatten(base).get(name)
+    if kind == "categorical":
+        choices = spec.get("choices")
+        if not isinstance(choices, list) or not choices:
+            raise fail(f"{name}: empty choices (expected a non-empty list)")
+        if isinstance(current, (int, float)) and not isinstance(current, bool):
+            bad = [c for c in choices
+                   if not isinstance(c, (int, float)) or isinstance(c, bool)]
+            if bad:
+                raise fail(f"{name}: choice {bad[0]!r} is not a number like the base value "
+                           f"{current!r}")
+        return Param(name, kind, choices=choices)
+    low, high = spec.get("low"), spec.get("high")
+    nums = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (low, high))
+    if not nums:
+        raise fail(f"{name}: low and high must be numbers, got {low!r}, {high!r}")
+    if isinstance(current, (str, bool)):
+        raise fail(f"{name}: a {kind} range for a {type(current).__name__} setting "
+                   f"({current!r}); use type: categorical")
+    if kind == "int" and not (float(low).is_integer() and float(high).is_integer()):
+        raise fail(f"{name}: int range needs integer bounds, got {low!r}, {high!r}")
+    if not low < high:
+        raise fail(f"{name}: empty range: low {low!r} must be below high {high!r}")
+    log = bool(spec.get("log", False))
+    if log and low <= 0:
+        raise fail(f"{name}: a log range needs low > 0, got {low!r}")
+    return Param(name, kind, float(low) if kind == "float" else int(low),
+                 float(high) if kind == "float" else int(high), log, spec.get("step"))
+
+
+# -- storage and the study -------------------------------------------------------------------
+def make_storage(url: str, heartbeat_s: int = 30) -> Any:
+    import optuna
+
+    kwargs: dict[str, Any] = {}
+    if url.startswith("sqlite:///"):
+        Path(url[len("sqlite:///"):]).parent.mkdir(parents=True, exist_ok=True)
+        kwargs["engine_kwargs"] = {"connect_args": {"timeout": 60}}
+    from sqlalchemy.exc import IntegrityError, ProgrammingError
+
+    for attempt in range(6):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # heartbeats are "experimental" in optuna
+                return optuna.storages.RDBStorage(
+                    url, heartbeat_interval=heartbeat_s, grace_period=4 * heartbeat_s, **kwargs
+                )
+        except (IntegrityError, ProgrammingError):
+            # two workers creating the schema at once: the loser retries and finds it
+            if attempt == 5:
+                raise
+            time.sleep(0.2 * (attempt + 1))
+        except Exception as e:  # bad URL, server down, missing driver: one line
+            msg = str(e).splitlines()[0] if str(e) else ""
+            raise SweepError(f"storage {url!r}: {type(e).__name__}: {msg}") from e
+    raise AssertionError("unreachable")
+
+
+def _sampler(spec: SweepSpec) -> Any:
+    import optuna
+
+    name, seed = spec.sampler.get("name", "tpe"), spec.sampler.get("seed", 0)
+    if name == "grid":
+        return optuna.samplers.GridSampler({p.path: p.choices for p in spec.params}, seed=seed)
+    if name == "random":
+        return optuna.samplers.RandomSampler(seed=seed)
+    return optuna.samplers.TPESampler(
+        seed=seed, n_startup_trials=int(spec.sampler.get("n_startup_trials", 5))
+    )
+
+
+def _pruner(spec: SweepSpec) -> Any:
+    import optuna
+
+    p = spec.pruner
+    name = p.get("name", "median")
+    if name == "none":
+        return optuna.pruners.NopPruner()
+    if name == "threshold":
+        return optuna.pruners.ThresholdPruner(lower=p.get("lower"), upper=p.get("upper"))
+    return optuna.pruners.MedianPruner(
+        n_startup_trials=int(p.get("n_startup_trials", 3)),
+        n_warmup_steps=int(p.get("n_warmup_steps", 1)),
+    )
+
+
+def open_study(spec: SweepSpec, storage: str | None = None, name: str | None = None,
+               create: bool = True) -> Any:
+    import optuna
+
+    url = storage or spec.default_storage()
+    st = make_storage(url, spec.heartbeat_s)
+    study_name = name or spec.study
+    if create:
+        return optuna.create_study(study_name=study_name, storage=st, sampler=_sampler(spec),
+                                   pruner=_pruner(spec), direction=spec.direction,
+                                   load_if_exists=True)
+    try:
+        return optuna.load_study(study_name=study_name, storage=st, sampler=_sampler(spec),
+                                 pruner=_pruner(spec))
+    except KeyError:
+        raise SweepError(f"storage {url!r}: no study named {study_name!r}") from None
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def fail_dead_trials(study: Any) -> list[int]:
+    """Mark RUNNING trials whose worker (this host, gone pid) died as FAIL; their numbers."""
+    from optuna.trial import TrialState
+
+    host = socket.gethostname()
+    failed = []
+    for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        if t.user_attrs.get("host") == host and not _pid_alive(int(t.user_attrs.get("pid", -1))):
+            study._storage.set_trial_state_values(t._trial_id, state=TrialState.FAIL)
+            failed.append(t.number)
+    return failed
+
+
+# -- trials ----------------------------------------------------------------------------------
+def suggest(trial: Any, p: Param) -> Any:
+    if p.type == "categorical":
+        return trial.suggest_categorical(p.path, p.choices)
+    if p.type == "int":
+        return trial.suggest_int(p.path, int(p.low), int(p.high), log=p.log,
+                                 step=int(p.step or 1))
+    return trial.suggest_float(p.path, float(p.low), float(p.high), log=p.log, step=p.step)
+
+
+def trial_argv(spec: SweepSpec, study_name: str, number: int, params: dict[str, Any],
+               storage: str) -> list[str]:
+    """The ``grip fit`` command line of one trial (an ordinary run)."""
+    argv = ["fit", "--config", str(spec.base_config)]
+    for k, v in params.items():
+        argv.append(f"--{k}={v}")
+    return [*argv, "--trainer.max_epochs", str(spec.epochs),
+            "--run.dir", str(spec.runs_dir / study_name), "--run.name", f"trial_{number:04d}",
+            "--run.wandb_group", study_name, "--run.test_after_fit", "false",
+            "--run.overwrite", "true", "--trainer.enable_progress_bar", "false",
+            "--trainer.enable_model_summary", "false", *spec.fit_args]
+
+
+def _tracker(metric: str) -> Any:
+    """A Lightning callback recording ``metric`` after each validation epoch (``.values``)."""
+    from lightning.pytorch.callbacks import Callback
+
+    class Track(Callback):
+        def __init__(self) -> None:
+            self.values: list[float] = []
+
+        def on_validation_end(self, trainer: Any, pl_module: Any) -> None:
+            if not trainer.sanity_checking and metric in trainer.callback_metrics:
+                self.values.append(float(trainer.callback_metrics[metric]))
+
+    return Track()
+
+
+def _objective(spec: SweepSpec, study_name: str, storage: str) -> Any:
+    import optuna
+    from optuna_integration import PyTorchLightningPruningCallback
+
+    from grip_lightning.lightning_cli import run_lightning_cli
+
+    def objective(trial: Any) -> float:
+        params = {p.path: suggest(trial, p) for p in spec.params}
+        run_dir = spec.runs_dir / study_name / f"trial_{trial.number:04d}"
+        trial.set_user_attr("host", socket.gethostname())
+        trial.set_user_attr("pid", os.getpid())
+        trial.set_user_attr("run_dir", str(run_dir))
+        shown = " ".join(f"{k.rsplit('.', 1)[-1]}={_fmt(v)}" for k, v in params.items())
+        print(f"trial {trial.number}: {shown} ...", flush=True)
+        track = _tracker(spec.metric)
+        t0 = time.perf_counter()
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                run_lightning_cli(trial_argv(spec, study_name, trial.number, params, storage),
+                                  extra_callbacks=[
+                                      PyTorchLightningPruningCallback(trial, spec.metric), track])
+        except optuna.TrialPruned:
+            print(f"  pruned after {len(track.values)} epochs ({_last(track.values)}, "
+                  f"{time.perf_counter() - t0:.0f} s)", flush=True)
+            raise
+        except (Exception, SystemExit) as e:  # LightningCLI exits on a bad argument value
+            print(f"  failed: {type(e).__name__}: {str(e).splitlines()[:1]}", flush=True)
+            raise RuntimeError(f"trial {trial.number} failed: {e}") from None
+        finite = [v for v in track.values if math.isfinite(v)]
+        if not finite:
+            raise RuntimeError(f"trial {trial.number}: no finite {spec.metric} was logged")
+        best = min(finite) if spec.direction == "minimize" else max(finite)
+        print(f"  {spec.metric} {best:.4f} ({len(track.values)} epochs, "
+              f"{time.perf_counter() - t0:.0f} s)", flush=True)
+        return best
+
+    return objective
+
+
+def _fmt(v: Any) -> str:
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def _last(values: list[float]) -> str:
+    return f"last {values[-1]:.4f}" if values else "no value"
+
+
+def counted(study: Any) -> int:
+    from optuna.trial import TrialState
+
+    states = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL)
+    return len(study.get_trials(deepcopy=False, states=states))
+
+
+def run_sweep(spec: SweepSpec, storage: str | None = None, study_name: str | None = None,
+              n_trials: int | None = None, timeout: float | None = None) -> Any:
+    """Run trials until the study holds ``n_trials`` finished ones (any worker's)."""
+    import optuna
+    from optuna.study import MaxTrialsCallback
+    from optuna.trial import TrialState
+
+    url = storage or spec.default_storage()
+    name = study_name or spec.study
+    optuna.logging.set_verbosity(optuna.logging.ERROR)  # trials print their own lines
+    logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
+    logging.getLogger("lightning.fabric").setLevel(logging.WARNING)
+    study = open_study(spec, url, name)
+    study.set_user_attr("sweep_file", str(spec.file))
+    dead = fail_dead_trials(study)
+    if dead:
+        print(f"{name}: marked interrupted trials {dead} as failed", flush=True)
+    total = n_trials or spec.n_trials
+    done = counted(study)
+    print(f"study {name} on {url}: {done}/{total} trials finished", flush=True)
+    if done >= total:
+        return study
+    states = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL)
+    study.optimize(
+        _objective(spec, name, url), n_trials=None, timeout=timeout, catch=(Exception,),
+        callbacks=[MaxTrialsCallback(total, states=states)], gc_after_trial=True,
+    )
+    return study
+
+
+# -- report -----------------------------------------------------------------------------------
+def report(spec: SweepSpec, storage: str | None = None, study_name: str | None = None,
+           out: str | Path | None = None) -> str:
+    """Best trial, per-state counts, importances, per-choice summaries; PNG plots in ``out``."""
+    import optuna
+    from optuna.trial import TrialState
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = open_study(spec, storage, study_name, create=False)
+    trials = study.get_trials(deepcopy=False)
+    complete = [t for t in trials if t.state == TrialState.COMPLETE]
+    lines = [f"study {study.study_name}: {len(trials)} trials (" + ", ".join(
+        f"{s.name.lower()} {sum(t.state == s for t in trials)}"
+        for s in (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL, TrialState.RUNNING)
+    ) + f"); objective {spec.metric} ({spec.direction})"]
+    if not complete:
+        lines.append("no completed trial yet")
+        return "\n".join(lines)
+    best = study.best_trial
+    lines.append(f"best: trial {best.number}  {spec.metric} = {best.value:.4f}  "
+                 f"({best.user_attrs.get('run_dir', '')})")
+    for k, v in best.params.items():
+        lines.append(f"  {k} = {_fmt(v)}")
+    lines.append("")
+    lines.append("trials (value = best epoch; pruned/failed show their last reported value):")
+    keys = [p.path for p in spec.params]
+    short = [k.rsplit(".", 1)[-1] for k in keys]
+    lines.append(f"  {'#':>3} {'state':<8} {'value':>8}  " + "  ".join(f"{s:>10}" for s in short))
+    for t in trials:
+        v = t.value if t.value is not None else (
+            list(t.intermediate_values.values())[-1] if t.intermediate_values else None)
+        lines.append(f"  {t.number:>3} {t.state.name.lower():<8} "
+                     f"{'-' if v is None else f'{v:.4f}':>8}  "
+                     + "  ".join(f"{_fmt(t.params.get(k, '-')):>10}" for k in keys))
+    for p in spec.params:
+        if p.type != "categorical":
+            continue
+        lines.append("")
+        lines.append(f"{p.path}: completed trials per choice (mean / best {spec.metric})")
+        for c in p.choices or []:
+            vals = [t.value for t in complete if t.params.get(p.path) == c]
+            if vals:
+                best_v = min(vals) if spec.direction == "minimize" else max(vals)
+                lines.append(f"  {_fmt(c):>8}: n={len(vals)}  mean {sum(vals) / len(vals):.4f}"
+                             f"  best {best_v:.4f}")
+            else:
+                lines.append(f"  {_fmt(c):>8}: n=0")
+    if len(complete) >= 2:
+        try:
+            imp = optuna.importance.get_param_importances(study)
+            lines.append("")
+            lines.append("parameter importances (fANOVA):")
+            lines += [f"  {k}: {v:.3f}" for k, v in imp.items()]
+        except (RuntimeError, ValueError) as e:
+            lines.append(f"importances unavailable: {e}")
+    if out:
+        lines += ["", *_plots(study, Path(out))]
+    return "\n".join(lines)
+
+
+def _plots(study: Any, out: Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import optuna.visualization.matplotlib as vis
+
+    from grip_lightning.submission import atomic_write
+
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # optuna's matplotlib plots are "experimental"
+        for name, fn in (("optimization_history", vis.plot_optimization_history),
+                         ("parallel_coordinate", vis.plot_parallel_coordinate),
+                         ("slice", vis.plot_slice),
+                         ("param_importances", vis.plot_param_importances),
+                         ("intermediate_values", vis.plot_intermediate_values)):
+            try:
+                ax = fn(study)
+            except (ValueError, RuntimeError) as e:
+                written.append(f"skipped {name}: {e}")
+                continue
+            first = ax.flat[0] if hasattr(ax, "flat") else ax
+            fig = first.figure
+            fig.set_size_inches(max(fig.get_size_inches()[0], 9), 5)
+            fig.tight_layout()
+            path = out / f"{name}.png"
+            atomic_write(path, lambda tmp, f=fig: f.savefig(tmp, dpi=100, format="png"))
+            plt.close(fig)
+            written.append(f"wrote {path}")
+    return written
+
+
+def main_entry(args: Any) -> int:
+    """``grip sweep`` (called from the CLI)."""
+    try:
+        spec = load_spec(args.sweep)
+        if args.report:
+            print(report(spec, args.storage, args.study, args.out))
+        else:
+            run_sweep(spec, args.storage, args.study, args.n_trials, args.timeout)
+            print(report(spec, args.storage, args.study, None).split("\n\n")[0])
+    except SweepError as e:
+        print(f"grip: error: {e}", file=sys.stderr)
+        return 2
+    return 0

@@ -1,0 +1,248 @@
+"""Optuna sweeps: sweep-file checks, trials as runs, pruning, failures, SIGKILL resume, two
+workers on one storage (SQLite and a real throwaway PostgreSQL server), the report."""
+
+from __future__ import annotations
+
+import glob
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from grip_lightning import sweep as sw
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY_FIT = ["--trainer.limit_train_batches=3", "--trainer.limit_val_batches=1",
+            "--run.wandb=false", "--model.net.init_args.hidden_channels=8",
+            "--model.net.init_args.num_blocks=1", "--model.plot_scenes=0"]
+
+
+def write_sweep(tmp_path: Path, data_dir: Path, name: str = "s.yaml", **over) -> Path:
+    base = yaml.safe_load((ROOT / "configs" / "apolloscape_grip_pp.yaml").read_text())
+    base["data"]["data_dir"] = str(data_dir)
+    base_path = tmp_path / "base.yaml"
+    base_path.write_text(yaml.safe_dump(base))
+    spec = {
+        "study": "tiny", "base_config": str(base_path), "epochs": 2, "n_trials": 2,
+        "sampler": {"name": "random", "seed": 0}, "pruner": {"name": "none"},
+        "runs_dir": str(tmp_path / "runs"), "fit_args": TINY_FIT, "heartbeat_s": 5,
+        "space": {"data.d_close": {"type": "categorical", "choices": [0.0, 10.0]},
+                  "model.net.init_args.r": {"type": "categorical", "choices": [2, 4]}},
+    }
+    spec.update(over)
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(spec, sort_keys=False))
+    return path
+
+
+def grip_sweep(*args: str, **kw) -> subprocess.Popen:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "offline"}
+    return subprocess.Popen([sys.executable, "-m", "grip_lightning.cli", "sweep", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=env, cwd=ROOT, **kw)
+
+
+def states(spec_path: Path, storage: str | None = None) -> dict[int, str]:
+    spec = sw.load_spec(spec_path)
+    study = sw.open_study(spec, storage, create=False)
+    return {t.number: t.state.name for t in study.get_trials(deepcopy=False)}
+
+
+# -- the sweep file ---------------------------------------------------------------------------
+def test_repository_sweep_file_is_valid():
+    spec = sw.load_spec(ROOT / "sweeps" / "apolloscape_grip_pp.yaml")
+    paths = {p.path: p for p in spec.params}
+    assert 0.0 in paths["data.d_close"].choices
+    assert paths["model.net.init_args.r"].choices == [2, 4, 10, 20, 30, 40]
+    nb = paths["model.net.init_args.num_blocks"]
+    assert (nb.type, nb.low, nb.high) == ("int", 1, 10)
+    assert spec.metric == "val/wsade" and spec.direction == "minimize"
+    assert spec.n_trials >= 12
+
+
+@pytest.mark.parametrize("space, pattern", [
+    ({"data.d_closer": {"type": "float", "low": 0, "high": 5}}, r"s\.yaml:\d+: unknown parameter"),
+    ({"data.d_close": {"type": "float", "low": 5, "high": 5}}, r"s\.yaml:\d+: .*empty range"),
+    ({"data.d_close": {"type": "categorical", "choices": []}}, r"s\.yaml:\d+: .*empty choices"),
+    ({"model.net.init_args.rnn": {"type": "float", "low": 0, "high": 1}},
+     r"s\.yaml:\d+: .*use type: categorical"),
+    ({"model.net.init_args.num_blocks": {"type": "int", "low": 1.5, "high": 3}},
+     r"int range needs integer bounds"),
+    ({"data.d_close": {"type": "normal", "low": 0, "high": 1}}, r"expected type: float\|int"),
+    ({"model.lr": {"type": "float", "low": 0, "high": 1, "log": True}}, r"log range needs"),
+    ({"data.d_close": {"type": "categorical", "choices": ["near", 5]}}, r"not a number"),
+])
+def test_bad_sweep_files_fail_before_any_trial(space, pattern, tmp_path):
+    path = write_sweep(tmp_path, tmp_path, space=space)
+    with pytest.raises(sw.SweepError, match=pattern):
+        sw.load_spec(path)
+    assert not (tmp_path / "runs").exists()
+
+
+def test_bad_sampler_and_cli_exit(tmp_path):
+    path = write_sweep(tmp_path, tmp_path, sampler={"name": "cmaes-ish"})
+    with pytest.raises(sw.SweepError, match=r"s\.yaml:\d+: sampler must be one of"):
+        sw.load_spec(path)
+    p = grip_sweep(str(path))
+    out, _ = p.communicate(timeout=120)
+    assert p.returncode == 2 and "sampler must be one of" in out
+
+
+def test_known_paths_include_constructor_arguments(tmp_path):
+    path = write_sweep(tmp_path, tmp_path, space={
+        "data.alpha": {"type": "float", "low": 0.0001, "high": 0.01, "log": True},  # not in base
+        "model.net.init_args.rnn_layers": {"type": "int", "low": 1, "high": 2},
+        "model": {"weight_decay": {"type": "float", "low": 0.0, "high": 0.01}},  # nested form
+    })
+    assert {p.path for p in sw.load_spec(path).params} == {
+        "data.alpha", "model.net.init_args.rnn_layers", "model.weight_decay"}
+
+
+# -- running ----------------------------------------------------------------------------------
+def test_trials_are_runs_failures_do_not_stop_and_report(tmp_path, prepared_apollo):
+    path = write_sweep(tmp_path, prepared_apollo, n_trials=3, sampler={"name": "grid"},
+                       space={"model.net.init_args.r": {"type": "categorical",
+                                                        "choices": [0, 2, 4]}})
+    spec = sw.load_spec(path)
+    study = sw.run_sweep(spec)
+    by_r = {t.params["model.net.init_args.r"]: t for t in study.trials}
+    assert by_r[0].state.name == "FAIL"  # r=0 is rejected by the model: recorded, not fatal
+    assert by_r[2].state.name == by_r[4].state.name == "COMPLETE"
+    run = Path(by_r[4].user_attrs["run_dir"])
+    cfg = yaml.safe_load((run / "config.yaml").read_text())
+    assert cfg["model"]["net"]["init_args"]["r"] == 4
+    assert cfg["run"]["wandb_group"] == "tiny"
+    assert (run / "metrics.csv").is_file()
+    # objective = the best val/wsade epoch of the run
+    import polars as pl
+
+    vals = pl.read_csv(run / "metrics.csv")["val/wsade"].drop_nulls()
+    assert by_r[4].value == pytest.approx(float(vals.min()), rel=1e-6)
+    text = sw.report(spec, out=tmp_path / "report")
+    assert "best: trial" in text and "fail 1" in text
+    assert "model.net.init_args.r: completed trials per choice" in text
+    for name in ("optimization_history", "parallel_coordinate", "slice"):
+        assert (tmp_path / "report" / f"{name}.png").stat().st_size > 5_000
+    # a second run of the finished study trains nothing
+    again = sw.run_sweep(spec)
+    assert len(again.trials) == 3
+
+
+def test_pruned_trials_are_recorded(tmp_path, prepared_apollo):
+    path = write_sweep(tmp_path, prepared_apollo, n_trials=1, epochs=3,
+                       pruner={"name": "threshold", "upper": 0.001})
+    study = sw.run_sweep(sw.load_spec(path))
+    (t,) = study.trials
+    assert t.state.name == "PRUNED" and list(t.intermediate_values) == [0]
+
+
+def test_sigkill_mid_trial_then_resume(tmp_path, prepared_apollo):
+    path = write_sweep(tmp_path, prepared_apollo, n_trials=3, epochs=8)
+    p = grip_sweep(str(path))
+    db = tmp_path / "runs" / "tiny" / "optuna.db"
+    deadline = time.time() + 240
+    while time.time() < deadline:  # kill while trial 1 runs (trial 0 completed)
+        if db.exists():
+            try:
+                s = states(path)
+            except Exception:
+                s = {}
+            if s.get(0) == "COMPLETE" and s.get(1) == "RUNNING":
+                break
+        time.sleep(0.3)
+    else:
+        p.kill()
+        pytest.fail(f"never saw trial 1 running: {p.communicate()[0][-2000:]}")
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    assert states(path) == {0: "COMPLETE", 1: "RUNNING"}
+    p = grip_sweep(str(path))
+    out, _ = p.communicate(timeout=600)
+    assert p.returncode == 0, out
+    assert "marked interrupted trials [1] as failed" in out
+    s = states(path)
+    assert s[0] == "COMPLETE" and s[1] == "FAIL" and s[2] == "COMPLETE"
+
+
+def _two_workers(path: Path, storage: str | None) -> None:
+    extra = ["--storage", storage] if storage else []
+    procs = [grip_sweep(str(path), *extra) for _ in range(2)]
+    outs = [p.communicate(timeout=600)[0] for p in procs]
+    assert all(p.returncode == 0 for p in procs), outs
+    spec = sw.load_spec(path)
+    trials = sw.open_study(spec, storage, create=False).get_trials(deepcopy=False)
+    assert sum(t.state.name == "COMPLETE" for t in trials) >= 4
+    assert len({t.number for t in trials}) == len(trials)
+    assert len({t.user_attrs["pid"] for t in trials}) == 2  # both workers ran trials
+    runs = [t.user_attrs["run_dir"] for t in trials]
+    assert len(set(runs)) == len(runs)
+
+
+def test_two_workers_share_sqlite(tmp_path, prepared_apollo):
+    _two_workers(write_sweep(tmp_path, prepared_apollo, n_trials=4), None)
+
+
+# -- PostgreSQL: a throwaway cluster on 127.0.0.1 ----------------------------------------------
+def _pg_bin(name: str) -> str | None:
+    found = shutil.which(name)
+    if found:
+        return found
+    cands = sorted(glob.glob(f"/usr/lib/postgresql/*/bin/{name}"))
+    return cands[-1] if cands else None
+
+
+@pytest.fixture
+def postgres_url():
+    initdb, pg_ctl = _pg_bin("initdb"), _pg_bin("pg_ctl")
+    if not (initdb and pg_ctl):
+        if os.environ.get("CI"):
+            pytest.fail("CI: PostgreSQL server binaries (initdb, pg_ctl) not found; "
+                        ".ci/run installs Debian's postgresql")
+        pytest.skip("PostgreSQL server binaries not installed (apt-get install postgresql)")
+    import tempfile
+
+    # not under pytest's tmp folders: those are root-only, and the server runs as postgres
+    base = Path(tempfile.mkdtemp(prefix="grip-pg-"))
+    data = base / "data"
+    prefix: list[str] = []
+    if os.geteuid() == 0:  # the server refuses to run as root
+        import pwd
+
+        try:
+            pwd.getpwnam("postgres")
+        except KeyError:
+            pytest.fail("running as root and there is no 'postgres' user to run the server")
+        shutil.chown(base, "postgres")
+        base.chmod(0o777)
+        prefix = ["runuser", "-u", "postgres", "--"]
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    subprocess.run([*prefix, initdb, "-D", str(data), "-A", "trust", "-U", "postgres"],
+                   check=True, capture_output=True)
+    opts = f"-p {port} -k {base} -c listen_addresses=127.0.0.1"
+    subprocess.run([*prefix, pg_ctl, "-D", str(data), "-o", opts, "-l", str(base / "log"),
+                    "-w", "start"], check=True, capture_output=True)
+    try:
+        yield f"postgresql+psycopg2://postgres@127.0.0.1:{port}/postgres"
+    finally:
+        subprocess.run([*prefix, pg_ctl, "-D", str(data), "-m", "immediate", "stop"],
+                       capture_output=True)
+        shutil.rmtree(base, ignore_errors=True)
+
+
+def test_two_workers_share_postgresql(tmp_path, prepared_apollo, postgres_url):
+    _two_workers(write_sweep(tmp_path, prepared_apollo, n_trials=4), postgres_url)
+
+
+def test_unreachable_storage_is_one_line(tmp_path):
+    path = write_sweep(tmp_path, tmp_path)
+    with pytest.raises(sw.SweepError, match=r"storage 'postgresql\+psycopg2://.*OperationalError"):
+        sw.open_study(sw.load_spec(path), "postgresql+psycopg2://nobody@127.0.0.1:1/none")
