@@ -5,6 +5,8 @@ scored-first, then by agent_id (the trainable graph is indexed by slot). Columns
 scene_id int64, source string, start_frame int64, agent_id int64, agent_type int8,
 scored bool (present at the last observed step), x, y, heading: fixed-size float32 lists
 of history + future steps (NaN where absent), valid: fixed-size bool list. Metres, world frame.
+Optional: center bool (the scene's centre agent, e.g. NGSIM's one vehicle per scene; written
+only by datasets that have one, which then put it in slot 0: it is always scored).
 No padding on disk: padding is a batching concern.
 """
 
@@ -21,7 +23,12 @@ LONG_COLUMNS = ("source", "frame", "agent_id", "agent_type", "x", "y", "heading"
 
 
 def segment(
-    rows: pl.DataFrame, windows: pl.DataFrame, steps: int, history: int, filled: int | None = None
+    rows: pl.DataFrame,
+    windows: pl.DataFrame,
+    steps: int,
+    history: int,
+    filled: int | None = None,
+    members: pl.DataFrame | None = None,
 ) -> pa.Table:
     """Cut ``rows`` into the scenes listed in ``windows`` and return a contract table.
 
@@ -30,28 +37,47 @@ def segment(
     start_frame .. start_frame + steps - 1. An agent belongs to a scene when it is present
     in any of its frames. ``filled`` < steps takes rows for the first ``filled`` steps only
     (the official test input: observed frames only, however close the next sequence is).
+
+    ``members`` (scene_id, agent_id, optionally center): the agents of each scene chosen by
+    the caller instead (several scenes may then share a window). With a ``center`` column
+    the table gets the optional ``center`` column and each scene's centre comes first.
     """
     offsets = pl.DataFrame({"t": np.arange(steps if filled is None else filled, dtype=np.int64)})
-    hits = (
-        rows.join(offsets, how="cross")
-        .with_columns((pl.col("frame") - pl.col("t")).alias("start_frame"))
-        .join(windows, on=["source", "start_frame"], how="inner")
-    )
-    last_obs = history - 1
-    agents = (
-        hits.group_by("scene_id", "agent_id")
-        .agg(
-            pl.col("source").first(),
-            pl.col("start_frame").first(),
-            (pl.col("t") == last_obs).any().alias("scored"),
-            # type at the latest observed step if any, else at the first step seen
-            pl.col("agent_type")
-            .sort_by(pl.when(pl.col("t") <= last_obs).then(-pl.col("t")).otherwise(pl.col("t")))
-            .first(),
+    windows = windows.select("source", "start_frame", "scene_id")
+    if members is None:
+        hits = (
+            rows.join(offsets, how="cross")
+            .with_columns((pl.col("frame") - pl.col("t")).alias("start_frame"))
+            .join(windows, on=["source", "start_frame"], how="inner")
         )
-        .sort("scene_id", pl.col("scored").not_(), "agent_id")
-        .with_row_index("row")
+    else:  # members x steps, then look the rows up: no rows x steps cross join
+        hits = (
+            members.select("scene_id", "agent_id")
+            .join(windows, on="scene_id", how="inner")
+            .join(offsets, how="cross")
+            .with_columns((pl.col("start_frame") + pl.col("t")).alias("frame"))
+            .join(rows, on=["source", "frame", "agent_id"], how="inner")
+        )
+    last_obs = history - 1
+    agents = hits.group_by("scene_id", "agent_id").agg(
+        pl.col("source").first(),
+        pl.col("start_frame").first(),
+        (pl.col("t") == last_obs).any().alias("scored"),
+        # type at the latest observed step if any, else at the first step seen
+        pl.col("agent_type")
+        .sort_by(pl.when(pl.col("t") <= last_obs).then(-pl.col("t")).otherwise(pl.col("t")))
+        .first(),
     )
+    with_center = members is not None and "center" in members.columns
+    if with_center:
+        agents = agents.join(
+            members.select("scene_id", "agent_id", pl.col("center").cast(pl.Boolean)),
+            on=["scene_id", "agent_id"], how="left",
+        ).with_columns(pl.col("center").fill_null(False))
+        order = ["scene_id", pl.col("center").not_(), pl.col("scored").not_(), "agent_id"]
+    else:
+        order = ["scene_id", pl.col("scored").not_(), "agent_id"]
+    agents = agents.sort(order).with_row_index("row")
     n = agents.height
     placed = hits.join(agents.select("scene_id", "agent_id", "row"), on=["scene_id", "agent_id"])
     row = placed["row"].to_numpy().astype(np.int64)
@@ -74,6 +100,7 @@ def segment(
         y=arrays["y"],
         heading=arrays["heading"],
         valid=valid,
+        center=agents["center"].to_numpy() if with_center else None,
     )
 
 
@@ -93,22 +120,27 @@ def contract_table(
     y: np.ndarray,
     heading: np.ndarray,
     valid: np.ndarray,
+    center: np.ndarray | None = None,
 ) -> pa.Table:
-    """Assemble the contract's Arrow table (types fixed here, in one place)."""
-    return pa.table(
-        {
-            "scene_id": pa.array(np.asarray(scene_id, dtype=np.int64)),
-            "source": pa.array(source, type=pa.string()).dictionary_encode(),
-            "start_frame": pa.array(np.asarray(start_frame, dtype=np.int64)),
-            "agent_id": pa.array(np.asarray(agent_id, dtype=np.int64)),
-            "agent_type": pa.array(np.asarray(agent_type, dtype=np.int8)),
-            "scored": pa.array(np.asarray(scored, dtype=bool)),
-            "x": _fixed(x, pa.float32()),
-            "y": _fixed(y, pa.float32()),
-            "heading": _fixed(heading, pa.float32()),
-            "valid": _fixed(valid, pa.bool_()),
-        }
-    )
+    """Assemble the contract's Arrow table (types fixed here, in one place).
+
+    ``center`` (optional): the scene's centre agent; the column is written only when given.
+    """
+    columns = {
+        "scene_id": pa.array(np.asarray(scene_id, dtype=np.int64)),
+        "source": pa.array(source, type=pa.string()).dictionary_encode(),
+        "start_frame": pa.array(np.asarray(start_frame, dtype=np.int64)),
+        "agent_id": pa.array(np.asarray(agent_id, dtype=np.int64)),
+        "agent_type": pa.array(np.asarray(agent_type, dtype=np.int8)),
+        "scored": pa.array(np.asarray(scored, dtype=bool)),
+        "x": _fixed(x, pa.float32()),
+        "y": _fixed(y, pa.float32()),
+        "heading": _fixed(heading, pa.float32()),
+        "valid": _fixed(valid, pa.bool_()),
+    }
+    if center is not None:
+        columns["center"] = pa.array(np.asarray(center, dtype=bool))
+    return pa.table(columns)
 
 
 def split_counts(table: pa.Table) -> dict[str, int]:

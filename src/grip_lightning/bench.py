@@ -19,6 +19,8 @@ AUTHORS = {
     "prepare_seconds": 15.4,
     "prepare_output_mb": 1290.0,
     "train_scenes_per_s": 44.5,
+    "infer_s_per_1000_b1": 4.86,
+    "infer_s_per_1000_b128": 0.586,
 }
 
 
@@ -97,10 +99,181 @@ def bench_train(raw: str, repeats: int, steps: int = 20) -> list[dict[str, Any]]
              "speedup": round(med / AUTHORS["train_scenes_per_s"], 1)}]
 
 
-PARTS = {"prepare": bench_prepare, "train": bench_train}
+def _prepared(raw: str, tmp: str) -> Path:
+    from data_prep import apolloscape
+
+    apolloscape.prepare(raw, tmp, progress=False)
+    return Path(tmp) / "apolloscape"
 
 
-def run(what: list[str], raw: str, repeats: int = 5, threads: int = 2) -> dict[str, Any]:
+def _predictor(ckpt: str | None):  # noqa: ANN202
+    """The trained model when given, else a fresh default GRIP++ (same cost)."""
+    import torch
+
+    from grip_lightning.models import GripPP
+    from grip_lightning.predictor import Predictor
+
+    if ckpt:
+        return Predictor.from_checkpoint(ckpt)
+    torch.manual_seed(0)
+    return Predictor(GripPP(), name="grip_pp")
+
+
+def bench_infer(raw: str, repeats: int, ckpt: str | None = None) -> list[dict[str, Any]]:
+    """Inference time per 1000 predicted (scored) objects on the test split, at batch 1
+    (one scene per call) and batch 128; collate + graph + forward, as ``grip predict``."""
+    from grip_lightning.data.contract import load_split
+
+    with tempfile.TemporaryDirectory() as tmp:
+        arrays = load_split(_prepared(raw, tmp), "test")
+    p = _predictor(ckpt)
+    objects = int(arrays.scored.sum())
+    rows = []
+    for bs, key in ((1, "infer_s_per_1000_b1"), (128, "infer_s_per_1000_b128")):
+        for _ in p.iter_split(arrays, bs):  # warm-up pass
+            pass
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            for _ in p.iter_split(arrays, bs):
+                pass
+            times.append(time.perf_counter() - t0)
+        per_1000 = statistics.median(times) / objects * 1000
+        rows.append({"metric": f"infer s/1000 objects (batch {bs})", "ours": round(per_1000, 4),
+                     "authors": AUTHORS[key], "speedup": round(AUTHORS[key] / per_1000, 1)})
+    return rows
+
+
+def _scene_of(arrays: Any, agents: int) -> Any:
+    """A Polars history frame of one real scene with exactly ``agents`` agents: a real scene of
+    that size if there is one, else real scenes side by side (200 m apart) cut to size."""
+    import numpy as np
+    import polars as pl
+
+    arrays = arrays.with_history_only()  # every agent has observed rows
+    sizes = arrays.sizes
+    order = [int(i) for i in np.flatnonzero(sizes == agents)[:1]] or \
+        [int(i) for i in np.argsort(-sizes)]
+    parts, total = [], 0
+    for k, s in enumerate(order):
+        lo, hi = arrays.offsets[s], arrays.offsets[s + 1]
+        take = min(hi - lo, agents - total)
+        h = arrays.history
+        for a in range(lo, lo + take):
+            t = np.flatnonzero(arrays.valid[a, :h])
+            parts.append(pl.DataFrame({
+                "agent_id": np.full(len(t), total + a - lo, np.int64), "frame": t,
+                "agent_type": np.full(len(t), arrays.agent_type[a]),
+                "x": arrays.pos[a, t, 0].astype(np.float64) + 200.0 * k,
+                "y": arrays.pos[a, t, 1].astype(np.float64)}))
+        total += take
+        if total >= agents:
+            break
+    return pl.concat(parts)
+
+
+def bench_latency(raw: str, repeats: int, ckpt: str | None = None) -> list[dict[str, Any]]:
+    """On-line latency of ``Predictor.predict`` (rows in -> futures out) for one scene."""
+    from grip_lightning.data.contract import load_split
+
+    with tempfile.TemporaryDirectory() as tmp:
+        arrays = load_split(_prepared(raw, tmp), "train")
+    p = _predictor(ckpt)
+    rows = []
+    for agents in (12, 120):
+        scene = _scene_of(arrays, agents)
+        for _ in range(5):
+            p.predict(scene)
+        times = []
+        for _ in range(max(repeats, 5) * 4):
+            t0 = time.perf_counter()
+            p.predict(scene)
+            times.append(time.perf_counter() - t0)
+        rows.append({"metric": f"latency ms (1 scene, {agents} agents)",
+                     "ours": round(statistics.median(times) * 1000, 2), "authors": None,
+                     "speedup": None})
+    return rows
+
+
+def matmul_peak_gflops(n: int = 1024, repeats: int = 20) -> float:
+    """This CPU's float32 matrix-multiply rate at the current thread count (best of runs)."""
+    import torch
+
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    for _ in range(3):
+        a @ b
+    best = min(_timed(lambda: a @ b) for _ in range(repeats))
+    return 2 * n**3 / best / 1e9
+
+
+def _timed(fn) -> float:  # noqa: ANN001
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def bench_flops(raw: str, repeats: int, ckpt: str | None = None) -> list[dict[str, Any]]:
+    """Counted FLOPs per scene (torch.utils.flop_counter) for inference and for a training
+    step, and the achieved fraction of the measured matmul peak."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from grip_lightning.data.datamodule import ScenesDataModule
+    from grip_lightning.models import GripPP
+    from grip_lightning.module import GripModule
+
+    with tempfile.TemporaryDirectory() as tmp:
+        data = _prepared(raw, tmp)
+        dm = ScenesDataModule(str(data), batch_size=64, rotate_p=0.5)
+        train_batches = [b for _, b in zip(range(10), dm.train_dataloader(), strict=False)]
+        test = dm.arrays("test")
+    p = _predictor(ckpt)
+    batch = p.collator(test)(list(range(min(128, test.num_scenes))))
+    with FlopCounterMode(display=False) as fc:
+        p.predict_batch(batch)
+    infer_flops = fc.get_total_flops() / batch.pos.shape[0]
+    t_inf = statistics.median(_timed(lambda: p.predict_batch(batch)) for _ in range(repeats))
+    torch.manual_seed(0)
+    module = GripModule(GripPP())
+    opt = torch.optim.Adam(module.parameters(), lr=1e-3)
+
+    def step(b: Any) -> None:
+        loss = module.compute_loss(module(b), b)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    with FlopCounterMode(display=False) as fc:
+        for b in train_batches:
+            step(b)
+    scenes = sum(b.pos.shape[0] for b in train_batches)
+    train_flops = fc.get_total_flops() / scenes
+    t_train = statistics.median(
+        _timed(lambda: [step(b) for b in train_batches]) for _ in range(repeats))
+    peak = matmul_peak_gflops()
+    achieved_inf = infer_flops * batch.pos.shape[0] / t_inf / 1e9
+    achieved_train = train_flops * scenes / t_train / 1e9
+    return [
+        {"metric": "matmul peak GFLOP/s (1024^2)", "ours": round(peak, 1), "authors": None,
+         "speedup": None},
+        {"metric": "MFLOP/scene inference", "ours": round(infer_flops / 1e6, 2),
+         "authors": None, "speedup": None},
+        {"metric": "MFLOP/scene train step", "ours": round(train_flops / 1e6, 2),
+         "authors": None, "speedup": None},
+        {"metric": "inference % of matmul peak", "ours": round(100 * achieved_inf / peak, 1),
+         "authors": None, "speedup": None},
+        {"metric": "training % of matmul peak", "ours": round(100 * achieved_train / peak, 1),
+         "authors": None, "speedup": None},
+    ]
+
+
+PARTS = {"prepare": bench_prepare, "train": bench_train, "infer": bench_infer,
+         "latency": bench_latency, "flops": bench_flops}
+MODEL_PARTS = ("infer", "latency", "flops")
+
+
+def run(what: list[str], raw: str, repeats: int = 5, threads: int = 2,
+        ckpt: str | None = None) -> dict[str, Any]:
     import torch
 
     torch.set_num_threads(threads)
@@ -109,16 +282,16 @@ def run(what: list[str], raw: str, repeats: int = 5, threads: int = 2) -> dict[s
         raise SystemExit(f"grip bench: unknown part(s) {unknown}; choose from {sorted(PARTS)}")
     rows: list[dict[str, Any]] = []
     for w in what:
-        rows.extend(PARTS[w](raw, repeats))
+        rows.extend(PARTS[w](raw, repeats, ckpt) if w in MODEL_PARTS else PARTS[w](raw, repeats))
     return {"threads": torch.get_num_threads(), "repeats": repeats, "rows": rows}
 
 
 def format_table(results: dict[str, Any]) -> str:
-    head = f"{'metric':<30} {'ours':>10} {'authors':>10} {'ratio':>8}"
+    head = f"{'metric':<34} {'ours':>10} {'authors':>10} {'ratio':>8}"
     lines = [f"torch threads: {results['threads']}   repeats: {results['repeats']} (median)",
              head, "-" * len(head)]
     for r in results["rows"]:
         a = "-" if r["authors"] is None else f"{r['authors']:g}"
         s = "-" if r["speedup"] is None else f"{r['speedup']:g}x"
-        lines.append(f"{r['metric']:<30} {r['ours']:>10g} {a:>10} {s:>8}")
+        lines.append(f"{r['metric']:<34} {r['ours']:>10g} {a:>10} {s:>8}")
     return "\n".join(lines)

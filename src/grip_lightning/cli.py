@@ -47,10 +47,52 @@ def _prepare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _print_prepared(m: dict, out: str) -> None:
+    """The per-split summary of a prepare (as ``_prepare`` prints it)."""
+    folder = os.path.join(out, m["dataset"])
+    if m["skipped"]:
+        print(f"{folder}: up to date (same inputs and options), nothing rebuilt")
+    else:
+        print(f"{folder}: written in {m['seconds']:.2f} s")
+    for split in ("train", "val", "test"):
+        c = m["splits"][split]
+        size = m["files"][f"{split}.parquet"]["bytes"]
+        print(
+            f"  {split:<7} {c['scenes']:>6} scenes {c['agents']:>7} agents "
+            f"{c['scored_agents']:>7} scored  max {c['max_agents_per_scene']:>3}/scene  "
+            f"{size / 1e6:6.2f} MB"
+        )
+
+
+def _prepare_ngsim(args: argparse.Namespace) -> int:
+    from data_prep import ngsim
+
+    opts = ngsim.Options(units=args.units, stride_s=args.stride_s)
+    m = ngsim.prepare(args.raw, args.out, opts, progress=not args.quiet, force=args.force)
+    _print_prepared(m, args.out)
+    return 0
+
+
+def _prepare_table(args: argparse.Namespace) -> int:
+    from data_prep import table
+
+    opts = table.Options(
+        name=args.name, frame=args.frame, agent=args.agent, x=args.x, y=args.y,
+        type=args.type, units=args.units, dt=args.dt, history=args.history,
+        future=args.future, frame_step=args.frame_step, split=args.split,
+        test_source=args.test_source, val_frac=args.val_frac, test_frac=args.test_frac,
+        stride=args.stride, default_type=args.default_type,
+    )
+    m = table.prepare(args.raw, args.out, opts, progress=not args.quiet, force=args.force)
+    _print_prepared(m, args.out)
+    return 0
+
+
 def _bench(args: argparse.Namespace) -> int:
     from grip_lightning import bench
 
-    results = bench.run(args.what, raw=args.raw, repeats=args.repeats, threads=args.threads)
+    results = bench.run(args.what, raw=args.raw, repeats=args.repeats, threads=args.threads,
+                        ckpt=args.ckpt)
     print(bench.format_table(results))
     if args.json:
         with open(args.json, "w") as f:
@@ -87,9 +129,58 @@ def build_parser() -> argparse.ArgumentParser:
     apo.add_argument("--quiet", action="store_true", help="no progress bar")
     apo.set_defaults(func=_prepare)
 
+    ng = prep_sub.add_parser("ngsim", help="NGSIM I-80 / US-101 (10 Hz -> 5 Hz, 15 + 25 steps, "
+                             "one centre vehicle per scene)")
+    ng.add_argument("--raw", nargs="+", required=True,
+                    help="raw NGSIM text (18 columns, no header) or CSV exports with a header; "
+                    ".gz works; several files at once")
+    ng.add_argument("--out", default="data/processed", help="output root (writes OUT/ngsim)")
+    ng.add_argument("--units", choices=["ft", "m"], default="ft",
+                    help="position units where the header has no (m)/(ft) suffix (default ft, "
+                    "as the raw files)")
+    ng.add_argument("--stride-s", type=float, default=5.0,
+                    help="seconds between window starts (a multiple of 0.2)")
+    ng.add_argument("--force", action="store_true", help="rebuild even if up to date")
+    ng.add_argument("--quiet", action="store_true", help="no progress bar")
+    ng.set_defaults(func=_prepare_ngsim)
+
+    tb = prep_sub.add_parser("table", help="any trajectory table (CSV, Parquet, whitespace "
+                             "text) -> scenes of every agent in a window")
+    tb.add_argument("--raw", nargs="+", required=True,
+                    help="files, one source each (named by stem): CSV with a header, Parquet, "
+                    "or whitespace/tab text without a header")
+    tb.add_argument("--out", default="data/processed", help="output root (writes OUT/NAME)")
+    tb.add_argument("--name", required=True, help="dataset name (the output folder)")
+    for col in ("frame", "agent", "x", "y"):
+        tb.add_argument(f"--{col}", required=True,
+                        help=f"{col} column: a header name, or a 0-based index in text files")
+    tb.add_argument("--type", help="agent type column (integers); default --default-type")
+    tb.add_argument("--default-type", type=int, default=1,
+                    help="agent type without --type (1 vehicle, 3 pedestrian, ...)")
+    tb.add_argument("--units", choices=["m", "ft"], required=True, help="position units")
+    tb.add_argument("--dt", type=float, required=True, help="seconds per time step")
+    tb.add_argument("--history", type=int, required=True, help="observed steps")
+    tb.add_argument("--future", type=int, required=True, help="predicted steps")
+    tb.add_argument("--frame-step", type=int,
+                    help="frame-id increment per time step (default: the most common one of "
+                    "each file); given, rows off that grid are dropped (downsampling)")
+    tb.add_argument("--split", choices=["time", "leave-one-out"], default="time",
+                    help="time: per source by frame range; leave-one-out: --test-source is the "
+                    "test split")
+    tb.add_argument("--test-source", help="with leave-one-out: the source (file stem) to test on")
+    tb.add_argument("--val-frac", type=float, default=0.1)
+    tb.add_argument("--test-frac", type=float, default=0.25)
+    tb.add_argument("--stride", type=int, default=1, help="steps between window starts")
+    tb.add_argument("--force", action="store_true", help="rebuild even if up to date")
+    tb.add_argument("--quiet", action="store_true", help="no progress bar")
+    tb.set_defaults(func=_prepare_table)
+
     bench = sub.add_parser("bench", help="speed benchmarks (prints a table)")
     bench.add_argument("what", nargs="*", default=["prepare", "train"],
-                       help="parts to run: prepare, train (default: both)")
+                       help="parts: prepare, train, infer, latency, flops (default: "
+                       "prepare train)")
+    bench.add_argument("--ckpt", help="model for infer/latency/flops (default: a fresh "
+                       "default GRIP++, same cost)")
     bench.add_argument("--raw", default="../shared/data/apolloscape")
     bench.add_argument("--repeats", type=int, default=5)
     bench.add_argument("--threads", type=int, default=2)
@@ -101,7 +192,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _model_args(p: argparse.ArgumentParser, split: str = "test") -> None:
     which = p.add_mutually_exclusive_group(required=True)
-    which.add_argument("--ckpt", help="checkpoint of grip fit (or a run folder: its best one)")
+    which.add_argument("--ckpt", help="checkpoint of grip fit (or a run folder: its best one, "
+                       "or an exported .onnx/.ts file)")
     which.add_argument("--model", choices=BASELINES,
                        help="a parameter-free baseline instead of a checkpoint")
     _data_args(p, split)
@@ -128,7 +220,7 @@ class _Lazy:
 def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     commands = argparse.Namespace(**{n: _Lazy(n) for n in (
         "predict", "export_gt", "evaluate", "check", "plot_scenes", "plot_errors", "compare",
-        "ablation", "sweep")})
+        "ablation", "sweep", "export")})
 
     pr = sub.add_parser("predict", help="predictions for every scored agent -> Parquet or "
                         "an ApolloScape submission file")
@@ -187,6 +279,14 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     cmp_.add_argument("runs", nargs="+", help="run folders (runs/NAME)")
     cmp_.add_argument("--out", help="folder for compare.md, compare.csv, val_curves.png")
     cmp_.set_defaults(func=commands.compare)
+
+    ex = sub.add_parser("export", help="ONNX / TorchScript export (dynamic scenes and agents), "
+                        "checked against PyTorch")
+    ex.add_argument("--ckpt", required=True, help="checkpoint or run folder")
+    ex.add_argument("--format", choices=["onnx", "torchscript"], required=True)
+    ex.add_argument("--out", required=True, help="output file (.onnx / .ts)")
+    _data_args(ex)
+    ex.set_defaults(func=commands.export)
 
     sw = sub.add_parser("sweep", help="Optuna hyper-parameter search (sweeps/*.yaml); "
                         "--report summarises a study")

@@ -20,7 +20,7 @@ def load_predictor(args: argparse.Namespace, arrays: SceneArrays) -> Predictor:
     """``--ckpt PATH`` or ``--model NAME`` (a parameter-free baseline)."""
     if getattr(args, "model", None):
         return Predictor.from_model(args.model, arrays.history, arrays.steps - arrays.history)
-    return Predictor.from_checkpoint(args.ckpt)
+    return Predictor.load(args.ckpt, arrays.history, arrays.steps - arrays.history)
 
 
 def _split(args: argparse.Namespace) -> SceneArrays:
@@ -171,3 +171,20 @@ def sweep(args: argparse.Namespace) -> int:
     from grip_lightning.sweep import main_entry
 
     return main_entry(args)
+
+
+def export(args: argparse.Namespace) -> int:
+    import sys
+
+    from grip_lightning.export import ExportError
+    from grip_lightning.export import export as run_export
+
+    predictor = Predictor.from_checkpoint(args.ckpt)
+    try:
+        r = run_export(predictor, args.format, args.out, _split(args))
+    except ExportError as e:
+        print(f"grip: error: {e}", file=sys.stderr)
+        return 2
+    print(f"{r['path']}: {args.format}, {r['bytes'] / 1e6:.2f} MB; checked on real "
+          f"{args.split} scenes (1, 7, 32 scenes at once): max |diff| {r['max_abs_diff_m']:.2e} m")
+    return 0

@@ -200,6 +200,11 @@ def print_summary(metrics: Any, ckpt: str | None) -> None:
         f"{k.upper() if k.startswith('ws') else k}={vals[f'test/{k}']:.4f}"
         for k in keys if f"test/{k}" in vals
     ))
+    secs = sorted(int(k[len("test/rmse_"):-1]) for k in vals
+                  if k.startswith("test/rmse_") and k.endswith("s"))
+    if secs:
+        print("test RMSE (m) at " + "  ".join(f"{s} s={vals[f'test/rmse_{s}s']:.3f}"
+                                              for s in secs))
 
 
 def _config_name(argv: list[str]) -> str:

@@ -110,6 +110,18 @@ def masked_velocity_l1(pred: Tensor, batch: SceneBatch, mask: Tensor) -> Tensor:
     return (dv * vmask).sum() / vmask.sum().clamp_min(1)
 
 
+def rmse_at_seconds(per_step: list[float], dt: float | None) -> dict[int, float]:
+    """RMSE at whole-second horizons (NGSIM reports 1..5 s) from the per-step RMSE."""
+    if not dt:
+        return {}
+    out = {}
+    for sec in range(1, int(len(per_step) * dt + 1e-9) + 1):
+        step = round(sec / dt)
+        if abs(step * dt - sec) < 1e-6 and 1 <= step <= len(per_step):
+            out[sec] = per_step[step - 1]
+    return out
+
+
 class GripModule(L.LightningModule):
     """Trains and evaluates a trajectory network on SceneBatches.
 
@@ -258,14 +270,24 @@ class GripModule(L.LightningModule):
         values = {f"{stage}/{k}": v.float() for k, v in metrics.compute().items()}
         rmse = getattr(self, f"{stage}_rmse")
         if rmse is not None:
-            for t, v in enumerate(rmse.compute().tolist(), start=1):
+            per_step = rmse.compute().tolist()
+            for t, v in enumerate(per_step, start=1):
                 values[f"{stage}/rmse_t{t}"] = torch.tensor(v, dtype=torch.float32)
+            for sec, v in rmse_at_seconds(per_step, self._dt_seconds()).items():
+                values[f"{stage}/rmse_{sec}s"] = torch.tensor(v, dtype=torch.float32)
             rmse.reset()
         metrics.reset()
         headline = f"{stage}/wsade"
         self.log(headline, values[headline], prog_bar=True)
         self.log_dict({k: v for k, v in values.items() if k != headline})
         return {k: float(v) for k, v in values.items()}
+
+    def _dt_seconds(self) -> float | None:
+        dm = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
+        try:
+            return float(dm.dt_seconds) if dm is not None else None
+        except (AttributeError, KeyError, OSError, ValueError):
+            return None
 
     def validation_step(self, batch: SceneBatch, batch_idx: int) -> None:
         pred = self._eval_step(batch, "val")

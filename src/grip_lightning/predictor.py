@@ -84,6 +84,14 @@ class Predictor:
         return cls(module.net, graph, name=run)
 
     @classmethod
+    def from_exported(cls, path: str | Path) -> Predictor:
+        """An ONNX (.onnx) or TorchScript file written by ``grip export``."""
+        from grip_lightning.export import graph_from_meta, load_exported
+
+        net, meta = load_exported(path)
+        return cls(net, graph_from_meta(meta), name=meta.get("name") or Path(path).stem)
+
+    @classmethod
     def from_model(
         cls, name: str, history: int, future: int, graph: GraphOptions | None = None
     ) -> Predictor:
@@ -95,9 +103,11 @@ class Predictor:
 
     @classmethod
     def load(cls, spec: str, history: int = 6, future: int = 6) -> Predictor:
-        """A checkpoint path, or a model name from the registry."""
+        """A checkpoint path or run folder, an exported file, or a model name."""
         if spec in MODELS:
             return cls.from_model(spec, history, future)
+        if Path(spec).suffix in (".onnx", ".ts", ".pt"):
+            return cls.from_exported(spec)
         return cls.from_checkpoint(spec)
 
     @property
@@ -133,6 +143,24 @@ class Predictor:
                 f"{self.name} observes {hist} steps but the data has history {arrays.history}"
             )
 
+    def predict(self, history: Any, frame_step: int = 1) -> pl.DataFrame:
+        """On-line use: one scene's last observed rows in, each present agent's future out.
+
+        ``history``: agent_id, frame, x, y (world metres), optional agent_type; a Polars or
+        pandas frame or a dict of arrays. Returns agent_id, agent_type, step (1..F),
+        frame (last + step * frame_step), x, y in world coordinates. The graph is built
+        inside, with the options the model was trained with.
+        """
+        hist = int(getattr(self.net, "history", 6))
+        fut = int(self.future or 6)
+        arrays = scene_arrays(history, hist + fut, hist, frame_step=frame_step)
+        rows = self.predict_split(arrays)
+        last = int(arrays.start_frame[0]) + (hist - 1) * frame_step
+        return rows.select(
+            "agent_id", "agent_type", "step",
+            (last + pl.col("step").cast(pl.Int64) * frame_step).alias("frame"), "x", "y",
+        )
+
     def predict_split(self, arrays: SceneArrays, batch_size: int = 128) -> pl.DataFrame:
         """World-coordinate predictions of every scored agent, one row per (agent, step).
 
@@ -152,6 +180,57 @@ def best_checkpoint(run_dir: Path) -> Path:
     if not found:
         raise FileNotFoundError(f"{run_dir}: no checkpoints/best-*.ckpt (not a trained run?)")
     return found[-1]
+
+
+def scene_arrays(history: Any, steps: int, history_len: int, dt_seconds: float = 0.5,
+                 frame_step: int = 1) -> SceneArrays:
+    """One scene's observed rows -> SceneArrays (future steps empty).
+
+    ``history``: a Polars/pandas frame or a dict of arrays with columns ``agent_id``,
+    ``frame``, ``x``, ``y`` and optionally ``agent_type`` (default 1). The last
+    ``history_len`` frames (by frame id, ``frame_step`` apart) are used; agents seen at the
+    last frame come first (they are the ones predicted), then by id.
+    """
+    df = history if isinstance(history, pl.DataFrame) else pl.DataFrame(
+        history if isinstance(history, dict) else history.to_dict(orient="list")
+        if hasattr(history, "to_dict") else history
+    )
+    need = {"agent_id", "frame", "x", "y"}
+    missing = sorted(need - set(df.columns))
+    if missing:
+        raise ValueError(f"history is missing columns {missing} (expected agent_id, frame, x, "
+                         "y and optionally agent_type)")
+    if df.height == 0:
+        raise ValueError("history has no rows")
+    if "agent_type" not in df.columns:
+        df = df.with_columns(pl.lit(1).alias("agent_type"))
+    df = df.select(pl.col("agent_id").cast(pl.Int64), pl.col("frame").cast(pl.Int64),
+                   pl.col("agent_type").cast(pl.Int64), pl.col("x").cast(pl.Float64),
+                   pl.col("y").cast(pl.Float64))
+    if not np.isfinite(df.select("x", "y").to_numpy()).all():
+        raise ValueError("history has NaN or infinite positions")
+    if df.select(pl.struct("agent_id", "frame").is_duplicated().any()).item():
+        raise ValueError("history lists an agent twice in one frame")
+    last = int(df["frame"].max())
+    first = last - (history_len - 1) * frame_step
+    df = df.filter((pl.col("frame") >= first) & ((pl.col("frame") - first) % frame_step == 0))
+    t = ((df["frame"] - first) // frame_step).to_numpy()
+    present = df.filter(pl.col("frame") == last)["agent_id"].to_list()
+    ids = sorted(set(df["agent_id"].to_list()), key=lambda i: (i not in present, i))
+    slot = {a: k for k, a in enumerate(ids)}
+    rows = np.array([slot[a] for a in df["agent_id"].to_list()], dtype=np.int64)
+    pos = np.zeros((len(ids), steps, 2), dtype=np.float32)
+    valid = np.zeros((len(ids), steps), dtype=bool)
+    pos[rows, t] = df.select("x", "y").to_numpy().astype(np.float32)
+    valid[rows, t] = True
+    types = dict(zip(df["agent_id"].to_list(), df["agent_type"].to_list(), strict=True))
+    return SceneArrays(
+        pos=pos, valid=valid, agent_type=np.array([types[a] for a in ids], dtype=np.int64),
+        agent_id=np.array(ids, dtype=np.int64), scored=valid[:, history_len - 1].copy(),
+        offsets=np.array([0, len(ids)], dtype=np.int64), scene_id=np.zeros(1, np.int64),
+        start_frame=np.array([first], np.int64), source=["online"], history=history_len,
+        dt_seconds=dt_seconds,
+    )
 
 
 PREDICTION_SCHEMA: dict[str, Any] = {

@@ -7,7 +7,7 @@ offsets, so batching is pure indexing with no per-item Parquet reads.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +37,7 @@ class SceneArrays:
     source: list[str]  # (S,)
     history: int
     dt_seconds: float
+    center: np.ndarray | None = None  # (A,) bool: the scene's centre agent (NGSIM), if known
 
     @property
     def num_scenes(self) -> int:
@@ -68,7 +69,15 @@ class SceneArrays:
             offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
             scene_id=self.scene_id, start_frame=self.start_frame, source=self.source,
             history=self.history, dt_seconds=self.dt_seconds,
+            center=None if self.center is None else self.center[keep],
         )
+
+
+def score_centers(arrays: SceneArrays) -> SceneArrays:
+    """Score only each scene's centre agent (the paper's comparison with single-target models)."""
+    if arrays.center is None:
+        raise ContractError("this dataset has no centre agents (no `center` column)")
+    return replace(arrays, scored=arrays.center & arrays.valid[:, arrays.history - 1])
 
 
 def read_manifest(folder: str | Path) -> dict[str, Any]:
@@ -125,6 +134,8 @@ def load_split(folder: str | Path, split: str) -> SceneArrays:
         source=[source[i] for i in starts],
         history=int(manifest["history"]),
         dt_seconds=float(manifest["dt_seconds"]),
+        center=(table.column("center").to_numpy(zero_copy_only=False).astype(bool)
+                if "center" in table.column_names else None),
     )
 
 
@@ -134,6 +145,7 @@ def concat_arrays(parts: list[SceneArrays]) -> SceneArrays:
     if any(p.steps != first.steps or p.history != first.history for p in parts):
         raise ContractError("cannot stack splits with different history/future lengths")
     sizes = np.concatenate([p.sizes for p in parts])
+    centers = [p.center for p in parts]
     return SceneArrays(
         pos=np.concatenate([p.pos for p in parts]),
         valid=np.concatenate([p.valid for p in parts]),
@@ -146,6 +158,7 @@ def concat_arrays(parts: list[SceneArrays]) -> SceneArrays:
         source=[s for p in parts for s in p.source],
         history=first.history,
         dt_seconds=first.dt_seconds,
+        center=None if any(c is None for c in centers) else np.concatenate(centers),
     )
 
 
@@ -169,5 +182,5 @@ def observed_as_windows(arrays: SceneArrays, history: int) -> SceneArrays:
         pos=pos, valid=valid, agent_type=arrays.agent_type, agent_id=arrays.agent_id,
         scored=valid[:, h - 1].copy(), offsets=arrays.offsets, scene_id=arrays.scene_id,
         start_frame=arrays.start_frame - shift, source=arrays.source, history=h,
-        dt_seconds=arrays.dt_seconds,
+        dt_seconds=arrays.dt_seconds, center=arrays.center,
     )

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Literal
 
 import lightning as L
 import numpy as np
@@ -22,7 +23,9 @@ from grip_lightning.data.contract import (
     SceneArrays,
     concat_arrays,
     load_split,
+    read_manifest,
     observed_as_windows,
+    score_centers,
 )
 from grip_lightning.data.graph import GraphNorm, fixed_adjacency
 
@@ -138,6 +141,9 @@ class ScenesDataModule(L.LightningDataModule):
             ``transductive_history`` steps of history and the rest of its observed steps as
             future (see ``observed_as_windows``). The paper's "data augmentation" includes
             this; off by default, as it trains on the test input.
+        score_on: ``scored`` (every agent present at the last observed step) or ``center``
+            (only each scene's centre vehicle, NGSIM): which agents the val/test metrics
+            count. Training always uses every scored agent.
     """
 
     def __init__(
@@ -162,11 +168,17 @@ class ScenesDataModule(L.LightningDataModule):
         transductive: bool = False,
         transductive_split: str = "submit",
         transductive_history: int = 3,
+        score_on: Literal["scored", "center"] = "scored",
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
         self.data_dir = Path(data_dir)
         self._arrays: dict[str, SceneArrays] = {}
+
+    @property
+    def dt_seconds(self) -> float:
+        """Seconds per step (manifest), for horizons in seconds (RMSE at 1..5 s)."""
+        return float(read_manifest(self.data_dir)["dt_seconds"])
 
     def arrays(self, split: str) -> SceneArrays:
         """The split's arrays, loaded once."""
@@ -178,7 +190,10 @@ class ScenesDataModule(L.LightningDataModule):
                     load_split(self.data_dir, hp.transductive_split), hp.transductive_history
                 )
                 a = concat_arrays([a, extra])
-            self._arrays[split] = a.with_history_only() if hp.history_only else a
+            a = a.with_history_only() if hp.history_only else a
+            if hp.score_on == "center" and split != hp.train_split:
+                a = score_centers(a)
+            self._arrays[split] = a
         return self._arrays[split]
 
     def collator(self, split: str, train: bool = False) -> SceneCollator:

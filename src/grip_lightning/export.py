@@ -1,0 +1,153 @@
+"""Export a trained network to ONNX or TorchScript, checked against PyTorch on real scenes.
+
+Both formats take the shared forward signature ``(hist_pos, hist_valid, adjacency,
+agent_mask)`` with a dynamic number of scenes and agents, and carry the graph options and
+horizons as metadata, so ``Predictor.from_exported`` rebuilds the same predictor (graph
+built in Python, the network in the exported runtime).
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from grip_lightning.data.contract import SceneArrays
+from grip_lightning.predictor import GraphOptions, Predictor
+from grip_lightning.submission import atomic_write
+
+META_KEY = "grip_lightning"
+INPUT_NAMES = ["hist_pos", "hist_valid", "adjacency", "agent_mask"]
+
+
+class ExportError(Exception):
+    """Export failed or the exported model disagrees with PyTorch."""
+
+
+def _inputs(predictor: Predictor, arrays: SceneArrays, scenes: list[int]) -> tuple[Tensor, ...]:
+    b = predictor.collator(predictor.layout(arrays))(scenes)
+    return b.hist_pos, b.hist_valid, b.adjacency, b.agent_mask
+
+
+def _meta(predictor: Predictor) -> str:
+    return json.dumps({
+        "graph": asdict(predictor.graph), "name": predictor.name,
+        "history": getattr(predictor.net, "history", None),
+        "future": getattr(predictor.net, "future", None),
+    })
+
+
+def export(predictor: Predictor, fmt: str, out: str | Path, arrays: SceneArrays,
+           atol: float = 1e-4) -> dict[str, Any]:
+    """Write ``out`` and check it on other real scenes; returns the check's figures."""
+    if fmt not in ("onnx", "torchscript"):
+        raise ExportError(f"format must be onnx or torchscript, got {fmt!r}")
+    if arrays.num_scenes < 8:
+        raise ExportError("need at least 8 scenes to trace and check the export")
+    net = predictor.net.eval()
+    example = _inputs(predictor, arrays, list(range(4)))
+    out = Path(out)
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        if fmt == "torchscript":
+            traced = torch.jit.trace(net, example, check_trace=False)
+            atomic_write(out, lambda tmp: torch.jit.save(
+                traced, str(tmp), _extra_files={f"{META_KEY}.json": _meta(predictor)}))
+        else:
+            b, n = torch.export.Dim("scenes", min=1, max=4096), torch.export.Dim("agents",
+                                                                                 min=1, max=4096)
+            shapes = ({0: b, 1: n}, {0: b, 1: n}, {0: b, 2: n, 3: n}, {0: b, 1: n})
+            import contextlib
+            import io
+            import logging
+
+            logging.getLogger("torch.onnx").setLevel(logging.ERROR)
+            with contextlib.redirect_stdout(io.StringIO()):  # the exporter narrates its steps
+                program = torch.onnx.export(
+                    net, example, dynamo=True, dynamic_shapes=shapes, input_names=INPUT_NAMES,
+                    output_names=["future"], verbose=False)
+
+            def save(tmp: Path) -> None:
+                import onnx
+
+                program.save(str(tmp))
+                model = onnx.load(str(tmp))
+                entry = model.metadata_props.add()
+                entry.key, entry.value = META_KEY, _meta(predictor)
+                onnx.save(model, str(tmp))
+
+            atomic_write(out, save)
+    loaded = Predictor.from_exported(out)
+    # check on different scenes: other scene and agent counts than the example
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for k in (1, 7, 32):
+        idx = sorted(rng.choice(arrays.num_scenes, size=min(k, arrays.num_scenes),
+                                replace=False).tolist())
+        args = _inputs(predictor, arrays, idx)
+        with torch.no_grad():
+            ref = net(*args)
+        got = loaded.net(*args)
+        worst = max(worst, float((got - ref).abs().max()))
+    if not worst <= atol:
+        out.unlink(missing_ok=True)
+        raise ExportError(f"{out}: exported model differs from PyTorch by {worst:.2e} m "
+                          f"(> {atol:.0e}); file removed")
+    return {"path": str(out), "bytes": out.stat().st_size, "max_abs_diff_m": worst}
+
+
+class OnnxNet(nn.Module):
+    """An ONNX Runtime session behind the shared forward signature."""
+
+    def __init__(self, path: str | Path, history: int | None, future: int | None) -> None:
+        super().__init__()
+        import onnxruntime as ort
+
+        opts = ort.SessionOptions()
+        opts.log_severity_level = 3
+        self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        self.names = [i.name for i in self.session.get_inputs()]
+        self.history, self.future = history, future
+
+    def forward(self, *args: Tensor) -> Tensor:
+        feeds = {n: a.detach().cpu().numpy() for n, a in zip(self.names, args, strict=True)}
+        return torch.from_numpy(self.session.run(None, feeds)[0])
+
+
+def load_exported(path: str | Path) -> tuple[nn.Module, dict[str, Any]]:
+    """(network, metadata) of an exported file (.onnx, else TorchScript)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: exported model not found")
+    if path.suffix == ".onnx":
+        import onnx
+
+        model = onnx.load(str(path), load_external_data=False)
+        props = {p.key: p.value for p in model.metadata_props}
+        meta = json.loads(props.get(META_KEY, "{}"))
+        return OnnxNet(path, meta.get("history"), meta.get("future")), meta
+    files = {f"{META_KEY}.json": ""}
+    module = torch.jit.load(str(path), map_location="cpu", _extra_files=files)
+    meta = json.loads(files[f"{META_KEY}.json"] or "{}")
+
+    class Scripted(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.module = module
+            self.history, self.future = meta.get("history"), meta.get("future")
+
+        def forward(self, *args: Tensor) -> Tensor:
+            with torch.no_grad():
+                return self.module(*args)
+
+    return Scripted(), meta
+
+
+def graph_from_meta(meta: dict[str, Any]) -> GraphOptions:
+    return GraphOptions.from_hparams(meta.get("graph"))

@@ -1,0 +1,126 @@
+"""The on-line Predictor API and ONNX / TorchScript export, on real ApolloScape scenes."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+import torch
+
+from grip_lightning import bench
+from grip_lightning.data.contract import load_split
+from grip_lightning.export import ExportError, export
+from grip_lightning.models import GripPP
+from grip_lightning.module import GripModule
+from grip_lightning.predictor import GraphOptions, Predictor, scene_arrays
+
+
+@pytest.fixture(scope="module")
+def small_predictor() -> Predictor:
+    torch.manual_seed(0)
+    net = GripPP(hidden_channels=16, r=4, num_seq2seq=2, num_blocks=2).eval()
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    return Predictor(net, GraphOptions(d_close=12.0), name="small")
+
+
+@pytest.fixture(scope="module")
+def official_scene(apollo_raw) -> pl.DataFrame:
+    raw = pl.read_csv(apollo_raw / "prediction_test/prediction_test.txt", separator=" ",
+                      has_header=False, new_columns=["frame", "agent_id", "agent_type", "x", "y",
+                                                     "z", "l", "w", "h", "heading"])
+    return raw.filter(pl.col("frame").is_between(200, 205)).select(
+        "agent_id", "frame", "agent_type", "x", "y")
+
+
+def test_online_predict_equals_split_prediction(small_predictor, official_scene,
+                                                prepared_apollo):
+    out = small_predictor.predict(official_scene)
+    present = set(official_scene.filter(pl.col("frame") == 205)["agent_id"].to_list())
+    assert set(out["agent_id"].to_list()) == present
+    assert out["frame"].unique().sort().to_list() == list(range(206, 212))
+    split = small_predictor.predict_split(load_split(prepared_apollo, "submit"))
+    first = split.filter(pl.col("scene_id") == 0)
+    joined = out.join(first, on=["agent_id", "step"])
+    assert joined.height == out.height
+    np.testing.assert_allclose(joined["x"], joined["x_right"], atol=1e-4)
+    np.testing.assert_allclose(joined["y"], joined["y_right"], atol=1e-4)
+
+
+def test_online_predict_accepts_dicts_and_uses_last_frames(small_predictor, official_scene):
+    as_dict = {c: official_scene[c].to_numpy() for c in official_scene.columns}
+    a = small_predictor.predict(as_dict)
+    # rows older than the last 6 frames are ignored
+    older = official_scene.with_columns(pl.col("frame") - 6)
+    b = small_predictor.predict(pl.concat([older, official_scene]))
+    np.testing.assert_allclose(a["x"], b["x"], atol=1e-6)
+
+
+@pytest.mark.parametrize("mutate, pattern", [
+    (lambda d: d.drop("x"), r"missing columns \['x'\]"),
+    (lambda d: pl.concat([d, d.head(1)]), "twice in one frame"),
+    (lambda d: d.with_columns(pl.when(pl.int_range(pl.len()) == 0).then(float("nan"))
+                              .otherwise(pl.col("x")).alias("x")), "NaN"),
+    (lambda d: d.head(0), "no rows"),
+])
+def test_online_predict_rejects_bad_rows(small_predictor, official_scene, mutate, pattern):
+    with pytest.raises(ValueError, match=pattern):
+        small_predictor.predict(mutate(official_scene))
+
+
+def test_scene_arrays_layout(official_scene):
+    a = scene_arrays(official_scene, 12, 6)
+    present = a.valid[:, 5]
+    assert present[: present.sum()].all()  # agents at the last frame first
+    assert not a.valid[:, 6:].any() and a.num_scenes == 1
+
+
+@pytest.mark.parametrize("fmt, suffix", [("torchscript", ".ts"), ("onnx", ".onnx")])
+def test_export_matches_pytorch_with_dynamic_agents(fmt, suffix, small_predictor,
+                                                   prepared_apollo, tmp_path):
+    test = load_split(prepared_apollo, "test")
+    r = export(small_predictor, fmt, tmp_path / f"m{suffix}", test)
+    assert r["max_abs_diff_m"] <= 1e-4
+    loaded = Predictor.from_exported(tmp_path / f"m{suffix}")
+    assert loaded.graph == small_predictor.graph
+    a = loaded.predict_split(test, batch_size=50)
+    b = small_predictor.predict_split(test, batch_size=50)
+    np.testing.assert_allclose(a["x"], b["x"], atol=1e-4)
+    np.testing.assert_allclose(a["y"], b["y"], atol=1e-4)
+
+
+def test_export_refuses_tiny_data_and_bad_format(small_predictor, prepared_apollo, tmp_path):
+    test = load_split(prepared_apollo, "test")
+    with pytest.raises(ExportError, match="format must be"):
+        export(small_predictor, "tflite", tmp_path / "m", test)
+
+
+def test_export_cli_from_checkpoint(tmp_path, prepared_apollo, small_predictor):
+    module = GripModule(small_predictor.net)
+    ckpt = tmp_path / "m.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams),
+                "datamodule_hyper_parameters": {"d_close": 12.0}}, ckpt)
+    out = tmp_path / "m.ts"
+    r = subprocess.run([sys.executable, "-m", "grip_lightning.cli", "export", "--ckpt", str(ckpt),
+                        "--format", "torchscript", "--out", str(out), "--data",
+                        str(prepared_apollo)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "max |diff|" in r.stdout and out.stat().st_size > 10_000
+
+
+def test_bench_helpers(prepared_apollo):
+    train = load_split(prepared_apollo, "train")
+    for n in (12, 120):
+        scene = bench._scene_of(train, n)
+        assert scene["agent_id"].n_unique() == n
+    assert bench.matmul_peak_gflops(n=128, repeats=2) > 0.1
+
+
+def test_exported_file_missing(tmp_path):
+    with pytest.raises(FileNotFoundError, match="exported model not found"):
+        Predictor.from_exported(Path(tmp_path) / "nope.onnx")

@@ -1,0 +1,561 @@
+"""`grip prepare ngsim`: the real US-101 subset, and hand-made raw files (18 columns, feet).
+
+The reference side reads the files with ``csv`` / ``str.split`` and dicts only (no polars, no
+data_prep code), so a shared bug cannot make both sides agree.
+"""
+
+from __future__ import annotations
+
+import csv
+import gzip
+import json
+import math
+import os
+import subprocess
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from data_prep import ngsim
+from data_prep.errors import PrepareError
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+SUBSET = SHARED_DATA / "ngsim_us101_subset" / "us101_subset.csv.gz"
+SPLITS = ("train", "val", "test")
+STEPS, LAST_OBS = 40, 14
+HALF = 90 * 0.3048  # 27.432 m
+SPACING = 2 * HALF
+TOL = 1e-4  # float32 positions vs float64 thresholds
+
+
+# ------------------------------------------------------------------ independent reference
+def read_subset(path: Path) -> dict[int, dict[int, dict[int, tuple[float, float]]]]:
+    """period offset (Global_Time - 100 Frame_ID) -> frame -> vehicle -> (x, y), metres."""
+    out: dict[int, dict[int, dict[int, tuple[float, float]]]] = defaultdict(
+        lambda: defaultdict(dict))
+    with gzip.open(path, "rt", newline="") as f:
+        for row in csv.DictReader(f):
+            frame = int(row["Frame_ID"])
+            off = int(row["Global_Time"]) - 100 * frame
+            out[off][frame][int(row["Vehicle_ID"])] = (
+                float(row["local_x(m)"]), float(row["local_y(m)"]))
+    return {k: dict(v) for k, v in out.items()}
+
+
+def load(folder: Path, split: str) -> dict:
+    t = pq.read_table(folder / f"{split}.parquet")
+    n = t.num_rows
+
+    def steps(name):
+        col = t.column(name).combine_chunks()
+        return col.flatten().to_numpy(zero_copy_only=False).reshape(n, col.type.list_size)
+
+    c = {k: t.column(k).to_pylist() for k in
+         ("scene_id", "source", "start_frame", "agent_id", "agent_type", "scored")}
+    c["center"] = t.column("center").to_pylist() if "center" in t.column_names else None
+    for k in ("x", "y", "heading", "valid"):
+        c[k] = steps(k)
+    return c
+
+
+def scenes_of(c: dict) -> dict[int, list[int]]:
+    """scene_id -> row indices in slot order."""
+    out: dict[int, list[int]] = defaultdict(list)
+    for i, s in enumerate(c["scene_id"]):
+        out[s].append(i)
+    return dict(out)
+
+
+def manifest_of(folder: Path) -> dict:
+    return json.loads((folder / "manifest.json").read_text())
+
+
+def snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
+            if p.is_file()}
+
+
+def grip_command() -> list[str]:
+    script = Path(sys.executable).with_name("grip")
+    return [str(script)] if script.is_file() else [sys.executable, "-m", "grip_lightning.cli"]
+
+
+# ------------------------------------------------------------------ fixtures (real data)
+@pytest.fixture(scope="module")
+def subset() -> Path:
+    if not SUBSET.is_file():
+        if os.environ.get("CI"):
+            pytest.fail(f"CI: real NGSIM subset missing at {SUBSET}")
+        pytest.skip(f"real NGSIM subset not found at {SUBSET} (expected ../shared/data)")
+    return SUBSET
+
+
+@pytest.fixture(scope="module")
+def raw(subset) -> dict[str, dict[int, dict[int, tuple[float, float]]]]:
+    """source name -> frame -> vehicle -> (x, y); periods in time order are .p1, .p2, .p3."""
+    periods = read_subset(subset)
+    return {f"us101_subset.p{k + 1}": periods[off] for k, off in enumerate(sorted(periods))}
+
+
+@pytest.fixture(scope="module")
+def prepared(subset, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("ngsim")
+    ngsim.prepare(subset, out, progress=False)
+    return out / "ngsim"
+
+
+@pytest.fixture(scope="module")
+def tables(prepared) -> dict[str, dict]:
+    return {s: load(prepared, s) for s in SPLITS}
+
+
+def reference_ranges(frames: dict[int, dict]) -> dict[str, tuple[int, int]]:
+    first, last = min(frames), max(frames)
+    n = last - first + 1
+    a, b = first + round(0.65 * n), first + round(0.75 * n)
+    return {"train": (first, a - 1), "val": (a, b - 1), "test": (b, last)}
+
+
+def reference_scenes(frames: dict[int, dict], ranges, stride_frames: int = 50):
+    """(split, start frame, centre) -> members, by the documented rule, in plain Python."""
+    first = min(frames)
+    out = {}
+    for split, (a, b) in ranges.items():
+        s = a + (a - first) % 2  # first frame of the period's parity at or after a
+        while s + 2 * (STEPS - 1) <= b:
+            at = frames.get(s + 2 * LAST_OBS, {})
+            cand = sorted(
+                (y, v) for v, (_, y) in at.items()
+                if all(v in frames.get(s + 2 * t, {}) for t in range(LAST_OBS, STEPS))
+            )
+            last_y = None
+            for y, v in cand:
+                if last_y is None or y - last_y >= SPACING:
+                    last_y = y
+                    out[(split, s, v)] = {u for u, (_, yu) in at.items() if abs(yu - y) <= HALF}
+            s += stride_frames
+    return out
+
+
+# ------------------------------------------------------------------ 1. manifest and periods
+def test_manifest_protocol_and_periods(prepared, raw, tables):
+    m = manifest_of(prepared)
+    assert (m["history"], m["future"], m["dt_seconds"]) == (15, 25, 0.2)
+    assert m["center_column"] is True and m["dataset"] == "ngsim"
+    assert sorted(m["periods"]) == sorted(raw)
+    for src, frames in raw.items():
+        p = m["periods"][src]
+        assert p["frames"] == [min(frames), max(frames)]
+        assert p["rows"] == sum(len(v) for v in frames.values())
+        phase = min(frames) % 2
+        assert p["phase"] == phase
+        # resampling keeps exactly the rows at frame ids of the period's parity
+        assert p["rows_5hz"] == sum(len(v) for f, v in frames.items() if f % 2 == phase)
+        assert p["units"] == "m" and p["units_from"] == "header"
+    for s in SPLITS:
+        assert m["splits"][s]["scenes"] == len(set(tables[s]["scene_id"])) > 0
+
+
+# ------------------------------------------------------------------ 2. scenes
+def test_scenes_follow_the_centre_rule_exactly(prepared, raw, tables):
+    m = manifest_of(prepared)
+    for split in SPLITS:
+        c = tables[split]
+        got = {}
+        for rows in scenes_of(c).values():
+            i0 = rows[0]
+            assert c["center"][i0], "the centre is not slot 0"
+            assert sum(c["center"][i] for i in rows) == 1
+            assert c["valid"][i0, LAST_OBS:].all(), "centre without a complete future"
+            yc = c["y"][i0, LAST_OBS]
+            for i in rows:
+                assert c["valid"][i, LAST_OBS] and c["scored"][i]
+                assert abs(c["y"][i, LAST_OBS] - yc) <= HALF + TOL
+            assert [c["agent_id"][i] for i in rows[1:]] == sorted(c["agent_id"][i]
+                                                                 for i in rows[1:])
+            key = (c["source"][i0], split, c["start_frame"][i0], c["agent_id"][i0])
+            got[key] = {c["agent_id"][i] for i in rows}
+        want = {}
+        for src, frames in raw.items():
+            ranges = {k: tuple(v) for k, v in m["periods"][src]["splits"].items()}
+            assert ranges == reference_ranges(frames)
+            for (sp, s, v), members in reference_scenes(frames, ranges).items():
+                if sp == split:
+                    want[(src, sp, s, v)] = members
+        assert set(got) == set(want), f"{split}: centres differ"
+        assert got == want, f"{split}: scene members differ"
+
+
+def test_centres_at_one_start_do_not_overlap(tables):
+    n_multi = 0
+    for c in tables.values():
+        by_start = defaultdict(list)
+        for rows in scenes_of(c).values():
+            i0 = rows[0]
+            by_start[(c["source"][i0], c["start_frame"][i0])].append(c["y"][i0, LAST_OBS])
+        for ys in by_start.values():
+            ys.sort()
+            n_multi += len(ys) > 1
+            assert all(b - a >= SPACING - TOL for a, b in zip(ys, ys[1:], strict=False))
+    assert n_multi > 100, "expected many starts with several centres"
+
+
+def test_splits_stay_inside_their_frame_ranges(prepared, raw, tables):
+    m = manifest_of(prepared)
+    for src, frames in raw.items():
+        ranges = m["periods"][src]["splits"]
+        first, last = min(frames), max(frames)
+        # test is the last quarter of the period by frame range
+        assert ranges["test"][1] == last
+        assert ranges["test"][0] - first == round(0.75 * (last - first + 1))
+        latest = {}
+        for split in SPLITS:
+            a, b = ranges[split]
+            starts = [sf for sf, s in zip(tables[split]["start_frame"], tables[split]["source"],
+                                          strict=True) if s == src]
+            assert starts, f"{src} {split}: no scenes"
+            assert all(a <= sf and sf + 2 * (STEPS - 1) <= b for sf in starts)
+            assert all((sf - first) % 2 == 0 for sf in starts), "start off the 5 Hz grid"
+            latest[split] = (min(starts), max(starts))
+        assert latest["train"][1] < latest["val"][0] <= latest["val"][1] < latest["test"][0]
+
+
+def test_positions_are_the_raw_metres_every_second_frame(raw, tables):
+    for split, c in tables.items():
+        n = len(c["agent_id"])
+        ex = np.full((n, STEPS, 2), np.nan)
+        ev = np.zeros((n, STEPS), dtype=bool)
+        rows = zip(c["source"], c["start_frame"], c["agent_id"], strict=True)
+        for i, (src, sf, v) in enumerate(rows):
+            for t in range(STEPS):
+                r = raw[src].get(sf + 2 * t, {}).get(v)
+                if r is not None:
+                    ex[i, t], ev[i, t] = r, True
+        assert (c["valid"] == ev).all(), f"{split}: valid differs from the raw rows"
+        for k, name in enumerate(("x", "y")):
+            assert np.isnan(c[name][~ev]).all()
+            assert (c[name][ev] == ex[..., k][ev].astype(np.float32)).all(), split
+        assert np.isnan(c["heading"]).all()
+        assert set(c["agent_type"]) == {1}  # no v_Class column: all autos
+    # one sampled vehicle and frame, spelled out
+    c = tables["test"]
+    i = len(c["agent_id"]) // 2
+    src, sf, v = c["source"][i], c["start_frame"][i], c["agent_id"][i]
+    t = int(np.flatnonzero(c["valid"][i])[0])
+    assert c["x"][i, t] == np.float32(raw[src][sf + 2 * t][v][0])
+    assert c["y"][i, t] == np.float32(raw[src][sf + 2 * t][v][1])
+
+
+def test_a_gap_in_a_track_gives_invalid_steps(subset, tables, tmp_path):
+    c = tables["train"]
+    # a non-centre member present at all 40 steps (its candidacy does not change the picks)
+    pick = next(
+        rows[k] for rows in scenes_of(c).values() for k in range(1, len(rows))
+        if c["valid"][rows[k]].all()
+    )
+    src, sf, v = c["source"][pick], c["start_frame"][pick], c["agent_id"][pick]
+    centre = next(rows[0] for rows in scenes_of(c).values() if pick in rows)
+    gap = range(sf + 2 * 20, sf + 2 * 23)  # steps 20..22 (and the odd frames between)
+    with gzip.open(subset, "rt") as f:
+        lines = f.read().splitlines(keepends=True)
+    keep = [ln for ln in lines[1:] if not (int(ln.split(",")[0]) == v
+                                          and int(ln.split(",")[1]) in gap)]
+    assert len(keep) == len(lines) - 1 - len(gap)
+    p = tmp_path / "us101_subset.csv"
+    p.write_text(lines[0] + "".join(keep))
+    ngsim.prepare(p, tmp_path / "out", progress=False)
+    c2 = load(tmp_path / "out" / "ngsim", "train")
+    scene = next(rows for rows in scenes_of(c2).values()
+                 if c2["source"][rows[0]] == src and c2["start_frame"][rows[0]] == sf
+                 and c2["agent_id"][rows[0]] == c["agent_id"][centre])
+    j = next(i for i in scene if c2["agent_id"][i] == v)
+    want = np.ones(STEPS, dtype=bool)
+    want[20:23] = False
+    assert (c2["valid"][j] == want).all()
+    assert np.isnan(c2["x"][j, 20:23]).all() and np.isnan(c2["y"][j, 20:23]).all()
+    assert (c2["y"][j][want] == c["y"][pick][want]).all()
+
+
+# ------------------------------------------------------------------ hand-made raw files
+def synthetic_rows(t0: int = 1113433135300, first: int = 11, frames: int = 1200,
+                   vehicles: range = range(1, 41), unit: float = 1.0) -> list[list[str]]:
+    """Raw NGSIM rows (18 fields as text), feet unless ``unit`` (metres per unit) changes it,
+    sorted by vehicle then frame as the published files are."""
+    rows = []
+    for v in vehicles:
+        lane = v % 6 + 1
+        enter = first + (v * 37) % 900
+        speed = 40 + v % 7  # ft/s
+        for f in range(enter, min(enter + 300 + v % 5 * 20, first + frames)):
+            x = (12 * (lane - 0.5) + 0.3 * math.sin(f / 50 + v)) * unit
+            y = ((f - enter) * speed / 10 + (v % 3) * 20) * unit
+            rows.append([
+                str(v), str(f), "400", str(t0 + 100 * f), f"{x:.3f}", f"{y:.3f}",
+                "6451203.729", "1873252.549", f"{15 * unit:.1f}", "6.4",
+                str(1 + v % 3), f"{speed:.2f}", "0.00", str(lane), "0", "0", "0.00", "0.00",
+            ])
+    return rows
+
+
+def write_raw(path: Path, rows: list[list[str]]) -> Path:
+    path.write_text("".join("  ".join(r) + "\n" for r in rows))
+    return path
+
+
+CSV_HEADER = ["VEHICLE_ID", "frame_id", "Total_Frames", "global_time", "local_x", "LOCAL_Y",
+              "Global_X", "Global_Y", "v_length", "v_Width", "V_CLASS", "v_Vel", "v_Acc",
+              "lane_id", "Preceding", "Following", "Space_Headway", "Time_Headway"]
+
+
+def write_csv(path: Path, rows: list[list[str]], header: list[str] = CSV_HEADER) -> Path:
+    path.write_text(",".join(header) + "\n" + "".join(",".join(r) + "\n" for r in rows))
+    return path
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("synth")
+    write_raw(d / "trajectories-0400-0415.txt", synthetic_rows())
+    return d / "trajectories-0400-0415.txt"
+
+
+@pytest.fixture(scope="module")
+def synth_good_out(synth, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("good")
+    ngsim.prepare(synth, out, progress=False)
+    return out
+
+
+def test_raw_feet_become_metres_and_csv_reads_the_same(synth, synth_good_out, tmp_path):
+    rows = synthetic_rows()
+    pos = {(int(r[0]), int(r[1])): (float(r[4]), float(r[5])) for r in rows}
+    vclass = {int(r[0]): int(r[10]) for r in rows}
+    m = manifest_of(synth_good_out / "ngsim")
+    assert m["periods"]["trajectories-0400-0415"]["units_from"] == "--units"
+    c = load(synth_good_out / "ngsim", "train")
+    assert len(c["agent_id"]) > 20
+    for i, (sf, v) in enumerate(zip(c["start_frame"], c["agent_id"], strict=True)):
+        assert c["agent_type"][i] == {1: 4, 2: 1, 3: 2}[vclass[v]]
+        for t in np.flatnonzero(c["valid"][i]):
+            x, y = pos[(v, sf + 2 * t)]
+            assert c["x"][i, t] == np.float32(x * 0.3048)
+            assert c["y"][i, t] == np.float32(y * 0.3048)
+            assert math.isclose(c["y"][i, t], y / 3.28084, rel_tol=1e-6)
+    # the same rows as a CSV export with the names in other capitalisations, gz-compressed
+    plain = write_csv(tmp_path / "trajectories-0400-0415.csv", rows)
+    gz = tmp_path / "export" / "trajectories-0400-0415.csv.gz"
+    gz.parent.mkdir()
+    gz.write_bytes(gzip.compress(plain.read_bytes()))
+    ngsim.prepare(gz, tmp_path / "out", progress=False)
+    for split in SPLITS:
+        a = load(synth_good_out / "ngsim", split)
+        b = load(tmp_path / "out" / "ngsim", split)
+        for k in ("scene_id", "start_frame", "agent_id", "agent_type", "scored", "center"):
+            assert a[k] == b[k], (split, k)
+        for k in ("x", "y", "valid"):
+            assert np.array_equal(a[k], b[k], equal_nan=True), (split, k)
+
+
+def test_two_periods_in_one_file_and_several_files(tmp_path):
+    # period 2 restarts its frame ids and reuses vehicle ids, 15 minutes later
+    p1 = synthetic_rows()
+    p2 = synthetic_rows(t0=1113433135300 + 15 * 60_000 - 7 * 100, first=5)
+    write_raw(tmp_path / "both.txt", sorted(p1 + p2, key=lambda r: int(r[0])))
+    write_raw(tmp_path / "other.txt", synthetic_rows(vehicles=range(5, 30)))
+    m = ngsim.prepare([tmp_path / "both.txt", tmp_path / "other.txt"], tmp_path / "out",
+                      progress=False)
+    assert sorted(m["periods"]) == ["both.p1", "both.p2", "other"]
+    for name, rows in (("both.p1", p1), ("both.p2", p2)):
+        frames = [int(r[1]) for r in rows]
+        assert m["periods"][name]["frames"] == [min(frames), max(frames)]
+        assert m["periods"][name]["phase"] == min(frames) % 2
+        assert m["periods"][name]["rows"] == len(rows)
+    assert [s["name"] for s in m["sources"]] == ["both.txt", "other.txt"]
+    c = load(tmp_path / "out" / "ngsim", "train")
+    assert set(c["source"]) == {"both.p1", "both.p2", "other"}
+
+
+def test_running_twice_is_a_no_op(synth, tmp_path, capsys):
+    from grip_lightning.cli import main
+
+    out = tmp_path / "out"
+    m1 = ngsim.prepare(synth, out, progress=False)
+    before = {p: p.stat().st_mtime_ns for p in (out / "ngsim").iterdir()}
+    m2 = ngsim.prepare(synth, out, progress=False)
+    assert m2["skipped"] is True and m2["fingerprint"] == m1["fingerprint"]
+    assert {p: p.stat().st_mtime_ns for p in (out / "ngsim").iterdir()} == before
+    assert main(["prepare", "ngsim", "--raw", str(synth), "--out", str(out), "--quiet"]) == 0
+    assert "up to date" in capsys.readouterr().out
+    m3 = ngsim.prepare(synth, out, ngsim.Options(stride_s=2.0), progress=False)
+    assert m3["skipped"] is False and m3["stride_steps"] == 10
+    assert sorted(os.listdir(out)) == ["ngsim"]
+
+
+# ------------------------------------------------------------------ bad input
+def _edit(rows: list[list[str]], line: int, field: int, value: str) -> list[list[str]]:
+    rows = [list(r) for r in rows]
+    rows[line - 1][field] = value
+    return rows
+
+
+def case_non_numeric(d: Path):
+    return write_raw(d / "bad.txt", _edit(synthetic_rows(), 5, 4, "abc")), 5
+
+
+def case_field_count(d: Path):
+    rows = synthetic_rows()
+    rows[6] = rows[6][:-1]
+    return write_raw(d / "bad.txt", rows), 7
+
+
+def case_backwards(d: Path):
+    rows = synthetic_rows()
+    rows[9], rows[10] = rows[10], rows[9]  # vehicle 1: frame f+1 then f
+    return write_raw(d / "bad.txt", rows), 11
+
+
+def case_reused_id(d: Path):
+    rows = synthetic_rows()
+    again = [list(r) for r in rows if r[0] == "3"][40:60]  # vehicle 3 again, overlapping
+    for r in again:
+        r[4] = "50.000"
+    return write_raw(d / "bad.txt", rows + again), len(rows) + 1
+
+
+def case_v_class(d: Path):
+    return write_raw(d / "bad.txt", _edit(synthetic_rows(), 3, 10, "7")), 3
+
+
+def case_missing_column(d: Path):
+    header = [h for h in CSV_HEADER if h != "LOCAL_Y"]
+    rows = [r[:5] + r[6:] for r in synthetic_rows()]
+    return write_csv(d / "bad.csv", rows, header), 1
+
+
+def case_nan(d: Path):
+    return write_csv(d / "bad.csv", _edit(synthetic_rows(), 8, 4, "nan")), 9
+
+
+def case_empty_value(d: Path):
+    return write_csv(d / "bad.csv", _edit(synthetic_rows(), 12, 5, "")), 13
+
+
+def case_empty_file(d: Path):
+    (d / "bad.txt").write_text("")
+    return d / "bad.txt", None
+
+
+def _widest_line(rows: list[list[str]], offset: int = 1) -> int:
+    xs = [float(r[4]) for r in rows]
+    return xs.index(max(xs)) + offset
+
+
+def case_feet_declared_metres(d: Path):
+    rows = synthetic_rows()
+    return write_raw(d / "bad.txt", rows), _widest_line(rows)
+
+
+def case_metres_declared_feet(d: Path):
+    rows = synthetic_rows(unit=0.3048)
+    return write_raw(d / "bad.txt", rows), _widest_line(rows)
+
+
+def case_header_says_metres(d: Path):
+    rows = synthetic_rows()
+    header = ["Vehicle_ID", "Frame_ID", "Total_Frames", "Global_Time", "local_x(m)",
+              "local_y(m)", *CSV_HEADER[6:]]
+    return write_csv(d / "bad.csv", rows, header), _widest_line(rows, offset=2)
+
+
+BAD = {
+    "non-numeric": (case_non_numeric, [],
+                    "column Local_X is not a number: 'abc' (expected a finite number)"),
+    "field count": (case_field_count, [], "expected 18 whitespace-separated fields (Vehicle_ID "
+                    "Frame_ID Total_Frames"),
+    "frames backwards": (case_backwards, [], "frame 57 of vehicle 1 goes backwards (its "
+                         "previous row, line 10, has frame 58)"),
+    "reused vehicle id": (case_reused_id, [], "vehicle 3 has a second row for frame"),
+    "v_Class": (case_v_class, [], "v_Class 7 is not a vehicle class (expected 1 motorcycle"),
+    "missing column": (case_missing_column, [], "missing required column Local_Y (the header"),
+    "nan": (case_nan, [], "column local_x is NaN or infinite: 'nan'"),
+    "empty value": (case_empty_value, [], "column LOCAL_Y is empty (expected a number)"),
+    "empty file": (case_empty_file, [], "file is empty"),
+    "feet declared metres": (case_feet_declared_metres, ["--units", "m"],
+                             "m per lane (expected 1.5..6.0 m): are the positions in feet? "
+                             "(units: --units m; pass --units ft)"),
+    "metres declared feet": (case_metres_declared_feet, [],
+                             "are the positions in metres? (units: --units ft; pass --units m)"),
+    "header says metres": (case_header_says_metres, [],
+                           "are the positions in feet? (units: m from the header (local_x(m)))"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_bad_input_fails_with_file_line_and_leaves_output_alone(
+    case, synth_good_out, tmp_path, capsys
+):
+    from grip_lightning.cli import main
+
+    make, extra, expected = BAD[case]
+    d = tmp_path / "raw"
+    d.mkdir()
+    path, line = make(d)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "ngsim").mkdir()
+    for name, data in snapshot(synth_good_out / "ngsim").items():
+        (out / "ngsim" / name).write_bytes(data)
+    before = snapshot(out)
+    argv = ["prepare", "ngsim", "--raw", str(path), "--out", str(out), "--quiet", *extra]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    where = f"{path}:{line}: " if line is not None else f"{path}: "
+    assert err[0].startswith(f"grip: error: {where}"), err[0]
+    assert expected in err[0], err[0]
+    if case == "reused vehicle id":
+        assert "(a Vehicle_ID reused for two overlapping tracks?)" in err[0]
+    assert snapshot(out) == before, "a failed prepare changed the earlier output"
+    assert os.listdir(out) == ["ngsim"], "temp folders left in --out"
+
+
+def test_bad_options(synth, tmp_path):
+    with pytest.raises(PrepareError, match="--stride-s must be a positive multiple of 0.2"):
+        ngsim.prepare(synth, tmp_path, ngsim.Options(stride_s=0.3), progress=False)
+    with pytest.raises(PrepareError, match="file not found"):
+        ngsim.prepare(tmp_path / "nope.txt", tmp_path, progress=False)
+    assert not (tmp_path / "ngsim").exists()
+
+
+# ------------------------------------------------------------------ CLI (real subprocess)
+def test_cli_prepares_the_subset_and_prints_the_summary(subset, prepared, tmp_path):
+    r = subprocess.run(
+        [*grip_command(), "prepare", "ngsim", "--raw", str(subset), "--out", str(tmp_path),
+         "--quiet"], capture_output=True, text=True, timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert lines[0].startswith(f"{tmp_path / 'ngsim'}: written in "), lines[0]
+    m = manifest_of(prepared)
+    for split, line in zip(SPLITS, lines[1:], strict=True):
+        c = m["splits"][split]
+        assert line.split()[:5] == [split, str(c["scenes"]), "scenes", str(c["agents"]),
+                                    "agents"]
+    assert snapshot(tmp_path / "ngsim") == snapshot(prepared), "output not reproducible"
+
+
+def test_cli_bad_file_exits_2_with_one_line(tmp_path):
+    path, line = case_backwards(tmp_path)
+    r = subprocess.run(
+        [*grip_command(), "prepare", "ngsim", "--raw", str(path), "--out",
+         str(tmp_path / "out"), "--quiet"], capture_output=True, text=True, timeout=120,
+    )
+    assert r.returncode == 2
+    assert r.stdout == ""
+    err = r.stderr.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"grip: error: {path}:{line}: "), r.stderr
+    assert not (tmp_path / "out").exists()

@@ -1,0 +1,469 @@
+"""`grip prepare table` on the real ETH/UCY files and the US-101 subset, and bad tables.
+
+The reference side reads the files with ``str.split`` / ``csv`` and dicts only (no polars, no
+data_prep code), so a shared bug cannot make both sides agree.
+"""
+
+from __future__ import annotations
+
+import csv
+import gzip
+import json
+import os
+import shutil
+import subprocess
+import sys
+from collections import defaultdict
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from data_prep import table
+from data_prep.errors import PrepareError
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+ETH_UCY = SHARED_DATA / "eth_ucy"
+SUBSET = SHARED_DATA / "ngsim_us101_subset" / "us101_subset.csv.gz"
+SPLITS = ("train", "val", "test")
+H, F = 8, 12
+STEPS = H + F
+ETH = table.Options(
+    name="eth_ucy", frame="0", agent="1", x="2", y="3", units="m", dt=0.4, history=H,
+    future=F, split="leave-one-out", test_source="biwi_eth",
+)
+
+
+# ------------------------------------------------------------------ independent reference
+def read_text(path: Path) -> dict[int, dict[int, tuple[float, float]]]:
+    """frame -> agent -> (x, y)."""
+    frames: dict[int, dict[int, tuple[float, float]]] = defaultdict(dict)
+    for line in path.read_text().splitlines():
+        p = line.split()
+        if p:
+            frames[int(float(p[0]))][int(float(p[1]))] = (float(p[2]), float(p[3]))
+    return dict(frames)
+
+
+def reference_windows(frames: dict, lo: int, hi: int, step: int = 10, stride: int = 1):
+    """start frame -> (agents, scored) for windows inside frames lo..hi (first grid frame on)."""
+    first = min(frames)
+    s = lo + (first - lo) % step
+    out = {}
+    while s + step * (STEPS - 1) <= hi:
+        if frames.get(s + step * (H - 1)):
+            agents: set[int] = set()
+            for t in range(STEPS):
+                agents.update(frames.get(s + step * t, {}))
+            out[s] = (agents, set(frames[s + step * (H - 1)]))
+        s += step * stride
+    return out
+
+
+def load(folder: Path, split: str) -> dict:
+    t = pq.read_table(folder / f"{split}.parquet")
+    n = t.num_rows
+
+    def steps(name):
+        col = t.column(name).combine_chunks()
+        return col.flatten().to_numpy(zero_copy_only=False).reshape(n, col.type.list_size)
+
+    c = {k: t.column(k).to_pylist() for k in
+         ("scene_id", "source", "start_frame", "agent_id", "agent_type", "scored")}
+    for k in ("x", "y", "valid"):
+        c[k] = steps(k)
+    return c
+
+
+def scenes_of(c: dict) -> dict[tuple[str, int], tuple[set, set]]:
+    out: dict[tuple[str, int], tuple[set, set]] = defaultdict(lambda: (set(), set()))
+    for src, sf, a, sc in zip(c["source"], c["start_frame"], c["agent_id"], c["scored"],
+                              strict=True):
+        out[(src, sf)][0].add(a)
+        if sc:
+            out[(src, sf)][1].add(a)
+    return dict(out)
+
+
+def check_positions(c: dict, raw: dict[str, dict], step: int) -> None:
+    n = len(c["agent_id"])
+    ex = np.full((n, STEPS, 2), np.nan)
+    ev = np.zeros((n, STEPS), dtype=bool)
+    for i, (src, sf, a) in enumerate(zip(c["source"], c["start_frame"], c["agent_id"],
+                                         strict=True)):
+        for t in range(c["valid"].shape[1]):
+            r = raw[src].get(sf + step * t, {}).get(a)
+            if r is not None:
+                ex[i, t], ev[i, t] = r, True
+    assert (c["valid"] == ev[:, : c["valid"].shape[1]]).all()
+    for k, name in enumerate(("x", "y")):
+        assert np.isnan(c[name][~ev]).all()
+        assert (c[name][ev] == ex[..., k][ev].astype(np.float32)).all(), name
+
+
+def manifest_of(folder: Path) -> dict:
+    return json.loads((folder / "manifest.json").read_text())
+
+
+def snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
+            if p.is_file()}
+
+
+# ------------------------------------------------------------------ fixtures
+@pytest.fixture(scope="module")
+def eth_files() -> list[Path]:
+    files = sorted(ETH_UCY.glob("*.txt"))
+    if len(files) != 8:
+        if os.environ.get("CI"):
+            pytest.fail(f"CI: real ETH/UCY data missing at {ETH_UCY}")
+        pytest.skip(f"real ETH/UCY files not found at {ETH_UCY} (expected ../shared/data)")
+    return files
+
+
+@pytest.fixture(scope="module")
+def eth_raw(eth_files) -> dict[str, dict]:
+    return {p.stem: read_text(p) for p in eth_files}
+
+
+@pytest.fixture(scope="module")
+def eth_prepared(eth_files, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("eth")
+    table.prepare(eth_files, out, ETH, progress=False)
+    return out / "eth_ucy"
+
+
+@pytest.fixture(scope="module")
+def eth_tables(eth_prepared) -> dict[str, dict]:
+    return {s: load(eth_prepared, s) for s in SPLITS}
+
+
+# ------------------------------------------------------------------ ETH/UCY leave-one-out
+def test_leave_one_out_tests_on_biwi_eth_whole(eth_prepared, eth_raw, eth_tables):
+    m = manifest_of(eth_prepared)
+    assert (m["history"], m["future"], m["dt_seconds"]) == (8, 12, 0.4)
+    assert m["frame_step_inferred"] is True
+    assert {s: r["frame_step"] for s, r in m["frame_ranges"].items()} == dict.fromkeys(
+        eth_raw, 10)
+    assert m["recordings"]["test"] == ["biwi_eth"]
+    assert "biwi_eth" not in m["recordings"]["train"] + m["recordings"]["val"]
+    eth = eth_raw["biwi_eth"]
+    want = {("biwi_eth", s): v
+            for s, v in reference_windows(eth, min(eth), max(eth)).items()}
+    got = scenes_of(eth_tables["test"])
+    assert set(got) == set(want)
+    assert got == want
+    assert m["splits"]["test"]["scenes"] == len(want)
+
+
+def test_other_sources_keep_their_last_tenth_for_val(eth_prepared, eth_raw, eth_tables):
+    m = manifest_of(eth_prepared)
+    got = {s: scenes_of(eth_tables[s]) for s in ("train", "val")}
+    for src, frames in eth_raw.items():
+        if src == "biwi_eth":
+            continue
+        first, last = min(frames), max(frames)
+        edge = first + round(0.9 * (last - first + 1))
+        ranges = m["frame_ranges"][src]["splits"]
+        assert ranges == {"train": [first, edge - 1], "val": [edge, last]}
+        for split, (lo, hi) in ranges.items():
+            want = {(src, s): v for s, v in reference_windows(frames, lo, hi).items()}
+            mine = {k: v for k, v in got[split].items() if k[0] == src}
+            assert mine == want, f"{src} {split}: windows differ"
+            assert want, f"{src} {split}: no windows"
+
+
+def test_eth_positions_match_the_raw_files(eth_raw, eth_tables):
+    ids = []
+    for split, c in eth_tables.items():
+        check_positions(c, eth_raw, 10)
+        assert set(c["agent_type"]) == {1}  # no --type: the default
+        assert (np.asarray(c["scored"]) == c["valid"][:, H - 1]).all()
+        ids += sorted(set(c["scene_id"]))
+        keys = list(zip(c["scene_id"], [not s for s in c["scored"]], c["agent_id"],
+                        strict=True))
+        assert all(a < b for a, b in zip(keys, keys[1:], strict=False)), split
+    assert len(ids) == len(set(ids))
+
+
+def test_parquet_and_csv_inputs_read_like_the_text(eth_files, tmp_path):
+    pick = [p for p in eth_files if p.stem in ("biwi_eth", "uni_examples")]
+    (tmp_path / "pq").mkdir()
+    (tmp_path / "csv").mkdir()
+    for p in pick:
+        rows = [line.split() for line in p.read_text().splitlines() if line.strip()]
+        cols = list(zip(*rows, strict=True))
+        pq.write_table(pa.table({
+            "Frame": pa.array([int(float(v)) for v in cols[0]]),
+            "Ped": pa.array([float(v) for v in cols[1]]),
+            "X": pa.array([float(v) for v in cols[2]]),
+            "Y": pa.array([float(v) for v in cols[3]]),
+        }), tmp_path / "pq" / f"{p.stem}.parquet")
+        with open(tmp_path / "csv" / f"{p.stem}.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["frame_id", "ped_id", "pos_x(m)", "pos_y(m)"])
+            w.writerows(rows)
+    opts = replace(ETH, name="two", test_source="uni_examples")
+    a = table.prepare(pick, tmp_path / "a", opts, progress=False)
+    b = table.prepare(sorted((tmp_path / "pq").iterdir()), tmp_path / "b",
+                      replace(opts, frame="frame", agent="PED", x="x", y="Y"), progress=False)
+    c = table.prepare(sorted((tmp_path / "csv").iterdir()), tmp_path / "c",
+                      replace(opts, frame="Frame_ID", agent="ped_id", x="POS_X", y="pos_y(m)"),
+                      progress=False)
+    assert a["splits"] == b["splits"] == c["splits"]
+    for split in SPLITS:
+        ta = pq.read_table(tmp_path / "a" / "two" / f"{split}.parquet")
+        for other in ("b", "c"):
+            assert pq.read_table(tmp_path / other / "two" / f"{split}.parquet").equals(ta)
+
+
+def test_explicit_frame_step_downsamples(eth_files, eth_raw, tmp_path):
+    p = next(f for f in eth_files if f.stem == "crowds_zara01")
+    opts = replace(ETH, name="z", split="time", test_source=None, frame_step=20, dt=0.8,
+                   history=4, future=6)
+    m = table.prepare([p], tmp_path, opts, progress=False)
+    frames = eth_raw["crowds_zara01"]
+    first = min(frames)
+    off = sum(len(v) for f, v in frames.items() if (f - first) % 20)
+    assert m["frame_ranges"]["crowds_zara01"]["rows_off_grid"] == off > 0
+    c = load(tmp_path / "z", "train")
+    assert c["valid"].shape[1] == 10
+    assert all((sf - first) % 20 == 0 for sf in c["start_frame"])
+    for i, (sf, a) in enumerate(zip(c["start_frame"], c["agent_id"], strict=True)):
+        for t in np.flatnonzero(c["valid"][i]):
+            assert c["x"][i, t] == np.float32(frames[sf + 20 * t][a][0])
+    # time split: val and test are the later 10 % and 25 % of the frame range
+    r = m["frame_ranges"]["crowds_zara01"]["splits"]
+    n = max(frames) - first + 1
+    assert r["val"][0] == first + round(0.65 * n) and r["test"][0] == first + round(0.75 * n)
+
+
+# ------------------------------------------------------------------ the US-101 subset CSV
+def test_us101_csv_through_the_generic_reader(tmp_path):
+    if not SUBSET.is_file():
+        if os.environ.get("CI"):
+            pytest.fail(f"CI: real NGSIM subset missing at {SUBSET}")
+        pytest.skip(f"real NGSIM subset not found at {SUBSET}")
+    opts = table.Options(name="us101", frame="Frame_ID", agent="Vehicle_ID", x="local_x(m)",
+                         y="local_y(m)", units="m", dt=0.1, history=10, future=10, stride=100)
+    m = table.prepare(SUBSET, tmp_path, opts, progress=False)
+    assert m["frame_ranges"]["us101_subset"]["frame_step"] == 1
+    raw: dict[int, dict[int, tuple[float, float]]] = defaultdict(dict)
+    with gzip.open(SUBSET, "rt", newline="") as f:
+        for row in csv.DictReader(f):
+            raw[int(row["Frame_ID"])][int(row["Vehicle_ID"])] = (
+                float(row["local_x(m)"]), float(row["local_y(m)"]))
+    c = load(tmp_path / "us101", "test")
+    assert len(c["agent_id"]) > 100
+    global STEPS, H  # noqa: PLW0603 - check_positions reads the window length
+    saved = STEPS, H
+    STEPS, H = 20, 10
+    try:
+        check_positions(c, {"us101_subset": raw}, 1)
+    finally:
+        STEPS, H = saved
+    with pytest.raises(PrepareError, match=r"us101_subset.csv.gz:1: column local_x\(m\) says m "
+                       r"but --units is ft"):
+        table.prepare(SUBSET, tmp_path / "ft", replace(opts, units="ft"), progress=False)
+
+
+# ------------------------------------------------------------------ bad tables
+SMALL = "biwi_eth.txt"
+
+
+def _text(d: Path, eth_files, edit=None) -> tuple[Path, int | None]:
+    src = next(p for p in eth_files if p.name == SMALL)
+    lines = src.read_text().splitlines(keepends=True)[:400]
+    line = None
+    if edit is not None:
+        lines, line = edit(lines)
+    p = d / SMALL
+    p.write_text("".join(lines))
+    return p, line
+
+
+def _field(line: int, index: int, value: str):
+    def edit(lines):
+        f = lines[line - 1].split("\t")
+        f[index] = value
+        lines[line - 1] = "\t".join(f).rstrip("\n") + "\n"
+        return lines, line
+    return edit
+
+
+def _duplicate(lines):
+    lines.insert(6, lines[3])  # line 4 (frame 800, agent 2) again as line 7
+    return lines, 7
+
+
+def _backwards(lines):
+    # agent 1's rows are lines 1, 2, 3, 5, 7: line 5 (frame 810) -> frame 770 (< 800)
+    f = lines[4].split("\t")
+    assert f[0] == "810" and f[1] == "1.0"
+    f[0] = "770"
+    lines[4] = "\t".join(f)
+    return lines, 5
+
+
+def _off_grid(lines):
+    f = lines[9].split("\t")
+    f[0] = str(int(f[0]) + 3)
+    lines[9] = "\t".join(f)
+    return lines, 10
+
+
+def _short_line(lines):
+    lines[19] = "\t".join(lines[19].split("\t")[:3]) + "\n"
+    return lines, 20
+
+
+def _empty(lines):
+    return [], None
+
+
+TEXT_CASES = {
+    "non-numeric": (_field(30, 2, "abc"), "column 2 is not a number: 'abc' (expected a finite"),
+    "nan": (_field(31, 3, "nan"), "column 3 is NaN or infinite: 'nan'"),
+    "non-integer agent": (_field(32, 1, "1.5"), "column 1 must be an integer, got '1.5'"),
+    "duplicate": (_duplicate, "agent 2 has a second row for frame 800 (the first is line 4); "
+                  "expected one row per agent and frame"),
+    "backwards": (_backwards, "frame 770 of agent 1 goes backwards (its previous row, line 3, "
+                  "has frame 800)"),
+    "off grid": (_off_grid, "is off the time grid of this file (expected first frame 780 + "
+                 "k * 10"),
+    "short line": (_short_line, "expected at least 4 whitespace-separated fields, got 3"),
+    "empty file": (_empty, "file is empty"),
+}
+
+
+@pytest.fixture(scope="module")
+def good_out(eth_files, tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("good")
+    p, _ = _text(d, eth_files)
+    out = d / "out"
+    table.prepare([p], out, replace(ETH, name="small", split="time", test_source=None),
+                  progress=False)
+    return out
+
+
+ARGV = ["prepare", "table", "--name", "small", "--frame", "0", "--agent", "1", "--x", "2",
+        "--y", "3", "--units", "m", "--dt", "0.4", "--history", "8", "--future", "12",
+        "--quiet"]
+
+
+@pytest.mark.parametrize("case", list(TEXT_CASES))
+def test_bad_text_fails_with_file_line_and_leaves_output_alone(
+    case, eth_files, good_out, tmp_path, capsys
+):
+    from grip_lightning.cli import main
+
+    edit, expected = TEXT_CASES[case]
+    path, line = _text(tmp_path, eth_files, edit)
+    out = tmp_path / "out"
+    shutil.copytree(good_out, out)
+    before = snapshot(out)
+    assert main([*ARGV, "--raw", str(path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    where = f"{path}:{line}: " if line is not None else f"{path}: "
+    assert err[0].startswith(f"grip: error: {where}"), err[0]
+    assert expected in err[0], err[0]
+    assert snapshot(out) == before
+    assert os.listdir(out) == ["small"]
+
+
+CSV_GOOD = "frame,agent,x,y\n0,1,1.0,2.0\n0,2,3.0,4.0\n1,1,1.5,2.0\n1,2,3.5,4.0\n"
+CSV_CASES = {
+    "missing column": ("frame,agent,x,Y_pos\n0,1,1.0,2.0\n", 1,
+                       "missing required column y (the header has frame, agent, x, Y_pos)"),
+    "non-numeric": (CSV_GOOD.replace("3.5", "3,5x"), None, "expected 4 comma-separated "
+                    "fields (as in the header), got 5"),
+    "text value": (CSV_GOOD.replace("3.5", "3.5m"), 5, "column x is not a number: '3.5m'"),
+    "nan": (CSV_GOOD.replace("1.5", "NaN"), 4, "column x is NaN or infinite: 'NaN'"),
+    "empty value": (CSV_GOOD.replace("1,1.5,2.0", "1,,2.0"), 4, "column x is empty"),
+    "duplicate": (CSV_GOOD + "0,2,9.0,9.0\n", 6, "agent 2 has a second row for frame 0 (the "
+                  "first is line 3)"),
+    "backwards": ("frame,agent,x,y\n0,1,1.0,2.0\n2,1,1.0,2.0\n1,1,1.0,2.0\n", 4,
+                  "frame 1 of agent 1 goes backwards (its previous row, line 3, has frame 2)"),
+    "header only": ("frame,agent,x,y\n", None, "file has no data rows"),
+    "empty": ("", None, "file is empty"),
+}
+
+
+@pytest.mark.parametrize("case", list(CSV_CASES))
+def test_bad_csv(case, tmp_path):
+    text, line, expected = CSV_CASES[case]
+    p = tmp_path / "walk.csv"
+    p.write_text(text)
+    opts = table.Options(name="w", frame="frame", agent="agent", x="x", y="y", units="m",
+                         dt=0.1, history=1, future=1)
+    with pytest.raises(PrepareError) as e:
+        table.prepare([p], tmp_path / "out", opts, progress=False)
+    msg = str(e.value)
+    if case == "non-numeric":
+        line = 5
+    prefix = f"{p}:{line}: " if line is not None else f"{p}: "
+    assert msg.startswith(prefix) and expected in msg, msg
+    assert not (tmp_path / "out").exists()
+
+
+def test_good_csv_and_options(tmp_path):
+    p = tmp_path / "walk.csv"
+    p.write_text(CSV_GOOD)
+    opts = table.Options(name="w", frame="frame", agent="agent", x="x", y="y", units="ft",
+                         dt=0.1, history=1, future=1, val_frac=0.0, test_frac=0.0)
+    m = table.prepare([p], tmp_path, opts, progress=False)
+    assert m["splits"]["train"]["scenes"] == 1
+    c = load(tmp_path / "w", "train")
+    assert c["x"][:, 1].tolist() == [np.float32(1.5 * 0.3048), np.float32(3.5 * 0.3048)]
+    assert table.prepare([p], tmp_path, opts, progress=False)["skipped"] is True
+    for bad, msg in [
+        (replace(opts, split="leave-one-out"), "needs --test-source"),
+        (replace(opts, split="leave-one-out", test_source="nope"), "is not one of the sources"),
+        (replace(opts, x="0"), "missing required column 0"),
+        (replace(opts, units="yd"), "--units must be m or ft"),
+        (replace(opts, history=0), "--history must be >= 1"),
+        (replace(opts, name="a/b"), "--name must be a plain folder name"),
+    ]:
+        with pytest.raises(PrepareError, match=msg):
+            table.prepare([p], tmp_path / "x", bad, progress=False)
+    with pytest.raises(PrepareError, match="this file has no header"):
+        table.prepare([p.rename(tmp_path / "walk.txt")], tmp_path / "x",
+                      replace(opts, frame="frame"), progress=False)
+
+
+# ------------------------------------------------------------------ CLI
+def test_cli_prepares_eth_ucy(eth_files, eth_prepared, tmp_path):
+    script = Path(sys.executable).with_name("grip")
+    cmd = [str(script)] if script.is_file() else [sys.executable, "-m", "grip_lightning.cli"]
+    r = subprocess.run(
+        [*cmd, "prepare", "table", "--raw", *map(str, eth_files), "--out", str(tmp_path),
+         "--name", "eth_ucy", "--frame", "0", "--agent", "1", "--x", "2", "--y", "3",
+         "--units", "m", "--dt", "0.4", "--history", "8", "--future", "12", "--split",
+         "leave-one-out", "--test-source", "biwi_eth", "--quiet"],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert lines[0].startswith(f"{tmp_path / 'eth_ucy'}: written in ")
+    m = manifest_of(eth_prepared)
+    for split, line in zip(SPLITS, lines[1:], strict=True):
+        assert line.split()[:3] == [split, str(m["splits"][split]["scenes"]), "scenes"]
+    assert snapshot(tmp_path / "eth_ucy") == snapshot(eth_prepared)
+
+
+def test_cli_default_type_and_bad_file(eth_files, tmp_path, capsys):
+    from grip_lightning.cli import main
+
+    p, _ = _text(tmp_path, eth_files)
+    argv = [*ARGV, "--raw", str(p), "--out", str(tmp_path / "out")]
+    assert main([*argv, "--default-type", "3"]) == 0
+    assert "written in" in capsys.readouterr().out
+    assert set(load(tmp_path / "out" / "small", "train")["agent_type"]) == {3}
+    p2, line = _text(tmp_path / "out", eth_files, _field(12, 2, "x"))
+    assert main([*ARGV, "--raw", str(p2), "--out", str(tmp_path / "o2")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"grip: error: {p2}:12: column 2 is not a number: 'x' (expected a finite number)"
