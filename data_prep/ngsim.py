@@ -76,7 +76,7 @@ from data_prep.table import (
     Col,
     check_files,
     check_tracks,
-    common_root,
+    describe,
     file_kind,
     frame_ranges_manifest,
     grid_of,
@@ -311,7 +311,7 @@ def prepare(
     opts.check()
     paths = check_files([raw] if isinstance(raw, (str, Path)) else raw)
     bases = source_names(paths)
-    sources = output.describe_sources(paths, common_root(paths))
+    sources = describe(paths)
     fp = output.fingerprint(DATASET, asdict(opts), sources)
     folder = Path(out) / DATASET
     if not force and output.up_to_date(folder, fp):

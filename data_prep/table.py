@@ -11,7 +11,8 @@ grid ``first frame + k * frame_step`` are dropped (downsampling) and counted in 
 
 Scenes: a window of history + future steps starts every ``stride`` steps; it needs at least
 one agent at its last observed step and holds every agent present in any of its steps
-(no spatial filter); scored = present at the last observed step.
+(no spatial filter); scored = present at the last observed step. agent_type comes from the
+``type`` column, else ``default_type`` (1); heading is NaN (not read).
 
 Splits (the frame range of each source, first..last frame id, inclusive):
 ``time``: per source, the first 1 - val - test of the range is train, then val, then test;
@@ -120,7 +121,8 @@ def source_names(paths: Sequence[Path]) -> list[str]:
     names = [stem(p) for p in paths]
     if len(set(names)) < len(names):
         root = common_root(paths)
-        names = [(p.absolute().parent.relative_to(root) / stem(p)).as_posix() for p in paths]
+        names = [(Path(os.path.abspath(p)).parent.relative_to(root) / stem(p)).as_posix()
+                 for p in paths]
     if len(set(names)) < len(names):
         dup = next(n for n in names if names.count(n) > 1)
         raise PrepareError(paths[names.index(dup)], f"given twice (source {dup!r})")
@@ -129,7 +131,13 @@ def source_names(paths: Sequence[Path]) -> list[str]:
 
 def common_root(paths: Sequence[Path]) -> Path:
     """The deepest folder holding all ``paths`` (manifest source names are relative to it)."""
-    return Path(os.path.commonpath([str(p.absolute().parent) for p in paths]))
+    return Path(os.path.commonpath([os.path.dirname(os.path.abspath(p)) for p in paths]))
+
+
+def describe(paths: Sequence[Path]) -> list[dict[str, Any]]:
+    """:func:`data_prep.output.describe_sources` of files given by any (relative) paths."""
+    absolute = [Path(os.path.abspath(p)) for p in paths]
+    return output.describe_sources(absolute, common_root(paths))
 
 
 def check_files(paths: Sequence[str | Path]) -> list[Path]:
@@ -664,7 +672,7 @@ def prepare(
     paths = check_files([raw] if isinstance(raw, (str, Path)) else raw)
     names = source_names(paths)
     plan = fraction_plan(names, opts)
-    sources = output.describe_sources(paths, common_root(paths))
+    sources = describe(paths)
     fp = output.fingerprint(f"table:{opts.name}", asdict(opts), sources)
     folder = Path(out) / opts.name
     if not force and output.up_to_date(folder, fp):

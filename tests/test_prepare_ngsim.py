@@ -377,6 +377,13 @@ def test_two_periods_in_one_file_and_several_files(tmp_path):
     assert [s["name"] for s in m["sources"]] == ["both.txt", "other.txt"]
     c = load(tmp_path / "out" / "ngsim", "train")
     assert set(c["source"]) == {"both.p1", "both.p2", "other"}
+    # without Global_Time the periods cannot be told apart: the reused ids then collide
+    both = sorted(p1 + p2, key=lambda r: int(r[0]))
+    header = [h for h in CSV_HEADER if h != "global_time"]
+    path = write_csv(tmp_path / "no_time.csv", [r[:3] + r[4:] for r in both], header)
+    with pytest.raises(PrepareError, match=r"no_time.csv:\d+: frame \d+ of vehicle 1 goes "
+                       "backwards"):
+        ngsim.prepare(path, tmp_path / "out2", progress=False)
 
 
 def test_running_twice_is_a_no_op(synth, tmp_path, capsys):

@@ -89,16 +89,17 @@ def scenes_of(c: dict) -> dict[tuple[str, int], tuple[set, set]]:
 
 
 def check_positions(c: dict, raw: dict[str, dict], step: int) -> None:
-    n = len(c["agent_id"])
-    ex = np.full((n, STEPS, 2), np.nan)
-    ev = np.zeros((n, STEPS), dtype=bool)
+    """Every valid step is the raw row at start + step * t; invalid steps have none."""
+    n, steps = c["valid"].shape
+    ex = np.full((n, steps, 2), np.nan)
+    ev = np.zeros((n, steps), dtype=bool)
     for i, (src, sf, a) in enumerate(zip(c["source"], c["start_frame"], c["agent_id"],
                                          strict=True)):
-        for t in range(c["valid"].shape[1]):
+        for t in range(steps):
             r = raw[src].get(sf + step * t, {}).get(a)
             if r is not None:
                 ex[i, t], ev[i, t] = r, True
-    assert (c["valid"] == ev[:, : c["valid"].shape[1]]).all()
+    assert (c["valid"] == ev).all()
     for k, name in enumerate(("x", "y")):
         assert np.isnan(c[name][~ev]).all()
         assert (c[name][ev] == ex[..., k][ev].astype(np.float32)).all(), name
@@ -215,9 +216,12 @@ def test_parquet_and_csv_inputs_read_like_the_text(eth_files, tmp_path):
                       progress=False)
     assert a["splits"] == b["splits"] == c["splits"]
     for split in SPLITS:
-        ta = pq.read_table(tmp_path / "a" / "two" / f"{split}.parquet")
+        ta = load(tmp_path / "a" / "two", split)
         for other in ("b", "c"):
-            assert pq.read_table(tmp_path / other / "two" / f"{split}.parquet").equals(ta)
+            tb = load(tmp_path / other / "two", split)
+            assert ta.keys() == tb.keys()
+            for k, v in ta.items():
+                assert np.array_equal(v, tb[k], equal_nan=k in ("x", "y")), (other, split, k)
 
 
 def test_explicit_frame_step_downsamples(eth_files, eth_raw, tmp_path):
@@ -258,13 +262,8 @@ def test_us101_csv_through_the_generic_reader(tmp_path):
                 float(row["local_x(m)"]), float(row["local_y(m)"]))
     c = load(tmp_path / "us101", "test")
     assert len(c["agent_id"]) > 100
-    global STEPS, H  # noqa: PLW0603 - check_positions reads the window length
-    saved = STEPS, H
-    STEPS, H = 20, 10
-    try:
-        check_positions(c, {"us101_subset": raw}, 1)
-    finally:
-        STEPS, H = saved
+    assert c["valid"].shape[1] == 20
+    check_positions(c, {"us101_subset": raw}, 1)
     with pytest.raises(PrepareError, match=r"us101_subset.csv.gz:1: column local_x\(m\) says m "
                        r"but --units is ft"):
         table.prepare(SUBSET, tmp_path / "ft", replace(opts, units="ft"), progress=False)
@@ -379,7 +378,7 @@ CSV_GOOD = "frame,agent,x,y\n0,1,1.0,2.0\n0,2,3.0,4.0\n1,1,1.5,2.0\n1,2,3.5,4.0\
 CSV_CASES = {
     "missing column": ("frame,agent,x,Y_pos\n0,1,1.0,2.0\n", 1,
                        "missing required column y (the header has frame, agent, x, Y_pos)"),
-    "non-numeric": (CSV_GOOD.replace("3.5", "3,5x"), None, "expected 4 comma-separated "
+    "extra field": (CSV_GOOD.replace("3.5", "3,5x"), 5, "expected 4 comma-separated "
                     "fields (as in the header), got 5"),
     "text value": (CSV_GOOD.replace("3.5", "3.5m"), 5, "column x is not a number: '3.5m'"),
     "nan": (CSV_GOOD.replace("1.5", "NaN"), 4, "column x is NaN or infinite: 'NaN'"),
@@ -403,8 +402,6 @@ def test_bad_csv(case, tmp_path):
     with pytest.raises(PrepareError) as e:
         table.prepare([p], tmp_path / "out", opts, progress=False)
     msg = str(e.value)
-    if case == "non-numeric":
-        line = 5
     prefix = f"{p}:{line}: " if line is not None else f"{p}: "
     assert msg.startswith(prefix) and expected in msg, msg
     assert not (tmp_path / "out").exists()
@@ -463,7 +460,8 @@ def test_cli_default_type_and_bad_file(eth_files, tmp_path, capsys):
     assert main([*argv, "--default-type", "3"]) == 0
     assert "written in" in capsys.readouterr().out
     assert set(load(tmp_path / "out" / "small", "train")["agent_type"]) == {3}
-    p2, line = _text(tmp_path / "out", eth_files, _field(12, 2, "x"))
+    (tmp_path / "bad").mkdir()
+    p2, _ = _text(tmp_path / "bad", eth_files, _field(12, 2, "x"))
     assert main([*ARGV, "--raw", str(p2), "--out", str(tmp_path / "o2")]) == 2
     err = capsys.readouterr().err.strip()
     assert err == f"grip: error: {p2}:12: column 2 is not a number: 'x' (expected a finite number)"

@@ -1,0 +1,80 @@
+"""NGSIM through the training stack: 15 + 25 steps end to end, centre-only scoring, RMSE at
+whole seconds (nothing in the model or metrics assumes 6 + 6 steps)."""
+
+from __future__ import annotations
+
+import csv
+import os
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from data_prep import ngsim
+from grip_lightning.data.contract import ContractError, score_centers
+from grip_lightning.data.datamodule import ScenesDataModule
+from grip_lightning.module import rmse_at_seconds
+
+ROOT = Path(__file__).resolve().parents[1]
+SUBSET = ROOT.parent / "shared" / "data" / "ngsim_us101_subset" / "us101_subset.csv.gz"
+
+
+@pytest.fixture(scope="module")
+def ngsim_dir(tmp_path_factory) -> Path:
+    if not SUBSET.is_file():
+        if os.environ.get("CI"):
+            pytest.fail(f"CI: NGSIM subset missing at {SUBSET}")
+        pytest.skip(f"NGSIM subset not found at {SUBSET}")
+    out = tmp_path_factory.mktemp("ngsim")
+    ngsim.prepare([SUBSET], out, progress=False)
+    return out / "ngsim"
+
+
+def test_rmse_at_seconds():
+    steps = [float(i) for i in range(1, 26)]
+    assert rmse_at_seconds(steps, 0.2) == {1: 5.0, 2: 10.0, 3: 15.0, 4: 20.0, 5: 25.0}
+    assert rmse_at_seconds([1.0, 2.0, 3.0, 4.0, 5.0, 6.0], 0.5) == {1: 2.0, 2: 4.0, 3: 6.0}
+    assert rmse_at_seconds([1.0] * 12, 0.4) == {2: 1.0, 4: 1.0}
+    assert rmse_at_seconds([1.0], None) == {}
+
+
+def test_centre_scoring_counts_one_agent_per_scene(ngsim_dir):
+    dm = ScenesDataModule(str(ngsim_dir), score_on="center", max_agents=32)
+    test = dm.arrays("test")
+    per_scene = np.add.reduceat(test.scored.astype(int), test.offsets[:-1])
+    assert (per_scene == 1).all()
+    assert test.scored[test.offsets[:-1]].all()  # the centre sits in slot 0
+    train = dm.arrays("train")  # training keeps every scored agent
+    assert train.scored.sum() > train.num_scenes
+    with pytest.raises(ContractError, match="no centre agents"):
+        score_centers(replace(test, center=None))
+
+
+def test_ngsim_fit_and_test_print_rmse_by_second(ngsim_dir, tmp_path):
+    cfg = yaml.safe_load((ROOT / "configs" / "ngsim_grip_pp.yaml").read_text())
+    cfg["data"]["data_dir"] = str(ngsim_dir)
+    cfg["run"].update(dir=str(tmp_path / "runs"), wandb=False)
+    cfg["trainer"].update(max_epochs=1, limit_train_batches=3, limit_val_batches=1,
+                          accelerator="cpu", enable_progress_bar=False)
+    cfg["model"]["net"]["init_args"].update(hidden_channels=8, num_seq2seq=1)
+    path = tmp_path / "ngsim.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    env = {**os.environ, "WANDB_MODE": "offline"}
+    r = subprocess.run([sys.executable, "-m", "grip_lightning.cli", "fit", "--config", str(path),
+                        "--run.test_after_fit", "true"], capture_output=True, text=True,
+                       env=env, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "test RMSE (m) at 1 s=" in r.stdout and "5 s=" in r.stdout
+    ckpt = tmp_path / "runs" / "ngsim_grip_pp" / "checkpoints" / "last.ckpt"
+    r = subprocess.run([sys.executable, "-m", "grip_lightning.cli", "test", "--config", str(path),
+                        "--ckpt_path", str(ckpt), "--data.score_on", "center"],
+                       capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    with open(tmp_path / "runs" / "ngsim_grip_pp" / "metrics.csv", newline="") as f:
+        rows = [row for row in csv.DictReader(f) if row.get("test/rmse_5s")]
+    assert len(rows) == 2  # all agents, then centres only
+    assert rows[0]["test/rmse_t25"] and rows[0]["test/rmse_5s"] == rows[0]["test/rmse_t25"]
