@@ -7,17 +7,19 @@ base_config: configs/apolloscape_grip_pp.yaml
 objective:
   metric: val/wsade        # best epoch of the trial
   direction: minimize
-epochs: 4                  # per trial (the base config's cosine schedule spans these)
-n_trials: 16               # finished trials (complete + pruned + failed) over all workers
+epochs: 3                  # per trial (the base config's cosine schedule spans these)
+n_trials: 12               # finished trials (complete + pruned + failed) over all workers
 sampler:
   name: tpe                # tpe | random | grid
   seed: 0
-  n_startup_trials: 6      # random trials before TPE models the space
+  n_startup_trials: 5      # random trials before TPE models the space
 pruner:
   name: median             # median | threshold | none
-  n_startup_trials: 4      # trials before any pruning
+  n_startup_trials: 3      # trials before any pruning
   n_warmup_steps: 1        # epochs (0-based) before a trial can be pruned
-fit_args: ["--run.wandb=false"]   # extra grip fit options for every trial
+# extra grip fit options for every trial: half an epoch of batches keeps 12 trials of a
+# 2-core CPU under ~15 min (a screening sweep; rerun the best with the full schedule)
+fit_args: ["--run.wandb=false", "--trainer.limit_train_batches=0.5"]
 space:
   data.d_close:                    # metres; 0 = no neighbours (the paper's ablation)
     type: categorical

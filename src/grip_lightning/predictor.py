@@ -122,10 +122,11 @@ class Predictor:
         g = self.graph
         return SceneCollator(arrays, g.d_close, g.hops, g.graph_norm, g.alpha, g.max_agents)
 
-    @torch.no_grad()
     def predict_batch(self, batch: SceneBatch) -> Tensor:
         """(B, N, future, 2) positions in the batch's scene frame."""
-        return self.net(batch.hist_pos, batch.hist_valid, batch.adjacency, batch.agent_mask)
+        with torch.inference_mode():  # cheaper dispatch than no_grad
+            out = self.net(batch.hist_pos, batch.hist_valid, batch.adjacency, batch.agent_mask)
+        return out.clone()  # a normal tensor: callers may use it with autograd code
 
     def iter_split(self, arrays: SceneArrays, batch_size: int = 128) -> Iterator[SplitPrediction]:
         """Every scene of ``arrays`` in order, ``batch_size`` scenes at a time."""

@@ -281,15 +281,34 @@ def make_storage(url: str, heartbeat_s: int = 30) -> Any:
     raise AssertionError("unreachable")
 
 
+def _trial_seeded(cls: type, seed: int) -> type:
+    """``cls`` with its random state reseeded from (seed, trial number) before each trial.
+
+    One seeded RNG per process would make parallel workers draw the same values for their
+    first trials; seeding by trial number keeps workers apart and a study reproducible.
+    """
+    from optuna.samplers._lazy_random_state import LazyRandomState
+
+    class TrialSeeded(cls):  # type: ignore[misc, valid-type]
+        def before_trial(self, study: Any, trial: Any) -> None:
+            for obj in (self, getattr(self, "_random_sampler", None)):
+                if obj is not None and hasattr(obj, "_rng"):
+                    obj._rng = LazyRandomState(seed * 1_000_003 + trial.number)
+            super().before_trial(study, trial)
+
+    TrialSeeded.__name__ = cls.__name__
+    return TrialSeeded
+
+
 def _sampler(spec: SweepSpec) -> Any:
     import optuna
 
-    name, seed = spec.sampler.get("name", "tpe"), spec.sampler.get("seed", 0)
+    name, seed = spec.sampler.get("name", "tpe"), int(spec.sampler.get("seed", 0))
     if name == "grid":
         return optuna.samplers.GridSampler({p.path: p.choices for p in spec.params}, seed=seed)
     if name == "random":
-        return optuna.samplers.RandomSampler(seed=seed)
-    return optuna.samplers.TPESampler(
+        return _trial_seeded(optuna.samplers.RandomSampler, seed)(seed=seed)
+    return _trial_seeded(optuna.samplers.TPESampler, seed)(
         seed=seed, n_startup_trials=int(spec.sampler.get("n_startup_trials", 5))
     )
 
@@ -453,6 +472,8 @@ def run_sweep(spec: SweepSpec, storage: str | None = None, study_name: str | Non
     url = storage or spec.default_storage()
     name = study_name or spec.study
     optuna.logging.set_verbosity(optuna.logging.ERROR)  # trials print their own lines
+    import lightning.pytorch  # noqa: F401  (sets its loggers to INFO on import: quiet them after)
+
     logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
     logging.getLogger("lightning.fabric").setLevel(logging.WARNING)
     study = open_study(spec, url, name)

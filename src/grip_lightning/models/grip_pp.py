@@ -35,7 +35,7 @@ and tested against), at a fraction of the per-op overhead that dominates small R
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
@@ -351,6 +351,32 @@ class _StackedRNN:
         return _gru_cell(gi, gh, self.b_hn, h), c
 
 
+def _stacked_weights(nets: list[Seq2Seq], layers: int, lstm: bool) -> tuple[Any, ...]:
+    """Stacked encoder/decoder/head weights of ``nets``; cached while no gradient is tracked.
+
+    Stacking is ~30 small ops per forward: noticeable at batch 1. With gradients enabled the
+    stacks must be rebuilt each call (they are part of the autograd graph); without, they
+    are reused until any parameter changes (its ``_version``) or moves.
+    """
+    params = [p for net in nets for p in net.parameters()]
+    exporting = getattr(torch.compiler, "is_exporting", lambda: False)()
+    cacheable = not (torch.is_grad_enabled() or torch.jit.is_tracing() or exporting
+                     or torch.compiler.is_compiling())
+    key = (tuple(id(p) for p in params), tuple(p._version for p in params),
+           params[0].device, params[0].dtype) if cacheable else None
+    cached = getattr(nets[0], "_stack_cache", None)
+    if key is not None and cached is not None and cached[0] == key:
+        return cached[1]
+    enc = [_StackedRNN([net.encoder for net in nets], k, lstm) for k in range(layers)]
+    dec = [_StackedRNN([net.decoder for net in nets], k, lstm) for k in range(layers)]
+    head_w = torch.stack([net.head.weight for net in nets]).mT  # (S, H, 2)
+    head_b = torch.stack([net.head.bias for net in nets])[:, None]
+    out = (enc, dec, head_w, head_b)
+    if key is not None:
+        object.__setattr__(nets[0], "_stack_cache", (key, out))
+    return out
+
+
 def fused_seq2seq(nets: list[Seq2Seq], feat: Tensor, start: Tensor, future: int) -> Tensor:
     """Average of ``net(feat, start, future)`` over ``nets``, computed for all nets at once.
 
@@ -362,8 +388,7 @@ def fused_seq2seq(nets: list[Seq2Seq], feat: Tensor, start: Tensor, future: int)
     first = nets[0]
     lstm, residual = first.lstm, first.decoder_residual
     layers, hid = first.encoder.num_layers, first.encoder.hidden_size
-    enc = [_StackedRNN([net.encoder for net in nets], k, lstm) for k in range(layers)]
-    dec = [_StackedRNN([net.decoder for net in nets], k, lstm) for k in range(layers)]
+    enc, dec, head_w, head_b = _stacked_weights(nets, layers, lstm)
 
     # encoder, layer by layer: input projections for all steps in one (b)mm, laid out
     # (S, T, M, G*H) so that each step's slice is a contiguous block per net
@@ -390,8 +415,6 @@ def fused_seq2seq(nets: list[Seq2Seq], feat: Tensor, start: Tensor, future: int)
         cs.append(c)
 
     # decoder, autoregressive, all layers per step
-    head_w = torch.stack([net.head.weight for net in nets]).mT  # (S, H, 2)
-    head_b = torch.stack([net.head.bias for net in nets])[:, None]
     prev = start.unsqueeze(0).expand(s, m, 2)
     preds = []
     for _ in range(future):
