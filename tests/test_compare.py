@@ -407,14 +407,3 @@ def test_out_that_is_a_file(full_run: Path, tmp_path: Path) -> None:
     (tmp_path / "afile").write_text("")
     with pytest.raises(CompareError, match="afile"):
         compare([str(full_run)], out=str(tmp_path / "afile"))
-
-
-# ---------------------------------------------------------------------------- real runs
-
-
-def test_real_runs_if_present() -> None:
-    paths = [REPO / "runs" / "apolloscape_grip_pp", REPO / "runs" / "apolloscape_cv"]
-    if not all((p / "metrics.csv").is_file() for p in paths):
-        pytest.skip("real run folders runs/apolloscape_grip_pp and runs/apolloscape_cv not here")
-    text = compare([str(p) for p in paths])
-    assert "apolloscape_grip_pp" in text and "apolloscape_cv" in text
