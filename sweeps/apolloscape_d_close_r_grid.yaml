@@ -12,7 +12,6 @@ sampler:
   seed: 0
 pruner:
   name: none
-fit_args: ["--run.wandb=false"]
 space:
   data.d_close: {type: categorical, choices: [0.0, 10.0]}
   model.net.init_args.r: {type: categorical, choices: [4, 30]}

@@ -19,7 +19,7 @@ pruner:
   n_warmup_steps: 1        # epochs (0-based) before a trial can be pruned
 # extra grip fit options for every trial: half an epoch of batches keeps 12 trials of a
 # 2-core CPU under ~15 min (a screening sweep; rerun the best with the full schedule)
-fit_args: ["--run.wandb=false", "--trainer.limit_train_batches=0.5"]
+fit_args: ["--trainer.limit_train_batches=0.5"]
 space:
   data.d_close:                    # metres; 0 = no neighbours (the paper's ablation)
     type: categorical

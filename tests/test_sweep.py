@@ -135,6 +135,20 @@ def test_trials_are_runs_failures_do_not_stop_and_report(tmp_path, prepared_apol
     assert len(again.trials) == 3
 
 
+def test_each_trial_logs_its_own_wandb_run(tmp_path, prepared_apollo, monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    fit = [a for a in TINY_FIT if a != "--run.wandb=false"]
+    path = write_sweep(tmp_path, prepared_apollo, n_trials=2, epochs=1, fit_args=fit,
+                       sampler={"name": "grid"},
+                       space={"model.net.init_args.r": {"type": "categorical",
+                                                        "choices": [2, 4]}})
+    study = sw.run_sweep(sw.load_spec(path))
+    assert [t.state.name for t in study.trials] == ["COMPLETE", "COMPLETE"]
+    for t in study.trials:
+        runs = list((Path(t.user_attrs["run_dir"]) / "wandb").glob("offline-run-*"))
+        assert len(runs) == 1 and runs[0].name.endswith(f"trial_{t.number:04d}")
+
+
 def test_pruned_trials_are_recorded(tmp_path, prepared_apollo):
     path = write_sweep(tmp_path, prepared_apollo, n_trials=1, epochs=3,
                        pruner={"name": "threshold", "upper": 0.001})

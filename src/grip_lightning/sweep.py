@@ -436,6 +436,8 @@ def _objective(spec: SweepSpec, study_name: str, storage: str) -> Any:
         except (Exception, SystemExit) as e:  # LightningCLI exits on a bad argument value
             print(f"  failed: {type(e).__name__}: {str(e).splitlines()[:1]}", flush=True)
             raise RuntimeError(f"trial {trial.number} failed: {e}") from None
+        finally:
+            _finish_wandb()  # else the next trial's logger would reuse this trial's wandb run
         finite = [v for v in track.values if math.isfinite(v)]
         if not finite:
             raise RuntimeError(f"trial {trial.number}: no finite {spec.metric} was logged")
@@ -445,6 +447,12 @@ def _objective(spec: SweepSpec, study_name: str, storage: str) -> Any:
         return best
 
     return objective
+
+
+def _finish_wandb() -> None:
+    wandb = sys.modules.get("wandb")
+    if wandb is not None and getattr(wandb, "run", None) is not None:
+        wandb.finish()
 
 
 def _fmt(v: Any) -> str:
