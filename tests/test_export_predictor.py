@@ -124,3 +124,35 @@ def test_bench_helpers(prepared_apollo):
 def test_exported_file_missing(tmp_path):
     with pytest.raises(FileNotFoundError, match="exported model not found"):
         Predictor.from_exported(Path(tmp_path) / "nope.onnx")
+
+
+def test_stacked_weight_cache_never_serves_stale_weights(prepared_apollo):
+    torch.manual_seed(1)
+    net = GripPP(hidden_channels=8, r=2, num_seq2seq=2, num_blocks=1).eval()
+    batch = Predictor(net).collator(load_split(prepared_apollo, "test"))(list(range(3)))
+    args = (batch.hist_pos, batch.hist_valid, batch.adjacency, batch.agent_mask)
+    with torch.no_grad():
+        net(*args)  # fills the cache
+        net.train()
+        for p in net.parameters():
+            p.data.add_(0.1)  # bypasses the version counter, as fused optimizers do
+        net.eval()
+        got = net(*args)
+        fresh = GripPP(hidden_channels=8, r=2, num_seq2seq=2, num_blocks=1).eval()
+        fresh.load_state_dict(net.state_dict())
+        torch.testing.assert_close(got, fresh(*args))
+
+
+def test_failed_export_keeps_the_earlier_file(small_predictor, prepared_apollo, tmp_path,
+                                             monkeypatch):
+    import grip_lightning.export as ex
+
+    test = load_split(prepared_apollo, "test")
+    good = tmp_path / "m.ts"
+    export(small_predictor, "torchscript", good, test)
+    before = good.read_bytes()
+    monkeypatch.setattr(ex, "_check", lambda *a: float("nan"))
+    with pytest.raises(ExportError, match="differs from PyTorch"):
+        export(small_predictor, "torchscript", good, test)
+    assert good.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["m.ts"]

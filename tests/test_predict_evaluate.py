@@ -320,3 +320,34 @@ def test_cli_predict_export_evaluate_plot(tmp_path, prepared_apollo, grip_ckpt):
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "figs" / "err.png").stat().st_size > 10_000
     assert "constant_velocity:" in r.stdout and "tiny:" in r.stdout
+
+
+def test_parquet_predictions_are_checked(tmp_path, test_split, exported):
+    rows = Predictor.from_model("constant_velocity", 6, F).predict_split(test_split)
+    as32 = rows.with_columns(pl.col("x").cast(pl.Float32), pl.col("y").cast(pl.Float32))
+    as32.write_parquet(tmp_path / "p32.parquet")
+    assert evaluate_files(tmp_path / "p32.parquet", *exported).metrics["wsade"] > 0
+    pl.concat([rows.head(1), rows]).write_parquet(tmp_path / "dup.parquet")
+    with pytest.raises(PrepareError, match=r"dup\.parquet:2: object \d+ listed twice"):
+        evaluate_files(tmp_path / "dup.parquet", *exported)
+    rows.with_columns(pl.lit(float("nan")).alias("x")).write_parquet(tmp_path / "nan.parquet")
+    with pytest.raises(PrepareError, match="finite"):
+        evaluate_files(tmp_path / "nan.parquet", *exported)
+
+
+def test_outputs_honour_the_umask_and_zero_scored_scenes_are_refused(tmp_path, test_split):
+    import os
+    from dataclasses import replace
+
+    from grip_lightning.data.contract import ContractError
+
+    path = write_submission(Predictor.from_model("constant_velocity", 6, F)
+                            .predict_split(test_split), tmp_path / "s.txt")
+    umask = os.umask(0)
+    os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask
+    lo, hi = test_split.offsets[0], test_split.offsets[1]
+    scored = test_split.scored.copy()
+    scored[lo:hi] = False
+    with pytest.raises(ContractError, match="has no scored agent"):
+        check_submission(path, replace(test_split, scored=scored))

@@ -260,3 +260,20 @@ def test_unreachable_storage_is_one_line(tmp_path):
     path = write_sweep(tmp_path, tmp_path)
     with pytest.raises(sw.SweepError, match=r"storage 'postgresql\+psycopg2://.*OperationalError"):
         sw.open_study(sw.load_spec(path), "postgresql+psycopg2://nobody@127.0.0.1:1/none")
+
+
+def test_large_seeds_and_null_choices(tmp_path):
+    import optuna
+
+    path = write_sweep(tmp_path, tmp_path, sampler={"name": "tpe", "seed": 12345})
+    spec = sw.load_spec(path)
+    study = optuna.create_study(sampler=sw._sampler(spec))
+    trial = study.ask()  # before_trial reseeds: must stay inside 0..2**32-1
+    assert sw.suggest(trial, spec.params[0]) in (0.0, 10.0)
+    argv = sw.trial_argv(spec, "tiny", 0, {"trainer.max_time": None, "data.seed": 3,
+                                            "model.loss": "wsade"}, "sqlite://")
+    assert "--trainer.max_time=null" in argv and "--data.seed=3" in argv
+    assert "--model.loss=wsade" in argv
+    bad = write_sweep(tmp_path, tmp_path, name="b.yaml", sampler={"name": "tpe", "seed": -1})
+    with pytest.raises(sw.SweepError, match="seed must be a non-negative integer"):
+        sw.load_spec(bad)

@@ -76,11 +76,23 @@ def _read_predictions(path: Path) -> FrameFile:
                                "(expected the Parquet written by grip predict)")
         rows = df.select(
             pl.int_range(1, df.height + 1, dtype=pl.Int64).alias("line"),
-            "frame_id", pl.col("agent_id").alias("object_id"),
-            pl.col("agent_type").cast(pl.Int64).alias("object_type"), "x", "y",
+            pl.col("frame_id").cast(pl.Int64), pl.col("agent_id").cast(pl.Int64).alias("object_id"),
+            pl.col("agent_type").cast(pl.Int64).alias("object_type"),
+            pl.col("x").cast(pl.Float64), pl.col("y").cast(pl.Float64),
         ).with_columns(
             (pl.col("frame_id").diff().fill_null(0) != 0).cum_sum().cast(pl.Int64).alias("run")
         )
+        bad = rows.filter(~(pl.col("x").is_finite() & pl.col("y").is_finite()))
+        if bad.height:
+            raise PrepareError(path, "x/y must be finite numbers", int(bad["line"][0]))
+        dup = rows.select(pl.struct("run", "object_id").is_duplicated().alias("d"))["d"]
+        if dup.any():
+            i = int(dup.arg_max())
+            same = rows.filter((pl.col("run") == rows["run"][i])
+                               & (pl.col("object_id") == rows["object_id"][i]))["line"]
+            raise PrepareError(path, f"object {rows['object_id'][i]} listed twice in frame "
+                               f"{rows['frame_id'][i]} (also row {int(same[0])}; rows count "
+                               "from 1)", int(same[1]))
         return FrameFile(path, rows)
     return read_frames(path)
 

@@ -9,6 +9,8 @@ built in Python, the network in the exported runtime).
 from __future__ import annotations
 
 import json
+import math
+import os
 import warnings
 from dataclasses import asdict
 from pathlib import Path
@@ -52,7 +54,10 @@ def export(predictor: Predictor, fmt: str, out: str | Path, arrays: SceneArrays,
         raise ExportError("need at least 8 scenes to trace and check the export")
     net = predictor.net.eval()
     example = _inputs(predictor, arrays, list(range(4)))
-    out = Path(out)
+    final = Path(out)
+    # written and checked beside the target, renamed over it only once the check passes:
+    # a failed export never costs an earlier good file
+    out = final.parent / f".{final.stem}.checking{final.suffix}"
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
         if fmt == "torchscript":
@@ -83,8 +88,23 @@ def export(predictor: Predictor, fmt: str, out: str | Path, arrays: SceneArrays,
                 onnx.save(model, str(tmp))
 
             atomic_write(out, save)
-    loaded = Predictor.from_exported(out)
-    # check on different scenes: other scene and agent counts than the example
+    try:
+        worst = _check(predictor, out, arrays)
+    except Exception as e:
+        out.unlink(missing_ok=True)
+        raise ExportError(f"{final}: the exported file does not load or run: "
+                          f"{type(e).__name__}: {e}") from e
+    if not worst <= atol:  # NaN compares False: refused too
+        out.unlink(missing_ok=True)
+        raise ExportError(f"{final}: exported model differs from PyTorch by {worst:.2e} m "
+                          f"(> {atol:.0e}); not written")
+    os.replace(out, final)
+    return {"path": str(final), "bytes": final.stat().st_size, "max_abs_diff_m": worst}
+
+
+def _check(predictor: Predictor, path: Path, arrays: SceneArrays) -> float:
+    """Largest |exported - PyTorch| over real agents of scene sets unlike the trace example."""
+    loaded = Predictor.from_exported(path)
     rng = np.random.default_rng(0)
     worst = 0.0
     for k in (1, 7, 32):
@@ -92,14 +112,14 @@ def export(predictor: Predictor, fmt: str, out: str | Path, arrays: SceneArrays,
                                 replace=False).tolist())
         args = _inputs(predictor, arrays, idx)
         with torch.no_grad():
-            ref = net(*args)
+            ref = predictor.net(*args)
         got = loaded.net(*args)
-        worst = max(worst, float((got - ref).abs().max()))
-    if not worst <= atol:
-        out.unlink(missing_ok=True)
-        raise ExportError(f"{out}: exported model differs from PyTorch by {worst:.2e} m "
-                          f"(> {atol:.0e}); file removed")
-    return {"path": str(out), "bytes": out.stat().st_size, "max_abs_diff_m": worst}
+        diff = (got - ref).abs()[args[3]]  # real slots only
+        d = float(diff.max()) if diff.numel() else 0.0
+        if math.isnan(d) or not torch.isfinite(got[args[3]]).all():
+            return math.inf
+        worst = max(worst, d)
+    return worst
 
 
 class OnnxNet(nn.Module):

@@ -131,7 +131,15 @@ class Predictor:
     def iter_split(self, arrays: SceneArrays, batch_size: int = 128) -> Iterator[SplitPrediction]:
         """Every scene of ``arrays`` in order, ``batch_size`` scenes at a time."""
         self._check_horizon(arrays)
-        collate = self.collator(self.layout(arrays))
+        laid = self.layout(arrays)
+        cap = self.graph.max_agents
+        if cap is not None and len(laid.scored):
+            scored = np.add.reduceat(laid.scored.astype(np.int64), laid.offsets[:-1])
+            if (scored > cap).any():
+                s = int(np.argmax(scored))
+                raise ValueError(f"scene {laid.scene_id[s]} has {scored[s]} agents to predict but "
+                                 f"the model takes max_agents={cap}: they would be dropped")
+        collate = self.collator(laid)
         for lo in range(0, arrays.num_scenes, batch_size):
             idx = np.arange(lo, min(lo + batch_size, arrays.num_scenes))
             batch = collate(idx)

@@ -42,6 +42,9 @@ def atomic_write(path: str | Path, write: Callable[[Path], None]) -> Path:
     os.close(fd)
     try:
         write(Path(tmp))
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would make every output owner-only
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -181,7 +184,10 @@ def read_objects(path: str | Path) -> list[np.ndarray]:
     if not path.is_file():
         raise PrepareError(path, "file not found (expected the scored-objects list)")
     out = []
-    for no, line in enumerate(path.read_text().splitlines(), start=1):
+    lines = path.read_text().splitlines()
+    while lines and not lines[-1].strip():  # trailing blank lines are not sequences
+        lines.pop()
+    for no, line in enumerate(lines, start=1):
         fields = line.split()
         try:
             ids = np.array([int(v) for v in fields], dtype=np.int64)
@@ -226,8 +232,14 @@ def check_submission(path: str | Path, arrays: SceneArrays, future: int = 6) -> 
     if len(ids) != n_frames:
         raise PrepareError(got.path, f"{len(ids)} frames, expected {future} for each of "
                            f"{arrays.num_scenes} sequences = {n_frames}")
-    want_ids = want.group_by("run").agg(pl.col("frame_id").first()).sort("run")["frame_id"]
-    bad = np.flatnonzero(ids != want_ids.to_numpy())
+    per_scene = np.add.reduceat(arrays.scored.astype(np.int64), arrays.offsets[:-1]) \
+        if len(arrays.scored) else np.zeros(arrays.num_scenes, np.int64)
+    if (per_scene == 0).any():
+        s = int(np.flatnonzero(per_scene == 0)[0])
+        raise ContractError(f"scene {arrays.scene_id[s]} has no scored agent: a submission "
+                            "cannot hold a frame for it")
+    want_ids = (arrays.start_frame[:, None] + arrays.history + np.arange(future)).reshape(-1)
+    bad = np.flatnonzero(ids != want_ids)
     if len(bad):
         k = int(bad[0])
         raise PrepareError(got.path, f"frame {ids[k]} where frame {want_ids[k]} was expected "

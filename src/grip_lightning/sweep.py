@@ -15,6 +15,7 @@ mid-trial leaves a RUNNING trial that the next worker on the same host marks FAI
 from __future__ import annotations
 
 import inspect
+import json
 import logging
 import math
 import os
@@ -167,6 +168,9 @@ def load_spec(path: str | Path) -> SweepSpec:
         raise fail("objective.metric", f"metric must be a validation metric (val/...), got "
                    f"{metric!r}")
     sampler = dict(raw.get("sampler", {}) or {"name": "tpe"})
+    seed = sampler.get("seed", 0)
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise fail("sampler.seed", f"sampler seed must be a non-negative integer, got {seed!r}")
     if sampler.get("name", "tpe") not in SAMPLERS:
         raise fail("sampler.name", f"sampler must be one of {list(SAMPLERS)}, got "
                    f"{sampler.get('name')!r}")
@@ -293,7 +297,7 @@ def _trial_seeded(cls: type, seed: int) -> type:
         def before_trial(self, study: Any, trial: Any) -> None:
             for obj in (self, getattr(self, "_random_sampler", None)):
                 if obj is not None and hasattr(obj, "_rng"):
-                    obj._rng = LazyRandomState(seed * 1_000_003 + trial.number)
+                    obj._rng = LazyRandomState((seed * 1_000_003 + trial.number) % 2**32)
             super().before_trial(study, trial)
 
     TrialSeeded.__name__ = cls.__name__
@@ -383,8 +387,8 @@ def trial_argv(spec: SweepSpec, study_name: str, number: int, params: dict[str, 
                storage: str) -> list[str]:
     """The ``grip fit`` command line of one trial (an ordinary run)."""
     argv = ["fit", "--config", str(spec.base_config)]
-    for k, v in params.items():
-        argv.append(f"--{k}={v}")
+    for k, v in params.items():  # JSON for non-strings: null/true/false reach jsonargparse
+        argv.append(f"--{k}={v if isinstance(v, str) else json.dumps(v)}")
     return [*argv, "--trainer.max_epochs", str(spec.epochs),
             "--run.dir", str(spec.runs_dir / study_name), "--run.name", f"trial_{number:04d}",
             "--run.wandb_group", study_name, "--run.test_after_fit", "false",

@@ -363,7 +363,8 @@ def _stacked_weights(nets: list[Seq2Seq], layers: int, lstm: bool) -> tuple[Any,
     cacheable = not (torch.is_grad_enabled() or torch.jit.is_tracing() or exporting
                      or torch.compiler.is_compiling())
     key = (tuple(id(p) for p in params), tuple(p._version for p in params),
-           params[0].device, params[0].dtype) if cacheable else None
+           tuple(p.data_ptr() for p in params), params[0].device, params[0].dtype) \
+        if cacheable else None
     cached = getattr(nets[0], "_stack_cache", None)
     if key is not None and cached is not None and cached[0] == key:
         return cached[1]
@@ -504,6 +505,13 @@ class GripPP(nn.Module):
             Seq2Seq(hidden_channels, 2 * r, rnn_layers, rnn, decoder_residual)
             for _ in range(num_seq2seq)
         )
+
+    def train(self, mode: bool = True) -> GripPP:
+        # drop the inference-time stacked-weight cache: optimizers that update weights
+        # without bumping their version counter (fused Adam, p.data writes) would leave it stale
+        for net in self.seq2seq:
+            net.__dict__.pop("_stack_cache", None)
+        return super().train(mode)
 
     def forward(
         self, hist_pos: Tensor, hist_valid: Tensor, adjacency: Tensor, agent_mask: Tensor
