@@ -388,17 +388,17 @@ def test_out_writes_md_csv_png(full_run: Path, no_test_run: Path, tmp_path: Path
 
 
 def test_atomic_write_keeps_the_old_file(tmp_path: Path) -> None:
-    from grip_lightning.compare import _write_atomic
+    from grip_lightning.atomic import atomic_write
 
     target = tmp_path / "compare.md"
     target.write_text("old")
 
-    def half_then_fail(f) -> None:
-        f.write("half")
+    def half_then_fail(tmp: Path) -> None:
+        tmp.write_text("half")
         raise RuntimeError("disk full")
 
     with pytest.raises(RuntimeError):
-        _write_atomic(target, half_then_fail)
+        atomic_write(target, half_then_fail)
     assert target.read_text() == "old"
     assert os.listdir(tmp_path) == ["compare.md"]
 

@@ -17,8 +17,8 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
+from contract_rows import load_contract_rows
 
 from data_prep import ngsim
 from data_prep.errors import PrepareError
@@ -46,20 +46,7 @@ def read_subset(path: Path) -> dict[int, dict[int, dict[int, tuple[float, float]
     return {k: dict(v) for k, v in out.items()}
 
 
-def load(folder: Path, split: str) -> dict:
-    t = pq.read_table(folder / f"{split}.parquet")
-    n = t.num_rows
-
-    def steps(name):
-        col = t.column(name).combine_chunks()
-        return col.flatten().to_numpy(zero_copy_only=False).reshape(n, col.type.list_size)
-
-    c = {k: t.column(k).to_pylist() for k in
-         ("scene_id", "source", "start_frame", "agent_id", "agent_type", "scored")}
-    c["center"] = t.column("center").to_pylist() if "center" in t.column_names else None
-    for k in ("x", "y", "heading", "valid"):
-        c[k] = steps(k)
-    return c
+load = load_contract_rows
 
 
 def scenes_of(c: dict) -> dict[int, list[int]]:

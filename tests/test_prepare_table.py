@@ -21,6 +21,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from contract_rows import load_contract_rows
 
 from data_prep import table
 from data_prep.errors import PrepareError
@@ -63,19 +64,7 @@ def reference_windows(frames: dict, lo: int, hi: int, step: int = 10, stride: in
     return out
 
 
-def load(folder: Path, split: str) -> dict:
-    t = pq.read_table(folder / f"{split}.parquet")
-    n = t.num_rows
-
-    def steps(name):
-        col = t.column(name).combine_chunks()
-        return col.flatten().to_numpy(zero_copy_only=False).reshape(n, col.type.list_size)
-
-    c = {k: t.column(k).to_pylist() for k in
-         ("scene_id", "source", "start_frame", "agent_id", "agent_type", "scored")}
-    for k in ("x", "y", "valid"):
-        c[k] = steps(k)
-    return c
+load = load_contract_rows
 
 
 def scenes_of(c: dict) -> dict[tuple[str, int], tuple[set, set]]:
@@ -221,7 +210,8 @@ def test_parquet_and_csv_inputs_read_like_the_text(eth_files, tmp_path):
             tb = load(tmp_path / other / "two", split)
             assert ta.keys() == tb.keys()
             for k, v in ta.items():
-                assert np.array_equal(v, tb[k], equal_nan=k in ("x", "y")), (other, split, k)
+                assert np.array_equal(v, tb[k], equal_nan=k in ("x", "y", "heading")), \
+                    (other, split, k)
 
 
 def test_explicit_frame_step_downsamples(eth_files, eth_raw, tmp_path):

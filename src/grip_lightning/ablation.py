@@ -18,8 +18,8 @@ from pathlib import Path
 
 import yaml
 
+from grip_lightning.atomic import atomic_write
 from grip_lightning.compare import read_run
-from grip_lightning.submission import atomic_write
 
 #: epochs per row: ``short`` fits the whole table in under 45 min on a 2-core CPU
 SCHEDULES = {"short": 7, "full": 45}

@@ -100,6 +100,12 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _rebuild_args(p: argparse.ArgumentParser) -> None:
+    """The options every ``grip prepare`` dataset shares."""
+    p.add_argument("--force", action="store_true", help="rebuild even if up to date")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="grip",
@@ -125,8 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
     apo.add_argument("--url", default=os.environ.get("GRIP_APOLLO_URL"),
                      help="base URL of prediction_train.zip / prediction_test.zip "
                      "(default: ApolloScape's; env GRIP_APOLLO_URL)")
-    apo.add_argument("--force", action="store_true", help="rebuild even if up to date")
-    apo.add_argument("--quiet", action="store_true", help="no progress bar")
+    _rebuild_args(apo)
     apo.set_defaults(func=_prepare)
 
     ng = prep_sub.add_parser("ngsim", help="NGSIM I-80 / US-101 (10 Hz -> 5 Hz, 15 + 25 steps, "
@@ -140,8 +145,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "as the raw files)")
     ng.add_argument("--stride-s", type=float, default=5.0,
                     help="seconds between window starts (a multiple of 0.2)")
-    ng.add_argument("--force", action="store_true", help="rebuild even if up to date")
-    ng.add_argument("--quiet", action="store_true", help="no progress bar")
+    _rebuild_args(ng)
     ng.set_defaults(func=_prepare_ngsim)
 
     tb = prep_sub.add_parser("table", help="any trajectory table (CSV, Parquet, whitespace "
@@ -171,8 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
     tb.add_argument("--val-frac", type=float, default=0.1)
     tb.add_argument("--test-frac", type=float, default=0.25)
     tb.add_argument("--stride", type=int, default=1, help="steps between window starts")
-    tb.add_argument("--force", action="store_true", help="rebuild even if up to date")
-    tb.add_argument("--quiet", action="store_true", help="no progress bar")
+    _rebuild_args(tb)
     tb.set_defaults(func=_prepare_table)
 
     bench = sub.add_parser("bench", help="speed benchmarks (prints a table)")

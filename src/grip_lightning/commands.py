@@ -11,16 +11,15 @@ import argparse
 import json
 from pathlib import Path
 
+from grip_lightning.atomic import atomic_write
 from grip_lightning.data.contract import SceneArrays, load_split, read_manifest
 from grip_lightning.predictor import Predictor
-from grip_lightning.submission import atomic_write
 
 
 def load_predictor(args: argparse.Namespace, arrays: SceneArrays) -> Predictor:
     """``--ckpt PATH`` or ``--model NAME`` (a parameter-free baseline)."""
-    if getattr(args, "model", None):
-        return Predictor.from_model(args.model, arrays.history, arrays.steps - arrays.history)
-    return Predictor.load(args.ckpt, arrays.history, arrays.steps - arrays.history)
+    spec = getattr(args, "model", None) or args.ckpt
+    return Predictor.load(spec, arrays.history, arrays.steps - arrays.history)
 
 
 def _split(args: argparse.Namespace) -> SceneArrays:

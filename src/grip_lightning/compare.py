@@ -14,8 +14,7 @@ import io
 import json
 import math
 import os
-import tempfile
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,6 +27,8 @@ import polars as pl  # noqa: E402
 import yaml  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
+
+from grip_lightning.atomic import atomic_write  # noqa: E402
 
 EXPECTED_RUN = "expected a run folder written by grip fit/test"
 BEST_BY = "val/wsade"
@@ -420,28 +421,6 @@ def _csv_text(runs: Sequence[RunSummary]) -> str:
     return buf.getvalue()
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def _write_atomic(path: Path, write: Callable[[Any], None], binary: bool = False) -> None:
-    """``write(file)`` into a temp file beside ``path``, then rename: never a half-written file."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"newline": ""})) as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def compare(paths: Sequence[str | os.PathLike[str]], out: str | None = None) -> str:
     """Read the runs, return both tables as text; with ``out``, also write md, csv and png."""
     if not paths:
@@ -465,10 +444,10 @@ def compare(paths: Sequence[str | os.PathLike[str]], out: str | None = None) -> 
     finally:
         plt.close(fig)
     files = [
-        (out_dir / "compare.md", lambda f: f.write(md), False),
-        (out_dir / "compare.csv", lambda f: f.write(table_csv), False),
-        (out_dir / "val_curves.png", lambda f: f.write(png.getvalue()), True),
+        (out_dir / "compare.md", lambda tmp: tmp.write_text(md)),
+        (out_dir / "compare.csv", lambda tmp: tmp.write_text(table_csv, newline="")),
+        (out_dir / "val_curves.png", lambda tmp: tmp.write_bytes(png.getvalue())),
     ]
-    for target, write, binary in files:
-        _write_atomic(target, write, binary=binary)
-    return text + "\n\n" + "\n".join(f"wrote {target}" for target, _, _ in files)
+    for target, write in files:
+        atomic_write(target, write)
+    return text + "\n\n" + "\n".join(f"wrote {target}" for target, _ in files)

@@ -26,7 +26,7 @@ from grip_lightning.metrics import (
     combine,
 )
 from grip_lightning.predictor import Predictor
-from grip_lightning.submission import FrameFile, read_frames, read_objects
+from grip_lightning.submission import read_frames, read_objects
 
 
 @dataclass
@@ -64,39 +64,6 @@ def evaluate_predictor(
                        "scored_without_ground_truth": no_truth})
 
 
-def _read_predictions(path: Path) -> FrameFile:
-    """A submission text file, or the Parquet ``grip predict`` writes (rows in file order)."""
-    if path.suffix == ".parquet":
-        if not path.is_file():
-            raise PrepareError(path, "file not found")
-        df = pl.read_parquet(path)
-        need = {"frame_id", "agent_id", "agent_type", "x", "y"}
-        if not need <= set(df.columns):
-            raise PrepareError(path, f"missing columns {sorted(need - set(df.columns))} "
-                               "(expected the Parquet written by grip predict)")
-        rows = df.select(
-            pl.int_range(1, df.height + 1, dtype=pl.Int64).alias("line"),
-            pl.col("frame_id").cast(pl.Int64), pl.col("agent_id").cast(pl.Int64).alias("object_id"),
-            pl.col("agent_type").cast(pl.Int64).alias("object_type"),
-            pl.col("x").cast(pl.Float64), pl.col("y").cast(pl.Float64),
-        ).with_columns(
-            (pl.col("frame_id").diff().fill_null(0) != 0).cum_sum().cast(pl.Int64).alias("run")
-        )
-        bad = rows.filter(~(pl.col("x").is_finite() & pl.col("y").is_finite()))
-        if bad.height:
-            raise PrepareError(path, "x/y must be finite numbers", int(bad["line"][0]))
-        dup = rows.select(pl.struct("run", "object_id").is_duplicated().alias("d"))["d"]
-        if dup.any():
-            i = int(dup.arg_max())
-            same = rows.filter((pl.col("run") == rows["run"][i])
-                               & (pl.col("object_id") == rows["object_id"][i]))["line"]
-            raise PrepareError(path, f"object {rows['object_id'][i]} listed twice in frame "
-                               f"{rows['frame_id'][i]} (also row {int(same[0])}; rows count "
-                               "from 1)", int(same[1]))
-        return FrameFile(path, rows)
-    return read_frames(path)
-
-
 def evaluate_files(
     pred_path: str | Path, gt_path: str | Path, objects_path: str | Path, future: int = 6
 ) -> Evaluation:
@@ -115,7 +82,7 @@ def evaluate_files(
             gt.path, f"{gt.num_frames} frames, expected {future} per sequence x {n_seq} "
             f"sequences of {objects_path} = {n_seq * future}",
         )
-    pred = _read_predictions(Path(pred_path))
+    pred = read_frames(pred_path)
     gt_ids, p_ids = gt.frame_ids(), pred.frame_ids()
     if len(p_ids) > len(gt_ids):
         k = len(gt_ids)

@@ -173,7 +173,12 @@ class GripModule(L.LightningModule):
     @classmethod
     def from_checkpoint(cls, path: str | Path, map_location: str = "cpu") -> GripModule:
         """Rebuild from a checkpoint, unpickling nothing but tensors and plain data."""
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+        return cls.from_checkpoint_dict(torch.load(path, map_location=map_location,
+                                                   weights_only=True))
+
+    @classmethod
+    def from_checkpoint_dict(cls, ckpt: dict[str, Any]) -> GripModule:
+        """:meth:`from_checkpoint` for a checkpoint already loaded (weights-only)."""
         hp = dict(ckpt["hyper_parameters"])
         net = build_net(hp.pop("net"))
         module = cls(net=net, **{k: v for k, v in hp.items() if not k.startswith("_")})

@@ -78,7 +78,7 @@ class Predictor:
         if not path.is_file():
             raise FileNotFoundError(f"{path}: checkpoint not found")
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
-        module = GripModule.from_checkpoint(path, map_location=map_location)
+        module = GripModule.from_checkpoint_dict(ckpt)
         graph = GraphOptions.from_hparams(ckpt.get("datamodule_hyper_parameters"))
         run = path.parent.parent.name if path.parent.name == "checkpoints" else path.stem
         return cls(module.net, graph, name=run)

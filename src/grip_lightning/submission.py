@@ -16,9 +16,6 @@ earlier good file survives any failure.
 
 from __future__ import annotations
 
-import os
-import tempfile
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,29 +24,12 @@ import polars as pl
 
 from data_prep.errors import PrepareError
 from data_prep.text_table import read_numeric_table
+from grip_lightning.atomic import atomic_write
 from grip_lightning.data.contract import ContractError, SceneArrays
 
 FRAME_COLUMNS = ["frame_id", "object_id", "object_type", "x", "y"]
 INT_COLUMNS = ("frame_id", "object_id", "object_type")
 FLOAT_DECIMALS = 4  # 0.1 mm: far below any error worth reporting
-
-
-def atomic_write(path: str | Path, write: Callable[[Path], None]) -> Path:
-    """Call ``write(tmp)`` on a temp file beside ``path``, then rename it to ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would make every output owner-only
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
 
 
 def write_frames(rows: pl.DataFrame, path: str | Path) -> Path:
@@ -154,12 +134,17 @@ class FrameFile:
 def read_frames(path: str | Path, extra_columns_ok: bool = False) -> FrameFile:
     """Read a submission or ground-truth file; bad lines raise ``PrepareError`` (file:line).
 
-    Frames are runs of equal ``frame_id``; an object listed twice in one run is an error.
+    Text files as above; ``.parquet`` is the table ``grip predict`` writes (its rows count
+    as lines, from 1). Frames are runs of equal ``frame_id``; an object listed twice in one
+    run is an error.
     """
     path = Path(path)
-    df = read_numeric_table(
-        path, FRAME_COLUMNS, INT_COLUMNS, min_columns=5 if extra_columns_ok else None
-    )
+    if path.suffix == ".parquet":
+        df = _parquet_rows(path)
+    else:
+        df = read_numeric_table(
+            path, FRAME_COLUMNS, INT_COLUMNS, min_columns=5 if extra_columns_ok else None
+        )
     df = df.with_columns(
         (pl.col("frame_id").diff().fill_null(0) != 0).cum_sum().cast(pl.Int64).alias("run")
     )
@@ -176,6 +161,27 @@ def read_frames(path: str | Path, extra_columns_ok: bool = False) -> FrameFile:
             int(later[1]),
         )
     return FrameFile(path, df)
+
+
+def _parquet_rows(path: Path) -> pl.DataFrame:
+    """``grip predict`` Parquet as (line, frame_id, object_id, object_type, x, y), checked."""
+    if not path.is_file():
+        raise PrepareError(path, "file not found")
+    df = pl.read_parquet(path)
+    need = {"frame_id", "agent_id", "agent_type", "x", "y"}
+    if not need <= set(df.columns):
+        raise PrepareError(path, f"missing columns {sorted(need - set(df.columns))} "
+                           "(expected the Parquet written by grip predict)")
+    rows = df.select(
+        pl.int_range(1, df.height + 1, dtype=pl.Int64).alias("line"),
+        pl.col("frame_id").cast(pl.Int64), pl.col("agent_id").cast(pl.Int64).alias("object_id"),
+        pl.col("agent_type").cast(pl.Int64).alias("object_type"),
+        pl.col("x").cast(pl.Float64), pl.col("y").cast(pl.Float64),
+    )
+    bad = rows.filter(~(pl.col("x").is_finite() & pl.col("y").is_finite()))
+    if bad.height:
+        raise PrepareError(path, "x/y must be finite numbers", int(bad["line"][0]))
+    return rows
 
 
 def read_objects(path: str | Path) -> list[np.ndarray]:

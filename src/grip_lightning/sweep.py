@@ -29,6 +29,8 @@ from typing import Any
 
 import yaml
 
+from grip_lightning.compare import flatten
+
 SAMPLERS = ("tpe", "random", "grid")
 PRUNERS = ("median", "threshold", "none")
 TYPES = ("float", "int", "categorical")
@@ -99,16 +101,6 @@ def _key_lines(text: str) -> dict[str, int]:
     return lines
 
 
-def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    if isinstance(d, dict):
-        for k, v in d.items():
-            out.update(_flatten(v, f"{prefix}{k}."))
-    else:
-        out[prefix[:-1]] = d
-    return out
-
-
 def _signature_params(class_path: str) -> set[str]:
     import importlib
 
@@ -119,7 +111,7 @@ def _signature_params(class_path: str) -> set[str]:
 
 def _known(path: str, base: dict[str, Any]) -> bool:
     """A path exists in the base config or is a constructor argument of its section."""
-    flat = _flatten(base)
+    flat = flatten(base)
     if path in flat:
         return True
     head, _, rest = path.partition(".")
@@ -227,7 +219,7 @@ def _param(name: str, spec: Any, base: dict[str, Any], fail: Any) -> Param:
     if not isinstance(spec, dict) or spec.get("type") not in TYPES:
         raise fail(f"{name}: expected type: float|int|categorical with low/high or choices")
     kind = spec["type"]
-    current = _flatten(base).get(name)
+    current = flatten(base).get(name)
     if kind == "categorical":
         choices = spec.get("choices")
         if not isinstance(choices, list) or not choices:
@@ -573,7 +565,7 @@ def _plots(study: Any, out: Path) -> list[str]:
     import matplotlib.pyplot as plt
     import optuna.visualization.matplotlib as vis
 
-    from grip_lightning.submission import atomic_write
+    from grip_lightning.atomic import atomic_write
 
     out.mkdir(parents=True, exist_ok=True)
     written = []
