@@ -14,6 +14,7 @@ from grip_lightning.models.grip_pp import (
     Seq2Seq,
     TemporalConv,
     _GRUCell,
+    _TemporalConvFn,
     fused_seq2seq,
 )
 
@@ -398,20 +399,55 @@ def test_fused_seq2seq_equals_separate_nets(rnn: str) -> None:
 
 
 def test_temporal_conv_equals_conv1d() -> None:
+    """Forward and all gradients equal F.conv1d's, training (custom backward) and not."""
     torch.manual_seed(0)
     for k in (1, 3, 5):
-        conv = TemporalConv(8, k)
-        x = torch.randn(4, TH, 8)
+        conv = TemporalConv(8, k).double()
+        x = torch.randn(4, TH, 8, dtype=torch.float64, requires_grad=True)
         ref = F.conv1d(x.transpose(1, 2), conv.weight, conv.bias, padding=k // 2)
-        torch.testing.assert_close(conv(x), ref.transpose(1, 2))
+        ref = ref.transpose(1, 2)
+        out = conv(x)
+        torch.testing.assert_close(out, ref)
+        g = torch.randn_like(ref)
+        got = torch.autograd.grad(out, (x, conv.weight, conv.bias), g)
+        want = torch.autograd.grad(ref, (x, conv.weight, conv.bias), g)
+        for a, b in zip(got, want, strict=True):
+            torch.testing.assert_close(a, b)
+        with torch.no_grad():
+            torch.testing.assert_close(conv(x), ref)
 
 
-def test_fast_dropout() -> None:
-    drop = FastDropout(0.5)
-    x = torch.ones(200, 100)
+def test_temporal_conv_gradcheck_short_history() -> None:
+    """T shorter than the kernel: every shifted block is partly outside the window."""
+    torch.manual_seed(0)
+    conv = TemporalConv(3, 5).double()
+    x = torch.randn(2, 2, 3, dtype=torch.float64, requires_grad=True)
+    w = conv.weight.permute(0, 2, 1).reshape(3, -1).detach().requires_grad_()
+    b = conv.bias.detach().requires_grad_()
+    assert torch.autograd.gradcheck(lambda *a: _TemporalConvFn.apply(*a, 5), (x, w, b))
+
+
+@pytest.mark.parametrize("p", [0.5, 0.3])
+def test_fast_dropout(p: float) -> None:
+    """Keep rate 1 - p, kept values scaled by 1 / (1 - p), reproducible from the seed,
+    gradient through the same mask; identity in eval."""
+    drop = FastDropout(p)
+    x = torch.ones(300, 101, requires_grad=True)  # numel not a multiple of 64
+    torch.manual_seed(1)
     y = drop(x)
-    assert set(y.unique().tolist()) <= {0.0, 2.0}
-    assert abs(y.mean().item() - 1.0) < 0.05
+    scale = 1.0 / (1.0 - p)
+    vals = y.unique().tolist()
+    assert len(vals) == 2 and vals[0] == 0.0 and vals[1] == pytest.approx(scale)
+    kept = (y > 0).double()
+    assert abs(kept.mean().item() - (1 - p)) < 0.01
+    # neighbouring elements are independent coins (no bit pattern leaks through)
+    agree = (kept[:, 1:] == kept[:, :-1]).double().mean().item()
+    assert abs(agree - (p * p + (1 - p) * (1 - p))) < 0.01
+    (grad,) = torch.autograd.grad(y.sum(), x)
+    torch.testing.assert_close(grad, y.detach())
+    torch.manual_seed(1)
+    assert torch.equal(drop(x), y)
+    assert not torch.equal(drop(x), y)
     assert torch.equal(drop.eval()(x), x)
 
 

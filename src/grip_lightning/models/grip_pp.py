@@ -37,6 +37,7 @@ from __future__ import annotations
 import math
 from typing import Any, Literal
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -84,11 +85,26 @@ def last_observed_position(hist_pos: Tensor, hist_valid: Tensor) -> Tensor:
     return pos * hist_valid.any(dim=-1, keepdim=True).to(pos.dtype)
 
 
+def _half_keep_mask(x: Tensor) -> Tensor:
+    """Bernoulli(1/2) keep mask (uint8, shape of ``x``) from one random bit per element.
+
+    The bits come from torch's generator (``manual_seed`` reproduces them), 64 per draw;
+    numpy unpacks them. ~10x cheaper than ``rand_like`` + compare, which draws and
+    converts one float per element.
+    """
+    n = x.numel()
+    words = torch.empty((n + 63) // 64, dtype=torch.int64)
+    words.random_(-(2**63), 2**63 - 1)  # full 64-bit range: every bit is a fair coin
+    bits = np.unpackbits(words.numpy().view(np.uint8), count=n)
+    return torch.from_numpy(bits).view(x.shape).to(x.device)
+
+
 class FastDropout(nn.Module):
     """Inverted dropout, same distribution as ``nn.Dropout``.
 
-    Draws the keep mask with ``rand_like`` + compare: on CPU ``nn.Dropout``'s
-    ``bernoulli_`` is ~3x slower and was a top cost of the training step.
+    The keep mask costs one random bit per element when p = 1/2 (the paper's value),
+    else one ``rand_like`` draw; on CPU ``nn.Dropout``'s ``bernoulli_`` is ~3x slower than
+    the latter and the mask was a top cost of the training step.
     """
 
     def __init__(self, p: float = 0.5) -> None:
@@ -102,18 +118,69 @@ class FastDropout(nn.Module):
             return x
         if self.p == 1.0:
             return torch.zeros_like(x)
-        keep = (torch.rand_like(x) >= self.p).to(x.dtype)
-        return x * keep * (1.0 / (1.0 - self.p))
+        if self.p == 0.5 and x.device.type == "cpu":
+            keep = _half_keep_mask(x).to(x.dtype)
+        else:
+            keep = (torch.rand_like(x) >= self.p).to(x.dtype)
+        return x * keep.mul_(1.0 / (1.0 - self.p))  # one saved mask, one mul each way
 
     def extra_repr(self) -> str:
         return f"p={self.p}"
+
+
+def _shifted_columns(x: Tensor, k: int) -> Tensor:
+    """(M, T, C) -> (M, T, k*C): block j holds x[:, t + j - k//2] (0 outside), same padding."""
+    t = x.shape[1]
+    xp = F.pad(x, (0, 0, k // 2, k // 2))
+    return torch.cat([xp[:, j : j + t] for j in range(k)], dim=-1)
+
+
+class _TemporalConvFn(torch.autograd.Function):
+    """Temporal conv as one GEMM on shifted columns, with a hand-written backward.
+
+    The input gradient is the k column blocks of ``grad @ W`` added back at their shifts
+    (k strided adds); autograd's route through ``unfold`` / ``cat`` + ``pad`` costs a
+    zero-filled buffer per block and was ~5 % of a training step.
+    """
+
+    @staticmethod
+    def forward(ctx, x: Tensor, w: Tensor, bias: Tensor | None, k: int) -> Tensor:  # type: ignore[override]
+        m, t, c = x.shape
+        cols = _shifted_columns(x, k).view(m * t, k * c)
+        ctx.save_for_backward(cols, w)
+        ctx.k, ctx.has_bias = k, bias is not None
+        out = cols @ w.t() if bias is None else torch.addmm(bias, cols, w.t())
+        return out.view(m, t, -1)
+
+    @staticmethod
+    def backward(ctx, g: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
+        cols, w = ctx.saved_tensors
+        k = ctx.k
+        m, t, c_out = g.shape
+        g2 = g.reshape(m * t, c_out)
+        d_w = g2.t() @ cols
+        d_b = g2.sum(0) if ctx.has_bias else None
+        d_x = None
+        if ctx.needs_input_grad[0]:
+            c = w.shape[1] // k
+            d_cols = (g2 @ w).view(m, t, k, c)
+            p = k // 2
+            d_x = d_cols[:, :, p].clone()  # centre block: no shift
+            for j in range(k):
+                s = j - p  # block j read x[t + s]
+                if s < 0:
+                    d_x[:, : t + s] += d_cols[:, -s:, j]
+                elif s > 0:
+                    d_x[:, s:] += d_cols[:, : t - s, j]
+        return d_x, d_w, d_b, None
 
 
 class TemporalConv(nn.Conv1d):
     """Conv along time with same padding, applied to channels-last input (M, T, C).
 
     Holds a standard ``nn.Conv1d`` weight (C_out, C_in, k) and init, but runs as one GEMM
-    on the unfolded input; ``unfold`` yields (C_in, k) per step, the weight's own order.
+    on time-shifted copies of the input laid side by side (block j = step offset j - k//2;
+    the weight is permuted to that order).
     """
 
     def __init__(self, channels: int, kernel_size: int) -> None:
@@ -125,10 +192,10 @@ class TemporalConv(nn.Conv1d):
         k = self.kernel_size[0]
         if k == 1:
             return F.linear(x, self.weight.squeeze(-1), self.bias)
-        m, t, c = x.shape
-        xp = F.pad(x, (0, 0, k // 2, k // 2))  # pad time
-        cols = xp.unfold(1, k, 1).reshape(m, t, c * k)
-        return F.linear(cols, self.weight.reshape(self.out_channels, c * k), self.bias)
+        w = self.weight.permute(0, 2, 1).reshape(self.out_channels, -1)  # (C_out, k*C_in)
+        if torch.is_grad_enabled() and (x.requires_grad or w.requires_grad):
+            return _TemporalConvFn.apply(x, w, self.bias, k)
+        return F.linear(_shifted_columns(x, k), w, self.bias)  # inference / export
 
 
 class ChannelBatchNorm(nn.BatchNorm1d):
