@@ -42,6 +42,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from grip_lightning.models import native
+
 InputMode = Literal["velocity", "position"]
 RnnKind = Literal["gru", "lstm"]
 
@@ -346,19 +348,25 @@ class _GRUCell(torch.autograd.Function):
 
     Small RNNs on CPU are bound by per-kernel cost, and autograd's backward of the sliced
     gates adds zero-fills and concatenations; this writes the gate gradients straight into
-    one buffer. Same math as ``_gru_math`` (checked against ``nn.GRU`` in the tests).
+    one buffer. Where the fused C kernel is available (``native``) each direction is a
+    single pass instead. Same math as ``_gru_math`` (checked against ``nn.GRU`` in the tests).
     """
 
     @staticmethod
     def forward(ctx, gi: Tensor, gh: Tensor, b_hn: Tensor, h: Tensor) -> Tensor:  # type: ignore[override]
         h = h.to(gh.dtype)
-        h_new, rz, ghn, n = _gru_math(gi, gh, b_hn, h)
+        if native.usable(gi, gh, b_hn, h):
+            h_new, rz, ghn, n = native.gru_forward(gi, gh, b_hn, h)
+        else:
+            h_new, rz, ghn, n = _gru_math(gi, gh, b_hn, h)
         ctx.save_for_backward(rz, ghn, n, h)
         return h_new
 
     @staticmethod
     def backward(ctx, g: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # type: ignore[override]
         rz, ghn, n, h = ctx.saved_tensors
+        if native.backward_usable(g, rz, ghn, n, h):
+            return native.gru_backward(g, rz, ghn, n, h)
         hid = h.shape[-1]
         r, z = rz[..., :hid], rz[..., hid:]
         d_gi = g.new_empty(*g.shape[:-1], 3 * hid)
@@ -374,10 +382,20 @@ class _GRUCell(torch.autograd.Function):
         return d_gi, d_gh, d_ghn.sum(dim=-2, keepdim=True), gz
 
 
+def _tracing() -> bool:
+    """Inside torch.jit.trace / torch.export / torch.compile: plain ops only."""
+    exporting = getattr(torch.compiler, "is_exporting", lambda: False)()
+    return torch.jit.is_tracing() or exporting or torch.compiler.is_compiling()
+
+
 def _gru_cell(gi: Tensor, gh: Tensor, b_hn: Tensor, h: Tensor) -> Tensor:
+    if _tracing():
+        return _gru_math(gi, gh, b_hn, h)[0]
     if torch.is_grad_enabled() and any(t.requires_grad for t in (gi, gh, b_hn, h)):
         return _GRUCell.apply(gi, gh, b_hn, h)
-    return _gru_math(gi, gh, b_hn, h)[0]  # inference / export: plain ops
+    if native.usable(gi, gh, b_hn, h):
+        return native.gru_forward(gi, gh, b_hn, h)[0]
+    return _gru_math(gi, gh, b_hn, h)[0]  # other dtypes / devices: plain ops
 
 
 def _lstm_cell(gates: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
@@ -426,9 +444,7 @@ def _stacked_weights(nets: list[Seq2Seq], layers: int, lstm: bool) -> tuple[Any,
     are reused until any parameter changes (its ``_version``) or moves.
     """
     params = [p for net in nets for p in net.parameters()]
-    exporting = getattr(torch.compiler, "is_exporting", lambda: False)()
-    cacheable = not (torch.is_grad_enabled() or torch.jit.is_tracing() or exporting
-                     or torch.compiler.is_compiling())
+    cacheable = not (torch.is_grad_enabled() or _tracing())
     key = (tuple(id(p) for p in params), tuple(p._version for p in params),
            tuple(p.data_ptr() for p in params), params[0].device, params[0].dtype) \
         if cacheable else None

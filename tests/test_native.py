@@ -1,0 +1,103 @@
+"""The fused C kernel of the GRU step against the torch ops it replaces."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from grip_lightning.models import GripPP, native
+from grip_lightning.models.grip_pp import _gru_math, _GRUCell
+
+pytestmark = pytest.mark.skipif(native.library() is None, reason="no C compiler here")
+
+
+def _inputs(s: int, m: int, h: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
+    g = torch.Generator().manual_seed(seed)
+    # gi as the encoder's per-step slice of an (S, T, M, 3H) tensor: strided between nets
+    gi = (3 * torch.randn(s, 4, m, 3 * h, generator=g))[:, 2]
+    gh = 3 * torch.randn(s, m, 3 * h, generator=g)
+    b_hn = torch.randn(s, 3 * h, generator=g)[:, None, 2 * h :]  # a slice, as stacked
+    hid = torch.randn(s, m, h, generator=g)
+    return gi, gh, b_hn, hid
+
+
+@pytest.mark.parametrize(("s", "m", "h"), [(3, 659, 60), (1, 1, 5), (2, 0, 8), (3, 7, 17)])
+def test_forward_equals_torch_ops(s: int, m: int, h: int) -> None:
+    gi, gh, b_hn, hid = _inputs(s, m, h)
+    assert native.usable(gi, gh, b_hn, hid)
+    for got, want in zip(native.gru_forward(gi, gh, b_hn, hid),
+                         _gru_math(gi, gh, b_hn, hid), strict=True):
+        assert got.shape == want.shape
+        torch.testing.assert_close(got, want, atol=1e-6, rtol=1e-5)
+
+
+@pytest.mark.parametrize(("s", "m", "h"), [(3, 659, 60), (1, 1, 5), (3, 7, 17)])
+def test_backward_equals_torch_ops(s: int, m: int, h: int) -> None:
+    """Same gradients for all four inputs as the plain-ops backward (GRIP_NATIVE off)."""
+    gi, gh, b_hn, hid = (t.detach().clone().requires_grad_() for t in _inputs(s, m, h))
+    up = torch.randn(s, m, h, generator=torch.Generator().manual_seed(1))
+    got = torch.autograd.grad(_GRUCell.apply(gi, gh, b_hn, hid), (gi, gh, b_hn, hid), up)
+    native.set_enabled(False)
+    try:
+        want = torch.autograd.grad(_GRUCell.apply(gi, gh, b_hn, hid), (gi, gh, b_hn, hid), up)
+    finally:
+        native.set_enabled(True)
+    for a, b in zip(got, want, strict=True):
+        assert a.shape == b.shape
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
+
+
+def test_other_dtypes_and_layouts_fall_back() -> None:
+    gi, gh, b_hn, hid = _inputs(2, 5, 4)
+    assert not native.usable(gi.double(), gh.double(), b_hn.double(), hid.double())
+    assert not native.usable(gi, gh.transpose(0, 1).contiguous().transpose(0, 1), b_hn, hid)
+
+
+def test_training_step_native_equals_plain_ops() -> None:
+    """A whole GRIP++ forward/backward: loss and every gradient agree with the kernel off."""
+    from test_models import SMALL, collate, make_scene
+
+    batch = collate([make_scene(6, 1), make_scene(3, 2), make_scene(1, 3)], 8)
+
+    def grads() -> list[torch.Tensor]:
+        torch.manual_seed(0)
+        model = GripPP(**{**SMALL, "dropout": 0.0})
+        # a conv bias right before BatchNorm has gradient 0 up to rounding noise: skipped
+        params = [p for k, p in model.named_parameters() if not k.endswith("temporal.bias")]
+        out = model(*batch)
+        return [out, *torch.autograd.grad(out.square().sum(), params)]
+
+    got = grads()
+    native.set_enabled(False)
+    try:
+        want = grads()
+    finally:
+        native.set_enabled(True)
+    for a, b in zip(got, want, strict=True):  # float32 rounding, summed over the graph
+        assert (a - b).norm() <= 1e-5 * b.norm() + 1e-6
+
+
+def test_loading_keeps_denormals() -> None:
+    """The library must not switch the process to flush-to-zero (crtfastmath)."""
+    tiny = torch.tensor([1e-39], dtype=torch.float32)
+    assert (tiny / 2).item() != 0.0
+
+
+def test_unusable_compiler_warns_and_falls_back(tmp_path) -> None:  # noqa: ANN001
+    code = (
+        "import warnings, torch\n"
+        "from grip_lightning.models import native\n"
+        "with warnings.catch_warnings(record=True) as w:\n"
+        "    warnings.simplefilter('always')\n"
+        "    assert native.library() is None\n"
+        "print(w[0].message)\n"
+    )
+    env = {"CC": "/bin/false", "GRIP_NATIVE_CACHE": str(tmp_path), "PATH": "/usr/bin:/bin"}
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                          text=True, check=True)
+    assert "could not build the fused GRU kernel" in done.stdout
+    assert "plain torch ops" in done.stdout
+    assert not list(tmp_path.glob("*.so"))  # nothing half-written left in the cache
