@@ -461,6 +461,8 @@ def test_gru_cell_backward_gradcheck() -> None:
         torch.randn(s, m, h, dtype=torch.float64, requires_grad=True),
     )
     assert torch.autograd.gradcheck(_GRUCell.apply, args)
+    b_i = torch.randn(s, 1, 3 * h, dtype=torch.float64, requires_grad=True)  # decoder form
+    assert torch.autograd.gradcheck(_GRUCell.apply, (*args, b_i))
 
 
 # ---------------------------------------------------------------- export

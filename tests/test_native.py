@@ -25,24 +25,28 @@ def _inputs(s: int, m: int, h: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
 
 
 @pytest.mark.parametrize(("s", "m", "h"), [(3, 659, 60), (1, 1, 5), (2, 0, 8), (3, 7, 17)])
-def test_forward_equals_torch_ops(s: int, m: int, h: int) -> None:
+@pytest.mark.parametrize("with_b_i", [False, True])
+def test_forward_equals_torch_ops(s: int, m: int, h: int, with_b_i: bool) -> None:
     gi, gh, b_hn, hid = _inputs(s, m, h)
-    assert native.usable(gi, gh, b_hn, hid)
-    for got, want in zip(native.gru_forward(gi, gh, b_hn, hid),
-                         _gru_math(gi, gh, b_hn, hid), strict=True):
+    b_i = torch.randn(s, 1, 3 * h) if with_b_i else None
+    assert native.usable(gi, gh, b_hn, hid, b_i)
+    for got, want in zip(native.gru_forward(gi, gh, b_hn, hid, b_i),
+                         _gru_math(gi, gh, b_hn, hid, b_i), strict=True):
         assert got.shape == want.shape
         torch.testing.assert_close(got, want, atol=1e-6, rtol=1e-5)
 
 
 @pytest.mark.parametrize(("s", "m", "h"), [(3, 659, 60), (1, 1, 5), (3, 7, 17)])
-def test_backward_equals_torch_ops(s: int, m: int, h: int) -> None:
-    """Same gradients for all four inputs as the plain-ops backward (GRIP_NATIVE off)."""
-    gi, gh, b_hn, hid = (t.detach().clone().requires_grad_() for t in _inputs(s, m, h))
+@pytest.mark.parametrize("with_b_i", [False, True])
+def test_backward_equals_torch_ops(s: int, m: int, h: int, with_b_i: bool) -> None:
+    """Same gradients for all inputs as the plain-ops backward (kernel off)."""
+    inputs = [*_inputs(s, m, h)] + ([torch.randn(s, 1, 3 * h)] if with_b_i else [])
+    inputs = [t.detach().clone().requires_grad_() for t in inputs]
     up = torch.randn(s, m, h, generator=torch.Generator().manual_seed(1))
-    got = torch.autograd.grad(_GRUCell.apply(gi, gh, b_hn, hid), (gi, gh, b_hn, hid), up)
+    got = torch.autograd.grad(_GRUCell.apply(*inputs), inputs, up)
     native.set_enabled(False)
     try:
-        want = torch.autograd.grad(_GRUCell.apply(gi, gh, b_hn, hid), (gi, gh, b_hn, hid), up)
+        want = torch.autograd.grad(_GRUCell.apply(*inputs), inputs, up)
     finally:
         native.set_enabled(True)
     for a, b in zip(got, want, strict=True):

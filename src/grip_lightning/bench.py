@@ -72,7 +72,7 @@ def bench_train(raw: str, repeats: int, steps: int = 20) -> list[dict[str, Any]]
         dm = ScenesDataModule(str(Path(tmp) / "apolloscape"), batch_size=64, rotate_p=0.5)
         torch.manual_seed(0)
         module = GripModule(GripPP())
-        opt = torch.optim.Adam(module.parameters(), lr=1e-3)
+        opt = module.configure_optimizers()  # the optimizer training uses (fused Adam)
         loader = iter(dm.train_dataloader())
 
         def run(n: int) -> tuple[int, float]:

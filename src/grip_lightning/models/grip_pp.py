@@ -329,12 +329,16 @@ class Seq2Seq(nn.Module):
         return torch.stack(outs, dim=1)
 
 
-def _gru_math(gi: Tensor, gh: Tensor, b_hn: Tensor, h: Tensor) -> tuple[Tensor, ...]:
-    """PyTorch's GRU step; ``gi`` holds b_ih and b_hr/b_hz, ``gh`` = h W_hh^T without bias.
+def _gru_math(gi: Tensor, gh: Tensor, b_hn: Tensor, h: Tensor, b_i: Tensor | None = None
+              ) -> tuple[Tensor, ...]:
+    """PyTorch's GRU step; ``gi`` (+ ``b_i`` if given) holds b_ih and b_hr/b_hz, ``gh`` =
+    h W_hh^T without bias.
 
     r, z = σ(gi_rz + gh_rz); n = tanh(gi_n + r (gh_n + b_hn)); h' = n + z (h - n).
     """
     dt = gh.dtype  # the matmul's dtype: under autocast, gi / h / b_hn may differ
+    if b_i is not None:
+        gi = gi + b_i
     gi, b_hn, h = gi.to(dt), b_hn.to(dt), h.to(dt)
     hid = h.shape[-1]
     rz = torch.add(gi[..., : 2 * hid], gh[..., : 2 * hid]).sigmoid_()
@@ -353,20 +357,23 @@ class _GRUCell(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, gi: Tensor, gh: Tensor, b_hn: Tensor, h: Tensor) -> Tensor:  # type: ignore[override]
+    def forward(ctx, gi: Tensor, gh: Tensor, b_hn: Tensor, h: Tensor,  # type: ignore[override]
+                b_i: Tensor | None = None) -> Tensor:
         h = h.to(gh.dtype)
-        if native.usable(gi, gh, b_hn, h):
-            h_new, rz, ghn, n = native.gru_forward(gi, gh, b_hn, h)
+        ctx.with_b_i = b_i is not None
+        if native.usable(gi, gh, b_hn, h, b_i):
+            h_new, rz, ghn, n = native.gru_forward(gi, gh, b_hn, h, b_i)
         else:
-            h_new, rz, ghn, n = _gru_math(gi, gh, b_hn, h)
+            h_new, rz, ghn, n = _gru_math(gi, gh, b_hn, h, b_i)
         ctx.save_for_backward(rz, ghn, n, h)
         return h_new
 
     @staticmethod
-    def backward(ctx, g: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # type: ignore[override]
+    def backward(ctx, g: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
         rz, ghn, n, h = ctx.saved_tensors
         if native.backward_usable(g, rz, ghn, n, h):
-            return native.gru_backward(g, rz, ghn, n, h)
+            d_gi, d_gh, d_bi, d_bhn, gz = native.gru_backward(g, rz, ghn, n, h, ctx.with_b_i)
+            return d_gi, d_gh, d_bhn, gz, d_bi
         hid = h.shape[-1]
         r, z = rz[..., :hid], rz[..., hid:]
         d_gi = g.new_empty(*g.shape[:-1], 3 * hid)
@@ -379,7 +386,8 @@ class _GRUCell(torch.autograd.Function):
         d_gh = torch.empty_like(d_gi)
         d_gh[..., : 2 * hid] = d_gi[..., : 2 * hid]
         d_ghn = torch.mul(d_an, r, out=d_gh[..., 2 * hid :])
-        return d_gi, d_gh, d_ghn.sum(dim=-2, keepdim=True), gz
+        d_bi = d_gi.sum(dim=-2, keepdim=True) if ctx.with_b_i else None
+        return d_gi, d_gh, d_ghn.sum(dim=-2, keepdim=True), gz, d_bi
 
 
 def _tracing() -> bool:
@@ -388,14 +396,17 @@ def _tracing() -> bool:
     return torch.jit.is_tracing() or exporting or torch.compiler.is_compiling()
 
 
-def _gru_cell(gi: Tensor, gh: Tensor, b_hn: Tensor, h: Tensor) -> Tensor:
+def _gru_cell(gi: Tensor, gh: Tensor, b_hn: Tensor, h: Tensor, b_i: Tensor | None = None
+              ) -> Tensor:
     if _tracing():
-        return _gru_math(gi, gh, b_hn, h)[0]
-    if torch.is_grad_enabled() and any(t.requires_grad for t in (gi, gh, b_hn, h)):
-        return _GRUCell.apply(gi, gh, b_hn, h)
-    if native.usable(gi, gh, b_hn, h):
-        return native.gru_forward(gi, gh, b_hn, h)[0]
-    return _gru_math(gi, gh, b_hn, h)[0]  # other dtypes / devices: plain ops
+        return _gru_math(gi, gh, b_hn, h, b_i)[0]
+    if torch.is_grad_enabled() and any(
+        t is not None and t.requires_grad for t in (gi, gh, b_hn, h, b_i)
+    ):
+        return _GRUCell.apply(gi, gh, b_hn, h, b_i)
+    if native.usable(gi, gh, b_hn, h, b_i):
+        return native.gru_forward(gi, gh, b_hn, h, b_i)[0]
+    return _gru_math(gi, gh, b_hn, h, b_i)[0]  # other dtypes / devices: plain ops
 
 
 def _lstm_cell(gates: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
@@ -429,11 +440,14 @@ class _StackedRNN:
             self.bias_i = b_ih + torch.cat([b_hh[:, : 2 * hid], zeros], dim=1)
             self.b_hn = b_hh[:, None, 2 * hid :]  # (S, 1, H)
 
-    def step(self, gi: Tensor, h: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
+    def step(self, gi: Tensor, h: Tensor, c: Tensor, add_bias: bool = False
+             ) -> tuple[Tensor, Tensor]:
+        """One step; ``add_bias``: ``gi`` lacks ``bias_i`` (the cell adds it, in one pass)."""
         gh = torch.bmm(h, self.w_hh_t)
+        b_i = self.bias_i[:, None] if add_bias else None
         if self.lstm:
-            return _lstm_cell(gi + gh, c)
-        return _gru_cell(gi, gh, self.b_hn, h), c
+            return _lstm_cell(gi + gh if b_i is None else gi + gh + b_i, c)
+        return _gru_cell(gi, gh, self.b_hn, h, b_i), c
 
 
 def _stacked_weights(nets: list[Seq2Seq], layers: int, lstm: bool) -> tuple[Any, ...]:
@@ -481,9 +495,9 @@ def fused_seq2seq(nets: list[Seq2Seq], feat: Tensor, start: Tensor, future: int)
     x = feat
     for k, rnn in enumerate(enc):
         gsz = rnn.w_ih.shape[1]
-        if k == 0:  # input shared by all nets: one GEMM
-            gi = F.linear(x, rnn.w_ih.reshape(s * gsz, -1), rnn.bias_i.reshape(-1))
-            gi = gi.view(m, t, s, gsz).permute(2, 1, 0, 3).contiguous()  # (S, T, M, G*H)
+        if k == 0:  # input shared by all nets: time-major once, then one batched GEMM
+            x_tm = x.transpose(0, 1).reshape(1, t * m, x.shape[-1]).expand(s, t * m, x.shape[-1])
+            gi = torch.baddbmm(rnn.bias_i[:, None], x_tm, rnn.w_ih.mT).view(s, t, m, gsz)
         else:
             gi = torch.baddbmm(rnn.bias_i[:, None], x.reshape(s, t * m, hid), rnn.w_ih.mT)
             gi = gi.view(s, t, m, gsz)
@@ -504,8 +518,8 @@ def fused_seq2seq(nets: list[Seq2Seq], feat: Tensor, start: Tensor, future: int)
     for _ in range(future):
         inp = prev
         for k, rnn in enumerate(dec):
-            gi = torch.baddbmm(rnn.bias_i[:, None], inp, rnn.w_ih.mT)
-            hs[k], cs[k] = rnn.step(gi, hs[k], cs[k])
+            gi = torch.bmm(inp, rnn.w_ih.mT)  # bias_i is added inside the step
+            hs[k], cs[k] = rnn.step(gi, hs[k], cs[k], add_bias=True)
             inp = hs[k]
         out = torch.baddbmm(head_b, inp, head_w)
         if residual:

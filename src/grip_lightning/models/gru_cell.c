@@ -10,7 +10,8 @@
  *
  * Layout: S nets x M rows. gi, gh: rows of 3H (r | z | n), h: rows of H; each input has
  * its own stride between nets (ss_*), rows inside a net are contiguous. Outputs are
- * contiguous. b_hn: (S, H).
+ * contiguous. b_hn: (S, H). b_i: (S, 3H) added to gi, or NULL when gi already holds it
+ * (the decoder's per-step input matmul then needs no bias broadcast of its own).
  */
 #include <math.h>
 #include <stdint.h>
@@ -44,23 +45,25 @@ static inline float tanh_f(float x) { return 2.0f / (1.0f + exp_f(-2.0f * x)) - 
 /* Rows are split over the OpenMP threads (torch's own pool: its libgomp is already loaded,
  * so torch.set_num_threads applies); each row is independent. */
 void gru_forward(const float *gi, int64_t ss_gi, const float *gh, int64_t ss_gh,
-                 const float *b_hn, const float *h, int64_t ss_h, float *h_new,
-                 float *rz, float *ghn, float *n, int64_t S, int64_t M, int64_t H) {
+                 const float *b_i, const float *b_hn, const float *h, int64_t ss_h,
+                 float *h_new, float *rz, float *ghn, float *n, int64_t S, int64_t M,
+                 int64_t H, const float *zeros) {
 #pragma omp parallel for schedule(static) if (S * M * H > 16384)
     for (int64_t row = 0; row < S * M; ++row) {
         const int64_t s = row / M, m = row % M;
         const float *b = b_hn + s * H;
+        const float *bi = b_i ? b_i + s * 3 * H : zeros;
         const float *gi_r = gi + s * ss_gi + m * 3 * H;
         const float *gh_r = gh + s * ss_gh + m * 3 * H;
         const float *h_r = h + s * ss_h + m * H;
         float *rz_r = rz + row * 2 * H, *ghn_r = ghn + row * H, *n_r = n + row * H;
         float *out = h_new + row * H;
 #pragma omp simd
-        for (int64_t j = 0; j < 2 * H; ++j) rz_r[j] = sigmoidf(gi_r[j] + gh_r[j]);
+        for (int64_t j = 0; j < 2 * H; ++j) rz_r[j] = sigmoidf(gi_r[j] + bi[j] + gh_r[j]);
 #pragma omp simd
         for (int64_t j = 0; j < H; ++j) {
             const float g = gh_r[2 * H + j] + b[j];
-            const float nn = tanh_f(gi_r[2 * H + j] + rz_r[j] * g);
+            const float nn = tanh_f(gi_r[2 * H + j] + bi[2 * H + j] + rz_r[j] * g);
             ghn_r[j] = g;
             n_r[j] = nn;
             out[j] = nn + rz_r[H + j] * (h_r[j] - nn);
@@ -68,13 +71,14 @@ void gru_forward(const float *gi, int64_t ss_gi, const float *gh, int64_t ss_gh,
     }
 }
 
-/* g: dL/dh' (contiguous). Writes d_gi, d_gh (rows of 3H), d_bhn (S, H; summed over rows)
- * and d_h = g * z (the gradient through the update gate; the caller's recurrent matmul
- * adds its own part). d_bhn is reduced from d_gh's n-block in a fixed order after the
- * parallel pass, so results do not depend on the thread count's timing. */
+/* g: dL/dh' (contiguous). Writes d_gi, d_gh (rows of 3H), d_bhn (S, H) and, if d_bi is
+ * not NULL, d_bi (S, 3H), both summed over rows, and d_h = g * z (the gradient through
+ * the update gate; the caller's recurrent matmul adds its own part). The sums are
+ * reduced from d_gi / d_gh in a fixed order after the parallel pass, so results do not
+ * depend on thread timing. */
 void gru_backward(const float *g, const float *rz, const float *ghn, const float *n,
-                  const float *h, int64_t ss_h, float *d_gi, float *d_gh, float *d_bhn,
-                  float *d_h, int64_t S, int64_t M, int64_t H) {
+                  const float *h, int64_t ss_h, float *d_gi, float *d_gh, float *d_bi,
+                  float *d_bhn, float *d_h, int64_t S, int64_t M, int64_t H) {
 #pragma omp parallel for schedule(static) if (S * M * H > 16384)
     for (int64_t row = 0; row < S * M; ++row) {
         const int64_t s = row / M, m = row % M;
@@ -101,11 +105,19 @@ void gru_backward(const float *g, const float *rz, const float *ghn, const float
 #pragma omp parallel for schedule(static) if (S * M * H > 16384)
     for (int64_t s = 0; s < S; ++s) {
         float *db = d_bhn + s * H;
+        float *dbi = d_bi ? d_bi + s * 3 * H : 0;
         for (int64_t j = 0; j < H; ++j) db[j] = 0.0f;
+        if (dbi)
+            for (int64_t j = 0; j < 3 * H; ++j) dbi[j] = 0.0f;
         for (int64_t m = 0; m < M; ++m) {
             const float *src = d_gh + (s * M + m) * 3 * H + 2 * H;
 #pragma omp simd
             for (int64_t j = 0; j < H; ++j) db[j] += src[j];
+            if (dbi) {
+                const float *gsrc = d_gi + (s * M + m) * 3 * H;
+#pragma omp simd
+                for (int64_t j = 0; j < 3 * H; ++j) dbi[j] += gsrc[j];
+            }
         }
     }
 }
