@@ -493,3 +493,19 @@ def test_agents_absent_at_last_step_are_held_where_last_seen():
         out = net(pos, valid, adj, mask)
     torch.testing.assert_close(out[0, 2], pos[0, 2, 3].expand(6, 2))
     assert not torch.allclose(out[0, 0], pos[0, 0, -1].expand(6, 2))
+
+
+def test_training_step_under_bf16_autocast() -> None:
+    """Mixed precision (Lightning's bf16-mixed) runs through the custom backward passes:
+    finite gradients for every parameter, loss within bf16 rounding of float32's."""
+    torch.manual_seed(0)
+    model = GripPP(**{**SMALL, "dropout": 0.0})
+    batch = collate([make_scene(6, 1), make_scene(3, 2)], 8)
+    ref = model(*batch).square().mean()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(*batch)
+    loss = out.float().square().mean()
+    assert abs(loss.item() - ref.item()) < 0.05 * ref.item()
+    loss.backward()
+    for name, p in model.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all(), name

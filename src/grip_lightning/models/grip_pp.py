@@ -159,13 +159,13 @@ class _TemporalConvFn(torch.autograd.Function):
         cols, w = ctx.saved_tensors
         k = ctx.k
         m, t, c_out = g.shape
-        g2 = g.reshape(m * t, c_out)
+        g2 = g.reshape(m * t, c_out).to(cols.dtype)  # under autocast g is bf16/fp16
         d_w = g2.t() @ cols
         d_b = g2.sum(0) if ctx.has_bias else None
         d_x = None
         if ctx.needs_input_grad[0]:
             c = w.shape[1] // k
-            d_cols = (g2 @ w).view(m, t, k, c)
+            d_cols = (g2 @ w.to(g2.dtype)).view(m, t, k, c)
             p = k // 2
             d_x = d_cols[:, :, p].clone()  # centre block: no shift
             for j in range(k):
