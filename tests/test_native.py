@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from grip_lightning.models import GripPP, native
-from grip_lightning.models.grip_pp import _gru_layer_run, _gru_math, _GRUCell, _GRULayer
+from grip_lightning.models.grip_pp import _gru_math, _GRUCell
 
 pytestmark = pytest.mark.skipif(native.library() is None, reason="no C compiler here")
 
@@ -105,28 +105,3 @@ def test_unusable_compiler_warns_and_falls_back(tmp_path) -> None:  # noqa: ANN0
     assert "could not build the fused GRU kernel" in done.stdout
     assert "plain torch ops" in done.stdout
     assert not list(tmp_path.glob("*.so"))  # nothing half-written left in the cache
-
-
-@pytest.mark.parametrize(("s", "t", "m", "h"), [(3, 6, 659, 60), (2, 1, 4, 5), (1, 3, 1, 7)])
-def test_whole_layer_equals_step_by_step(s: int, t: int, m: int, h: int) -> None:
-    """_GRULayer (one node, merged weight gradient) against autograd through _gru_math."""
-    g = torch.Generator().manual_seed(0)
-    gi = torch.randn(s, t, m, 3 * h, generator=g).requires_grad_()
-    w_hh_t = (0.3 * torch.randn(s, h, 3 * h, generator=g)).requires_grad_()
-    b_hn = torch.randn(s, 1, h, generator=g).requires_grad_()
-    up = torch.randn(s, t, m, h, generator=g)
-
-    state, steps = torch.zeros(s, m, h), []
-    for k in range(t):
-        state = _gru_math(gi[:, k], torch.bmm(state, w_hh_t), b_hn, state)[0]
-        steps.append(state)
-    want_out = torch.stack(steps, dim=1)
-    want = torch.autograd.grad(want_out, (gi, w_hh_t, b_hn), up)
-
-    out = _GRULayer.apply(gi, w_hh_t, b_hn)
-    torch.testing.assert_close(out, want_out, atol=1e-5, rtol=1e-5)
-    got = torch.autograd.grad(out, (gi, w_hh_t, b_hn), up)
-    for a, b in zip(got, want, strict=True):
-        assert (a - b).norm() <= 1e-5 * b.norm() + 1e-6
-    with torch.no_grad():
-        torch.testing.assert_close(_gru_layer_run(gi, w_hh_t, b_hn), out)

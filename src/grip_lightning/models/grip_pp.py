@@ -409,79 +409,6 @@ def _gru_cell(gi: Tensor, gh: Tensor, b_hn: Tensor, h: Tensor, b_i: Tensor | Non
     return _gru_math(gi, gh, b_hn, h, b_i)[0]  # other dtypes / devices: plain ops
 
 
-def _gru_layer_usable(gi: Tensor, w_hh_t: Tensor) -> bool:
-    """Whether a whole GRU layer can run on the fused kernel (float32 CPU, no autocast)."""
-    return (gi.dtype == torch.float32 and w_hh_t.dtype == torch.float32
-            and gi.device.type == "cpu" and gi.is_contiguous()
-            and not torch.is_autocast_enabled("cpu") and not _tracing()
-            and native.library() is not None)
-
-
-def _gru_layer_run(gi: Tensor, w_hh_t: Tensor, b_hn: Tensor,
-                   saved: tuple[Tensor, Tensor, Tensor] | None = None) -> Tensor:
-    """All T steps of one GRU layer from a zero state; gi: (S, T, M, 3H) with its biases.
-
-    Returns every step's state, (S, T, M, H), written in place by the kernel. ``saved``
-    ((T, S, M, 2H), (T, S, M, H), (T, S, M, H)) receives the gates for a backward pass.
-    """
-    s, t, m, g3 = gi.shape
-    hid = g3 // 3
-    out = gi.new_empty(s, t, m, hid)
-    if saved is None:  # scratch for the gates, reused by every step
-        scratch = (gi.new_empty(s, m, 2 * hid), gi.new_empty(s, m, hid), gi.new_empty(s, m, hid))
-    h = gi.new_zeros(s, m, hid)
-    for k in range(t):
-        gates = scratch if saved is None else (saved[0][k], saved[1][k], saved[2][k])
-        native.gru_forward(gi[:, k], torch.bmm(h, w_hh_t), b_hn, h, out=out[:, k], saved=gates)
-        h = out[:, k]
-    return out
-
-
-class _GRULayer(torch.autograd.Function):
-    """A whole encoder GRU layer (all steps) as one autograd node, on the fused kernel.
-
-    Against a per-step graph, the backward writes every step's gate gradients into one
-    buffer (no per-step slicing and re-stacking of the input gradient), folds the
-    update-gate gradient into the recurrent matmul (``baddbmm``), and computes the
-    recurrent weight gradient in one matmul over all steps instead of one per step.
-    """
-
-    @staticmethod
-    def forward(ctx, gi: Tensor, w_hh_t: Tensor, b_hn: Tensor) -> Tensor:  # type: ignore[override]
-        s, t, m, g3 = gi.shape
-        hid = g3 // 3
-        saved = (gi.new_empty(t, s, m, 2 * hid), gi.new_empty(t, s, m, hid),
-                 gi.new_empty(t, s, m, hid))
-        out = _gru_layer_run(gi, w_hh_t, b_hn, saved)
-        ctx.save_for_backward(out, *saved, w_hh_t)
-        return out
-
-    @staticmethod
-    def backward(ctx, g_out: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
-        out, rz, ghn, n, w_hh_t = ctx.saved_tensors
-        s, t, m, hid = out.shape
-        g_out = g_out.contiguous()
-        d_gi = out.new_empty(s, t, m, 3 * hid)
-        d_gh = torch.empty_like(d_gi)
-        d_b = out.new_empty(t, s, hid)
-        zero_state = out.new_zeros(s, m, hid)
-        dh: Tensor | None = None  # gradient reaching step k's state from step k + 1
-        for k in reversed(range(t)):
-            g = g_out[:, k] if dh is None else dh.add_(g_out[:, k])
-            h_prev = out[:, k - 1] if k > 0 else zero_state
-            gz = native.gru_backward(g, rz[k], ghn[k], n[k], h_prev,
-                                     grads=(d_gi[:, k], d_gh[:, k], d_b[k]))[-1]
-            if k > 0:
-                dh = torch.baddbmm(gz, d_gh[:, k], w_hh_t.mT)
-        d_w = None
-        if ctx.needs_input_grad[1]:  # step 0 starts from the zero state: no contribution
-            d_w = torch.zeros_like(w_hh_t) if t == 1 else torch.bmm(
-                out[:, : t - 1].reshape(s, (t - 1) * m, hid).mT,
-                d_gh[:, 1:].reshape(s, (t - 1) * m, 3 * hid),
-            )
-        return d_gi, d_w, d_b.sum(0).unsqueeze(1)
-
-
 def _lstm_cell(gates: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
     """PyTorch's LSTM step (gate order i, f, g, o); ``gates`` include both biases."""
     i, f, g, o = gates.chunk(4, dim=-1)
@@ -574,22 +501,14 @@ def fused_seq2seq(nets: list[Seq2Seq], feat: Tensor, start: Tensor, future: int)
         else:
             gi = torch.baddbmm(rnn.bias_i[:, None], x.reshape(s, t * m, hid), rnn.w_ih.mT)
             gi = gi.view(s, t, m, gsz)
-        if not lstm and _gru_layer_usable(gi, rnn.w_hh_t):
-            grad = torch.is_grad_enabled() and (gi.requires_grad or rnn.w_hh_t.requires_grad)
-            run = _GRULayer.apply if grad else _gru_layer_run
-            out = run(gi, rnn.w_hh_t, rnn.b_hn)  # (S, T, M, H)
-            h = c = out[:, -1]
-            if k < layers - 1:
-                x = out
-        else:  # step by step: LSTM, other dtypes, autocast, export
-            h = feat.new_zeros(s, m, hid)
-            c = feat.new_zeros(s, m, hid) if lstm else h
-            outs = []
-            for gi_t in gi.unbind(1):
-                h, c = rnn.step(gi_t, h, c)
-                outs.append(h)
-            if k < layers - 1:
-                x = torch.stack(outs, dim=1)  # (S, T, M, H)
+        h = feat.new_zeros(s, m, hid)
+        c = feat.new_zeros(s, m, hid) if lstm else h
+        outs = []
+        for gi_t in gi.unbind(1):
+            h, c = rnn.step(gi_t, h, c)
+            outs.append(h)
+        if k < layers - 1:
+            x = torch.stack(outs, dim=1)  # (S, T, M, H)
         hs.append(h)
         cs.append(c)
 

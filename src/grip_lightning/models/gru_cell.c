@@ -9,9 +9,8 @@
  *   h' = n + z * (h - n)
  *
  * Layout: S nets x M rows. gi, gh: rows of 3H (r | z | n), h: rows of H; each input has
- * its own stride between nets (ss_*), rows inside a net are contiguous; so do h_new and
- * the gate gradients (a whole layer's steps can live in one (S, T, M, .) buffer); the
- * other outputs are contiguous. b_hn: (S, H). b_i: (S, 3H) added to gi, or NULL when gi already holds it
+ * its own stride between nets (ss_*), rows inside a net are contiguous. Outputs are
+ * contiguous. b_hn: (S, H). b_i: (S, 3H) added to gi, or NULL when gi already holds it
  * (the decoder's per-step input matmul then needs no bias broadcast of its own).
  */
 #include <math.h>
@@ -47,8 +46,8 @@ static inline float tanh_f(float x) { return 2.0f / (1.0f + exp_f(-2.0f * x)) - 
  * so torch.set_num_threads applies); each row is independent. */
 void gru_forward(const float *gi, int64_t ss_gi, const float *gh, int64_t ss_gh,
                  const float *b_i, const float *b_hn, const float *h, int64_t ss_h,
-                 float *h_new, int64_t ss_out, float *rz, float *ghn, float *n, int64_t S,
-                 int64_t M, int64_t H, const float *zeros) {
+                 float *h_new, float *rz, float *ghn, float *n, int64_t S, int64_t M,
+                 int64_t H, const float *zeros) {
 #pragma omp parallel for schedule(static) if (S * M * H > 16384)
     for (int64_t row = 0; row < S * M; ++row) {
         const int64_t s = row / M, m = row % M;
@@ -58,7 +57,7 @@ void gru_forward(const float *gi, int64_t ss_gi, const float *gh, int64_t ss_gh,
         const float *gh_r = gh + s * ss_gh + m * 3 * H;
         const float *h_r = h + s * ss_h + m * H;
         float *rz_r = rz + row * 2 * H, *ghn_r = ghn + row * H, *n_r = n + row * H;
-        float *out = h_new + s * ss_out + m * H;
+        float *out = h_new + row * H;
 #pragma omp simd
         for (int64_t j = 0; j < 2 * H; ++j) rz_r[j] = sigmoidf(gi_r[j] + bi[j] + gh_r[j]);
 #pragma omp simd
@@ -78,16 +77,15 @@ void gru_forward(const float *gi, int64_t ss_gi, const float *gh, int64_t ss_gh,
  * reduced from d_gi / d_gh in a fixed order after the parallel pass, so results do not
  * depend on thread timing. */
 void gru_backward(const float *g, const float *rz, const float *ghn, const float *n,
-                  const float *h, int64_t ss_h, float *d_gi, float *d_gh, int64_t ss_dg,
-                  float *d_bi, float *d_bhn, float *d_h, int64_t S, int64_t M, int64_t H) {
+                  const float *h, int64_t ss_h, float *d_gi, float *d_gh, float *d_bi,
+                  float *d_bhn, float *d_h, int64_t S, int64_t M, int64_t H) {
 #pragma omp parallel for schedule(static) if (S * M * H > 16384)
     for (int64_t row = 0; row < S * M; ++row) {
         const int64_t s = row / M, m = row % M;
         const float *g_r = g + row * H, *rz_r = rz + row * 2 * H;
         const float *ghn_r = ghn + row * H, *n_r = n + row * H;
         const float *h_r = h + s * ss_h + m * H;
-        float *dgi = d_gi + s * ss_dg + m * 3 * H, *dgh = d_gh + s * ss_dg + m * 3 * H;
-        float *dh = d_h + row * H;
+        float *dgi = d_gi + row * 3 * H, *dgh = d_gh + row * 3 * H, *dh = d_h + row * H;
 #pragma omp simd
         for (int64_t j = 0; j < H; ++j) {
             const float r = rz_r[j], z = rz_r[H + j], nn = n_r[j], gg = g_r[j];
@@ -112,11 +110,11 @@ void gru_backward(const float *g, const float *rz, const float *ghn, const float
         if (dbi)
             for (int64_t j = 0; j < 3 * H; ++j) dbi[j] = 0.0f;
         for (int64_t m = 0; m < M; ++m) {
-            const float *src = d_gh + s * ss_dg + m * 3 * H + 2 * H;
+            const float *src = d_gh + (s * M + m) * 3 * H + 2 * H;
 #pragma omp simd
             for (int64_t j = 0; j < H; ++j) db[j] += src[j];
             if (dbi) {
-                const float *gsrc = d_gi + s * ss_dg + m * 3 * H;
+                const float *gsrc = d_gi + (s * M + m) * 3 * H;
 #pragma omp simd
                 for (int64_t j = 0; j < 3 * H; ++j) dbi[j] += gsrc[j];
             }

@@ -88,9 +88,9 @@ def _load() -> ctypes.CDLL | None:
                       "on plain torch ops, slower", stacklevel=3)
         return None
     i64, ptr = ctypes.c_int64, ctypes.c_void_p
-    lib.gru_forward.argtypes = [ptr, i64, ptr, i64, ptr, ptr, ptr, i64, ptr, i64, ptr, ptr,
-                                ptr, i64, i64, i64, ptr]
-    lib.gru_backward.argtypes = [ptr, ptr, ptr, ptr, ptr, i64, ptr, ptr, i64, ptr, ptr, ptr,
+    lib.gru_forward.argtypes = [ptr, i64, ptr, i64, ptr, ptr, ptr, i64, ptr, ptr, ptr, ptr,
+                                i64, i64, i64, ptr]
+    lib.gru_backward.argtypes = [ptr, ptr, ptr, ptr, ptr, i64, ptr, ptr, ptr, ptr, ptr,
                                  i64, i64, i64]
     lib.gru_forward.restype = lib.gru_backward.restype = None
     return lib
@@ -135,26 +135,23 @@ def usable(gi: Tensor, gh: Tensor, b_hn: Tensor, h: Tensor, b_i: Tensor | None =
                                  and b_i.numel() == h.shape[0] * 3 * hid)))
 
 
-def gru_forward(gi: Tensor, gh: Tensor, b_hn: Tensor, h: Tensor, b_i: Tensor | None = None,
-                out: Tensor | None = None, saved: tuple[Tensor, Tensor, Tensor] | None = None
+def gru_forward(gi: Tensor, gh: Tensor, b_hn: Tensor, h: Tensor, b_i: Tensor | None = None
                 ) -> tuple[Tensor, ...]:
     """Same outputs as ``_gru_math``: (h', rz, ghn, n); inputs as checked by ``usable``.
 
-    ``b_i`` (S, 1, 3H), if given, is added to ``gi`` inside the kernel. ``out`` (S, M, H,
-    rows contiguous) and ``saved`` (contiguous rz, ghn, n) receive the results in place.
-    """
+    ``b_i`` (S, 1, 3H), if given, is added to ``gi`` inside the kernel."""
     lib = library()
     assert lib is not None
     s, m, hid = h.shape
     b_hn = b_hn.reshape(s, hid).contiguous()  # (S, 1, H) slice of the stacked biases
     bi = None if b_i is None else b_i.reshape(s, 3 * hid).contiguous()
-    h_new = h.new_empty(s, m, hid) if out is None else out
-    rz, ghn, n = saved if saved is not None else (
-        h.new_empty(s, m, 2 * hid), h.new_empty(s, m, hid), h.new_empty(s, m, hid))
+    h_new, ghn, n = (h.new_empty(s, m, hid) for _ in range(3))
+    rz = h.new_empty(s, m, 2 * hid)
+    zeros = _zeros(3 * hid)
     lib.gru_forward(gi.data_ptr(), gi.stride(0), gh.data_ptr(), gh.stride(0),
                     None if bi is None else bi.data_ptr(), b_hn.data_ptr(), h.data_ptr(),
-                    h.stride(0), h_new.data_ptr(), h_new.stride(0), rz.data_ptr(),
-                    ghn.data_ptr(), n.data_ptr(), s, m, hid, _zeros(3 * hid).data_ptr())
+                    h.stride(0), h_new.data_ptr(), rz.data_ptr(), ghn.data_ptr(),
+                    n.data_ptr(), s, m, hid, zeros.data_ptr())
     return h_new, rz, ghn, n
 
 
@@ -178,26 +175,17 @@ def backward_usable(g: Tensor, rz: Tensor, ghn: Tensor, n: Tensor, h: Tensor) ->
 
 
 def gru_backward(g: Tensor, rz: Tensor, ghn: Tensor, n: Tensor, h: Tensor,
-                 with_b_i: bool = False, grads: tuple[Tensor, Tensor, Tensor] | None = None
-                 ) -> tuple[Tensor | None, ...]:
-    """Gradients (d_gi, d_gh, d_b_i (S, 1, 3H) or None, d_b_hn (S, 1, H), g * z).
-
-    ``grads``: (d_gi, d_gh, d_b_hn) buffers to fill instead (d_gi / d_gh with rows
-    contiguous and the same net stride, d_b_hn contiguous (S, H))."""
+                 with_b_i: bool = False) -> tuple[Tensor | None, ...]:
+    """Gradients (d_gi, d_gh, d_b_i (S, 1, 3H) or None, d_b_hn (S, 1, H), g * z)."""
     lib = library()
     assert lib is not None
     g = g.contiguous()
     s, m, hid = h.shape
-    if grads is None:
-        d_gi, d_gh = g.new_empty(s, m, 3 * hid), g.new_empty(s, m, 3 * hid)
-        d_b = g.new_empty(s, 1, hid)
-    else:
-        d_gi, d_gh, d_b = grads
-        assert d_gi.stride(0) == d_gh.stride(0)
+    d_gi, d_gh = g.new_empty(s, m, 3 * hid), g.new_empty(s, m, 3 * hid)
     d_bi = g.new_empty(s, 1, 3 * hid) if with_b_i else None
-    d_h = g.new_empty(s, m, hid)
+    d_b, d_h = g.new_empty(s, 1, hid), g.new_empty(s, m, hid)
     lib.gru_backward(g.data_ptr(), rz.data_ptr(), ghn.data_ptr(), n.data_ptr(),
                      h.data_ptr(), h.stride(0), d_gi.data_ptr(), d_gh.data_ptr(),
-                     d_gi.stride(0), None if d_bi is None else d_bi.data_ptr(),
-                     d_b.data_ptr(), d_h.data_ptr(), s, m, hid)
+                     None if d_bi is None else d_bi.data_ptr(), d_b.data_ptr(),
+                     d_h.data_ptr(), s, m, hid)
     return d_gi, d_gh, d_bi, d_b, d_h
