@@ -235,7 +235,7 @@ def bench_flops(raw: str, repeats: int, ckpt: str | None = None) -> list[dict[st
     t_inf = statistics.median(_timed(lambda: p.predict_batch(batch)) for _ in range(repeats))
     torch.manual_seed(0)
     module = GripModule(GripPP())
-    opt = torch.optim.Adam(module.parameters(), lr=1e-3)
+    opt = module.configure_optimizers()
 
     def step(b: Any) -> None:
         loss = module.compute_loss(module(b), b)
