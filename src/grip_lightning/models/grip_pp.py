@@ -440,14 +440,36 @@ class _StackedRNN:
             self.bias_i = b_ih + torch.cat([b_hh[:, : 2 * hid], zeros], dim=1)
             self.b_hn = b_hh[:, None, 2 * hid :]  # (S, 1, H)
 
+        # each net's weight twice, for matmuls over (2S, M/2) row halves (``_bmm``)
+        self.w_hh_t2 = self.w_hh_t.repeat_interleave(2, dim=0)
+        self.w_ih_t2 = self.w_ih.mT.repeat_interleave(2, dim=0)
+
     def step(self, gi: Tensor, h: Tensor, c: Tensor, add_bias: bool = False
              ) -> tuple[Tensor, Tensor]:
         """One step; ``add_bias``: ``gi`` lacks ``bias_i`` (the cell adds it, in one pass)."""
-        gh = torch.bmm(h, self.w_hh_t)
+        gh = _bmm(h, self.w_hh_t, self.w_hh_t2)
         b_i = self.bias_i[:, None] if add_bias else None
         if self.lstm:
             return _lstm_cell(gi + gh if b_i is None else gi + gh + b_i, c)
         return _gru_cell(gi, gh, self.b_hn, h, b_i), c
+
+
+def _bmm(x: Tensor, w: Tensor, w2: Tensor, bias: Tensor | None = None) -> Tensor:
+    """``torch.bmm(x, w)`` (+ ``bias`` (S, 1, Out)) for x (S, R, In), w (S, In, Out);
+    ``w2`` is w with each net's matrix twice.
+
+    With S = 3 nets on 2 threads, the batched GEMM hands one thread two matrices and the
+    other one; splitting every net's rows into two halves makes it 6 even pieces (~20 %
+    faster, and so is its backward). Needs an even R (``fused_seq2seq`` pads M) and a
+    reshape-able x; torch.export / tracing keep the plain call (M is symbolic there).
+    """
+    s, r, _ = x.shape
+    if _tracing() or r % 2:
+        return torch.bmm(x, w) if bias is None else torch.baddbmm(bias, x, w)
+    x2 = x.reshape(2 * s, r // 2, x.shape[-1])
+    out = torch.bmm(x2, w2) if bias is None else torch.baddbmm(
+        bias.repeat_interleave(2, dim=0), x2, w2)
+    return out.view(s, r, w.shape[-1])
 
 
 def _stacked_weights(nets: list[Seq2Seq], layers: int, lstm: bool) -> tuple[Any, ...]:
@@ -482,6 +504,10 @@ def fused_seq2seq(nets: list[Seq2Seq], feat: Tensor, start: Tensor, future: int)
     net dimension S, so each gate op / matmul serves every net (``bmm`` over S).
     """
     s = len(nets)
+    m_real = feat.shape[0]
+    if not _tracing() and m_real % 2:  # an even row count lets every matmul split evenly
+        feat = torch.cat([feat, feat.new_zeros(1, *feat.shape[1:])])
+        start = torch.cat([start, start.new_zeros(1, 2)])
     m, t, _ = feat.shape
     first = nets[0]
     lstm, residual = first.lstm, first.decoder_residual
@@ -499,7 +525,7 @@ def fused_seq2seq(nets: list[Seq2Seq], feat: Tensor, start: Tensor, future: int)
             x_tm = x.transpose(0, 1).reshape(1, t * m, x.shape[-1]).expand(s, t * m, x.shape[-1])
             gi = torch.baddbmm(rnn.bias_i[:, None], x_tm, rnn.w_ih.mT).view(s, t, m, gsz)
         else:
-            gi = torch.baddbmm(rnn.bias_i[:, None], x.reshape(s, t * m, hid), rnn.w_ih.mT)
+            gi = _bmm(x.reshape(s, t * m, hid), rnn.w_ih.mT, rnn.w_ih_t2, rnn.bias_i[:, None])
             gi = gi.view(s, t, m, gsz)
         h = feat.new_zeros(s, m, hid)
         c = feat.new_zeros(s, m, hid) if lstm else h
@@ -518,7 +544,7 @@ def fused_seq2seq(nets: list[Seq2Seq], feat: Tensor, start: Tensor, future: int)
     for _ in range(future):
         inp = prev
         for k, rnn in enumerate(dec):
-            gi = torch.bmm(inp, rnn.w_ih.mT)  # bias_i is added inside the step
+            gi = _bmm(inp, rnn.w_ih.mT, rnn.w_ih_t2)  # bias_i is added inside the step
             hs[k], cs[k] = rnn.step(gi, hs[k], cs[k], add_bias=True)
             inp = hs[k]
         out = torch.baddbmm(head_b, inp, head_w)
@@ -526,7 +552,7 @@ def fused_seq2seq(nets: list[Seq2Seq], feat: Tensor, start: Tensor, future: int)
             out = prev + out
         preds.append(out)
         prev = out
-    return torch.stack(preds, dim=2).mean(dim=0)
+    return torch.stack(preds, dim=2).mean(dim=0)[:m_real]
 
 
 class GripPP(nn.Module):

@@ -14,6 +14,7 @@
  * (the decoder's per-step input matmul then needs no bias broadcast of its own).
  */
 #include <math.h>
+#include <omp.h>
 #include <stdint.h>
 #include <string.h>
 
@@ -73,51 +74,62 @@ void gru_forward(const float *gi, int64_t ss_gi, const float *gh, int64_t ss_gh,
 
 /* g: dL/dh' (contiguous). Writes d_gi, d_gh (rows of 3H), d_bhn (S, H) and, if d_bi is
  * not NULL, d_bi (S, 3H), both summed over rows, and d_h = g * z (the gradient through
- * the update gate; the caller's recurrent matmul adds its own part). The sums are
- * reduced from d_gi / d_gh in a fixed order after the parallel pass, so results do not
- * depend on thread timing. */
+ * the update gate; the caller's recurrent matmul adds its own part).
+ *
+ * Each thread takes one contiguous range of the S x M rows and sums its bias gradients
+ * into its own slot of `partial` (threads x (H + 3H) x S floats, from the caller); the
+ * slots are then added in thread order, so the result is the same on every run with the
+ * same thread count. (A parallel loop over the S = 3 nets would leave one of 2 threads
+ * idle for a third of the pass.) */
 void gru_backward(const float *g, const float *rz, const float *ghn, const float *n,
                   const float *h, int64_t ss_h, float *d_gi, float *d_gh, float *d_bi,
-                  float *d_bhn, float *d_h, int64_t S, int64_t M, int64_t H) {
-#pragma omp parallel for schedule(static) if (S * M * H > 16384)
-    for (int64_t row = 0; row < S * M; ++row) {
-        const int64_t s = row / M, m = row % M;
-        const float *g_r = g + row * H, *rz_r = rz + row * 2 * H;
-        const float *ghn_r = ghn + row * H, *n_r = n + row * H;
-        const float *h_r = h + s * ss_h + m * H;
-        float *dgi = d_gi + row * 3 * H, *dgh = d_gh + row * 3 * H, *dh = d_h + row * H;
+                  float *d_bhn, float *d_h, int64_t S, int64_t M, int64_t H,
+                  float *partial, int64_t max_threads) {
+    const int64_t rows = S * M, width = S * H + (d_bi ? S * 3 * H : 0);
+    int64_t used = 1;
+#pragma omp parallel num_threads(max_threads) if (rows * H > 16384)
+    {
+        const int64_t tid = omp_get_thread_num(), nt = omp_get_num_threads();
+#pragma omp single
+        used = nt;
+        float *pb = partial + tid * width, *pbi = pb + S * H;
+        for (int64_t j = 0; j < width; ++j) pb[j] = 0.0f;
+        for (int64_t row = rows * tid / nt; row < rows * (tid + 1) / nt; ++row) {
+            const int64_t s = row / M, m = row % M;
+            const float *g_r = g + row * H, *rz_r = rz + row * 2 * H;
+            const float *ghn_r = ghn + row * H, *n_r = n + row * H;
+            const float *h_r = h + s * ss_h + m * H;
+            float *dgi = d_gi + row * 3 * H, *dgh = d_gh + row * 3 * H, *dh = d_h + row * H;
+            float *db = pb + s * H, *dbi = pbi + s * 3 * H;
 #pragma omp simd
-        for (int64_t j = 0; j < H; ++j) {
-            const float r = rz_r[j], z = rz_r[H + j], nn = n_r[j], gg = g_r[j];
-            const float gz = gg * z;
-            const float d_an = (gg - gz) * (1.0f - nn * nn);
-            const float d_az = gg * (h_r[j] - nn) * z * (1.0f - z);
-            const float d_ar = d_an * ghn_r[j] * r * (1.0f - r);
-            dgi[j] = d_ar;
-            dgi[H + j] = d_az;
-            dgi[2 * H + j] = d_an;
-            dgh[j] = d_ar;
-            dgh[H + j] = d_az;
-            dgh[2 * H + j] = d_an * r;
-            dh[j] = gz;
-        }
-    }
-#pragma omp parallel for schedule(static) if (S * M * H > 16384)
-    for (int64_t s = 0; s < S; ++s) {
-        float *db = d_bhn + s * H;
-        float *dbi = d_bi ? d_bi + s * 3 * H : 0;
-        for (int64_t j = 0; j < H; ++j) db[j] = 0.0f;
-        if (dbi)
-            for (int64_t j = 0; j < 3 * H; ++j) dbi[j] = 0.0f;
-        for (int64_t m = 0; m < M; ++m) {
-            const float *src = d_gh + (s * M + m) * 3 * H + 2 * H;
+            for (int64_t j = 0; j < H; ++j) {
+                const float r = rz_r[j], z = rz_r[H + j], nn = n_r[j], gg = g_r[j];
+                const float gz = gg * z;
+                const float d_an = (gg - gz) * (1.0f - nn * nn);
+                const float d_az = gg * (h_r[j] - nn) * z * (1.0f - z);
+                const float d_ar = d_an * ghn_r[j] * r * (1.0f - r);
+                dgi[j] = d_ar;
+                dgi[H + j] = d_az;
+                dgi[2 * H + j] = d_an;
+                dgh[j] = d_ar;
+                dgh[H + j] = d_az;
+                dgh[2 * H + j] = d_an * r;
+                dh[j] = gz;
+                db[j] += d_an * r;
+            }
+            if (d_bi) {
 #pragma omp simd
-            for (int64_t j = 0; j < H; ++j) db[j] += src[j];
-            if (dbi) {
-                const float *gsrc = d_gi + (s * M + m) * 3 * H;
-#pragma omp simd
-                for (int64_t j = 0; j < 3 * H; ++j) dbi[j] += gsrc[j];
+                for (int64_t j = 0; j < 3 * H; ++j) dbi[j] += dgi[j];
             }
         }
+    }
+    for (int64_t j = 0; j < S * H; ++j) d_bhn[j] = 0.0f;
+    if (d_bi)
+        for (int64_t j = 0; j < S * 3 * H; ++j) d_bi[j] = 0.0f;
+    for (int64_t t = 0; t < used; ++t) {
+        const float *pb = partial + t * width;
+        for (int64_t j = 0; j < S * H; ++j) d_bhn[j] += pb[j];
+        if (d_bi)
+            for (int64_t j = 0; j < S * 3 * H; ++j) d_bi[j] += pb[S * H + j];
     }
 }

@@ -91,7 +91,7 @@ def _load() -> ctypes.CDLL | None:
     lib.gru_forward.argtypes = [ptr, i64, ptr, i64, ptr, ptr, ptr, i64, ptr, ptr, ptr, ptr,
                                 i64, i64, i64, ptr]
     lib.gru_backward.argtypes = [ptr, ptr, ptr, ptr, ptr, i64, ptr, ptr, ptr, ptr, ptr,
-                                 i64, i64, i64]
+                                 i64, i64, i64, ptr, i64]
     lib.gru_forward.restype = lib.gru_backward.restype = None
     return lib
 
@@ -184,8 +184,10 @@ def gru_backward(g: Tensor, rz: Tensor, ghn: Tensor, n: Tensor, h: Tensor,
     d_gi, d_gh = g.new_empty(s, m, 3 * hid), g.new_empty(s, m, 3 * hid)
     d_bi = g.new_empty(s, 1, 3 * hid) if with_b_i else None
     d_b, d_h = g.new_empty(s, 1, hid), g.new_empty(s, m, hid)
+    threads = torch.get_num_threads()
+    partial = g.new_empty(threads, s * hid * (4 if with_b_i else 1))  # per-thread bias sums
     lib.gru_backward(g.data_ptr(), rz.data_ptr(), ghn.data_ptr(), n.data_ptr(),
                      h.data_ptr(), h.stride(0), d_gi.data_ptr(), d_gh.data_ptr(),
                      None if d_bi is None else d_bi.data_ptr(), d_b.data_ptr(),
-                     d_h.data_ptr(), s, m, hid)
+                     d_h.data_ptr(), s, m, hid, partial.data_ptr(), threads)
     return d_gi, d_gh, d_bi, d_b, d_h
