@@ -98,7 +98,7 @@ def _half_keep_mask(x: Tensor) -> Tensor:
     words = torch.empty((n + 63) // 64, dtype=torch.int64)
     words.random_(-(2**63), 2**63 - 1)  # full 64-bit range: every bit is a fair coin
     bits = np.unpackbits(words.numpy().view(np.uint8), count=n)
-    return torch.from_numpy(bits).view(x.shape).to(x.device)
+    return torch.from_numpy(bits).view(x.shape)  # CPU only (the caller checks)
 
 
 class FastDropout(nn.Module):
@@ -501,7 +501,8 @@ def fused_seq2seq(nets: list[Seq2Seq], feat: Tensor, start: Tensor, future: int)
     """Average of ``net(feat, start, future)`` over ``nets``, computed for all nets at once.
 
     feat: (M, T, C); start: (M, 2) -> (M, future, 2). Weights are stacked along a leading
-    net dimension S, so each gate op / matmul serves every net (``bmm`` over S).
+    net dimension S, so each gate op / matmul serves every net (``bmm`` over S). An odd M
+    gets one zero row (dropped from the result) so that ``_bmm`` can split rows evenly.
     """
     s = len(nets)
     m_real = feat.shape[0]

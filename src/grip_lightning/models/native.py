@@ -27,9 +27,9 @@ import torch
 from torch import Tensor
 
 SOURCE = Path(__file__).with_name("gru_cell.c")
-# -ffast-math lets gcc vectorise expf/tanhf (glibc's libmvec). It is given to the compile
-# step only: linking a shared library with it would pull in crtfastmath.o, which turns on
-# flush-to-zero for the whole process.
+# -ffast-math lets gcc vectorise the gate loops (and the bias sums) freely. It is given to
+# the compile step only: linking a shared library with it would pull in crtfastmath.o,
+# which turns on flush-to-zero for the whole process.
 CFLAGS = ["-O3", "-march=native", "-ffast-math", "-fopenmp", "-fPIC", "-std=c11"]
 
 _lib: ctypes.CDLL | None = None
