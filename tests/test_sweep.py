@@ -256,6 +256,28 @@ def test_two_workers_share_postgresql(tmp_path, prepared_apollo, postgres_url):
     _two_workers(write_sweep(tmp_path, prepared_apollo, n_trials=4), postgres_url)
 
 
+def test_sqlite_schema_race_is_retried(tmp_path, monkeypatch):
+    """SQLite reports two workers creating the schema at once as "table ... already
+    exists" (an OperationalError, seen in CI): the loser retries instead of failing."""
+    import optuna
+    from sqlalchemy.exc import OperationalError
+
+    from grip_lightning import sweep
+
+    real, calls = optuna.storages.RDBStorage, []
+
+    def racing(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            raise OperationalError("CREATE TABLE studies", {}, Exception(
+                "table studies already exists"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(optuna.storages, "RDBStorage", racing)
+    assert sweep.make_storage(f"sqlite:///{tmp_path}/o.db") is not None
+    assert len(calls) == 2
+
+
 def test_unreachable_storage_is_one_line(tmp_path):
     path = write_sweep(tmp_path, tmp_path)
     with pytest.raises(sw.SweepError, match=r"storage 'postgresql\+psycopg2://.*OperationalError"):

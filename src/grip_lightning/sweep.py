@@ -257,7 +257,7 @@ def make_storage(url: str, heartbeat_s: int = 30) -> Any:
     if url.startswith("sqlite:///"):
         Path(url[len("sqlite:///"):]).parent.mkdir(parents=True, exist_ok=True)
         kwargs["engine_kwargs"] = {"connect_args": {"timeout": 60}}
-    from sqlalchemy.exc import IntegrityError, ProgrammingError
+    from sqlalchemy.exc import IntegrityError, OperationalError, ProgrammingError
 
     for attempt in range(6):
         try:
@@ -266,15 +266,22 @@ def make_storage(url: str, heartbeat_s: int = 30) -> Any:
                 return optuna.storages.RDBStorage(
                     url, heartbeat_interval=heartbeat_s, grace_period=4 * heartbeat_s, **kwargs
                 )
-        except (IntegrityError, ProgrammingError):
-            # two workers creating the schema at once: the loser retries and finds it
+        except (IntegrityError, ProgrammingError, OperationalError) as e:
+            # two workers creating the schema at once (PostgreSQL: a unique violation;
+            # SQLite: "table ... already exists"): the loser retries and finds it
+            if isinstance(e, OperationalError) and "already exists" not in str(e):
+                raise _storage_error(url, e) from e  # e.g. server down
             if attempt == 5:
                 raise
             time.sleep(0.2 * (attempt + 1))
-        except Exception as e:  # bad URL, server down, missing driver: one line
-            msg = str(e).splitlines()[0] if str(e) else ""
-            raise SweepError(f"storage {url!r}: {type(e).__name__}: {msg}") from e
+        except Exception as e:  # bad URL, missing driver: one line
+            raise _storage_error(url, e) from e
     raise AssertionError("unreachable")
+
+
+def _storage_error(url: str, e: Exception) -> SweepError:
+    msg = str(e).splitlines()[0] if str(e) else ""
+    return SweepError(f"storage {url!r}: {type(e).__name__}: {msg}")
 
 
 def _trial_seeded(cls: type, seed: int) -> type:
