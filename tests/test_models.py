@@ -509,3 +509,29 @@ def test_training_step_under_bf16_autocast() -> None:
     loss.backward()
     for name, p in model.named_parameters():
         assert p.grad is not None and torch.isfinite(p.grad).all(), name
+
+
+def test_need_skips_decoders_of_unneeded_agents_only() -> None:
+    """``need`` drops agents from the decoders: the needed predictions and every gradient
+    they produce are unchanged, the others are held where last seen like absent agents."""
+    torch.manual_seed(0)
+    model = GripPP(**{**SMALL, "dropout": 0.0})
+    batch = collate([make_scene(7, 3, holes=True), make_scene(1, 4), make_scene(5, 5)], 8)
+    hist_pos, hist_valid, _, mask = batch
+    need = mask.clone()
+    need[0, 2:5] = False
+    need[2, 0] = False
+    full = model(*batch)
+    part = model(*batch, need=need)
+    torch.testing.assert_close(part[need], full[need])
+    skipped = mask & ~need & hist_valid[:, :, -1]
+    assert skipped.any() and not torch.allclose(part[skipped], full[skipped])
+    last = hist_pos[:, :, -1][skipped]
+    torch.testing.assert_close(part[skipped], last[:, None].expand(-1, TF, 2))
+    grads = []
+    for out in (full, part):
+        model.zero_grad()
+        (out * need[:, :, None, None]).square().sum().backward(retain_graph=True)
+        grads.append([p.grad.clone() for p in model.parameters()])
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)

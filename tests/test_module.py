@@ -135,3 +135,27 @@ def test_wsade_loss_equals_metric_on_the_batch(batch):
     present = [ref[f"ade_{c}"] for c in ("vehicle", "pedestrian", "bicycle")]
     assert all(torch.isfinite(v) for v in present)
     assert float(module.compute_loss(pred, batch)) == pytest.approx(float(ref["wsade"]), rel=1e-5)
+
+
+@pytest.mark.parametrize("loss", ["distance", "wsade", "velocity_l1"])
+def test_training_loss_decodes_only_what_the_loss_reads(batch, loss):
+    """``loss_rows`` is exactly the set of agents with weight in the loss; training on them
+    alone gives the same loss and gradients as predicting every agent."""
+    from grip_lightning.metrics import agent_class
+
+    module = GripModule(GripPP(hidden_channels=8, r=2, num_seq2seq=2, dropout=0.0), loss=loss)
+    rows = module.loss_rows(batch)
+    has_truth = (batch.fut_valid & batch.scored[:, :, None]).any(-1)
+    expected = has_truth & (agent_class(batch.agent_type) >= 0) if loss == "wsade" else has_truth
+    assert torch.equal(rows, expected)
+    assert rows.sum() < (batch.scored & batch.agent_mask).sum()  # this batch has some to skip
+    results = []
+    for fast in (False, True):
+        module.zero_grad()
+        value = module.training_loss(batch) if fast else module.compute_loss(module(batch), batch)
+        value.backward()
+        results.append((value.detach(), [p.grad.clone() for p in module.parameters()]))
+    (l0, g0), (l1, g1) = results
+    torch.testing.assert_close(l1, l0)
+    for a, b in zip(g0, g1, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)

@@ -84,7 +84,7 @@ def bench_train(raw: str, repeats: int, steps: int = 20) -> list[dict[str, Any]]
                 except StopIteration:
                     loader = iter(dm.train_dataloader())
                     batch = next(loader)
-                loss = module.compute_loss(module(batch), batch)
+                loss = module.training_loss(batch)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
@@ -238,7 +238,7 @@ def bench_flops(raw: str, repeats: int, ckpt: str | None = None) -> list[dict[st
     opt = module.configure_optimizers()
 
     def step(b: Any) -> None:
-        loss = module.compute_loss(module(b), b)
+        loss = module.training_loss(b)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -186,8 +186,31 @@ class GripModule(L.LightningModule):
         return module
 
     # -- forward / loss ----------------------------------------------------------------------
-    def forward(self, batch: SceneBatch) -> Tensor:
-        return self.net(batch.hist_pos, batch.hist_valid, batch.adjacency, batch.agent_mask)
+    def forward(self, batch: SceneBatch, need: Tensor | None = None) -> Tensor:
+        """Predictions (B, N, Tf, 2); ``need`` (B, N): only these agents must be predicted."""
+        args = (batch.hist_pos, batch.hist_valid, batch.adjacency, batch.agent_mask)
+        return self.net(*args) if need is None else self.net(*args, need=need)
+
+    def loss_rows(self, batch: SceneBatch) -> Tensor:
+        """(B, N) agents that carry weight in the loss: the only predictions training needs.
+
+        ~20 % of the agents decoded at the last observed step have no future truth, or are
+        type 5 (which the ``wsade`` loss does not weigh); their decoder rows are skipped.
+        """
+        rows = self.loss_mask(batch).any(dim=-1)
+        if self.hparams.loss == "wsade":
+            rows = rows & (agent_class(batch.agent_type) >= 0)
+        return rows
+
+    def training_loss(self, batch: SceneBatch) -> Tensor:
+        """The loss a training step minimises (also what ``grip bench train`` times)."""
+        if self.hparams.train_all_splits:
+            views = self.split_views(batch)
+            return torch.stack([self._loss_of(v) for v in views]).mean()
+        return self._loss_of(batch)
+
+    def _loss_of(self, batch: SceneBatch) -> Tensor:
+        return self.compute_loss(self(batch, need=self.loss_rows(batch)), batch)
 
     def loss_mask(self, batch: SceneBatch) -> Tensor:
         # agents seen at the last observed step, at future steps where the truth exists
@@ -232,11 +255,7 @@ class GripModule(L.LightningModule):
         return views
 
     def training_step(self, batch: SceneBatch, batch_idx: int) -> Tensor | None:
-        if self.hparams.train_all_splits:
-            views = self.split_views(batch)
-            loss = torch.stack([self.compute_loss(self(v), v) for v in views]).mean()
-        else:
-            loss = self.compute_loss(self(batch), batch)
+        loss = self.training_loss(batch)
         if not torch.isfinite(loss):
             raise NonFiniteLossError(
                 f"non-finite training loss ({loss.item()}) at epoch {self.current_epoch}, "

@@ -27,9 +27,13 @@ class ConstantVelocity(nn.Module):
         self.register_buffer("_device_anchor", torch.zeros(0), persistent=False)
 
     def forward(
-        self, hist_pos: Tensor, hist_valid: Tensor, adjacency: Tensor, agent_mask: Tensor
+        self, hist_pos: Tensor, hist_valid: Tensor, adjacency: Tensor, agent_mask: Tensor,
+        need: Tensor | None = None,
     ) -> Tensor:
-        """(B, N, Th, 2), (B, N, Th), (B, K, N, N) unused, (B, N) -> (B, N, Tf, 2)."""
+        """(B, N, Th, 2), (B, N, Th), (B, K, N, N) unused, (B, N) -> (B, N, Tf, 2).
+
+        ``need`` is accepted for ``GripPP``'s signature; extrapolating every agent is cheap.
+        """
         anchor = last_observed_position(hist_pos, hist_valid)
         if hist_pos.shape[2] >= 2:
             both = (hist_valid[:, :, -1] & hist_valid[:, :, -2]).to(hist_pos.dtype)

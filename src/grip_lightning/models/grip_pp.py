@@ -638,14 +638,18 @@ class GripPP(nn.Module):
         return super().train(mode)
 
     def forward(
-        self, hist_pos: Tensor, hist_valid: Tensor, adjacency: Tensor, agent_mask: Tensor
+        self, hist_pos: Tensor, hist_valid: Tensor, adjacency: Tensor, agent_mask: Tensor,
+        need: Tensor | None = None,
     ) -> Tensor:
         """Predict future positions.
 
         hist_pos: (B, N, Th, 2) float32 scene-frame metres, 0 where invalid;
         hist_valid: (B, N, Th) bool; adjacency: (B, K, N, N) normalised fixed graph;
         agent_mask: (B, N) bool real slots. Returns (B, N, Tf, 2) scene-frame metres, 0 in
-        padded slots.
+        padded slots. ``need`` (B, N) bool, optional: the agents whose prediction is used
+        (training passes those the loss reads). The others still take part in the graph,
+        but skip the decoders and are held where last seen. Decoder rows are independent,
+        so this leaves every used prediction and every gradient unchanged.
         """
         b, n, th, _ = hist_pos.shape
         if self.trainable_graph and n > self.max_agents:
@@ -675,8 +679,8 @@ class GripPP(nn.Module):
         # Decode only agents present at the last observed step (the scored set). The others
         # have no current position to predict from; they are held where last seen. This
         # skips ~25% of the RNN work, the largest cost of a training step.
-        present = hist_valid[:, :, -1].reshape(b * n).index_select(0, idx)
-        sel = present.nonzero().squeeze(1)
+        present = hist_valid[:, :, -1] if need is None else hist_valid[:, :, -1] & need
+        sel = present.reshape(b * n).index_select(0, idx).nonzero().squeeze(1)
         pos = anchor.unsqueeze(1).expand(m, self.future, 2)
         # (S, Tf, 2) averaged velocities / normalised positions; S may be 0
         pred = fused_seq2seq(
