@@ -535,3 +535,29 @@ def test_need_skips_decoders_of_unneeded_agents_only() -> None:
         grads.append([p.grad.clone() for p in model.parameters()])
     for a, b in zip(*grads, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_need_as_steps_stops_each_agents_decoder_at_its_horizon() -> None:
+    """An integer ``need``: the decoders run each agent only for its first steps; those steps
+    and the gradients of a loss on them are unchanged (odd and even row counts). float64,
+    so that only the logic, not the order of float32 sums, is compared."""
+    torch.manual_seed(0)
+    model = GripPP(**{**SMALL, "dropout": 0.0}).double()
+    for scenes in ([make_scene(7, 3), make_scene(5, 5)], [make_scene(6, 1), make_scene(5, 2)]):
+        batch = tuple(x.double() if x.is_floating_point() else x for x in collate(scenes, 8))
+        mask = batch[3]
+        need = torch.randint(0, TF + 1, mask.shape) * mask
+        need[0, 0] = TF
+        need[1, :3] = torch.tensor([1, 0, 3])
+        steps = torch.arange(TF)[None, None, :] < need[:, :, None]  # (B, N, Tf) used
+        full = model(*batch)
+        part = model(*batch, need=need)
+        torch.testing.assert_close(part[steps], full[steps])
+        assert not torch.allclose(part[1, 0, 1:], full[1, 0, 1:])  # not decoded past step 1
+        grads = []
+        for out in (full, part):
+            model.zero_grad()
+            (out * steps[..., None]).square().sum().backward()
+            grads.append([p.grad.clone() for p in model.parameters()])
+        for a, b in zip(*grads, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)

@@ -139,16 +139,20 @@ def test_wsade_loss_equals_metric_on_the_batch(batch):
 
 @pytest.mark.parametrize("loss", ["distance", "wsade", "velocity_l1"])
 def test_training_loss_decodes_only_what_the_loss_reads(batch, loss):
-    """``loss_rows`` is exactly the set of agents with weight in the loss; training on them
-    alone gives the same loss and gradients as predicting every agent."""
+    """``loss_horizon`` is, per agent, the last future step with weight in the loss; training
+    on those predictions alone gives the same loss and gradients as predicting everything."""
     from grip_lightning.metrics import agent_class
 
     module = GripModule(GripPP(hidden_channels=8, r=2, num_seq2seq=2, dropout=0.0), loss=loss)
-    rows = module.loss_rows(batch)
-    has_truth = (batch.fut_valid & batch.scored[:, :, None]).any(-1)
-    expected = has_truth & (agent_class(batch.agent_type) >= 0) if loss == "wsade" else has_truth
-    assert torch.equal(rows, expected)
-    assert rows.sum() < (batch.scored & batch.agent_mask).sum()  # this batch has some to skip
+    horizon = module.loss_horizon(batch)
+    mask = (batch.fut_valid & batch.scored[:, :, None]).numpy()
+    weighted = (agent_class(batch.agent_type) >= 0).numpy() if loss == "wsade" else True
+    expected = np.zeros(mask.shape[:2], dtype=np.int64)
+    for b, a in zip(*np.nonzero(mask.any(-1) & weighted), strict=True):
+        expected[b, a] = np.nonzero(mask[b, a])[0].max() + 1
+    np.testing.assert_array_equal(horizon.numpy(), expected)
+    decoded = (batch.scored & batch.agent_mask).sum()
+    assert (horizon > 0).sum() < decoded and (horizon % batch.future > 0).any()  # some to skip
     results = []
     for fast in (False, True):
         module.zero_grad()
@@ -157,5 +161,6 @@ def test_training_loss_decodes_only_what_the_loss_reads(batch, loss):
         results.append((value.detach(), [p.grad.clone() for p in module.parameters()]))
     (l0, g0), (l1, g1) = results
     torch.testing.assert_close(l1, l0)
-    for a, b in zip(g0, g1, strict=True):
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+    a, b = torch.cat([g.flatten() for g in g0]), torch.cat([g.flatten() for g in g1])
+    # float32 sums over fewer rows: rounding only (biases before BatchNorm have ~0 gradient)
+    torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5 * float(a.abs().max()))

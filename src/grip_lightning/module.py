@@ -187,20 +187,25 @@ class GripModule(L.LightningModule):
 
     # -- forward / loss ----------------------------------------------------------------------
     def forward(self, batch: SceneBatch, need: Tensor | None = None) -> Tensor:
-        """Predictions (B, N, Tf, 2); ``need`` (B, N): only these agents must be predicted."""
+        """Predictions (B, N, Tf, 2); ``need`` (B, N): the future steps each agent must have
+        predicted (see ``GripPP.forward``); None: all."""
         args = (batch.hist_pos, batch.hist_valid, batch.adjacency, batch.agent_mask)
         return self.net(*args) if need is None else self.net(*args, need=need)
 
-    def loss_rows(self, batch: SceneBatch) -> Tensor:
-        """(B, N) agents that carry weight in the loss: the only predictions training needs.
+    def loss_horizon(self, batch: SceneBatch) -> Tensor:
+        """(B, N) int: per agent, the future steps up to its last one with weight in the loss.
 
-        ~20 % of the agents decoded at the last observed step have no future truth, or are
-        type 5 (which the ``wsade`` loss does not weigh); their decoder rows are skipped.
+        Only these predictions matter to training. ~20 % of the agents decoded at the last
+        observed step have no future truth, or are type 5 (which the ``wsade`` loss does not
+        weigh), and a third of the rest have no truth for the last steps; those decoder rows
+        and steps are skipped.
         """
-        rows = self.loss_mask(batch).any(dim=-1)
+        mask = self.loss_mask(batch)
+        steps = torch.arange(1, mask.shape[-1] + 1, device=mask.device)
+        horizon = (mask.long() * steps).amax(dim=-1)
         if self.hparams.loss == "wsade":
-            rows = rows & (agent_class(batch.agent_type) >= 0)
-        return rows
+            horizon = horizon * (agent_class(batch.agent_type) >= 0)
+        return horizon
 
     def training_loss(self, batch: SceneBatch) -> Tensor:
         """The loss a training step minimises (also what ``grip bench train`` times)."""
@@ -210,7 +215,7 @@ class GripModule(L.LightningModule):
         return self._loss_of(batch)
 
     def _loss_of(self, batch: SceneBatch) -> Tensor:
-        return self.compute_loss(self(batch, need=self.loss_rows(batch)), batch)
+        return self.compute_loss(self(batch, need=self.loss_horizon(batch)), batch)
 
     def loss_mask(self, batch: SceneBatch) -> Tensor:
         # agents seen at the last observed step, at future steps where the truth exists

@@ -444,13 +444,19 @@ class _StackedRNN:
         self.w_hh_t2 = self.w_hh_t.repeat_interleave(2, dim=0)
         self.w_ih_t2 = self.w_ih.mT.repeat_interleave(2, dim=0)
 
-    def step(self, gi: Tensor, h: Tensor, c: Tensor, add_bias: bool = False
-             ) -> tuple[Tensor, Tensor]:
-        """One step; ``add_bias``: ``gi`` lacks ``bias_i`` (the cell adds it, in one pass)."""
-        gh = _bmm(h, self.w_hh_t, self.w_hh_t2)
+    def step(self, gi: Tensor, h: Tensor, c: Tensor, add_bias: bool = False,
+             zero_state: bool = False) -> tuple[Tensor, Tensor]:
+        """One step; ``add_bias``: ``gi`` lacks ``bias_i`` (the cell adds it, in one pass).
+        ``zero_state``: h (and c) are the all-zero initial state, so h W_hh is skipped."""
         b_i = self.bias_i[:, None] if add_bias else None
         if self.lstm:
-            return _lstm_cell(gi + gh if b_i is None else gi + gh + b_i, c)
+            gates = gi if b_i is None else gi + b_i
+            return _lstm_cell(gates if zero_state else gates + _bmm(h, self.w_hh_t,
+                                                                    self.w_hh_t2), c)
+        if zero_state:  # one zero row block shared by all nets (stride 0): no matmul
+            gh = h.new_zeros(1, *gi.shape[1:]).expand(gi.shape)
+        else:
+            gh = _bmm(h, self.w_hh_t, self.w_hh_t2)
         return _gru_cell(gi, gh, self.b_hn, h, b_i), c
 
 
@@ -497,12 +503,15 @@ def _stacked_weights(nets: list[Seq2Seq], layers: int, lstm: bool) -> tuple[Any,
     return out
 
 
-def fused_seq2seq(nets: list[Seq2Seq], feat: Tensor, start: Tensor, future: int) -> Tensor:
+def fused_seq2seq(nets: list[Seq2Seq], feat: Tensor, start: Tensor, future: int,
+                  horizon: Tensor | None = None) -> Tensor:
     """Average of ``net(feat, start, future)`` over ``nets``, computed for all nets at once.
 
     feat: (M, T, C); start: (M, 2) -> (M, future, 2). Weights are stacked along a leading
     net dimension S, so each gate op / matmul serves every net (``bmm`` over S). An odd M
     gets one zero row (dropped from the result) so that ``_bmm`` can split rows evenly.
+    ``horizon`` (M,), non-increasing: decode row i for its first horizon[i] steps only
+    (decoder step k runs on the prefix of rows still needed); later outputs are 0.
     """
     s = len(nets)
     m_real = feat.shape[0]
@@ -510,6 +519,10 @@ def fused_seq2seq(nets: list[Seq2Seq], feat: Tensor, start: Tensor, future: int)
         feat = torch.cat([feat, feat.new_zeros(1, *feat.shape[1:])])
         start = torch.cat([start, start.new_zeros(1, 2)])
     m, t, _ = feat.shape
+    rows = [m] * future
+    if horizon is not None and not _tracing():
+        needed = (horizon[:, None] > torch.arange(future, device=horizon.device)).sum(0)
+        rows = [min(m, k + k % 2) for k in needed.tolist()]  # even, for ``_bmm``'s halves
     first = nets[0]
     lstm, residual = first.lstm, first.decoder_residual
     layers, hid = first.encoder.num_layers, first.encoder.hidden_size
@@ -531,8 +544,8 @@ def fused_seq2seq(nets: list[Seq2Seq], feat: Tensor, start: Tensor, future: int)
         h = feat.new_zeros(s, m, hid)
         c = feat.new_zeros(s, m, hid) if lstm else h
         outs = []
-        for gi_t in gi.unbind(1):
-            h, c = rnn.step(gi_t, h, c)
+        for step, gi_t in enumerate(gi.unbind(1)):
+            h, c = rnn.step(gi_t, h, c, zero_state=step == 0)
             outs.append(h)
         if k < layers - 1:
             x = torch.stack(outs, dim=1)  # (S, T, M, H)
@@ -542,7 +555,13 @@ def fused_seq2seq(nets: list[Seq2Seq], feat: Tensor, start: Tensor, future: int)
     # decoder, autoregressive, all layers per step
     prev = start.unsqueeze(0).expand(s, m, 2)
     preds = []
-    for _ in range(future):
+    for step in range(future):
+        if rows[step] < prev.shape[1]:  # rows past their horizon drop out (a prefix)
+            if rows[step] == 0:
+                break
+            prev = prev[:, : rows[step]]
+            hs = [x[:, : rows[step]] for x in hs]
+            cs = [x[:, : rows[step]] for x in cs]
         inp = prev
         for k, rnn in enumerate(dec):
             gi = _bmm(inp, rnn.w_ih.mT, rnn.w_ih_t2)  # bias_i is added inside the step
@@ -551,8 +570,9 @@ def fused_seq2seq(nets: list[Seq2Seq], feat: Tensor, start: Tensor, future: int)
         out = torch.baddbmm(head_b, inp, head_w)
         if residual:
             out = prev + out
-        preds.append(out)
+        preds.append(out if out.shape[1] == m else F.pad(out, (0, 0, 0, m - out.shape[1])))
         prev = out
+    preds += [prev.new_zeros(s, m, 2)] * (future - len(preds))
     return torch.stack(preds, dim=2).mean(dim=0)[:m_real]
 
 
@@ -646,10 +666,14 @@ class GripPP(nn.Module):
         hist_pos: (B, N, Th, 2) float32 scene-frame metres, 0 where invalid;
         hist_valid: (B, N, Th) bool; adjacency: (B, K, N, N) normalised fixed graph;
         agent_mask: (B, N) bool real slots. Returns (B, N, Tf, 2) scene-frame metres, 0 in
-        padded slots. ``need`` (B, N) bool, optional: the agents whose prediction is used
-        (training passes those the loss reads). The others still take part in the graph,
-        but skip the decoders and are held where last seen. Decoder rows are independent,
-        so this leaves every used prediction and every gradient unchanged.
+        padded slots.
+
+        ``need`` (optional; training passes what the loss reads): per agent, the number of
+        leading future steps whose prediction is used (int), or a bool for all or none.
+        Agents needing none still take part in the graph but skip the decoders and are held
+        where last seen; the decoders stop early for agents that need fewer steps (their
+        later steps are filler, not a forecast). Decoder rows are independent, so every
+        used prediction and every gradient is unchanged.
         """
         b, n, th, _ = hist_pos.shape
         if self.trainable_graph and n > self.max_agents:
@@ -679,13 +703,20 @@ class GripPP(nn.Module):
         # Decode only agents present at the last observed step (the scored set). The others
         # have no current position to predict from; they are held where last seen. This
         # skips ~25% of the RNN work, the largest cost of a training step.
-        present = hist_valid[:, :, -1] if need is None else hist_valid[:, :, -1] & need
+        present = hist_valid[:, :, -1]
+        horizon = None
+        if need is not None:
+            steps = need.long() * self.future if need.dtype == torch.bool else need.long()
+            present = present & (steps > 0)
         sel = present.reshape(b * n).index_select(0, idx).nonzero().squeeze(1)
+        if need is not None:  # rows by steps needed, most first: each decoder step a prefix
+            horizon = steps.reshape(b * n).index_select(0, idx).index_select(0, sel)
+            horizon, order = horizon.clamp(max=self.future).sort(descending=True, stable=True)
+            sel = sel.index_select(0, order)
         pos = anchor.unsqueeze(1).expand(m, self.future, 2)
         # (S, Tf, 2) averaged velocities / normalised positions; S may be 0
-        pred = fused_seq2seq(
-            list(self.seq2seq), h.index_select(0, sel), start.index_select(0, sel), self.future
-        )
+        pred = fused_seq2seq(list(self.seq2seq), h.index_select(0, sel),
+                             start.index_select(0, sel), self.future, horizon)
         if self.input == "velocity":
             dec = anchor.index_select(0, sel).unsqueeze(1) + pred.cumsum(dim=1)
         else:
