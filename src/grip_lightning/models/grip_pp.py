@@ -460,9 +460,9 @@ class _StackedRNN:
         return _gru_cell(gi, gh, self.b_hn, h, b_i), c
 
 
-def _bmm(x: Tensor, w: Tensor, w2: Tensor, bias: Tensor | None = None) -> Tensor:
-    """``torch.bmm(x, w)`` (+ ``bias`` (S, 1, Out)) for x (S, R, In), w (S, In, Out);
-    ``w2`` is w with each net's matrix twice.
+def _bmm(x: Tensor, w: Tensor, w2: Tensor) -> Tensor:
+    """``torch.bmm(x, w)`` for x (S, R, In), w (S, In, Out); ``w2`` is w with each net's
+    matrix twice.
 
     With S = 3 nets on 2 threads, the batched GEMM hands one thread two matrices and the
     other one; splitting every net's rows into two halves makes it 6 even pieces (~20 %
@@ -471,11 +471,8 @@ def _bmm(x: Tensor, w: Tensor, w2: Tensor, bias: Tensor | None = None) -> Tensor
     """
     s, r, _ = x.shape
     if _tracing() or r % 2:
-        return torch.bmm(x, w) if bias is None else torch.baddbmm(bias, x, w)
-    x2 = x.reshape(2 * s, r // 2, x.shape[-1])
-    out = torch.bmm(x2, w2) if bias is None else torch.baddbmm(
-        bias.repeat_interleave(2, dim=0), x2, w2)
-    return out.view(s, r, w.shape[-1])
+        return torch.bmm(x, w)
+    return torch.bmm(x.reshape(2 * s, r // 2, x.shape[-1]), w2).view(s, r, w.shape[-1])
 
 
 def _stacked_weights(nets: list[Seq2Seq], layers: int, lstm: bool) -> tuple[Any, ...]:
@@ -529,7 +526,9 @@ def fused_seq2seq(nets: list[Seq2Seq], feat: Tensor, start: Tensor, future: int,
     enc, dec, head_w, head_b = _stacked_weights(nets, layers, lstm)
 
     # encoder, layer by layer: input projections for all steps in one (b)mm, laid out
-    # (S, T, M, G*H) so that each step's slice is a contiguous block per net
+    # (S, T, M, G*H) so that each step's slice is a contiguous block per net. The bias is
+    # added by the step (inside the fused kernel): a baddbmm would first broadcast it into
+    # the whole (S, T*M, G*H) output, an extra pass over the largest tensor of the net.
     hs: list[Tensor] = []
     cs: list[Tensor] = []
     x = feat
@@ -537,15 +536,14 @@ def fused_seq2seq(nets: list[Seq2Seq], feat: Tensor, start: Tensor, future: int,
         gsz = rnn.w_ih.shape[1]
         if k == 0:  # input shared by all nets: time-major once, then one batched GEMM
             x_tm = x.transpose(0, 1).reshape(1, t * m, x.shape[-1]).expand(s, t * m, x.shape[-1])
-            gi = torch.baddbmm(rnn.bias_i[:, None], x_tm, rnn.w_ih.mT).view(s, t, m, gsz)
+            gi = torch.bmm(x_tm, rnn.w_ih.mT).view(s, t, m, gsz)
         else:
-            gi = _bmm(x.reshape(s, t * m, hid), rnn.w_ih.mT, rnn.w_ih_t2, rnn.bias_i[:, None])
-            gi = gi.view(s, t, m, gsz)
+            gi = _bmm(x.reshape(s, t * m, hid), rnn.w_ih.mT, rnn.w_ih_t2).view(s, t, m, gsz)
         h = feat.new_zeros(s, m, hid)
         c = feat.new_zeros(s, m, hid) if lstm else h
         outs = []
         for step, gi_t in enumerate(gi.unbind(1)):
-            h, c = rnn.step(gi_t, h, c, zero_state=step == 0)
+            h, c = rnn.step(gi_t, h, c, add_bias=True, zero_state=step == 0)
             outs.append(h)
         if k < layers - 1:
             x = torch.stack(outs, dim=1)  # (S, T, M, H)
