@@ -20,3 +20,14 @@ def test_prepare_bench_table(apollo_raw):
 def test_unknown_part_is_refused(apollo_raw):
     with pytest.raises(SystemExit, match="unknown part"):
         bench.run(["nope"], raw=str(apollo_raw))
+
+
+def test_train_bench_times_make_trains_loss():
+    """The throughput figure is for the loss ``make train`` trains with (it decides which
+    predictions a step makes), so the two must not drift apart."""
+    from pathlib import Path
+
+    import yaml
+
+    config = Path(__file__).parents[1] / "configs" / "apolloscape_grip_pp.yaml"
+    assert yaml.safe_load(config.read_text())["model"]["loss"] == bench.TRAIN_LOSS

@@ -24,6 +24,10 @@ AUTHORS = {
 }
 
 
+#: The loss of configs/apolloscape_grip_pp.yaml (``make train``); a test keeps them equal.
+TRAIN_LOSS = "wsade"
+
+
 def _dir_bytes(folder: Path) -> int:
     return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
 
@@ -59,7 +63,10 @@ def bench_prepare(raw: str, repeats: int) -> list[dict[str, Any]]:
 
 def bench_train(raw: str, repeats: int, steps: int = 20) -> list[dict[str, Any]]:
     """Training throughput: batch 64, history 6 / future 6, GRIP++ defaults, forward +
-    loss + backward + Adam step, batches served by the DataModule (collate included)."""
+    loss + backward + Adam step, batches served by the DataModule (collate included).
+
+    The loss is ``make train``'s (``TRAIN_LOSS``, the config's ``model.loss``): which
+    predictions a step must make depends on it (``GripModule.loss_horizon``)."""
     import torch
 
     from data_prep import apolloscape
@@ -71,7 +78,7 @@ def bench_train(raw: str, repeats: int, steps: int = 20) -> list[dict[str, Any]]
         apolloscape.prepare(raw, tmp, progress=False)
         dm = ScenesDataModule(str(Path(tmp) / "apolloscape"), batch_size=64, rotate_p=0.5)
         torch.manual_seed(0)
-        module = GripModule(GripPP())
+        module = GripModule(GripPP(), loss=TRAIN_LOSS)
         opt = module.configure_optimizers()  # the optimizer training uses (fused Adam)
         loader = iter(dm.train_dataloader())
 
@@ -94,7 +101,7 @@ def bench_train(raw: str, repeats: int, steps: int = 20) -> list[dict[str, Any]]
         run(3)  # warm-up
         rates = [s / dt for s, dt in (run(steps) for _ in range(repeats))]
     med = statistics.median(rates)
-    return [{"metric": "train scenes/s (batch 64)", "ours": round(med, 1),
+    return [{"metric": f"train scenes/s (batch 64, loss {TRAIN_LOSS})", "ours": round(med, 1),
              "authors": AUTHORS["train_scenes_per_s"],
              "speedup": round(med / AUTHORS["train_scenes_per_s"], 1)}]
 
@@ -234,7 +241,7 @@ def bench_flops(raw: str, repeats: int, ckpt: str | None = None) -> list[dict[st
     infer_flops = fc.get_total_flops() / batch.pos.shape[0]
     t_inf = statistics.median(_timed(lambda: p.predict_batch(batch)) for _ in range(repeats))
     torch.manual_seed(0)
-    module = GripModule(GripPP())
+    module = GripModule(GripPP(), loss=TRAIN_LOSS)
     opt = module.configure_optimizers()
 
     def step(b: Any) -> None:
