@@ -42,7 +42,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from grip_lightning.models import native
+from grip_lightning.models import fused_block, native
 
 InputMode = Literal["velocity", "position"]
 RnnKind = Literal["gru", "lstm"]
@@ -87,17 +87,22 @@ def last_observed_position(hist_pos: Tensor, hist_valid: Tensor) -> Tensor:
     return pos * hist_valid.any(dim=-1, keepdim=True).to(pos.dtype)
 
 
+def _half_keep_bits(n: int) -> Tensor:
+    """n fair random bits (uint8 bytes, at least n/8 of them) from torch's generator
+    (``manual_seed`` reproduces them), 64 per draw."""
+    words = torch.empty((n + 63) // 64, dtype=torch.int64)
+    words.random_(-(2**63), 2**63 - 1)  # full 64-bit range: every bit is a fair coin
+    return words.view(torch.uint8)
+
+
 def _half_keep_mask(x: Tensor) -> Tensor:
     """Bernoulli(1/2) keep mask (uint8, shape of ``x``) from one random bit per element.
 
-    The bits come from torch's generator (``manual_seed`` reproduces them), 64 per draw;
-    numpy unpacks them. ~10x cheaper than ``rand_like`` + compare, which draws and
-    converts one float per element.
+    numpy unpacks the bits of ``_half_keep_bits`` (most significant bit of each byte
+    first; the fused block kernel reads them in the same order). ~10x cheaper than
+    ``rand_like`` + compare, which draws and converts one float per element.
     """
-    n = x.numel()
-    words = torch.empty((n + 63) // 64, dtype=torch.int64)
-    words.random_(-(2**63), 2**63 - 1)  # full 64-bit range: every bit is a fair coin
-    bits = np.unpackbits(words.numpy().view(np.uint8), count=n)
+    bits = np.unpackbits(_half_keep_bits(x.numel()).numpy(), count=x.numel())
     return torch.from_numpy(bits).view(x.shape)  # CPU only (the caller checks)
 
 
@@ -282,11 +287,26 @@ class GraphConvBlock(nn.Module):
         self.residual = residual
 
     def forward(self, x: Tensor, graph_t: Tensor, idx: Tensor, b: int, n: int) -> Tensor:
-        y = self.dropout(self.bn_graph(self.graph(x, graph_t, idx, b, n)))
-        y = self.bn_temporal(self.temporal(y))
+        y = self.graph(x, graph_t, idx, b, n)
+        if self.training and not _tracing() and fused_block.usable(y, self.bn_graph,
+                                                                   self.dropout.p):
+            return self._fused_tail(x, y)
+        y = self.bn_temporal(self.temporal(self.dropout(self.bn_graph(y))))
         if self.residual:
             y = y + x
         return torch.relu(y)
+
+    def _fused_tail(self, x: Tensor, y: Tensor) -> Tensor:
+        """The same BN -> dropout -> temporal conv -> BN -> (+ x) -> ReLU in training mode,
+        its pointwise passes fused in C (``fused_block``): ~2x fewer passes over memory."""
+        m, t, c = y.shape
+        k = self.temporal.kernel_size[0]
+        bits = _half_keep_bits(y.numel()) if self.dropout.p else None
+        cols = fused_block.norm_drop_shift(y, self.bn_graph, bits, k)
+        w = self.temporal.weight.permute(0, 2, 1).reshape(c, k * c)  # TemporalConv's order
+        u = torch.addmm(self.temporal.bias, cols, w.t())
+        res = x.reshape(m * t, c) if self.residual else None
+        return fused_block.norm_add_relu(u, self.bn_temporal, res).view(m, t, c)
 
 
 class Seq2Seq(nn.Module):

@@ -1,9 +1,11 @@
-"""The fused GRU-step kernel (``gru_cell.c``): compiled on first use, called via ctypes.
+"""Fused CPU kernels in C, compiled on first use and called via ctypes.
 
-Why: a training step of GRIP++ on CPU spends a quarter of its time in the GRU steps'
-pointwise ops (~17 tensor passes per step and net layer); one fused C pass each way does
-the same math several times faster. Plain C (no torch headers) compiles in about a second
-with the system's C compiler, so there is no build step at install time.
+``gru_cell.c``: the GRU step's pointwise part. A training step of GRIP++ on CPU spent a
+quarter of its time in those ops (~17 tensor passes per step and net layer); one fused C
+pass each way does the same math several times faster. ``gcn_block.c``: the BatchNorm,
+dropout, shifted-copy, residual and ReLU passes of a graph-conv block (``fused_block``).
+Plain C (no torch headers) compiles in about a second with the system's C compiler, so
+there is no build step at install time.
 
 The library is cached per source, compiler, flags and CPU in ``$GRIP_NATIVE_CACHE``
 (default ``~/.cache/grip_lightning``). Without a working compiler, or with
@@ -26,7 +28,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-SOURCE = Path(__file__).with_name("gru_cell.c")
+SOURCES = [Path(__file__).with_name(n) for n in ("gru_cell.c", "gcn_block.c")]
 # -ffast-math lets gcc vectorise the gate loops (and the bias sums) freely. It is given to
 # the compile step only: linking a shared library with it would pull in crtfastmath.o,
 # which turns on flush-to-zero for the whole process.
@@ -52,19 +54,21 @@ def _compiler() -> str | None:
 
 
 def _build(cc: str, cache: Path) -> Path:
-    src = SOURCE.read_bytes()
     version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout
     key = hashlib.sha256(
-        b"\0".join([src, " ".join(CFLAGS).encode(), version.encode(), _cpu_key().encode()])
+        b"\0".join([*(src.read_bytes() for src in SOURCES), " ".join(CFLAGS).encode(),
+                    version.encode(), _cpu_key().encode()])
     ).hexdigest()[:16]
-    target = cache / f"gru_cell-{key}.so"
+    target = cache / f"grip_native-{key}.so"
     if target.exists():
         return target
     cache.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=cache) as tmp:
-        obj, lib = Path(tmp) / "gru_cell.o", Path(tmp) / "gru_cell.so"
-        for cmd in ([cc, *CFLAGS, "-c", str(SOURCE), "-o", str(obj)],
-                    [cc, "-shared", "-fopenmp", str(obj), "-o", str(lib), "-lm"]):
+        objs = [str(Path(tmp) / f"{src.stem}.o") for src in SOURCES]
+        lib = Path(tmp) / "grip_native.so"
+        cmds = [[cc, *CFLAGS, "-c", str(src), "-o", obj]
+                for src, obj in zip(SOURCES, objs, strict=True)]
+        for cmd in [*cmds, [cc, "-shared", "-fopenmp", *objs, "-o", str(lib), "-lm"]]:
             done = subprocess.run(cmd, capture_output=True, text=True)
             if done.returncode != 0:
                 raise RuntimeError(f"{' '.join(cmd)}: {done.stderr.strip()[:500]}")
@@ -93,6 +97,21 @@ def _load() -> ctypes.CDLL | None:
     lib.gru_backward.argtypes = [ptr, ptr, ptr, ptr, ptr, i64, ptr, ptr, ptr, ptr, ptr,
                                  i64, i64, i64, ptr, i64]
     lib.gru_forward.restype = lib.gru_backward.restype = None
+    dbl = ctypes.c_double
+    signatures = {
+        "bn_stats": [ptr, i64, i64, dbl, ptr, i64, ptr, ptr, ptr],
+        "norm_drop_shift": [ptr, ptr, ptr, ptr, ptr, i64, i64, i64, i64],
+        "norm_drop_shift_backward1": [ptr, ptr, ptr, ptr, ptr, ptr, i64, i64, i64, i64,
+                                      ptr, i64, ptr],
+        "reduce_partials": [ptr, i64, i64, ptr, ptr],
+        "bn_backward_apply": [ptr, ptr, ptr, ptr, ptr, ptr, ptr, i64, i64],
+        "norm_add_relu": [ptr, ptr, ptr, ptr, ptr, i64, i64],
+        "norm_add_relu_backward1": [ptr, ptr, ptr, ptr, ptr, ptr, ptr, i64, i64, ptr, i64,
+                                    ptr],
+    }
+    for name, args in signatures.items():
+        fn = getattr(lib, name)
+        fn.argtypes, fn.restype = args, None
     return lib
 
 

@@ -1,0 +1,108 @@
+"""The fused training-mode block tail (gcn_block.c) against the module-by-module path."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+
+from grip_lightning.models import fused_block, native
+from grip_lightning.models.grip_pp import GraphConvBlock
+
+C = 16
+
+pytestmark = pytest.mark.skipif(native.library() is None, reason="no C compiler")
+
+
+def reference_tail(block: GraphConvBlock, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    out = block.bn_temporal(block.temporal(block.dropout(block.bn_graph(y))))
+    return torch.relu(out + x if block.residual else out)
+
+
+def make_block(k: int, p: float, residual: bool, momentum: float | None = 0.1
+               ) -> GraphConvBlock:
+    torch.manual_seed(0)
+    block = GraphConvBlock(C, 2, k, p, True, residual, True, 8).train()
+    with torch.no_grad():
+        for bn in (block.bn_graph, block.bn_temporal):
+            bn.momentum = momentum
+            bn.weight.uniform_(0.5, 1.5)
+            bn.bias.normal_()
+            bn.running_mean.normal_()
+            bn.running_var.uniform_(0.5, 2.0)
+    return block
+
+
+@pytest.mark.parametrize(
+    ("m", "t", "k", "p", "residual"),
+    [(40, 6, 3, 0.5, True), (7, 6, 3, 0.5, False), (13, 6, 5, 0.0, True),
+     (5, 2, 3, 0.5, True), (3, 6, 1, 0.5, True), (1, 6, 5, 0.5, True), (400, 6, 3, 0.5, True)],
+)
+def test_fused_tail_equals_module_path(m: int, t: int, k: int, p: float, residual: bool) -> None:
+    """Output, every gradient and the BatchNorm running statistics agree (float32
+    rounding); short histories (T < k), one agent, no skip, no dropout, and a size large
+    enough for the kernels' threaded branches."""
+    fused = make_block(k, p, residual)
+    plain = copy.deepcopy(fused)
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(m, t, C, generator=g).relu()
+    y = torch.randn(m, t, C, generator=g) * 3 + 1
+    grad = torch.randn(m, t, C, generator=g)
+    results = []
+    for block, fn in ((fused, lambda b, xx, yy: b._fused_tail(xx, yy)), (plain, reference_tail)):
+        xx, yy = x.clone().requires_grad_(), y.clone().requires_grad_()
+        torch.manual_seed(7)  # the same dropout bits for both
+        out = fn(block, xx, yy)
+        out.backward(grad)
+        results.append((out.detach(), xx.grad, yy.grad, block))
+    (o1, gx1, gy1, b1), (o2, gx2, gy2, b2) = results
+    torch.testing.assert_close(o1, o2, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(gx1, gx2, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(gy1, gy2, rtol=1e-4, atol=1e-5)
+    tail = [name for name, q in b2.named_parameters() if q.grad is not None]
+    assert tail and all(q.grad is None for name, q in b1.named_parameters() if name not in tail)
+    g1 = torch.cat([q.grad.flatten() for name, q in b1.named_parameters() if name in tail])
+    g2 = torch.cat([q.grad.flatten() for name, q in b2.named_parameters() if name in tail])
+    # one scale for all: the conv bias before BatchNorm has a ~0 gradient (rounding only)
+    torch.testing.assert_close(g1, g2, rtol=1e-4, atol=1e-5 * float(g2.abs().max()))
+    for (name, s1), s2 in zip(b1.named_buffers(), b2.buffers(), strict=True):
+        torch.testing.assert_close(s1, s2, rtol=1e-5, atol=1e-5, msg=name)
+
+
+def test_cumulative_running_average_when_momentum_is_none() -> None:
+    fused = make_block(3, 0.5, True, momentum=None)
+    plain = copy.deepcopy(fused)
+    x, y = torch.randn(9, 6, C).relu(), torch.randn(9, 6, C)
+    for step in range(3):
+        torch.manual_seed(step)
+        fused._fused_tail(x, y)
+        torch.manual_seed(step)
+        reference_tail(plain, x, y)
+    for (name, s1), s2 in zip(fused.named_buffers(), plain.buffers(), strict=True):
+        torch.testing.assert_close(s1, s2, rtol=1e-5, atol=1e-5, msg=name)
+
+
+def test_block_uses_the_fused_tail_in_training_only(monkeypatch) -> None:
+    """Training mode with BatchNorm and p in {0, 1/2} takes the fused tail; eval mode, other
+    dropout rates, no BatchNorm, or autocast take the module path."""
+    calls = []
+    orig = GraphConvBlock._fused_tail
+    monkeypatch.setattr(GraphConvBlock, "_fused_tail",
+                        lambda self, x, y: calls.append(1) or orig(self, x, y))
+    graph_t = torch.eye(4).repeat(1, 2)[None]  # (1, N_w, N_v * K): self-loops
+    idx = torch.arange(4)
+    x = torch.randn(4, 6, C)
+
+    def run(block: GraphConvBlock) -> int:
+        calls.clear()
+        block(x, graph_t, idx, 1, 4)
+        return len(calls)
+
+    assert run(make_block(3, 0.5, True)) == 1
+    assert run(make_block(3, 0.5, True).eval()) == 0
+    assert run(make_block(3, 0.3, True)) == 0
+    assert run(GraphConvBlock(C, 2, 3, 0.5, False, True, True, 8).train()) == 0
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert run(make_block(3, 0.5, True)) == 0
+    assert fused_block.usable(x, make_block(3, 0.5, True).bn_graph, 0.5)
