@@ -101,7 +101,7 @@ def bench_train(raw: str, repeats: int, steps: int = 20) -> list[dict[str, Any]]
         run(3)  # warm-up
         rates = [s / dt for s, dt in (run(steps) for _ in range(repeats))]
     med = statistics.median(rates)
-    return [{"metric": f"train scenes/s (batch 64, loss {TRAIN_LOSS})", "ours": round(med, 1),
+    return [{"metric": f"train scenes/s (batch 64, {TRAIN_LOSS})", "ours": round(med, 1),
              "authors": AUTHORS["train_scenes_per_s"],
              "speedup": round(med / AUTHORS["train_scenes_per_s"], 1)}]
 
