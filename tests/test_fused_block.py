@@ -20,10 +20,10 @@ def reference_tail(block: GraphConvBlock, x: torch.Tensor, y: torch.Tensor) -> t
     return torch.relu(out + x if block.residual else out)
 
 
-def make_block(k: int, p: float, residual: bool, momentum: float | None = 0.1
+def make_block(k: int, p: float, residual: bool, momentum: float | None = 0.1, c: int = C
                ) -> GraphConvBlock:
     torch.manual_seed(0)
-    block = GraphConvBlock(C, 2, k, p, True, residual, True, 8).train()
+    block = GraphConvBlock(c, 2, k, p, True, residual, True, 8).train()
     with torch.no_grad():
         for bn in (block.bn_graph, block.bn_temporal):
             bn.momentum = momentum
@@ -35,20 +35,23 @@ def make_block(k: int, p: float, residual: bool, momentum: float | None = 0.1
 
 
 @pytest.mark.parametrize(
-    ("m", "t", "k", "p", "residual"),
-    [(40, 6, 3, 0.5, True), (7, 6, 3, 0.5, False), (13, 6, 5, 0.0, True),
-     (5, 2, 3, 0.5, True), (3, 6, 1, 0.5, True), (1, 6, 5, 0.5, True), (400, 6, 3, 0.5, True)],
+    ("m", "t", "k", "p", "residual", "c"),
+    [(40, 6, 3, 0.5, True, C), (7, 6, 3, 0.5, False, C), (13, 6, 5, 0.0, True, C),
+     (5, 2, 3, 0.5, True, C), (3, 6, 1, 0.5, True, C), (1, 6, 5, 0.5, True, C),
+     (400, 6, 3, 0.5, True, C), (9, 6, 3, 0.5, True, 12)],
 )
-def test_fused_tail_equals_module_path(m: int, t: int, k: int, p: float, residual: bool) -> None:
+def test_fused_tail_equals_module_path(m: int, t: int, k: int, p: float, residual: bool,
+                                       c: int) -> None:
     """Output, every gradient and the BatchNorm running statistics agree (float32
-    rounding); short histories (T < k), one agent, no skip, no dropout, and a size large
-    enough for the kernels' threaded branches."""
-    fused = make_block(k, p, residual)
+    rounding); short histories (T < k), one agent, no skip, no dropout, channels that
+    are not whole bytes of dropout bits, and a size large enough for the kernels' threaded
+    branches."""
+    fused = make_block(k, p, residual, c=c)
     plain = copy.deepcopy(fused)
     g = torch.Generator().manual_seed(1)
-    x = torch.randn(m, t, C, generator=g).relu()
-    y = torch.randn(m, t, C, generator=g) * 3 + 1
-    grad = torch.randn(m, t, C, generator=g)
+    x = torch.randn(m, t, c, generator=g).relu()
+    y = torch.randn(m, t, c, generator=g) * 3 + 1
+    grad = torch.randn(m, t, c, generator=g)
     results = []
     for block, fn in ((fused, lambda b, xx, yy: b._fused_tail(xx, yy)), (plain, reference_tail)):
         xx, yy = x.clone().requires_grad_(), y.clone().requires_grad_()

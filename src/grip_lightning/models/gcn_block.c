@@ -25,6 +25,36 @@ static inline float keep2(const uint8_t *bits, int64_t i) {
     return bits ? (float)((bits[i >> 3] >> (7 - (i & 7))) & 1) * 2.0f : 1.0f;
 }
 
+/* The dropout factors (0 or 2) of 8 consecutive elements from one byte of bits. */
+static float byte_factors[256][8];
+static int byte_factors_ready = 0;
+
+static void init_byte_factors(void) {
+    if (byte_factors_ready) return;
+    for (int b = 0; b < 256; ++b)
+        for (int k = 0; k < 8; ++k) byte_factors[b][k] = (float)((b >> (7 - k)) & 1) * 2.0f;
+    byte_factors_ready = 1;
+}
+
+/* out[c] = x[c] * f[c] for the C elements of row `row` (out may be x), f the dropout factors (all 1 when bits is NULL). Byte-wise table lookups when
+ * rows start on whole bytes (C % 8 == 0), so the loop vectorises; bit by bit otherwise. */
+static inline void times_keep(const float *x, const uint8_t *bits, int64_t row, int64_t C,
+                              float *out) {
+    if (!bits) {
+#pragma omp simd
+        for (int64_t c = 0; c < C; ++c) out[c] = x[c];
+    } else if ((C & 7) == 0) {
+        const uint8_t *b = bits + ((row * C) >> 3);
+        for (int64_t c8 = 0; c8 < C; c8 += 8) {
+            const float *f = byte_factors[b[c8 >> 3]];
+#pragma omp simd
+            for (int64_t k = 0; k < 8; ++k) out[c8 + k] = x[c8 + k] * f[k];
+        }
+    } else {
+        for (int64_t c = 0; c < C; ++c) out[c] = x[c] * keep2(bits, row * C + c);
+    }
+}
+
 /* Per-channel sums of x and x*x over rows (two columns at a time per thread slot):
  * partial holds threads x 2C doubles; writes mean and rstd = 1/sqrt(var + eps) (biased
  * variance, as BatchNorm normalises) and var (biased). */
@@ -66,6 +96,7 @@ void norm_drop_shift(const float *y, const float *scale, const float *shift,
                      const uint8_t *bits, float *cols, int64_t R, int64_t T, int64_t C,
                      int64_t K) {
     const int64_t p = K / 2;
+    init_byte_factors();
 #pragma omp parallel for schedule(static) if (R * C * K > 16384)
     for (int64_t r = 0; r < R; ++r) {
         const int64_t t = r % T;
@@ -80,8 +111,8 @@ void norm_drop_shift(const float *y, const float *scale, const float *shift,
             const int64_t src = r + j - p;
             const float *in = y + src * C;
 #pragma omp simd
-            for (int64_t c = 0; c < C; ++c)
-                out[c] = (in[c] * scale[c] + shift[c]) * keep2(bits, src * C + c);
+            for (int64_t c = 0; c < C; ++c) out[c] = in[c] * scale[c] + shift[c];
+            times_keep(out, bits, src, C, out);
         }
     }
 }
@@ -95,6 +126,7 @@ void norm_drop_shift_backward1(const float *d_cols, const float *y, const float 
                                double *partial, int64_t max_threads, int64_t *used_out) {
     const int64_t p = K / 2;
     int64_t used = 1;
+    init_byte_factors();
 #pragma omp parallel num_threads(max_threads) if (R * C * K > 16384)
     {
         const int64_t tid = omp_get_thread_num(), nt = omp_get_num_threads();
@@ -113,13 +145,12 @@ void norm_drop_shift_backward1(const float *d_cols, const float *y, const float 
 #pragma omp simd
                 for (int64_t c = 0; c < C; ++c) g[c] += dc[c];
             }
+            times_keep(g, bits, r, C, g);
             const float *yr = y + r * C;
 #pragma omp simd
             for (int64_t c = 0; c < C; ++c) {
-                const float ga = g[c] * keep2(bits, r * C + c);
-                g[c] = ga;
-                s[c] += ga;
-                q[c] += (double)ga * ((yr[c] - mean[c]) * rstd[c]);
+                s[c] += g[c];
+                q[c] += (double)g[c] * ((yr[c] - mean[c]) * rstd[c]);
             }
         }
     }
