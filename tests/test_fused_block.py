@@ -38,7 +38,7 @@ def make_block(k: int, p: float, residual: bool, momentum: float | None = 0.1, c
     ("m", "t", "k", "p", "residual", "c"),
     [(40, 6, 3, 0.5, True, C), (7, 6, 3, 0.5, False, C), (13, 6, 5, 0.0, True, C),
      (5, 2, 3, 0.5, True, C), (3, 6, 1, 0.5, True, C), (1, 6, 5, 0.5, True, C),
-     (400, 6, 3, 0.5, True, C), (9, 6, 3, 0.5, True, 12)],
+     (400, 6, 3, 0.5, True, C), (9, 6, 3, 0.5, True, 12), (400, 6, 3, 0.5, True, 12)],
 )
 def test_fused_tail_equals_module_path(m: int, t: int, k: int, p: float, residual: bool,
                                        c: int) -> None:
@@ -104,8 +104,32 @@ def test_block_uses_the_fused_tail_in_training_only(monkeypatch) -> None:
 
     assert run(make_block(3, 0.5, True)) == 1
     assert run(make_block(3, 0.5, True).eval()) == 0
+    for frozen in ("bn_graph", "bn_temporal", "dropout"):  # e.g. BatchNorm frozen to fine-tune
+        block = make_block(3, 0.5, True)
+        getattr(block, frozen).eval()
+        assert run(block) == 0, frozen
     assert run(make_block(3, 0.3, True)) == 0
     assert run(GraphConvBlock(C, 2, 3, 0.5, False, True, True, 8).train()) == 0
     with torch.autocast("cpu", dtype=torch.bfloat16):
         assert run(make_block(3, 0.5, True)) == 0
     assert fused_block.usable(x, make_block(3, 0.5, True).bn_graph, 0.5)
+
+
+def test_non_finite_values_reach_the_output_as_through_the_modules() -> None:
+    """A NaN must not be zeroed by the fused ReLU / variance (training would go on with a
+    dead channel instead of stopping on the non-finite loss)."""
+    block = make_block(3, 0.0, True)
+    x, y = torch.randn(5, 6, C).relu(), torch.randn(5, 6, C)
+    y[2, 3, 4] = float("nan")
+    fused = block._fused_tail(x, y)
+    plain = reference_tail(copy.deepcopy(make_block(3, 0.0, True)), x, y)
+    assert torch.isnan(plain).any() and torch.equal(torch.isnan(fused), torch.isnan(plain))
+
+
+def test_single_row_is_refused_as_batchnorm_does() -> None:
+    """One agent with one step: BatchNorm refuses training on it; so does the block."""
+    block = make_block(3, 0.5, True)
+    x = torch.randn(1, 1, C)
+    assert not fused_block.usable(x, block.bn_graph, 0.5)
+    with pytest.raises(ValueError, match="more than 1 value"):
+        block(x, torch.ones(1, 1, 2), torch.arange(1), 1, 1)

@@ -537,12 +537,13 @@ def test_need_skips_decoders_of_unneeded_agents_only() -> None:
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
 
 
-def test_need_as_steps_stops_each_agents_decoder_at_its_horizon() -> None:
+@pytest.mark.parametrize("rnn", ["gru", "lstm"])
+def test_need_as_steps_stops_each_agents_decoder_at_its_horizon(rnn: str) -> None:
     """An integer ``need``: the decoders run each agent only for its first steps; those steps
     and the gradients of a loss on them are unchanged (odd and even row counts). float64,
     so that only the logic, not the order of float32 sums, is compared."""
     torch.manual_seed(0)
-    model = GripPP(**{**SMALL, "dropout": 0.0}).double()
+    model = GripPP(**{**SMALL, "dropout": 0.0, "rnn": rnn}).double()
     for scenes in ([make_scene(7, 3), make_scene(5, 5)], [make_scene(6, 1), make_scene(5, 2)]):
         batch = tuple(x.double() if x.is_floating_point() else x for x in collate(scenes, 8))
         mask = batch[3]
@@ -561,3 +562,10 @@ def test_need_as_steps_stops_each_agents_decoder_at_its_horizon() -> None:
             grads.append([p.grad.clone() for p in model.parameters()])
         for a, b in zip(*grads, strict=True):
             torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_unsorted_horizon_is_refused() -> None:
+    model = GripPP(**SMALL)
+    with pytest.raises(ValueError, match="non-increasing"):
+        fused_seq2seq(list(model.seq2seq), torch.randn(3, TH, 16), torch.randn(3, 2), TF,
+                      torch.tensor([2, 6, 1]))

@@ -164,3 +164,21 @@ def test_training_loss_decodes_only_what_the_loss_reads(batch, loss):
     a, b = torch.cat([g.flatten() for g in g0]), torch.cat([g.flatten() for g in g1])
     # float32 sums over fewer rows: rounding only (biases before BatchNorm have ~0 gradient)
     torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5 * float(a.abs().max()))
+
+
+def test_a_net_without_need_trains_on_every_prediction(batch):
+    """Any net with the 4-argument forward can be trained: it is simply not told which
+    predictions the loss reads."""
+
+    class Plain(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.inner = GripPP(hidden_channels=8, r=2, num_seq2seq=1, dropout=0.0)
+
+        def forward(self, hist_pos, hist_valid, adjacency, agent_mask):  # noqa: ANN001, ANN201
+            return self.inner(hist_pos, hist_valid, adjacency, agent_mask)
+
+    module = GripModule(Plain())
+    loss = module.training_loss(batch)
+    assert torch.isfinite(loss)
+    torch.testing.assert_close(loss, module.compute_loss(module(batch), batch))

@@ -60,15 +60,17 @@ def test_other_dtypes_and_layouts_fall_back() -> None:
     assert not native.usable(gi, gh.transpose(0, 1).contiguous().transpose(0, 1), b_hn, hid)
 
 
-def test_training_step_native_equals_plain_ops() -> None:
-    """A whole GRIP++ forward/backward: loss and every gradient agree with the kernel off."""
+@pytest.mark.parametrize("dropout", [0.0, 0.5])
+def test_training_step_native_equals_plain_ops(dropout: float) -> None:
+    """A whole GRIP++ forward/backward in training mode (fused GRU steps and block tails,
+    the same dropout bits): loss and every gradient agree with the kernels off."""
     from test_models import SMALL, collate, make_scene
 
     batch = collate([make_scene(6, 1), make_scene(3, 2), make_scene(1, 3)], 8)
 
     def grads() -> list[torch.Tensor]:
         torch.manual_seed(0)
-        model = GripPP(**{**SMALL, "dropout": 0.0})
+        model = GripPP(**{**SMALL, "dropout": dropout})
         # a conv bias right before BatchNorm has gradient 0 up to rounding noise: skipped
         params = [p for k, p in model.named_parameters() if not k.endswith("temporal.bias")]
         out = model(*batch)

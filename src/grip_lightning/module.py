@@ -188,9 +188,19 @@ class GripModule(L.LightningModule):
     # -- forward / loss ----------------------------------------------------------------------
     def forward(self, batch: SceneBatch, need: Tensor | None = None) -> Tensor:
         """Predictions (B, N, Tf, 2); ``need`` (B, N): the future steps each agent must have
-        predicted (see ``GripPP.forward``); None: all."""
+        predicted (see ``GripPP.forward``); None, or a net without that argument: all."""
         args = (batch.hist_pos, batch.hist_valid, batch.adjacency, batch.agent_mask)
-        return self.net(*args) if need is None else self.net(*args, need=need)
+        if need is None or not self._net_takes_need():
+            return self.net(*args)
+        return self.net(*args, need=need)
+
+    def _net_takes_need(self) -> bool:
+        """Whether the net's forward has a ``need`` argument (any net with the 4-argument
+        forward can be trained; it then predicts everything)."""
+        if "_takes_need" not in self.__dict__:
+            params = inspect.signature(self.net.forward).parameters
+            self.__dict__["_takes_need"] = "need" in params
+        return self.__dict__["_takes_need"]
 
     def loss_horizon(self, batch: SceneBatch) -> Tensor:
         """(B, N) int: per agent, the future steps up to its last one with weight in the loss.

@@ -128,9 +128,14 @@ def _update_running(bn: nn.BatchNorm1d, mean: Tensor, var: Tensor, rows: int) ->
 
 
 def usable(x: Tensor, bn: nn.Module, p: float) -> bool:
-    """Whether a block's training-mode tail can run fused (else the module-by-module path)."""
+    """Whether a block's training-mode tail can run fused (else the module-by-module path).
+
+    x: the (M, T, C) graph-op output. One row (M = T = 1) is left to BatchNorm, which
+    refuses it in training ("Expected more than 1 value per channel").
+    """
     return (isinstance(bn, nn.BatchNorm1d) and bn.affine and p in (0.0, 0.5)
             and x.dtype == torch.float32 and x.device.type == "cpu"
+            and x.shape[0] * x.shape[1] > 1
             and not torch.is_autocast_enabled("cpu") and native.library() is not None)
 
 

@@ -15,7 +15,8 @@
  *
  * Reductions over rows use one contiguous row range per thread, summed in double into the
  * thread's own slot, then added in thread order: the same result on every run with the
- * same thread count.
+ * same thread count. Compiled with -fno-finite-math-only (native.py): a NaN or inf must
+ * reach the loss, where training stops on it, as it would through the torch ops.
  */
 #include <math.h>
 #include <omp.h>
@@ -25,15 +26,13 @@ static inline float keep2(const uint8_t *bits, int64_t i) {
     return bits ? (float)((bits[i >> 3] >> (7 - (i & 7))) & 1) * 2.0f : 1.0f;
 }
 
-/* The dropout factors (0 or 2) of 8 consecutive elements from one byte of bits. */
+/* The dropout factors (0 or 2) of 8 consecutive elements from one byte of bits; filled
+ * when the library is loaded, before any caller thread can read it. */
 static float byte_factors[256][8];
-static int byte_factors_ready = 0;
 
-static void init_byte_factors(void) {
-    if (byte_factors_ready) return;
+__attribute__((constructor)) static void init_byte_factors(void) {
     for (int b = 0; b < 256; ++b)
         for (int k = 0; k < 8; ++k) byte_factors[b][k] = (float)((b >> (7 - k)) & 1) * 2.0f;
-    byte_factors_ready = 1;
 }
 
 /* out[c] = x[c] * f[c] for the C elements of row `row` (out may be x), f the dropout factors (all 1 when bits is NULL). Byte-wise table lookups when
@@ -83,7 +82,8 @@ void bn_stats(const float *x, int64_t R, int64_t C, double eps, double *partial,
             s += partial[t * 2 * C + c];
             q += partial[t * 2 * C + C + c];
         }
-        const double m = s / (double)R, v = fmax(q / (double)R - m * m, 0.0);
+        const double m = s / (double)R, d = q / (double)R - m * m;
+        const double v = d < 0.0 ? 0.0 : d; /* rounding can make it < 0; NaN stays NaN */
         mean[c] = (float)m;
         var[c] = (float)v;
         rstd[c] = (float)(1.0 / sqrt(v + eps));
@@ -96,7 +96,6 @@ void norm_drop_shift(const float *y, const float *scale, const float *shift,
                      const uint8_t *bits, float *cols, int64_t R, int64_t T, int64_t C,
                      int64_t K) {
     const int64_t p = K / 2;
-    init_byte_factors();
 #pragma omp parallel for schedule(static) if (R * C * K > 16384)
     for (int64_t r = 0; r < R; ++r) {
         const int64_t t = r % T;
@@ -126,7 +125,6 @@ void norm_drop_shift_backward1(const float *d_cols, const float *y, const float 
                                double *partial, int64_t max_threads, int64_t *used_out) {
     const int64_t p = K / 2;
     int64_t used = 1;
-    init_byte_factors();
 #pragma omp parallel num_threads(max_threads) if (R * C * K > 16384)
     {
         const int64_t tid = omp_get_thread_num(), nt = omp_get_num_threads();
@@ -200,7 +198,7 @@ void norm_add_relu(const float *u, const float *scale, const float *shift, const
 #pragma omp simd
         for (int64_t c = 0; c < C; ++c) {
             const float v = ur[c] * scale[c] + shift[c] + (xr ? xr[c] : 0.0f);
-            o[c] = v > 0.0f ? v : 0.0f;
+            o[c] = v < 0.0f ? 0.0f : v; /* as torch.relu: NaN stays NaN */
         }
     }
 }

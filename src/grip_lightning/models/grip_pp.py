@@ -288,9 +288,9 @@ class GraphConvBlock(nn.Module):
 
     def forward(self, x: Tensor, graph_t: Tensor, idx: Tensor, b: int, n: int) -> Tensor:
         y = self.graph(x, graph_t, idx, b, n)
-        if self.training and not _tracing() and fused_block.usable(y, self.bn_graph,
-                                                                   self.dropout.p):
-            return self._fused_tail(x, y)
+        training = self.bn_graph.training and self.bn_temporal.training and self.dropout.training
+        if training and not _tracing() and fused_block.usable(y, self.bn_graph, self.dropout.p):
+            return self._fused_tail(x, y)  # (frozen BatchNorm / dropout: the modules)
         y = self.bn_temporal(self.temporal(self.dropout(self.bn_graph(y))))
         if self.residual:
             y = y + x
@@ -538,6 +538,8 @@ def fused_seq2seq(nets: list[Seq2Seq], feat: Tensor, start: Tensor, future: int,
     m, t, _ = feat.shape
     rows = [m] * future
     if horizon is not None and not _tracing():
+        if horizon.numel() > 1 and bool((horizon[1:] > horizon[:-1]).any()):
+            raise ValueError("fused_seq2seq: horizon must be non-increasing (sort the rows)")
         needed = (horizon[:, None] > torch.arange(future, device=horizon.device)).sum(0)
         rows = [min(m, k + k % 2) for k in needed.tolist()]  # even, for ``_bmm``'s halves
     first = nets[0]

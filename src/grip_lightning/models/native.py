@@ -33,6 +33,9 @@ SOURCES = [Path(__file__).with_name(n) for n in ("gru_cell.c", "gcn_block.c")]
 # the compile step only: linking a shared library with it would pull in crtfastmath.o,
 # which turns on flush-to-zero for the whole process.
 CFLAGS = ["-O3", "-march=native", "-ffast-math", "-fopenmp", "-fPIC", "-std=c11"]
+# the block kernels pass NaN/inf through (ReLU, BatchNorm) as torch does, so that a
+# diverging run still stops on its non-finite loss: no finite-math assumptions there
+EXTRA_CFLAGS = {"gcn_block.c": ["-fno-finite-math-only"]}
 
 _lib: ctypes.CDLL | None = None
 _tried = False
@@ -56,7 +59,7 @@ def _compiler() -> str | None:
 def _build(cc: str, cache: Path) -> Path:
     version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout
     key = hashlib.sha256(
-        b"\0".join([*(src.read_bytes() for src in SOURCES), " ".join(CFLAGS).encode(),
+        b"\0".join([*(src.read_bytes() for src in SOURCES), repr((CFLAGS, EXTRA_CFLAGS)).encode(),
                     version.encode(), _cpu_key().encode()])
     ).hexdigest()[:16]
     target = cache / f"grip_native-{key}.so"
@@ -66,7 +69,7 @@ def _build(cc: str, cache: Path) -> Path:
     with tempfile.TemporaryDirectory(dir=cache) as tmp:
         objs = [str(Path(tmp) / f"{src.stem}.o") for src in SOURCES]
         lib = Path(tmp) / "grip_native.so"
-        cmds = [[cc, *CFLAGS, "-c", str(src), "-o", obj]
+        cmds = [[cc, *CFLAGS, *EXTRA_CFLAGS.get(src.name, []), "-c", str(src), "-o", obj]
                 for src, obj in zip(SOURCES, objs, strict=True)]
         for cmd in [*cmds, [cc, "-shared", "-fopenmp", *objs, "-o", str(lib), "-lm"]]:
             done = subprocess.run(cmd, capture_output=True, text=True)
