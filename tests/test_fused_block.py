@@ -12,7 +12,8 @@ from grip_lightning.models.grip_pp import GraphConvBlock
 
 C = 16
 
-pytestmark = pytest.mark.skipif(native.library() is None, reason="no C compiler")
+pytestmark = pytest.mark.skipif(
+    native.library() is None, reason="native kernels unavailable (no compiler, GRIP_NATIVE=0)")
 
 
 def reference_tail(block: GraphConvBlock, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
