@@ -54,20 +54,45 @@ static inline void times_keep(const float *x, const uint8_t *bits, int64_t row, 
     }
 }
 
-/* Per-channel sums of x and x*x over rows (two columns at a time per thread slot):
- * partial holds threads x 2C doubles; writes mean and rstd = 1/sqrt(var + eps) (biased
+/* Inside a parallel region: this thread's share [*lo, *hi) of the R rows, and its slot of
+ * `partial` (sums s, then q, C doubles each), zeroed. */
+static inline double *thread_rows(double *partial, int64_t R, int64_t C, int64_t *lo,
+                                  int64_t *hi) {
+    const int64_t tid = omp_get_thread_num(), nt = omp_get_num_threads();
+    double *s = partial + tid * 2 * C;
+    for (int64_t c = 0; c < 2 * C; ++c) s[c] = 0.0;
+    *lo = R * tid / nt;
+    *hi = R * (tid + 1) / nt;
+    return s;
+}
+
+/* The per-thread sums added in thread order (deterministic): s_out, q_out per channel. */
+static void sum_slots(const double *partial, int64_t used, int64_t C, double *s_out,
+                      double *q_out) {
+    for (int64_t c = 0; c < C; ++c) {
+        double s = 0.0, q = 0.0;
+        for (int64_t t = 0; t < used; ++t) {
+            s += partial[t * 2 * C + c];
+            q += partial[t * 2 * C + C + c];
+        }
+        s_out[c] = s;
+        q_out[c] = q;
+    }
+}
+
+/* Per-channel sums of x and x*x over rows (each thread into its own slot of partial,
+ * threads x 2C doubles); writes mean and rstd = 1/sqrt(var + eps) (biased
  * variance, as BatchNorm normalises) and var (biased). */
 void bn_stats(const float *x, int64_t R, int64_t C, double eps, double *partial,
               int64_t max_threads, float *mean, float *var, float *rstd) {
     int64_t used = 1;
 #pragma omp parallel num_threads(max_threads) if (R * C > 16384)
     {
-        const int64_t tid = omp_get_thread_num(), nt = omp_get_num_threads();
 #pragma omp single
-        used = nt;
-        double *s = partial + tid * 2 * C, *q = s + C;
-        for (int64_t c = 0; c < C; ++c) s[c] = q[c] = 0.0;
-        for (int64_t r = R * tid / nt; r < R * (tid + 1) / nt; ++r) {
+        used = omp_get_num_threads();
+        int64_t lo, hi;
+        double *s = thread_rows(partial, R, C, &lo, &hi), *q = s + C;
+        for (int64_t r = lo; r < hi; ++r) {
             const float *row = x + r * C;
 #pragma omp simd
             for (int64_t c = 0; c < C; ++c) {
@@ -76,13 +101,10 @@ void bn_stats(const float *x, int64_t R, int64_t C, double eps, double *partial,
             }
         }
     }
+    double sums[C], sq[C];
+    sum_slots(partial, used, C, sums, sq);
     for (int64_t c = 0; c < C; ++c) {
-        double s = 0.0, q = 0.0;
-        for (int64_t t = 0; t < used; ++t) {
-            s += partial[t * 2 * C + c];
-            q += partial[t * 2 * C + C + c];
-        }
-        const double m = s / (double)R, d = q / (double)R - m * m;
+        const double m = sums[c] / (double)R, d = sq[c] / (double)R - m * m;
         const double v = d < 0.0 ? 0.0 : d; /* rounding can make it < 0; NaN stays NaN */
         mean[c] = (float)m;
         var[c] = (float)v;
@@ -127,12 +149,11 @@ void norm_drop_shift_backward1(const float *d_cols, const float *y, const float 
     int64_t used = 1;
 #pragma omp parallel num_threads(max_threads) if (R * C * K > 16384)
     {
-        const int64_t tid = omp_get_thread_num(), nt = omp_get_num_threads();
 #pragma omp single
-        used = nt;
-        double *s = partial + tid * 2 * C, *q = s + C;
-        for (int64_t c = 0; c < C; ++c) s[c] = q[c] = 0.0;
-        for (int64_t r = R * tid / nt; r < R * (tid + 1) / nt; ++r) {
+        used = omp_get_num_threads();
+        int64_t lo, hi;
+        double *s = thread_rows(partial, R, C, &lo, &hi), *q = s + C;
+        for (int64_t r = lo; r < hi; ++r) {
             const int64_t t = r % T;
             float *g = g_y + r * C;
             for (int64_t c = 0; c < C; ++c) g[c] = 0.0f;
@@ -158,14 +179,11 @@ void norm_drop_shift_backward1(const float *d_cols, const float *y, const float 
 /* Per-channel totals of the per-thread sums (in thread order); writes sum_g and sum_gh. */
 void reduce_partials(const double *partial, int64_t used, int64_t C, float *sum_g,
                      float *sum_gh) {
+    double s[C], q[C];
+    sum_slots(partial, used, C, s, q);
     for (int64_t c = 0; c < C; ++c) {
-        double s = 0.0, q = 0.0;
-        for (int64_t t = 0; t < used; ++t) {
-            s += partial[t * 2 * C + c];
-            q += partial[t * 2 * C + C + c];
-        }
-        sum_g[c] = (float)s;
-        sum_gh[c] = (float)q;
+        sum_g[c] = (float)s[c];
+        sum_gh[c] = (float)q[c];
     }
 }
 
@@ -213,12 +231,11 @@ void norm_add_relu_backward1(const float *g_out, const float *out, const float *
     int64_t used = 1;
 #pragma omp parallel num_threads(max_threads) if (R * C > 16384)
     {
-        const int64_t tid = omp_get_thread_num(), nt = omp_get_num_threads();
 #pragma omp single
-        used = nt;
-        double *s = partial + tid * 2 * C, *q = s + C;
-        for (int64_t c = 0; c < C; ++c) s[c] = q[c] = 0.0;
-        for (int64_t r = R * tid / nt; r < R * (tid + 1) / nt; ++r) {
+        used = omp_get_num_threads();
+        int64_t lo, hi;
+        double *s = thread_rows(partial, R, C, &lo, &hi), *q = s + C;
+        for (int64_t r = lo; r < hi; ++r) {
             const float *go = g_out + r * C, *o = out + r * C, *ur = u + r * C;
             float *gu = g_u + r * C, *gr = g_res ? g_res + r * C : 0;
 #pragma omp simd
