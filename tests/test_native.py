@@ -104,6 +104,6 @@ def test_unusable_compiler_warns_and_falls_back(tmp_path) -> None:  # noqa: ANN0
     env = {"CC": "/bin/false", "GRIP_NATIVE_CACHE": str(tmp_path), "PATH": "/usr/bin:/bin"}
     done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
                           text=True, check=True)
-    assert "could not build the fused GRU kernel" in done.stdout
+    assert "could not build the fused kernels" in done.stdout
     assert "plain torch ops" in done.stdout
     assert not list(tmp_path.glob("*.so"))  # nothing half-written left in the cache

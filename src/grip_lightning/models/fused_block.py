@@ -34,12 +34,17 @@ def _stats(x: Tensor, eps: float) -> tuple[Tensor, Tensor, Tensor]:
     return mean, var, rstd
 
 
-def _reduced(lib: ctypes.CDLL, partial: Tensor, used: ctypes.c_int64, c: int
-             ) -> tuple[Tensor, Tensor]:
-    sum_g, sum_gh = partial.new_empty(c, dtype=torch.float32), partial.new_empty(
-        c, dtype=torch.float32)
+def _bn_backward(lib: ctypes.CDLL, g: Tensor, x: Tensor, gamma: Tensor, mean: Tensor,
+                 rstd: Tensor, partial: Tensor, used: ctypes.c_int64) -> tuple[Tensor, Tensor]:
+    """BatchNorm's backward from pass 1's per-thread sums: turns g (the gradient at the
+    BatchNorm output) into the input's gradient in place; returns (d_gamma, d_beta)."""
+    r, c = x.shape
+    sum_g, sum_gh = (g.new_empty(c) for _ in range(2))
     lib.reduce_partials(partial.data_ptr(), used.value, c, sum_g.data_ptr(), sum_gh.data_ptr())
-    return sum_g, sum_gh
+    gamma = gamma.detach().contiguous()
+    lib.bn_backward_apply(g.data_ptr(), x.data_ptr(), mean.data_ptr(), rstd.data_ptr(),
+                          gamma.data_ptr(), sum_g.data_ptr(), sum_gh.data_ptr(), r, c)
+    return sum_gh, sum_g
 
 
 def _ptr_or_null(t: Tensor | None) -> int | None:
@@ -73,11 +78,8 @@ class _NormDropShift(torch.autograd.Function):
             d_cols.data_ptr(), y.data_ptr(), mean.data_ptr(), rstd.data_ptr(),
             _ptr_or_null(ctx.bits), g_y.data_ptr(), r, ctx.t, c, ctx.k, partial.data_ptr(),
             torch.get_num_threads(), ctypes.byref(used))
-        sum_g, sum_gh = _reduced(lib, partial, used, c)
-        gamma = gamma.detach().contiguous()
-        lib.bn_backward_apply(g_y.data_ptr(), y.data_ptr(), mean.data_ptr(), rstd.data_ptr(),
-                              gamma.data_ptr(), sum_g.data_ptr(), sum_gh.data_ptr(), r, c)
-        return g_y, sum_gh, sum_g, None, None, None, None
+        d_gamma, d_beta = _bn_backward(lib, g_y, y, gamma, mean, rstd, partial, used)
+        return g_y, d_gamma, d_beta, None, None, None, None
 
 
 class _NormAddRelu(torch.autograd.Function):
@@ -108,11 +110,8 @@ class _NormAddRelu(torch.autograd.Function):
             g_out.data_ptr(), out.data_ptr(), u.data_ptr(), mean.data_ptr(), rstd.data_ptr(),
             g_u.data_ptr(), _ptr_or_null(g_res), r, c, partial.data_ptr(),
             torch.get_num_threads(), ctypes.byref(used))
-        sum_g, sum_gh = _reduced(lib, partial, used, c)
-        gamma = gamma.detach().contiguous()
-        lib.bn_backward_apply(g_u.data_ptr(), u.data_ptr(), mean.data_ptr(), rstd.data_ptr(),
-                              gamma.data_ptr(), sum_g.data_ptr(), sum_gh.data_ptr(), r, c)
-        return g_u, sum_gh, sum_g, g_res, None
+        d_gamma, d_beta = _bn_backward(lib, g_u, u, gamma, mean, rstd, partial, used)
+        return g_u, d_gamma, d_beta, g_res, None
 
 
 def _update_running(bn: nn.BatchNorm1d, mean: Tensor, var: Tensor, rows: int) -> None:

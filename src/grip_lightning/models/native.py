@@ -84,15 +84,15 @@ def _load() -> ctypes.CDLL | None:
         return None
     cc = _compiler()
     if cc is None:
-        warnings.warn("no C compiler found (set CC): the GRU step runs on plain torch ops, "
-                      "slower", stacklevel=3)
+        warnings.warn("no C compiler found (set CC): the GRU steps and graph-conv blocks "
+                      "run on plain torch ops, slower", stacklevel=3)
         return None
     cache = Path(os.environ.get("GRIP_NATIVE_CACHE", Path.home() / ".cache" / "grip_lightning"))
     try:
         lib = ctypes.CDLL(str(_build(cc, cache)))
     except (OSError, RuntimeError) as err:
-        warnings.warn(f"could not build the fused GRU kernel ({err}); the GRU step runs "
-                      "on plain torch ops, slower", stacklevel=3)
+        warnings.warn(f"could not build the fused kernels ({err}); the GRU steps and "
+                      "graph-conv blocks run on plain torch ops, slower", stacklevel=3)
         return None
     i64, ptr = ctypes.c_int64, ctypes.c_void_p
     lib.gru_forward.argtypes = [ptr, i64, ptr, i64, ptr, ptr, ptr, i64, ptr, ptr, ptr, ptr,
