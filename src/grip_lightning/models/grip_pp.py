@@ -535,7 +535,7 @@ def fused_seq2seq(nets: list[Seq2Seq], feat: Tensor, start: Tensor, future: int,
     if not _tracing() and m_real % 2:  # an even row count lets every matmul split evenly
         feat = torch.cat([feat, feat.new_zeros(1, *feat.shape[1:])])
         start = torch.cat([start, start.new_zeros(1, 2)])
-    m, t, _ = feat.shape
+    m = feat.shape[0]
     rows = [m] * future
     if horizon is not None and not _tracing():
         if horizon.numel() > 1 and bool((horizon[1:] > horizon[:-1]).any()):
@@ -547,28 +547,26 @@ def fused_seq2seq(nets: list[Seq2Seq], feat: Tensor, start: Tensor, future: int,
     layers, hid = first.encoder.num_layers, first.encoder.hidden_size
     enc, dec, head_w, head_b = _stacked_weights(nets, layers, lstm)
 
-    # encoder, layer by layer: input projections for all steps in one (b)mm, laid out
-    # (S, T, M, G*H) so that each step's slice is a contiguous block per net. The bias is
-    # added by the step (inside the fused kernel): a baddbmm would first broadcast it into
-    # the whole (S, T*M, G*H) output, an extra pass over the largest tensor of the net.
     hs: list[Tensor] = []
     cs: list[Tensor] = []
-    x = feat
+    # encoder, layer by layer, each step's input projection its own (b)mm: one GEMM over
+    # all T steps would leave autograd to stack the T per-step gradients back into its
+    # (S, T, M, G*H) input in the backward (unbind's backward), an extra pass over the
+    # largest tensor of the net; per step, each gradient goes straight into its GEMM.
+    # The bias is added by the step (inside the fused kernel) rather than broadcast first.
+    xs = list(feat.transpose(0, 1).contiguous().unbind(0))  # T x (M, C), shared by all nets
     for k, rnn in enumerate(enc):
-        gsz = rnn.w_ih.shape[1]
-        if k == 0:  # input shared by all nets: time-major once, then one batched GEMM
-            x_tm = x.transpose(0, 1).reshape(1, t * m, x.shape[-1]).expand(s, t * m, x.shape[-1])
-            gi = torch.bmm(x_tm, rnn.w_ih.mT).view(s, t, m, gsz)
-        else:
-            gi = _bmm(x.reshape(s, t * m, hid), rnn.w_ih.mT, rnn.w_ih_t2).view(s, t, m, gsz)
         h = feat.new_zeros(s, m, hid)
         c = feat.new_zeros(s, m, hid) if lstm else h
         outs = []
-        for step, gi_t in enumerate(gi.unbind(1)):
-            h, c = rnn.step(gi_t, h, c, add_bias=True, zero_state=step == 0)
+        for step, x_t in enumerate(xs):
+            if k == 0:  # the same input for every net: a stride-0 batch
+                gi = torch.bmm(x_t.expand(s, *x_t.shape), rnn.w_ih.mT)
+            else:
+                gi = _bmm(x_t, rnn.w_ih.mT, rnn.w_ih_t2)
+            h, c = rnn.step(gi, h, c, add_bias=True, zero_state=step == 0)
             outs.append(h)
-        if k < layers - 1:
-            x = torch.stack(outs, dim=1)  # (S, T, M, H)
+        xs = outs
         hs.append(h)
         cs.append(c)
 
