@@ -283,19 +283,24 @@ def run(what: list[str], raw: str, repeats: int = 5, threads: int = 2,
         ckpt: str | None = None) -> dict[str, Any]:
     import torch
 
+    from grip_lightning.allocator import keep_freed_memory
+
     torch.set_num_threads(threads)
+    kept = keep_freed_memory()  # as every grip command does: time what training runs with
     unknown = [w for w in what if w not in PARTS]
     if unknown:
         raise SystemExit(f"grip bench: unknown part(s) {unknown}; choose from {sorted(PARTS)}")
     rows: list[dict[str, Any]] = []
     for w in what:
         rows.extend(PARTS[w](raw, repeats, ckpt) if w in MODEL_PARTS else PARTS[w](raw, repeats))
-    return {"threads": torch.get_num_threads(), "repeats": repeats, "rows": rows}
+    return {"threads": torch.get_num_threads(), "repeats": repeats, "rows": rows,
+            "malloc": "freed memory kept" if kept else "default"}
 
 
 def format_table(results: dict[str, Any]) -> str:
     head = f"{'metric':<34} {'ours':>10} {'authors':>10} {'ratio':>8}"
-    lines = [f"torch threads: {results['threads']}   repeats: {results['repeats']} (median)",
+    lines = [f"torch threads: {results['threads']}   repeats: {results['repeats']} (median)"
+             f"   malloc: {results.get('malloc', 'default')}",
              head, "-" * len(head)]
     for r in results["rows"]:
         a = "-" if r["authors"] is None else f"{r['authors']:g}"

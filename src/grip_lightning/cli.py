@@ -15,6 +15,7 @@ import sys
 from collections.abc import Sequence
 
 from data_prep import PrepareError
+from grip_lightning.allocator import keep_freed_memory
 from grip_lightning.data.contract import ContractError
 
 LIGHTNING_VERBS = ("fit", "validate", "test")
@@ -338,6 +339,7 @@ def _evaluate_checked(parser: argparse.ArgumentParser, func):  # noqa: ANN001, A
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    keep_freed_memory()  # fewer page faults per training / inference step (allocator.py)
     if argv and argv[0] in LIGHTNING_VERBS:
         from grip_lightning.lightning_cli import run_lightning_cli
 
