@@ -38,7 +38,7 @@ def apollo_raw() -> Path:
 @pytest.fixture(scope="session")
 def prepared_apollo(apollo_raw: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """``<tmp>/apolloscape`` prepared once per session with the default options. Read only."""
-    from data_prep import apolloscape
+    from grip_lightning.prep import apolloscape
 
     out = tmp_path_factory.mktemp("prepared")
     apolloscape.prepare(apollo_raw, out, progress=False)

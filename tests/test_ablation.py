@@ -12,8 +12,8 @@ import torch
 import yaml
 from torch import nn
 
-from grip_lightning import ablation as ab
-from grip_lightning.compare import flatten
+from grip_lightning.experiments import ablation as ab
+from grip_lightning.experiments.compare import flatten
 from grip_lightning.data.contract import concat_arrays, load_split, observed_as_windows
 from grip_lightning.data.datamodule import ScenesDataModule
 from grip_lightning.models import GripPP

@@ -13,7 +13,7 @@ import pytest
 # mmap, or the heap) and how much free memory the heap keeps afterwards (mallinfo2).
 PROBE = """
 import ctypes, torch
-from grip_lightning.allocator import keep_freed_memory
+from grip_lightning.util.allocator import keep_freed_memory
 class Info(ctypes.Structure):
     _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks",
                 "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
@@ -48,7 +48,7 @@ def test_freed_buffers_stay_on_the_heap() -> None:
 
 
 def test_opt_out_leaves_the_allocator_alone(monkeypatch: pytest.MonkeyPatch) -> None:
-    from grip_lightning import allocator
+    from grip_lightning.util import allocator
 
     monkeypatch.setattr(allocator, "_applied", None)
     monkeypatch.setenv("GRIP_KEEP_MEMORY", "0")

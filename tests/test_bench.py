@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from grip_lightning import bench
+from grip_lightning.experiments import bench
 
 
 def test_prepare_bench_table(apollo_raw):

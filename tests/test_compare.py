@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from grip_lightning.compare import (
+from grip_lightning.experiments.compare import (
     CompareError,
     RunSummary,
     compare,
@@ -388,7 +388,7 @@ def test_out_writes_md_csv_png(full_run: Path, no_test_run: Path, tmp_path: Path
 
 
 def test_atomic_write_keeps_the_old_file(tmp_path: Path) -> None:
-    from grip_lightning.atomic import atomic_write
+    from grip_lightning.util.atomic import atomic_write
 
     target = tmp_path / "compare.md"
     target.write_text("old")

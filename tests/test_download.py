@@ -15,9 +15,9 @@ from pathlib import Path
 
 import pytest
 
-from data_prep import apolloscape
-from data_prep.download import ARCHIVES
-from data_prep.errors import PrepareError
+from grip_lightning.prep import apolloscape
+from grip_lightning.prep.download import ARCHIVES
+from grip_lightning.prep.errors import PrepareError
 
 ZIPS = ("prediction_train.zip", "prediction_test.zip")
 
@@ -159,7 +159,7 @@ def test_missing_archive_on_the_server_gives_the_offline_message(zip_dir, serve,
 
 
 def test_cli_takes_the_url_from_the_environment(tmp_path, monkeypatch, capsys):
-    from grip_lightning.cli import main
+    from grip_lightning.cli.main import main
 
     url = closed_url()
     monkeypatch.setenv("GRIP_APOLLO_URL", url)

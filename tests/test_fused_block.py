@@ -7,7 +7,7 @@ import copy
 import pytest
 import torch
 
-from grip_lightning.models import fused_block, native
+from grip_lightning.models.fast import block as fused_block, native
 from grip_lightning.models.grip_pp import GraphConvBlock
 
 C = 16

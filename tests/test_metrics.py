@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from grip_lightning.data.batch import SceneBatch
-from grip_lightning.metrics import (
+from grip_lightning.eval.metrics import (
     ADEFDE,
     CLASS_WEIGHTS,
     METRIC_KEYS,

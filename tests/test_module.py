@@ -8,7 +8,7 @@ import torch
 
 from grip_lightning.data import SceneCollator, load_split
 from grip_lightning.models import ConstantVelocity, GripPP
-from grip_lightning.module import (
+from grip_lightning.train.module import (
     GripModule,
     NonFiniteLossError,
     build_net,
@@ -124,7 +124,7 @@ def test_train_all_splits_views_and_loss(batch):
 
 def test_wsade_loss_equals_metric_on_the_batch(batch):
     """The wsade loss is the official WSADE of the batch (every class present here)."""
-    from grip_lightning.metrics import ApolloMetrics
+    from grip_lightning.eval.metrics import ApolloMetrics
 
     rng = np.random.default_rng(2)
     pred = batch.fut_pos + torch.from_numpy(rng.normal(size=batch.fut_pos.shape)).float()
@@ -141,7 +141,7 @@ def test_wsade_loss_equals_metric_on_the_batch(batch):
 def test_training_loss_decodes_only_what_the_loss_reads(batch, loss):
     """``loss_horizon`` is, per agent, the last future step with weight in the loss; training
     on those predictions alone gives the same loss and gradients as predicting everything."""
-    from grip_lightning.metrics import agent_class
+    from grip_lightning.eval.metrics import agent_class
 
     module = GripModule(GripPP(hidden_channels=8, r=2, num_seq2seq=2, dropout=0.0), loss=loss)
     horizon = module.loss_horizon(batch)

@@ -8,7 +8,8 @@ import sys
 import pytest
 import torch
 
-from grip_lightning.models import GripPP, native
+from grip_lightning.models import GripPP
+from grip_lightning.models.fast import native
 from grip_lightning.models.grip_pp import _gru_math, _GRUCell
 
 pytestmark = pytest.mark.skipif(native.library() is None, reason="no C compiler here")
@@ -95,7 +96,7 @@ def test_loading_keeps_denormals() -> None:
 def test_unusable_compiler_warns_and_falls_back(tmp_path) -> None:  # noqa: ANN001
     code = (
         "import warnings, torch\n"
-        "from grip_lightning.models import native\n"
+        "from grip_lightning.models.fast import native\n"
         "with warnings.catch_warnings(record=True) as w:\n"
         "    warnings.simplefilter('always')\n"
         "    assert native.library() is None\n"

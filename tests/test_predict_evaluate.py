@@ -17,14 +17,14 @@ import polars as pl
 import pytest
 import torch
 
-from data_prep import PrepareError
+from grip_lightning.prep import PrepareError
 from grip_lightning.data.contract import load_split
-from grip_lightning.evaluate import evaluate_files, evaluate_predictor
-from grip_lightning.metrics import ClassErrorPerStep, apollo_stats, combine
+from grip_lightning.eval.evaluate import evaluate_files, evaluate_predictor
+from grip_lightning.eval.metrics import ClassErrorPerStep, apollo_stats, combine
 from grip_lightning.models import GripPP
-from grip_lightning.module import GripModule
-from grip_lightning.predictor import GraphOptions, Predictor
-from grip_lightning.submission import (
+from grip_lightning.train.module import GripModule
+from grip_lightning.deploy.predictor import GraphOptions, Predictor
+from grip_lightning.eval.submission import (
     check_submission,
     export_ground_truth,
     write_submission,
@@ -36,7 +36,7 @@ F = 6
 
 
 def grip(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "grip_lightning.cli", *args],
+    return subprocess.run([sys.executable, "-m", "grip_lightning.cli.main", *args],
                           capture_output=True, text=True, cwd=cwd)
 
 

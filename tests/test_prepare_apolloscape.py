@@ -19,8 +19,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from data_prep import apolloscape
-from data_prep.errors import PrepareError
+from grip_lightning.prep import apolloscape
+from grip_lightning.prep.errors import PrepareError
 
 STEPS = 12  # 6 observed + 6 future
 LAST_OBS = 5
@@ -480,7 +480,7 @@ def closed_url() -> str:
 
 def grip_command() -> list[str]:
     script = Path(sys.executable).with_name("grip")
-    return [str(script)] if script.is_file() else [sys.executable, "-m", "grip_lightning.cli"]
+    return [str(script)] if script.is_file() else [sys.executable, "-m", "grip_lightning.cli.main"]
 
 
 def check_error_line(err: str, path: Path, line: int | None, expected: str) -> str:
@@ -500,7 +500,7 @@ def check_error_line(err: str, path: Path, line: int | None, expected: str) -> s
 def test_bad_input_fails_with_file_line_and_leaves_output_alone(
     case, small_raw, small_good_out, tmp_path, capsys
 ):
-    from grip_lightning.cli import main
+    from grip_lightning.cli.main import main
 
     corrupt, expected = BAD_INPUTS[case]
     raw = tmp_path / "raw"
@@ -549,7 +549,7 @@ def test_bad_input_through_a_real_subprocess(small_raw, small_good_out, tmp_path
 
 
 def test_cli_writes_then_reports_up_to_date(small_raw, tmp_path, capsys):
-    from grip_lightning.cli import main
+    from grip_lightning.cli.main import main
 
     argv = ["prepare", "apolloscape", "--raw", str(small_raw), "--out", str(tmp_path), "--quiet"]
     assert main(argv) == 0
@@ -572,7 +572,7 @@ def test_cli_writes_then_reports_up_to_date(small_raw, tmp_path, capsys):
     ],
 )
 def test_bad_options_exit_2(extra, expected, small_raw, tmp_path, capsys):
-    from grip_lightning.cli import main
+    from grip_lightning.cli.main import main
 
     out = tmp_path / "out"
     argv = ["prepare", "apolloscape", "--raw", str(small_raw), "--out", str(out), "--quiet"]

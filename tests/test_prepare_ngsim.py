@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 from contract_rows import load_contract_rows
 
-from data_prep import ngsim
-from data_prep.errors import PrepareError
+from grip_lightning.prep import ngsim
+from grip_lightning.prep.errors import PrepareError
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 SUBSET = SHARED_DATA / "ngsim_us101_subset" / "us101_subset.csv.gz"
@@ -68,7 +68,7 @@ def snapshot(folder: Path) -> dict[str, bytes]:
 
 def grip_command() -> list[str]:
     script = Path(sys.executable).with_name("grip")
-    return [str(script)] if script.is_file() else [sys.executable, "-m", "grip_lightning.cli"]
+    return [str(script)] if script.is_file() else [sys.executable, "-m", "grip_lightning.cli.main"]
 
 
 # ------------------------------------------------------------------ fixtures (real data)
@@ -374,7 +374,7 @@ def test_two_periods_in_one_file_and_several_files(tmp_path):
 
 
 def test_running_twice_is_a_no_op(synth, tmp_path, capsys):
-    from grip_lightning.cli import main
+    from grip_lightning.cli.main import main
 
     out = tmp_path / "out"
     m1 = ngsim.prepare(synth, out, progress=False)
@@ -492,7 +492,7 @@ BAD = {
 def test_bad_input_fails_with_file_line_and_leaves_output_alone(
     case, synth_good_out, tmp_path, capsys
 ):
-    from grip_lightning.cli import main
+    from grip_lightning.cli.main import main
 
     make, extra, expected = BAD[case]
     d = tmp_path / "raw"

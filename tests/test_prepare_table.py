@@ -23,8 +23,8 @@ import pyarrow.parquet as pq
 import pytest
 from contract_rows import load_contract_rows
 
-from data_prep import table
-from data_prep.errors import PrepareError
+from grip_lightning.prep import table
+from grip_lightning.prep.errors import PrepareError
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 ETH_UCY = SHARED_DATA / "eth_ucy"
@@ -347,7 +347,7 @@ ARGV = ["prepare", "table", "--name", "small", "--frame", "0", "--agent", "1", "
 def test_bad_text_fails_with_file_line_and_leaves_output_alone(
     case, eth_files, good_out, tmp_path, capsys
 ):
-    from grip_lightning.cli import main
+    from grip_lightning.cli.main import main
 
     edit, expected = TEXT_CASES[case]
     path, line = _text(tmp_path, eth_files, edit)
@@ -425,7 +425,7 @@ def test_good_csv_and_options(tmp_path):
 # ------------------------------------------------------------------ CLI
 def test_cli_prepares_eth_ucy(eth_files, eth_prepared, tmp_path):
     script = Path(sys.executable).with_name("grip")
-    cmd = [str(script)] if script.is_file() else [sys.executable, "-m", "grip_lightning.cli"]
+    cmd = [str(script)] if script.is_file() else [sys.executable, "-m", "grip_lightning.cli.main"]
     r = subprocess.run(
         [*cmd, "prepare", "table", "--raw", *map(str, eth_files), "--out", str(tmp_path),
          "--name", "eth_ucy", "--frame", "0", "--agent", "1", "--x", "2", "--y", "3",
@@ -443,7 +443,7 @@ def test_cli_prepares_eth_ucy(eth_files, eth_prepared, tmp_path):
 
 
 def test_cli_default_type_and_bad_file(eth_files, tmp_path, capsys):
-    from grip_lightning.cli import main
+    from grip_lightning.cli.main import main
 
     p, _ = _text(tmp_path, eth_files)
     argv = [*ARGV, "--raw", str(p), "--out", str(tmp_path / "out")]

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from grip_lightning import sweep as sw
+from grip_lightning.experiments import sweep as sw
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_FIT = ["--trainer.limit_train_batches=3", "--trainer.limit_val_batches=1",
@@ -44,7 +44,7 @@ def write_sweep(tmp_path: Path, data_dir: Path, name: str = "s.yaml", **over) ->
 
 def grip_sweep(*args: str, **kw) -> subprocess.Popen:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "offline"}
-    return subprocess.Popen([sys.executable, "-m", "grip_lightning.cli", "sweep", *args],
+    return subprocess.Popen([sys.executable, "-m", "grip_lightning.cli.main", "sweep", *args],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env=env, cwd=ROOT, **kw)
 
@@ -262,7 +262,7 @@ def test_sqlite_schema_race_is_retried(tmp_path, monkeypatch):
     import optuna
     from sqlalchemy.exc import OperationalError
 
-    from grip_lightning import sweep
+    from grip_lightning.experiments import sweep
 
     real, calls = optuna.storages.RDBStorage, []
 

@@ -42,7 +42,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from grip_lightning.models import fused_block, native
+from grip_lightning.models.fast import block as fused_block, native
 
 InputMode = Literal["velocity", "position"]
 RnnKind = Literal["gru", "lstm"]

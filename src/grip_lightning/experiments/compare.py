@@ -28,7 +28,7 @@ import yaml  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
-from grip_lightning.atomic import atomic_write  # noqa: E402
+from grip_lightning.util.atomic import atomic_write  # noqa: E402
 
 EXPECTED_RUN = "expected a run folder written by grip fit/test"
 BEST_BY = "val/wsade"

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from data_prep.errors import PrepareError
+from grip_lightning.prep.errors import PrepareError
 
 #: The official archives and their SHA-256 (as distributed by ApolloScape).
 ARCHIVES = {

@@ -19,7 +19,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from data_prep.scenes import SCHEMA_VERSION, split_counts
+from grip_lightning.prep.scenes import SCHEMA_VERSION, split_counts
 
 #: Bump when the prepared output for the same inputs and options changes.
 PREP_VERSION = "3"

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import polars as pl
 
-from data_prep.errors import PrepareError
+from grip_lightning.prep.errors import PrepareError
 
 
 def read_numeric_table(

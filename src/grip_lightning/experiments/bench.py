@@ -34,7 +34,7 @@ def _dir_bytes(folder: Path) -> int:
 
 def bench_prepare(raw: str, repeats: int) -> list[dict[str, Any]]:
     """Full training set + test input, from raw text to Parquet, forced rebuild each time."""
-    from data_prep import apolloscape
+    from grip_lightning.prep import apolloscape
 
     times = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -69,10 +69,10 @@ def bench_train(raw: str, repeats: int, steps: int = 20) -> list[dict[str, Any]]
     predictions a step must make depends on it (``GripModule.loss_horizon``)."""
     import torch
 
-    from data_prep import apolloscape
+    from grip_lightning.prep import apolloscape
     from grip_lightning.data import ScenesDataModule
     from grip_lightning.models import GripPP
-    from grip_lightning.module import GripModule
+    from grip_lightning.train.module import GripModule
 
     with tempfile.TemporaryDirectory() as tmp:
         apolloscape.prepare(raw, tmp, progress=False)
@@ -107,7 +107,7 @@ def bench_train(raw: str, repeats: int, steps: int = 20) -> list[dict[str, Any]]
 
 
 def _prepared(raw: str, tmp: str) -> Path:
-    from data_prep import apolloscape
+    from grip_lightning.prep import apolloscape
 
     apolloscape.prepare(raw, tmp, progress=False)
     return Path(tmp) / "apolloscape"
@@ -118,7 +118,7 @@ def _predictor(ckpt: str | None):  # noqa: ANN202
     import torch
 
     from grip_lightning.models import GripPP
-    from grip_lightning.predictor import Predictor
+    from grip_lightning.deploy.predictor import Predictor
 
     if ckpt:
         return Predictor.from_checkpoint(ckpt)
@@ -227,7 +227,7 @@ def bench_flops(raw: str, repeats: int, ckpt: str | None = None) -> list[dict[st
 
     from grip_lightning.data.datamodule import ScenesDataModule
     from grip_lightning.models import GripPP
-    from grip_lightning.module import GripModule
+    from grip_lightning.train.module import GripModule
 
     with tempfile.TemporaryDirectory() as tmp:
         data = _prepared(raw, tmp)
@@ -283,7 +283,7 @@ def run(what: list[str], raw: str, repeats: int = 5, threads: int = 2,
         ckpt: str | None = None) -> dict[str, Any]:
     import torch
 
-    from grip_lightning.allocator import keep_freed_memory
+    from grip_lightning.util.allocator import keep_freed_memory
 
     torch.set_num_threads(threads)
     kept = keep_freed_memory()  # as every grip command does: time what training runs with

@@ -11,9 +11,9 @@ import argparse
 import json
 from pathlib import Path
 
-from grip_lightning.atomic import atomic_write
+from grip_lightning.util.atomic import atomic_write
 from grip_lightning.data.contract import SceneArrays, load_split, read_manifest
-from grip_lightning.predictor import Predictor
+from grip_lightning.deploy.predictor import Predictor
 
 
 def load_predictor(args: argparse.Namespace, arrays: SceneArrays) -> Predictor:
@@ -27,7 +27,7 @@ def _split(args: argparse.Namespace) -> SceneArrays:
 
 
 def predict(args: argparse.Namespace) -> int:
-    from grip_lightning.submission import check_submission, write_submission
+    from grip_lightning.eval.submission import check_submission, write_submission
 
     arrays = _split(args)
     predictor = load_predictor(args, arrays)
@@ -46,7 +46,7 @@ def predict(args: argparse.Namespace) -> int:
 
 
 def export_gt(args: argparse.Namespace) -> int:
-    from grip_lightning.submission import export_ground_truth
+    from grip_lightning.eval.submission import export_ground_truth
 
     arrays = _split(args)
     gt, objects = export_ground_truth(arrays, args.out, args.split)
@@ -57,7 +57,7 @@ def export_gt(args: argparse.Namespace) -> int:
 
 
 def evaluate(args: argparse.Namespace) -> int:
-    from grip_lightning.evaluate import evaluate_files, evaluate_predictor, format_evaluation
+    from grip_lightning.eval.evaluate import evaluate_files, evaluate_predictor, format_evaluation
 
     if args.pred:
         ev = evaluate_files(args.pred, args.gt, args.objects, future=args.future)
@@ -73,7 +73,7 @@ def evaluate(args: argparse.Namespace) -> int:
 
 
 def check(args: argparse.Namespace) -> int:
-    from grip_lightning.submission import check_submission
+    from grip_lightning.eval.submission import check_submission
 
     arrays = _split(args)
     c = check_submission(args.file, arrays, arrays.steps - arrays.history)
@@ -93,7 +93,7 @@ def _save(fig, path: Path) -> Path:  # noqa: ANN001 (matplotlib Figure)
 def plot_scenes(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from grip_lightning.plots import scenes_figure
+    from grip_lightning.experiments.plots import scenes_figure
 
     arrays = _split(args)
     predictor = load_predictor(args, arrays)
@@ -111,8 +111,8 @@ def plot_scenes(args: argparse.Namespace) -> int:
 
 
 def plot_errors(args: argparse.Namespace) -> int:
-    from grip_lightning.evaluate import evaluate_predictor
-    from grip_lightning.plots import errors_figure
+    from grip_lightning.eval.evaluate import evaluate_predictor
+    from grip_lightning.experiments.plots import errors_figure
 
     arrays = _split(args)
     specs = [*(args.ckpt or []), *(args.model or [])]
@@ -139,8 +139,8 @@ def plot_errors(args: argparse.Namespace) -> int:
 def compare(args: argparse.Namespace) -> int:
     import sys
 
-    from grip_lightning.compare import CompareError
-    from grip_lightning.compare import compare as run_compare
+    from grip_lightning.experiments.compare import CompareError
+    from grip_lightning.experiments.compare import compare as run_compare
 
     try:
         print(run_compare(args.runs, args.out))
@@ -153,7 +153,7 @@ def compare(args: argparse.Namespace) -> int:
 def ablation(args: argparse.Namespace) -> int:
     import sys
 
-    from grip_lightning import ablation as ab
+    from grip_lightning.experiments import ablation as ab
 
     extra = [a for a in (args.fit_args or []) if a != "--"]
     rows = [r.strip().lower() for r in args.rows.split(",")] if args.rows else None
@@ -167,7 +167,7 @@ def ablation(args: argparse.Namespace) -> int:
 
 
 def sweep(args: argparse.Namespace) -> int:
-    from grip_lightning.sweep import main_entry
+    from grip_lightning.experiments.sweep import main_entry
 
     return main_entry(args)
 
@@ -175,8 +175,8 @@ def sweep(args: argparse.Namespace) -> int:
 def export(args: argparse.Namespace) -> int:
     import sys
 
-    from grip_lightning.export import ExportError
-    from grip_lightning.export import export as run_export
+    from grip_lightning.deploy.export import ExportError
+    from grip_lightning.deploy.export import export as run_export
 
     predictor = Predictor.from_checkpoint(args.ckpt)
     try:

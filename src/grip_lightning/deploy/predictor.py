@@ -72,7 +72,7 @@ class Predictor:
 
         ``path`` may also be a run folder: its best checkpoint is used.
         """
-        from grip_lightning.module import GripModule
+        from grip_lightning.train.module import GripModule
 
         path = best_checkpoint(Path(path)) if Path(path).is_dir() else Path(path)
         if not path.is_file():
@@ -86,7 +86,7 @@ class Predictor:
     @classmethod
     def from_exported(cls, path: str | Path) -> Predictor:
         """An ONNX (.onnx) or TorchScript file written by ``grip export``."""
-        from grip_lightning.export import graph_from_meta, load_exported
+        from grip_lightning.deploy.export import graph_from_meta, load_exported
 
         net, meta = load_exported(path)
         return cls(net, graph_from_meta(meta), name=meta.get("name") or Path(path).stem)

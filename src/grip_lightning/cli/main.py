@@ -14,8 +14,8 @@ import os
 import sys
 from collections.abc import Sequence
 
-from data_prep import PrepareError
-from grip_lightning.allocator import keep_freed_memory
+from grip_lightning.prep import PrepareError
+from grip_lightning.util.allocator import keep_freed_memory
 from grip_lightning.data.contract import ContractError
 
 LIGHTNING_VERBS = ("fit", "validate", "test")
@@ -23,7 +23,7 @@ BASELINES = ["constant_velocity"]  # parameter-free models usable without a chec
 
 
 def _prepare(args: argparse.Namespace) -> int:
-    from data_prep import apolloscape
+    from grip_lightning.prep import apolloscape
 
     opts = apolloscape.Options(
         stride=args.stride, split=args.split, val_frac=args.val_frac, test_frac=args.test_frac,
@@ -66,7 +66,7 @@ def _print_prepared(m: dict, out: str) -> None:
 
 
 def _prepare_ngsim(args: argparse.Namespace) -> int:
-    from data_prep import ngsim
+    from grip_lightning.prep import ngsim
 
     opts = ngsim.Options(units=args.units, stride_s=args.stride_s)
     m = ngsim.prepare(args.raw, args.out, opts, progress=not args.quiet, force=args.force)
@@ -75,7 +75,7 @@ def _prepare_ngsim(args: argparse.Namespace) -> int:
 
 
 def _prepare_table(args: argparse.Namespace) -> int:
-    from data_prep import table
+    from grip_lightning.prep import table
 
     opts = table.Options(
         name=args.name, frame=args.frame, agent=args.agent, x=args.x, y=args.y,
@@ -90,7 +90,7 @@ def _prepare_table(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from grip_lightning import bench
+    from grip_lightning.experiments import bench
 
     results = bench.run(args.what, raw=args.raw, repeats=args.repeats, threads=args.threads,
                         ckpt=args.ckpt)
@@ -216,7 +216,7 @@ class _Lazy:
         self.name = name
 
     def __call__(self, args: argparse.Namespace) -> int:
-        from grip_lightning import commands
+        from grip_lightning.cli import commands
 
         return getattr(commands, self.name)(args)
 
@@ -341,7 +341,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     keep_freed_memory()  # fewer page faults per training / inference step (allocator.py)
     if argv and argv[0] in LIGHTNING_VERBS:
-        from grip_lightning.lightning_cli import run_lightning_cli
+        from grip_lightning.train.cli import run_lightning_cli
 
         run_lightning_cli(argv)
         return 0

@@ -26,10 +26,10 @@ import polars as pl
 import pyarrow as pa
 from tqdm import tqdm
 
-from data_prep import output
-from data_prep.errors import PrepareError
-from data_prep.scenes import segment
-from data_prep.text_table import read_numeric_tables
+from grip_lightning.prep import output
+from grip_lightning.prep.errors import PrepareError
+from grip_lightning.prep.scenes import segment
+from grip_lightning.prep.text_table import read_numeric_tables
 
 COLUMNS = [
     "frame_id", "object_id", "object_type", "x", "y", "z", "length", "width", "height", "heading",
@@ -114,7 +114,7 @@ def train_files(raw: Path) -> list[Path]:
 
 
 def long_table(df: pl.DataFrame, names: list[str]) -> pl.DataFrame:
-    """Raw rows -> the long table :func:`data_prep.scenes.segment` takes."""
+    """Raw rows -> the long table :func:`grip_lightning.prep.scenes.segment` takes."""
     return df.select(
         pl.col("file").replace_strict(dict(enumerate(names)), return_dtype=pl.String)
         .alias("source"),
@@ -184,7 +184,7 @@ def locate_raw(raw: Path, url: str | None) -> Path:
     """The raw folder, downloading the official archives into it when it is missing."""
     if (raw / TRAIN_DIR).is_dir():
         return raw
-    from data_prep.download import fetch_apolloscape
+    from grip_lightning.prep.download import fetch_apolloscape
 
     fetch_apolloscape(raw, url or DEFAULT_URL)
     return raw

@@ -1,6 +1,6 @@
 """The official ApolloScape scoring as a command: on files, or straight from a model.
 
-Both paths reduce to :func:`grip_lightning.metrics.apollo_stats` (one home for the rule), so
+Both paths reduce to :func:`grip_lightning.eval.metrics.apollo_stats` (one home for the rule), so
 a file round trip (export-gt + predict + evaluate) and ``grip test`` agree to the files'
 0.1 mm rounding.
 """
@@ -15,9 +15,9 @@ import numpy as np
 import polars as pl
 import torch
 
-from data_prep.errors import PrepareError
+from grip_lightning.prep.errors import PrepareError
 from grip_lightning.data.contract import SceneArrays
-from grip_lightning.metrics import (
+from grip_lightning.eval.metrics import (
     METRIC_KEYS,
     ApolloMetrics,
     ClassErrorPerStep,
@@ -25,8 +25,8 @@ from grip_lightning.metrics import (
     apollo_stats,
     combine,
 )
-from grip_lightning.predictor import Predictor
-from grip_lightning.submission import read_frames, read_objects
+from grip_lightning.deploy.predictor import Predictor
+from grip_lightning.eval.submission import read_frames, read_objects
 
 
 @dataclass

@@ -67,9 +67,9 @@ import polars as pl
 import pyarrow as pa
 from tqdm import tqdm
 
-from data_prep import output
-from data_prep.errors import PrepareError
-from data_prep.table import (
+from grip_lightning.prep import output
+from grip_lightning.prep.errors import PrepareError
+from grip_lightning.prep.table import (
     FEET_M,
     SPLITS,
     UNIT_FACTORS,

@@ -21,11 +21,11 @@ puts the first 1 - val of its range in train and the last val in val. A window g
 split only when all its steps lie in that split's frame range (no window crosses a
 boundary). The ranges are in the manifest.
 
-Shared with :mod:`data_prep.ngsim`: the file readers (:func:`read_columns`, header-insensitive
+Shared with :mod:`grip_lightning.prep.ngsim`: the file readers (:func:`read_columns`, header-insensitive
 :func:`find_column`, unit suffixes like ``local_x(m)``), unit conversion (:data:`FEET_M`),
 track checks (:func:`check_tracks`), the time grid (:func:`grid_of`, :func:`to_steps`), split
 ranges and windows (:func:`split_ranges`, :func:`window_starts`) and :func:`segment_steps`,
-which runs :func:`data_prep.scenes.segment` on time steps and stores original frame ids.
+which runs :func:`grip_lightning.prep.scenes.segment` on time steps and stores original frame ids.
 """
 
 from __future__ import annotations
@@ -44,10 +44,10 @@ import polars as pl
 import pyarrow as pa
 from tqdm import tqdm
 
-from data_prep import output
-from data_prep.errors import PrepareError
-from data_prep.scenes import segment
-from data_prep.text_table import _read_lines
+from grip_lightning.prep import output
+from grip_lightning.prep.errors import PrepareError
+from grip_lightning.prep.scenes import segment
+from grip_lightning.prep.text_table import _read_lines
 
 #: One international foot in metres (exact): feet are converted once, on reading.
 FEET_M = 0.3048
@@ -135,7 +135,7 @@ def common_root(paths: Sequence[Path]) -> Path:
 
 
 def describe(paths: Sequence[Path]) -> list[dict[str, Any]]:
-    """:func:`data_prep.output.describe_sources` of files given by any (relative) paths."""
+    """:func:`grip_lightning.prep.output.describe_sources` of files given by any (relative) paths."""
     absolute = [Path(os.path.abspath(p)) for p in paths]
     return output.describe_sources(absolute, common_root(paths))
 
@@ -526,11 +526,11 @@ def segment_steps(
     history: int,
     members: pl.DataFrame | None = None,
 ) -> pa.Table:
-    """:func:`data_prep.scenes.segment` on time steps; the table's start_frame is put back
+    """:func:`grip_lightning.prep.scenes.segment` on time steps; the table's start_frame is put back
     in the file's frame ids (phase + start step * frame_step).
 
     rows: source, step, agent_id, agent_type, x, y, heading. windows: source, start_frame
-    (a step), scene_id. members: see :func:`~data_prep.scenes.segment`.
+    (a step), scene_id. members: see :func:`~grip_lightning.prep.scenes.segment`.
     """
     long = rows.select(
         "source", pl.col("step").alias("frame"), "agent_id", "agent_type", "x", "y", "heading"

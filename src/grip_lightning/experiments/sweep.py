@@ -29,14 +29,14 @@ from typing import Any
 
 import yaml
 
-from grip_lightning.compare import flatten
+from grip_lightning.experiments.compare import flatten
 
 SAMPLERS = ("tpe", "random", "grid")
 PRUNERS = ("median", "threshold", "none")
 TYPES = ("float", "int", "categorical")
 SECTION_CLASSES = {
     "data": "grip_lightning.data.datamodule.ScenesDataModule",
-    "model": "grip_lightning.module.GripModule",
+    "model": "grip_lightning.train.module.GripModule",
     "trainer": "lightning.pytorch.Trainer",
 }
 
@@ -414,7 +414,7 @@ def _objective(spec: SweepSpec, study_name: str, storage: str) -> Any:
     import optuna
     from optuna_integration import PyTorchLightningPruningCallback
 
-    from grip_lightning.lightning_cli import run_lightning_cli
+    from grip_lightning.train.cli import run_lightning_cli
 
     def objective(trial: Any) -> float:
         params = {p.path: suggest(trial, p) for p in spec.params}
@@ -572,7 +572,7 @@ def _plots(study: Any, out: Path) -> list[str]:
     import matplotlib.pyplot as plt
     import optuna.visualization.matplotlib as vis
 
-    from grip_lightning.atomic import atomic_write
+    from grip_lightning.util.atomic import atomic_write
 
     out.mkdir(parents=True, exist_ok=True)
     written = []

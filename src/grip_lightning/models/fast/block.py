@@ -15,7 +15,7 @@ import ctypes
 import torch
 from torch import Tensor, nn
 
-from grip_lightning.models import native
+from grip_lightning.models.fast import native
 
 
 def _partial(c: int) -> Tensor:
