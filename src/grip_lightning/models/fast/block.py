@@ -1,155 +1,147 @@
-"""A graph-conv block's training-mode pointwise work as two fused autograd nodes.
+"""The graph-conv block of GRIP++ on the fast path: same modules, fewer passes.
 
-``norm_drop_shift``: BatchNorm (batch statistics) -> dropout -> the time-shifted copies the
-temporal conv's GEMM reads; ``norm_add_relu``: BatchNorm -> + skip -> ReLU. Each is one
-statistics pass and one apply pass forward, two passes backward (``gcn_block.c``), where
-eager torch makes ~26 passes over the block's (M*T, C) tensors in all. Same math as
-``ChannelBatchNorm`` / ``FastDropout`` / ``TemporalConv`` (same random bits for the
-dropout mask); running statistics are updated as ``nn.BatchNorm1d`` does.
+``block_forward(block, ...)`` computes exactly ``block(...)`` (``grip_pp.GraphConvBlock``):
+graph op -> [BN] -> dropout -> temporal conv -> [BN] -> (+ skip) -> ReLU, with
+
+* the dropout mask drawn from one random bit per element (``dropout``),
+* the temporal conv as one GEMM on time-shifted columns with a hand-written backward
+  (``temporal_conv``),
+* in training mode on CPU float32, the BatchNorm / dropout / shift / skip / ReLU passes
+  fused in C (``tail``): ~2x fewer passes over memory.
 """
 
 from __future__ import annotations
 
-import ctypes
-
+import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
-from grip_lightning.models.fast import native
+from grip_lightning.models.fast import tail
+from grip_lightning.models.fast.tracing import tracing
 
 
-def _partial(c: int) -> Tensor:
-    """Per-thread slots for the kernels' deterministic sums (threads x 2C doubles)."""
-    return torch.empty(torch.get_num_threads() * 2 * c, dtype=torch.float64)
+def _half_keep_bits(n: int) -> Tensor:
+    """n fair random bits (uint8 bytes, at least n/8 of them) from torch's generator
+    (``manual_seed`` reproduces them), 64 per draw."""
+    words = torch.empty((n + 63) // 64, dtype=torch.int64)
+    words.random_(-(2**63), 2**63 - 1)  # full 64-bit range: every bit is a fair coin
+    return words.view(torch.uint8)
 
 
-def _stats(x: Tensor, eps: float) -> tuple[Tensor, Tensor, Tensor]:
-    """Per-channel mean, biased variance and 1/sqrt(var + eps) of x (R, C)."""
-    r, c = x.shape
-    mean, var, rstd = (x.new_empty(c) for _ in range(3))
-    partial = _partial(c)  # held here: a temporary's memory could be reused mid-call
-    native.library().bn_stats(x.data_ptr(), r, c, eps, partial.data_ptr(),
-                              torch.get_num_threads(), mean.data_ptr(), var.data_ptr(),
-                              rstd.data_ptr())
-    return mean, var, rstd
+def _half_keep_mask(x: Tensor) -> Tensor:
+    """Bernoulli(1/2) keep mask (uint8, shape of ``x``) from one random bit per element.
 
-
-def _bn_backward(lib: ctypes.CDLL, g: Tensor, x: Tensor, gamma: Tensor, mean: Tensor,
-                 rstd: Tensor, partial: Tensor, used: ctypes.c_int64) -> tuple[Tensor, Tensor]:
-    """BatchNorm's backward from pass 1's per-thread sums: turns g (the gradient at the
-    BatchNorm output) into the input's gradient in place; returns (d_gamma, d_beta)."""
-    r, c = x.shape
-    sum_g, sum_gh = (g.new_empty(c) for _ in range(2))
-    lib.reduce_partials(partial.data_ptr(), used.value, c, sum_g.data_ptr(), sum_gh.data_ptr())
-    gamma = gamma.detach().contiguous()
-    lib.bn_backward_apply(g.data_ptr(), x.data_ptr(), mean.data_ptr(), rstd.data_ptr(),
-                          gamma.data_ptr(), sum_g.data_ptr(), sum_gh.data_ptr(), r, c)
-    return sum_gh, sum_g
-
-
-def _ptr_or_null(t: Tensor | None) -> int | None:
-    return None if t is None else t.data_ptr()
-
-
-class _NormDropShift(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, y: Tensor, gamma: Tensor, beta: Tensor, bits: Tensor | None,  # type: ignore[override]
-                k: int, t: int, eps: float) -> tuple[Tensor, Tensor, Tensor]:
-        r, c = y.shape
-        mean, var, rstd = _stats(y, eps)
-        scale = rstd * gamma.detach()
-        shift = beta.detach() - mean * scale
-        cols = y.new_empty(r, k * c)
-        native.library().norm_drop_shift(y.data_ptr(), scale.data_ptr(), shift.data_ptr(),
-                                         _ptr_or_null(bits), cols.data_ptr(), r, t, c, k)
-        ctx.save_for_backward(y, gamma, mean, rstd)
-        ctx.bits, ctx.k, ctx.t = bits, k, t
-        ctx.mark_non_differentiable(mean, var)
-        return cols, mean, var
-
-    @staticmethod
-    def backward(ctx, d_cols: Tensor, *_: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
-        y, gamma, mean, rstd = ctx.saved_tensors
-        lib = native.library()
-        r, c = y.shape
-        d_cols = d_cols.contiguous()
-        g_y, partial, used = torch.empty_like(y), _partial(c), ctypes.c_int64(1)
-        lib.norm_drop_shift_backward1(
-            d_cols.data_ptr(), y.data_ptr(), mean.data_ptr(), rstd.data_ptr(),
-            _ptr_or_null(ctx.bits), g_y.data_ptr(), r, ctx.t, c, ctx.k, partial.data_ptr(),
-            torch.get_num_threads(), ctypes.byref(used))
-        d_gamma, d_beta = _bn_backward(lib, g_y, y, gamma, mean, rstd, partial, used)
-        return g_y, d_gamma, d_beta, None, None, None, None
-
-
-class _NormAddRelu(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, u: Tensor, gamma: Tensor, beta: Tensor, res: Tensor | None,  # type: ignore[override]
-                eps: float) -> tuple[Tensor, Tensor, Tensor]:
-        r, c = u.shape
-        mean, var, rstd = _stats(u, eps)
-        scale = rstd * gamma.detach()
-        shift = beta.detach() - mean * scale
-        out = torch.empty_like(u)
-        native.library().norm_add_relu(u.data_ptr(), scale.data_ptr(), shift.data_ptr(),
-                                       _ptr_or_null(res), out.data_ptr(), r, c)
-        ctx.save_for_backward(u, out, gamma, mean, rstd)
-        ctx.has_res = res is not None
-        ctx.mark_non_differentiable(mean, var)
-        return out, mean, var
-
-    @staticmethod
-    def backward(ctx, g_out: Tensor, *_: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
-        u, out, gamma, mean, rstd = ctx.saved_tensors
-        lib = native.library()
-        r, c = u.shape
-        g_out = g_out.contiguous()
-        g_u, partial, used = torch.empty_like(u), _partial(c), ctypes.c_int64(1)
-        g_res = torch.empty_like(u) if ctx.has_res else None
-        lib.norm_add_relu_backward1(
-            g_out.data_ptr(), out.data_ptr(), u.data_ptr(), mean.data_ptr(), rstd.data_ptr(),
-            g_u.data_ptr(), _ptr_or_null(g_res), r, c, partial.data_ptr(),
-            torch.get_num_threads(), ctypes.byref(used))
-        d_gamma, d_beta = _bn_backward(lib, g_u, u, gamma, mean, rstd, partial, used)
-        return g_u, d_gamma, d_beta, g_res, None
-
-
-def _update_running(bn: nn.BatchNorm1d, mean: Tensor, var: Tensor, rows: int) -> None:
-    """``nn.BatchNorm1d``'s training-mode update: momentum (or cumulative) average of the
-    batch mean and the unbiased batch variance."""
-    if not bn.track_running_stats or bn.running_mean is None:
-        return
-    with torch.no_grad():
-        bn.num_batches_tracked.add_(1)
-        mom = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
-        bn.running_mean.lerp_(mean, mom)
-        bn.running_var.lerp_(var * (rows / max(rows - 1, 1)), mom)
-
-
-def usable(x: Tensor, bn: nn.Module, p: float) -> bool:
-    """Whether a block's training-mode tail can run fused (else the module-by-module path).
-
-    x: the (M, T, C) graph-op output. One row (M = T = 1) is left to BatchNorm, which
-    refuses it in training ("Expected more than 1 value per channel").
+    numpy unpacks the bits of ``_half_keep_bits`` (most significant bit of each byte
+    first; the fused block kernel reads them in the same order). ~10x cheaper than
+    ``rand_like`` + compare, which draws and converts one float per element.
     """
-    return (isinstance(bn, nn.BatchNorm1d) and bn.affine and p in (0.0, 0.5)
-            and x.dtype == torch.float32 and x.device.type == "cpu"
-            and x.shape[0] * x.shape[1] > 1
-            and not torch.is_autocast_enabled("cpu") and native.library() is not None)
+    bits = np.unpackbits(_half_keep_bits(x.numel()).numpy(), count=x.numel())
+    return torch.from_numpy(bits).view(x.shape)  # CPU only (the caller checks)
 
 
-def norm_drop_shift(y: Tensor, bn: nn.BatchNorm1d, bits: Tensor | None, k: int) -> Tensor:
-    """(M, T, C) graph-op output -> (M*T, k*C) conv input: shifted dropout(BN(y)) blocks."""
+def dropout(x: Tensor, p: float, training: bool) -> Tensor:
+    """Inverted dropout, the same distribution as ``nn.Dropout`` (``F.dropout``).
+
+    The keep mask costs one random bit per element when p = 1/2 (the paper's value),
+    else one ``rand_like`` draw; on CPU ``F.dropout``'s ``bernoulli_`` is ~3x slower than
+    the latter and the mask was a top cost of the training step.
+    """
+    if not training or p == 0.0:
+        return x
+    if p == 1.0:
+        return torch.zeros_like(x)
+    if p == 0.5 and x.device.type == "cpu":
+        keep = _half_keep_mask(x).to(x.dtype)
+    else:
+        keep = (torch.rand_like(x) >= p).to(x.dtype)
+    return x * keep.mul_(1.0 / (1.0 - p))  # one saved mask, one mul each way
+
+
+def _shifted_columns(x: Tensor, k: int) -> Tensor:
+    """(M, T, C) -> (M, T, k*C): block j holds x[:, t + j - k//2] (0 outside), same padding."""
+    t = x.shape[1]
+    xp = F.pad(x, (0, 0, k // 2, k // 2))
+    return torch.cat([xp[:, j : j + t] for j in range(k)], dim=-1)
+
+
+class _TemporalConvFn(torch.autograd.Function):
+    """Temporal conv as one GEMM on shifted columns, with a hand-written backward.
+
+    The input gradient is the k column blocks of ``grad @ W`` added back at their shifts
+    (k strided adds); autograd's route through ``unfold`` / ``cat`` + ``pad`` costs a
+    zero-filled buffer per block and was ~5 % of a training step.
+    """
+
+    @staticmethod
+    def forward(ctx, x: Tensor, w: Tensor, bias: Tensor | None, k: int) -> Tensor:  # type: ignore[override]
+        m, t, c = x.shape
+        cols = _shifted_columns(x, k).view(m * t, k * c)
+        ctx.save_for_backward(cols, w)
+        ctx.k, ctx.has_bias = k, bias is not None
+        out = cols @ w.t() if bias is None else torch.addmm(bias, cols, w.t())
+        return out.view(m, t, -1)
+
+    @staticmethod
+    def backward(ctx, g: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
+        cols, w = ctx.saved_tensors
+        k = ctx.k
+        m, t, c_out = g.shape
+        g2 = g.reshape(m * t, c_out).to(cols.dtype)  # under autocast g is bf16/fp16
+        d_w = g2.t() @ cols
+        d_b = g2.sum(0) if ctx.has_bias else None
+        d_x = None
+        if ctx.needs_input_grad[0]:
+            c = w.shape[1] // k
+            d_cols = (g2 @ w.to(g2.dtype)).view(m, t, k, c)
+            p = k // 2
+            d_x = d_cols[:, :, p].clone()  # centre block: no shift
+            for j in range(k):
+                s = j - p  # block j read x[t + s]
+                if s < 0:
+                    d_x[:, : t + s] += d_cols[:, -s:, j]
+                elif s > 0:
+                    d_x[:, s:] += d_cols[:, : t - s, j]
+        return d_x, d_w, d_b, None
+
+
+def temporal_conv(conv: nn.Conv1d, x: Tensor) -> Tensor:
+    """``grip_pp.TemporalConv`` (same padding, channels-last (M, T, C)) as one GEMM on
+    time-shifted copies of the input laid side by side (block j = step offset j - k//2;
+    the Conv1d weight is permuted to that order)."""
+    k = conv.kernel_size[0]
+    if k == 1:
+        return F.linear(x, conv.weight.squeeze(-1), conv.bias)
+    w = conv.weight.permute(0, 2, 1).reshape(conv.out_channels, -1)  # (C_out, k*C_in)
+    if torch.is_grad_enabled() and (x.requires_grad or w.requires_grad):
+        return _TemporalConvFn.apply(x, w, conv.bias, k)
+    return F.linear(_shifted_columns(x, k), w, conv.bias)  # inference / export
+
+
+def block_forward(block: nn.Module, x: Tensor, graph_t: Tensor, idx: Tensor, b: int,
+                  n: int) -> Tensor:
+    """``block(x, graph_t, idx, b, n)`` for a ``grip_pp.GraphConvBlock``, on the fast path."""
+    y = block.graph(x, graph_t, idx, b, n)
+    p = block.dropout.p
+    training = block.bn_graph.training and block.bn_temporal.training and block.dropout.training
+    if training and not tracing() and tail.usable(y, block.bn_graph, p):
+        return _fused_tail(block, x, y)  # (frozen BatchNorm / dropout: the modules)
+    y = dropout(block.bn_graph(y), p, block.dropout.training)
+    y = block.bn_temporal(temporal_conv(block.temporal, y))
+    if block.residual:
+        y = y + x
+    return torch.relu(y)
+
+
+def _fused_tail(block: nn.Module, x: Tensor, y: Tensor) -> Tensor:
+    """BN -> dropout -> temporal conv -> BN -> (+ x) -> ReLU in training mode, the pointwise
+    passes fused in C (``tail``) around the conv's one GEMM."""
     m, t, c = y.shape
-    cols, mean, var = _NormDropShift.apply(y.reshape(m * t, c).contiguous(), bn.weight,
-                                           bn.bias, bits, k, t, bn.eps)
-    _update_running(bn, mean, var, m * t)
-    return cols
-
-
-def norm_add_relu(u: Tensor, bn: nn.BatchNorm1d, res: Tensor | None) -> Tensor:
-    """relu(BN(u) + res) for u, res (R, C)."""
-    out, mean, var = _NormAddRelu.apply(u.contiguous(), bn.weight, bn.bias,
-                                        None if res is None else res.contiguous(), bn.eps)
-    _update_running(bn, mean, var, u.shape[0])
-    return out
+    conv = block.temporal
+    k = conv.kernel_size[0]
+    bits = _half_keep_bits(y.numel()) if block.dropout.p else None
+    cols = tail.norm_drop_shift(y, block.bn_graph, bits, k)
+    w = conv.weight.permute(0, 2, 1).reshape(c, k * c)  # temporal_conv's order
+    u = torch.addmm(conv.bias, cols, w.t())
+    res = x.reshape(m * t, c) if block.residual else None
+    return tail.norm_add_relu(u, block.bn_temporal, res).view(m, t, c)

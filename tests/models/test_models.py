@@ -9,14 +9,10 @@ from torch import Tensor, nn
 
 from grip_lightning.data.graph import fixed_adjacency
 from grip_lightning.models import ConstantVelocity, GripPP, build_features, build_model
-from grip_lightning.models.grip_pp import (
-    FastDropout,
-    Seq2Seq,
-    TemporalConv,
-    _GRUCell,
-    _TemporalConvFn,
-    fused_seq2seq,
-)
+from grip_lightning.models.fast import fused_seq2seq
+from grip_lightning.models.fast.block import _TemporalConvFn, dropout, temporal_conv
+from grip_lightning.models.fast.gru import _GRUCell
+from grip_lightning.models.grip_pp import Seq2Seq, TemporalConv
 
 TH, TF = 6, 6
 D_CLOSE = 10.0
@@ -76,12 +72,12 @@ def collate(
     return pos[:, :, :TH], valid[:, :, :TH], adj, mask
 
 
-def warm_batchnorm(model: nn.Module, n: int = 5) -> None:
+def warm_batchnorm(model: nn.Module, n: int = 5, hops: int = 1) -> None:
     """A few train-mode passes so running statistics are not the trivial 0/1."""
     model.train()
     with torch.no_grad():
         for s in range(n):
-            model(*collate([make_scene(9, 100 + s), make_scene(4, 200 + s)], 12))
+            model(*collate([make_scene(9, 100 + s), make_scene(4, 200 + s)], 12, hops=hops))
     model.eval()
 
 
@@ -399,22 +395,24 @@ def test_fused_seq2seq_equals_separate_nets(rnn: str) -> None:
 
 
 def test_temporal_conv_equals_conv1d() -> None:
-    """Forward and all gradients equal F.conv1d's, training (custom backward) and not."""
+    """The module (plain) and the fast path's one-GEMM version both equal F.conv1d's
+    forward and all gradients, training (custom backward) and not."""
     torch.manual_seed(0)
     for k in (1, 3, 5):
         conv = TemporalConv(8, k).double()
         x = torch.randn(4, TH, 8, dtype=torch.float64, requires_grad=True)
         ref = F.conv1d(x.transpose(1, 2), conv.weight, conv.bias, padding=k // 2)
         ref = ref.transpose(1, 2)
-        out = conv(x)
-        torch.testing.assert_close(out, ref)
-        g = torch.randn_like(ref)
-        got = torch.autograd.grad(out, (x, conv.weight, conv.bias), g)
-        want = torch.autograd.grad(ref, (x, conv.weight, conv.bias), g)
-        for a, b in zip(got, want, strict=True):
-            torch.testing.assert_close(a, b)
-        with torch.no_grad():
-            torch.testing.assert_close(conv(x), ref)
+        for run in (conv, lambda x, conv=conv: temporal_conv(conv, x)):
+            out = run(x)
+            torch.testing.assert_close(out, ref)
+            g = torch.randn_like(ref)
+            got = torch.autograd.grad(out, (x, conv.weight, conv.bias), g)
+            want = torch.autograd.grad(ref, (x, conv.weight, conv.bias), g, retain_graph=True)
+            for a, b in zip(got, want, strict=True):
+                torch.testing.assert_close(a, b)
+            with torch.no_grad():
+                torch.testing.assert_close(run(x), ref)
 
 
 def test_temporal_conv_gradcheck_short_history() -> None:
@@ -431,7 +429,9 @@ def test_temporal_conv_gradcheck_short_history() -> None:
 def test_fast_dropout(p: float) -> None:
     """Keep rate 1 - p, kept values scaled by 1 / (1 - p), reproducible from the seed,
     gradient through the same mask; identity in eval."""
-    drop = FastDropout(p)
+    def drop(x, training=True):
+        return dropout(x, p, training)
+
     x = torch.ones(300, 101, requires_grad=True)  # numel not a multiple of 64
     torch.manual_seed(1)
     y = drop(x)
@@ -448,7 +448,7 @@ def test_fast_dropout(p: float) -> None:
     torch.manual_seed(1)
     assert torch.equal(drop(x), y)
     assert not torch.equal(drop(x), y)
-    assert torch.equal(drop.eval()(x), x)
+    assert torch.equal(drop(x, training=False), x)
 
 
 def test_gru_cell_backward_gradcheck() -> None:
@@ -569,3 +569,88 @@ def test_unsorted_horizon_is_refused() -> None:
     with pytest.raises(ValueError, match="non-increasing"):
         fused_seq2seq(list(model.seq2seq), torch.randn(3, TH, 16), torch.randn(3, 2), TF,
                       torch.tensor([2, 6, 1]))
+
+
+# ---------------------------------------------------------------- backends: the contract
+
+
+def _backend_pair(seed: int = 0, **kwargs) -> tuple[GripPP, GripPP]:
+    """The same parameters under both backends (``auto``: the fast path, ``torch``: plain)."""
+    torch.manual_seed(seed)
+    args = {**SMALL, **kwargs}
+    auto = GripPP(**args)
+    plain = GripPP(**args, backend="torch")
+    plain.load_state_dict(auto.state_dict())
+    perturb_graph(auto, seed)
+    perturb_graph(plain, seed)
+    return auto, plain
+
+
+BACKEND_CASES = [
+    {},
+    {"rnn": "lstm"},
+    {"input": "position", "batchnorm": False, "residual": False, "decoder_residual": False,
+     "trainable_graph": True, "num_blocks": 4, "rnn": "lstm", "num_seq2seq": 1},
+    {"temporal_kernel": 5, "hops": 2},
+]
+
+
+@pytest.mark.parametrize("kwargs", BACKEND_CASES)
+def test_backends_agree_in_eval(kwargs: dict) -> None:
+    """Eval mode (running BatchNorm statistics): the fast path computes the plain model's
+    function, agents appearing and vanishing, one-agent scenes and padding included."""
+    auto, plain = _backend_pair(**kwargs)
+    hops = kwargs.get("hops", 1)
+    batch = collate([make_scene(7, 1, holes=True), make_scene(1, 2), make_scene(4, 3)], 9,
+                    hops=hops)
+    warm_batchnorm(auto, hops=hops)
+    plain.load_state_dict(auto.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(auto.eval()(*batch), plain.eval()(*batch), rtol=1e-4,
+                                   atol=1e-4)
+
+
+@pytest.mark.parametrize("kwargs", BACKEND_CASES)
+def test_backends_agree_in_training(kwargs: dict) -> None:
+    """Training mode (batch statistics, dropout off so both draw nothing): same loss and
+    the same gradient for every parameter; with ``need`` the fast path decodes fewer rows
+    and steps, and what the loss reads is unchanged."""
+    auto, plain = _backend_pair(dropout=0.0, **kwargs)
+    hops = kwargs.get("hops", 1)
+    batch = collate([make_scene(8, 4, holes=True), make_scene(5, 5, holes=True)], 10, hops=hops)
+    need = torch.randint(0, TF + 1, batch[3].shape, generator=torch.Generator().manual_seed(0))
+    steps = torch.arange(1, TF + 1)
+    used = (steps[None, None, :] <= need[:, :, None]) & batch[3][:, :, None]
+    used &= batch[1][:, :, -1:]  # decoded agents: present at the last observed step
+    out_auto = auto.train()(*batch, need=need)
+    out_plain = plain.train()(*batch, need=need)
+    torch.testing.assert_close(out_auto[used], out_plain[used], rtol=1e-4, atol=1e-4)
+    weights = torch.randn(out_plain.shape, generator=torch.Generator().manual_seed(1))
+    (out_auto * weights * used[..., None]).sum().backward()
+    (out_plain * weights * used[..., None]).sum().backward()
+    # one scale for all: a conv bias before BatchNorm has a ~0 gradient (rounding only)
+    scale = max(float(p.grad.abs().max()) for p in plain.parameters() if p.grad is not None)
+    for (name, a), b in zip(auto.named_parameters(), plain.parameters(), strict=True):
+        if b.grad is None:
+            assert a.grad is None or not a.grad.any(), name
+            continue
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-3, atol=1e-5 * scale, msg=name)
+
+
+def test_backend_switch_changes_the_path_not_the_parameters(monkeypatch) -> None:
+    """``backend='torch'`` never enters the fast layer; ``auto`` does; one state dict."""
+    from grip_lightning.models import fast
+
+    calls: list[str] = []
+    monkeypatch.setattr(fast, "fused_seq2seq",
+                        lambda *a, **k: calls.append("seq") or fused_seq2seq(*a, **k))
+    auto, plain = _backend_pair()
+    assert auto.state_dict().keys() == plain.state_dict().keys()
+    batch = collate([make_scene(5)], 6)
+    with torch.no_grad():
+        plain.eval()(*batch)
+        assert calls == []
+        auto.eval()(*batch)
+        assert calls == ["seq"]
+    with pytest.raises(ValueError, match="backend"):
+        GripPP(backend="cuda")  # type: ignore[arg-type]

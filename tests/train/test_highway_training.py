@@ -19,7 +19,7 @@ from grip_lightning.data.contract import ContractError, score_centers
 from grip_lightning.data.datamodule import ScenesDataModule
 from grip_lightning.train.module import rmse_at_seconds
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SUBSET = ROOT.parent / "shared" / "data" / "ngsim_us101_subset" / "us101_subset.csv.gz"
 
 

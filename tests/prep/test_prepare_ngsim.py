@@ -23,7 +23,7 @@ from contract_rows import load_contract_rows
 from grip_lightning.prep import ngsim
 from grip_lightning.prep.errors import PrepareError
 
-SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 SUBSET = SHARED_DATA / "ngsim_us101_subset" / "us101_subset.csv.gz"
 SPLITS = ("train", "val", "test")
 STEPS, LAST_OBS = 40, 14

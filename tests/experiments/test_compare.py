@@ -21,7 +21,7 @@ from grip_lightning.experiments.compare import (
     run_labels,
 )
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 VAL_KEYS = ["val/ade_vehicle", "val/loss", "val/wsade", "val/wsfde"]
 TEST_KEYS = [

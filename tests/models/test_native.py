@@ -10,7 +10,7 @@ import torch
 
 from grip_lightning.models import GripPP
 from grip_lightning.models.fast import native
-from grip_lightning.models.grip_pp import _gru_math, _GRUCell
+from grip_lightning.models.fast.gru import _gru_math, _GRUCell
 
 pytestmark = pytest.mark.skipif(native.library() is None, reason="no C compiler here")
 

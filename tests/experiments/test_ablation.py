@@ -19,7 +19,7 @@ from grip_lightning.data.datamodule import ScenesDataModule
 from grip_lightning.models import GripPP
 from grip_lightning.models.grip_pp import ChannelBatchNorm, build_features
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CONFIGS = ROOT / "configs" / "ablation"
 ORDER = ["b01", "b02", "b03", "b04", "b05", "b06", "b07", "b08", "b09", "b10", "b11", "b12",
          "b13", "b13t"]

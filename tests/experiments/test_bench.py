@@ -29,5 +29,5 @@ def test_train_bench_times_make_trains_loss():
 
     import yaml
 
-    config = Path(__file__).parents[1] / "configs" / "apolloscape_grip_pp.yaml"
+    config = Path(__file__).parents[2] / "configs" / "apolloscape_grip_pp.yaml"
     assert yaml.safe_load(config.read_text())["model"]["loss"] == bench.TRAIN_LOSS

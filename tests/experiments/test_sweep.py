@@ -18,7 +18,7 @@ import yaml
 
 from grip_lightning.experiments import sweep as sw
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TINY_FIT = ["--trainer.limit_train_batches=3", "--trainer.limit_val_batches=1",
             "--run.wandb=false", "--model.net.init_args.hidden_channels=8",
             "--model.net.init_args.num_blocks=1", "--model.plot_scenes=0"]

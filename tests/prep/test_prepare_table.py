@@ -26,7 +26,7 @@ from contract_rows import load_contract_rows
 from grip_lightning.prep import table
 from grip_lightning.prep.errors import PrepareError
 
-SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 ETH_UCY = SHARED_DATA / "eth_ucy"
 SUBSET = SHARED_DATA / "ngsim_us101_subset" / "us101_subset.csv.gz"
 SPLITS = ("train", "val", "test")
