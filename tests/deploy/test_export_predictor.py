@@ -11,12 +11,12 @@ import polars as pl
 import pytest
 import torch
 
-from grip_lightning.experiments import bench
 from grip_lightning.data.contract import load_split
 from grip_lightning.deploy.export import ExportError, export
+from grip_lightning.deploy.predictor import GraphOptions, Predictor, scene_arrays
+from grip_lightning.experiments import bench
 from grip_lightning.models import GripPP
 from grip_lightning.train.module import GripModule
-from grip_lightning.deploy.predictor import GraphOptions, Predictor, scene_arrays
 
 
 @pytest.fixture(scope="module")
@@ -106,7 +106,7 @@ def test_export_cli_from_checkpoint(tmp_path, prepared_apollo, small_predictor):
     torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams),
                 "datamodule_hyper_parameters": {"d_close": 12.0}}, ckpt)
     out = tmp_path / "m.ts"
-    r = subprocess.run([sys.executable, "-m", "grip_lightning.cli.main", "export", "--ckpt", str(ckpt),
+    r = subprocess.run([sys.executable, "-m", "grip_lightning.cli", "export", "--ckpt", str(ckpt),
                         "--format", "torchscript", "--out", str(out), "--data",
                         str(prepared_apollo)], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr

@@ -17,18 +17,18 @@ import polars as pl
 import pytest
 import torch
 
-from grip_lightning.prep import PrepareError
 from grip_lightning.data.contract import load_split
+from grip_lightning.deploy.predictor import GraphOptions, Predictor
 from grip_lightning.eval.evaluate import evaluate_files, evaluate_predictor
 from grip_lightning.eval.metrics import ClassErrorPerStep, apollo_stats, combine
-from grip_lightning.models import GripPP
-from grip_lightning.train.module import GripModule
-from grip_lightning.deploy.predictor import GraphOptions, Predictor
 from grip_lightning.eval.submission import (
     check_submission,
     export_ground_truth,
     write_submission,
 )
+from grip_lightning.models import GripPP
+from grip_lightning.prep import PrepareError
+from grip_lightning.train.module import GripModule
 
 WEIGHTS = {"vehicle": 0.20, "pedestrian": 0.58, "bicycle": 0.22}
 CLASS_OF = {1: "vehicle", 2: "vehicle", 3: "pedestrian", 4: "bicycle"}
@@ -36,7 +36,7 @@ F = 6
 
 
 def grip(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "grip_lightning.cli.main", *args],
+    return subprocess.run([sys.executable, "-m", "grip_lightning.cli", *args],
                           capture_output=True, text=True, cwd=cwd)
 
 

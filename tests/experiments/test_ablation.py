@@ -12,10 +12,10 @@ import torch
 import yaml
 from torch import nn
 
-from grip_lightning.experiments import ablation as ab
-from grip_lightning.experiments.compare import flatten
 from grip_lightning.data.contract import concat_arrays, load_split, observed_as_windows
 from grip_lightning.data.datamodule import ScenesDataModule
+from grip_lightning.experiments import ablation as ab
+from grip_lightning.experiments.compare import flatten
 from grip_lightning.models import GripPP
 from grip_lightning.models.grip_pp import ChannelBatchNorm, build_features
 

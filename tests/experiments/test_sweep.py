@@ -44,7 +44,7 @@ def write_sweep(tmp_path: Path, data_dir: Path, name: str = "s.yaml", **over) ->
 
 def grip_sweep(*args: str, **kw) -> subprocess.Popen:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "offline"}
-    return subprocess.Popen([sys.executable, "-m", "grip_lightning.cli.main", "sweep", *args],
+    return subprocess.Popen([sys.executable, "-m", "grip_lightning.cli", "sweep", *args],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env=env, cwd=ROOT, **kw)
 

@@ -480,7 +480,7 @@ def closed_url() -> str:
 
 def grip_command() -> list[str]:
     script = Path(sys.executable).with_name("grip")
-    return [str(script)] if script.is_file() else [sys.executable, "-m", "grip_lightning.cli.main"]
+    return [str(script)] if script.is_file() else [sys.executable, "-m", "grip_lightning.cli"]
 
 
 def check_error_line(err: str, path: Path, line: int | None, expected: str) -> str:

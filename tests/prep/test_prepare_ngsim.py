@@ -68,7 +68,7 @@ def snapshot(folder: Path) -> dict[str, bytes]:
 
 def grip_command() -> list[str]:
     script = Path(sys.executable).with_name("grip")
-    return [str(script)] if script.is_file() else [sys.executable, "-m", "grip_lightning.cli.main"]
+    return [str(script)] if script.is_file() else [sys.executable, "-m", "grip_lightning.cli"]
 
 
 # ------------------------------------------------------------------ fixtures (real data)

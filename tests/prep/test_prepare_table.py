@@ -425,7 +425,7 @@ def test_good_csv_and_options(tmp_path):
 # ------------------------------------------------------------------ CLI
 def test_cli_prepares_eth_ucy(eth_files, eth_prepared, tmp_path):
     script = Path(sys.executable).with_name("grip")
-    cmd = [str(script)] if script.is_file() else [sys.executable, "-m", "grip_lightning.cli.main"]
+    cmd = [str(script)] if script.is_file() else [sys.executable, "-m", "grip_lightning.cli"]
     r = subprocess.run(
         [*cmd, "prepare", "table", "--raw", *map(str, eth_files), "--out", str(tmp_path),
          "--name", "eth_ucy", "--frame", "0", "--agent", "1", "--x", "2", "--y", "3",

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 import yaml
 
-from grip_lightning.prep import ngsim
 from grip_lightning.data.contract import ContractError, score_centers
 from grip_lightning.data.datamodule import ScenesDataModule
+from grip_lightning.prep import ngsim
 from grip_lightning.train.module import rmse_at_seconds
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -64,13 +64,13 @@ def test_ngsim_fit_and_test_print_rmse_by_second(ngsim_dir, tmp_path):
     path = tmp_path / "ngsim.yaml"
     path.write_text(yaml.safe_dump(cfg))
     env = {**os.environ, "WANDB_MODE": "offline"}
-    r = subprocess.run([sys.executable, "-m", "grip_lightning.cli.main", "fit", "--config", str(path),
+    r = subprocess.run([sys.executable, "-m", "grip_lightning.cli", "fit", "--config", str(path),
                         "--run.test_after_fit", "true"], capture_output=True, text=True,
                        env=env, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "test RMSE (m) at 1 s=" in r.stdout and "5 s=" in r.stdout
     ckpt = tmp_path / "runs" / "ngsim_grip_pp" / "checkpoints" / "last.ckpt"
-    r = subprocess.run([sys.executable, "-m", "grip_lightning.cli.main", "test", "--config", str(path),
+    r = subprocess.run([sys.executable, "-m", "grip_lightning.cli", "test", "--config", str(path),
                         "--ckpt_path", str(ckpt), "--data.score_on", "center"],
                        capture_output=True, text=True, env=env, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]

@@ -46,7 +46,7 @@ def _config(tmp_path: Path, data_dir: Path, **trainer) -> Path:
 def _grip(*args: str, check: bool = True, **kw) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "WANDB_MODE": "offline"}
     proc = subprocess.run(
-        [sys.executable, "-m", "grip_lightning.cli.main", *args], capture_output=True, text=True,
+        [sys.executable, "-m", "grip_lightning.cli", *args], capture_output=True, text=True,
         env=env, timeout=600, **kw,
     )
     if check and proc.returncode != 0:
@@ -95,7 +95,7 @@ def test_resume_after_sigkill_ends_like_uninterrupted(tmp_path, prepared_apollo)
     _grip("fit", "--config", str(cfg), "--run.name", "straight", "--run.test_after_fit", "true")
 
     env = {**os.environ, "WANDB_MODE": "offline"}
-    args = [sys.executable, "-m", "grip_lightning.cli.main", "fit", "--config", str(cfg),
+    args = [sys.executable, "-m", "grip_lightning.cli", "fit", "--config", str(cfg),
             "--run.name", "killed"]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
     last = tmp_path / "runs" / "killed" / "checkpoints" / "last.ckpt"

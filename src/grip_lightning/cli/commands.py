@@ -11,9 +11,9 @@ import argparse
 import json
 from pathlib import Path
 
-from grip_lightning.util.atomic import atomic_write
 from grip_lightning.data.contract import SceneArrays, load_split, read_manifest
 from grip_lightning.deploy.predictor import Predictor
+from grip_lightning.util.atomic import atomic_write
 
 
 def load_predictor(args: argparse.Namespace, arrays: SceneArrays) -> Predictor:

@@ -14,9 +14,9 @@ import os
 import sys
 from collections.abc import Sequence
 
+from grip_lightning.data.contract import ContractError
 from grip_lightning.prep import PrepareError
 from grip_lightning.util.allocator import keep_freed_memory
-from grip_lightning.data.contract import ContractError
 
 LIGHTNING_VERBS = ("fit", "validate", "test")
 BASELINES = ["constant_velocity"]  # parameter-free models usable without a checkpoint

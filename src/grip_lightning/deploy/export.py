@@ -20,9 +20,9 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from grip_lightning.util.atomic import atomic_write
 from grip_lightning.data.contract import SceneArrays
 from grip_lightning.deploy.predictor import GraphOptions, Predictor
+from grip_lightning.util.atomic import atomic_write
 
 META_KEY = "grip_lightning"
 INPUT_NAMES = ["hist_pos", "hist_valid", "adjacency", "agent_mask"]

@@ -15,8 +15,8 @@ import numpy as np
 import polars as pl
 import torch
 
-from grip_lightning.prep.errors import PrepareError
 from grip_lightning.data.contract import SceneArrays
+from grip_lightning.deploy.predictor import Predictor
 from grip_lightning.eval.metrics import (
     METRIC_KEYS,
     ApolloMetrics,
@@ -25,8 +25,8 @@ from grip_lightning.eval.metrics import (
     apollo_stats,
     combine,
 )
-from grip_lightning.deploy.predictor import Predictor
 from grip_lightning.eval.submission import read_frames, read_objects
+from grip_lightning.prep.errors import PrepareError
 
 
 @dataclass

@@ -22,10 +22,10 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
+from grip_lightning.data.contract import ContractError, SceneArrays
 from grip_lightning.prep.errors import PrepareError
 from grip_lightning.prep.text_table import read_numeric_table
 from grip_lightning.util.atomic import atomic_write
-from grip_lightning.data.contract import ContractError, SceneArrays
 
 FRAME_COLUMNS = ["frame_id", "object_id", "object_type", "x", "y"]
 INT_COLUMNS = ("frame_id", "object_id", "object_type")

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import yaml
 
-from grip_lightning.util.atomic import atomic_write
 from grip_lightning.experiments.compare import read_run
+from grip_lightning.util.atomic import atomic_write
 
 #: epochs per row: ``short`` fits the whole table in under 45 min on a 2-core CPU
 SCHEDULES = {"short": 7, "full": 45}
@@ -92,7 +92,7 @@ def train_row(row: Row, schedule: str, epochs: int, runs_dir: Path, extra: list[
     if not force and _done(run_dir, fp):
         info = json.loads((run_dir / "ablation.json").read_text())
         return read_run(run_dir).test, float(info.get("seconds", 0.0)), True
-    cmd = [sys.executable, "-m", "grip_lightning.cli.main", "fit", "--config", str(row.config),
+    cmd = [sys.executable, "-m", "grip_lightning.cli", "fit", "--config", str(row.config),
            "--trainer.max_epochs", str(epochs), "--run.name", name, "--run.dir", str(runs_dir),
            "--run.overwrite", "true", "--run.test_after_fit", "true",
            "--trainer.enable_progress_bar", "false", "--trainer.enable_model_summary", "false",

@@ -69,9 +69,9 @@ def bench_train(raw: str, repeats: int, steps: int = 20) -> list[dict[str, Any]]
     predictions a step must make depends on it (``GripModule.loss_horizon``)."""
     import torch
 
-    from grip_lightning.prep import apolloscape
     from grip_lightning.data import ScenesDataModule
     from grip_lightning.models import GripPP
+    from grip_lightning.prep import apolloscape
     from grip_lightning.train.module import GripModule
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -117,8 +117,8 @@ def _predictor(ckpt: str | None):  # noqa: ANN202
     """The trained model when given, else a fresh default GRIP++ (same cost)."""
     import torch
 
-    from grip_lightning.models import GripPP
     from grip_lightning.deploy.predictor import Predictor
+    from grip_lightning.models import GripPP
 
     if ckpt:
         return Predictor.from_checkpoint(ckpt)

@@ -1,7 +1,8 @@
 """Raw trajectory formats -> the Parquet scene contract. Knows nothing about torch.
 
 The contract (one folder per dataset: ``{split}.parquet`` + ``manifest.json``) is the seam
-between this package and ``grip_lightning``; see ``grip_lightning.prep.scenes`` for its columns.
+between this package and the rest of ``grip_lightning`` (nothing here imports them);
+``grip_lightning.prep.scenes`` lists its columns.
 """
 
 from grip_lightning.prep.errors import PrepareError

@@ -21,11 +21,12 @@ puts the first 1 - val of its range in train and the last val in val. A window g
 split only when all its steps lie in that split's frame range (no window crosses a
 boundary). The ranges are in the manifest.
 
-Shared with :mod:`grip_lightning.prep.ngsim`: the file readers (:func:`read_columns`, header-insensitive
-:func:`find_column`, unit suffixes like ``local_x(m)``), unit conversion (:data:`FEET_M`),
-track checks (:func:`check_tracks`), the time grid (:func:`grid_of`, :func:`to_steps`), split
-ranges and windows (:func:`split_ranges`, :func:`window_starts`) and :func:`segment_steps`,
-which runs :func:`grip_lightning.prep.scenes.segment` on time steps and stores original frame ids.
+Shared with :mod:`grip_lightning.prep.ngsim`: the file readers (:func:`read_columns`,
+header-insensitive :func:`find_column`, unit suffixes like ``local_x(m)``), unit conversion
+(:data:`FEET_M`), track checks (:func:`check_tracks`), the time grid (:func:`grid_of`,
+:func:`to_steps`), split ranges and windows (:func:`split_ranges`, :func:`window_starts`) and
+:func:`segment_steps`, which runs :func:`grip_lightning.prep.scenes.segment` on time steps and
+stores original frame ids.
 """
 
 from __future__ import annotations
@@ -135,7 +136,7 @@ def common_root(paths: Sequence[Path]) -> Path:
 
 
 def describe(paths: Sequence[Path]) -> list[dict[str, Any]]:
-    """:func:`grip_lightning.prep.output.describe_sources` of files given by any (relative) paths."""
+    """:func:`~grip_lightning.prep.output.describe_sources` of files given by any paths."""
     absolute = [Path(os.path.abspath(p)) for p in paths]
     return output.describe_sources(absolute, common_root(paths))
 

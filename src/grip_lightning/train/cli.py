@@ -23,8 +23,8 @@ import torch
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 from lightning.pytorch.cli import LightningCLI
 
-from grip_lightning.train.csvlog import ResumableCSVLogger
 from grip_lightning.data.datamodule import ScenesDataModule
+from grip_lightning.train.csvlog import ResumableCSVLogger
 from grip_lightning.train.module import GripModule
 
 
