@@ -1,7 +1,7 @@
 """`grip prepare apolloscape` on the real data, checked against independent plain-Python counts.
 
 The reference side of every test reads the raw text with ``str.split`` and dicts only (no
-polars, no data_prep code), so a shared bug cannot make both sides agree.
+polars, no grip_lightning.prep code), so a shared bug cannot make both sides agree.
 """
 
 from __future__ import annotations

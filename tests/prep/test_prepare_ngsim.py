@@ -1,7 +1,7 @@
 """`grip prepare ngsim`: the real US-101 subset, and hand-made raw files (18 columns, feet).
 
 The reference side reads the files with ``csv`` / ``str.split`` and dicts only (no polars, no
-data_prep code), so a shared bug cannot make both sides agree.
+grip_lightning.prep code), so a shared bug cannot make both sides agree.
 """
 
 from __future__ import annotations

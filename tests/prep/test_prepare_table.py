@@ -1,7 +1,7 @@
 """`grip prepare table` on the real ETH/UCY files and the US-101 subset, and bad tables.
 
 The reference side reads the files with ``str.split`` / ``csv`` and dicts only (no polars, no
-data_prep code), so a shared bug cannot make both sides agree.
+grip_lightning.prep code), so a shared bug cannot make both sides agree.
 """
 
 from __future__ import annotations

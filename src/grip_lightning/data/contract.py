@@ -1,4 +1,4 @@
-"""Reading the Parquet scene contract (written by ``data_prep``) into contiguous arrays.
+"""Reading the Parquet scene contract (written by ``grip_lightning.prep``) into contiguous arrays.
 
 A split is read once into CSR-style arrays: all agents of all scenes stacked, with per-scene
 offsets, so batching is pure indexing with no per-item Parquet reads.

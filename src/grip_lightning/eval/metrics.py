@@ -8,7 +8,7 @@ The ApolloScape rule is written once, as pure tensor functions that reduce a bat
 * a file-based ``evaluate`` command calls :func:`apollo_stats` per scene/chunk, adds the
   :class:`ApolloStats` up and calls :func:`combine` once.
 
-Official rule (REFERENCE.md §4): classes vehicle (types 1 and 2), pedestrian (3), bicycle (4);
+Official rule (docs/evaluation.md): classes vehicle (types 1 and 2), pedestrian (3), bicycle (4);
 type 5 and padding ignored; only scored agents (present at the last observed step); ADE_c is
 the mean Euclidean error over *all* (object, future step) pairs of class c pooled over the whole
 set (not a mean of per-object means); FDE_c the same at the last future step only; a scored
@@ -319,7 +319,7 @@ class ApolloMetrics(_Float64Metric):
 class RMSEPerStep(_Float64Metric):
     """RMSE of position error per future step: sqrt(Σ squared error / count) per step.
 
-    The NGSIM figure (REFERENCE.md §5): pooled over every masked agent-step, per step, so steps
+    The NGSIM figure (docs/datasets.md): pooled over every masked agent-step, per step, so steps
     where fewer agents have ground truth are not biased. At 5 Hz the 1..5 s horizons are steps
     ``4, 9, 14, 19, 24`` (0-based) of ``compute()``. Steps with no data give ``nan``.
     """

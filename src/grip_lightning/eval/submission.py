@@ -1,6 +1,6 @@
 """ApolloScape text files: submissions, ground truth and scored-object lists.
 
-Formats (REFERENCE.md §4):
+Formats (the official rule, see docs/evaluation.md):
 
 * submission / ground truth: one line per (frame, object), ``frame_id object_id object_type
   x y``, world metres. The lines of one frame are together; frames come in sequence order,

@@ -23,7 +23,7 @@ from grip_lightning.util.atomic import atomic_write
 
 #: epochs per row: ``short`` fits the whole table in under 45 min on a 2-core CPU
 SCHEDULES = {"short": 7, "full": 45}
-#: The paper's WSADE per row (ApolloScape leaderboard, REFERENCE.md §2).
+#: The paper's WSADE per row (ApolloScape leaderboard; see docs/ablation.md).
 PAPER_WSADE = {
     "b01": 7.2352, "b02": 6.9971, "b03": 2.6679, "b04": 2.0743, "b05": 2.0034, "b06": 1.5207,
     "b07": 1.4839, "b08": 1.3936, "b09": 1.3863, "b10": 1.3245, "b11": 1.3227, "b12": 1.2803,

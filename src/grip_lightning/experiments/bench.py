@@ -1,4 +1,4 @@
-"""``grip bench``: reproducible speed figures beside the authors' (REFERENCE.md §7).
+"""``grip bench``: reproducible speed figures beside the authors' (docs/performance.md).
 
 Each part runs a warm-up, then ``repeats`` timed runs, and reports the median. Threads are
 pinned and printed so figures from different machines can be read side by side.
@@ -14,7 +14,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-#: The authors' public code on this machine kind (REFERENCE.md §7).
+#: The authors' public code measured on the development machine kind, 2026-12-14 (see
+#: docs/performance.md).
 AUTHORS = {
     "prepare_seconds": 15.4,
     "prepare_output_mb": 1290.0,

@@ -35,7 +35,7 @@ Resampling 10 Hz -> 5 Hz: from frame ids, not row order. Each period keeps the f
 of its first frame's parity (a fixed phase) and time step = Frame_ID // 2; a frame missing
 from a track is an invalid step, never interpolated.
 
-Protocol (REFERENCE §5): windows of 15 history + 25 future steps (8 s at 0.2 s). Window
+Protocol (docs/datasets.md): windows of 15 history + 25 future steps (8 s at 0.2 s). Window
 start steps every ``stride_s`` seconds (default 5 s: 25 steps) inside each split's frame
 range. At each start, the centre candidates are the vehicles present at the last observed
 step (step 14) and at every future step; sorted by Local_Y there (then Vehicle_ID), they are
