@@ -12,9 +12,6 @@ trainer:
 model:
   net:
     class_path: grip_lightning.models.ConstantVelocity
-    init_args:
-      history: 6
-      future: 6
   plot_scenes: 4
 data:
   data_dir: data/processed/apolloscape

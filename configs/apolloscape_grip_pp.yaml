@@ -15,9 +15,8 @@ trainer:
 model:
   net:
     class_path: grip_lightning.models.GripPP
+    # history / future come from the prepared data's manifest, hops / max_agents from data:
     init_args:
-      history: 6
-      future: 6
       input: velocity
       batchnorm: true
       residual: true
@@ -30,10 +29,8 @@ model:
       trainable_graph: true
       num_seq2seq: 3
       r: 30
-      hops: 1
-      max_agents: 120
   lr: 0.001
-  loss: wsade        # the per-class weighting of the official score (README: why)
+  loss: wsade        # the per-class weighting of the official score (docs/training.md: why)
   lr_schedule: cosine
   plot_scenes: 4
 data:

@@ -18,9 +18,8 @@ trainer:
 model:
   net:
     class_path: grip_lightning.models.GripPP
+    # history / future come from the prepared data's manifest, hops / max_agents from data:
     init_args:
-      history: 8
-      future: 12
       input: velocity
       batchnorm: true
       residual: true
@@ -33,8 +32,6 @@ model:
       trainable_graph: true
       num_seq2seq: 3
       r: 30
-      hops: 1
-      max_agents: 120
   lr: 0.001
   loss: distance
   lr_schedule: cosine

@@ -13,9 +13,6 @@ trainer:
 model:
   net:
     class_path: grip_lightning.models.ConstantVelocity
-    init_args:
-      history: 15
-      future: 25
   plot_scenes: 4
 data:
   data_dir: data/processed/ngsim

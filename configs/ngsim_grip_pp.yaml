@@ -17,9 +17,8 @@ trainer:
 model:
   net:
     class_path: grip_lightning.models.GripPP
+    # history / future come from the prepared data's manifest, hops / max_agents from data:
     init_args:
-      history: 15
-      future: 25
       input: velocity
       batchnorm: true
       residual: true
@@ -32,8 +31,6 @@ model:
       trainable_graph: true
       num_seq2seq: 3
       r: 30
-      hops: 1
-      max_agents: 32
   lr: 0.001
   loss: distance     # one class (vehicles): the paper's mean Euclidean error
   lr_schedule: cosine

@@ -12,8 +12,9 @@ import pytest
 import torch
 
 from grip_lightning.data.contract import load_split
+from grip_lightning.data.graph import GraphConfig
 from grip_lightning.deploy.export import ExportError, export
-from grip_lightning.deploy.predictor import GraphOptions, Predictor, scene_arrays
+from grip_lightning.deploy.predictor import Predictor, scene_arrays
 from grip_lightning.experiments import bench
 from grip_lightning.models import GripPP
 from grip_lightning.train.module import GripModule
@@ -26,7 +27,7 @@ def small_predictor() -> Predictor:
     with torch.no_grad():
         for p in net.parameters():
             p.add_(torch.randn_like(p) * 0.05)
-    return Predictor(net, GraphOptions(d_close=12.0), name="small")
+    return Predictor(net, GraphConfig(d_close=12.0), name="small")
 
 
 @pytest.fixture(scope="module")

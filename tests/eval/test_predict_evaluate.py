@@ -18,7 +18,8 @@ import pytest
 import torch
 
 from grip_lightning.data.contract import load_split
-from grip_lightning.deploy.predictor import GraphOptions, Predictor
+from grip_lightning.data.graph import GraphConfig
+from grip_lightning.deploy.predictor import Predictor
 from grip_lightning.eval.evaluate import evaluate_files, evaluate_predictor
 from grip_lightning.eval.metrics import ClassErrorPerStep, apollo_stats, combine
 from grip_lightning.eval.submission import (
@@ -111,7 +112,7 @@ def exported(tmp_path_factory, test_split):
 
 def test_checkpoint_carries_graph_options(grip_ckpt):
     p = Predictor.from_checkpoint(grip_ckpt)
-    assert p.graph == GraphOptions(d_close=7.5, hops=2, max_agents=120)
+    assert p.graph == GraphConfig(d_close=7.5, hops=2, max_agents=120)
     assert not p.net.training
 
 

@@ -130,3 +130,45 @@ def test_ddp_two_cpu_processes_equal_single_process(tmp_path, prepared_apollo):
     b = _last_row_with(tmp_path / "runs" / "ddp" / "metrics.csv", "test/wsade")
     for key in ("test/wsade", "test/wsfde", "test/ade_vehicle", "test/fde_bicycle"):
         assert float(a[key]) == pytest.approx(float(b[key]), rel=1e-6), key
+
+
+# ---------------------------------------------------------------- shared keys: one home
+
+
+def test_the_net_takes_hops_max_agents_and_horizons_from_the_data(tmp_path, prepared_apollo):
+    """data.hops / data.max_agents and the manifest's history / future reach the net (and
+    its saved hyper-parameters, which rebuild it from a checkpoint): they cannot disagree."""
+    import json
+
+    from grip_lightning.data.datamodule import ScenesDataModule
+    from grip_lightning.train.cli import GripCLI
+    from grip_lightning.train.module import GripModule, build_net
+
+    cli = GripCLI(GripModule, ScenesDataModule, run=False,
+                  args=["--config", str(_config(tmp_path, prepared_apollo)),
+                        "--data.hops", "2", "--data.max_agents", "77"],
+                  trainer_defaults={"use_distributed_sampler": False})
+    net = cli.model.net
+    manifest = json.loads((prepared_apollo / "manifest.json").read_text())
+    assert (net.k, net.max_agents) == (3, 77)
+    assert (net.history, net.future) == (manifest["history"], manifest["future"])
+    rebuilt = build_net(cli.model.hparams["net"])
+    assert (rebuilt.k, rebuilt.max_agents, rebuilt.history) == (3, 77, manifest["history"])
+
+
+@pytest.mark.parametrize("where", ["flag", "config"])
+def test_a_linked_key_in_the_model_section_is_refused(tmp_path, prepared_apollo, where):
+    """Setting model.net.init_args.hops would be silently replaced by the link: an error
+    that names the key and its home instead."""
+    path = _config(tmp_path, prepared_apollo)
+    if where == "config":
+        cfg = yaml.safe_load(path.read_text())
+        cfg["model"]["net"]["init_args"]["hops"] = 2
+        path.write_text(yaml.safe_dump(cfg))
+        extra: list[str] = []
+    else:
+        extra = ["--model.net.init_args.hops=2"]
+    r = _grip("fit", "--config", str(path), *extra, check=False)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith("grip: error:")
+    assert "data.hops" in r.stderr and "Traceback" not in r.stderr

@@ -13,6 +13,8 @@ from dataclasses import dataclass, fields
 import torch
 from torch import Tensor
 
+from grip_lightning.data.graph import GraphConfig
+
 
 @dataclass
 class SceneBatch:
@@ -29,6 +31,7 @@ class SceneBatch:
     rotation:   (B,) float32 radians the scene was rotated by (0 without augmentation)
     scene_id:   (B,) int64
     history:    number of observed steps (the rest of T is future)
+    graph:      the settings ``adjacency`` was built with (re-splits rebuild it the same way)
     """
 
     pos: Tensor
@@ -42,6 +45,7 @@ class SceneBatch:
     rotation: Tensor
     scene_id: Tensor
     history: int
+    graph: GraphConfig | None = None
 
     @property
     def future(self) -> int:

@@ -13,28 +13,23 @@ import torch
 
 from grip_lightning.data.batch import SceneBatch
 from grip_lightning.data.contract import SceneArrays
-from grip_lightning.data.graph import GraphNorm, fixed_adjacency
+from grip_lightning.data.graph import GraphConfig
 
 
 class SceneCollator:
-    """Builds a SceneBatch from scene indices of one split."""
+    """Builds a SceneBatch from scene indices of one split.
+
+    ``graph``: slots per scene (``max_agents``) and the fixed graph's settings; ``rotate_p``:
+    probability of a random rotation of each scene about its origin (training only).
+    """
 
     def __init__(
-        self,
-        arrays: SceneArrays,
-        d_close: float = 10.0,
-        hops: int = 1,
-        graph_norm: GraphNorm = "paper",
-        alpha: float = 0.001,
-        max_agents: int | None = 120,
-        rotate_p: float = 0.0,
+        self, arrays: SceneArrays, graph: GraphConfig | None = None, rotate_p: float = 0.0
     ) -> None:
+        if not 0.0 <= rotate_p <= 1.0:
+            raise ValueError(f"rotate_p must be a probability in [0, 1], got {rotate_p}")
         self.a = arrays
-        self.d_close = d_close
-        self.hops = hops
-        self.graph_norm: GraphNorm = graph_norm
-        self.alpha = alpha
-        self.max_agents = max_agents
+        self.graph = graph or GraphConfig()
         self.rotate_p = rotate_p
 
     def __call__(self, indices: list[int] | np.ndarray, seed: int | None = None) -> SceneBatch:
@@ -43,9 +38,9 @@ class SceneCollator:
         idx = np.asarray(indices, dtype=np.int64)
         start = a.offsets[idx]
         n = a.offsets[idx + 1] - start
-        if self.max_agents is not None:
+        if self.graph.max_agents is not None:
             # scored agents come first on disk, so a cap drops unscored neighbours only
-            n = np.minimum(n, self.max_agents)
+            n = np.minimum(n, self.graph.max_agents)
         width = max(int(n.max(initial=0)), 1)
         slot = np.arange(width)
         mask = slot[None, :] < n[:, None]
@@ -82,10 +77,7 @@ class SceneCollator:
             rel = torch.stack([c * x - s * y, s * x + c * y], dim=-1)
         rel = rel.float()
         mask_t = torch.from_numpy(mask)
-        adjacency = fixed_adjacency(
-            rel[:, :, h - 1], last, self.d_close, self.hops, self.graph_norm, self.alpha,
-            real=mask_t,
-        )
+        adjacency = self.graph.adjacency(rel[:, :, h - 1], last, real=mask_t)
         return SceneBatch(
             pos=rel,
             valid=valid,
@@ -98,4 +90,5 @@ class SceneCollator:
             rotation=rotation,
             scene_id=torch.from_numpy(a.scene_id[idx]),
             history=h,
+            graph=self.graph,
         )

@@ -27,7 +27,7 @@ from grip_lightning.data.contract import (
     observed_as_windows,
     score_centers,
 )
-from grip_lightning.data.graph import GraphNorm, fixed_adjacency
+from grip_lightning.data.graph import GraphConfig, GraphNorm
 
 
 class SceneBatches(Dataset):
@@ -128,14 +128,13 @@ class ScenesDataModule(L.LightningDataModule):
 
     Args:
         data_dir: prepared folder holding ``{split}.parquet`` + ``manifest.json``.
-        d_close: neighbour threshold in metres at the last observed step (0 = no neighbours).
-        hops: graph hops (paper 1, authors' code 2).
-        graph_norm: ``paper`` (Λ^-1/2 A Λ^-1/2, α) or ``column`` (the authors').
-        max_agents: slots kept per scene (the trainable graph's size).
+        d_close, hops, graph_norm, alpha, max_agents, history_only: the scene layout and
+            fixed graph, see ``grip_lightning.data.graph.GraphConfig`` (their one home;
+            ``hops`` and ``max_agents`` also size the model: the CLI links them there, as it
+            links the manifest's history and future).
         rotate_p: probability of a random rotation of a training scene about its centre.
         bucket_batches: training batches are drawn from size-sorted chunks of this many
             batches (0/1: plain shuffle); cuts the padding, and so the graph cost, ~5x.
-        history_only: drop agents never observed in the history (invisible to the model).
         transductive: also train on the observed frames of ``transductive_split`` (the
             official test input; its future is unknown): each of its scenes is re-split into
             ``transductive_history`` steps of history and the rest of its observed steps as
@@ -172,6 +171,13 @@ class ScenesDataModule(L.LightningDataModule):
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
+        self.graph = GraphConfig(d_close=d_close, hops=hops, graph_norm=graph_norm, alpha=alpha,
+                                 max_agents=max_agents, history_only=history_only)
+        if batch_size < 1 or eval_batch_size < 1:
+            raise ValueError(f"batch sizes must be >= 1, got batch_size={batch_size}, "
+                             f"eval_batch_size={eval_batch_size}")
+        if not 0.0 <= rotate_p <= 1.0:
+            raise ValueError(f"rotate_p must be a probability in [0, 1], got {rotate_p}")
         self.data_dir = Path(data_dir)
         self._arrays: dict[str, SceneArrays] = {}
 
@@ -179,6 +185,16 @@ class ScenesDataModule(L.LightningDataModule):
     def dt_seconds(self) -> float:
         """Seconds per step (manifest), for horizons in seconds (RMSE at 1..5 s)."""
         return float(read_manifest(self.data_dir)["dt_seconds"])
+
+    @property
+    def history(self) -> int:
+        """Observed steps per window (manifest): the model's ``history``."""
+        return int(read_manifest(self.data_dir)["history"])
+
+    @property
+    def future(self) -> int:
+        """Predicted steps per window (manifest): the model's ``future``."""
+        return int(read_manifest(self.data_dir)["future"])
 
     def arrays(self, split: str) -> SceneArrays:
         """The split's arrays, loaded once."""
@@ -190,18 +206,15 @@ class ScenesDataModule(L.LightningDataModule):
                     load_split(self.data_dir, hp.transductive_split), hp.transductive_history
                 )
                 a = concat_arrays([a, extra])
-            a = a.with_history_only() if hp.history_only else a
+            a = a.with_history_only() if self.graph.history_only else a
             if hp.score_on == "center" and split != hp.train_split:
                 a = score_centers(a)
             self._arrays[split] = a
         return self._arrays[split]
 
     def collator(self, split: str, train: bool = False) -> SceneCollator:
-        hp = self.hparams
-        return SceneCollator(
-            self.arrays(split), hp.d_close, hp.hops, hp.graph_norm, hp.alpha, hp.max_agents,
-            hp.rotate_p if train else 0.0,
-        )
+        rotate_p = self.hparams.rotate_p if train else 0.0
+        return SceneCollator(self.arrays(split), self.graph, rotate_p)
 
     def _loader(self, split: str, train: bool) -> DataLoader:
         hp = self.hparams

@@ -5,16 +5,77 @@ the "closer than D_close at the last observed step" graph has k edges (k = 1..ho
 absent at that step, and padded slots, get no edges but their own A_0 entry (padding: none).
 Normalisation: ``paper`` = Λ^-1/2 A Λ^-1/2 with Λ_ii = Σ_k A_ik + α; ``column`` = the authors'
 A · diag(1 / column degree) (0 for empty columns).
+
+``GraphConfig`` is the one home of these settings: the DataModule, the collator, the
+Predictor and the export metadata all take theirs from it.
 """
 
 from __future__ import annotations
 
-from typing import Literal
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Literal
 
 import torch
 from torch import Tensor
 
 GraphNorm = Literal["paper", "column"]
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    """How a scene becomes the model's graph input: which agents get slots, and the fixed
+    graph over them. What a model was trained with travels with its checkpoint (the
+    DataModule's hyper-parameters) and its exported file, so prediction rebuilds the same.
+
+    Args:
+        d_close: neighbour threshold in metres at the last observed step (0: no neighbours).
+        hops: graph hops; the model sees K = hops + 1 matrices (paper 1, authors' code 2).
+        graph_norm: ``paper`` (Λ^-1/2 A Λ^-1/2 with α) or ``column`` (the authors').
+        alpha: the paper's α in Λ_ii = Σ_k A_ik + α (keeps isolated agents finite).
+        max_agents: slots kept per scene, scored agents first (the trainable graph's size);
+            None keeps every agent.
+        history_only: drop agents never observed in the history (invisible to the model).
+    """
+
+    d_close: float = 10.0
+    hops: int = 1
+    graph_norm: GraphNorm = "paper"
+    alpha: float = 0.001
+    max_agents: int | None = 120
+    history_only: bool = True
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.d_close) and self.d_close >= 0):
+            raise ValueError(f"d_close must be a distance >= 0 in metres, got {self.d_close}")
+        if isinstance(self.hops, bool) or not isinstance(self.hops, int) or self.hops < 0:
+            raise ValueError(f"hops must be an integer >= 0, got {self.hops!r}")
+        if self.graph_norm not in ("paper", "column"):
+            raise ValueError(f"graph_norm must be 'paper' or 'column', got {self.graph_norm!r}")
+        if not (math.isfinite(self.alpha) and self.alpha > 0):
+            raise ValueError(f"alpha must be > 0, got {self.alpha}")
+        if self.max_agents is not None and self.max_agents < 1:
+            raise ValueError(f"max_agents must be >= 1 (or None), got {self.max_agents}")
+
+    @property
+    def k(self) -> int:
+        """Number of graph matrices (A_0 = self, A_1 .. A_hops)."""
+        return self.hops + 1
+
+    @classmethod
+    def from_hparams(cls, hp: dict[str, Any] | None) -> GraphConfig:
+        """Pick the graph keys out of a dict (``ScenesDataModule`` hyper-parameters, export
+        metadata); missing keys keep their defaults."""
+        hp = hp or {}
+        return cls(**{f.name: hp[f.name] for f in fields(cls) if f.name in hp})
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def adjacency(self, pos: Tensor, present: Tensor, real: Tensor | None = None) -> Tensor:
+        """``fixed_adjacency`` with these settings (B, K, N, N)."""
+        return fixed_adjacency(pos, present, self.d_close, self.hops, self.graph_norm,
+                               self.alpha, real=real)
 
 
 def hop_distance(

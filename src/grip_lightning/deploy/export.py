@@ -12,19 +12,18 @@ import json
 import math
 import os
 import warnings
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from grip_lightning.data.contract import SceneArrays
-from grip_lightning.deploy.predictor import GraphOptions, Predictor
+from grip_lightning.deploy.exported import META_KEY
+from grip_lightning.deploy.predictor import Predictor
 from grip_lightning.util.atomic import atomic_write
 
-META_KEY = "grip_lightning"
 INPUT_NAMES = ["hist_pos", "hist_valid", "adjacency", "agent_mask"]
 
 
@@ -39,7 +38,7 @@ def _inputs(predictor: Predictor, arrays: SceneArrays, scenes: list[int]) -> tup
 
 def _meta(predictor: Predictor) -> str:
     return json.dumps({
-        "graph": asdict(predictor.graph), "name": predictor.name,
+        "graph": predictor.graph.as_dict(), "name": predictor.name,
         "history": getattr(predictor.net, "history", None),
         "future": getattr(predictor.net, "future", None),
     })
@@ -120,54 +119,3 @@ def _check(predictor: Predictor, path: Path, arrays: SceneArrays) -> float:
             return math.inf
         worst = max(worst, d)
     return worst
-
-
-class OnnxNet(nn.Module):
-    """An ONNX Runtime session behind the shared forward signature."""
-
-    def __init__(self, path: str | Path, history: int | None, future: int | None) -> None:
-        super().__init__()
-        import onnxruntime as ort
-
-        opts = ort.SessionOptions()
-        opts.log_severity_level = 3
-        self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-        self.names = [i.name for i in self.session.get_inputs()]
-        self.history, self.future = history, future
-
-    def forward(self, *args: Tensor) -> Tensor:
-        feeds = {n: a.detach().cpu().numpy() for n, a in zip(self.names, args, strict=True)}
-        return torch.from_numpy(self.session.run(None, feeds)[0])
-
-
-def load_exported(path: str | Path) -> tuple[nn.Module, dict[str, Any]]:
-    """(network, metadata) of an exported file (.onnx, else TorchScript)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: exported model not found")
-    if path.suffix == ".onnx":
-        import onnx
-
-        model = onnx.load(str(path), load_external_data=False)
-        props = {p.key: p.value for p in model.metadata_props}
-        meta = json.loads(props.get(META_KEY, "{}"))
-        return OnnxNet(path, meta.get("history"), meta.get("future")), meta
-    files = {f"{META_KEY}.json": ""}
-    module = torch.jit.load(str(path), map_location="cpu", _extra_files=files)
-    meta = json.loads(files[f"{META_KEY}.json"] or "{}")
-
-    class Scripted(nn.Module):
-        def __init__(self) -> None:
-            super().__init__()
-            self.module = module
-            self.history, self.future = meta.get("history"), meta.get("future")
-
-        def forward(self, *args: Tensor) -> Tensor:
-            with torch.no_grad():
-                return self.module(*args)
-
-    return Scripted(), meta
-
-
-def graph_from_meta(meta: dict[str, Any]) -> GraphOptions:
-    return GraphOptions.from_hparams(meta.get("graph"))

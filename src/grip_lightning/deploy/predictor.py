@@ -9,7 +9,7 @@ config (``hyper_parameters``) and the data module's graph options
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -21,26 +21,8 @@ from torch import Tensor, nn
 from grip_lightning.data.batch import SceneBatch
 from grip_lightning.data.collate import SceneCollator
 from grip_lightning.data.contract import SceneArrays
-from grip_lightning.data.graph import GraphNorm
+from grip_lightning.data.graph import GraphConfig
 from grip_lightning.models import MODELS, build_model
-
-
-@dataclass(frozen=True)
-class GraphOptions:
-    """How scenes are laid out into slots and how the fixed graph is built (as in training)."""
-
-    d_close: float = 10.0
-    hops: int = 1
-    graph_norm: GraphNorm = "paper"
-    alpha: float = 0.001
-    max_agents: int | None = 120
-    history_only: bool = True  # drop agents unseen in the history (slot layout of training)
-
-    @classmethod
-    def from_hparams(cls, hp: dict[str, Any] | None) -> GraphOptions:
-        """Pick the graph keys out of ``ScenesDataModule`` hyper-parameters."""
-        hp = hp or {}
-        return cls(**{f.name: hp[f.name] for f in fields(cls) if f.name in hp})
 
 
 @dataclass
@@ -61,9 +43,9 @@ class Predictor:
         name: a label for tables and plot legends.
     """
 
-    def __init__(self, net: nn.Module, graph: GraphOptions | None = None, name: str = "model"):
+    def __init__(self, net: nn.Module, graph: GraphConfig | None = None, name: str = "model"):
         self.net = net.eval()
-        self.graph = graph or GraphOptions()
+        self.graph = graph or GraphConfig()
         self.name = name
 
     @classmethod
@@ -79,21 +61,21 @@ class Predictor:
             raise FileNotFoundError(f"{path}: checkpoint not found")
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
         module = GripModule.from_checkpoint_dict(ckpt)
-        graph = GraphOptions.from_hparams(ckpt.get("datamodule_hyper_parameters"))
+        graph = GraphConfig.from_hparams(ckpt.get("datamodule_hyper_parameters"))
         run = path.parent.parent.name if path.parent.name == "checkpoints" else path.stem
         return cls(module.net, graph, name=run)
 
     @classmethod
     def from_exported(cls, path: str | Path) -> Predictor:
         """An ONNX (.onnx) or TorchScript file written by ``grip export``."""
-        from grip_lightning.deploy.export import graph_from_meta, load_exported
+        from grip_lightning.deploy.exported import graph_from_meta, load_exported
 
         net, meta = load_exported(path)
         return cls(net, graph_from_meta(meta), name=meta.get("name") or Path(path).stem)
 
     @classmethod
     def from_model(
-        cls, name: str, history: int, future: int, graph: GraphOptions | None = None
+        cls, name: str, history: int, future: int, graph: GraphConfig | None = None
     ) -> Predictor:
         """A parameter-free model by registry name (``constant_velocity``)."""
         if name not in MODELS:
@@ -119,8 +101,7 @@ class Predictor:
         return arrays.with_history_only() if self.graph.history_only else arrays
 
     def collator(self, arrays: SceneArrays) -> SceneCollator:
-        g = self.graph
-        return SceneCollator(arrays, g.d_close, g.hops, g.graph_norm, g.alpha, g.max_agents)
+        return SceneCollator(arrays, self.graph)
 
     def predict_batch(self, batch: SceneBatch) -> Tensor:
         """(B, N, future, 2) positions in the batch's scene frame."""

@@ -1,13 +1,13 @@
-"""GRIP++ (Li, Ying, Chuah) in plain torch, in the order of the paper's Sec. III.
+"""GRIP++ (Li, Ying, Chuah) in plain torch, in the order of the paper's Sec. IV.
 
-1. Input (III-A): per agent, the last Th observed steps as (motion, mask) features:
+1. Input preprocessing (IV-A): per agent, the last Th observed steps as (motion, mask) features:
    velocities for GRIP++, scaled positions for GRIP (``build_features``).
-2. Graph (III-B): the fixed graph is built from the last observed positions in the data
+2. Graph (IV-B): the fixed graph is built from the last observed positions in the data
    pipeline (``grip_lightning.data.graph``) and arrives as ``adjacency`` (B, K, N, N).
-3. Graph convolutional blocks (III-C, eq. 4): ``GraphOperation`` computes
+3. Graph convolutional blocks (IV-B, eq. 4): ``GraphOperation`` computes
    ``Σ_k (G_fixed_k + G_train_k) W_k f``; ``GraphConvBlock`` wraps it with BatchNorm,
    dropout, a temporal convolution, a skip connection and a ReLU.
-4. Trajectory prediction (III-D): ``num_seq2seq`` GRU (or LSTM) encoder-decoders
+4. Trajectory prediction (IV-C): ``num_seq2seq`` GRU (or LSTM) encoder-decoders
    (``Seq2Seq``) read the block output; their predictions are averaged; velocities are
    summed back into positions from each agent's last observed position.
 

@@ -1,4 +1,4 @@
-"""``grip fit|validate|test|predict``: LightningCLI with the run conventions of this project.
+"""``grip fit|validate|test``: LightningCLI with the run conventions of this project.
 
 Each run lives in ``<run.dir>/<run.name>/``: ``metrics.csv`` (CSV logger, always),
 ``wandb/`` (offline unless WANDB_MODE=online), ``checkpoints/`` (best on val/wsade + last),
@@ -15,6 +15,7 @@ import re
 import shutil
 import sys
 from dataclasses import dataclass
+from operator import attrgetter
 from pathlib import Path
 from typing import Any
 
@@ -95,6 +96,10 @@ def _resumed_epoch(run_dir: Path, ckpt_path: str) -> int | None:
 
 
 KEEP_ALL = 1 << 62
+#: data-section keys the network takes too (GripPP's graph size), linked at parse time
+LINKED_FROM_DATA = ("hops", "max_agents")
+#: window lengths of the prepared dataset (its manifest), linked when the data is loaded
+LINKED_FROM_MANIFEST = ("history", "future")
 
 
 def run_dir_of(opts: RunOptions) -> Path:
@@ -113,8 +118,19 @@ class GripCLI(LightningCLI):
         self.extra_callbacks = list(extra_callbacks or [])
         super().__init__(*args, **kwargs)
 
+    def parse_arguments(self, parser: Any, args: Any) -> None:
+        _refuse_linked_keys(sys.argv[1:] if args is None else args)
+        super().parse_arguments(parser, args)
+
     def add_arguments_to_parser(self, parser: Any) -> None:
         parser.add_class_arguments(RunOptions, "run")
+        # The settings data and model share have one home, the data section (and the
+        # prepared dataset's manifest): the net gets them from there, so they cannot disagree.
+        for key in LINKED_FROM_DATA:
+            parser.link_arguments(f"data.{key}", f"model.net.init_args.{key}")
+        for key in LINKED_FROM_MANIFEST:
+            parser.link_arguments("data", f"model.net.init_args.{key}",
+                                  compute_fn=attrgetter(key), apply_on="instantiate")
 
     def after_instantiate_classes(self) -> None:
         cfg = self.config_init[self.subcommand] if self.subcommand else self.config_init
@@ -128,15 +144,15 @@ class GripCLI(LightningCLI):
     def instantiate_trainer(self, **kwargs: Any) -> L.Trainer:
         opts = self._run_options()
         if not re.fullmatch(r"[A-Za-z0-9._-]+", opts.name):
-            raise SystemExit(f"grip: error: run.name {opts.name!r}: use letters, digits, . _ -")
+            raise _usage_error(f"run.name {opts.name!r}: use letters, digits, . _ -")
         run_dir = run_dir_of(opts)
         cfg = self.config[self.subcommand] if self.subcommand else self.config
         resuming = self.subcommand == "fit" and cfg.get("ckpt_path")
         fresh = self.subcommand == "fit" and not resuming and _is_rank_zero_launch()
         if fresh and (run_dir / "checkpoints").exists():
             if not opts.overwrite:
-                raise SystemExit(
-                    f"grip: error: run folder {run_dir} already holds a run; resume it with "
+                raise _usage_error(
+                    f"run folder {run_dir} already holds a run; resume it with "
                     "--ckpt_path last, pick another --run.name, or pass --run.overwrite true"
                 )
             shutil.rmtree(run_dir)
@@ -185,6 +201,43 @@ class GripCLI(LightningCLI):
 
     def after_test(self) -> None:
         print_summary(self.trainer.callback_metrics, None)
+
+
+def _usage_error(message: str) -> SystemExit:
+    """``grip: error: <message>`` on stderr; the SystemExit (status 2) to raise."""
+    print(f"grip: error: {message}", file=sys.stderr)
+    return SystemExit(2)
+
+
+def _refuse_linked_keys(args: Any) -> None:
+    """Stop when a config file or flag sets a linked key in the model section: the link
+    would silently replace it. Says where to set it instead."""
+    if not isinstance(args, (list, tuple)):
+        return
+    import yaml
+
+    homes = {**{k: f"data.{k}; set that instead" for k in LINKED_FROM_DATA},
+             **{k: "the prepared data's manifest" for k in LINKED_FROM_MANIFEST}}
+    args = [str(a) for a in args]
+    for i, arg in enumerate(args):
+        flag, _, value = arg.partition("=")
+        m = re.fullmatch(r"--model\.net\.init_args\.(\w+)", flag)
+        if m and m.group(1) in homes:
+            raise _usage_error(f"{flag}: {m.group(1)} is taken from "
+                             f"{homes[m.group(1)]}")
+        if flag != "--config":
+            continue
+        path = value or (args[i + 1] if i + 1 < len(args) else "")
+        try:
+            cfg = yaml.safe_load(Path(path).read_text())
+        except (OSError, yaml.YAMLError, UnicodeDecodeError):
+            continue  # LightningCLI reports an unreadable config itself
+        init = (((cfg or {}).get("model") or {}).get("net") or {}) if isinstance(cfg, dict) \
+            else {}
+        init = init.get("init_args") if isinstance(init, dict) else None
+        for key in sorted(set(init or {}) & set(homes)):
+            raise _usage_error(f"{path}: remove model.net.init_args.{key}: it is "
+                             f"taken from {homes[key]}")
 
 
 def print_summary(metrics: Any, ckpt: str | None) -> None:

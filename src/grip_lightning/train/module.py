@@ -22,7 +22,7 @@ import torch
 from torch import Tensor, nn
 
 from grip_lightning.data.batch import SceneBatch
-from grip_lightning.data.graph import fixed_adjacency
+from grip_lightning.data.graph import GraphConfig
 from grip_lightning.eval.metrics import (
     CLASS_WEIGHTS,
     ApolloMetrics,
@@ -248,9 +248,9 @@ class GripModule(L.LightningModule):
         torch.manual_seed(self.hparams.seed * 1_000_003 + self.global_step)
 
     def split_views(self, batch: SceneBatch) -> list[SceneBatch]:
-        """The batch re-split at every history length 2..T-1 (``train_all_splits``)."""
-        dm = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
-        graph = dict(getattr(dm, "hparams", {}) or {})
+        """The batch re-split at every history length 2..T-1 (``train_all_splits``), each
+        graph rebuilt at its new last observed step with the batch's own graph settings."""
+        graph = batch.graph or GraphConfig()
         future = batch.future
         steps = batch.pos.shape[2]
         views = []
@@ -260,11 +260,7 @@ class GripModule(L.LightningModule):
             pos = torch.nn.functional.pad(batch.pos[:, :, :end], (0, 0, 0, pad))
             valid = torch.nn.functional.pad(batch.valid[:, :, :end], (0, pad))
             present = valid[:, :, h - 1] & batch.agent_mask
-            adjacency = fixed_adjacency(
-                pos[:, :, h - 1], present, graph.get("d_close", 10.0), graph.get("hops", 1),
-                graph.get("graph_norm", "paper"), graph.get("alpha", 0.001),
-                real=batch.agent_mask,
-            )
+            adjacency = graph.adjacency(pos[:, :, h - 1], present, real=batch.agent_mask)
             views.append(replace(batch, pos=pos, valid=valid, scored=present,
                                  adjacency=adjacency, history=h))
         return views
