@@ -1,6 +1,12 @@
-"""ScenesDataModule and SceneCollator: padding, masks, origin, rotation, graph, determinism."""
+"""ScenesDataModule and SceneCollator: padding, masks, origin, rotation, graph, determinism.
+
+Prepared data comes from the synthetic ``synthetic_scenes`` fixture (tests/conftest.py);
+only the real ApolloScape facts use ``prepared_apollo`` (marked ``real_data``).
+"""
 
 from __future__ import annotations
+
+import json
 
 import numpy as np
 import pytest
@@ -8,6 +14,9 @@ import torch
 
 from grip_lightning.data import SceneArrays, SceneCollator, ScenesDataModule, fixed_adjacency
 from grip_lightning.data.contract import ContractError, load_split
+from grip_lightning.data.datamodule import SceneBatchSampler
+from grip_lightning.data.graph import GraphConfig
+from grip_lightning.prep.scenes import split_counts
 
 
 def _arrays(scenes: list[np.ndarray], valids: list[np.ndarray], history: int = 6) -> SceneArrays:
@@ -44,7 +53,7 @@ def test_padding_masks_and_world_roundtrip():
     v3[1, 8:] = False
     v3[2, 5] = False  # absent at the last observed step: unscored, no neighbours
     arr = _arrays([s1, s2, s3], [v1, v2, v3])
-    b = SceneCollator(arr, d_close=10.0)([0, 1, 2])
+    b = SceneCollator(arr, GraphConfig(d_close=10.0))([0, 1, 2])
     assert b.pos.shape == (3, 80, 12, 2) and b.adjacency.shape == (3, 2, 80, 80)
     assert b.agent_mask.sum(1).tolist() == [1, 80, 5]
     assert not b.valid[0, 1:].any() and (b.agent_id[0, 1:] == -1).all()
@@ -66,7 +75,7 @@ def test_batch_graph_equals_per_scene_graph():
     rng = np.random.default_rng(1)
     scenes = [_scene(n, rng, low=0, high=25) for n in (3, 17, 9)]
     arr = _arrays([s for s, _ in scenes], [v for _, v in scenes])
-    col = SceneCollator(arr, d_close=6.0, hops=2)
+    col = SceneCollator(arr, GraphConfig(d_close=6.0, hops=2))
     b = col([0, 1, 2])
     for k, (s, _) in enumerate(scenes):
         n = len(s)
@@ -97,27 +106,138 @@ def test_max_agents_cap_keeps_scored_first():
     s, v = _scene(10, rng)
     v[7:, 5] = False  # three unscored agents stored last, as prepare orders them
     arr = _arrays([s], [v])
-    b = SceneCollator(arr, max_agents=7)([0])
+    b = SceneCollator(arr, GraphConfig(max_agents=7))([0])
     assert b.pos.shape[1] == 7 and b.scored.all()
 
 
-def test_history_only_drops_future_only_agents(prepared_apollo):
-    full = load_split(prepared_apollo, "val")
+def _valid_runs(valid: np.ndarray) -> dict[str, np.ndarray]:
+    """Per agent (rows of ``valid``): appears after step 0, vanishes before the last step,
+    misses a step between its first and last one."""
+    t = np.arange(valid.shape[1])
+    first = np.where(valid, t, valid.shape[1]).min(1)
+    last = np.where(valid, t, -1).max(1)
+    span = last - first + 1
+    return {"appears": first > 0, "vanishes": last < valid.shape[1] - 1,
+            "gap": valid.sum(1) < span}
+
+
+# ------------------------------------------------------------------ the synthetic data itself
+def test_synthetic_splits_manifest_and_variety(synthetic_scenes):
+    import pyarrow.parquet as pq
+
+    manifest = json.loads((synthetic_scenes / "manifest.json").read_text())
+    assert {s: c["scenes"] for s, c in manifest["splits"].items()} == {
+        "train": 60, "val": 15, "test": 15, "submit": 8}
+    recs = manifest["recordings"]
+    assert len(recs["train"]) == 4 and len(recs["val"]) == len(recs["test"]) == 1
+    assert len(set(recs["train"]) | set(recs["val"]) | set(recs["test"])) == 6  # disjoint
+    for split in ("train", "val", "test", "submit"):
+        assert split_counts(pq.read_table(synthetic_scenes / f"{split}.parquet")) == \
+            manifest["splits"][split]
+    for split in ("train", "val", "test"):
+        full = load_split(synthetic_scenes, split)
+        seen = full.with_history_only()
+        assert set(np.unique(full.agent_type)) == {1, 2, 3, 4, 5}
+        # a one-agent scene and a > 40-agent scene in every split, also once history-only
+        assert seen.sizes.min() == 1 and seen.sizes.max() > 40
+        # agents seen only in the future, and agents appearing, vanishing, missing a step
+        assert seen.pos.shape[0] < full.pos.shape[0]
+        runs = _valid_runs(seen.valid)
+        assert all(r.any() for r in runs.values()), split
+        # plausible speeds (m/s at 2 Hz): pedestrians walk, vehicles stay under 90 km/h
+        both = full.valid[:, 1:] & full.valid[:, :-1]
+        speed = np.linalg.norm(np.diff(full.pos, axis=1), axis=-1) / full.dt_seconds
+        for typ, top in ((1, 25.0), (2, 25.0), (3, 3.0), (4, 8.0), (5, 2.0)):
+            sel = both & (full.agent_type == typ)[:, None]
+            assert 0 <= speed[sel].max() < top, typ
+
+
+def test_synthetic_build_is_deterministic(synthetic_scenes, make_synthetic_scenes, tmp_path):
+    again = make_synthetic_scenes(tmp_path)
+    read = lambda d: json.loads((d / "manifest.json").read_text())  # noqa: E731
+    assert read(again) == read(synthetic_scenes)  # same fingerprint and file hashes
+    other = make_synthetic_scenes(tmp_path / "other", seed=1)
+    assert read(other)["files"] != read(synthetic_scenes)["files"]
+
+
+def test_one_agent_and_many_agent_scenes_pad_to_the_widest(synthetic_scenes):
+    arr = ScenesDataModule(str(synthetic_scenes)).arrays("val")  # history-only, as trained
+    sizes = arr.sizes
+    h = arr.history
+    one, many = int(np.argmin(sizes)), int(np.argmax(sizes))
+    # a scene whose real agents include some absent at the last observed step
+    absent = [s for s in range(arr.num_scenes)
+              if not arr.valid[arr.offsets[s] : arr.offsets[s + 1], h - 1].all()]
+    idx = [one, many, absent[0]]
+    b = SceneCollator(arr, GraphConfig(d_close=10.0, hops=2))(idx)
+    n = sizes[idx]
+    width = int(n.max())
+    assert sizes[one] == 1 and width > 40
+    assert b.pos.shape == (3, width, 12, 2) and b.adjacency.shape == (3, 3, width, width)
+    assert b.agent_mask.sum(1).tolist() == n.tolist()
+    pad = ~b.agent_mask
+    # padded slots: no steps, zero positions, unscored, type 0, id -1, no graph entries at all
+    assert not b.valid[pad].any() and (b.pos[pad] == 0).all() and not b.scored[pad].any()
+    assert (b.agent_type[pad] == 0).all() and (b.agent_id[pad] == -1).all()
+    assert (b.adjacency.permute(0, 2, 1, 3)[pad] == 0).all()  # rows
+    assert (b.adjacency.permute(0, 3, 1, 2)[pad] == 0).all()  # columns
+    # real slots: the stored agents in order, scored = present at the last observed step,
+    # scored first, self edge in A_0; the paper normalisation is symmetric
+    for k, s in enumerate(idx):
+        lo, hi = arr.offsets[s], arr.offsets[s + 1]
+        np.testing.assert_array_equal(b.agent_id[k, : n[k]].numpy(), arr.agent_id[lo:hi])
+        np.testing.assert_array_equal(b.agent_type[k, : n[k]].numpy(), arr.agent_type[lo:hi])
+        sc = b.scored[k, : n[k]].numpy()
+        np.testing.assert_array_equal(sc, arr.valid[lo:hi, h - 1])
+        assert not np.any(np.diff(sc.astype(int)) > 0)
+        assert (torch.diagonal(b.adjacency[k, 0])[: n[k]] > 0).all()
+        world = b.to_world(b.pos)[k, : n[k]].numpy()
+        v = arr.valid[lo:hi]
+        np.testing.assert_allclose(world[v], arr.pos[lo:hi][v], atol=1e-4)
+    torch.testing.assert_close(b.adjacency, b.adjacency.transpose(-1, -2))
+    # real agents absent at the last observed step: their own A_0 edge, no neighbours
+    gone = b.agent_mask & ~b.valid[:, :, h - 1]
+    assert gone.any() and (b.adjacency[:, 0].diagonal(dim1=-2, dim2=-1)[gone] > 0).all()
+    assert (b.adjacency[:, 1:].permute(0, 2, 1, 3)[gone] == 0).all()
+    # the one-agent scene: self edge only, origin at its last observed position
+    assert float(b.adjacency[0, 1:].abs().sum()) == 0
+    assert float(b.adjacency[0, 0, 0, 0]) == pytest.approx(1 / 1.001)
+    np.testing.assert_allclose(b.origin[0].numpy(), arr.pos[arr.offsets[one], h - 1], atol=1e-6)
+    # the crowd has neighbours, and agents appearing / vanishing / missing a step
+    assert b.adjacency[1, 1].count_nonzero() > 0 and b.adjacency[1, 2].count_nonzero() > 0
+    runs = _valid_runs(b.valid[1, : n[1]].numpy())
+    assert all(r.any() for r in runs.values())
+
+
+def test_max_agents_cap_on_the_crowd_keeps_the_scored_agents(synthetic_scenes):
+    arr = ScenesDataModule(str(synthetic_scenes)).arrays("val")
+    many = int(np.argmax(arr.sizes))
+    lo = arr.offsets[many]
+    n_scored = int(arr.scored[lo : arr.offsets[many + 1]].sum())
+    assert 1 < n_scored < arr.sizes[many]
+    b = SceneCollator(arr, GraphConfig(max_agents=n_scored))([many])
+    assert b.pos.shape[1] == n_scored and b.agent_mask.all() and b.scored.all()
+    np.testing.assert_array_equal(b.agent_id[0].numpy(), arr.agent_id[lo : lo + n_scored])
+
+
+def test_history_only_drops_future_only_agents(synthetic_scenes):
+    full = load_split(synthetic_scenes, "val")
     kept = full.with_history_only()
     has_hist = full.valid[:, : full.history].any(1)
     assert kept.pos.shape[0] == int(has_hist.sum()) < full.pos.shape[0]
     assert kept.num_scenes == full.num_scenes and kept.scored.sum() == full.scored.sum()
-    for s in range(0, full.num_scenes, 37):
+    for s in range(full.num_scenes):
         a, b = full.offsets[s], full.offsets[s + 1]
         ids = full.agent_id[a:b][has_hist[a:b]]
         np.testing.assert_array_equal(kept.agent_id[kept.offsets[s] : kept.offsets[s + 1]], ids)
 
 
-def test_real_split_loads_and_matches_parquet(prepared_apollo):
-    dm = ScenesDataModule(str(prepared_apollo), eval_batch_size=64)
+def test_split_loads_and_matches_parquet(synthetic_scenes):
+    dm = ScenesDataModule(str(synthetic_scenes), eval_batch_size=4)
     arr = dm.arrays("val")
     b = next(iter(dm.val_dataloader()))
-    assert b.pos.shape[0] == 64 and b.history == 6 and b.future == 6
+    assert b.pos.shape[0] == 4 and b.history == 6 and b.future == 6
+    assert dm.dt_seconds == 0.5
     n0 = int(arr.offsets[1] - arr.offsets[0])
     world = b.to_world(b.pos)[0, :n0].numpy()
     v = arr.valid[:n0]
@@ -126,33 +246,57 @@ def test_real_split_loads_and_matches_parquet(prepared_apollo):
     for k in range(b.pos.shape[0]):
         sc = b.scored[k][b.agent_mask[k]].numpy()
         assert not np.any(np.diff(sc.astype(int)) > 0)
-    total = sum(x.pos.shape[0] for x in dm.val_dataloader())
-    assert total == arr.num_scenes
+    sizes = [x.pos.shape[0] for x in dm.val_dataloader()]
+    assert sizes == [4, 4, 4, 3] and sum(sizes) == arr.num_scenes
 
 
-def test_size_buckets_cover_every_scene_once_and_cut_padding(prepared_apollo):
-    from grip_lightning.data.datamodule import SceneBatchSampler
+def test_transductive_adds_the_submit_scenes_to_train(synthetic_scenes):
+    plain = ScenesDataModule(str(synthetic_scenes)).arrays("train")
+    dm = ScenesDataModule(str(synthetic_scenes), transductive=True, transductive_history=3)
+    both = dm.arrays("train")
+    submit = load_split(synthetic_scenes, "submit")
+    assert both.num_scenes == plain.num_scenes + submit.num_scenes
+    extra = both.valid[plain.pos.shape[0] :]
+    # 3 steps of history at the end of the history slots, 3 observed steps as future
+    assert not extra[:, :3].any() and not extra[:, 9:].any() and extra[:, 3:9].any()
+    assert dm.arrays("val").num_scenes == 15  # other splits untouched
 
-    sizes = load_split(prepared_apollo, "train").sizes
-    plain = SceneBatchSampler(len(sizes), 64, shuffle=True, seed=0)
-    bucketed = SceneBatchSampler(len(sizes), 64, shuffle=True, seed=0, sizes=sizes,
-                                 bucket_batches=20)
+
+def test_size_buckets_cover_every_scene_once_and_replay(synthetic_scenes):
+    sizes = load_split(synthetic_scenes, "train").sizes
+    plain = SceneBatchSampler(len(sizes), 4, shuffle=True, seed=0)
+    bucketed = SceneBatchSampler(len(sizes), 4, shuffle=True, seed=0, sizes=sizes,
+                                 bucket_batches=5)
     for s in (plain, bucketed):
         seen = sorted(i for _, b in s for i in b)
         assert seen == list(range(len(sizes)))
     padded = {name: sum(len(b) * sizes[b].max() for _, b in s)
               for name, s in (("plain", plain), ("bucketed", bucketed))}
-    assert padded["bucketed"] < 0.7 * padded["plain"]
+    assert padded["bucketed"] < padded["plain"]
     bucketed.set_epoch(1)
-    again = SceneBatchSampler(len(sizes), 64, shuffle=True, seed=0, sizes=sizes,
-                              bucket_batches=20)
+    again = SceneBatchSampler(len(sizes), 4, shuffle=True, seed=0, sizes=sizes,
+                              bucket_batches=5)
     again.set_epoch(1)
     assert list(bucketed) == list(again)
+    again.set_epoch(2)
+    assert list(bucketed) != list(again)
 
 
-def test_train_order_is_seeded_and_workers_agree(prepared_apollo):
+def test_size_buckets_cut_the_real_padding(prepared_apollo):
+    """The real ApolloScape size mix: buckets of 20 batches cut the padding by > 30%."""
+    sizes = load_split(prepared_apollo, "train").sizes
+    plain = SceneBatchSampler(len(sizes), 64, shuffle=True, seed=0)
+    bucketed = SceneBatchSampler(len(sizes), 64, shuffle=True, seed=0, sizes=sizes,
+                                 bucket_batches=20)
+    padded = {name: sum(len(b) * sizes[b].max() for _, b in s)
+              for name, s in (("plain", plain), ("bucketed", bucketed))}
+    assert padded["bucketed"] < 0.7 * padded["plain"]
+
+
+def test_train_order_is_seeded_and_workers_agree(synthetic_scenes):
     def first_ids(seed, workers):
-        dm = ScenesDataModule(str(prepared_apollo), batch_size=16, seed=seed, num_workers=workers)
+        dm = ScenesDataModule(str(synthetic_scenes), batch_size=16, seed=seed,
+                              num_workers=workers)
         return next(iter(dm.train_dataloader())).scene_id.tolist()
 
     assert first_ids(0, 0) == first_ids(0, 0)
@@ -160,8 +304,8 @@ def test_train_order_is_seeded_and_workers_agree(prepared_apollo):
     assert first_ids(0, 1) == first_ids(0, 0)
 
 
-def test_missing_folder_and_split_errors(tmp_path, prepared_apollo):
+def test_missing_folder_and_split_errors(tmp_path, synthetic_scenes):
     with pytest.raises(ContractError, match="grip prepare"):
         load_split(tmp_path, "train")
-    with pytest.raises(ContractError, match="nope"):
-        load_split(prepared_apollo, "nope")
+    with pytest.raises(ContractError, match=r"'nope' not found .*'submit'"):
+        load_split(synthetic_scenes, "nope")

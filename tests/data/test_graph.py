@@ -128,3 +128,30 @@ def test_bad_arguments():
         _one([[0, 0]], d_close=1.0, hops=-1)
     with pytest.raises(ValueError, match="norm"):
         _one([[0, 0]], d_close=1.0, norm="rows")
+
+
+def test_collated_synthetic_scenes_match_bfs(synthetic_scenes):
+    """Every scene of a collated batch (one agent to > 60, agents absent at the last
+    observed step, padding): hops by BFS over the present agents, self edge only for the
+    absent ones, nothing for padded slots."""
+    from grip_lightning.data import SceneCollator, load_split
+    from grip_lightning.data.graph import GraphConfig
+
+    arrays = load_split(synthetic_scenes, "val").with_history_only()
+    hops = 2
+    b = SceneCollator(arrays, GraphConfig(d_close=10.0, hops=hops))(range(arrays.num_scenes))
+    h = b.history
+    linked = (b.adjacency > 0).numpy()  # (B, K, N, N)
+    assert linked[:, 2].any()  # some two-hop pairs
+    for k, n in enumerate(arrays.sizes):
+        present = b.valid[k, :n, h - 1].numpy()
+        pts = b.pos[k, :n, h - 1].numpy()[present].astype(float)
+        want = _bfs_hops(pts, 10.0, hops)
+        for j in range(hops + 1):
+            np.testing.assert_array_equal(linked[k, j][:n, :n][np.ix_(present, present)],
+                                          want == j)
+        absent = ~present
+        assert linked[k, 0][:n, :n].diagonal().all()
+        assert not linked[k, 1:, :n, :n][:, absent].any()
+        assert not linked[k, 1:, :n, :n][:, :, absent].any()
+        assert not linked[k, :, n:].any() and not linked[k, :, :, n:].any()

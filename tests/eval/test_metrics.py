@@ -22,7 +22,9 @@ from grip_lightning.eval.metrics import (
     combine,
 )
 
-APOLLO_FILE = Path("/work/shared/data/apolloscape/prediction_train/result_9048_1_frame.txt")
+#: a real recording under ../shared/data, beside the repository (as tests/conftest.py)
+APOLLO_FILE = (Path(__file__).resolve().parents[2].parent / "shared" / "data" / "apolloscape"
+               / "prediction_train" / "result_9048_1_frame.txt")
 TYPE_TO_CLASS = {1: "vehicle", 2: "vehicle", 3: "pedestrian", 4: "bicycle"}
 
 
@@ -271,6 +273,7 @@ def _load_window() -> dict[int, dict[int, tuple[int, float, float]]]:
     return frames
 
 
+@pytest.mark.real_data
 @pytest.mark.skipif(not APOLLO_FILE.exists(), reason="ApolloScape data not present")
 def test_real_data_constant_velocity() -> None:
     frames = _load_window()
@@ -356,6 +359,37 @@ def test_real_data_constant_velocity() -> None:
     for k in METRIC_KEYS:
         if not math.isnan(want[k]):
             assert float(m2.compute()[k]) == pytest.approx(want[k], abs=1e-4), k
+
+
+# ---------------------------------------------------------------- synthetic prepared scenes
+@pytest.mark.parametrize("rotate_p", [0.0, 1.0])
+def test_collated_synthetic_scenes_constant_velocity(synthetic_scenes, rotate_p) -> None:
+    """Synthetic prepared scenes through the collator (padding to > 60 slots, a one-agent
+    scene, future-only and vanishing agents, type 5, random rotations): the metrics of a
+    constant-velocity prediction equal the reference computed per agent, in world metres,
+    straight from the unpadded split arrays."""
+    from grip_lightning.data import SceneCollator, load_split
+
+    a = load_split(synthetic_scenes, "val")
+    h, last = a.history, a.history - 1
+    batch = SceneCollator(a, rotate_p=rotate_p)(range(a.num_scenes), seed=5)
+    assert bool((batch.rotation != 0).all()) == (rotate_p == 1.0)
+    p5, p4 = batch.pos[:, :, last], batch.pos[:, :, last - 1]
+    vel = torch.where(batch.valid[:, :, last - 1, None], p5 - p4, 0.0)
+    steps = torch.arange(1, batch.future + 1, dtype=torch.float32)[None, None, :, None]
+    m = ApolloMetrics()
+    m.update_from_batch(p5[:, :, None] + steps * vel[:, :, None], batch)
+
+    # reference: every stored agent as its own one-agent "scene", world float64
+    pos = a.pos.astype(np.float64)
+    v_world = np.where(a.valid[:, last - 1, None], pos[:, last] - pos[:, last - 1], 0.0)
+    pred = pos[:, last, None] + np.arange(1, a.steps - h + 1)[None, :, None] * v_world[:, None]
+    want = reference_apollo(pred[:, None], pos[:, None, h:], a.valid[:, None, h:],
+                            a.scored[:, None], a.agent_type[:, None])
+    got = m.compute()
+    assert all(not math.isnan(want[k]) for k in METRIC_KEYS)
+    for k in METRIC_KEYS:  # float32 scene-frame positions: sub-millimetre agreement
+        assert float(got[k]) == pytest.approx(want[k], abs=1e-4), k
 
 
 # ---------------------------------------------------------------- RMSE and plain ADE/FDE

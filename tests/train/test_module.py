@@ -19,8 +19,11 @@ from grip_lightning.train.module import (
 
 
 @pytest.fixture(scope="module")
-def batch(prepared_apollo):
-    return SceneCollator(load_split(prepared_apollo, "val"))(list(range(8)))
+def batch(synthetic_scenes):
+    """The 15 synthetic val scenes: 1 to > 60 agents, every type, agents seen only in the
+    future (unscored) and agents leaving before the future ends (predictions the loss skips)."""
+    arrays = load_split(synthetic_scenes, "val")
+    return SceneCollator(arrays)(list(range(arrays.num_scenes)))
 
 
 def test_masked_distance_matches_numpy(batch):
