@@ -108,3 +108,48 @@ def test_unusable_compiler_warns_and_falls_back(tmp_path) -> None:  # noqa: ANN0
     assert "could not build the fused kernels" in done.stdout
     assert "plain torch ops" in done.stdout
     assert not list(tmp_path.glob("*.so"))  # nothing half-written left in the cache
+
+
+def test_a_mismatched_kernel_call_is_an_error_not_a_crash() -> None:
+    """Every kernel argument is checked against its C prototype before the call: dtype,
+    device, layout, count, and that each buffer holds what the kernel reads or writes."""
+    from grip_lightning.models.fast.native import KERNELS, KernelArgumentError, call
+
+    r, c, threads = 6, 4, torch.get_num_threads()
+
+    def stats_args() -> list:
+        return [torch.randn(r, c), r, c, 1e-5, torch.empty(threads * 2 * c, dtype=torch.float64),
+                threads, torch.empty(c), torch.empty(c), torch.empty(c)]
+
+    call("bn_stats", *stats_args())  # the right arguments go through
+    bad = {
+        "too small": (6, torch.empty(c - 1)),
+        "float64 for float32": (0, torch.randn(r, c, dtype=torch.float64)),
+        "not contiguous": (0, torch.randn(c, r).t()),
+        "input shorter than R*C": (0, torch.randn(r - 1, c)),
+        "a float for an int": (1, 6.0),
+        "a negative count": (2, -4),
+        "None for a required tensor": (4, None),
+    }
+    for why, (k, value) in bad.items():
+        args = stats_args()
+        args[k] = value
+        with pytest.raises(KernelArgumentError, match=r"bn_stats\("):
+            call("bn_stats", *args)
+        assert why
+    with pytest.raises(KernelArgumentError, match="takes 9 arguments"):
+        call("bn_stats", *stats_args()[:-1])
+    # the GRU step: a gate buffer of the wrong width for H
+    gi, gh, b_hn, hid = _inputs(2, 5, 8)
+    s, m, h = hid.shape
+    outs = [hid.new_empty(s, m, h), hid.new_empty(s, m, 2 * h), hid.new_empty(s, m, h),
+            hid.new_empty(s, m, h)]
+    args = [gi, gi.stride(0), gh, gh.stride(0), None, b_hn.reshape(s, h).contiguous(), hid,
+            hid.stride(0), *outs, s, m, h, torch.zeros(3 * h)]
+    call("gru_forward", *args)
+    args[2] = gh[:, :, : 2 * h].contiguous()  # (S, M, 2H): the kernel would read past it
+    with pytest.raises(KernelArgumentError, match=r"gru_forward\(gh\)"):
+        call("gru_forward", *args)
+    assert set(KERNELS) == {"gru_forward", "gru_backward", "bn_stats", "norm_drop_shift",
+                            "norm_drop_shift_backward1", "reduce_partials", "bn_backward_apply",
+                            "norm_add_relu", "norm_add_relu_backward1"}

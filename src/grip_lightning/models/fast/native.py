@@ -1,4 +1,4 @@
-"""Fused CPU kernels in C, compiled on first use and called via ctypes.
+"""Fused CPU kernels in C, compiled on first use and called via ctypes, arguments checked.
 
 ``gru_cell.c``: the GRU step's pointwise part. A training step of GRIP++ on CPU spent a
 quarter of its time in those ops (~17 tensor passes per step and net layer); one fused C
@@ -23,7 +23,10 @@ import shutil
 import subprocess
 import tempfile
 import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -39,6 +42,182 @@ EXTRA_CFLAGS = {"gcn_block.c": ["-fno-finite-math-only"]}
 
 _lib: ctypes.CDLL | None = None
 _tried = False
+
+
+# -- the kernels' signatures, checked on every call ------------------------------------------
+class KernelArgumentError(ValueError):
+    """A kernel call whose arguments do not match its C signature (a bug in the caller):
+    raised instead of letting the C code read or write out of bounds."""
+
+
+@dataclass(frozen=True)
+class Arg:
+    """One C parameter. ``kind``: ``f32`` / ``f64`` / ``u8`` (a tensor passed as a pointer),
+    ``i64`` / ``double`` (a number), ``i64_out`` (a ``ctypes.c_int64`` passed by reference).
+    ``size``: the elements the kernel touches, from the integer arguments; ``out``: written
+    (must be contiguous); ``strided``: read with its own stride between nets (``ss_*``),
+    rows contiguous; ``optional``: may be None (NULL)."""
+
+    name: str
+    kind: str
+    size: Callable[[dict[str, int]], int] | None = None
+    out: bool = False
+    strided: bool = False
+    optional: bool = False
+
+
+def _t(name: str, kind: str, size: Callable[[dict[str, int]], int], **kw: bool) -> Arg:
+    return Arg(name, kind, size, **kw)
+
+
+def _i(name: str) -> Arg:
+    return Arg(name, "i64")
+
+
+def _net_rows(width: int, stride: str) -> Callable[[dict[str, int]], int]:
+    """S nets of M rows of ``width`` x H, nets ``stride`` elements apart."""
+    return lambda a: ((a["S"] - 1) * a[stride] + a["M"] * width * a["H"]) if a["M"] else 0
+
+
+def _bits(a: dict[str, int]) -> int:
+    return (a["R"] * a["C"] + 7) // 8
+
+
+_SMH, _SM2H, _SM3H = (lambda a, w=w: a["S"] * a["M"] * w * a["H"] for w in (1, 2, 3))
+_RC = lambda a: a["R"] * a["C"]  # noqa: E731
+_C = lambda a: a["C"]  # noqa: E731
+_SLOTS = lambda a: a["max_threads"] * 2 * a["C"]  # noqa: E731
+
+#: name -> parameters, in the order of the C prototypes (gru_cell.c, gcn_block.c)
+KERNELS: dict[str, list[Arg]] = {
+    "gru_forward": [
+        _t("gi", "f32", _net_rows(3, "ss_gi"), strided=True), _i("ss_gi"),
+        _t("gh", "f32", _net_rows(3, "ss_gh"), strided=True), _i("ss_gh"),
+        _t("b_i", "f32", lambda a: a["S"] * 3 * a["H"], optional=True),
+        _t("b_hn", "f32", lambda a: a["S"] * a["H"]),
+        _t("h", "f32", _net_rows(1, "ss_h"), strided=True), _i("ss_h"),
+        _t("h_new", "f32", _SMH, out=True), _t("rz", "f32", _SM2H, out=True),
+        _t("ghn", "f32", _SMH, out=True), _t("n", "f32", _SMH, out=True),
+        _i("S"), _i("M"), _i("H"), _t("zeros", "f32", lambda a: 3 * a["H"]),
+    ],
+    "gru_backward": [
+        _t("g", "f32", _SMH), _t("rz", "f32", _SM2H), _t("ghn", "f32", _SMH),
+        _t("n", "f32", _SMH), _t("h", "f32", _net_rows(1, "ss_h"), strided=True), _i("ss_h"),
+        _t("d_gi", "f32", _SM3H, out=True), _t("d_gh", "f32", _SM3H, out=True),
+        _t("d_bi", "f32", lambda a: a["S"] * 3 * a["H"], out=True, optional=True),
+        _t("d_bhn", "f32", lambda a: a["S"] * a["H"], out=True),
+        _t("d_h", "f32", _SMH, out=True), _i("S"), _i("M"), _i("H"),
+        # per-thread bias sums: S*H for b_hn, + S*3H when d_bi is wanted
+        _t("partial", "f32", lambda a: a["max_threads"] * a["S"] * a["H"] * (1 + 3 * a["has_d_bi"]),
+           out=True),
+        _i("max_threads"),
+    ],
+    "bn_stats": [
+        _t("x", "f32", _RC), _i("R"), _i("C"), Arg("eps", "double"),
+        _t("partial", "f64", _SLOTS, out=True), _i("max_threads"),
+        _t("mean", "f32", _C, out=True), _t("var", "f32", _C, out=True),
+        _t("rstd", "f32", _C, out=True),
+    ],
+    "norm_drop_shift": [
+        _t("y", "f32", _RC), _t("scale", "f32", _C), _t("shift", "f32", _C),
+        _t("bits", "u8", _bits, optional=True),
+        _t("cols", "f32", lambda a: a["R"] * a["K"] * a["C"], out=True),
+        _i("R"), _i("T"), _i("C"), _i("K"),
+    ],
+    "norm_drop_shift_backward1": [
+        _t("d_cols", "f32", lambda a: a["R"] * a["K"] * a["C"]), _t("y", "f32", _RC),
+        _t("mean", "f32", _C), _t("rstd", "f32", _C), _t("bits", "u8", _bits, optional=True),
+        _t("g_y", "f32", _RC, out=True), _i("R"), _i("T"), _i("C"), _i("K"),
+        _t("partial", "f64", _SLOTS, out=True), _i("max_threads"), Arg("used", "i64_out"),
+    ],
+    "reduce_partials": [
+        _t("partial", "f64", lambda a: a["used"] * 2 * a["C"]), _i("used"), _i("C"),
+        _t("sum_g", "f32", _C, out=True), _t("sum_gh", "f32", _C, out=True),
+    ],
+    "bn_backward_apply": [
+        _t("g", "f32", _RC, out=True), _t("x", "f32", _RC), _t("mean", "f32", _C),
+        _t("rstd", "f32", _C), _t("gamma", "f32", _C), _t("sum_g", "f32", _C),
+        _t("sum_gh", "f32", _C), _i("R"), _i("C"),
+    ],
+    "norm_add_relu": [
+        _t("u", "f32", _RC), _t("scale", "f32", _C), _t("shift", "f32", _C),
+        _t("res", "f32", _RC, optional=True), _t("out", "f32", _RC, out=True), _i("R"), _i("C"),
+    ],
+    "norm_add_relu_backward1": [
+        _t("g_out", "f32", _RC), _t("out", "f32", _RC), _t("u", "f32", _RC),
+        _t("mean", "f32", _C), _t("rstd", "f32", _C), _t("g_u", "f32", _RC, out=True),
+        _t("g_res", "f32", _RC, out=True, optional=True), _i("R"), _i("C"),
+        _t("partial", "f64", _SLOTS, out=True), _i("max_threads"), Arg("used", "i64_out"),
+    ],
+}
+_CTYPES = {"f32": ctypes.c_void_p, "f64": ctypes.c_void_p, "u8": ctypes.c_void_p,
+           "i64": ctypes.c_int64, "double": ctypes.c_double, "i64_out": ctypes.c_void_p}
+_DTYPES = {"f32": torch.float32, "f64": torch.float64, "u8": torch.uint8}
+
+
+def _check(kernel: str, arg: Arg, value: Any, ints: dict[str, int]) -> Any:
+    """``value`` as the C argument ``arg`` takes it, or KernelArgumentError."""
+    where = f"{kernel}({arg.name})"
+    if arg.kind == "i64":
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise KernelArgumentError(f"{where}: expected an int >= 0, got {value!r}")
+        return value
+    if arg.kind == "double":
+        if not isinstance(value, (int, float)) or isinstance(value, bool):
+            raise KernelArgumentError(f"{where}: expected a float, got {value!r}")
+        return float(value)
+    if arg.kind == "i64_out":
+        if not isinstance(value, ctypes.c_int64):
+            raise KernelArgumentError(f"{where}: expected a ctypes.c_int64, got {value!r}")
+        return ctypes.byref(value)
+    if value is None:
+        if not arg.optional:
+            raise KernelArgumentError(f"{where}: a tensor is required, got None")
+        return None
+    if not isinstance(value, Tensor):
+        raise KernelArgumentError(f"{where}: expected a tensor, got {type(value).__name__}")
+    want = _DTYPES[arg.kind]
+    if value.dtype != want or value.device.type != "cpu":
+        raise KernelArgumentError(f"{where}: expected a {want} CPU tensor, got {value.dtype} "
+                                  f"on {value.device}")
+    need = arg.size(ints) if arg.size is not None else 0
+    if arg.strided:
+        if value.dim() and value.stride(-1) != 1:
+            raise KernelArgumentError(f"{where}: rows must be contiguous")
+        span = value.untyped_storage().nbytes() // value.element_size() - value.storage_offset()
+        if need and span < need:
+            raise KernelArgumentError(f"{where}: the kernel reads {need} elements, the "
+                                      f"tensor's storage holds {span} from its start")
+        return value.data_ptr()
+    if not value.is_contiguous():
+        raise KernelArgumentError(f"{where}: expected a contiguous tensor")
+    if value.numel() < need:
+        raise KernelArgumentError(f"{where}: the kernel touches {need} elements, the tensor "
+                                  f"has {value.numel()} (shape {tuple(value.shape)})")
+    return value.data_ptr()
+
+
+def call(kernel: str, *args: Any) -> None:
+    """Call a C kernel with tensors and numbers in its prototype's order, each checked
+    against ``KERNELS`` first (dtype, device, layout, and that every buffer holds what the
+    kernel will read or write): a mismatch is a ``KernelArgumentError``, not a crash."""
+    spec = KERNELS[kernel]
+    if len(args) != len(spec):
+        raise KernelArgumentError(f"{kernel}: takes {len(spec)} arguments "
+                                  f"({', '.join(a.name for a in spec)}), got {len(args)}")
+    ints = {a.name: v for a, v in zip(spec, args, strict=True)
+            if a.kind == "i64" and isinstance(v, int) and not isinstance(v, bool)}
+    ints.update({f"has_{a.name}": int(v is not None)  # sizes that depend on a NULL
+                 for a, v in zip(spec, args, strict=True) if a.optional})
+    for a, v in zip(spec, args, strict=True):
+        if a.kind == "i64":
+            _check(kernel, a, v, ints)  # the sizes below are computed from these
+    lib = library()
+    if lib is None:
+        raise RuntimeError("the native kernels are not available (see native.library())")
+    c_args = [_check(kernel, a, v, ints) for a, v in zip(spec, args, strict=True)]
+    getattr(lib, kernel)(*c_args)
+
 
 
 def _cpu_key() -> str:
@@ -94,27 +273,9 @@ def _load() -> ctypes.CDLL | None:
         warnings.warn(f"could not build the fused kernels ({err}); the GRU steps and "
                       "graph-conv blocks run on plain torch ops, slower", stacklevel=3)
         return None
-    i64, ptr = ctypes.c_int64, ctypes.c_void_p
-    lib.gru_forward.argtypes = [ptr, i64, ptr, i64, ptr, ptr, ptr, i64, ptr, ptr, ptr, ptr,
-                                i64, i64, i64, ptr]
-    lib.gru_backward.argtypes = [ptr, ptr, ptr, ptr, ptr, i64, ptr, ptr, ptr, ptr, ptr,
-                                 i64, i64, i64, ptr, i64]
-    lib.gru_forward.restype = lib.gru_backward.restype = None
-    dbl = ctypes.c_double
-    signatures = {
-        "bn_stats": [ptr, i64, i64, dbl, ptr, i64, ptr, ptr, ptr],
-        "norm_drop_shift": [ptr, ptr, ptr, ptr, ptr, i64, i64, i64, i64],
-        "norm_drop_shift_backward1": [ptr, ptr, ptr, ptr, ptr, ptr, i64, i64, i64, i64,
-                                      ptr, i64, ptr],
-        "reduce_partials": [ptr, i64, i64, ptr, ptr],
-        "bn_backward_apply": [ptr, ptr, ptr, ptr, ptr, ptr, ptr, i64, i64],
-        "norm_add_relu": [ptr, ptr, ptr, ptr, ptr, i64, i64],
-        "norm_add_relu_backward1": [ptr, ptr, ptr, ptr, ptr, ptr, ptr, i64, i64, ptr, i64,
-                                    ptr],
-    }
-    for name, args in signatures.items():
+    for name, spec in KERNELS.items():
         fn = getattr(lib, name)
-        fn.argtypes, fn.restype = args, None
+        fn.argtypes, fn.restype = [_CTYPES[a.kind] for a in spec], None
     return lib
 
 
@@ -162,18 +323,14 @@ def gru_forward(gi: Tensor, gh: Tensor, b_hn: Tensor, h: Tensor, b_i: Tensor | N
     """Same outputs as ``_gru_math``: (h', rz, ghn, n); inputs as checked by ``usable``.
 
     ``b_i`` (S, 1, 3H), if given, is added to ``gi`` inside the kernel."""
-    lib = library()
-    assert lib is not None
     s, m, hid = h.shape
     b_hn = b_hn.reshape(s, hid).contiguous()  # (S, 1, H) slice of the stacked biases
     bi = None if b_i is None else b_i.reshape(s, 3 * hid).contiguous()
     h_new, ghn, n = (h.new_empty(s, m, hid) for _ in range(3))
     rz = h.new_empty(s, m, 2 * hid)
     zeros = _zeros(3 * hid)
-    lib.gru_forward(gi.data_ptr(), gi.stride(0), gh.data_ptr(), gh.stride(0),
-                    None if bi is None else bi.data_ptr(), b_hn.data_ptr(), h.data_ptr(),
-                    h.stride(0), h_new.data_ptr(), rz.data_ptr(), ghn.data_ptr(),
-                    n.data_ptr(), s, m, hid, zeros.data_ptr())
+    call("gru_forward", gi, gi.stride(0), gh, gh.stride(0), bi, b_hn, h, h.stride(0), h_new,
+         rz, ghn, n, s, m, hid, zeros)
     return h_new, rz, ghn, n
 
 
@@ -199,8 +356,6 @@ def backward_usable(g: Tensor, rz: Tensor, ghn: Tensor, n: Tensor, h: Tensor) ->
 def gru_backward(g: Tensor, rz: Tensor, ghn: Tensor, n: Tensor, h: Tensor,
                  with_b_i: bool = False) -> tuple[Tensor | None, ...]:
     """Gradients (d_gi, d_gh, d_b_i (S, 1, 3H) or None, d_b_hn (S, 1, H), g * z)."""
-    lib = library()
-    assert lib is not None
     g = g.contiguous()
     s, m, hid = h.shape
     d_gi, d_gh = g.new_empty(s, m, 3 * hid), g.new_empty(s, m, 3 * hid)
@@ -208,8 +363,6 @@ def gru_backward(g: Tensor, rz: Tensor, ghn: Tensor, n: Tensor, h: Tensor,
     d_b, d_h = g.new_empty(s, 1, hid), g.new_empty(s, m, hid)
     threads = torch.get_num_threads()
     partial = g.new_empty(threads, s * hid * (4 if with_b_i else 1))  # per-thread bias sums
-    lib.gru_backward(g.data_ptr(), rz.data_ptr(), ghn.data_ptr(), n.data_ptr(),
-                     h.data_ptr(), h.stride(0), d_gi.data_ptr(), d_gh.data_ptr(),
-                     None if d_bi is None else d_bi.data_ptr(), d_b.data_ptr(),
-                     d_h.data_ptr(), s, m, hid, partial.data_ptr(), threads)
+    call("gru_backward", g, rz, ghn, n, h, h.stride(0), d_gi, d_gh, d_bi, d_b, d_h, s, m, hid,
+         partial, threads)
     return d_gi, d_gh, d_bi, d_b, d_h

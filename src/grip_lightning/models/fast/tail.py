@@ -28,27 +28,20 @@ def _stats(x: Tensor, eps: float) -> tuple[Tensor, Tensor, Tensor]:
     r, c = x.shape
     mean, var, rstd = (x.new_empty(c) for _ in range(3))
     partial = _partial(c)  # held here: a temporary's memory could be reused mid-call
-    native.library().bn_stats(x.data_ptr(), r, c, eps, partial.data_ptr(),
-                              torch.get_num_threads(), mean.data_ptr(), var.data_ptr(),
-                              rstd.data_ptr())
+    native.call("bn_stats", x, r, c, eps, partial, torch.get_num_threads(), mean, var, rstd)
     return mean, var, rstd
 
 
-def _bn_backward(lib: ctypes.CDLL, g: Tensor, x: Tensor, gamma: Tensor, mean: Tensor,
-                 rstd: Tensor, partial: Tensor, used: ctypes.c_int64) -> tuple[Tensor, Tensor]:
+def _bn_backward(g: Tensor, x: Tensor, gamma: Tensor, mean: Tensor, rstd: Tensor,
+                 partial: Tensor, used: ctypes.c_int64) -> tuple[Tensor, Tensor]:
     """BatchNorm's backward from pass 1's per-thread sums: turns g (the gradient at the
     BatchNorm output) into the input's gradient in place; returns (d_gamma, d_beta)."""
     r, c = x.shape
     sum_g, sum_gh = (g.new_empty(c) for _ in range(2))
-    lib.reduce_partials(partial.data_ptr(), used.value, c, sum_g.data_ptr(), sum_gh.data_ptr())
+    native.call("reduce_partials", partial, used.value, c, sum_g, sum_gh)
     gamma = gamma.detach().contiguous()
-    lib.bn_backward_apply(g.data_ptr(), x.data_ptr(), mean.data_ptr(), rstd.data_ptr(),
-                          gamma.data_ptr(), sum_g.data_ptr(), sum_gh.data_ptr(), r, c)
+    native.call("bn_backward_apply", g, x, mean, rstd, gamma, sum_g, sum_gh, r, c)
     return sum_gh, sum_g
-
-
-def _ptr_or_null(t: Tensor | None) -> int | None:
-    return None if t is None else t.data_ptr()
 
 
 class _NormDropShift(torch.autograd.Function):
@@ -60,8 +53,7 @@ class _NormDropShift(torch.autograd.Function):
         scale = rstd * gamma.detach()
         shift = beta.detach() - mean * scale
         cols = y.new_empty(r, k * c)
-        native.library().norm_drop_shift(y.data_ptr(), scale.data_ptr(), shift.data_ptr(),
-                                         _ptr_or_null(bits), cols.data_ptr(), r, t, c, k)
+        native.call("norm_drop_shift", y, scale, shift, bits, cols, r, t, c, k)
         ctx.save_for_backward(y, gamma, mean, rstd)
         ctx.bits, ctx.k, ctx.t = bits, k, t
         ctx.mark_non_differentiable(mean, var)
@@ -70,15 +62,12 @@ class _NormDropShift(torch.autograd.Function):
     @staticmethod
     def backward(ctx, d_cols: Tensor, *_: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
         y, gamma, mean, rstd = ctx.saved_tensors
-        lib = native.library()
         r, c = y.shape
         d_cols = d_cols.contiguous()
         g_y, partial, used = torch.empty_like(y), _partial(c), ctypes.c_int64(1)
-        lib.norm_drop_shift_backward1(
-            d_cols.data_ptr(), y.data_ptr(), mean.data_ptr(), rstd.data_ptr(),
-            _ptr_or_null(ctx.bits), g_y.data_ptr(), r, ctx.t, c, ctx.k, partial.data_ptr(),
-            torch.get_num_threads(), ctypes.byref(used))
-        d_gamma, d_beta = _bn_backward(lib, g_y, y, gamma, mean, rstd, partial, used)
+        native.call("norm_drop_shift_backward1", d_cols, y, mean, rstd, ctx.bits, g_y, r, ctx.t,
+                    c, ctx.k, partial, torch.get_num_threads(), used)
+        d_gamma, d_beta = _bn_backward(g_y, y, gamma, mean, rstd, partial, used)
         return g_y, d_gamma, d_beta, None, None, None, None
 
 
@@ -91,8 +80,7 @@ class _NormAddRelu(torch.autograd.Function):
         scale = rstd * gamma.detach()
         shift = beta.detach() - mean * scale
         out = torch.empty_like(u)
-        native.library().norm_add_relu(u.data_ptr(), scale.data_ptr(), shift.data_ptr(),
-                                       _ptr_or_null(res), out.data_ptr(), r, c)
+        native.call("norm_add_relu", u, scale, shift, res, out, r, c)
         ctx.save_for_backward(u, out, gamma, mean, rstd)
         ctx.has_res = res is not None
         ctx.mark_non_differentiable(mean, var)
@@ -101,16 +89,13 @@ class _NormAddRelu(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g_out: Tensor, *_: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
         u, out, gamma, mean, rstd = ctx.saved_tensors
-        lib = native.library()
         r, c = u.shape
         g_out = g_out.contiguous()
         g_u, partial, used = torch.empty_like(u), _partial(c), ctypes.c_int64(1)
         g_res = torch.empty_like(u) if ctx.has_res else None
-        lib.norm_add_relu_backward1(
-            g_out.data_ptr(), out.data_ptr(), u.data_ptr(), mean.data_ptr(), rstd.data_ptr(),
-            g_u.data_ptr(), _ptr_or_null(g_res), r, c, partial.data_ptr(),
-            torch.get_num_threads(), ctypes.byref(used))
-        d_gamma, d_beta = _bn_backward(lib, g_u, u, gamma, mean, rstd, partial, used)
+        native.call("norm_add_relu_backward1", g_out, out, u, mean, rstd, g_u, g_res, r, c,
+                    partial, torch.get_num_threads(), used)
+        d_gamma, d_beta = _bn_backward(g_u, u, gamma, mean, rstd, partial, used)
         return g_u, d_gamma, d_beta, g_res, None
 
 
