@@ -1,9 +1,13 @@
-"""The ablation rows: each config changes exactly its named setting, and each switch changes
-what it claims; the transductive option; the table/chart writer and resuming (no training)."""
+"""The ablation rows: each overlay composed on the base config is the intended row (also as
+LightningCLI composes the two --config files), each changes exactly its named setting, and
+each switch changes what it claims; the transductive option; the table/chart writer and
+resuming (no training)."""
 
 from __future__ import annotations
 
+import functools
 import json
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +25,10 @@ from grip_lightning.models.grip_pp import ChannelBatchNorm, build_features
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIGS = ROOT / "configs" / "ablation"
+BASE = ROOT / "configs" / "apolloscape_grip_pp.yaml"
+#: GripPP arguments the data section (and the dataset's manifest) provide: linked, so no
+#: overlay sets them in the model section
+LINKED = {f"model.net.init_args.{k}" for k in ("history", "future", "hops", "max_agents")}
 ORDER = ["b01", "b02", "b03", "b04", "b05", "b06", "b07", "b08", "b09", "b10", "b11", "b12",
          "b13", "b13t"]
 EXPECTED_CHANGE = {
@@ -40,9 +48,52 @@ EXPECTED_CHANGE = {
 }
 
 
+#: The paper's table, written out independently of the files: the switches of every row.
+SWITCHES = ("input", "batchnorm", "rnn", "num_blocks", "decoder_residual", "trainable_graph",
+            "num_seq2seq", "r", "rotate_p", "transductive")
+TABLE = {
+    "b01": ("position", False, "lstm", 10, False, False, 1, 2, 0.0, False),
+    "b02": ("position", True, "lstm", 10, False, False, 1, 2, 0.0, False),
+    "b03": ("velocity", True, "lstm", 10, False, False, 1, 2, 0.0, False),
+    "b04": ("velocity", True, "gru", 10, False, False, 1, 2, 0.0, False),
+    "b05": ("velocity", True, "gru", 3, False, False, 1, 2, 0.0, False),
+    "b06": ("velocity", True, "gru", 3, True, False, 1, 2, 0.0, False),
+    "b07": ("velocity", True, "gru", 3, True, True, 1, 2, 0.0, False),
+    "b08": ("velocity", True, "gru", 3, True, True, 3, 2, 0.0, False),
+    "b09": ("velocity", True, "gru", 3, True, True, 3, 4, 0.0, False),
+    "b10": ("velocity", True, "gru", 3, True, True, 3, 10, 0.0, False),
+    "b11": ("velocity", True, "gru", 3, True, True, 3, 40, 0.0, False),
+    "b12": ("velocity", True, "gru", 3, True, True, 3, 30, 0.0, False),
+    "b13": ("velocity", True, "gru", 3, True, True, 3, 30, 0.5, False),
+    "b13t": ("velocity", True, "gru", 3, True, True, 3, 30, 0.5, True),
+}
+
+
+def _switch_key(name: str) -> str:
+    return f"data.{name}" if name in ("rotate_p", "transductive") else \
+        f"model.net.init_args.{name}"
+
+
+@functools.cache
+def ROWS() -> tuple[ab.Row, ...]:  # noqa: N802
+    return tuple(ab.discover(CONFIGS))
+
+
+def row(key: str) -> ab.Row:
+    return next(r for r in ROWS() if r.key == key)
+
+
 def cfg(key: str) -> dict:
-    row = next(r for r in ab.discover(CONFIGS) if r.key == key)
-    return yaml.safe_load(row.config.read_text())
+    """The row's composed config (base + overlay)."""
+    return row(key).composed()
+
+
+def overlay(key: str) -> dict:
+    return yaml.safe_load(row(key).config.read_text())
+
+
+def base() -> dict:
+    return yaml.safe_load(BASE.read_text())
 
 
 def net(key: str, **over) -> GripPP:
@@ -54,9 +105,83 @@ def test_rows_in_order_with_paper_values():
     rows = ab.discover(CONFIGS)
     assert [r.key for r in rows] == ORDER
     assert rows[0].paper == 7.2352 and rows[12].paper == 1.2588
+    assert all(r.base == BASE for r in rows)  # the folder above configs/ablation
 
 
-def test_each_row_changes_exactly_its_setting():
+def test_compose_merges_like_jsonargparse():
+    b = {"model": {"net": {"class_path": "a.B", "init_args": {"x": 1, "y": 2}}, "lr": 1}}
+    got = ab.compose(b, {"model": {"net": {"init_args": {"y": 3}}}})
+    assert got == {"model": {"net": {"class_path": "a.B", "init_args": {"x": 1, "y": 3}}, "lr": 1}}
+    assert b["model"]["net"]["init_args"]["y"] == 2  # the base is not modified
+    with pytest.raises(ab.AblationError, match="may not switch class_path"):
+        ab.compose(b, {"model": {"net": {"class_path": "a.C"}}})
+
+
+def test_overlays_hold_only_their_differences_from_the_base():
+    flat_base = flatten(base())
+    for key in ORDER:
+        r = row(key)
+        over = flatten(overlay(key))
+        assert over.pop("run.name") == f"ablation_{r.config.stem}", key
+        assert over.pop("run.wandb") is False and over.pop("run.wandb_group") == "ablation"
+        assert not set(over) & LINKED, key  # linked from the data section
+        assert "model.net.class_path" not in over, key  # kept from the base
+        for k, v in over.items():  # every key it sets differs from the base
+            assert flat_base.get(k, "<absent>") != v, (key, k)
+        # ... and every switch where the row differs from the base is in the overlay
+        for name, value in zip(SWITCHES, TABLE[key], strict=True):
+            k = _switch_key(name)
+            if value != TABLE["b13"][SWITCHES.index(name)]:
+                assert over[k] == value, (key, k)
+    assert flatten(overlay("b13")).keys() == {"run.name", "run.wandb", "run.wandb_group"}
+
+
+def test_each_composed_row_is_the_papers_row():
+    flat_base = flatten(base())
+    for key in ORDER:
+        got = flatten(cfg(key))
+        assert tuple(got.get(_switch_key(n), False) for n in SWITCHES) == TABLE[key], key
+        # every other setting is the base's (trainer, schedule, loss, data, class_path, ...)
+        fixed = {k for k in got if not k.startswith("run.")} - {_switch_key(n) for n in SWITCHES}
+        assert {k: got[k] for k in fixed} == {k: flat_base[k] for k in fixed}, key
+        assert fixed == set(flat_base) - {_switch_key(n) for n in SWITCHES} - {
+            k for k in flat_base if k.startswith("run.")}, key
+        assert got["run.name"] == f"ablation_{row(key).config.stem}" and not got["run.wandb"]
+    assert cfg("b13")["model"] == base()["model"] and cfg("b13")["data"] == base()["data"]
+
+
+class _ParserBuilt(Exception):
+    pass
+
+
+@pytest.fixture(scope="module")
+def fit_parser():
+    """The parser ``grip fit`` builds (GripCLI, as run_lightning_cli sets it up), stopped
+    before it parses anything: built once, it resolves every row in well under a second."""
+    from grip_lightning.train import cli as train_cli
+
+    class ParserOnly(train_cli.GripCLI):
+        def parse_arguments(self, parser, args):  # noqa: ANN001, ANN202
+            raise _ParserBuilt(parser)
+
+    with pytest.MonkeyPatch.context() as mp, pytest.raises(_ParserBuilt) as built:
+        mp.setattr(train_cli, "GripCLI", ParserOnly)
+        train_cli.run_lightning_cli(["fit"])
+    return built.value.args[0]
+
+
+def test_lightning_cli_composes_each_row_as_intended(fit_parser):
+    """jsonargparse composes ``--config BASE --config ROW`` into the row: the overlay's
+    partial ``model.net.init_args`` keeps the base's class_path and other init_args."""
+    for r in ROWS():
+        got = flatten(fit_parser.parse_args(["fit", *r.config_args]).fit.as_dict())
+        want = {k: v for k, v in flatten(r.composed()).items() if k not in LINKED}
+        assert {k: got.get(k, "<absent>") for k in want} == want, r.key
+        assert got["model.net.class_path"] == "grip_lightning.models.GripPP"
+        assert tuple(got[_switch_key(n)] for n in SWITCHES) == TABLE[r.key], r.key
+
+
+def test_each_composed_row_changes_exactly_its_setting():
     rows = ab.discover(CONFIGS)
     changes = ab.changed_keys(rows)
     assert changes[0] == set()
@@ -167,6 +292,36 @@ def test_finished_rows_are_reused_and_table_written(tmp_path, monkeypatch):
                out=tmp_path / "out", epochs=3)
 
 
+def test_fit_gets_base_and_overlay(tmp_path, monkeypatch):
+    calls = []
+
+    def fake(cmd, **kw):
+        calls.append(cmd)
+        return subprocess.CompletedProcess(cmd, 1, "", "boom")
+
+    monkeypatch.setattr(ab.subprocess, "run", fake)
+    with pytest.raises(ab.AblationError, match="training failed .*boom"):
+        ab.run(CONFIGS, "short", rows=["b05"], runs_dir=tmp_path / "runs", out=tmp_path / "o")
+    (cmd,) = calls
+    i = cmd.index("--config")
+    assert cmd[i:i + 4] == ["--config", str(BASE), "--config", str(CONFIGS / "b05_3_blocks.yaml")]
+    assert cmd[cmd.index("--run.name") + 1] == "ablation_short_b05_3_blocks"
+
+
+def test_fingerprint_follows_the_composed_config(tmp_path):
+    folder = tmp_path / "ablation"
+    folder.mkdir()
+    (tmp_path / ab.BASE_NAME).write_text(BASE.read_text())
+    (folder / "b05_x.yaml").write_text("# Ablation row B05: x.\n" + (CONFIGS / "b05_3_blocks.yaml")
+                                       .read_text())
+    (r,) = ab.discover(folder)
+    fp = ab._fingerprint(r, 7, [])
+    (folder / "b05_x.yaml").write_text("# a comment\n" + (folder / "b05_x.yaml").read_text())
+    assert ab._fingerprint(r, 7, []) == fp
+    (tmp_path / ab.BASE_NAME).write_text(BASE.read_text().replace("lr: 0.001", "lr: 0.002"))
+    assert ab._fingerprint(r, 7, []) != fp
+
+
 def test_unknown_rows_and_schedule():
     with pytest.raises(ab.AblationError, match=r"no rows \['b99'\]"):
         ab.run(CONFIGS, rows=["b99"])
@@ -174,3 +329,5 @@ def test_unknown_rows_and_schedule():
         ab.run(CONFIGS, schedule="medium")
     with pytest.raises(ab.AblationError, match="no b\\*.yaml"):
         ab.discover(ROOT / "tests")
+    with pytest.raises(ab.AblationError, match="base config not found"):
+        ab.discover(CONFIGS, base=ROOT / "configs" / "nope.yaml")

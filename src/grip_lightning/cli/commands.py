@@ -159,7 +159,7 @@ def ablation(args: argparse.Namespace) -> int:
     rows = [r.strip().lower() for r in args.rows.split(",")] if args.rows else None
     try:
         ab.run(args.configs, args.schedule, rows, args.runs, args.out, args.epochs, extra,
-               args.force)
+               args.force, base=args.base)
     except ab.AblationError as e:
         print(f"grip: error: {e}", file=sys.stderr)
         return 2

@@ -311,7 +311,10 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     ab.add_argument("--schedule", choices=["short", "full"], default="short",
                     help="short: 7 epochs per row (< 45 min on 2 CPU cores); full: 45")
     ab.add_argument("--rows", help="comma-separated subset, e.g. b01,b05,b13")
-    ab.add_argument("--configs", default="configs/ablation", help="folder of bNN_*.yaml")
+    ab.add_argument("--configs", default="configs/ablation",
+                    help="folder of bNN_*.yaml overlays (each composed on --base)")
+    ab.add_argument("--base", help="the config each overlay is composed on (default: "
+                    "apolloscape_grip_pp.yaml in the folder above --configs)")
     ab.add_argument("--runs", default="runs", help="runs folder")
     ab.add_argument("--out", default="ablation", help="folder for ablation.md / ablation.png")
     ab.add_argument("--epochs", type=int, help="override the schedule's epochs per row")

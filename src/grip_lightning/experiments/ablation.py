@@ -1,13 +1,17 @@
 """The paper's ablation table (B1 GRIP ... B13 GRIP++), trained and scored row by row.
 
-Each row is an ordinary run of ``configs/ablation/bNN_*.yaml`` (``grip fit``, then a test of
-its best checkpoint), all with the same seed, split and schedule. Finished rows are reused
-when the command is run again (same config file, same epochs), so an interrupted ablation
-continues where it stopped. The table and chart are rewritten after every row.
+Each row is a small overlay ``configs/ablation/bNN_*.yaml`` on the base config
+``configs/apolloscape_grip_pp.yaml`` (GRIP++ = B13): the overlay lists every key in which the
+row differs from the base (not from the previous row), so ``grip fit --config BASE --config
+ROW`` alone is the row. Each row is an ordinary run of that composition (``grip fit``, then a
+test of its best checkpoint), all with the same seed, split and schedule. Finished rows are
+reused when the command is run again (same composed config, same epochs), so an interrupted
+ablation continues where it stopped. The table and chart are rewritten after every row.
 """
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import subprocess
@@ -15,12 +19,15 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import yaml
 
 from grip_lightning.experiments.compare import read_run
 from grip_lightning.util.atomic import atomic_write
 
+#: the base config next to the overlay folder (``configs/ablation`` -> ``configs/...``)
+BASE_NAME = "apolloscape_grip_pp.yaml"
 #: epochs per row: ``short`` fits the whole table in under 45 min on a 2-core CPU
 SCHEDULES = {"short": 7, "full": 45}
 #: The paper's WSADE per row (ApolloScape leaderboard; see docs/ablation.md).
@@ -35,10 +42,42 @@ class AblationError(Exception):
     """A missing/odd ablation config folder or a row whose training failed."""
 
 
+def compose(base: dict, overlay: dict, where: str = "") -> dict:
+    """``overlay`` on ``base`` as jsonargparse composes two ``--config`` files.
+
+    Nested sections merge key by key; a ``class_path`` + ``init_args`` node keeps the base's
+    ``class_path`` and other ``init_args`` when the overlay gives only some ``init_args``.
+    An overlay that switches a ``class_path`` is refused: jsonargparse then drops init_args
+    that the new class lacks, which a plain merge would not reproduce.
+    """
+    out = copy.deepcopy(base)
+    for k, v in overlay.items():
+        path = f"{where}.{k}" if where else str(k)
+        if k == "class_path" and "class_path" in out and v != out["class_path"]:
+            raise AblationError(f"{path}: an overlay may not switch class_path "
+                                f"({out['class_path']} -> {v})")
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = compose(out[k], v, path)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def _load(path: Path) -> dict[str, Any]:
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except (OSError, yaml.YAMLError) as e:
+        raise AblationError(f"{path}: {e}") from e
+    if not isinstance(data, dict):
+        raise AblationError(f"{path}: not a mapping of config keys")
+    return data
+
+
 @dataclass
 class Row:
     key: str  # b01 ... b13, b13t
-    config: Path
+    config: Path  # the overlay
+    base: Path  # the config it is composed on
     label: str  # the changed setting, from the file's header comment
     change: str  # "model.net.init_args.batchnorm = True" or "" for the first row
 
@@ -46,25 +85,46 @@ class Row:
     def paper(self) -> float | None:
         return PAPER_WSADE.get(self.key)
 
+    @property
+    def config_args(self) -> list[str]:
+        """What ``grip fit`` gets: ``--config BASE --config OVERLAY``."""
+        return ["--config", str(self.base), "--config", str(self.config)]
 
-def discover(config_dir: str | Path) -> list[Row]:
-    """The rows in ``config_dir`` (``bNN_*.yaml``), in file-name order."""
+    def composed(self) -> dict[str, Any]:
+        """The row's config: the overlay composed on the base (what ``grip fit`` resolves)."""
+        return compose(_load(self.base), _load(self.config))
+
+
+def default_base(config_dir: str | Path) -> Path:
+    return Path(config_dir).parent / BASE_NAME
+
+
+def discover(config_dir: str | Path, base: str | Path | None = None) -> list[Row]:
+    """The rows in ``config_dir`` (``bNN_*.yaml``), in file-name order, each an overlay on
+    ``base`` (default: ``apolloscape_grip_pp.yaml`` in the folder above ``config_dir``)."""
     folder = Path(config_dir)
     files = sorted(folder.glob("b*.yaml"))
     if not files:
         raise AblationError(f"{folder}: no b*.yaml ablation configs found")
+    base = Path(base) if base is not None else default_base(folder)
+    if not base.is_file():
+        raise AblationError(f"{base}: base config not found (the rows are overlays on it; "
+                            "pass --base)")
     rows = []
     for f in files:
         header = [ln[2:] for ln in f.read_text().splitlines() if ln.startswith("# ")]
         label = header[0].split(": ", 1)[1].rstrip(".") if header and ": " in header[0] else f.stem
         change = next((h.split(": ", 1)[1].rstrip(".") for h in header
                        if h.startswith("Changed from the previous row")), "")
-        rows.append(Row(f.stem.split("_")[0], f, label, change))
+        rows.append(Row(f.stem.split("_")[0], f, base, label, change))
+    for r in rows:
+        r.composed()  # a broken overlay fails here, before any row trains
     return rows
 
 
 def _fingerprint(row: Row, epochs: int, extra: list[str]) -> str:
-    h = hashlib.sha256(row.config.read_bytes())
+    # the composed config, not the file bytes: a changed base retrains, a comment does not
+    h = hashlib.sha256(json.dumps(row.composed(), sort_keys=True, default=str).encode())
     h.update(json.dumps([epochs, extra]).encode())
     return h.hexdigest()
 
@@ -92,7 +152,7 @@ def train_row(row: Row, schedule: str, epochs: int, runs_dir: Path, extra: list[
     if not force and _done(run_dir, fp):
         info = json.loads((run_dir / "ablation.json").read_text())
         return read_run(run_dir).test, float(info.get("seconds", 0.0)), True
-    cmd = [sys.executable, "-m", "grip_lightning.cli", "fit", "--config", str(row.config),
+    cmd = [sys.executable, "-m", "grip_lightning.cli", "fit", *row.config_args,
            "--trainer.max_epochs", str(epochs), "--run.name", name, "--run.dir", str(runs_dir),
            "--run.overwrite", "true", "--run.test_after_fit", "true",
            "--trainer.enable_progress_bar", "false", "--trainer.enable_model_summary", "false",
@@ -112,13 +172,14 @@ def train_row(row: Row, schedule: str, epochs: int, runs_dir: Path, extra: list[
 
 
 def changed_keys(rows: list[Row]) -> list[set[str]]:
-    """Flattened config keys each row changes from the previous one (run.name excluded)."""
+    """Flattened config keys each row's composed config changes from the previous row's
+    (run.name excluded)."""
     from grip_lightning.experiments.compare import flatten
 
     out: list[set[str]] = []
     prev: dict | None = None
     for r in rows:
-        cfg = flatten(yaml.safe_load(r.config.read_text()))
+        cfg = flatten(r.composed())
         cfg.pop("run.name", None)
         if prev is None:
             out.append(set())
@@ -195,11 +256,13 @@ def chart(rows: list[Row], results: dict[str, dict[str, float]], schedule: str):
 
 def run(config_dir: str | Path = "configs/ablation", schedule: str = "short",
         rows: list[str] | None = None, runs_dir: str | Path = "runs", out: str | Path = "ablation",
-        epochs: int | None = None, extra: list[str] | None = None, force: bool = False) -> Path:
-    """Train and score every row; write ``out/ablation.md`` and ``out/ablation.png``."""
+        epochs: int | None = None, extra: list[str] | None = None, force: bool = False,
+        base: str | Path | None = None) -> Path:
+    """Train and score every row (``base`` + its overlay); write ``out/ablation.md`` and
+    ``out/ablation.png``."""
     if schedule not in SCHEDULES:
         raise AblationError(f"schedule must be one of {sorted(SCHEDULES)}, got {schedule!r}")
-    all_rows = discover(config_dir)
+    all_rows = discover(config_dir, base)
     chosen = all_rows
     if rows:
         unknown = sorted(set(rows) - {r.key for r in all_rows})
