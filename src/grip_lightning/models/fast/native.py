@@ -155,45 +155,37 @@ _CTYPES = {"f32": ctypes.c_void_p, "f64": ctypes.c_void_p, "u8": ctypes.c_void_p
 _DTYPES = {"f32": torch.float32, "f64": torch.float64, "u8": torch.uint8}
 
 
-def _check(kernel: str, arg: Arg, value: Any, ints: dict[str, int]) -> Any:
-    """``value`` as the C argument ``arg`` takes it, or KernelArgumentError."""
-    where = f"{kernel}({arg.name})"
-    if arg.kind == "i64":
-        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-            raise KernelArgumentError(f"{where}: expected an int >= 0, got {value!r}")
-        return value
-    if arg.kind == "double":
-        if not isinstance(value, (int, float)) or isinstance(value, bool):
-            raise KernelArgumentError(f"{where}: expected a float, got {value!r}")
-        return float(value)
-    if arg.kind == "i64_out":
-        if not isinstance(value, ctypes.c_int64):
-            raise KernelArgumentError(f"{where}: expected a ctypes.c_int64, got {value!r}")
-        return ctypes.byref(value)
+def _bad(kernel: str, arg: Arg, what: str) -> KernelArgumentError:
+    return KernelArgumentError(f"{kernel}({arg.name}): {what}")
+
+
+def _tensor_ptr(kernel: str, arg: Arg, value: Any, ints: dict[str, int]) -> int | None:
+    """The data pointer of ``value`` after checking it can be the C argument ``arg``."""
     if value is None:
         if not arg.optional:
-            raise KernelArgumentError(f"{where}: a tensor is required, got None")
+            raise _bad(kernel, arg, "a tensor is required, got None")
         return None
     if not isinstance(value, Tensor):
-        raise KernelArgumentError(f"{where}: expected a tensor, got {type(value).__name__}")
+        raise _bad(kernel, arg, f"expected a tensor, got {type(value).__name__}")
     want = _DTYPES[arg.kind]
-    if value.dtype != want or value.device.type != "cpu":
-        raise KernelArgumentError(f"{where}: expected a {want} CPU tensor, got {value.dtype} "
-                                  f"on {value.device}")
+    if value.dtype is not want or not value.is_cpu:
+        raise _bad(kernel, arg, f"expected a {want} CPU tensor, got {value.dtype} on "
+                                f"{value.device}")
     need = arg.size(ints) if arg.size is not None else 0
     if arg.strided:
         if value.dim() and value.stride(-1) != 1:
-            raise KernelArgumentError(f"{where}: rows must be contiguous")
-        span = value.untyped_storage().nbytes() // value.element_size() - value.storage_offset()
-        if need and span < need:
-            raise KernelArgumentError(f"{where}: the kernel reads {need} elements, the "
-                                      f"tensor's storage holds {span} from its start")
-        return value.data_ptr()
-    if not value.is_contiguous():
-        raise KernelArgumentError(f"{where}: expected a contiguous tensor")
-    if value.numel() < need:
-        raise KernelArgumentError(f"{where}: the kernel touches {need} elements, the tensor "
-                                  f"has {value.numel()} (shape {tuple(value.shape)})")
+            raise _bad(kernel, arg, "rows must be contiguous")
+        if need:
+            span = value.untyped_storage().nbytes() // value.element_size() \
+                - value.storage_offset()
+            if span < need:
+                raise _bad(kernel, arg, f"the kernel reads {need} elements, the tensor's "
+                                        f"storage holds {span} from its start")
+    elif not value.is_contiguous():
+        raise _bad(kernel, arg, "expected a contiguous tensor")
+    elif value.numel() < need:
+        raise _bad(kernel, arg, f"the kernel touches {need} elements, the tensor has "
+                                f"{value.numel()} (shape {tuple(value.shape)})")
     return value.data_ptr()
 
 
@@ -205,17 +197,32 @@ def call(kernel: str, *args: Any) -> None:
     if len(args) != len(spec):
         raise KernelArgumentError(f"{kernel}: takes {len(spec)} arguments "
                                   f"({', '.join(a.name for a in spec)}), got {len(args)}")
-    ints = {a.name: v for a, v in zip(spec, args, strict=True)
-            if a.kind == "i64" and isinstance(v, int) and not isinstance(v, bool)}
-    ints.update({f"has_{a.name}": int(v is not None)  # sizes that depend on a NULL
-                 for a, v in zip(spec, args, strict=True) if a.optional})
+    ints: dict[str, int] = {}
     for a, v in zip(spec, args, strict=True):
         if a.kind == "i64":
-            _check(kernel, a, v, ints)  # the sizes below are computed from these
+            if type(v) is not int or v < 0:
+                raise _bad(kernel, a, f"expected an int >= 0, got {v!r}")
+            ints[a.name] = v
+        elif a.optional:  # sizes that depend on a NULL
+            ints["has_" + a.name] = v is not None
+    c_args: list[Any] = []
+    for a, v in zip(spec, args, strict=True):
+        kind = a.kind
+        if kind == "i64":
+            c_args.append(v)
+        elif kind == "double":
+            if type(v) is not float and type(v) is not int:
+                raise _bad(kernel, a, f"expected a float, got {v!r}")
+            c_args.append(v)
+        elif kind == "i64_out":
+            if type(v) is not ctypes.c_int64:
+                raise _bad(kernel, a, f"expected a ctypes.c_int64, got {v!r}")
+            c_args.append(ctypes.byref(v))
+        else:
+            c_args.append(_tensor_ptr(kernel, a, v, ints))
     lib = library()
     if lib is None:
         raise RuntimeError("the native kernels are not available (see native.library())")
-    c_args = [_check(kernel, a, v, ints) for a, v in zip(spec, args, strict=True)]
     getattr(lib, kernel)(*c_args)
 
 
