@@ -268,9 +268,9 @@ def test_size_buckets_cover_every_scene_once_and_replay(synthetic_scenes):
     bucketed = SceneBatchSampler(len(sizes), 4, shuffle=True, seed=0, sizes=sizes,
                                  bucket_batches=5)
     for s in (plain, bucketed):
-        seen = sorted(i for _, b in s for i in b)
+        seen = sorted(i for _, b, _h in s for i in b)
         assert seen == list(range(len(sizes)))
-    padded = {name: sum(len(b) * sizes[b].max() for _, b in s)
+    padded = {name: sum(len(b) * sizes[b].max() for _, b, _h in s)
               for name, s in (("plain", plain), ("bucketed", bucketed))}
     assert padded["bucketed"] < padded["plain"]
     bucketed.set_epoch(1)
@@ -288,7 +288,7 @@ def test_size_buckets_cut_the_real_padding(prepared_apollo):
     plain = SceneBatchSampler(len(sizes), 64, shuffle=True, seed=0)
     bucketed = SceneBatchSampler(len(sizes), 64, shuffle=True, seed=0, sizes=sizes,
                                  bucket_batches=20)
-    padded = {name: sum(len(b) * sizes[b].max() for _, b in s)
+    padded = {name: sum(len(b) * sizes[b].max() for _, b, _h in s)
               for name, s in (("plain", plain), ("bucketed", bucketed))}
     assert padded["bucketed"] < 0.7 * padded["plain"]
 
@@ -309,3 +309,29 @@ def test_missing_folder_and_split_errors(tmp_path, synthetic_scenes):
         load_split(tmp_path, "train")
     with pytest.raises(ContractError, match=r"'nope' not found .*'submit'"):
         load_split(synthetic_scenes, "nope")
+
+
+def test_split_points_train_each_batch_at_every_history(synthetic_scenes):
+    """split_points: each training batch comes once per history 1..T-1 in a row, same
+    scenes and rotation, the graph and the scored set at the new last observed step;
+    evaluation keeps the prepared split."""
+    dm = ScenesDataModule(str(synthetic_scenes), batch_size=16, rotate_p=1.0,
+                          split_points=True, split_min_history=2)
+    plain = ScenesDataModule(str(synthetic_scenes), batch_size=16)
+    loader = dm.train_dataloader()
+    assert len(loader) == 10 * len(plain.train_dataloader())  # histories 2..11
+    views = [b for _, b in zip(range(10), loader, strict=False)]
+    assert [v.history for v in views] == list(range(2, 12))
+    assert all(torch.equal(v.scene_id, views[0].scene_id) for v in views)
+    assert all(torch.equal(v.rotation, views[0].rotation) for v in views)
+    for v in views:
+        assert v.pos.shape[2] == v.history + 6  # the same future length, padded at the end
+        assert torch.equal(v.scored, v.valid[:, :, v.history - 1])
+        late = v.history + 6 > 12
+        assert not late or not v.valid[:, :, 12:].any()
+    rebuilt = views[0].graph.adjacency(views[0].pos[:, :, 1], views[0].valid[:, :, 1],
+                                       real=views[0].agent_mask)
+    torch.testing.assert_close(views[0].adjacency, rebuilt)
+    assert next(iter(dm.val_dataloader())).history == 6
+    with pytest.raises(ValueError, match="split point"):
+        dm.collator("train")([0], history=12)

@@ -62,6 +62,27 @@ def test_column_norm_by_hand():
     np.testing.assert_allclose(g[0].numpy(), np.eye(3), rtol=1e-6)
 
 
+def test_column_per_hop_is_the_old_column() -> None:
+    pts = [[0, 0], [8, 0], [16, 0], [30, 0]]
+    torch.testing.assert_close(_one(pts, d_close=10.0, hops=2, norm="column_per_hop"),
+                               _one(pts, d_close=10.0, hops=2, norm="column"))
+
+
+def test_authors_norm_by_hand():
+    """The authors' rule: one column-degree normalisation of I + A1 + A2, then split per
+    hop (so each column sums to 1 over all hops together, not per hop)."""
+    g = _one([[0, 0], [8, 0], [16, 0]], d_close=10.0, hops=2, norm="authors").numpy()
+    a0 = np.eye(3)
+    a1 = np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]], dtype=float)
+    a2 = np.array([[0, 0, 1], [0, 0, 0], [1, 0, 0]], dtype=float)
+    col = (a0 + a1 + a2).sum(0)  # 3, 2, 3
+    for k, a in enumerate((a0, a1, a2)):
+        np.testing.assert_allclose(g[k], a / col[None, :], rtol=1e-6)
+    np.testing.assert_allclose(g.sum(axis=(0, 1)), np.ones(3), rtol=1e-6)
+    per_hop = _one([[0, 0], [8, 0], [16, 0]], d_close=10.0, hops=2, norm="column_per_hop")
+    assert not np.allclose(per_hop.numpy(), g)  # a different rule
+
+
 def test_d_close_zero_means_no_neighbours():
     g = _one([[0, 0], [0.1, 0], [0.2, 0]], d_close=0.0, hops=2)
     assert torch.count_nonzero(g[1:]) == 0

@@ -592,6 +592,8 @@ BACKEND_CASES = [
     {"input": "position", "batchnorm": False, "residual": False, "decoder_residual": False,
      "trainable_graph": True, "num_blocks": 4, "rnn": "lstm", "num_seq2seq": 1},
     {"temporal_kernel": 5, "hops": 2},
+    {"relu_after_graph": True, "input_batchnorm": True, "graph_init": "ones",
+     "dropout_at": "decoder"},
 ]
 
 
@@ -654,3 +656,90 @@ def test_backend_switch_changes_the_path_not_the_parameters(monkeypatch) -> None
         assert calls == ["seq"]
     with pytest.raises(ValueError, match="backend"):
         GripPP(backend="cuda")  # type: ignore[arg-type]
+
+
+# ---------------------------------------------------------------- the authors' switches
+
+
+def test_relu_after_graph_feeds_the_temporal_conv_non_negative_values() -> None:
+    """With the switch the temporal conv only sees values >= 0 (a ReLU after the graph op's
+    BatchNorm); without it, it sees negative ones."""
+    seen: list[Tensor] = []
+    for on in (False, True):
+        torch.manual_seed(0)
+        model = GripPP(**SMALL, relu_after_graph=on, dropout=0.0, backend="torch").train()
+        hook = model.blocks[0].temporal.register_forward_pre_hook(
+            lambda mod, args: seen.append(args[0].detach()))
+        model(*collate([make_scene(6, 1), make_scene(3, 2)], 8))
+        hook.remove()
+    assert (seen[0] < 0).any() and (seen[1] >= 0).all()
+
+
+def test_dropout_at_moves_dropout_from_the_blocks_to_the_decoder() -> None:
+    paper = GripPP(**SMALL, dropout=0.5)
+    theirs = GripPP(**SMALL, dropout=0.5, dropout_at="decoder")
+    assert all(b.dropout.p == 0.5 for b in paper.blocks)
+    assert all(n.dropout.p == 0.0 for n in paper.seq2seq)
+    assert all(b.dropout.p == 0.0 for b in theirs.blocks)
+    assert all(n.dropout.p == 0.5 for n in theirs.seq2seq)
+    batch = collate([make_scene(6, 1)], 6)
+    theirs.train()
+    for block in theirs.blocks:  # only the decoder can make two passes differ
+        block.bn_graph.eval()
+        block.bn_temporal.eval()
+    torch.manual_seed(1)
+    a = theirs(*batch)
+    torch.manual_seed(2)
+    b = theirs(*batch)
+    assert not torch.allclose(a, b)
+    theirs.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(theirs(*batch), theirs(*batch))
+    with pytest.raises(ValueError, match="dropout_at"):
+        GripPP(dropout_at="head")  # type: ignore[arg-type]
+
+
+def test_input_batchnorm_normalises_the_lift_input_over_real_agents() -> None:
+    seen: list[Tensor] = []
+    for on in (False, True):
+        torch.manual_seed(0)
+        model = GripPP(**SMALL, input_batchnorm=on, backend="torch").train()
+        hook = model.lift.register_forward_pre_hook(lambda m, a: seen.append(a[0].detach()))
+        model(*collate([make_scene(6, 1), make_scene(3, 2)], 9, garbage=True))
+        hook.remove()
+    off, on_ = (x.reshape(-1, 3) for x in seen)
+    assert off[:, 2].mean() > 0.9  # the raw validity channel: all ones here
+    torch.testing.assert_close(on_.mean(0), torch.zeros(3), atol=1e-5, rtol=0)
+    assert isinstance(GripPP(input_batchnorm=True).input_bn, nn.BatchNorm1d)
+
+
+def test_graph_init_ones_starts_the_trainable_graph_at_ones() -> None:
+    zeros, ones = GripPP(**SMALL), GripPP(**SMALL, graph_init="ones")
+    assert all(not b.graph.g_train.any() for b in zeros.blocks)
+    assert all(bool((b.graph.g_train == 1).all()) for b in ones.blocks)
+    ones.load_state_dict(zeros.state_dict())  # the same parameters otherwise
+    with torch.no_grad():
+        for b in ones.blocks:
+            b.graph.g_train.fill_(1.0)
+    batch = collate([make_scene(6, 1)], 6)
+    zeros.eval(), ones.eval()
+    with torch.no_grad():
+        assert not torch.allclose(zeros(*batch), ones(*batch))
+
+
+def test_execution_path_says_which_code_runs() -> None:
+    assert GripPP(backend="torch").execution_path() == "plain torch modules"
+    assert "fast ops" in GripPP(relu_after_graph=True).execution_path()
+    assert "plain (decoder dropout)" in GripPP(dropout_at="decoder").execution_path()
+
+
+def test_decoder_dropout_in_training_falls_back_to_the_plain_decoders() -> None:
+    """The stacked ensemble draws no decoder dropout: in training the fast backend then runs
+    the plain Seq2Seq modules, with the same draws as the torch backend."""
+    auto, plain = _backend_pair(dropout=0.5, dropout_at="decoder")
+    batch = collate([make_scene(7, 3), make_scene(4, 4)], 8)
+    torch.manual_seed(5)
+    a = auto.train()(*batch)
+    torch.manual_seed(5)
+    b = plain.train()(*batch)
+    torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)

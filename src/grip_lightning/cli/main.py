@@ -110,8 +110,9 @@ def _rebuild_args(p: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="grip",
-        description="GRIP++ on PyTorch Lightning. Training verbs (fit, validate, test, predict) "
-        "take LightningCLI options: `grip fit --help`.",
+        description="GRIP++ on PyTorch Lightning. Training verbs (fit, validate, test) take "
+        "LightningCLI options: `grip fit --help`; `grip fit ... --seeds 0,1,2 [--jobs 2]` "
+        "trains one config over several seeds (runs NAME_seedS, mean ± std at the end).",
     )
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -344,6 +345,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     keep_freed_memory()  # fewer page faults per training / inference step (allocator.py)
     if argv and argv[0] in LIGHTNING_VERBS:
+        if argv[0] == "fit" and any(a.split("=")[0] in ("--seeds", "--jobs") for a in argv):
+            from grip_lightning.train.seeds import SeedsError, fit_over_seeds, split_seed_args
+
+            try:
+                seeds, jobs, rest = split_seed_args(argv[1:])
+            except SeedsError as e:
+                print(f"grip: error: {e}", file=sys.stderr)
+                return 2
+            assert seeds is not None
+            return fit_over_seeds(rest, seeds, jobs)
         from grip_lightning.train.cli import run_lightning_cli
 
         run_lightning_cli(argv)

@@ -32,9 +32,20 @@ class SceneCollator:
         self.graph = graph or GraphConfig()
         self.rotate_p = rotate_p
 
-    def __call__(self, indices: list[int] | np.ndarray, seed: int | None = None) -> SceneBatch:
-        """Collate scenes ``indices``; ``seed`` fixes this batch's augmentation draws."""
+    def __call__(self, indices: list[int] | np.ndarray, seed: int | None = None,
+                 history: int | None = None) -> SceneBatch:
+        """Collate scenes ``indices``; ``seed`` fixes this batch's augmentation draws.
+
+        ``history``: re-split each window at this many observed steps (the authors' split
+        points, 1 .. T-1) instead of the prepared one; the future keeps its length, padded
+        as unobserved past the window's end, and the graph, the origin and the scored set
+        are taken at the new last observed step.
+        """
         a = self.a
+        steps = a.pos.shape[1]
+        h = a.history if history is None else int(history)
+        if not 1 <= h < steps:
+            raise ValueError(f"history {h}: a split point must be in 1..{steps - 1}")
         idx = np.asarray(indices, dtype=np.int64)
         start = a.offsets[idx]
         n = a.offsets[idx + 1] - start
@@ -48,7 +59,13 @@ class SceneCollator:
 
         valid = torch.from_numpy(a.valid[src] & mask[:, :, None])
         pos = torch.from_numpy(a.pos[src]).double()
-        h = a.history
+        scored = torch.from_numpy(a.scored[src] & mask)
+        if h != a.history:  # a re-split window: h observed steps + the same future length
+            end = h + steps - a.history
+            pad = max(end - steps, 0)
+            valid = torch.nn.functional.pad(valid[:, :, :end], (0, pad))
+            pos = torch.nn.functional.pad(pos[:, :, :end], (0, 0, 0, pad))
+            scored = valid[:, :, h - 1].clone()
         last = valid[:, :, h - 1]
         # origin: mean of agents seen at the last observed step (else of all valid points)
         w_last = last.double()
@@ -82,7 +99,7 @@ class SceneCollator:
             pos=rel,
             valid=valid,
             agent_mask=mask_t,
-            scored=torch.from_numpy(a.scored[src] & mask),
+            scored=scored,
             agent_type=torch.from_numpy(np.where(mask, a.agent_type[src], 0)),
             agent_id=torch.from_numpy(np.where(mask, a.agent_id[src], -1)),
             adjacency=adjacency,

@@ -39,13 +39,17 @@ class SceneBatches(Dataset):
     def __len__(self) -> int:
         return self.collator.a.num_scenes
 
-    def __getitem__(self, item: tuple[int, list[int]]) -> SceneBatch:
-        seed, indices = item
-        return self.collator(indices, seed=seed)
+    def __getitem__(self, item: tuple[int, list[int], int | None]) -> SceneBatch:
+        seed, indices, history = item
+        return self.collator(indices, seed=seed, history=history)
 
 
-class SceneBatchSampler(Sampler[tuple[int, list[int]]]):
-    """(batch seed, scene indices) per batch; shuffled from (seed, epoch), sharded by rank.
+class SceneBatchSampler(Sampler[tuple[int, list[int], int | None]]):
+    """(batch seed, scene indices, split point) per batch; shuffled from (seed, epoch),
+    sharded by rank. With ``splits`` each batch comes once per split point (history
+    length), one after the other, with the same seed (the same rotation): the authors'
+    schedule, one optimiser step per split point; else the split point is None (the
+    prepared history).
 
     Why not RandomSampler + DistributedSampler: the order and each batch's augmentation
     seed must depend only on (seed, epoch, batch number), so a run resumed from a checkpoint
@@ -62,7 +66,9 @@ class SceneBatchSampler(Sampler[tuple[int, list[int]]]):
         seed: int = 0,
         sizes: np.ndarray | None = None,
         bucket_batches: int = 0,
+        splits: list[int] | None = None,
     ) -> None:
+        self.splits = splits
         self.num_scenes = num_scenes
         self.batch_size = batch_size
         self.shuffle = shuffle
@@ -79,7 +85,7 @@ class SceneBatchSampler(Sampler[tuple[int, list[int]]]):
             return dist.get_rank(), dist.get_world_size()
         return 0, 1
 
-    def _batches(self) -> list[tuple[int, list[int]]]:
+    def _batches(self) -> list[tuple[int, list[int], int | None]]:
         epoch_seed = self.seed * 100_003 + self.epoch
         g = torch.Generator().manual_seed(epoch_seed)
         if self.shuffle:
@@ -108,7 +114,8 @@ class SceneBatchSampler(Sampler[tuple[int, list[int]]]):
             if self.shuffle:
                 batches = batches[: len(batches) - len(batches) % world]
             batches = batches[rank::world]
-        return batches
+        splits = self.splits or [None]
+        return [(seed, cut, h) for seed, cut in batches for h in splits]
 
     def __iter__(self):
         # a generator: the order is drawn at the first next(), after Lightning's set_epoch
@@ -140,6 +147,11 @@ class ScenesDataModule(L.LightningDataModule):
             ``transductive_history`` steps of history and the rest of its observed steps as
             future (see ``observed_as_windows``). The paper's "data augmentation" includes
             this; off by default, as it trains on the test input.
+        split_points: the authors' schedule: every training batch also at each split point
+            of its window (history ``split_min_history`` .. T-1, the rest as future, the
+            graph rebuilt at the new last observed step), each its own optimiser step.
+            Multiplies the steps per epoch by the number of split points.
+        split_min_history: the shortest history of ``split_points`` (the authors': 1).
         score_on: ``scored`` (every agent present at the last observed step) or ``center``
             (only each scene's centre vehicle, NGSIM): which agents the val/test metrics
             count. Training always uses every scored agent.
@@ -168,6 +180,8 @@ class ScenesDataModule(L.LightningDataModule):
         transductive_split: str = "submit",
         transductive_history: int = 3,
         score_on: Literal["scored", "center"] = "scored",
+        split_points: bool = False,
+        split_min_history: int = 1,
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
@@ -216,12 +230,23 @@ class ScenesDataModule(L.LightningDataModule):
         rotate_p = self.hparams.rotate_p if train else 0.0
         return SceneCollator(self.arrays(split), self.graph, rotate_p)
 
+    def split_histories(self, split: str) -> list[int] | None:
+        """The split points a training batch of ``split`` is trained at (None: its own)."""
+        if not self.hparams.split_points:
+            return None
+        steps = self.arrays(split).pos.shape[1]
+        lo = self.hparams.split_min_history
+        if not 1 <= lo < steps:
+            raise ValueError(f"split_min_history {lo}: must be in 1..{steps - 1}")
+        return list(range(lo, steps))
+
     def _loader(self, split: str, train: bool) -> DataLoader:
         hp = self.hparams
         ds = SceneBatches(self.collator(split, train))
         batches = SceneBatchSampler(
             len(ds), hp.batch_size if train else hp.eval_batch_size, shuffle=train, seed=hp.seed,
             sizes=ds.collator.a.sizes, bucket_batches=hp.bucket_batches,
+            splits=self.split_histories(split) if train else None,
         )
         return DataLoader(
             ds,

@@ -3,8 +3,11 @@
 A_0 = I (each agent's own temporal edge), A_k[i, j] = 1 when the shortest path from i to j in
 the "closer than D_close at the last observed step" graph has k edges (k = 1..hops). Agents
 absent at that step, and padded slots, get no edges but their own A_0 entry (padding: none).
-Normalisation: ``paper`` = Λ^-1/2 A Λ^-1/2 with Λ_ii = Σ_k A_ik + α; ``column`` = the authors'
-A · diag(1 / column degree) (0 for empty columns).
+Normalisation: ``paper`` = Λ^-1/2 A Λ^-1/2 with Λ_ii = Σ_k A_ik + α, each hop on its own;
+``authors`` = the authors' code: the column degrees of the combined I + A_1 + ... + A_hops
+divide every hop's matrix (one normalisation, then split per hop); ``column_per_hop`` =
+A_k · diag(1 / column degree of A_k), each hop on its own (0 for empty columns). The old
+name ``column`` means ``column_per_hop`` (it was never the authors' rule).
 
 ``GraphConfig`` is the one home of these settings: the DataModule, the collator, the
 Predictor and the export metadata all take theirs from it.
@@ -19,7 +22,8 @@ from typing import Any, Literal
 import torch
 from torch import Tensor
 
-GraphNorm = Literal["paper", "column"]
+GraphNorm = Literal["paper", "authors", "column_per_hop", "column"]
+GRAPH_NORMS = ("paper", "authors", "column_per_hop", "column")
 
 
 @dataclass(frozen=True)
@@ -31,7 +35,8 @@ class GraphConfig:
     Args:
         d_close: neighbour threshold in metres at the last observed step (0: no neighbours).
         hops: graph hops; the model sees K = hops + 1 matrices (paper 1, authors' code 2).
-        graph_norm: ``paper`` (Λ^-1/2 A Λ^-1/2 with α) or ``column`` (the authors').
+        graph_norm: ``paper`` (Λ^-1/2 A Λ^-1/2 with α), ``authors`` (column degrees of the
+            combined hops) or ``column_per_hop`` (``column``: its old name).
         alpha: the paper's α in Λ_ii = Σ_k A_ik + α (keeps isolated agents finite).
         max_agents: slots kept per scene, scored agents first (the trainable graph's size);
             None keeps every agent.
@@ -50,8 +55,9 @@ class GraphConfig:
             raise ValueError(f"d_close must be a distance >= 0 in metres, got {self.d_close}")
         if isinstance(self.hops, bool) or not isinstance(self.hops, int) or self.hops < 0:
             raise ValueError(f"hops must be an integer >= 0, got {self.hops!r}")
-        if self.graph_norm not in ("paper", "column"):
-            raise ValueError(f"graph_norm must be 'paper' or 'column', got {self.graph_norm!r}")
+        if self.graph_norm not in GRAPH_NORMS:
+            raise ValueError(f"graph_norm must be one of {', '.join(GRAPH_NORMS)}, got "
+                             f"{self.graph_norm!r}")
         if not (math.isfinite(self.alpha) and self.alpha > 0):
             raise ValueError(f"alpha must be > 0, got {self.alpha}")
         if self.max_agents is not None and self.max_agents < 1:
@@ -112,11 +118,14 @@ def normalise(adj: Tensor, norm: GraphNorm, alpha: float = 0.001) -> Tensor:
         deg = adj.sum(dim=-1) + alpha  # Λ_ii = Σ_k A_ik + α
         inv = deg.rsqrt()
         return inv[..., :, None] * adj * inv[..., None, :]
-    if norm == "column":
-        col = adj.sum(dim=-2)
-        inv = torch.where(col > 0, 1.0 / col.clamp_min(1e-12), torch.zeros_like(col))
-        return adj * inv[..., None, :]
-    raise ValueError(f"graph norm must be 'paper' or 'column', got {norm!r}")
+    if norm in ("column_per_hop", "column"):
+        col = adj.sum(dim=-2)  # (B, K, N): each hop's own column degrees
+    elif norm == "authors":
+        col = adj.sum(dim=(-3, -2))[..., None, :]  # (B, 1, N): of I + A_1 + ... + A_hops
+    else:
+        raise ValueError(f"graph norm must be one of {', '.join(GRAPH_NORMS)}, got {norm!r}")
+    inv = torch.where(col > 0, 1.0 / col.clamp_min(1e-12), torch.zeros_like(col))
+    return adj * inv[..., None, :]
 
 
 def fixed_adjacency(

@@ -294,14 +294,18 @@ def run(what: list[str], raw: str, repeats: int = 5, threads: int = 2,
     rows: list[dict[str, Any]] = []
     for w in what:
         rows.extend(PARTS[w](raw, repeats, ckpt) if w in MODEL_PARTS else PARTS[w](raw, repeats))
+    from grip_lightning.models import GripPP
+
     return {"threads": torch.get_num_threads(), "repeats": repeats, "rows": rows,
-            "malloc": "freed memory kept" if kept else "default"}
+            "malloc": "freed memory kept" if kept else "default",
+            "path": GripPP().execution_path()}
 
 
 def format_table(results: dict[str, Any]) -> str:
     head = f"{'metric':<34} {'ours':>10} {'authors':>10} {'ratio':>8}"
     lines = [f"torch threads: {results['threads']}   repeats: {results['repeats']} (median)"
              f"   malloc: {results.get('malloc', 'default')}",
+             *([f"GRIP++ training path: {results['path']}"] if results.get("path") else []),
              head, "-" * len(head)]
     for r in results["rows"]:
         a = "-" if r["authors"] is None else f"{r['authors']:g}"

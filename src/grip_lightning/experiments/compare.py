@@ -39,6 +39,7 @@ TRAIN_LOSS = "train/loss_epoch"
 #: everything below it, e.g. ``trainer.logger.init_args.save_dir``.
 IGNORED_KEYS = (
     "run.name",
+    "run.name_suffix",
     "run.dir",
     "run.overwrite",
     "ckpt_path",
@@ -46,6 +47,10 @@ IGNORED_KEYS = (
     "trainer.callbacks",
     "trainer.default_root_dir",
 )
+
+#: What differs between runs of one config over several seeds (``grip fit --seeds``): runs
+#: whose configs differ in nothing else are one group, shown as mean ± std.
+SEED_KEYS = ("seed_everything", "model.seed", "data.seed", "run.wandb_group")
 
 #: Summary columns: (header, where the value comes from).
 _SUMMARY = (
@@ -350,10 +355,15 @@ def _md_table(header: list[str], rows: list[list[str]], left: int = 1) -> str:
 def _tables(runs: Sequence[RunSummary], markdown: bool) -> str:
     labels = run_labels(runs)
     summary = [[row[0]] + [_fmt_num(v) for v in row[1:]] for row in _summary_rows(runs, labels)]
-    keys = differing_keys(runs)
+    seeds = _seed_rows(runs, labels)
+    keys = [k for k in differing_keys(runs) if not (seeds and k in SEED_KEYS)]
     cfg = [[k] + [_shorten(v) for v in vals] for k, *vals in _config_rows(runs, keys)]
     if markdown:
-        parts = ["## Runs", "", f"{_SUMMARY_NOTE}.", "", _md_table(_SUMMARY_HEADER, summary), ""]
+        parts = []
+        if seeds:
+            parts += ["## Over seeds", "", f"{_SEED_NOTE}.", "",
+                      _md_table(_SEED_HEADER, seeds, left=3), ""]
+        parts += ["## Runs", "", f"{_SUMMARY_NOTE}.", "", _md_table(_SUMMARY_HEADER, summary), ""]
         parts.append("## Config keys that differ")
         parts.append("")
         if keys:
@@ -362,12 +372,78 @@ def _tables(runs: Sequence[RunSummary], markdown: bool) -> str:
         else:
             parts.append("None: the runs' configs are the same (names and paths aside).")
         return "\n".join(parts) + "\n"
-    parts = [f"runs ({_SUMMARY_NOTE})", _text_table(_SUMMARY_HEADER, summary), ""]
+    parts = []
+    if seeds:
+        parts += [f"over seeds ({_SEED_NOTE})", _text_table(_SEED_HEADER, seeds, left=3), ""]
+    parts += [f"runs ({_SUMMARY_NOTE})", _text_table(_SUMMARY_HEADER, summary), ""]
     if keys:
         parts.append("config keys that differ")
         parts.append(_text_table(["key"] + labels, cfg, left=len(labels) + 1))
     else:
         parts.append("config keys that differ: none (names and paths aside)")
+    return "\n".join(parts)
+
+
+def seed_groups(runs: Sequence[RunSummary]) -> list[list[int]]:
+    """Indices of runs whose configs differ only in their seeds (and names), in order of
+    first appearance; runs without a saved config are never grouped."""
+    groups: dict[str, list[int]] = {}
+    out: list[list[int]] = []
+    for i, r in enumerate(runs):
+        if not r.config:
+            out.append([i])
+            continue
+        key = repr(sorted((k, repr(v)) for k, v in r.config.items()
+                          if not _ignored(k) and k not in SEED_KEYS))
+        if key not in groups:
+            groups[key] = []
+            out.append(groups[key])
+        groups[key].append(i)
+    return out
+
+
+def _mean_std(values: list[float]) -> str:
+    if not values:
+        return MISSING
+    mean = sum(values) / len(values)
+    if len(values) == 1:
+        return f"{mean:.4f}"
+    std = math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1))
+    return f"{mean:.4f} ± {std:.4f}"
+
+
+def _seed_rows(runs: Sequence[RunSummary], labels: list[str]) -> list[list[str]]:
+    """One row per group of two or more seeds: n, the seeds, mean ± std (sample std)."""
+    rows = []
+    for group in seed_groups(runs):
+        if len(group) < 2:
+            continue
+        seeds = [runs[i].config.get("seed_everything", "?") for i in group]
+        label = labels[group[0]]
+        base = label.rsplit("_seed", 1)[0] if "_seed" in label else label
+        cells = [base, str(len(group)), ",".join(map(str, seeds))]
+        for key, where in _SUMMARY:
+            vals = [getattr(runs[i], where).get(key) for i in group]
+            vals = [float(v) for v in vals if v is not None and not math.isnan(float(v))]
+            cells.append(_mean_std(vals) if len(vals) == len(group) else MISSING)
+        rows.append(cells)
+    return rows
+
+
+_SEED_HEADER = ["config", "n", "seeds"] + [key for key, _ in _SUMMARY]
+_SEED_NOTE = "runs that differ only in their seeds: mean ± sample std"
+
+
+def seed_summary(runs: Sequence[RunSummary]) -> str:
+    """The mean ± std table of ``runs`` taken as one config over seeds (``grip fit
+    --seeds``), and the per-run rows below it."""
+    labels = run_labels(runs)
+    rows = _seed_rows(runs, labels)
+    per_run = [[row[0]] + [_fmt_num(v) for v in row[1:]] for row in _summary_rows(runs, labels)]
+    parts = []
+    if rows:
+        parts += [f"over seeds ({_SEED_NOTE})", _text_table(_SEED_HEADER, rows, left=3), ""]
+    parts += [f"runs ({_SUMMARY_NOTE})", _text_table(_SUMMARY_HEADER, per_run)]
     return "\n".join(parts)
 
 

@@ -46,6 +46,8 @@ from grip_lightning.models import fast
 InputMode = Literal["velocity", "position"]
 RnnKind = Literal["gru", "lstm"]
 Backend = Literal["auto", "torch"]
+DropoutAt = Literal["blocks", "decoder"]
+GraphInit = Literal["zeros", "ones"]
 
 
 # -- 1. input ---------------------------------------------------------------------------------
@@ -121,15 +123,19 @@ class GraphOperation(nn.Module):
     fixed graph"), and sliced to the batch's N.
     """
 
-    def __init__(self, channels: int, k: int, trainable_graph: bool, max_agents: int) -> None:
+    def __init__(self, channels: int, k: int, trainable_graph: bool, max_agents: int,
+                 graph_init: GraphInit = "zeros") -> None:
         super().__init__()
+        if graph_init not in ("zeros", "ones"):
+            raise ValueError(f"graph_init must be 'zeros' or 'ones', got {graph_init!r}")
         self.k = k
         self.channels = channels
         self.max_agents = max_agents
         self.conv = nn.Linear(channels, k * channels)
         self.g_train: nn.Parameter | None
-        if trainable_graph:
-            self.g_train = nn.Parameter(torch.zeros(k, max_agents, max_agents))
+        if trainable_graph:  # zeros: the paper's sum starts as the fixed graph; ones: authors'
+            init = torch.zeros if graph_init == "zeros" else torch.ones
+            self.g_train = nn.Parameter(init(k, max_agents, max_agents))
         else:
             self.register_parameter("g_train", None)
 
@@ -159,10 +165,12 @@ class GraphOperation(nn.Module):
 
 
 class GraphConvBlock(nn.Module):
-    """graph op -> [BN] -> dropout -> temporal conv -> [BN] -> (+ skip) -> ReLU.
+    """graph op -> [BN] -> [ReLU] -> dropout -> temporal conv -> [BN] -> (+ skip) -> ReLU.
 
     The skip is added before the final ReLU (ResNet / ST-GCN style), so block outputs stay
-    non-negative instead of growing with depth.
+    non-negative instead of growing with depth. ``relu_after_graph`` adds the authors'
+    ReLU between the graph op and the temporal conv (without it the block is one linear
+    spatio-temporal map and one nonlinearity, as the paper's text reads).
     """
 
     def __init__(
@@ -175,11 +183,14 @@ class GraphConvBlock(nn.Module):
         residual: bool,
         trainable_graph: bool,
         max_agents: int,
+        relu_after_graph: bool = False,
+        graph_init: GraphInit = "zeros",
     ) -> None:
         super().__init__()
         if not 0.0 <= dropout <= 1.0:
             raise ValueError(f"dropout probability must be in [0, 1], got {dropout}")
-        self.graph = GraphOperation(channels, k, trainable_graph, max_agents)
+        self.graph = GraphOperation(channels, k, trainable_graph, max_agents, graph_init)
+        self.relu_after_graph = relu_after_graph
         self.bn_graph: nn.Module = ChannelBatchNorm(channels) if batchnorm else nn.Identity()
         self.dropout = nn.Dropout(dropout)
         self.temporal = TemporalConv(channels, temporal_kernel)
@@ -187,8 +198,10 @@ class GraphConvBlock(nn.Module):
         self.residual = residual
 
     def forward(self, x: Tensor, graph_t: Tensor, idx: Tensor, b: int, n: int) -> Tensor:
-        y = self.graph(x, graph_t, idx, b, n)
-        y = self.bn_temporal(self.temporal(self.dropout(self.bn_graph(y))))
+        y = self.bn_graph(self.graph(x, graph_t, idx, b, n))
+        if self.relu_after_graph:
+            y = torch.relu(y)
+        y = self.bn_temporal(self.temporal(self.dropout(y)))
         if self.residual:
             y = y + x
         return torch.relu(y)
@@ -200,7 +213,8 @@ class Seq2Seq(nn.Module):
 
     The decoder starts from the last observed motion value (velocity, or normalised position)
     and feeds each output back as the next input. With ``decoder_residual`` each output is
-    ``input + delta`` (the net learns the change of velocity, paper B6).
+    ``input + delta`` (the net learns the change of velocity, paper B6). ``dropout``: on the
+    decoder RNN's output before the linear head (the authors' place for it).
     """
 
     def __init__(
@@ -210,9 +224,11 @@ class Seq2Seq(nn.Module):
         layers: int,
         rnn: RnnKind,
         decoder_residual: bool,
+        dropout: float = 0.0,
     ) -> None:
         super().__init__()
         cls = nn.GRU if rnn == "gru" else nn.LSTM
+        self.dropout = nn.Dropout(dropout)
         self.encoder = cls(in_channels, hidden, num_layers=layers, batch_first=True)
         self.decoder = cls(2, hidden, num_layers=layers, batch_first=True)
         self.head = nn.Linear(hidden, 2)
@@ -226,7 +242,7 @@ class Seq2Seq(nn.Module):
         outs = []
         for _ in range(future):
             h, state = self.decoder(prev.unsqueeze(1), state)
-            out = self.head(h.squeeze(1))
+            out = self.head(self.dropout(h.squeeze(1)))
             if self.decoder_residual:
                 out = prev + out
             outs.append(out)
@@ -246,7 +262,13 @@ class GripPP(nn.Module):
     the adjacency itself is an input. ``max_agents`` bounds N when the trainable graph is
     on. ``position_scale`` (metres) normalises positions in ``position`` mode. ``history``
     is nominal: any Th works (the convs and RNNs do not depend on it), ``future`` is the
-    number of decoded steps. Encoder/decoder hidden size is ``2 * r``. ``backend``:
+    number of decoded steps. Encoder/decoder hidden size is ``2 * r``.
+
+    The authors' code differs from the paper in places (docs/model.md); each is a switch,
+    off by default: ``relu_after_graph`` (a ReLU inside each block), ``dropout_at``
+    (``blocks``: after each graph op, the paper; ``decoder``: on the decoder output before
+    its head, the authors'), ``input_batchnorm`` (a BatchNorm over the input channels) and
+    ``graph_init`` (``G_train`` starting at ``zeros``, or ``ones`` as theirs). ``backend``:
     ``auto`` runs the modules through ``grip_lightning.models.fast`` (same function,
     faster), ``torch`` runs this file's plain code; it changes no parameter.
     """
@@ -271,6 +293,10 @@ class GripPP(nn.Module):
         hops: int = 1,
         max_agents: int = 120,
         position_scale: float = 100.0,
+        relu_after_graph: bool = False,
+        dropout_at: DropoutAt = "blocks",
+        input_batchnorm: bool = False,
+        graph_init: GraphInit = "zeros",
         backend: Backend = "auto",
     ) -> None:
         # constructor arguments as plain data: checkpoints rebuild the net from them
@@ -283,6 +309,8 @@ class GripPP(nn.Module):
             raise ValueError(f"rnn must be 'gru' or 'lstm', got {rnn!r}")
         if backend not in ("auto", "torch"):
             raise ValueError(f"backend must be 'auto' or 'torch', got {backend!r}")
+        if dropout_at not in ("blocks", "decoder"):
+            raise ValueError(f"dropout_at must be 'blocks' or 'decoder', got {dropout_at!r}")
         if min(history, future, num_seq2seq, r, rnn_layers) < 1 or num_blocks < 0 or hops < 0:
             raise ValueError("history, future, num_seq2seq, r, rnn_layers must be >= 1")
         if not math.isfinite(position_scale) or position_scale <= 0:
@@ -295,22 +323,26 @@ class GripPP(nn.Module):
         self.trainable_graph = trainable_graph
         self.max_agents = max_agents
         self.k = hops + 1
+        self.input_bn: nn.Module = ChannelBatchNorm(3) if input_batchnorm else nn.Identity()
         self.lift = nn.Linear(3, hidden_channels)  # the paper's Conv2D (1x1), channels-last
+        block_p, decoder_p = (dropout, 0.0) if dropout_at == "blocks" else (0.0, dropout)
         self.blocks = nn.ModuleList(
             GraphConvBlock(
                 hidden_channels,
                 self.k,
                 temporal_kernel,
-                dropout,
+                block_p,
                 batchnorm,
                 residual,
                 trainable_graph,
                 max_agents,
+                relu_after_graph,
+                graph_init,
             )
             for _ in range(num_blocks)
         )
         self.seq2seq = nn.ModuleList(
-            Seq2Seq(hidden_channels, 2 * r, rnn_layers, rnn, decoder_residual)
+            Seq2Seq(hidden_channels, 2 * r, rnn_layers, rnn, decoder_residual, decoder_p)
             for _ in range(num_seq2seq)
         )
 
@@ -359,7 +391,7 @@ class GripPP(nn.Module):
         maskf = agent_mask.to(adjacency.dtype)
         pair_mask = (maskf[:, :, None] * maskf[:, None, :]).unsqueeze(1)  # (B, 1, N, N)
         use_fast = self.backend == "auto"
-        h = self.lift(x)  # (M, Th, C): the paper's 1x1 Conv2D, channels-last
+        h = self.lift(self.input_bn(x))  # (M, Th, C): the paper's 1x1 Conv2D, channels-last
         for block in self.blocks:
             graph_t = block.graph.prepare(adjacency, pair_mask)
             h = fast.block_forward(block, h, graph_t, idx, b, n) if use_fast else \
@@ -368,7 +400,7 @@ class GripPP(nn.Module):
         # Decode only agents present at the last observed step (the scored set). The others
         # have no current position to predict from; they are held where last seen.
         present = hist_valid[:, :, -1].reshape(b * n).index_select(0, idx)
-        if use_fast:
+        if use_fast and not self._decoder_dropout_active():
             sel, pred = self._decode_fast(h, start, present, idx, need)
         else:
             sel = present.nonzero().squeeze(1)
@@ -384,6 +416,28 @@ class GripPP(nn.Module):
         pos = pos.index_copy(0, sel, dec)
         out = pos.new_zeros(b * n, self.future * 2).index_copy(0, idx, pos.reshape(m, -1))
         return out.view(b, n, self.future, 2)
+
+    def _decoder_dropout_active(self) -> bool:
+        """Decoder dropout in training: the stacked ensemble does not draw it, so the
+        decoders then run on the plain modules (same parameters)."""
+        net = self.seq2seq[0] if len(self.seq2seq) else None
+        return net is not None and net.dropout.p > 0 and net.dropout.training
+
+    def execution_path(self) -> str:
+        """Which code runs this model's training step (``grip bench`` prints it)."""
+        if self.backend == "torch":
+            return "plain torch modules"
+        block = self.blocks[0] if len(self.blocks) else None
+        if block is None:
+            blocks = "no blocks"
+        elif block.relu_after_graph or not fast.tail.usable_for(block):
+            blocks = "blocks: fast ops"
+        else:
+            blocks = "blocks: fused C tail"
+        net = self.seq2seq[0]
+        seq = "seq2seq: plain (decoder dropout)" if net.dropout.p > 0 else \
+            "seq2seq: stacked ensemble"
+        return f"{blocks}, {seq}"
 
     def _decode_fast(self, h: Tensor, start: Tensor, present: Tensor, idx: Tensor,
                      need: Tensor | None) -> tuple[Tensor, Tensor]:

@@ -14,7 +14,7 @@ import platform
 import re
 import shutil
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from operator import attrgetter
 from pathlib import Path
 from typing import Any
@@ -41,6 +41,7 @@ class RunOptions:
         wandb_group: wandb group (sweeps put the study name here).
         overwrite: allow a fresh fit into an existing run folder (its old files are removed).
         test_after_fit: after fit, test the best checkpoint on the test split and print it.
+        name_suffix: appended to the name (``grip fit --seeds`` gives each seed ``_seedN``).
     """
 
     name: str = "grip_pp"
@@ -50,6 +51,7 @@ class RunOptions:
     wandb_group: str | None = None
     overwrite: bool = False
     test_after_fit: bool = False
+    name_suffix: str = ""
 
 
 class RunInfo(Callback):
@@ -139,7 +141,8 @@ class GripCLI(LightningCLI):
 
     def _run_options(self) -> RunOptions:
         cfg = self.config[self.subcommand] if self.subcommand else self.config
-        return RunOptions(**dict(cfg["run"]))
+        opts = RunOptions(**dict(cfg["run"]))
+        return replace(opts, name=opts.name + opts.name_suffix, name_suffix="")
 
     def instantiate_trainer(self, **kwargs: Any) -> L.Trainer:
         opts = self._run_options()

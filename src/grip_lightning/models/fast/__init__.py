@@ -14,8 +14,9 @@ The C kernels (``gru_cell.c``, ``gcn_block.c``) are compiled on first use and lo
 in their place. Under tracing / export / compile it uses plain ops too (``tracing``).
 """
 
+from grip_lightning.models.fast import tail
 from grip_lightning.models.fast.block import block_forward
 from grip_lightning.models.fast.seq2seq import drop_cache, fused_seq2seq
 from grip_lightning.models.fast.tracing import tracing
 
-__all__ = ["block_forward", "drop_cache", "fused_seq2seq", "tracing"]
+__all__ = ["block_forward", "drop_cache", "fused_seq2seq", "tail", "tracing"]

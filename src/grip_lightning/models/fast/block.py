@@ -124,9 +124,13 @@ def block_forward(block: nn.Module, x: Tensor, graph_t: Tensor, idx: Tensor, b: 
     y = block.graph(x, graph_t, idx, b, n)
     p = block.dropout.p
     training = block.bn_graph.training and block.bn_temporal.training and block.dropout.training
-    if training and not tracing() and tail.usable(y, block.bn_graph, p):
+    if training and not block.relu_after_graph and not tracing() and \
+            tail.usable(y, block.bn_graph, p):
         return _fused_tail(block, x, y)  # (frozen BatchNorm / dropout: the modules)
-    y = dropout(block.bn_graph(y), p, block.dropout.training)
+    y = block.bn_graph(y)
+    if block.relu_after_graph:  # not in the fused tail: op by op
+        y = torch.relu(y)
+    y = dropout(y, p, block.dropout.training)
     y = block.bn_temporal(temporal_conv(block.temporal, y))
     if block.residual:
         y = y + x

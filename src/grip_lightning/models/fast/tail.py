@@ -123,6 +123,14 @@ def usable(x: Tensor, bn: nn.Module, p: float) -> bool:
             and not torch.is_autocast_enabled("cpu") and native.library() is not None)
 
 
+def usable_for(block: nn.Module) -> bool:
+    """Whether a block's settings let its training-mode tail run fused (the data permitting:
+    see ``usable``)."""
+    bn = block.bn_graph
+    return (isinstance(bn, nn.BatchNorm1d) and bn.affine and block.dropout.p in (0.0, 0.5)
+            and not getattr(block, "relu_after_graph", False) and native.library() is not None)
+
+
 def norm_drop_shift(y: Tensor, bn: nn.BatchNorm1d, bits: Tensor | None, k: int) -> Tensor:
     """(M, T, C) graph-op output -> (M*T, k*C) conv input: shifted dropout(BN(y)) blocks."""
     m, t, c = y.shape

@@ -1,0 +1,150 @@
+"""``grip fit ... --seeds 0,1,2 [--jobs N]``: one config trained over several seeds.
+
+Each seed is an ordinary run (``<run.name>_seed<S>``: its own folder, checkpoints and wandb
+id, grouped under ``run.name`` on the dashboard), trained in its own ``grip fit`` process
+with ``seed_everything``, ``model.seed`` and ``data.seed`` all set to S. With ``--jobs N``
+N seeds train side by side, each on cores // N threads (on a small CPU two 1-thread runs
+finish sooner than one 2-thread run after the other). At the end the runs' best validation
+and test figures are printed as mean ± std, as ``grip compare`` groups them.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+SEED_FLAGS = ("--seed_everything", "--model.seed", "--data.seed")
+
+
+class SeedsError(ValueError):
+    """Bad ``--seeds`` / ``--jobs`` arguments (one line for users)."""
+
+
+def split_seed_args(argv: list[str]) -> tuple[list[int] | None, int, list[str]]:
+    """(seeds or None, jobs, the other arguments) from a ``grip fit`` command line."""
+    seeds: list[int] | None = None
+    jobs = 1
+    rest: list[str] = []
+    it = iter(range(len(argv)))
+    for i in it:
+        flag, eq, value = argv[i].partition("=")
+        if flag not in ("--seeds", "--jobs"):
+            rest.append(argv[i])
+            continue
+        if not eq:
+            if i + 1 >= len(argv):
+                raise SeedsError(f"{flag}: expected a value")
+            value = argv[i + 1]
+            next(it, None)
+        if flag == "--seeds":
+            try:
+                seeds = [int(s) for s in value.split(",") if s.strip()]
+            except ValueError:
+                raise SeedsError(f"--seeds {value!r}: expected integers, e.g. 0,1,2") from None
+            if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+                raise SeedsError(f"--seeds {value!r}: expected distinct integers >= 0")
+        else:
+            try:
+                jobs = int(value)
+            except ValueError:
+                jobs = 0
+            if jobs < 1:
+                raise SeedsError(f"--jobs {value!r}: expected an integer >= 1")
+    for flag in SEED_FLAGS + ("--run.name_suffix",):
+        if any(a == flag or a.startswith(flag + "=") for a in rest):
+            raise SeedsError(f"{flag} is set by --seeds for each run; leave it out")
+    if seeds is None and jobs != 1:
+        raise SeedsError("--jobs needs --seeds")
+    return seeds, jobs, rest
+
+
+def run_section(args: list[str]) -> dict[str, Any]:
+    """The ``run`` settings a command line gives (its --config files in order, then
+    ``--run.*`` flags); defaults of ``RunOptions`` for what is not given."""
+    from grip_lightning.train.cli import RunOptions
+
+    run: dict[str, Any] = dict(vars(RunOptions()))
+    for i, arg in enumerate(args):
+        flag, eq, value = arg.partition("=")
+        if not eq and i + 1 < len(args):
+            value = args[i + 1]
+        if flag == "--config":
+            try:
+                cfg = yaml.safe_load(Path(value).read_text()) or {}
+            except (OSError, yaml.YAMLError, UnicodeDecodeError):
+                continue  # the fit itself reports an unreadable config
+            if isinstance(cfg, dict) and isinstance(cfg.get("run"), dict):
+                run.update(cfg["run"])
+        elif flag.startswith("--run."):
+            run[flag[len("--run."):]] = yaml.safe_load(value) if value else value
+    return run
+
+
+def fit_over_seeds(argv: list[str], seeds: list[int], jobs: int) -> int:
+    """Train ``argv`` (a ``grip fit`` command line without the verb) once per seed."""
+    run = run_section(argv)
+    name, root = str(run["name"]), Path(str(run["dir"]))
+    group = [] if any(a.startswith("--run.wandb_group") for a in argv) or run.get(
+        "wandb_group") else [f"--run.wandb_group={name}"]
+    threads = max(1, (os.cpu_count() or 1) // jobs)
+    env = {**os.environ}
+    if jobs > 1:
+        env.update(OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
+    root.mkdir(parents=True, exist_ok=True)
+    pending = list(seeds)
+    running: list[tuple[int, subprocess.Popen, Any, float]] = []
+    failed: list[int] = []
+    print(f"grip fit over seeds {','.join(map(str, seeds))}: runs {root}/{name}_seed<S>, "
+          f"{jobs} at a time" + (f", {threads} thread(s) each" if jobs > 1 else ""))
+    while pending or running:
+        while pending and len(running) < jobs:
+            s = pending.pop(0)
+            cmd = [sys.executable, "-m", "grip_lightning.cli", "fit", *argv,
+                   *(f"{flag}={s}" for flag in SEED_FLAGS), f"--run.name_suffix=_seed{s}",
+                   *group]
+            if jobs == 1:  # one at a time: its progress bar in this terminal
+                log, out = None, None
+            else:
+                log = root / f"{name}_seed{s}.log"
+                out = open(log, "w")  # noqa: SIM115 - closed when the process ends
+                print(f"  seed {s}: started, log {log}")
+            running.append((s, subprocess.Popen(cmd, env=env, stdout=out,
+                                                stderr=subprocess.STDOUT if out else None),
+                            out, time.monotonic()))
+        time.sleep(0.2 if jobs > 1 else 0)
+        for item in list(running):
+            s, proc, out, t0 = item
+            if jobs == 1:
+                proc.wait()
+            if proc.poll() is None:
+                continue
+            running.remove(item)
+            if out is not None:
+                out.close()
+            took = time.monotonic() - t0
+            state = "done" if proc.returncode == 0 else f"FAILED (exit {proc.returncode})"
+            print(f"  seed {s}: {state} in {took / 60:.1f} min")
+            if proc.returncode != 0:
+                failed.append(s)
+    done = [s for s in seeds if s not in failed]
+    if done:
+        from grip_lightning.experiments.compare import CompareError, read_run, seed_summary
+
+        try:
+            runs = [read_run(root / f"{name}_seed{s}") for s in done]
+            print(seed_summary(runs))
+        except CompareError as e:
+            print(f"grip: error: {e}", file=sys.stderr)
+            return 2
+    if failed:
+        print(f"grip: error: seeds {','.join(map(str, failed))} failed"
+              + ("" if jobs == 1 else f" (their logs: {root}/{name}_seed<S>.log)"),
+              file=sys.stderr)
+        return 1
+    return 0
