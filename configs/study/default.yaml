@@ -1,0 +1,3 @@
+# Study: today's default (configs/apolloscape_grip_pp.yaml), under the study's run name.
+run:
+  name: study_default
