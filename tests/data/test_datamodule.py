@@ -335,3 +335,24 @@ def test_split_points_train_each_batch_at_every_history(synthetic_scenes):
     assert next(iter(dm.val_dataloader())).history == 6
     with pytest.raises(ValueError, match="split point"):
         dm.collator("train")([0], history=12)
+
+
+def test_split_points_keep_agents_first_seen_after_the_prepared_history(synthetic_scenes):
+    """history_only is against the prepared history: with split points it is not applied to
+    the train split, so an agent first seen at steps 6..h-1 is there, and scored, in the
+    views that observe it."""
+    resplit = ScenesDataModule(str(synthetic_scenes), split_points=True)
+    plain = ScenesDataModule(str(synthetic_scenes))
+    full = load_split(synthetic_scenes, "train")
+    kept = len(resplit.arrays("train").agent_id)
+    assert kept == len(full.agent_id) > len(plain.arrays("train").agent_id)
+    late = ~full.valid[:, :6].any(1) & full.valid[:, 6:11].any(1)
+    assert late.any()
+    i = int(np.flatnonzero(late)[0])
+    t = 6 + int(np.flatnonzero(full.valid[i, 6:11])[0])  # first seen at step t >= 6
+    scene = int(np.searchsorted(full.offsets, i, side="right") - 1)
+    view = resplit.collator("train")([scene], history=t + 1)
+    assert int(full.agent_id[i]) in view.agent_id[view.scored].tolist()
+    lo, hi = plain.arrays("train").offsets[scene : scene + 2]
+    assert int(full.agent_id[i]) not in plain.arrays("train").agent_id[lo:hi].tolist()
+    assert len(resplit.arrays("val").agent_id) == len(plain.arrays("val").agent_id)

@@ -150,6 +150,9 @@ def test_a_mismatched_kernel_call_is_an_error_not_a_crash() -> None:
     args[2] = gh[:, :, : 2 * h].contiguous()  # (S, M, 2H): the kernel would read past it
     with pytest.raises(KernelArgumentError, match=r"gru_forward\(gh\)"):
         call("gru_forward", *args)
+    args[2] = torch.randn(s, m, 4 * h)[:, :, : 3 * h]  # rows not packed: wrong rows read
+    with pytest.raises(KernelArgumentError, match="packed"):
+        call("gru_forward", *args)
     assert set(KERNELS) == {"gru_forward", "gru_backward", "bn_stats", "norm_drop_shift",
                             "norm_drop_shift_backward1", "reduce_partials", "bn_backward_apply",
                             "norm_add_relu", "norm_add_relu_backward1"}

@@ -21,6 +21,7 @@ def test_split_seed_args() -> None:
     assert split_seed_args(["--seeds=3"])[:2] == ([3], 1)
     for bad, match in ((["--seeds", "a,b"], "integers"), (["--seeds", "1,1"], "distinct"),
                        (["--seeds", "0", "--jobs", "0"], "jobs"), (["--jobs", "2"], "needs"),
+                       (["--jobs", "1"], "needs"),
                        (["--seeds", "0", "--model.seed", "3"], "model.seed"),
                        (["--seeds"], "expected a value")):
         with pytest.raises(SeedsError, match=match):
@@ -34,6 +35,8 @@ def test_run_section_reads_configs_in_order_then_flags(tmp_path: Path) -> None:
     run = run_section(["--config", str(a), "--config", str(b)])
     assert (run["name"], run["dir"]) == ("second", "x")
     assert run_section(["--config", str(a), "--run.name=third"])["name"] == "third"
+    assert run_section(["-c", str(b)])["name"] == "second"  # LightningCLI's alias
+    assert run_section(["--run.name", "007"])["name"] == "007"  # a name stays a string
     assert run_section([])["name"] == "grip_pp"  # RunOptions' default
 
 

@@ -172,3 +172,26 @@ def test_a_linked_key_in_the_model_section_is_refused(tmp_path, prepared_apollo,
     assert r.returncode == 2, r.stderr
     assert r.stderr.strip().splitlines()[-1].startswith("grip: error:")
     assert "data.hops" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_linked_key_refusal_forms(tmp_path):
+    """Every way of setting a linked key in the model section is refused; configs without
+    one (no model section, a net without init_args, a model given as a file name) pass."""
+    from grip_lightning.train.cli import _refuse_linked_keys
+
+    def cfg(name: str, data) -> str:
+        path = tmp_path / name
+        path.write_text(yaml.safe_dump(data))
+        return str(path)
+
+    for args in (["--model.net.init_args.hops=2"], ["--model.net.hops=2"],
+                 ["-c", cfg("a.yaml", {"model": {"net": {"init_args": {"max_agents": 9}}}})],
+                 ["--config=" + cfg("b.yaml",
+                                    {"fit": {"model": {"net": {"init_args": {"future": 3}}}}})]):
+        with pytest.raises(SystemExit) as e:
+            _refuse_linked_keys(args)
+        assert e.value.code == 2, args
+    for data in ({"model": None}, {"model": {"net": {"class_path": "x"}}}, {"model": "m.yaml"},
+                 {"model": {"net": {"init_args": None}}}, [1, 2]):
+        _refuse_linked_keys(["--config", cfg("ok.yaml", data)])
+    _refuse_linked_keys(["--model.net.init_args.r=4", "--data.hops=2"])

@@ -220,7 +220,11 @@ class ScenesDataModule(L.LightningDataModule):
                     load_split(self.data_dir, hp.transductive_split), hp.transductive_history
                 )
                 a = concat_arrays([a, extra])
-            a = a.with_history_only() if self.graph.history_only else a
+            # history_only is against the prepared history; split points re-split the train
+            # windows later, where an agent first seen after it is observed (the collator
+            # scores each view at its own last observed step)
+            resplit = hp.split_points and split == hp.train_split
+            a = a.with_history_only() if self.graph.history_only and not resplit else a
             if hp.score_on == "center" and split != hp.train_split:
                 a = score_centers(a)
             self._arrays[split] = a

@@ -224,21 +224,22 @@ def _refuse_linked_keys(args: Any) -> None:
     args = [str(a) for a in args]
     for i, arg in enumerate(args):
         flag, _, value = arg.partition("=")
-        m = re.fullmatch(r"--model\.net\.init_args\.(\w+)", flag)
+        m = re.fullmatch(r"--model\.net\.(?:init_args\.)?(\w+)", flag)
         if m and m.group(1) in homes:
             raise _usage_error(f"{flag}: {m.group(1)} is taken from "
                              f"{homes[m.group(1)]}")
-        if flag != "--config":
+        if flag not in ("--config", "-c"):
             continue
         path = value or (args[i + 1] if i + 1 < len(args) else "")
         try:
             cfg = yaml.safe_load(Path(path).read_text())
         except (OSError, yaml.YAMLError, UnicodeDecodeError):
             continue  # LightningCLI reports an unreadable config itself
-        init = (((cfg or {}).get("model") or {}).get("net") or {}) if isinstance(cfg, dict) \
-            else {}
-        init = init.get("init_args") if isinstance(init, dict) else None
-        for key in sorted(set(init or {}) & set(homes)):
+        cfg = cfg.get("fit", cfg) if isinstance(cfg, dict) else None  # a subcommand section
+        model = cfg.get("model") if isinstance(cfg, dict) else None
+        net = model.get("net") if isinstance(model, dict) else None
+        init = net.get("init_args") if isinstance(net, dict) else None
+        for key in sorted(set(init if isinstance(init, dict) else {}) & set(homes)):
             raise _usage_error(f"{path}: remove model.net.init_args.{key}: it is "
                              f"taken from {homes[key]}")
 

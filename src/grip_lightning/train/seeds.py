@@ -59,8 +59,8 @@ def split_seed_args(argv: list[str]) -> tuple[list[int] | None, int, list[str]]:
     for flag in SEED_FLAGS + ("--run.name_suffix",):
         if any(a == flag or a.startswith(flag + "=") for a in rest):
             raise SeedsError(f"{flag} is set by --seeds for each run; leave it out")
-    if seeds is None and jobs != 1:
-        raise SeedsError("--jobs needs --seeds")
+    if seeds is None:
+        raise SeedsError("--jobs needs --seeds (e.g. --seeds 0,1,2 --jobs 2)")
     return seeds, jobs, rest
 
 
@@ -74,7 +74,7 @@ def run_section(args: list[str]) -> dict[str, Any]:
         flag, eq, value = arg.partition("=")
         if not eq and i + 1 < len(args):
             value = args[i + 1]
-        if flag == "--config":
+        if flag in ("--config", "-c"):
             try:
                 cfg = yaml.safe_load(Path(value).read_text()) or {}
             except (OSError, yaml.YAMLError, UnicodeDecodeError):
@@ -82,7 +82,10 @@ def run_section(args: list[str]) -> dict[str, Any]:
             if isinstance(cfg, dict) and isinstance(cfg.get("run"), dict):
                 run.update(cfg["run"])
         elif flag.startswith("--run."):
-            run[flag[len("--run."):]] = yaml.safe_load(value) if value else value
+            key = flag[len("--run."):]
+            # names and folders stay strings ("007"), as LightningCLI keeps them
+            text_keys = ("name", "dir", "name_suffix", "wandb_group", "wandb_project")
+            run[key] = value if key in text_keys or not value else yaml.safe_load(value)
     return run
 
 
@@ -92,7 +95,8 @@ def fit_over_seeds(argv: list[str], seeds: list[int], jobs: int) -> int:
     name, root = str(run["name"]), Path(str(run["dir"]))
     group = [] if any(a.startswith("--run.wandb_group") for a in argv) or run.get(
         "wandb_group") else [f"--run.wandb_group={name}"]
-    threads = max(1, (os.cpu_count() or 1) // jobs)
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    threads = max(1, (cores or 1) // jobs)
     env = {**os.environ}
     if jobs > 1:
         env.update(OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
@@ -133,6 +137,7 @@ def fit_over_seeds(argv: list[str], seeds: list[int], jobs: int) -> int:
             if proc.returncode != 0:
                 failed.append(s)
     done = [s for s in seeds if s not in failed]
+    status = 0
     if done:
         from grip_lightning.experiments.compare import CompareError, read_run, seed_summary
 
@@ -141,10 +146,10 @@ def fit_over_seeds(argv: list[str], seeds: list[int], jobs: int) -> int:
             print(seed_summary(runs))
         except CompareError as e:
             print(f"grip: error: {e}", file=sys.stderr)
-            return 2
+            status = 2
     if failed:
         print(f"grip: error: seeds {','.join(map(str, failed))} failed"
               + ("" if jobs == 1 else f" (their logs: {root}/{name}_seed<S>.log)"),
               file=sys.stderr)
         return 1
-    return 0
+    return status

@@ -3,7 +3,7 @@
 ``gru_cell.c``: the GRU step's pointwise part. A training step of GRIP++ on CPU spent a
 quarter of its time in those ops (~17 tensor passes per step and net layer); one fused C
 pass each way does the same math several times faster. ``gcn_block.c``: the BatchNorm,
-dropout, shifted-copy, residual and ReLU passes of a graph-conv block (``fused_block``).
+dropout, shifted-copy, residual and ReLU passes of a graph-conv block (``tail``).
 Plain C (no torch headers) compiles in about a second with the system's C compiler, so
 there is no build step at install time.
 
@@ -173,8 +173,10 @@ def _tensor_ptr(kernel: str, arg: Arg, value: Any, ints: dict[str, int]) -> int 
                                 f"{value.device}")
     need = arg.size(ints) if arg.size is not None else 0
     if arg.strided:
-        if value.dim() and value.stride(-1) != 1:
-            raise _bad(kernel, arg, "rows must be contiguous")
+        if value.dim() and value.stride(-1) != 1 or (
+                value.dim() >= 2 and value.size(-2) > 1
+                and value.stride(-2) != value.size(-1)):
+            raise _bad(kernel, arg, "the rows of each net must be contiguous and packed")
         if need:
             span = value.untyped_storage().nbytes() // value.element_size() \
                 - value.storage_offset()
