@@ -15,7 +15,7 @@ PYTEST_ARGS ?= -n 2
 SWEEP ?= sweeps/apolloscape_grip_pp.yaml
 SCHEDULE ?= short
 
-.PHONY: help install prepare train test lint bench sweep sweep-report ablation clean
+.PHONY: help install prepare train submit test lint bench sweep sweep-report ablation clean
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sort | \
@@ -35,6 +35,13 @@ prepare: install ## ApolloScape raw -> Parquet scenes in $(OUT)/apolloscape (ski
 
 train: prepare ## fit GRIP++ with $(CONFIG), then test the best checkpoint on the held-out split
 	$(GRIP) fit --config $(CONFIG) --run.overwrite true --run.test_after_fit true $(ARGS)
+
+SUBMIT_RUN := $(RUNS)/apolloscape_grip_pp_submit
+submit: prepare ## train $(CONFIG) on all labelled splits + the test input (fixed epochs); write + check the submission
+	$(GRIP) fit --config $(CONFIG) --config configs/submit.yaml --run.dir $(RUNS) --run.overwrite true $(ARGS)
+	$(GRIP) predict --ckpt $(SUBMIT_RUN)/checkpoints/last.ckpt --data $(OUT)/apolloscape --split submit \
+		--out $(SUBMIT_RUN)/submission.txt
+	@echo "upload $(SUBMIT_RUN)/submission.txt to the ApolloScape trajectory leaderboard"
 
 sweep: prepare ## Optuna sweep $(SWEEP) (resumable; run it in several shells to parallelise)
 	$(GRIP) sweep $(SWEEP) $(ARGS)

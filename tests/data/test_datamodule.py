@@ -356,3 +356,20 @@ def test_split_points_keep_agents_first_seen_after_the_prepared_history(syntheti
     lo, hi = plain.arrays("train").offsets[scene : scene + 2]
     assert int(full.agent_id[i]) not in plain.arrays("train").agent_id[lo:hi].tolist()
     assert len(resplit.arrays("val").agent_id) == len(plain.arrays("val").agent_id)
+
+
+def test_heading_is_read_and_turns_with_the_rotation(synthetic_scenes) -> None:
+    """The contract reader loads ``heading`` (0 where invalid); a rotated batch carries the
+    world heading plus the scene's rotation at every valid step, and a re-split keeps it."""
+    arrays = load_split(synthetic_scenes, "train")
+    assert arrays.heading is not None and arrays.heading.shape == arrays.valid.shape
+    assert not arrays.heading[~arrays.valid].any()
+    idx = list(range(6))
+    plain = SceneCollator(arrays)(idx)
+    turned = SceneCollator(arrays, rotate_p=1.0)(idx, seed=4)
+    assert turned.rotation.abs().min() > 0
+    want = (plain.heading + turned.rotation[:, None, None]) * plain.valid
+    torch.testing.assert_close(turned.heading, want)
+    assert turned.hist_heading.shape == turned.hist_pos.shape[:3]
+    short = SceneCollator(arrays)(idx, history=3)
+    torch.testing.assert_close(short.heading[:, :, :3], plain.heading[:, :, :3])

@@ -743,3 +743,66 @@ def test_decoder_dropout_in_training_falls_back_to_the_plain_decoders() -> None:
     torch.manual_seed(5)
     b = plain.train()(*batch)
     torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+
+
+# ---------------------------------------------------------------- extra input channels
+
+
+def _types_and_heading(batch: tuple[Tensor, ...], seed: int = 0) -> tuple[Tensor, Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    mask = batch[3]
+    types = torch.randint(1, 6, mask.shape, generator=g) * mask
+    heading = (torch.rand(batch[1].shape, generator=g) * 6.3 - 3.15) * batch[1]
+    return types, heading
+
+
+def test_agent_types_one_hot_changes_predictions_only_through_the_type() -> None:
+    batch = collate([make_scene(6, 1, holes=True), make_scene(1, 2)], 8)
+    types, _ = _types_and_heading(batch)
+    on = GripPP(**SMALL, agent_types=5).eval()
+    off = GripPP(**SMALL).eval()
+    assert on.extra_inputs == ("agent_type",) and off.extra_inputs == ()
+    assert on.lift.in_features == 8 and off.lift.in_features == 3
+    with torch.no_grad():
+        a = on(*batch, agent_type=types)
+        b = on(*batch, agent_type=types.roll(1, dims=1) * batch[3])
+        torch.testing.assert_close(off(*batch, agent_type=types), off(*batch))  # ignored
+    assert not torch.allclose(a, b)
+    with pytest.raises(ValueError, match="agent_type"):
+        on(*batch)
+    with pytest.raises(ValueError, match="agent_types"):
+        GripPP(agent_types=-1)
+
+
+def test_heading_input_is_cos_sin_so_a_full_turn_changes_nothing() -> None:
+    batch = collate([make_scene(5, 3, holes=True), make_scene(3, 4)], 6)
+    _, heading = _types_and_heading(batch)
+    model = GripPP(**SMALL, heading_input=True).eval()
+    assert model.extra_inputs == ("hist_heading",) and model.lift.in_features == 5
+    with torch.no_grad():
+        a = model(*batch, hist_heading=heading)
+        turned = model(*batch, hist_heading=heading + 2 * torch.pi)
+        other = model(*batch, hist_heading=heading + 1.0)
+    torch.testing.assert_close(a, turned, rtol=1e-4, atol=1e-4)
+    assert not torch.allclose(a, other)
+    with pytest.raises(ValueError, match="hist_heading"):
+        model(*batch)
+
+
+@pytest.mark.parametrize("kwargs", [{"agent_types": 5}, {"heading_input": True,
+                                    "agent_types": 3, "input_batchnorm": True}])
+def test_backends_agree_with_extra_inputs(kwargs: dict) -> None:
+    auto, plain = _backend_pair(**kwargs)
+    batch = collate([make_scene(7, 1, holes=True), make_scene(1, 2), make_scene(4, 3)], 9)
+    types, heading = _types_and_heading(batch, 5)
+    extra = {"agent_type": types}
+    if kwargs.get("heading_input"):
+        extra["hist_heading"] = heading
+    auto.train()
+    with torch.no_grad():
+        for _ in range(3):
+            auto(*batch, **extra)
+    plain.load_state_dict(auto.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(auto.eval()(*batch, **extra), plain.eval()(*batch, **extra),
+                                   rtol=1e-4, atol=1e-4)

@@ -32,6 +32,8 @@ class SceneBatch:
     scene_id:   (B,) int64
     history:    number of observed steps (the rest of T is future)
     graph:      the settings ``adjacency`` was built with (re-splits rebuild it the same way)
+    heading:    (B, N, T) float32 radians in the scene frame (rotation added), 0 where
+                invalid; None when the data has no heading
     """
 
     pos: Tensor
@@ -46,6 +48,7 @@ class SceneBatch:
     scene_id: Tensor
     history: int
     graph: GraphConfig | None = None
+    heading: Tensor | None = None
 
     @property
     def future(self) -> int:
@@ -58,6 +61,23 @@ class SceneBatch:
     @property
     def hist_valid(self) -> Tensor:
         return self.valid[:, :, : self.history]
+
+    @property
+    def hist_heading(self) -> Tensor | None:
+        return None if self.heading is None else self.heading[:, :, : self.history]
+
+    def net_inputs(self, names: tuple[str, ...] | list[str]) -> dict[str, Tensor]:
+        """The extra inputs a net declares (its ``extra_inputs``), by batch attribute name."""
+        out = {}
+        for name in names:
+            value = getattr(self, name, None)
+            if value is None:
+                raise ValueError(
+                    f"the model reads {name!r} but this data has none "
+                    "(a heading input needs a `heading` column in the prepared data)"
+                )
+            out[name] = value
+        return out
 
     @property
     def fut_pos(self) -> Tensor:

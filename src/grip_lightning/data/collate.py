@@ -60,12 +60,15 @@ class SceneCollator:
         valid = torch.from_numpy(a.valid[src] & mask[:, :, None])
         pos = torch.from_numpy(a.pos[src]).double()
         scored = torch.from_numpy(a.scored[src] & mask)
+        heading = None if a.heading is None else torch.from_numpy(a.heading[src]) * valid
         if h != a.history:  # a re-split window: h observed steps + the same future length
             end = h + steps - a.history
             pad = max(end - steps, 0)
             valid = torch.nn.functional.pad(valid[:, :, :end], (0, pad))
             pos = torch.nn.functional.pad(pos[:, :, :end], (0, 0, 0, pad))
             scored = valid[:, :, h - 1].clone()
+            if heading is not None:
+                heading = torch.nn.functional.pad(heading[:, :, :end], (0, pad))
         last = valid[:, :, h - 1]
         # origin: mean of agents seen at the last observed step (else of all valid points)
         w_last = last.double()
@@ -92,6 +95,8 @@ class SceneCollator:
             s = torch.sin(rotation.double())[:, None, None]
             x, y = rel[..., 0], rel[..., 1]
             rel = torch.stack([c * x - s * y, s * x + c * y], dim=-1)
+            if heading is not None:  # a heading turns with the scene
+                heading = (heading + rotation[:, None, None]) * valid
         rel = rel.float()
         mask_t = torch.from_numpy(mask)
         adjacency = self.graph.adjacency(rel[:, :, h - 1], last, real=mask_t)
@@ -108,4 +113,5 @@ class SceneCollator:
             scene_id=torch.from_numpy(a.scene_id[idx]),
             history=h,
             graph=self.graph,
+            heading=heading,
         )

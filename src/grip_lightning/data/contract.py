@@ -38,6 +38,7 @@ class SceneArrays:
     history: int
     dt_seconds: float
     center: np.ndarray | None = None  # (A,) bool: the scene's centre agent (NGSIM), if known
+    heading: np.ndarray | None = None  # (A, T) float32 world radians, 0 where invalid; if given
 
     @property
     def num_scenes(self) -> int:
@@ -70,6 +71,7 @@ class SceneArrays:
             scene_id=self.scene_id, start_frame=self.start_frame, source=self.source,
             history=self.history, dt_seconds=self.dt_seconds,
             center=None if self.center is None else self.center[keep],
+            heading=None if self.heading is None else self.heading[keep],
         )
 
 
@@ -115,6 +117,17 @@ def load_split(folder: str | Path, split: str) -> SceneArrays:
     pos[~valid] = 0.0
     if not np.isfinite(pos).all():
         raise ContractError(f"{path}: non-finite positions at valid steps")
+    heading = None
+    if "heading" in table.column_names:  # NaN where absent (NGSIM has none at all)
+        heading = _fixed_list(table, "heading", np.float32).copy()
+        known = np.isfinite(heading) & valid
+        if not known.any():
+            heading = None
+        elif not known[valid].all():
+            raise ContractError(f"{path}: heading is NaN at some valid steps and not others; "
+                                "give it at every valid step or at none")
+        else:
+            heading[~valid] = 0.0
     scene = table.column("scene_id").to_numpy()
     if len(scene) and (np.diff(scene) < 0).any():
         raise ContractError(f"{path}: rows not sorted by scene_id")
@@ -136,6 +149,7 @@ def load_split(folder: str | Path, split: str) -> SceneArrays:
         dt_seconds=float(manifest["dt_seconds"]),
         center=(table.column("center").to_numpy(zero_copy_only=False).astype(bool)
                 if "center" in table.column_names else None),
+        heading=heading,
     )
 
 
@@ -146,6 +160,7 @@ def concat_arrays(parts: list[SceneArrays]) -> SceneArrays:
         raise ContractError("cannot stack splits with different history/future lengths")
     sizes = np.concatenate([p.sizes for p in parts])
     centers = [p.center for p in parts]
+    headings = [p.heading for p in parts]
     return SceneArrays(
         pos=np.concatenate([p.pos for p in parts]),
         valid=np.concatenate([p.valid for p in parts]),
@@ -159,6 +174,7 @@ def concat_arrays(parts: list[SceneArrays]) -> SceneArrays:
         history=first.history,
         dt_seconds=first.dt_seconds,
         center=None if any(c is None for c in centers) else np.concatenate(centers),
+        heading=None if any(h is None for h in headings) else np.concatenate(headings),
     )
 
 
@@ -178,9 +194,13 @@ def observed_as_windows(arrays: SceneArrays, history: int) -> SceneArrays:
     valid = np.zeros_like(arrays.valid)
     pos[:, shift : shift + h] = arrays.pos[:, :h]
     valid[:, shift : shift + h] = arrays.valid[:, :h]
+    heading = None
+    if arrays.heading is not None:
+        heading = np.zeros_like(arrays.heading)
+        heading[:, shift : shift + h] = arrays.heading[:, :h]
     return SceneArrays(
         pos=pos, valid=valid, agent_type=arrays.agent_type, agent_id=arrays.agent_id,
         scored=valid[:, h - 1].copy(), offsets=arrays.offsets, scene_id=arrays.scene_id,
         start_frame=arrays.start_frame - shift, source=arrays.source, history=h,
-        dt_seconds=arrays.dt_seconds, center=arrays.center,
+        dt_seconds=arrays.dt_seconds, center=arrays.center, heading=heading,
     )

@@ -145,13 +145,16 @@ class ScenesDataModule(L.LightningDataModule):
         transductive: also train on the observed frames of ``transductive_split`` (the
             official test input; its future is unknown): each of its scenes is re-split into
             ``transductive_history`` steps of history and the rest of its observed steps as
-            future (see ``observed_as_windows``). The paper's "data augmentation" includes
+            future (see ``observed_as_windows``); a list (the authors: 1..5) adds one copy
+            per history length. The paper's "data augmentation" includes
             this; off by default, as it trains on the test input.
         split_points: the authors' schedule: every training batch also at each split point
             of its window (history ``split_min_history`` .. T-1, the rest as future, the
             graph rebuilt at the new last observed step), each its own optimiser step.
             Multiplies the steps per epoch by the number of split points.
         split_min_history: the shortest history of ``split_points`` (the authors': 1).
+        train_split (and the others): a split name, or several joined by ``+``
+            (``train+val+test``: every labelled recording, for a final submission model).
         score_on: ``scored`` (every agent present at the last observed step) or ``center``
             (only each scene's centre vehicle, NGSIM): which agents the val/test metrics
             count. Training always uses every scored agent.
@@ -178,7 +181,7 @@ class ScenesDataModule(L.LightningDataModule):
         predict_split: str = "test",
         transductive: bool = False,
         transductive_split: str = "submit",
-        transductive_history: int = 3,
+        transductive_history: int | list[int] = 3,
         score_on: Literal["scored", "center"] = "scored",
         split_points: bool = False,
         split_min_history: int = 1,
@@ -214,12 +217,16 @@ class ScenesDataModule(L.LightningDataModule):
         """The split's arrays, loaded once."""
         if split not in self._arrays:
             hp = self.hparams
-            a = load_split(self.data_dir, split)
+            names = split.split("+")
+            a = load_split(self.data_dir, names[0]) if len(names) == 1 else \
+                concat_arrays([load_split(self.data_dir, n) for n in names])
             if hp.transductive and split == hp.train_split:
-                extra = observed_as_windows(
-                    load_split(self.data_dir, hp.transductive_split), hp.transductive_history
-                )
-                a = concat_arrays([a, extra])
+                observed = load_split(self.data_dir, hp.transductive_split)
+                hs = hp.transductive_history
+                hs = [hs] if isinstance(hs, int) else list(hs)
+                if not hs:
+                    raise ValueError("transductive_history: give at least one history length")
+                a = concat_arrays([a, *(observed_as_windows(observed, h) for h in hs)])
             # history_only is against the prepared history; split points re-split the train
             # windows later, where an agent first seen after it is observed (the collator
             # scores each view at its own last observed step)

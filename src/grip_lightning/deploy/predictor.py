@@ -106,7 +106,9 @@ class Predictor:
     def predict_batch(self, batch: SceneBatch) -> Tensor:
         """(B, N, future, 2) positions in the batch's scene frame."""
         with torch.inference_mode():  # cheaper dispatch than no_grad
-            out = self.net(batch.hist_pos, batch.hist_valid, batch.adjacency, batch.agent_mask)
+            extra = batch.net_inputs(getattr(self.net, "extra_inputs", ()))
+            out = self.net(batch.hist_pos, batch.hist_valid, batch.adjacency, batch.agent_mask,
+                           **extra)
         return out.clone()  # a normal tensor: callers may use it with autograd code
 
     def iter_split(self, arrays: SceneArrays, batch_size: int = 128) -> Iterator[SplitPrediction]:
@@ -165,11 +167,16 @@ class Predictor:
 
 
 def best_checkpoint(run_dir: Path) -> Path:
-    """The ``best-*.ckpt`` of a run folder (the newest, should there be several)."""
+    """The ``best-*.ckpt`` of a run folder (the newest, should there be several); a run
+    trained without validation (``make submit``) has only ``last.ckpt``, its final model."""
     found = sorted((run_dir / "checkpoints").glob("best-*.ckpt"), key=lambda p: p.stat().st_mtime)
-    if not found:
-        raise FileNotFoundError(f"{run_dir}: no checkpoints/best-*.ckpt (not a trained run?)")
-    return found[-1]
+    if found:
+        return found[-1]
+    last = run_dir / "checkpoints" / "last.ckpt"
+    if last.is_file():
+        return last
+    raise FileNotFoundError(f"{run_dir}: no checkpoints/best-*.ckpt or last.ckpt (not a trained "
+                            "run?)")
 
 
 def scene_arrays(history: Any, steps: int, history_len: int, dt_seconds: float = 0.5,
@@ -177,7 +184,8 @@ def scene_arrays(history: Any, steps: int, history_len: int, dt_seconds: float =
     """One scene's observed rows -> SceneArrays (future steps empty).
 
     ``history``: a Polars/pandas frame or a dict of arrays with columns ``agent_id``,
-    ``frame``, ``x``, ``y`` and optionally ``agent_type`` (default 1). The last
+    ``frame``, ``x``, ``y`` and optionally ``agent_type`` (default 1) and ``heading``
+    (radians, for models with a heading input). The last
     ``history_len`` frames (by frame id, ``frame_step`` apart) are used; agents seen at the
     last frame come first (they are the ones predicted), then by id.
     """
@@ -194,11 +202,15 @@ def scene_arrays(history: Any, steps: int, history_len: int, dt_seconds: float =
         raise ValueError("history has no rows")
     if "agent_type" not in df.columns:
         df = df.with_columns(pl.lit(1).alias("agent_type"))
+    has_heading = "heading" in df.columns
     df = df.select(pl.col("agent_id").cast(pl.Int64), pl.col("frame").cast(pl.Int64),
                    pl.col("agent_type").cast(pl.Int64), pl.col("x").cast(pl.Float64),
-                   pl.col("y").cast(pl.Float64))
+                   pl.col("y").cast(pl.Float64),
+                   *([pl.col("heading").cast(pl.Float64)] if has_heading else []))
     if not np.isfinite(df.select("x", "y").to_numpy()).all():
         raise ValueError("history has NaN or infinite positions")
+    if has_heading and not np.isfinite(df["heading"].to_numpy()).all():
+        raise ValueError("history has NaN or infinite headings")
     if df.select(pl.struct("agent_id", "frame").is_duplicated().any()).item():
         raise ValueError("history lists an agent twice in one frame")
     last = int(df["frame"].max())
@@ -213,13 +225,17 @@ def scene_arrays(history: Any, steps: int, history_len: int, dt_seconds: float =
     valid = np.zeros((len(ids), steps), dtype=bool)
     pos[rows, t] = df.select("x", "y").to_numpy().astype(np.float32)
     valid[rows, t] = True
+    heading = None
+    if has_heading:
+        heading = np.zeros((len(ids), steps), dtype=np.float32)
+        heading[rows, t] = df["heading"].to_numpy().astype(np.float32)
     types = dict(zip(df["agent_id"].to_list(), df["agent_type"].to_list(), strict=True))
     return SceneArrays(
         pos=pos, valid=valid, agent_type=np.array([types[a] for a in ids], dtype=np.int64),
         agent_id=np.array(ids, dtype=np.int64), scored=valid[:, history_len - 1].copy(),
         offsets=np.array([0, len(ids)], dtype=np.int64), scene_id=np.zeros(1, np.int64),
         start_frame=np.array([first], np.int64), source=["online"], history=history_len,
-        dt_seconds=dt_seconds,
+        dt_seconds=dt_seconds, heading=heading,
     )
 
 

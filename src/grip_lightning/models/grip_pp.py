@@ -76,6 +76,32 @@ def build_features(
     return torch.cat([motion, mask], dim=-1)
 
 
+def context_features(
+    hist_valid: Tensor,
+    agent_type: Tensor | None = None,
+    agent_types: int = 0,
+    hist_heading: Tensor | None = None,
+) -> Tensor | None:
+    """Extra input channels (B, N, Th, C) beyond the paper's three, or None.
+
+    ``hist_heading`` (radians, scene frame): (cos, sin), 0 where unobserved, so the angle's
+    wrap-around is no jump. ``agent_type`` with ``agent_types`` > 0: a one-hot of types
+    1..agent_types on every observed step (other ids: all zeros), so one net can tell a
+    parked car from a standing pedestrian, which velocity alone cannot.
+    """
+    parts = []
+    mask = hist_valid.float().unsqueeze(-1)
+    if hist_heading is not None:
+        parts.append(torch.stack([hist_heading.cos(), hist_heading.sin()], -1).float() * mask)
+    if agent_types > 0:
+        if agent_type is None:
+            raise ValueError("agent_types > 0 needs the agent_type input")
+        ids = torch.arange(1, agent_types + 1, device=agent_type.device)
+        onehot = (agent_type.unsqueeze(-1) == ids).float()  # (B, N, types)
+        parts.append(onehot.unsqueeze(2) * mask)
+    return torch.cat(parts, dim=-1) if parts else None
+
+
 def last_observed_position(hist_pos: Tensor, hist_valid: Tensor) -> Tensor:
     """Position (B, N, 2) at each agent's latest valid history step (0 if never observed).
 
@@ -268,7 +294,9 @@ class GripPP(nn.Module):
     off by default: ``relu_after_graph`` (a ReLU inside each block), ``dropout_at``
     (``blocks``: after each graph op, the paper; ``decoder``: on the decoder output before
     its head, the authors'), ``input_batchnorm`` (a BatchNorm over the input channels) and
-    ``graph_init`` (``G_train`` starting at ``zeros``, or ``ones`` as theirs). ``backend``:
+    ``graph_init`` (``G_train`` starting at ``zeros``, or ``ones`` as theirs), and
+    ``heading_input`` (their heading channel, here as cos/sin turned with the scene). Beyond
+    both: ``agent_types`` > 0 feeds a one-hot of the agent type. ``backend``:
     ``auto`` runs the modules through ``grip_lightning.models.fast`` (same function,
     faster), ``torch`` runs this file's plain code; it changes no parameter.
     """
@@ -297,6 +325,8 @@ class GripPP(nn.Module):
         dropout_at: DropoutAt = "blocks",
         input_batchnorm: bool = False,
         graph_init: GraphInit = "zeros",
+        heading_input: bool = False,
+        agent_types: int = 0,
         backend: Backend = "auto",
     ) -> None:
         # constructor arguments as plain data: checkpoints rebuild the net from them
@@ -313,6 +343,8 @@ class GripPP(nn.Module):
             raise ValueError(f"dropout_at must be 'blocks' or 'decoder', got {dropout_at!r}")
         if min(history, future, num_seq2seq, r, rnn_layers) < 1 or num_blocks < 0 or hops < 0:
             raise ValueError("history, future, num_seq2seq, r, rnn_layers must be >= 1")
+        if agent_types < 0:
+            raise ValueError(f"agent_types must be >= 0, got {agent_types}")
         if not math.isfinite(position_scale) or position_scale <= 0:
             raise ValueError(f"position_scale must be > 0, got {position_scale}")
         self.backend = backend
@@ -323,8 +355,15 @@ class GripPP(nn.Module):
         self.trainable_graph = trainable_graph
         self.max_agents = max_agents
         self.k = hops + 1
-        self.input_bn: nn.Module = ChannelBatchNorm(3) if input_batchnorm else nn.Identity()
-        self.lift = nn.Linear(3, hidden_channels)  # the paper's Conv2D (1x1), channels-last
+        self.agent_types = agent_types
+        self.heading_input = heading_input
+        # the batch fields forward() reads beyond the shared four (callers pass them by name)
+        self.extra_inputs: tuple[str, ...] = (("hist_heading",) if heading_input else ()) + (
+            ("agent_type",) if agent_types else ())
+        self.in_channels = 3 + 2 * heading_input + agent_types
+        self.input_bn: nn.Module = (ChannelBatchNorm(self.in_channels) if input_batchnorm
+                                    else nn.Identity())
+        self.lift = nn.Linear(self.in_channels, hidden_channels)  # the paper's 1x1 Conv2D
         block_p, decoder_p = (dropout, 0.0) if dropout_at == "blocks" else (0.0, dropout)
         self.blocks = nn.ModuleList(
             GraphConvBlock(
@@ -352,7 +391,8 @@ class GripPP(nn.Module):
 
     def forward(
         self, hist_pos: Tensor, hist_valid: Tensor, adjacency: Tensor, agent_mask: Tensor,
-        need: Tensor | None = None,
+        need: Tensor | None = None, hist_heading: Tensor | None = None,
+        agent_type: Tensor | None = None,
     ) -> Tensor:
         """Predict future positions.
 
@@ -367,7 +407,8 @@ class GripPP(nn.Module):
         (they are held where last seen) and stops them early for agents needing fewer
         steps (their later steps are filler, not a forecast). Decoder rows are
         independent, so every used prediction and every gradient is the same as without
-        it; the torch backend ignores it.
+        it; the torch backend ignores it. ``hist_heading`` (B, N, Th) and ``agent_type``
+        (B, N): read when ``heading_input`` / ``agent_types`` ask for them.
         """
         b, n, th, _ = hist_pos.shape
         if self.trainable_graph and n > self.max_agents:
@@ -378,11 +419,17 @@ class GripPP(nn.Module):
         if adjacency.shape[1] != self.k:
             raise ValueError(f"adjacency has K={adjacency.shape[1]}, model expects {self.k}")
         feats = build_features(hist_pos, hist_valid, self.input, self.position_scale)
+        if self.heading_input and hist_heading is None:
+            raise ValueError("heading_input is on: forward needs hist_heading")
+        extra = context_features(hist_valid, agent_type, self.agent_types,
+                                 hist_heading if self.heading_input else None)
+        if extra is not None:
+            feats = torch.cat([feats, extra.to(feats.dtype)], dim=-1)
         idx = agent_mask.reshape(-1).nonzero().squeeze(1)  # (M,) flat indices of real slots
         m = idx.shape[0]
         if not torch.jit.is_tracing():  # also tells torch.export the data-dependent M is > 0
             torch._check(m > 0, lambda: "GripPP needs at least one real agent in the batch")
-        x = feats.reshape(b * n, th, 3).index_select(0, idx)  # (M, Th, 3)
+        x = feats.reshape(b * n, th, self.in_channels).index_select(0, idx)  # (M, Th, C_in)
         anchor = last_observed_position(hist_pos, hist_valid).reshape(b * n, 2)
         anchor = anchor.index_select(0, idx)  # (M, 2) metres
         # decoder start: last observed velocity (0 if either end missing) / norm. position

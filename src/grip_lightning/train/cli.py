@@ -179,14 +179,19 @@ class GripCLI(LightningCLI):
                     group=opts.wandb_group, save_dir=str(run_dir), resume="allow",
                 )
             )
-        callbacks = [
-            ModelCheckpoint(
+        trainer_cfg = self._get(self.config_init, "trainer", default={}) or {}
+        if trainer_cfg.get("limit_val_batches") in (0, 0.0):
+            # no validation (a final model trained on every labelled split): nothing to
+            # select on, so only last.ckpt, never a "best" that was not chosen
+            checkpoint = ModelCheckpoint(dirpath=run_dir / "checkpoints", save_top_k=0,
+                                         save_last=True)
+        else:
+            checkpoint = ModelCheckpoint(
                 dirpath=run_dir / "checkpoints", filename="best-epoch{epoch:03d}",
                 monitor="val/wsade", mode="min", save_last=True, auto_insert_metric_name=False,
-            ),
-            RunInfo(run_dir),
-        ]
-        configured = self._get(self.config_init, "trainer", default={}).get("callbacks") or []
+            )
+        callbacks = [checkpoint, RunInfo(run_dir)]
+        configured = trainer_cfg.get("callbacks") or []
         if not isinstance(configured, list):
             configured = [configured]
         kwargs.setdefault("callbacks", [*configured, *callbacks, *self.extra_callbacks])

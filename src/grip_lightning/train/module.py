@@ -190,9 +190,10 @@ class GripModule(L.LightningModule):
         """Predictions (B, N, Tf, 2); ``need`` (B, N): the future steps each agent must have
         predicted (see ``GripPP.forward``); None, or a net without that argument: all."""
         args = (batch.hist_pos, batch.hist_valid, batch.adjacency, batch.agent_mask)
+        extra = batch.net_inputs(getattr(self.net, "extra_inputs", ()))
         if need is None or not self._net_takes_need():
-            return self.net(*args)
-        return self.net(*args, need=need)
+            return self.net(*args, **extra)
+        return self.net(*args, need=need, **extra)
 
     def _net_takes_need(self) -> bool:
         """Whether the net's forward has a ``need`` argument (any net with the 4-argument
@@ -261,8 +262,10 @@ class GripModule(L.LightningModule):
             valid = torch.nn.functional.pad(batch.valid[:, :, :end], (0, pad))
             present = valid[:, :, h - 1] & batch.agent_mask
             adjacency = graph.adjacency(pos[:, :, h - 1], present, real=batch.agent_mask)
+            heading = None if batch.heading is None else \
+                torch.nn.functional.pad(batch.heading[:, :, :end], (0, pad))
             views.append(replace(batch, pos=pos, valid=valid, scored=present,
-                                 adjacency=adjacency, history=h))
+                                 adjacency=adjacency, history=h, heading=heading))
         return views
 
     def training_step(self, batch: SceneBatch, batch_idx: int) -> Tensor | None:
