@@ -49,8 +49,8 @@ sweep: prepare ## Optuna sweep $(SWEEP) (resumable; run it in several shells to 
 sweep-report: install ## best trial, importances and plots of $(SWEEP)'s study
 	$(GRIP) sweep $(SWEEP) --report --out $(RUNS)/sweep_report $(ARGS)
 
-ablation: prepare ## the paper's ablation B1..B13, SCHEDULE=short (< 45 min) or full
-	$(GRIP) ablation --schedule $(SCHEDULE) $(ARGS)
+ablation: prepare ## the paper's ablation B1..B13 over seeds 0,1,2, SCHEDULE=short (7 epochs) or full
+	$(GRIP) ablation --schedule $(SCHEDULE) --seeds 0,1,2 --jobs 2 $(ARGS)
 
 test: install ## run the test suite
 	$(PY) -m pytest $(PYTEST_ARGS)

@@ -266,13 +266,14 @@ def test_transductive_adds_the_test_inputs_observed_frames(prepared_apollo):
         observed_as_windows(submit, history=6)
 
 
-def _fake_run(runs: Path, row: ab.Row, schedule: str, epochs: int, wsade: float) -> None:
-    run = runs / ab.run_name(row, schedule)
+def _fake_run(runs: Path, row: ab.Row, schedule: str, epochs: int, wsade: float,
+              seed: int = 0) -> None:
+    run = runs / ab.run_name(row, schedule, seed)
     run.mkdir(parents=True)
     (run / "metrics.csv").write_text(
         "epoch,step,test/wsade,test/wsfde,val/wsade\n0,10,,,2.0\n0,10,"
         f"{wsade},{2 * wsade},\n")
-    fp = ab._fingerprint(row, epochs, [])
+    fp = ab._fingerprint(row, epochs, [], seed)
     (run / "ablation.json").write_text(json.dumps({"fingerprint": fp, "seconds": 12.0}))
 
 
@@ -281,7 +282,7 @@ def test_finished_rows_are_reused_and_table_written(tmp_path, monkeypatch):
     for i, r in enumerate(rows):
         _fake_run(tmp_path / "runs", r, "short", 7, 3.0 - 0.1 * i)
     monkeypatch.setattr(ab.subprocess, "run", lambda *a, **k: pytest.fail("trained again"))
-    md = ab.run(CONFIGS, "short", runs_dir=tmp_path / "runs", out=tmp_path / "out")
+    md = ab.run(CONFIGS, "short", runs_dir=tmp_path / "runs", out=tmp_path / "out", seeds=[0])
     text = md.read_text()
     assert "| B01 |" in text and "| 7.2352 | 3.0000 | 6.0000 | - | - | 12 |" in text
     assert "| B02 |" in text and "-0.1000 | -0.2381 |" in text
@@ -289,7 +290,29 @@ def test_finished_rows_are_reused_and_table_written(tmp_path, monkeypatch):
     # a changed schedule is not reused
     with pytest.raises(pytest.fail.Exception, match="trained again"):
         ab.run(CONFIGS, "short", rows=["b01"], runs_dir=tmp_path / "runs",
-               out=tmp_path / "out", epochs=3)
+               out=tmp_path / "out", epochs=3, seeds=[0])
+    with pytest.raises(pytest.fail.Exception, match="trained again"):  # nor another seed
+        ab.run(CONFIGS, "short", rows=["b01"], runs_dir=tmp_path / "runs",
+               out=tmp_path / "out", seeds=[1])
+
+
+def test_rows_over_seeds_show_mean_std_and_mark_steps_inside_the_noise(tmp_path, monkeypatch):
+    rows = {r.key: r for r in ab.discover(CONFIGS)}
+    # B04 -> B05: -0.5, far outside the seed spread; B05 -> B06: -0.01, inside it
+    for key, values in (("b04", [3.0, 3.1, 2.9]), ("b05", [2.5, 2.6, 2.4]),
+                        ("b06", [2.49, 2.59, 2.39])):
+        for seed, v in enumerate(values):
+            _fake_run(tmp_path / "runs", rows[key], "short", 7, v, seed)
+    monkeypatch.setattr(ab.subprocess, "run", lambda *a, **k: pytest.fail("trained again"))
+    md = ab.run(CONFIGS, "short", rows=["b04", "b05", "b06"], runs_dir=tmp_path / "runs",
+                out=tmp_path / "out", seeds=[0, 1, 2], jobs=2)
+    text = md.read_text()
+    assert "mean ± std over seeds 0, 1, 2" in text
+    b05 = next(line for line in text.splitlines() if line.startswith("| B05 |"))
+    b06 = next(line for line in text.splitlines() if line.startswith("| B06 |"))
+    assert "| 2.5000 ± 0.1000 |" in b05 and "| -0.5000 |" in b05
+    assert "| -0.0100 (noise) |" in b06
+    assert ab.step_in_noise(ab.Stat(1.0, 0.0, 1), ab.Stat(2.0, 0.0, 1)) is None
 
 
 def test_fit_gets_base_and_overlay(tmp_path, monkeypatch):
@@ -301,11 +324,13 @@ def test_fit_gets_base_and_overlay(tmp_path, monkeypatch):
 
     monkeypatch.setattr(ab.subprocess, "run", fake)
     with pytest.raises(ab.AblationError, match="training failed .*boom"):
-        ab.run(CONFIGS, "short", rows=["b05"], runs_dir=tmp_path / "runs", out=tmp_path / "o")
+        ab.run(CONFIGS, "short", rows=["b05"], runs_dir=tmp_path / "runs", out=tmp_path / "o",
+               seeds=[3])
     (cmd,) = calls
     i = cmd.index("--config")
     assert cmd[i:i + 4] == ["--config", str(BASE), "--config", str(CONFIGS / "b05_3_blocks.yaml")]
-    assert cmd[cmd.index("--run.name") + 1] == "ablation_short_b05_3_blocks"
+    assert cmd[cmd.index("--run.name") + 1] == "ablation_short_b05_3_blocks_seed3"
+    assert cmd[cmd.index("--seed_everything") + 1] == cmd[cmd.index("--data.seed") + 1] == "3"
 
 
 def test_fingerprint_follows_the_composed_config(tmp_path):
@@ -327,6 +352,8 @@ def test_unknown_rows_and_schedule():
         ab.run(CONFIGS, rows=["b99"])
     with pytest.raises(ab.AblationError, match="schedule must be"):
         ab.run(CONFIGS, schedule="medium")
+    with pytest.raises(ab.AblationError, match="distinct"):
+        ab.run(CONFIGS, seeds=[1, 1])
     with pytest.raises(ab.AblationError, match="no b\\*.yaml"):
         ab.discover(ROOT / "tests")
     with pytest.raises(ab.AblationError, match="base config not found"):

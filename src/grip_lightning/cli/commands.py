@@ -158,8 +158,14 @@ def ablation(args: argparse.Namespace) -> int:
     extra = [a for a in (args.fit_args or []) if a != "--"]
     rows = [r.strip().lower() for r in args.rows.split(",")] if args.rows else None
     try:
+        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    except ValueError:
+        print(f"grip: error: --seeds {args.seeds!r}: expected integers, e.g. 0,1,2",
+              file=sys.stderr)
+        return 2
+    try:
         ab.run(args.configs, args.schedule, rows, args.runs, args.out, args.epochs, extra,
-               args.force, base=args.base)
+               args.force, base=args.base, seeds=seeds, jobs=args.jobs)
     except ab.AblationError as e:
         print(f"grip: error: {e}", file=sys.stderr)
         return 2

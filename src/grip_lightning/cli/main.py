@@ -320,6 +320,9 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     ab.add_argument("--out", default="ablation", help="folder for ablation.md / ablation.png")
     ab.add_argument("--epochs", type=int, help="override the schedule's epochs per row")
     ab.add_argument("--force", action="store_true", help="retrain rows that are already done")
+    ab.add_argument("--seeds", default="0,1,2", help="seeds per row (mean ± std in the table)")
+    ab.add_argument("--jobs", type=int, default=1, help="trainings side by side (each on "
+                    "cores // jobs threads)")
     ab.add_argument("fit_args", nargs=argparse.REMAINDER,
                     help="after --: extra grip fit options for every row")
     ab.set_defaults(func=commands.ablation)

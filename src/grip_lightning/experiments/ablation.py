@@ -3,10 +3,12 @@
 Each row is a small overlay ``configs/ablation/bNN_*.yaml`` on the base config
 ``configs/apolloscape_grip_pp.yaml`` (GRIP++ = B13): the overlay lists every key in which the
 row differs from the base (not from the previous row), so ``grip fit --config BASE --config
-ROW`` alone is the row. Each row is an ordinary run of that composition (``grip fit``, then a
-test of its best checkpoint), all with the same seed, split and schedule. Finished rows are
-reused when the command is run again (same composed config, same epochs), so an interrupted
-ablation continues where it stopped. The table and chart are rewritten after every row.
+ROW`` alone is the row. Each row is trained once per seed (``--seeds``, default 0, 1, 2),
+each an ordinary run of that composition (``grip fit``, then a test of its best checkpoint),
+all with the same split and schedule; the table gives mean ± std over the seeds and marks a
+step whose change is inside the noise. Finished runs are reused when the command is run
+again (same composed config, epochs and seed), so an interrupted ablation continues where it
+stopped. The table and chart are rewritten after every run.
 """
 
 from __future__ import annotations
@@ -14,9 +16,12 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+import os
+import statistics
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -122,15 +127,15 @@ def discover(config_dir: str | Path, base: str | Path | None = None) -> list[Row
     return rows
 
 
-def _fingerprint(row: Row, epochs: int, extra: list[str]) -> str:
+def _fingerprint(row: Row, epochs: int, extra: list[str], seed: int = 0) -> str:
     # the composed config, not the file bytes: a changed base retrains, a comment does not
     h = hashlib.sha256(json.dumps(row.composed(), sort_keys=True, default=str).encode())
-    h.update(json.dumps([epochs, extra]).encode())
+    h.update(json.dumps([epochs, extra, seed]).encode())
     return h.hexdigest()
 
 
-def run_name(row: Row, schedule: str) -> str:
-    return f"ablation_{schedule}_{row.config.stem}"
+def run_name(row: Row, schedule: str, seed: int = 0) -> str:
+    return f"ablation_{schedule}_{row.config.stem}_seed{seed}"
 
 
 def _done(run_dir: Path, fingerprint: str) -> bool:
@@ -144,11 +149,13 @@ def _done(run_dir: Path, fingerprint: str) -> bool:
 
 
 def train_row(row: Row, schedule: str, epochs: int, runs_dir: Path, extra: list[str],
-              force: bool = False) -> tuple[dict[str, float], float, bool]:
-    """Fit + test one row (or reuse a finished run); returns (test metrics, seconds, reused)."""
-    name = run_name(row, schedule)
+              force: bool = False, seed: int = 0,
+              threads: int | None = None) -> tuple[dict[str, float], float, bool]:
+    """Fit + test one row at one seed (or reuse a finished run); returns (test metrics,
+    seconds, reused). ``threads``: compute threads of the training process."""
+    name = run_name(row, schedule, seed)
     run_dir = runs_dir / name
-    fp = _fingerprint(row, epochs, extra)
+    fp = _fingerprint(row, epochs, extra, seed)
     if not force and _done(run_dir, fp):
         info = json.loads((run_dir / "ablation.json").read_text())
         return read_run(run_dir).test, float(info.get("seconds", 0.0)), True
@@ -156,19 +163,52 @@ def train_row(row: Row, schedule: str, epochs: int, runs_dir: Path, extra: list[
            "--trainer.max_epochs", str(epochs), "--run.name", name, "--run.dir", str(runs_dir),
            "--run.overwrite", "true", "--run.test_after_fit", "true",
            "--trainer.enable_progress_bar", "false", "--trainer.enable_model_summary", "false",
+           "--seed_everything", str(seed), "--model.seed", str(seed), "--data.seed", str(seed),
            *extra]
+    env = None
+    if threads is not None:
+        env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     seconds = time.perf_counter() - t0
     if proc.returncode != 0:
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["(no output)"]
-        raise AblationError(f"{row.config}: training failed (exit {proc.returncode}): {tail[0]}")
+        raise AblationError(f"{row.config} (seed {seed}): training failed "
+                            f"(exit {proc.returncode}): {tail[0]}")
     test = read_run(run_dir).test
     if "test/wsade" not in test:
         raise AblationError(f"{run_dir}: finished without test metrics")
-    text = json.dumps({"fingerprint": fp, "seconds": seconds, "epochs": epochs})
+    text = json.dumps({"fingerprint": fp, "seconds": seconds, "epochs": epochs, "seed": seed})
     atomic_write(run_dir / "ablation.json", lambda tmp: tmp.write_text(text))
     return test, seconds, False
+
+
+@dataclass
+class Stat:
+    """One figure of a row over its seeds."""
+
+    mean: float
+    std: float  # sample std; 0 for one seed
+    n: int
+
+    @classmethod
+    def of(cls, values: list[float]) -> Stat | None:
+        if not values:
+            return None
+        std = statistics.stdev(values) if len(values) > 1 else 0.0
+        return cls(statistics.fmean(values), std, len(values))
+
+    def text(self) -> str:
+        return f"{self.mean:.4f}" if self.n == 1 else f"{self.mean:.4f} ± {self.std:.4f}"
+
+
+def step_in_noise(a: Stat, b: Stat) -> bool | None:
+    """Whether the change of mean from ``b`` to ``a`` is within two standard errors of the
+    difference (None with fewer than 2 seeds on either side: no noise estimate)."""
+    if a.n < 2 or b.n < 2:
+        return None
+    se = (a.std**2 / a.n + b.std**2 / b.n) ** 0.5
+    return abs(a.mean - b.mean) <= 2 * se
 
 
 def changed_keys(rows: list[Row]) -> list[set[str]]:
@@ -190,11 +230,21 @@ def changed_keys(rows: list[Row]) -> list[set[str]]:
     return out
 
 
-def table_markdown(rows: list[Row], results: dict[str, dict[str, float]], schedule: str,
-                   epochs: int, seconds: dict[str, float]) -> str:
+Results = dict[str, list[dict[str, float]]]  # row key -> test metrics, one per seed
+
+
+def row_stat(results: Results, key: str, metric: str) -> Stat | None:
+    return Stat.of([r[metric] for r in results.get(key, []) if metric in r])
+
+
+def table_markdown(rows: list[Row], results: Results, schedule: str, epochs: int,
+                   seconds: dict[str, float], seeds: list[int] | None = None) -> str:
+    seeds = list(seeds if seeds is not None else [0])
+    over = (f"mean ± std over seeds {', '.join(map(str, seeds))}" if len(seeds) > 1
+            else f"seed {seeds[0]}")
     lines = [
-        f"# Ablation, {schedule} schedule ({epochs} epochs per row, same seed and by-file "
-        "split; test split, official rule)",
+        f"# Ablation, {schedule} schedule ({epochs} epochs per row, {over}, by-file split; "
+        "test split, official rule)",
         "",
         "| row | change from the previous row | paper WSADE | our WSADE | our WSFDE "
         "| ours Δ vs prev | paper Δ vs prev | train+test (s) |",
@@ -202,32 +252,40 @@ def table_markdown(rows: list[Row], results: dict[str, dict[str, float]], schedu
     ]
     prev_ours = prev_paper = None
     for r in rows:
-        res = results.get(r.key, {})
-        ours, fde = res.get("test/wsade"), res.get("test/wsfde")
+        ours, fde = row_stat(results, r.key, "test/wsade"), row_stat(results, r.key, "test/wsfde")
         paper = r.paper if r.key != "b13t" else PAPER_WSADE["b13"]
 
         def f(v: float | None) -> str:
             return "-" if v is None else f"{v:.4f}"
 
-        def d(a: float | None, b: float | None) -> str:
-            return "-" if a is None or b is None else f"{a - b:+.4f}"
+        def d(a: Stat | None, b: Stat | None) -> str:
+            if a is None or b is None:
+                return "-"
+            noise = step_in_noise(a, b)
+            return f"{a.mean - b.mean:+.4f}" + (" (noise)" if noise else "")
 
-        base_ours = results.get("b13", {}).get("test/wsade") if r.key == "b13t" else prev_ours
+        base_ours = row_stat(results, "b13", "test/wsade") if r.key == "b13t" else prev_ours
         base_paper = PAPER_WSADE["b12"] if r.key == "b13t" else prev_paper
+        paper_d = "-" if r.key == "b13t" or paper is None or base_paper is None else \
+            f"{paper - base_paper:+.4f}"
         lines.append(
-            f"| {r.key.upper()} | {r.label} | {f(paper)} | {f(ours)} | {f(fde)} | "
-            f"{d(ours, base_ours)} | {d(paper, base_paper) if r.key != 'b13t' else '-'} | "
+            f"| {r.key.upper()} | {r.label} | {f(paper)} | {ours.text() if ours else '-'} | "
+            f"{fde.text() if fde else '-'} | {d(ours, base_ours)} | {paper_d} | "
             f"{seconds.get(r.key, 0):.0f} |"
         )
         if r.key != "b13t":
             prev_ours, prev_paper = ours, paper
     lines += ["", "B13T (transductive: also trained on the official test input's observed "
               "frames) is compared with B13; the paper's B13 includes that step, ours by "
-              "default does not.", ""]
+              "default does not."]
+    if len(seeds) > 1:
+        lines += ["", "(noise): the step's change of mean is within two standard errors of "
+                  "the difference (sqrt(s1²/n1 + s2²/n2)): not told apart from seed noise."]
+    lines.append("")
     return "\n".join(lines)
 
 
-def chart(rows: list[Row], results: dict[str, dict[str, float]], schedule: str):  # noqa: ANN201
+def chart(rows: list[Row], results: Results, schedule: str):  # noqa: ANN201
     import matplotlib
 
     matplotlib.use("Agg")
@@ -235,12 +293,15 @@ def chart(rows: list[Row], results: dict[str, dict[str, float]], schedule: str):
     import numpy as np
 
     keys = [r.key for r in rows]
-    ours = [results.get(k, {}).get("test/wsade", np.nan) for k in keys]
+    stats = [row_stat(results, k, "test/wsade") for k in keys]
+    ours = [st.mean if st else np.nan for st in stats]
+    err = [st.std if st else 0.0 for st in stats]
     paper = [PAPER_WSADE.get(k if k != "b13t" else "b13", np.nan) for k in keys]
     x = np.arange(len(keys))
     fig, ax = plt.subplots(figsize=(max(8, 0.8 * len(keys)), 4.2))
     ax.bar(x - 0.2, paper, 0.4, label="paper (leaderboard)", color="#9aa7b8")
-    ax.bar(x + 0.2, ours, 0.4, label=f"ours ({schedule}, held-out test)", color="#d9822b")
+    ax.bar(x + 0.2, ours, 0.4, yerr=err, capsize=2, label=f"ours ({schedule}, held-out test)",
+           color="#d9822b")
     ax.set_yscale("log")
     ax.set_xticks(x, [k.upper() for k in keys])
     ax.set_ylabel("WSADE (m, log scale)")
@@ -257,11 +318,17 @@ def chart(rows: list[Row], results: dict[str, dict[str, float]], schedule: str):
 def run(config_dir: str | Path = "configs/ablation", schedule: str = "short",
         rows: list[str] | None = None, runs_dir: str | Path = "runs", out: str | Path = "ablation",
         epochs: int | None = None, extra: list[str] | None = None, force: bool = False,
-        base: str | Path | None = None) -> Path:
-    """Train and score every row (``base`` + its overlay); write ``out/ablation.md`` and
-    ``out/ablation.png``."""
+        base: str | Path | None = None, seeds: list[int] | None = None,
+        jobs: int = 1) -> Path:
+    """Train and score every row (``base`` + its overlay) at each seed, ``jobs`` trainings
+    side by side; write ``out/ablation.md`` and ``out/ablation.png``."""
     if schedule not in SCHEDULES:
         raise AblationError(f"schedule must be one of {sorted(SCHEDULES)}, got {schedule!r}")
+    seeds = list(seeds if seeds is not None else [0, 1, 2])
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise AblationError(f"seeds {seeds}: expected distinct integers >= 0")
+    if jobs < 1:
+        raise AblationError(f"jobs must be >= 1, got {jobs}")
     all_rows = discover(config_dir, base)
     chosen = all_rows
     if rows:
@@ -273,27 +340,37 @@ def run(config_dir: str | Path = "configs/ablation", schedule: str = "short",
     epochs = epochs or SCHEDULES[schedule]
     extra = list(extra or [])
     runs_dir, out = Path(runs_dir), Path(out)
-    results: dict[str, dict[str, float]] = {}
+    results: Results = {}
     seconds: dict[str, float] = {}
+    threads = max((os.cpu_count() or 1) // jobs, 1) if jobs > 1 else None
+    work = [(r, s) for r in chosen for s in seeds]
     t_all = time.perf_counter()
-    for i, r in enumerate(chosen, start=1):
-        print(f"[{i}/{len(chosen)}] {r.key.upper()} {r.label} ...", flush=True)
-        test, secs, reused = train_row(r, schedule, epochs, runs_dir, extra, force)
-        results[r.key], seconds[r.key] = test, secs
-        print(f"    WSADE {test['test/wsade']:.4f}  WSFDE {test['test/wsfde']:.4f}  "
-              f"({'reused' if reused else f'{secs:.0f} s'})", flush=True)
-        write_outputs(chosen, results, schedule, epochs, seconds, out)
+
+    def one(item: tuple[Row, int]) -> tuple[Row, int, dict[str, float], float, bool]:
+        r, s = item
+        return (r, s, *train_row(r, schedule, epochs, runs_dir, extra, force, s, threads))
+
+    print(f"ablation: {len(chosen)} rows x {len(seeds)} seeds, {epochs} epochs each, "
+          f"{jobs} at a time", flush=True)
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        for i, (r, s, test, secs, reused) in enumerate(pool.map(one, work), start=1):
+            results.setdefault(r.key, []).append(test)
+            seconds[r.key] = seconds.get(r.key, 0.0) + secs
+            print(f"[{i}/{len(work)}] {r.key.upper()} seed {s} ({r.label}): WSADE "
+                  f"{test['test/wsade']:.4f}  WSFDE {test['test/wsfde']:.4f}  "
+                  f"({'reused' if reused else f'{secs:.0f} s'})", flush=True)
+            write_outputs(chosen, results, schedule, epochs, seconds, out, seeds)
     total = time.perf_counter() - t_all
-    print(f"ablation: {len(chosen)} rows in {total / 60:.1f} min -> {out / 'ablation.md'}, "
+    print(f"ablation: {len(work)} runs in {total / 60:.1f} min -> {out / 'ablation.md'}, "
           f"{out / 'ablation.png'}")
     return out / "ablation.md"
 
 
-def write_outputs(rows: list[Row], results: dict[str, dict[str, float]], schedule: str,
-                  epochs: int, seconds: dict[str, float], out: Path) -> None:
+def write_outputs(rows: list[Row], results: Results, schedule: str, epochs: int,
+                  seconds: dict[str, float], out: Path, seeds: list[int] | None = None) -> None:
     import matplotlib.pyplot as plt
 
-    md = table_markdown(rows, results, schedule, epochs, seconds)
+    md = table_markdown(rows, results, schedule, epochs, seconds, seeds)
     atomic_write(out / "ablation.md", lambda tmp: tmp.write_text(md))
     fig = chart(rows, results, schedule)
     atomic_write(out / "ablation.png", lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
