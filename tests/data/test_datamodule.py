@@ -373,3 +373,23 @@ def test_heading_is_read_and_turns_with_the_rotation(synthetic_scenes) -> None:
     assert turned.hist_heading.shape == turned.hist_pos.shape[:3]
     short = SceneCollator(arrays)(idx, history=3)
     torch.testing.assert_close(short.heading[:, :, :3], plain.heading[:, :, :3])
+
+
+def test_quarter_rotation_turns_by_multiples_of_90_degrees(synthetic_scenes) -> None:
+    arrays = load_split(synthetic_scenes, "train")
+    idx = list(range(20))
+    plain = SceneCollator(arrays)(idx)
+    quarter = SceneCollator(arrays, rotate_p=1.0, rotation="quarter")(idx, seed=1)
+    turns = quarter.rotation / (torch.pi / 2)
+    torch.testing.assert_close(turns, turns.round())
+    assert set(turns.round().int().tolist()) <= {1, 2, 3} and len(set(turns.tolist())) > 1
+    # positions turned by the drawn angle; distances, and so the graph, unchanged
+    c, s = torch.cos(quarter.rotation)[:, None, None], torch.sin(quarter.rotation)[:, None, None]
+    x, y = plain.pos[..., 0], plain.pos[..., 1]
+    torch.testing.assert_close(quarter.pos, torch.stack([c * x - s * y, s * x + c * y], -1),
+                               atol=1e-4, rtol=0)
+    torch.testing.assert_close(quarter.adjacency, plain.adjacency, atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="rotation must be"):
+        SceneCollator(arrays, rotation="any")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="rotation must be"):
+        ScenesDataModule(str(synthetic_scenes), rotation="half")  # type: ignore[arg-type]

@@ -7,6 +7,7 @@ DataModule wraps it for training.
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import numpy as np
 import torch
@@ -15,19 +16,27 @@ from grip_lightning.data.batch import SceneBatch
 from grip_lightning.data.contract import SceneArrays
 from grip_lightning.data.graph import GraphConfig
 
+Rotation = Literal["uniform", "quarter"]
+ROTATIONS = ("uniform", "quarter")
+
 
 class SceneCollator:
     """Builds a SceneBatch from scene indices of one split.
 
     ``graph``: slots per scene (``max_agents``) and the fixed graph's settings; ``rotate_p``:
-    probability of a random rotation of each scene about its origin (training only).
+    probability of a random rotation of each scene about its origin (training only), by any
+    angle (``rotation="uniform"``) or by 90, 180 or 270 degrees (``"quarter"``).
     """
 
     def __init__(
-        self, arrays: SceneArrays, graph: GraphConfig | None = None, rotate_p: float = 0.0
+        self, arrays: SceneArrays, graph: GraphConfig | None = None, rotate_p: float = 0.0,
+        rotation: Rotation = "uniform",
     ) -> None:
         if not 0.0 <= rotate_p <= 1.0:
             raise ValueError(f"rotate_p must be a probability in [0, 1], got {rotate_p}")
+        if rotation not in ROTATIONS:
+            raise ValueError(f"rotation must be one of {ROTATIONS}, got {rotation!r}")
+        self.rotation = rotation
         self.a = arrays
         self.graph = graph or GraphConfig()
         self.rotate_p = rotate_p
@@ -90,7 +99,12 @@ class SceneCollator:
             else:
                 g.manual_seed(seed)
             on = torch.rand(b, generator=g) < self.rotate_p
-            rotation = torch.where(on, torch.rand(b, generator=g) * (2 * math.pi), rotation)
+            if self.rotation == "quarter":
+                turns = torch.randint(1, 4, (b,), generator=g).float()
+                angle = turns * (math.pi / 2)
+            else:
+                angle = torch.rand(b, generator=g) * (2 * math.pi)
+            rotation = torch.where(on, angle, rotation)
             c = torch.cos(rotation.double())[:, None, None]
             s = torch.sin(rotation.double())[:, None, None]
             x, y = rel[..., 0], rel[..., 1]

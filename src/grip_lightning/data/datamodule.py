@@ -18,7 +18,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from grip_lightning.data.batch import SceneBatch
-from grip_lightning.data.collate import SceneCollator
+from grip_lightning.data.collate import ROTATIONS, Rotation, SceneCollator
 from grip_lightning.data.contract import (
     SceneArrays,
     concat_arrays,
@@ -140,6 +140,8 @@ class ScenesDataModule(L.LightningDataModule):
             ``hops`` and ``max_agents`` also size the model: the CLI links them there, as it
             links the manifest's history and future).
         rotate_p: probability of a random rotation of a training scene about its centre.
+        rotation: ``uniform`` (any angle, the authors') or ``quarter`` (90, 180 or 270
+            degrees: keeps roads on a grid-aligned map on the grid).
         bucket_batches: training batches are drawn from size-sorted chunks of this many
             batches (0/1: plain shuffle); cuts the padding, and so the graph cost, ~5x.
         transductive: also train on the observed frames of ``transductive_split`` (the
@@ -172,6 +174,7 @@ class ScenesDataModule(L.LightningDataModule):
         alpha: float = 0.001,
         max_agents: int = 120,
         rotate_p: float = 0.0,
+        rotation: Rotation = "uniform",
         seed: int = 0,
         bucket_batches: int = 20,
         history_only: bool = True,
@@ -195,6 +198,8 @@ class ScenesDataModule(L.LightningDataModule):
                              f"eval_batch_size={eval_batch_size}")
         if not 0.0 <= rotate_p <= 1.0:
             raise ValueError(f"rotate_p must be a probability in [0, 1], got {rotate_p}")
+        if rotation not in ROTATIONS:
+            raise ValueError(f"rotation must be one of {ROTATIONS}, got {rotation!r}")
         self.data_dir = Path(data_dir)
         self._arrays: dict[str, SceneArrays] = {}
 
@@ -239,7 +244,7 @@ class ScenesDataModule(L.LightningDataModule):
 
     def collator(self, split: str, train: bool = False) -> SceneCollator:
         rotate_p = self.hparams.rotate_p if train else 0.0
-        return SceneCollator(self.arrays(split), self.graph, rotate_p)
+        return SceneCollator(self.arrays(split), self.graph, rotate_p, self.hparams.rotation)
 
     def split_histories(self, split: str) -> list[int] | None:
         """The split points a training batch of ``split`` is trained at (None: its own)."""
