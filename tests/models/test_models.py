@@ -468,10 +468,11 @@ def test_gru_cell_backward_gradcheck() -> None:
 # ---------------------------------------------------------------- export
 
 
-def test_export_with_data_dependent_agent_count() -> None:
+@pytest.mark.parametrize("rotations", [1, 2])
+def test_export_with_data_dependent_agent_count(rotations: int) -> None:
     """Tensor-only forward: torch.export works and generalises over M (real agents)."""
     torch.manual_seed(0)
-    model = GripPP(**SMALL).eval()
+    model = GripPP(**SMALL, eval_rotations=rotations).eval()
     batch = collate([make_scene(6, 1), make_scene(3, 2)], 8)
     exported = torch.export.export(model, batch).module()
     other = collate([make_scene(7, 3), make_scene(2, 4)], 8)
@@ -806,3 +807,25 @@ def test_backends_agree_with_extra_inputs(kwargs: dict) -> None:
     with torch.no_grad():
         torch.testing.assert_close(auto.eval()(*batch, **extra), plain.eval()(*batch, **extra),
                                    rtol=1e-4, atol=1e-4)
+
+
+def test_eval_rotations_average_the_forecast_over_turned_scenes() -> None:
+    """k turns: in eval the forecast is the mean over the scene turned by 360/k * j and each
+    forecast turned back (checked by hand for k = 2: 0 and 180 degrees); training ignores
+    it; a straight track stays exact (each turn of it is a straight track)."""
+    batch = collate([make_scene(6, 1, holes=True), make_scene(1, 2)], 7)
+    one = GripPP(**SMALL).eval()
+    two = GripPP(**SMALL, eval_rotations=2).eval()
+    two.load_state_dict(one.state_dict())
+    hist_pos, hist_valid, adj, mask = batch
+    with torch.no_grad():
+        by_hand = (one(*batch) - one(-hist_pos, hist_valid, adj, mask)) / 2
+        torch.testing.assert_close(two(*batch), by_hand, rtol=1e-5, atol=1e-5)
+        assert not torch.allclose(two(*batch), one(*batch))
+    two.train(), one.train()
+    torch.manual_seed(0)
+    a = two(*batch)
+    torch.manual_seed(0)
+    torch.testing.assert_close(a, one(*batch))
+    with pytest.raises(ValueError, match="eval_rotations"):
+        GripPP(eval_rotations=0)

@@ -19,7 +19,24 @@ from grip_lightning.util.atomic import atomic_write
 def load_predictor(args: argparse.Namespace, arrays: SceneArrays) -> Predictor:
     """``--ckpt PATH`` or ``--model NAME`` (a parameter-free baseline)."""
     spec = getattr(args, "model", None) or args.ckpt
-    return Predictor.load(spec, arrays.history, arrays.steps - arrays.history)
+    predictor = Predictor.load(spec, arrays.history, arrays.steps - arrays.history)
+    k = getattr(args, "eval_rotations", None)
+    if k is not None:
+        if not hasattr(predictor.net, "eval_rotations"):
+            _usage_error(f"--eval-rotations: {spec} is not a GRIP++ checkpoint (an exported "
+                         "file or a baseline has no eval_rotations)")
+        if k < 1:
+            _usage_error(f"--eval-rotations {k}: expected an integer >= 1")
+        predictor.net.eval_rotations = k
+    return predictor
+
+
+def _usage_error(message: str) -> None:
+    """``grip: error: <message>``, exit status 2."""
+    import sys
+
+    print(f"grip: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
 
 
 def _split(args: argparse.Namespace) -> SceneArrays:

@@ -203,6 +203,13 @@ def _model_args(p: argparse.ArgumentParser, split: str = "test") -> None:
                        help="a parameter-free baseline instead of a checkpoint")
     _data_args(p, split)
     p.add_argument("--batch-size", type=int, default=128, help="scenes per forward pass")
+    _rotations_arg(p)
+
+
+def _rotations_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--eval-rotations", type=int, metavar="K",
+                   help="average GRIP++'s forecast over the scene turned K times (360/K "
+                   "degrees apart); default: the checkpoint's own eval_rotations")
 
 
 def _data_args(p: argparse.ArgumentParser, split: str = "test") -> None:
@@ -253,6 +260,7 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     model.add_argument("--model", choices=BASELINES, help="a baseline instead of --ckpt")
     _data_args(model)
     model.add_argument("--batch-size", type=int, default=128)
+    _rotations_arg(model)
     ev.add_argument("--json", help="also write the figures as JSON here")
     ev.set_defaults(func=_evaluate_checked(ev, commands.evaluate))
 

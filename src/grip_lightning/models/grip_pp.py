@@ -102,6 +102,13 @@ def context_features(
     return torch.cat(parts, dim=-1) if parts else None
 
 
+def _turn(pos: Tensor, angle: float) -> Tensor:
+    """Positions (..., 2) turned by ``angle`` radians about the origin."""
+    c, s = math.cos(angle), math.sin(angle)
+    x, y = pos[..., 0], pos[..., 1]
+    return torch.stack([c * x - s * y, s * x + c * y], dim=-1)
+
+
 def last_observed_position(hist_pos: Tensor, hist_valid: Tensor) -> Tensor:
     """Position (B, N, 2) at each agent's latest valid history step (0 if never observed).
 
@@ -296,7 +303,10 @@ class GripPP(nn.Module):
     its head, the authors'), ``input_batchnorm`` (a BatchNorm over the input channels) and
     ``graph_init`` (``G_train`` starting at ``zeros``, or ``ones`` as theirs), and
     ``heading_input`` (their heading channel, here as cos/sin turned with the scene). Beyond
-    both: ``agent_types`` > 0 feeds a one-hot of the agent type. ``backend``:
+    both: ``agent_types`` > 0 feeds a one-hot of the agent type, and ``eval_rotations`` = k > 1
+    averages the prediction (in eval mode only) over the scene turned by 360°/k · 0..k-1 and
+    each forecast turned back: the net is not exactly rotation-equivariant, and averaging
+    over turns cancels part of its error. ``backend``:
     ``auto`` runs the modules through ``grip_lightning.models.fast`` (same function,
     faster), ``torch`` runs this file's plain code; it changes no parameter.
     """
@@ -327,6 +337,7 @@ class GripPP(nn.Module):
         graph_init: GraphInit = "zeros",
         heading_input: bool = False,
         agent_types: int = 0,
+        eval_rotations: int = 1,
         backend: Backend = "auto",
     ) -> None:
         # constructor arguments as plain data: checkpoints rebuild the net from them
@@ -345,6 +356,9 @@ class GripPP(nn.Module):
             raise ValueError("history, future, num_seq2seq, r, rnn_layers must be >= 1")
         if agent_types < 0:
             raise ValueError(f"agent_types must be >= 0, got {agent_types}")
+        if eval_rotations < 1:
+            raise ValueError(f"eval_rotations must be >= 1, got {eval_rotations}")
+        self.eval_rotations = eval_rotations
         if not math.isfinite(position_scale) or position_scale <= 0:
             raise ValueError(f"position_scale must be > 0, got {position_scale}")
         self.backend = backend
@@ -410,6 +424,26 @@ class GripPP(nn.Module):
         it; the torch backend ignores it. ``hist_heading`` (B, N, Th) and ``agent_type``
         (B, N): read when ``heading_input`` / ``agent_types`` ask for them.
         """
+        k = 1 if self.training else self.eval_rotations
+        if k == 1:
+            return self._predict(hist_pos, hist_valid, adjacency, agent_mask, need,
+                                 hist_heading, agent_type)
+        out = 0
+        valid = hist_valid.unsqueeze(-1).to(hist_pos.dtype)
+        for j in range(k):  # distances do not change: the adjacency holds for every turn
+            angle = 2 * math.pi * j / k
+            turned = _turn(hist_pos, angle) * valid
+            heading = None if hist_heading is None else (hist_heading + angle) * hist_valid
+            pred = self._predict(turned, hist_valid, adjacency, agent_mask, need, heading,
+                                 agent_type)
+            out = out + _turn(pred, -angle)
+        return out / k
+
+    def _predict(
+        self, hist_pos: Tensor, hist_valid: Tensor, adjacency: Tensor, agent_mask: Tensor,
+        need: Tensor | None, hist_heading: Tensor | None, agent_type: Tensor | None,
+    ) -> Tensor:
+        """One forward pass (``forward`` without the eval-time rotations)."""
         b, n, th, _ = hist_pos.shape
         if self.trainable_graph and n > self.max_agents:
             raise ValueError(
