@@ -134,6 +134,18 @@ def test_test_metrics_come_from_the_test_row(full_run: Path) -> None:
     assert not any(k.startswith("val/") for k in r.test)
 
 
+def test_through_epoch_counts_only_the_first_epochs(full_run: Path) -> None:
+    """Epochs 0..N only: the best within them; the test (taken at the run's best epoch, 1)
+    is kept when that epoch is inside the window and dropped when it is not."""
+    r = read_run(full_run, through_epoch=1)
+    assert (r.best_epoch, r.epochs) == (1, 2) and r.test["test/wsade"] == TEST_ROW["test/wsade"]
+    r0 = read_run(full_run, through_epoch=0)
+    assert r0.best_epoch == 0 and r0.best_val["val/wsade"] == pytest.approx(WSADE[0])
+    assert r0.test == {} and r0.val_curve == [(0, pytest.approx(WSADE[0]))]
+    with pytest.raises(CompareError, match="through-epoch"):
+        compare([full_run], through_epoch=-1)
+
+
 def test_config_is_flattened(full_run: Path) -> None:
     cfg = read_run(full_run).config
     assert cfg["model.net.init_args.hidden_channels"] == 64

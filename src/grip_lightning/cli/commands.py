@@ -160,7 +160,7 @@ def compare(args: argparse.Namespace) -> int:
     from grip_lightning.experiments.compare import compare as run_compare
 
     try:
-        print(run_compare(args.runs, args.out))
+        print(run_compare(args.runs, args.out, args.through_epoch))
     except CompareError as e:
         print(f"grip: error: {e}", file=sys.stderr)
         return 2

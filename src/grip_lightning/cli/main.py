@@ -291,6 +291,9 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
                           "validation curves of runs")
     cmp_.add_argument("runs", nargs="+", help="run folders (runs/NAME)")
     cmp_.add_argument("--out", help="folder for compare.md, compare.csv, val_curves.png")
+    cmp_.add_argument("--through-epoch", type=int, metavar="N",
+                      help="count epochs 0..N only (test figures kept where the run's best "
+                      "checkpoint is within them)")
     cmp_.set_defaults(func=commands.compare)
 
     ex = sub.add_parser("export", help="ONNX / TorchScript export (dynamic scenes and agents), "

@@ -168,8 +168,13 @@ def _read_config(path: Path) -> dict[str, Any]:
     return flatten(cfg)
 
 
-def read_run(path: str | os.PathLike[str]) -> RunSummary:
-    """Summarise one run folder; :class:`CompareError` when it is not one."""
+def read_run(path: str | os.PathLike[str], through_epoch: int | None = None) -> RunSummary:
+    """Summarise one run folder; :class:`CompareError` when it is not one.
+
+    ``through_epoch``: only epochs 0..N count (runs of different lengths on one schedule
+    compared at the same point); the test figures are then kept only when the checkpoint
+    they were taken at (the run's best epoch) lies within those epochs.
+    """
     p = Path(path)
     if not p.exists():
         raise CompareError(f"{p}: no such folder ({EXPECTED_RUN})")
@@ -179,6 +184,16 @@ def read_run(path: str | os.PathLike[str]) -> RunSummary:
     if not csv_path.is_file():
         raise CompareError(f"{p}: no metrics.csv ({EXPECTED_RUN})")
     df = _read_metrics(csv_path)
+    full_best: int | None = None
+    if through_epoch is not None:
+        full_best = read_run(p).best_epoch
+        test_rows = df.filter(pl.any_horizontal(
+            [pl.col(c).is_not_null() for c in df.columns if c.startswith("test/")] or
+            [pl.lit(False)]))
+        cut = df.filter(pl.col("epoch").is_not_null() & (pl.col("epoch") <= through_epoch))
+        keep_test = full_best is not None and full_best <= through_epoch
+        df = pl.concat([cut.join(test_rows, on=cut.columns, how="anti"),
+                        test_rows if keep_test else test_rows.clear()], how="vertical")
 
     val_cols = [c for c in df.columns if c.startswith("val/")]
     val = df.clear()
@@ -497,11 +512,15 @@ def _csv_text(runs: Sequence[RunSummary]) -> str:
     return buf.getvalue()
 
 
-def compare(paths: Sequence[str | os.PathLike[str]], out: str | None = None) -> str:
-    """Read the runs, return both tables as text; with ``out``, also write md, csv and png."""
+def compare(paths: Sequence[str | os.PathLike[str]], out: str | None = None,
+            through_epoch: int | None = None) -> str:
+    """Read the runs, return both tables as text; with ``out``, also write md, csv and png.
+    ``through_epoch``: see :func:`read_run`."""
     if not paths:
         raise CompareError("no run folders given (expected one or more runs/<name> folders)")
-    runs = [read_run(p) for p in paths]
+    if through_epoch is not None and through_epoch < 0:
+        raise CompareError(f"--through-epoch {through_epoch}: expected an epoch >= 0")
+    runs = [read_run(p, through_epoch) for p in paths]
     text = compare_table(runs)
     if out is None:
         return text
