@@ -93,7 +93,10 @@ def overlay(key: str) -> dict:
 
 
 def base() -> dict:
-    return yaml.safe_load(BASE.read_text())
+    """What every row is composed on: the default config with the paper's settings put back
+    where the default goes beyond the paper (paper.yaml)."""
+    return ab.compose(yaml.safe_load(BASE.read_text()),
+                      yaml.safe_load((CONFIGS / "paper.yaml").read_text()))
 
 
 def net(key: str, **over) -> GripPP:
@@ -200,7 +203,12 @@ def test_b01_is_grip_and_b13_is_the_default_grip_pp():
     assert cfg("b01")["data"]["rotate_p"] == 0.0
     default = yaml.safe_load((ROOT / "configs" / "apolloscape_grip_pp.yaml").read_text())
     b13 = cfg("b13")
-    assert b13["model"]["net"] == default["model"]["net"]
+    # the default's net but for what goes beyond the paper (paper.yaml puts it back)
+    beyond = {"eval_rotations"}
+    assert {k: v for k, v in b13["model"]["net"]["init_args"].items() if k not in beyond} == \
+        {k: v for k, v in default["model"]["net"]["init_args"].items() if k not in beyond}
+    assert b13["model"]["net"]["init_args"]["eval_rotations"] == 1
+    assert default["model"]["net"]["init_args"]["eval_rotations"] > 1
     for k in ("loss", "lr", "lr_schedule"):
         assert b13["model"][k] == default["model"][k]
     assert b13["data"]["rotate_p"] == default["data"]["rotate_p"]
@@ -328,7 +336,8 @@ def test_fit_gets_base_and_overlay(tmp_path, monkeypatch):
                seeds=[3])
     (cmd,) = calls
     i = cmd.index("--config")
-    assert cmd[i:i + 4] == ["--config", str(BASE), "--config", str(CONFIGS / "b05_3_blocks.yaml")]
+    assert cmd[i:i + 6] == ["--config", str(BASE), "--config", str(CONFIGS / "paper.yaml"),
+                            "--config", str(CONFIGS / "b05_3_blocks.yaml")]
     assert cmd[cmd.index("--run.name") + 1] == "ablation_short_b05_3_blocks_seed3"
     assert cmd[cmd.index("--seed_everything") + 1] == cmd[cmd.index("--data.seed") + 1] == "3"
 

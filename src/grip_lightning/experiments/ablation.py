@@ -2,10 +2,12 @@
 
 Each row is a small overlay ``configs/ablation/bNN_*.yaml`` on the base config
 ``configs/apolloscape_grip_pp.yaml`` (GRIP++ = B13): the overlay lists every key in which the
-row differs from the base (not from the previous row), so ``grip fit --config BASE --config
-ROW`` alone is the row. Each row is trained once per seed (``--seeds``, default 0, 1, 2),
-each an ordinary run of that composition (``grip fit``, then a test of its best checkpoint),
-all with the same split and schedule; the table gives mean ± std over the seeds and marks a
+row differs from the base (not from the previous row). Where today's default goes beyond the
+paper, ``configs/ablation/paper.yaml`` puts the paper's setting back, composed between the
+two: ``grip fit --config BASE --config paper.yaml --config ROW`` alone is the row. Each row
+is trained once per seed (``--seeds``, default 0, 1, 2), each an ordinary run of that
+composition (``grip fit``, then a test of its best checkpoint), all with the same split and
+schedule; the table gives mean ± std over the seeds and marks a
 step whose change is inside the noise. Finished runs are reused when the command is run
 again (same composed config, epochs and seed), so an interrupted ablation continues where it
 stopped. The table and chart are rewritten after every run.
@@ -33,6 +35,8 @@ from grip_lightning.util.atomic import atomic_write
 
 #: the base config next to the overlay folder (``configs/ablation`` -> ``configs/...``)
 BASE_NAME = "apolloscape_grip_pp.yaml"
+#: in the overlay folder: the paper's settings where the base goes beyond it (optional)
+PAPER_NAME = "paper.yaml"
 #: epochs per row: ``short`` fits the whole table in under 45 min on a 2-core CPU
 SCHEDULES = {"short": 7, "full": 45}
 #: The paper's WSADE per row (ApolloScape leaderboard; see docs/ablation.md).
@@ -85,6 +89,7 @@ class Row:
     base: Path  # the config it is composed on
     label: str  # the changed setting, from the file's header comment
     change: str  # "model.net.init_args.batchnorm = True" or "" for the first row
+    paper_overlay: Path | None = None  # composed between base and row (PAPER_NAME)
 
     @property
     def paper(self) -> float | None:
@@ -92,12 +97,16 @@ class Row:
 
     @property
     def config_args(self) -> list[str]:
-        """What ``grip fit`` gets: ``--config BASE --config OVERLAY``."""
-        return ["--config", str(self.base), "--config", str(self.config)]
+        """What ``grip fit`` gets: ``--config BASE [--config paper.yaml] --config OVERLAY``."""
+        paper = ["--config", str(self.paper_overlay)] if self.paper_overlay else []
+        return ["--config", str(self.base), *paper, "--config", str(self.config)]
 
     def composed(self) -> dict[str, Any]:
-        """The row's config: the overlay composed on the base (what ``grip fit`` resolves)."""
-        return compose(_load(self.base), _load(self.config))
+        """The row's config: base, paper.yaml, overlay composed (what ``grip fit`` resolves)."""
+        cfg = _load(self.base)
+        if self.paper_overlay is not None:
+            cfg = compose(cfg, _load(self.paper_overlay))
+        return compose(cfg, _load(self.config))
 
 
 def default_base(config_dir: str | Path) -> Path:
@@ -115,13 +124,15 @@ def discover(config_dir: str | Path, base: str | Path | None = None) -> list[Row
     if not base.is_file():
         raise AblationError(f"{base}: base config not found (the rows are overlays on it; "
                             "pass --base)")
+    paper = folder / PAPER_NAME
     rows = []
     for f in files:
         header = [ln[2:] for ln in f.read_text().splitlines() if ln.startswith("# ")]
         label = header[0].split(": ", 1)[1].rstrip(".") if header and ": " in header[0] else f.stem
         change = next((h.split(": ", 1)[1].rstrip(".") for h in header
                        if h.startswith("Changed from the previous row")), "")
-        rows.append(Row(f.stem.split("_")[0], f, base, label, change))
+        rows.append(Row(f.stem.split("_")[0], f, base, label, change,
+                        paper if paper.is_file() else None))
     for r in rows:
         r.composed()  # a broken overlay fails here, before any row trains
     return rows
