@@ -49,6 +49,12 @@ def grip_sweep(*args: str, **kw) -> subprocess.Popen:
                             env=env, cwd=ROOT, **kw)
 
 
+def attrs(spec_path: Path, number: int) -> dict:
+    study = sw.open_study(sw.load_spec(spec_path), None, create=False)
+    return next((t.user_attrs for t in study.get_trials(deepcopy=False) if t.number == number),
+                {})
+
+
 def states(spec_path: Path, storage: str | None = None) -> dict[int, str]:
     spec = sw.load_spec(spec_path)
     study = sw.open_study(spec, storage, create=False)
@@ -168,7 +174,9 @@ def test_sigkill_mid_trial_then_resume(tmp_path, prepared_apollo):
                 s = states(path)
             except Exception:
                 s = {}
-            if s.get(0) == "COMPLETE" and s.get(1) == "RUNNING":
+            # and trial 1's worker has recorded itself (on a loaded machine a kill can land
+            # between optuna creating the trial and the objective writing host and pid)
+            if s.get(0) == "COMPLETE" and s.get(1) == "RUNNING" and "pid" in attrs(path, 1):
                 break
         time.sleep(0.3)
     else:
