@@ -30,7 +30,7 @@ model:
       num_seq2seq: 3
       r: 30
       # beyond the paper: the eval-time forecast averaged over the scene and its 180-degree
-      # turn (validation WSADE -0.022 over 3 seeds, docs/accuracy.md)
+      # turn (chosen on validation over 3 seeds, docs/accuracy.md)
       eval_rotations: 2
   lr: 0.001
   loss: wsade        # the per-class weighting of the official score (docs/training.md: why)

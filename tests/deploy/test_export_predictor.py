@@ -95,6 +95,27 @@ def test_export_matches_pytorch_with_dynamic_agents(fmt, suffix, small_predictor
     np.testing.assert_allclose(a["y"], b["y"], atol=1e-4)
 
 
+@pytest.mark.parametrize("fmt, suffix", [("torchscript", ".ts"), ("onnx", ".onnx")])
+def test_export_passes_the_extra_inputs(fmt, suffix, prepared_apollo, tmp_path):
+    """A net reading agent types and headings (and averaging two turns) exports with those
+    inputs after the shared four, and the loaded file is fed them by name."""
+    torch.manual_seed(0)
+    net = GripPP(hidden_channels=16, r=4, num_seq2seq=1, num_blocks=1, agent_types=5,
+                 heading_input=True, eval_rotations=2).eval()
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    rich = Predictor(net, GraphConfig(d_close=12.0), name="rich")
+    test = load_split(prepared_apollo, "test")
+    r = export(rich, fmt, tmp_path / f"m{suffix}", test)
+    assert r["max_abs_diff_m"] <= 1e-4
+    loaded = Predictor.from_exported(tmp_path / f"m{suffix}")
+    assert loaded.net.extra_inputs == ("hist_heading", "agent_type")
+    a = loaded.predict_split(test, batch_size=50)
+    b = rich.predict_split(test, batch_size=50)
+    np.testing.assert_allclose(a["x"], b["x"], atol=1e-4)
+
+
 def test_export_refuses_tiny_data_and_bad_format(small_predictor, prepared_apollo, tmp_path):
     test = load_split(prepared_apollo, "test")
     with pytest.raises(ExportError, match="format must be"):
