@@ -419,3 +419,26 @@ def test_out_that_is_a_file(full_run: Path, tmp_path: Path) -> None:
     (tmp_path / "afile").write_text("")
     with pytest.raises(CompareError, match="afile"):
         compare([str(full_run)], out=str(tmp_path / "afile"))
+
+
+def test_curves_figure_draws_one_mean_line_per_seed_group(tmp_path: Path) -> None:
+    """Two seeds of one config: one line (the per-epoch mean, computed here by hand) and a
+    ±std band; a run of another config keeps its own line."""
+    import matplotlib.pyplot as plt
+
+    runs = []
+    for seed, curve in ((0, [2.0, 1.8]), (1, [2.2, 1.6])):
+        rows = [r for e, w in enumerate(curve) for r in epoch_rows(e, w, 1.0)]
+        cfg = config_with(**{"seed_everything": seed, "run.name": f"a_seed{seed}"})
+        runs.append(read_run(write_run(tmp_path / f"a_seed{seed}", rows, cfg)))
+    other = [r for e, w in enumerate([2.5, 2.4]) for r in epoch_rows(e, w, 1.0)]
+    runs.append(read_run(write_run(tmp_path / "b", other, config_with(**{"model.lr": 0.01}))))
+    fig = curves_figure(runs)
+    try:
+        ax_val = fig.axes[0]
+        lines = {ln.get_label(): list(ln.get_ydata()) for ln in ax_val.get_lines()}
+        assert lines["a (2 seeds)"] == pytest.approx([2.1, 1.7])
+        assert lines["b"] == pytest.approx([2.5, 2.4])
+        assert len(ax_val.collections) == 1  # the band of the seed group only
+    finally:
+        plt.close(fig)

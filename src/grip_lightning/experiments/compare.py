@@ -468,8 +468,11 @@ def compare_table(runs: Sequence[RunSummary]) -> str:
 
 
 def curves_figure(runs: Sequence[RunSummary]) -> Figure:
-    """val/wsade and train/loss_epoch against epoch, one line per run, to see how runs learn."""
+    """val/wsade and train/loss_epoch against epoch, to see how runs learn: one line per run,
+    or, for runs that differ only in their seeds, one line per group (the mean over the
+    seeds at each epoch they all reached) with a band of ± one sample std."""
     labels = run_labels(runs)
+    groups = seed_groups(runs)
     fig, (ax_val, ax_train) = plt.subplots(1, 2, figsize=(12, 4.5))
     panels = (
         (ax_val, "val_curve", BEST_BY, "val/wsade (m)", "no val rows"),
@@ -477,14 +480,26 @@ def curves_figure(runs: Sequence[RunSummary]) -> Figure:
     )
     for ax, attr, title, ylabel, none_note in panels:
         missing = []
-        for i, (r, lab) in enumerate(zip(runs, labels, strict=True)):
-            curve = getattr(r, attr)
-            if not curve:
+        for i, group in enumerate(groups):
+            lab = labels[group[0]]
+            if len(group) > 1:
+                base = lab.rsplit("_seed", 1)[0] if "_seed" in lab else lab
+                lab = f"{base} ({len(group)} seeds)"
+            curves = [dict(getattr(runs[j], attr)) for j in group]
+            epochs = sorted(set.intersection(*(set(c) for c in curves)))
+            if not epochs:
                 missing.append(lab)
                 continue
-            xs, ys = zip(*curve, strict=True)
-            # colour by run, not by line, so a run has the same colour in both panels
-            ax.plot(xs, ys, color=f"C{i % 10}", marker="o", markersize=3, label=lab)
+            values = [[c[e] for c in curves] for e in epochs]
+            mean = [sum(v) / len(v) for v in values]
+            # colour by group, not by line, so a group has the same colour in both panels
+            ax.plot(epochs, mean, color=f"C{i % 10}", marker="o", markersize=3, label=lab)
+            if len(group) > 1:
+                std = [math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1))
+                       for v, m in zip(values, mean, strict=True)]
+                ax.fill_between(epochs, [m - d for m, d in zip(mean, std, strict=True)],
+                                [m + d for m, d in zip(mean, std, strict=True)],
+                                color=f"C{i % 10}", alpha=0.2, linewidth=0)
         if missing:
             # an invisible entry, so the legend says why a run has no line here
             ax.plot([], [], " ", label=f"({none_note}: {', '.join(missing)})")
