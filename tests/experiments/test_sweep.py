@@ -141,6 +141,29 @@ def test_trials_are_runs_failures_do_not_stop_and_report(tmp_path, prepared_apol
     assert len(again.trials) == 3
 
 
+def test_trials_over_seeds_score_the_mean(tmp_path, synthetic_scenes):
+    """``seeds: [0, 1]``: each trial is two ordinary runs (trial_NNNN_seedS, their seeds in
+    their configs), its value the mean of their best val/wsade, the report shows the spread."""
+    import polars as pl
+
+    path = write_sweep(tmp_path, synthetic_scenes, n_trials=1, epochs=1, seeds=[0, 1],
+                       space={"model.net.init_args.r": {"type": "categorical", "choices": [2]}})
+    spec = sw.load_spec(path)
+    (t,) = sw.run_sweep(spec).trials
+    assert t.state.name == "COMPLETE"
+    bests = []
+    for seed in (0, 1):
+        run = tmp_path / "runs" / "tiny" / f"trial_0000_seed{seed}"
+        assert yaml.safe_load((run / "config.yaml").read_text())["data"]["seed"] == seed
+        bests.append(float(pl.read_csv(run / "metrics.csv")["val/wsade"].drop_nulls().min()))
+    assert t.value == pytest.approx(sum(bests) / 2, rel=1e-6)
+    assert t.user_attrs["seed_values"] == pytest.approx({"0": bests[0], "1": bests[1]})
+    text = sw.report(spec)
+    assert "mean over seeds 0,1 ± sample std" in text and "±" in text.split("best:")[1]
+    with pytest.raises(sw.SweepError, match="seeds must be"):
+        sw.load_spec(write_sweep(tmp_path, synthetic_scenes, name="b.yaml", seeds=[1, 1]))
+
+
 def test_each_trial_logs_its_own_wandb_run(tmp_path, prepared_apollo, monkeypatch):
     monkeypatch.setenv("WANDB_MODE", "offline")
     fit = [a for a in TINY_FIT if a != "--run.wandb=false"]

@@ -71,6 +71,7 @@ class SweepSpec:
     fit_args: list[str] = field(default_factory=list)
     runs_dir: Path = Path("runs")
     heartbeat_s: int = 30
+    seeds: list[int] | None = None  # each trial trained once per seed; objective: the mean
 
     @property
     def study_dir(self) -> Path:
@@ -193,12 +194,17 @@ def load_spec(path: str | Path) -> SweepSpec:
     study = str(raw["study"])
     if not study.replace("-", "").replace("_", "").replace(".", "").isalnum():
         raise fail("study", f"study {study!r}: use letters, digits, . _ -")
+    seeds = raw.get("seeds")
+    if seeds is not None and (
+            not isinstance(seeds, list) or not seeds or len(set(seeds)) != len(seeds)
+            or not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in seeds)):
+        raise fail("seeds", f"seeds must be a list of distinct integers >= 0, got {seeds!r}")
     return SweepSpec(
         file=path, study=study, base_config=base_path, metric=str(metric), direction=direction,
         epochs=int(raw.get("epochs", 1)), n_trials=int(raw.get("n_trials", 1)),
         sampler=sampler, pruner=pruner, params=params, fit_args=list(fit_args),
         runs_dir=Path(raw.get("runs_dir", "runs")),
-        heartbeat_s=int(raw.get("heartbeat_s", 30)),
+        heartbeat_s=int(raw.get("heartbeat_s", 30)), seeds=seeds,
     )
 
 
@@ -383,13 +389,19 @@ def suggest(trial: Any, p: Param) -> Any:
 
 
 def trial_argv(spec: SweepSpec, study_name: str, number: int, params: dict[str, Any],
-               storage: str) -> list[str]:
-    """The ``grip fit`` command line of one trial (an ordinary run)."""
+               storage: str, seed: int | None = None) -> list[str]:
+    """The ``grip fit`` command line of one trial (an ordinary run); with ``seed``, the
+    trial's run at that seed (``trial_NNNN_seedS``, all three seeds set)."""
     argv = ["fit", "--config", str(spec.base_config)]
     for k, v in params.items():  # JSON for non-strings: null/true/false reach jsonargparse
         argv.append(f"--{k}={v if isinstance(v, str) else json.dumps(v)}")
+    name = f"trial_{number:04d}"
+    if seed is not None:
+        name += f"_seed{seed}"
+        argv += ["--seed_everything", str(seed), "--model.seed", str(seed),
+                 "--data.seed", str(seed)]
     return [*argv, "--trainer.max_epochs", str(spec.epochs),
-            "--run.dir", str(spec.runs_dir / study_name), "--run.name", f"trial_{number:04d}",
+            "--run.dir", str(spec.runs_dir / study_name), "--run.name", name,
             "--run.wandb_group", study_name, "--run.test_after_fit", "false",
             "--run.overwrite", "true", "--trainer.enable_progress_bar", "false",
             "--trainer.enable_model_summary", "false", *spec.fit_args]
@@ -418,20 +430,38 @@ def _objective(spec: SweepSpec, study_name: str, storage: str) -> Any:
 
     def objective(trial: Any) -> float:
         params = {p.path: suggest(trial, p) for p in spec.params}
-        run_dir = spec.runs_dir / study_name / f"trial_{trial.number:04d}"
+        first = f"_seed{spec.seeds[0]}" if spec.seeds else ""
+        run_dir = spec.runs_dir / study_name / f"trial_{trial.number:04d}{first}"
         trial.set_user_attr("host", socket.gethostname())
         trial.set_user_attr("pid", os.getpid())
         trial.set_user_attr("run_dir", str(run_dir))
         shown = " ".join(f"{k.rsplit('.', 1)[-1]}={_fmt(v)}" for k, v in params.items())
         print(f"trial {trial.number}: {shown} ...", flush=True)
+        seeds: list[int | None] = list(spec.seeds) if spec.seeds else [None]
+        bests = []
+        for i, seed in enumerate(seeds):
+            # the pruner sees the first seed's curve only (one value per epoch and trial)
+            bests.append(fit_one(trial, params, seed, prune=i == 0))
+        if spec.seeds:
+            trial.set_user_attr("seed_values", dict(zip(map(str, spec.seeds), bests,
+                                                        strict=True)))
+            mean = sum(bests) / len(bests)
+            std = math.sqrt(sum((b - mean) ** 2 for b in bests) / max(len(bests) - 1, 1))
+            print(f"  {spec.metric} over seeds {spec.seeds}: {mean:.4f} ± {std:.4f}",
+                  flush=True)
+            return mean
+        return bests[0]
+
+    def fit_one(trial: Any, params: dict[str, Any], seed: int | None, prune: bool) -> float:
         track = _tracker(spec.metric)
+        callbacks = [PyTorchLightningPruningCallback(trial, spec.metric), track] if prune \
+            else [track]
         t0 = time.perf_counter()
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                run_lightning_cli(trial_argv(spec, study_name, trial.number, params, storage),
-                                  extra_callbacks=[
-                                      PyTorchLightningPruningCallback(trial, spec.metric), track])
+                run_lightning_cli(trial_argv(spec, study_name, trial.number, params, storage,
+                                             seed), extra_callbacks=callbacks)
         except optuna.TrialPruned:
             print(f"  pruned after {len(track.values)} epochs ({_last(track.values)}, "
                   f"{time.perf_counter() - t0:.0f} s)", flush=True)
@@ -445,11 +475,21 @@ def _objective(spec: SweepSpec, study_name: str, storage: str) -> Any:
         if not finite:
             raise RuntimeError(f"trial {trial.number}: no finite {spec.metric} was logged")
         best = min(finite) if spec.direction == "minimize" else max(finite)
-        print(f"  {spec.metric} {best:.4f} ({len(track.values)} epochs, "
+        at = "" if seed is None else f"seed {seed}: "
+        print(f"  {at}{spec.metric} {best:.4f} ({len(track.values)} epochs, "
               f"{time.perf_counter() - t0:.0f} s)", flush=True)
         return best
 
     return objective
+
+
+def _seed_spread(trial: Any) -> str:
+    """`` ± std`` over a trial's seeds (sweeps with ``seeds``), else empty."""
+    vals = list((trial.user_attrs.get("seed_values") or {}).values())
+    if len(vals) < 2:
+        return ""
+    mean = sum(vals) / len(vals)
+    return f" ± {math.sqrt(sum((v - mean) ** 2 for v in vals) / (len(vals) - 1)):.4f}"
 
 
 def _finish_wandb() -> None:
@@ -524,20 +564,24 @@ def report(spec: SweepSpec, storage: str | None = None, study_name: str | None =
         lines.append("no completed trial yet")
         return "\n".join(lines)
     best = study.best_trial
-    lines.append(f"best: trial {best.number}  {spec.metric} = {best.value:.4f}  "
+    spread = _seed_spread(best)
+    lines.append(f"best: trial {best.number}  {spec.metric} = {best.value:.4f}{spread}  "
                  f"({best.user_attrs.get('run_dir', '')})")
     for k, v in best.params.items():
         lines.append(f"  {k} = {_fmt(v)}")
     lines.append("")
-    lines.append("trials (value = best epoch; pruned/failed show their last reported value):")
+    lines.append("trials (value = best epoch" + (", mean over seeds " + ",".join(
+        map(str, spec.seeds)) + " ± sample std" if spec.seeds else "")
+        + "; pruned/failed show their last reported value):")
     keys = [p.path for p in spec.params]
     short = [k.rsplit(".", 1)[-1] for k in keys]
-    lines.append(f"  {'#':>3} {'state':<8} {'value':>8}  " + "  ".join(f"{s:>10}" for s in short))
+    lines.append(f"  {'#':>3} {'state':<8} {'value':>8}{'':>10}  "
+                 + "  ".join(f"{s:>10}" for s in short))
     for t in trials:
         v = t.value if t.value is not None else (
             list(t.intermediate_values.values())[-1] if t.intermediate_values else None)
         lines.append(f"  {t.number:>3} {t.state.name.lower():<8} "
-                     f"{'-' if v is None else f'{v:.4f}':>8}  "
+                     f"{'-' if v is None else f'{v:.4f}':>8}{_seed_spread(t):>10}  "
                      + "  ".join(f"{_fmt(t.params.get(k, '-')):>10}" for k in keys))
     for p in spec.params:
         if p.type != "categorical":
