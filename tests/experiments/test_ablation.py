@@ -363,6 +363,8 @@ def test_unknown_rows_and_schedule():
         ab.run(CONFIGS, schedule="medium")
     with pytest.raises(ab.AblationError, match="distinct"):
         ab.run(CONFIGS, seeds=[1, 1])
+    with pytest.raises(ab.AblationError, match="--data.seed is set per run"):
+        ab.run(CONFIGS, extra=["--data.seed=4"])
     with pytest.raises(ab.AblationError, match="no b\\*.yaml"):
         ab.discover(ROOT / "tests")
     with pytest.raises(ab.AblationError, match="base config not found"):

@@ -144,6 +144,10 @@ def test_through_epoch_counts_only_the_first_epochs(full_run: Path) -> None:
     assert r0.test == {} and r0.val_curve == [(0, pytest.approx(WSADE[0]))]
     with pytest.raises(CompareError, match="through-epoch"):
         compare([full_run], through_epoch=-1)
+    # a later `grip test` appends its row at epoch 0: still dropped when outside the window
+    with open(full_run / "metrics.csv", "a", newline="") as f:
+        csv.DictWriter(f, fieldnames=HEADER, restval="").writerow({**TEST_ROW, "epoch": 0})
+    assert read_run(full_run, through_epoch=0).test == {}
 
 
 def test_config_is_flattened(full_run: Path) -> None:

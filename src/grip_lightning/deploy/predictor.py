@@ -173,10 +173,24 @@ def best_checkpoint(run_dir: Path) -> Path:
     if found:
         return found[-1]
     last = run_dir / "checkpoints" / "last.ckpt"
-    if last.is_file():
+    if last.is_file() and _trained_without_validation(run_dir):
         return last
     raise FileNotFoundError(f"{run_dir}: no checkpoints/best-*.ckpt or last.ckpt (not a trained "
                             "run?)")
+
+
+def _trained_without_validation(run_dir: Path) -> bool:
+    """Whether the run's saved config turned validation off (``limit_val_batches: 0``):
+    then its final weights are its model; a run with validation but no best checkpoint is
+    not silently served by its last one."""
+    import yaml
+
+    try:
+        cfg = yaml.safe_load((run_dir / "config.yaml").read_text()) or {}
+    except (OSError, yaml.YAMLError):
+        return False
+    trainer = cfg.get("trainer") if isinstance(cfg, dict) else None
+    return isinstance(trainer, dict) and trainer.get("limit_val_batches") in (0, 0.0)
 
 
 def scene_arrays(history: Any, steps: int, history_len: int, dt_seconds: float = 0.5,

@@ -31,6 +31,7 @@ from typing import Any
 import yaml
 
 from grip_lightning.experiments.compare import read_run
+from grip_lightning.train.seeds import SEED_FLAGS
 from grip_lightning.util.atomic import atomic_write
 
 #: the base config next to the overlay folder (``configs/ablation`` -> ``configs/...``)
@@ -350,6 +351,10 @@ def run(config_dir: str | Path = "configs/ablation", schedule: str = "short",
         chosen = [r for r in all_rows if r.key in rows]
     epochs = epochs or SCHEDULES[schedule]
     extra = list(extra or [])
+    for flag in SEED_FLAGS:
+        if any(a == flag or a.startswith(flag + "=") for a in extra):
+            raise AblationError(f"{flag} is set per run by --seeds; leave it out of the "
+                                "extra grip fit options")
     runs_dir, out = Path(runs_dir), Path(out)
     results: Results = {}
     seconds: dict[str, float] = {}

@@ -187,13 +187,13 @@ def read_run(path: str | os.PathLike[str], through_epoch: int | None = None) -> 
     full_best: int | None = None
     if through_epoch is not None:
         full_best = read_run(p).best_epoch
-        test_rows = df.filter(pl.any_horizontal(
+        is_test = pl.any_horizontal(
             [pl.col(c).is_not_null() for c in df.columns if c.startswith("test/")] or
-            [pl.lit(False)]))
-        cut = df.filter(pl.col("epoch").is_not_null() & (pl.col("epoch") <= through_epoch))
+            [pl.lit(False)])
+        cut = df.filter(~is_test & pl.col("epoch").is_not_null()
+                        & (pl.col("epoch") <= through_epoch))
         keep_test = full_best is not None and full_best <= through_epoch
-        df = pl.concat([cut.join(test_rows, on=cut.columns, how="anti"),
-                        test_rows if keep_test else test_rows.clear()], how="vertical")
+        df = pl.concat([cut, df.filter(is_test)], how="vertical") if keep_test else cut
 
     val_cols = [c for c in df.columns if c.startswith("val/")]
     val = df.clear()

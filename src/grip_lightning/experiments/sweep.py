@@ -195,6 +195,9 @@ def load_spec(path: str | Path) -> SweepSpec:
     if not study.replace("-", "").replace("_", "").replace(".", "").isalnum():
         raise fail("study", f"study {study!r}: use letters, digits, . _ -")
     seeds = raw.get("seeds")
+    for flag in ("--seed_everything", "--model.seed", "--data.seed") if seeds else ():
+        if any(a == flag or a.startswith(flag + "=") for a in fit_args):
+            raise fail("fit_args", f"{flag} is set per run by seeds; leave it out of fit_args")
     if seeds is not None and (
             not isinstance(seeds, list) or not seeds or len(set(seeds)) != len(seeds)
             or not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in seeds)):

@@ -184,7 +184,7 @@ class GripCLI(LightningCLI):
             # no validation (a final model trained on every labelled split): nothing to
             # select on, so only last.ckpt, never a "best" that was not chosen
             checkpoint = ModelCheckpoint(dirpath=run_dir / "checkpoints", save_top_k=0,
-                                         save_last=True)
+                                         save_last=True, save_on_train_epoch_end=True)
         else:
             checkpoint = ModelCheckpoint(
                 dirpath=run_dir / "checkpoints", filename="best-epoch{epoch:03d}",
