@@ -358,7 +358,8 @@ def run(config_dir: str | Path = "configs/ablation", schedule: str = "short",
     runs_dir, out = Path(runs_dir), Path(out)
     results: Results = {}
     seconds: dict[str, float] = {}
-    threads = max((os.cpu_count() or 1) // jobs, 1) if jobs > 1 else None
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    threads = max((cores or 1) // jobs, 1) if jobs > 1 else None
     work = [(r, s) for r in chosen for s in seeds]
     t_all = time.perf_counter()
 
