@@ -289,3 +289,22 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 
 
 # ================================================================== end real_data marker ==
+
+
+# =====================================================================================
+# A tiny `grip fit` config on the synthetic dataset (entry-point tests of fit, seeds, submit)
+# =====================================================================================
+
+
+def tiny_fit_config(data_dir: Path, runs_dir: Path, **trainer: object) -> dict:
+    """A seconds-long GRIP++ fit on ``data_dir``: 8 channels, one block, one Seq2Seq."""
+    return {
+        "run": {"name": "tiny", "dir": str(runs_dir), "wandb": False},
+        "trainer": {"accelerator": "cpu", "max_epochs": 1, "enable_progress_bar": False,
+                    "enable_model_summary": False, "log_every_n_steps": 1, **trainer},
+        "model": {"net": {"class_path": "grip_lightning.models.GripPP",
+                          "init_args": {"hidden_channels": 8, "r": 2, "num_seq2seq": 1,
+                                        "num_blocks": 1}},
+                  "plot_scenes": 0},
+        "data": {"data_dir": str(data_dir), "batch_size": 16, "eval_batch_size": 16},
+    }

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from conftest import tiny_fit_config
 
 from grip_lightning.experiments.compare import RunSummary, compare_table, seed_groups
 from grip_lightning.train.seeds import SeedsError, run_section, split_seed_args
@@ -65,17 +66,8 @@ def test_compare_groups_runs_that_differ_only_in_the_seed() -> None:
 def test_fit_over_two_seeds_side_by_side(tmp_path: Path, synthetic_scenes: Path) -> None:
     """Two ordinary runs NAME_seed0 / NAME_seed1 with their seeds in their configs, trained
     two at a time, and the mean ± std table at the end."""
-    cfg = {
-        "run": {"name": "tiny", "dir": str(tmp_path / "runs"), "wandb": False},
-        "trainer": {"accelerator": "cpu", "max_epochs": 1, "limit_train_batches": 2,
-                    "limit_val_batches": 1, "enable_progress_bar": False,
-                    "enable_model_summary": False, "log_every_n_steps": 1},
-        "model": {"net": {"class_path": "grip_lightning.models.GripPP",
-                          "init_args": {"hidden_channels": 8, "r": 2, "num_seq2seq": 1,
-                                        "num_blocks": 1}},
-                  "plot_scenes": 0},
-        "data": {"data_dir": str(synthetic_scenes), "batch_size": 16, "eval_batch_size": 16},
-    }
+    cfg = tiny_fit_config(synthetic_scenes, tmp_path / "runs", limit_train_batches=2,
+                          limit_val_batches=1)
     path = tmp_path / "tiny.yaml"
     path.write_text(yaml.safe_dump(cfg))
     r = subprocess.run([sys.executable, "-m", "grip_lightning.cli", "fit", "--config",

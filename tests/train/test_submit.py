@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from conftest import tiny_fit_config
 
 from grip_lightning.data import ScenesDataModule
 from grip_lightning.data.contract import load_split
@@ -40,17 +41,8 @@ def test_joined_train_split_and_test_input_histories(synthetic_scenes: Path) -> 
 @pytest.mark.slow
 def test_submit_overlay_trains_without_selection_and_predict_checks(
         tmp_path: Path, synthetic_scenes: Path) -> None:
-    cfg = {
-        "run": {"name": "tiny", "dir": str(tmp_path / "runs"), "wandb": False},
-        "trainer": {"accelerator": "cpu", "max_epochs": 2, "limit_train_batches": 2,
-                    "enable_progress_bar": False, "enable_model_summary": False,
-                    "log_every_n_steps": 1},
-        "model": {"net": {"class_path": "grip_lightning.models.GripPP",
-                          "init_args": {"hidden_channels": 8, "r": 2, "num_seq2seq": 1,
-                                        "num_blocks": 1}},
-                  "plot_scenes": 0},
-        "data": {"data_dir": str(synthetic_scenes), "batch_size": 16, "eval_batch_size": 16},
-    }
+    cfg = tiny_fit_config(synthetic_scenes, tmp_path / "runs", max_epochs=2,
+                          limit_train_batches=2)
     path = tmp_path / "tiny.yaml"
     path.write_text(yaml.safe_dump(cfg))
     env = {**os.environ, "WANDB_MODE": "offline"}

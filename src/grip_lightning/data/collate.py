@@ -7,7 +7,7 @@ DataModule wraps it for training.
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 import torch
@@ -17,7 +17,7 @@ from grip_lightning.data.contract import SceneArrays
 from grip_lightning.data.graph import GraphConfig
 
 Rotation = Literal["uniform", "quarter"]
-ROTATIONS = ("uniform", "quarter")
+ROTATIONS = get_args(Rotation)
 
 
 class SceneCollator:

@@ -32,8 +32,8 @@ class ExportError(Exception):
     """Export failed or the exported model disagrees with PyTorch."""
 
 
-#: dynamic dims of each extra input: scenes (0) and agents (1)
-EXTRA_DIMS = {"agent_type": 2, "hist_heading": 2}
+#: extra net inputs export can pass (each with dynamic scenes (dim 0) and agents (dim 1))
+EXPORTABLE_EXTRA = ("agent_type", "hist_heading")
 
 
 class _Positional(nn.Module):
@@ -51,7 +51,7 @@ class _Positional(nn.Module):
 
 def _extra(predictor: Predictor) -> tuple[str, ...]:
     names = tuple(getattr(predictor.net, "extra_inputs", ()))
-    unknown = [n for n in names if n not in EXTRA_DIMS]
+    unknown = [n for n in names if n not in EXPORTABLE_EXTRA]
     if unknown:
         raise ExportError(f"the net reads {unknown}, which export does not know how to pass")
     return names

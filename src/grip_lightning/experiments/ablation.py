@@ -175,7 +175,7 @@ def train_row(row: Row, schedule: str, epochs: int, runs_dir: Path, extra: list[
            "--trainer.max_epochs", str(epochs), "--run.name", name, "--run.dir", str(runs_dir),
            "--run.overwrite", "true", "--run.test_after_fit", "true",
            "--trainer.enable_progress_bar", "false", "--trainer.enable_model_summary", "false",
-           "--seed_everything", str(seed), "--model.seed", str(seed), "--data.seed", str(seed),
+           *(x for flag in SEED_FLAGS for x in (flag, str(seed))),
            *extra]
     env = None
     if threads is not None:

@@ -168,6 +168,27 @@ def _read_config(path: Path) -> dict[str, Any]:
     return flatten(cfg)
 
 
+def _val_rows(df: pl.DataFrame) -> pl.DataFrame:
+    """The last validation row of each epoch, in epoch order."""
+    val_cols = [c for c in df.columns if c.startswith("val/")]
+    if not val_cols:
+        return df.clear()
+    has_val = pl.any_horizontal([pl.col(c).is_not_null() for c in val_cols])
+    return (df.filter(has_val & pl.col("epoch").is_not_null())
+            .group_by("epoch", maintain_order=True).last().sort("epoch"))
+
+
+def _best(val: pl.DataFrame) -> tuple[dict[str, float], int | None]:
+    """(val/* metrics, epoch) of the epoch with the lowest val/wsade."""
+    if BEST_BY in val.columns:
+        # NaN (a diverged epoch) is never the best; polars would sort it last anyway, be explicit
+        scored = val.filter(pl.col(BEST_BY).is_not_null() & pl.col(BEST_BY).is_not_nan())
+        if scored.height:
+            row = scored.row(int(scored[BEST_BY].arg_min()), named=True)
+            return _row_dict(row, "val/"), int(row["epoch"])
+    return {}, None
+
+
 def read_run(path: str | os.PathLike[str], through_epoch: int | None = None) -> RunSummary:
     """Summarise one run folder; :class:`CompareError` when it is not one.
 
@@ -184,9 +205,8 @@ def read_run(path: str | os.PathLike[str], through_epoch: int | None = None) -> 
     if not csv_path.is_file():
         raise CompareError(f"{p}: no metrics.csv ({EXPECTED_RUN})")
     df = _read_metrics(csv_path)
-    full_best: int | None = None
     if through_epoch is not None:
-        full_best = read_run(p).best_epoch
+        full_best = _best(_val_rows(df))[1]
         is_test = pl.any_horizontal(
             [pl.col(c).is_not_null() for c in df.columns if c.startswith("test/")] or
             [pl.lit(False)])
@@ -194,26 +214,8 @@ def read_run(path: str | os.PathLike[str], through_epoch: int | None = None) -> 
                         & (pl.col("epoch") <= through_epoch))
         keep_test = full_best is not None and full_best <= through_epoch
         df = pl.concat([cut, df.filter(is_test)], how="vertical") if keep_test else cut
-
-    val_cols = [c for c in df.columns if c.startswith("val/")]
-    val = df.clear()
-    if val_cols:
-        has_val = pl.any_horizontal([pl.col(c).is_not_null() for c in val_cols])
-        val = (
-            df.filter(has_val & pl.col("epoch").is_not_null())
-            .group_by("epoch", maintain_order=True)
-            .last()
-            .sort("epoch")
-        )
-    best_val: dict[str, float] = {}
-    best_epoch: int | None = None
-    if BEST_BY in val.columns:
-        # NaN (a diverged epoch) is never the best; polars would sort it last anyway, be explicit
-        scored = val.filter(pl.col(BEST_BY).is_not_null() & pl.col(BEST_BY).is_not_nan())
-        if scored.height:
-            row = scored.row(int(scored[BEST_BY].arg_min()), named=True)
-            best_val = _row_dict(row, "val/")
-            best_epoch = int(row["epoch"])
+    val = _val_rows(df)
+    best_val, best_epoch = _best(val)
 
     test: dict[str, float] = {}
     test_cols = [c for c in df.columns if c.startswith("test/")]

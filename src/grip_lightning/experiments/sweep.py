@@ -30,6 +30,7 @@ from typing import Any
 import yaml
 
 from grip_lightning.experiments.compare import flatten
+from grip_lightning.train.seeds import SEED_FLAGS
 
 SAMPLERS = ("tpe", "random", "grid")
 PRUNERS = ("median", "threshold", "none")
@@ -195,7 +196,7 @@ def load_spec(path: str | Path) -> SweepSpec:
     if not study.replace("-", "").replace("_", "").replace(".", "").isalnum():
         raise fail("study", f"study {study!r}: use letters, digits, . _ -")
     seeds = raw.get("seeds")
-    for flag in ("--seed_everything", "--model.seed", "--data.seed") if seeds else ():
+    for flag in SEED_FLAGS if seeds else ():
         if any(a == flag or a.startswith(flag + "=") for a in fit_args):
             raise fail("fit_args", f"{flag} is set per run by seeds; leave it out of fit_args")
     if seeds is not None and (
@@ -401,8 +402,7 @@ def trial_argv(spec: SweepSpec, study_name: str, number: int, params: dict[str, 
     name = f"trial_{number:04d}"
     if seed is not None:
         name += f"_seed{seed}"
-        argv += ["--seed_everything", str(seed), "--model.seed", str(seed),
-                 "--data.seed", str(seed)]
+        argv += [x for flag in SEED_FLAGS for x in (flag, str(seed))]
     return [*argv, "--trainer.max_epochs", str(spec.epochs),
             "--run.dir", str(spec.runs_dir / study_name), "--run.name", name,
             "--run.wandb_group", study_name, "--run.test_after_fit", "false",
