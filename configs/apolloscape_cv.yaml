@@ -3,7 +3,7 @@ seed_everything: 0
 run:
   name: apolloscape_cv
   dir: runs
-  wandb: false
+  loggers: [csv]
 trainer:
   accelerator: cpu
   devices: 1

@@ -4,7 +4,7 @@ seed_everything: 0
 run:
   name: apolloscape_grip_pp
   dir: runs
-  wandb: true
+  loggers: [csv, wandb]
 trainer:
   accelerator: auto
   devices: 1

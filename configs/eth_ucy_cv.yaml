@@ -4,7 +4,7 @@ seed_everything: 0
 run:
   name: eth_ucy_cv
   dir: runs
-  wandb: false
+  loggers: [csv]
 trainer:
   accelerator: cpu
   devices: 1

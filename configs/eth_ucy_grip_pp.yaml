@@ -8,7 +8,7 @@ seed_everything: 0
 run:
   name: eth_ucy_grip_pp
   dir: runs
-  wandb: true
+  loggers: [csv, wandb]
 trainer:
   accelerator: auto
   devices: 1

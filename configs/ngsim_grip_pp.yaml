@@ -7,7 +7,7 @@ seed_everything: 0
 run:
   name: ngsim_grip_pp
   dir: runs
-  wandb: true
+  loggers: [csv, wandb]
 trainer:
   accelerator: auto
   devices: 1

@@ -299,7 +299,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 def tiny_fit_config(data_dir: Path, runs_dir: Path, **trainer: object) -> dict:
     """A seconds-long GRIP++ fit on ``data_dir``: 8 channels, one block, one Seq2Seq."""
     return {
-        "run": {"name": "tiny", "dir": str(runs_dir), "wandb": False},
+        "run": {"name": "tiny", "dir": str(runs_dir), "loggers": ["csv"]},
         "trainer": {"accelerator": "cpu", "max_epochs": 1, "enable_progress_bar": False,
                     "enable_model_summary": False, "log_every_n_steps": 1, **trainer},
         "model": {"net": {"class_path": "grip_lightning.models.GripPP",

@@ -8,7 +8,7 @@
 # need every earlier row's file on the command line to give one row.
 run:
   name: ablation_b01_grip
-  wandb: false
+  loggers: [csv]
   wandb_group: ablation
 model:
   net:

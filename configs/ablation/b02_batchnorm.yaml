@@ -6,7 +6,7 @@
 # GRIP++), not from B01, so base + this file alone is the row; all else is the base's.
 run:
   name: ablation_b02_batchnorm
-  wandb: false
+  loggers: [csv]
   wandb_group: ablation
 model:
   net:

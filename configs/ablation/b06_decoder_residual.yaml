@@ -6,7 +6,7 @@
 # GRIP++), not from B05, so base + this file alone is the row; all else is the base's.
 run:
   name: ablation_b06_decoder_residual
-  wandb: false
+  loggers: [csv]
   wandb_group: ablation
 model:
   net:

@@ -6,7 +6,7 @@
 # GRIP++), not from B07, so base + this file alone is the row; all else is the base's.
 run:
   name: ablation_b08_3_seq2seq
-  wandb: false
+  loggers: [csv]
   wandb_group: ablation
 model:
   net:

@@ -6,7 +6,7 @@
 # GRIP++), not from B09, so base + this file alone is the row; all else is the base's.
 run:
   name: ablation_b10_r10
-  wandb: false
+  loggers: [csv]
   wandb_group: ablation
 model:
   net:

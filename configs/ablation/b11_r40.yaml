@@ -6,7 +6,7 @@
 # GRIP++), not from B10, so base + this file alone is the row; all else is the base's.
 run:
   name: ablation_b11_r40
-  wandb: false
+  loggers: [csv]
   wandb_group: ablation
 model:
   net:

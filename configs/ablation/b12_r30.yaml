@@ -6,7 +6,7 @@
 # GRIP++), not from B11, so base + this file alone is the row; all else is the base's.
 run:
   name: ablation_b12_r30
-  wandb: false
+  loggers: [csv]
   wandb_group: ablation
 data:
   rotate_p: 0.0

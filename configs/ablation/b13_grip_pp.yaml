@@ -6,5 +6,5 @@
 # base + this file alone is the row.
 run:
   name: ablation_b13_grip_pp
-  wandb: false
+  loggers: [csv]
   wandb_group: ablation

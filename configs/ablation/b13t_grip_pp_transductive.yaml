@@ -6,7 +6,7 @@
 # GRIP++), not from B13, so base + this file alone is the row; all else is the base's.
 run:
   name: ablation_b13t_grip_pp_transductive
-  wandb: false
+  loggers: [csv]
   wandb_group: ablation
 data:
   transductive: true

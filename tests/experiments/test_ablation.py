@@ -126,7 +126,7 @@ def test_overlays_hold_only_their_differences_from_the_base():
         r = row(key)
         over = flatten(overlay(key))
         assert over.pop("run.name") == f"ablation_{r.config.stem}", key
-        assert over.pop("run.wandb") is False and over.pop("run.wandb_group") == "ablation"
+        assert over.pop("run.loggers") == ["csv"] and over.pop("run.wandb_group") == "ablation"
         assert not set(over) & LINKED, key  # linked from the data section
         assert "model.net.class_path" not in over, key  # kept from the base
         for k, v in over.items():  # every key it sets differs from the base
@@ -136,7 +136,7 @@ def test_overlays_hold_only_their_differences_from_the_base():
             k = _switch_key(name)
             if value != TABLE["b13"][SWITCHES.index(name)]:
                 assert over[k] == value, (key, k)
-    assert flatten(overlay("b13")).keys() == {"run.name", "run.wandb", "run.wandb_group"}
+    assert flatten(overlay("b13")).keys() == {"run.name", "run.loggers", "run.wandb_group"}
 
 
 def test_each_composed_row_is_the_papers_row():
@@ -149,7 +149,8 @@ def test_each_composed_row_is_the_papers_row():
         assert {k: got[k] for k in fixed} == {k: flat_base[k] for k in fixed}, key
         assert fixed == set(flat_base) - {_switch_key(n) for n in SWITCHES} - {
             k for k in flat_base if k.startswith("run.")}, key
-        assert got["run.name"] == f"ablation_{row(key).config.stem}" and not got["run.wandb"]
+        assert got["run.name"] == f"ablation_{row(key).config.stem}"
+        assert got["run.loggers"] == ["csv"]
     assert cfg("b13")["model"] == base()["model"] and cfg("b13")["data"] == base()["data"]
 
 

@@ -20,7 +20,7 @@ from grip_lightning.experiments import sweep as sw
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY_FIT = ["--trainer.limit_train_batches=3", "--trainer.limit_val_batches=1",
-            "--run.wandb=false", "--model.net.init_args.hidden_channels=8",
+            "--run.loggers=[csv]", "--model.net.init_args.hidden_channels=8",
             "--model.net.init_args.num_blocks=1", "--model.plot_scenes=0"]
 
 
@@ -166,16 +166,21 @@ def test_trials_over_seeds_score_the_mean(tmp_path, synthetic_scenes):
 
 def test_each_trial_logs_its_own_wandb_run(tmp_path, prepared_apollo, monkeypatch):
     monkeypatch.setenv("WANDB_MODE", "offline")
-    fit = [a for a in TINY_FIT if a != "--run.wandb=false"]
+    fit = [a for a in TINY_FIT if a != "--run.loggers=[csv]"]
     path = write_sweep(tmp_path, prepared_apollo, n_trials=2, epochs=1, fit_args=fit,
                        sampler={"name": "grid"},
                        space={"model.net.init_args.r": {"type": "categorical",
                                                         "choices": [2, 4]}})
     study = sw.run_sweep(sw.load_spec(path))
     assert [t.state.name for t in study.trials] == ["COMPLETE", "COMPLETE"]
+    ids = set()
     for t in study.trials:
-        runs = list((Path(t.user_attrs["run_dir"]) / "wandb").glob("offline-run-*"))
-        assert len(runs) == 1 and runs[0].name.endswith(f"trial_{t.number:04d}")
+        run_dir = Path(t.user_attrs["run_dir"])
+        runs = list((run_dir / "wandb").glob("offline-run-*"))
+        run_id = (run_dir / "wandb_id").read_text().strip()
+        assert len(runs) == 1 and runs[0].name.endswith(run_id)
+        ids.add(run_id)
+    assert len(ids) == 2  # never one id per trial number shared across studies
 
 
 def test_pruned_trials_are_recorded(tmp_path, prepared_apollo):

@@ -57,7 +57,7 @@ def test_centre_scoring_counts_one_agent_per_scene(ngsim_dir):
 def test_ngsim_fit_and_test_print_rmse_by_second(ngsim_dir, tmp_path):
     cfg = yaml.safe_load((ROOT / "configs" / "ngsim_grip_pp.yaml").read_text())
     cfg["data"]["data_dir"] = str(ngsim_dir)
-    cfg["run"].update(dir=str(tmp_path / "runs"), wandb=False)
+    cfg["run"].update(dir=str(tmp_path / "runs"), loggers=["csv"])
     cfg["trainer"].update(max_epochs=1, limit_train_batches=3, limit_val_batches=1,
                           accelerator="cpu", enable_progress_bar=False)
     cfg["model"]["net"]["init_args"].update(hidden_channels=8, num_seq2seq=1)

@@ -16,7 +16,7 @@ import yaml
 
 TINY = {
     "seed_everything": 0,
-    "run": {"name": "tiny", "wandb": False},
+    "run": {"name": "tiny", "loggers": ["csv"]},
     "trainer": {
         "accelerator": "cpu", "devices": 1, "max_epochs": 2, "limit_train_batches": 6,
         "limit_val_batches": 2, "limit_test_batches": 3, "log_every_n_steps": 2,

@@ -352,8 +352,12 @@ class GripPP(nn.Module):
             raise ValueError(f"backend must be 'auto' or 'torch', got {backend!r}")
         if dropout_at not in ("blocks", "decoder"):
             raise ValueError(f"dropout_at must be 'blocks' or 'decoder', got {dropout_at!r}")
-        if min(history, future, num_seq2seq, r, rnn_layers) < 1 or num_blocks < 0 or hops < 0:
-            raise ValueError("history, future, num_seq2seq, r, rnn_layers must be >= 1")
+        for key, value, low in (("history", history, 1), ("future", future, 1),
+                                ("num_seq2seq", num_seq2seq, 1), ("r", r, 1),
+                                ("rnn_layers", rnn_layers, 1), ("num_blocks", num_blocks, 0),
+                                ("hops", hops, 0)):
+            if value < low:
+                raise ValueError(f"{key} must be an integer >= {low}, got {value}")
         if agent_types < 0:
             raise ValueError(f"agent_types must be >= 0, got {agent_types}")
         if eval_rotations < 1:

@@ -1,9 +1,11 @@
 """``grip fit|validate|test``: LightningCLI with the run conventions of this project.
 
-Each run lives in ``<run.dir>/<run.name>/``: ``metrics.csv`` (CSV logger, always),
-``wandb/`` (offline unless WANDB_MODE=online), ``checkpoints/`` (best on val/wsade + last),
-``config.yaml`` (the resolved config), ``versions.json`` and ``figures/``. The run name is
-also the wandb id, so ``--ckpt_path last`` continues the same curves.
+Each run lives in ``<run.dir>/<run.name>/`` (or ``trainer.default_root_dir`` when that is
+set): ``metrics.csv`` (CSV logger, always), ``wandb/`` (offline unless WANDB_MODE=online) and
+``tensorboard/`` when ``run.loggers`` names them, ``checkpoints/`` (best on val/wsade + last),
+``config.yaml`` (the resolved config), ``versions.json``, ``figures/`` and ``wandb_id``: a
+fresh fit draws a new wandb id and stores it there; only a resume (``--ckpt_path``) or a
+validate/test of that run reuses it, so two runs never merge into one wandb run.
 """
 
 from __future__ import annotations
@@ -12,21 +14,28 @@ import json
 import os
 import platform
 import re
+import secrets
 import shutil
 import sys
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from operator import attrgetter
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import lightning as L
 import torch
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 from lightning.pytorch.cli import LightningCLI
 
+from grip_lightning.data.contract import ContractError
 from grip_lightning.data.datamodule import ScenesDataModule
 from grip_lightning.train.csvlog import ResumableCSVLogger
 from grip_lightning.train.module import GripModule
+from grip_lightning.util.atomic import atomic_write
+
+LoggerName = Literal["csv", "wandb", "tensorboard"]
+#: the file in a run folder holding its wandb id
+WANDB_ID_FILE = "wandb_id"
 
 
 @dataclass
@@ -34,9 +43,13 @@ class RunOptions:
     """Where and how a run is recorded.
 
     Args:
-        name: run name = folder name = wandb id (stable, so a resume continues its curves).
+        name: run name = folder name (and the wandb display name, after the group when
+            it does not start with it: ``study/trial_0003``).
         dir: root folder of all runs.
-        wandb: also log to Weights & Biases (offline unless WANDB_MODE=online).
+        loggers: where metrics go: ``csv`` (``metrics.csv``, always: compare, sweeps and
+            the ablation read it), ``wandb`` (offline unless WANDB_MODE=online; the
+            ``wandb`` extra), ``tensorboard`` (``tensorboard/``; the ``tensorboard`` extra).
+            Loggers given as ``trainer.logger`` are added to these.
         wandb_project: wandb project.
         wandb_group: wandb group (sweeps put the study name here).
         overwrite: allow a fresh fit into an existing run folder (its old files are removed).
@@ -46,7 +59,7 @@ class RunOptions:
 
     name: str = "grip_pp"
     dir: str = "runs"
-    wandb: bool = True
+    loggers: list[LoggerName] = field(default_factory=lambda: ["csv", "wandb"])
     wandb_project: str = "grip-lightning"
     wandb_group: str | None = None
     overwrite: bool = False
@@ -148,7 +161,10 @@ class GripCLI(LightningCLI):
         opts = self._run_options()
         if not re.fullmatch(r"[A-Za-z0-9._-]+", opts.name):
             raise _usage_error(f"run.name {opts.name!r}: use letters, digits, . _ -")
-        run_dir = run_dir_of(opts)
+        init = self.config_init[self.subcommand] if self.subcommand else self.config_init
+        trainer_cfg = init.get("trainer") or {}
+        root = trainer_cfg.get("default_root_dir")
+        run_dir = Path(root) if root else run_dir_of(opts)
         cfg = self.config[self.subcommand] if self.subcommand else self.config
         resuming = self.subcommand == "fit" and cfg.get("ckpt_path")
         fresh = self.subcommand == "fit" and not resuming and _is_rank_zero_launch()
@@ -162,24 +178,15 @@ class GripCLI(LightningCLI):
         keep = _resumed_epoch(run_dir, cfg.get("ckpt_path")) if resuming else None
         if self.subcommand in ("validate", "test"):
             keep = KEEP_ALL  # evaluating a trained run adds rows, never wipes its curves
-        loggers: list[Any] = [
-            ResumableCSVLogger(
-                save_dir=opts.dir, name=opts.name, version="", keep_through_epoch=keep
-            )
-        ]
-        if opts.wandb and self.subcommand in ("fit", "validate", "test"):
-            os.environ.setdefault("WANDB_MODE", "offline")
-            os.environ.setdefault("WANDB_SILENT", "true")
-            from lightning.pytorch.loggers import WandbLogger
-
-            run_dir.mkdir(parents=True, exist_ok=True)
-            loggers.append(
-                WandbLogger(
-                    project=opts.wandb_project, name=opts.name, id=opts.name,
-                    group=opts.wandb_group, save_dir=str(run_dir), resume="allow",
-                )
-            )
-        trainer_cfg = self._get(self.config_init, "trainer", default={}) or {}
+        loggers = run_loggers(opts, run_dir, keep, fresh=fresh,
+                              evaluating=self.subcommand in ("fit", "validate", "test"))
+        configured_logger = trainer_cfg.get("logger")
+        if configured_logger is False:
+            loggers = False  # the user's explicit "no loggers"
+        elif configured_logger not in (None, True):
+            more = configured_logger if isinstance(configured_logger, list) else [
+                configured_logger]
+            loggers = [*loggers, *more]
         if trainer_cfg.get("limit_val_batches") in (0, 0.0):
             # no validation (a final model trained on every labelled split): nothing to
             # select on, so only last.ckpt, never a "best" that was not chosen
@@ -194,10 +201,20 @@ class GripCLI(LightningCLI):
         configured = trainer_cfg.get("callbacks") or []
         if not isinstance(configured, list):
             configured = [configured]
+        # the configured trainer.* values are merged here, never dropped: kwargs win over
+        # the config in LightningCLI.instantiate_trainer
         kwargs.setdefault("callbacks", [*configured, *callbacks, *self.extra_callbacks])
         kwargs.setdefault("logger", loggers)
         kwargs.setdefault("default_root_dir", str(run_dir))
         return super().instantiate_trainer(**kwargs)
+
+    def instantiate_classes(self) -> None:
+        """Settings that the model or data refuse (a negative ``r``, ``batch_size 0``, a
+        missing dataset) stop with their own message, not a traceback through jsonargparse."""
+        try:
+            super().instantiate_classes()
+        except (ValueError, ContractError, FileNotFoundError) as e:
+            raise _usage_error(_root_message(e)) from None
 
     def after_fit(self) -> None:
         opts = self._run_options()
@@ -209,6 +226,77 @@ class GripCLI(LightningCLI):
 
     def after_test(self) -> None:
         print_summary(self.trainer.callback_metrics, None)
+
+
+def _root_message(e: BaseException) -> str:
+    """The innermost cause's message: jsonargparse wraps what a constructor or a link
+    raised in its own ValueError ("Call to compute_fn of link ... failed: ...")."""
+    while e.__cause__ is not None and isinstance(e.__cause__, Exception):
+        e = e.__cause__
+    return str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
+
+
+def wandb_id(run_dir: Path, name: str, fresh: bool) -> str:
+    """The run's wandb id: drawn anew by a fresh fit and stored in the run folder; read back
+    by a resume, a validate/test and DDP's other ranks. A run folder from before ids were
+    stored (a ``wandb/`` folder, no id file) keeps the name, which was its id then."""
+    path = run_dir / WANDB_ID_FILE
+    if not fresh:
+        if path.is_file():
+            return path.read_text().strip()
+        if (run_dir / "wandb").is_dir():
+            return name
+    new = secrets.token_hex(4)
+    if _is_rank_zero_launch():
+        run_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write(path, lambda tmp: tmp.write_text(new + "\n"))
+    return new
+
+
+def wandb_display_name(name: str, group: str | None) -> str:
+    """``study/trial_0003`` for a sweep trial; a name that already starts with its group
+    (``apolloscape_grip_pp_seed1``, ``ablation_b01_grip``) stays as it is."""
+    return name if not group or name.startswith(group) else f"{group}/{name}"
+
+
+def run_loggers(opts: RunOptions, run_dir: Path, keep: int | None, fresh: bool,
+                evaluating: bool) -> list[Any]:
+    """The loggers ``run.loggers`` names, CSV first (its folder is the run folder, where
+    LightningCLI writes config.yaml)."""
+    names = list(dict.fromkeys(opts.loggers))
+    if "csv" not in names:
+        raise _usage_error(f"run.loggers {names}: keep csv (metrics.csv is what grip "
+                           "compare, sweeps and the ablation read); add wandb / tensorboard")
+    loggers: list[Any] = [
+        ResumableCSVLogger(save_dir=str(run_dir.parent), name=run_dir.name, version="",
+                           keep_through_epoch=keep)
+    ]
+    if "wandb" in names and evaluating:
+        try:
+            import wandb  # noqa: F401
+        except ImportError:
+            raise _usage_error("run.loggers has wandb but wandb is not installed: pip "
+                               "install 'grip-lightning[wandb]', or --run.loggers [csv]") from None
+        os.environ.setdefault("WANDB_MODE", "offline")
+        os.environ.setdefault("WANDB_SILENT", "true")
+        from lightning.pytorch.loggers import WandbLogger
+
+        run_dir.mkdir(parents=True, exist_ok=True)
+        loggers.append(WandbLogger(
+            project=opts.wandb_project, name=wandb_display_name(opts.name, opts.wandb_group),
+            id=wandb_id(run_dir, opts.name, fresh), group=opts.wandb_group,
+            save_dir=str(run_dir), resume="allow",
+        ))
+    if "tensorboard" in names:
+        from lightning.pytorch.loggers import TensorBoardLogger
+
+        try:
+            loggers.append(TensorBoardLogger(save_dir=str(run_dir), name="tensorboard",
+                                             version="", default_hp_metric=False))
+        except ModuleNotFoundError:
+            raise _usage_error("run.loggers has tensorboard but it is not installed: pip "
+                               "install 'grip-lightning[tensorboard]'") from None
+    return loggers
 
 
 def _usage_error(message: str) -> SystemExit:

@@ -321,7 +321,10 @@ class GripModule(L.LightningModule):
         return {k: float(v) for k, v in values.items()}
 
     def _dt_seconds(self) -> float | None:
-        dm = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
+        try:
+            dm = getattr(self.trainer, "datamodule", None)
+        except RuntimeError:  # not attached to a Trainer (a bare module in a notebook)
+            return None
         try:
             return float(dm.dt_seconds) if dm is not None else None
         except (AttributeError, KeyError, OSError, ValueError):

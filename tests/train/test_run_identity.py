@@ -1,0 +1,97 @@
+"""Run identity and logger choice of `grip fit`: a fresh run gets a fresh wandb id (stored in
+its folder, reused only by a resume), `trainer.logger / default_root_dir / callbacks` from a
+config are honoured, and settings the model or data refuse stop with one line."""
+
+from __future__ import annotations
+
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+from conftest import tiny_fit_config
+
+from grip_lightning.train.cli import wandb_display_name
+
+
+def _fit(cfg: dict, tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return subprocess.run([sys.executable, "-m", "grip_lightning.cli", "fit", "--config",
+                           str(path), *args], capture_output=True, text=True, timeout=600,
+                          env={**os.environ, "WANDB_MODE": "offline"})
+
+
+def _offline_runs(run: Path) -> list[str]:
+    return sorted(p.name.rsplit("-", 1)[1] for p in (run / "wandb").glob("offline-run-*"))
+
+
+@pytest.mark.slow
+def test_fresh_fits_draw_new_wandb_ids_and_a_resume_keeps_its_own(tmp_path, synthetic_scenes):
+    cfg = tiny_fit_config(synthetic_scenes, tmp_path / "runs", limit_train_batches=2,
+                          limit_val_batches=1)
+    cfg["run"]["loggers"] = ["csv", "wandb", "tensorboard"]
+    run = tmp_path / "runs" / "tiny"
+    r = _fit(cfg, tmp_path)
+    assert r.returncode == 0, r.stderr
+    first = (run / "wandb_id").read_text().strip()
+    assert first != "tiny" and _offline_runs(run) == [first]
+    assert list((run / "tensorboard").glob("events.out.tfevents.*"))
+    # the same name again, overwritten: a new run, so a new id (no merged dashboard curves)
+    r = _fit(cfg, tmp_path, "--run.overwrite", "true")
+    assert r.returncode == 0, r.stderr
+    second = (run / "wandb_id").read_text().strip()
+    assert second != first and _offline_runs(run) == [second]
+    # a resume continues that run: same id, and its wandb run resumed, not a new one
+    r = _fit(cfg, tmp_path, "--ckpt_path", "last", "--trainer.max_epochs", "2")
+    assert r.returncode == 0, r.stderr
+    assert (run / "wandb_id").read_text().strip() == second
+    assert set(_offline_runs(run)) == {second}
+
+
+@pytest.mark.slow
+def test_trainer_logger_root_dir_and_callbacks_from_a_config_are_used(tmp_path,
+                                                                      synthetic_scenes):
+    cfg = tiny_fit_config(synthetic_scenes, tmp_path / "runs", limit_train_batches=2,
+                          limit_val_batches=1)
+    elsewhere = tmp_path / "elsewhere"
+    cfg["trainer"].update(
+        default_root_dir=str(elsewhere),
+        logger={"class_path": "lightning.pytorch.loggers.CSVLogger",
+                "init_args": {"save_dir": str(tmp_path / "extra"), "name": "mine"}},
+        callbacks=[{"class_path": "lightning.pytorch.callbacks.LearningRateMonitor"}],
+    )
+    r = _fit(cfg, tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert (elsewhere / "checkpoints" / "last.ckpt").is_file()
+    assert (elsewhere / "config.yaml").is_file() and not (tmp_path / "runs" / "tiny").exists()
+    with open(elsewhere / "metrics.csv", newline="") as f:
+        header = next(csv.reader(f))
+    assert any(k.startswith("lr-") for k in header)  # the configured callback ran
+    assert list((tmp_path / "extra" / "mine").glob("version_*/metrics.csv"))  # and logger
+
+
+@pytest.mark.parametrize(("flag", "value", "says"), [
+    ("--model.net.init_args.r", "-3", "r must be an integer >= 1, got -3"),
+    ("--data.batch_size", "0", "got batch_size=0"),
+    ("--data.d_close", "-5", "d_close must be a distance >= 0 in metres, got -5.0"),
+    ("--data.data_dir", "/nonexistent", "/nonexistent/manifest.json: not found"),
+    ("--run.loggers", "[wandb]", "keep csv"),
+])
+def test_refused_settings_stop_with_one_line_and_no_run_folder(tmp_path, synthetic_scenes,
+                                                               flag, value, says):
+    cfg = tiny_fit_config(synthetic_scenes, tmp_path / "runs")
+    r = _fit(cfg, tmp_path, flag, value)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith("grip: error:")
+    assert says in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "runs" / "tiny" / "checkpoints").exists()
+
+
+def test_wandb_display_name_carries_the_group_unless_the_name_does():
+    assert wandb_display_name("trial_0003", "my_study") == "my_study/trial_0003"
+    assert wandb_display_name("grip_seed1", "grip") == "grip_seed1"
+    assert wandb_display_name("grip", None) == "grip"
