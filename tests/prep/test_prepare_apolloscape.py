@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import shutil
 import subprocess
 import sys
@@ -423,6 +424,21 @@ def _test_file_missing_frame(raw: Path):
     return p, None
 
 
+def _replace_bytes(line: int, edit):
+    """Corrupt line ``line`` of BAD at the byte level (what a text editor cannot write)."""
+    def corrupt(raw: Path):
+        p = raw / BAD
+        lines = p.read_bytes().split(b"\n")
+        lines[line - 1] = edit(lines[line - 1])
+        p.write_bytes(b"\n".join(lines))
+        return p, line
+    return corrupt
+
+
+#: Bytes of a binary file, no newline among them (so the whole run is one line).
+GARBAGE = random.Random(0).randbytes(3000).replace(b"\n", b"")
+
+
 def _no_train_folder(raw: Path):
     shutil.rmtree(raw / "prediction_train")
     return raw, None
@@ -450,6 +466,14 @@ BAD_INPUTS = {
     "test file sequence": (_test_file_missing_frame,
                            "2489 distinct frame ids is not a multiple of 6 (expected sequences "
                            "of 6 observed frames)"),
+    "binary garbage": (_replace_bytes(LINE, lambda _: GARBAGE),
+                       "is not UTF-8 text (expected text: rows of frame_id object_id"),
+    "latin-1 byte": (_replace_bytes(LINE, lambda b: b[:-1] + b"\xe9"),
+                     "is not UTF-8 text"),
+    "separator-like byte in line 1": (_replace_bytes(1, lambda b: b.replace(b" ", b"\x1f", 1)),
+                                      "expected 10 whitespace-separated fields"),
+    "object id 1e30": (_edit_field(BAD, LINE, 1, "1e30"),
+                       "column object_id is out of range: '1e30' (expected an integer within"),
     "no prediction_train": (_no_train_folder, "prediction_train/result_*_frame.txt (from "
                             "prediction_train.zip)"),
 }

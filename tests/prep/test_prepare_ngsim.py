@@ -11,6 +11,7 @@ import gzip
 import json
 import math
 import os
+import random
 import subprocess
 import sys
 from collections import defaultdict
@@ -282,7 +283,7 @@ def synthetic_rows(t0: int = 1113433135300, first: int = 11, frames: int = 1200,
             y = ((f - enter) * speed / 10 + (v % 3) * 20) * unit
             rows.append([
                 str(v), str(f), "400", str(t0 + 100 * f), f"{x:.3f}", f"{y:.3f}",
-                "6451203.729", "1873252.549", f"{15 * unit:.1f}", "6.4",
+                "6451203.729", "1873252.549", f"{15 * unit:.1f}", f"{6.4 * unit:.2f}",
                 str(1 + v % 3), f"{speed:.2f}", "0.00", str(lane), "0", "0", "0.00", "0.00",
             ])
     return rows
@@ -322,7 +323,7 @@ def test_raw_feet_become_metres_and_csv_reads_the_same(synth, synth_good_out, tm
     pos = {(int(r[0]), int(r[1])): (float(r[4]), float(r[5])) for r in rows}
     vclass = {int(r[0]): int(r[10]) for r in rows}
     m = manifest_of(synth_good_out / "ngsim")
-    assert m["periods"]["trajectories-0400-0415"]["units_from"] == "--units"
+    assert m["periods"]["trajectories-0400-0415"]["units_from"] == "format"
     c = load(synth_good_out / "ngsim", "train")
     assert len(c["agent_id"]) > 20
     for i, (sf, v) in enumerate(zip(c["start_frame"], c["agent_id"], strict=True)):
@@ -337,7 +338,8 @@ def test_raw_feet_become_metres_and_csv_reads_the_same(synth, synth_good_out, tm
     gz = tmp_path / "export" / "trajectories-0400-0415.csv.gz"
     gz.parent.mkdir()
     gz.write_bytes(gzip.compress(plain.read_bytes()))
-    ngsim.prepare(gz, tmp_path / "out", progress=False)
+    m2 = ngsim.prepare(gz, tmp_path / "out", progress=False)
+    assert m2["periods"]["trajectories-0400-0415"]["units_from"] == "checks"  # no suffix
     for split in SPLITS:
         a = load(synth_good_out / "ngsim", split)
         b = load(tmp_path / "out" / "ngsim", split)
@@ -465,6 +467,71 @@ def case_header_says_metres(d: Path):
     return write_csv(d / "bad.csv", rows, header), _widest_line(rows, offset=2)
 
 
+def case_width_in_metres(d: Path):
+    rows = [r[:9] + ["1.80"] + r[10:] for r in synthetic_rows()]
+    return write_raw(d / "bad.txt", rows), 1
+
+
+def case_length_suffix_wrong(d: Path):
+    rows = [r[:8] + [f"{15 * 0.3048:.2f}"] + r[9:] for r in synthetic_rows()]
+    header = ["Vehicle_ID", "Frame_ID", "Total_Frames", "Global_Time", "local_x(ft)",
+              "local_y(ft)", "Global_X", "Global_Y", "v_Length(ft)", *CSV_HEADER[9:]]
+    return write_csv(d / "bad.csv", rows, header), 2
+
+
+POSITIONS_ONLY = ["Vehicle_ID", "Frame_ID", "Global_Time", "local_x", "local_y"]
+
+
+def positions_only(rows: list[list[str]]) -> list[list[str]]:
+    """The columns of the shared subset's export (no Lane_ID, v_Length, v_Width)."""
+    return [[r[0], r[1], r[3], r[4], r[5]] for r in rows]
+
+
+def case_metre_csv_without_unit(d: Path):
+    rows = positions_only(synthetic_rows(unit=0.3048))
+    return write_csv(d / "bad.csv", rows, POSITIONS_ONLY), 1
+
+
+def one_lane_rows() -> list[list[str]]:
+    """Five vehicles in one lane: nothing to tell feet from metres."""
+    return positions_only([r for r in synthetic_rows(vehicles=range(6, 31, 6))])
+
+
+def case_one_lane_csv(d: Path):
+    return write_csv(d / "bad.csv", one_lane_rows(), POSITIONS_ONLY), 1
+
+
+#: Bytes of a binary file, no newline among them (so the whole run is one line).
+GARBAGE = random.Random(0).randbytes(3000).replace(b"\n", b"")
+
+
+def case_binary_garbage(d: Path):
+    p = write_raw(d / "bad.txt", synthetic_rows()[:40])
+    p.write_bytes(p.read_bytes() + GARBAGE + b"\n")
+    return p, 41
+
+
+def case_latin1_csv(d: Path):
+    p = write_csv(d / "bad.csv", synthetic_rows()[:30])
+    lines = p.read_bytes().split(b"\n")
+    lines[19] = b"12\xe9" + lines[19][2:]  # "café"-style Latin-1 byte in line 20
+    p.write_bytes(b"\n".join(lines))
+    return p, 20
+
+
+def case_huge_id(d: Path):
+    return write_csv(d / "bad.csv", _edit(synthetic_rows(), 25, 0, "1e30")), 26
+
+
+def case_unclosed_quote(d: Path):
+    return write_csv(d / "bad.csv", _edit(synthetic_rows(), 17, 5, '"12.5')), 18
+
+
+def case_bad_gzip(d: Path):
+    (d / "bad.csv.gz").write_bytes(b"\x1f\x8b" + GARBAGE[:500])
+    return d / "bad.csv.gz", None
+
+
 BAD = {
     "non-numeric": (case_non_numeric, [],
                     "column Local_X is not a number: 'abc' (expected a finite number)"),
@@ -479,12 +546,35 @@ BAD = {
     "empty value": (case_empty_value, [], "column LOCAL_Y is empty (expected a number)"),
     "empty file": (case_empty_file, [], "file is empty"),
     "feet declared metres": (case_feet_declared_metres, ["--units", "m"],
-                             "m per lane (expected 1.5..6.0 m): are the positions in feet? "
-                             "(units: --units m; pass --units ft)"),
+                             "m if feet (expected 1.5..6.0 m): the positions look like feet, "
+                             "not metres (units: --units m; pass --units ft)"),
     "metres declared feet": (case_metres_declared_feet, [],
-                             "are the positions in metres? (units: --units ft; pass --units m)"),
+                             "the positions look like metres, not feet (units: ft, as the raw "
+                             "NGSIM text format defines; pass --units m)"),
+    "metres declared feet (--units)": (case_metres_declared_feet, ["--units", "ft"],
+                                       "the positions look like metres, not feet (units: "
+                                       "--units ft; pass --units m)"),
     "header says metres": (case_header_says_metres, [],
-                           "are the positions in feet? (units: m from the header (local_x(m)))"),
+                           "the positions look like feet, not metres (units: m from the header "
+                           "(local_x(m)))"),
+    "width in metres": (case_width_in_metres, [],
+                        "median v_Width is 1.80 m wide if metres, 0.55 m if feet (expected "
+                        "1.2..3.0 m): this looks like metres but other checks rule metres out"),
+    "v_Length(ft) in metres": (case_length_suffix_wrong, [],
+                               "median v_Length(ft) is 1.39 m (expected 2.0..12.0 m): is it in "
+                               "metres? (the header says ft)"),
+    "metre csv without a unit": (case_metre_csv_without_unit, [],
+                                 "the header gives no unit for local_x/local_y and the data look "
+                                 "like metres, not NGSIM's feet"),
+    "nothing tells the unit": (case_one_lane_csv, [],
+                               "nothing in the data tells feet from metres"),
+    "binary garbage": (case_binary_garbage, [], "is not UTF-8 text (expected text: rows of "
+                       "Vehicle_ID Frame_ID"),
+    "latin-1 in a csv": (case_latin1_csv, [], "byte 0xe9 at column 3 is not UTF-8 text"),
+    "vehicle id 1e30": (case_huge_id, [], "column VEHICLE_ID is out of range: '1e30' (expected "
+                        "an integer within"),
+    "unclosed quote": (case_unclosed_quote, [], "unclosed double quote"),
+    "bad gzip": (case_bad_gzip, [], "not a readable gzip file"),
 }
 
 
@@ -515,6 +605,73 @@ def test_bad_input_fails_with_file_line_and_leaves_output_alone(
         assert "(a Vehicle_ID reused for two overlapping tracks?)" in err[0]
     assert snapshot(out) == before, "a failed prepare changed the earlier output"
     assert os.listdir(out) == ["ngsim"], "temp folders left in --out"
+
+
+# ------------------------------------------------------------------ units without a suffix
+def test_lane_spacing_finds_the_lane_grid():
+    rng = np.random.default_rng(0)
+    lane = rng.integers(0, 5, 20_000)
+    x = 1.8 + 3.6 * lane + rng.normal(0, 0.35, lane.size)  # 3.6 m lanes, metres
+    r, period, lanes = ngsim.lane_spacing(x, 2.7, 4.6)
+    assert r > 0.6 and abs(period - 3.6) < 0.05 and lanes == 5
+    r_ft, _, _ = ngsim.lane_spacing(x, 2.7 / 0.3048, 4.6 / 0.3048)  # the feet reading
+    assert r_ft < 0.5 * r
+    r_ft, period_ft, _ = ngsim.lane_spacing(x / 0.3048, 2.7 / 0.3048, 4.6 / 0.3048)
+    assert abs(r_ft - r) < 1e-6 and abs(period_ft * 0.3048 - 3.6) < 0.05
+    one = ngsim.lane_spacing(1.8 + rng.normal(0, 0.35, 5000), 2.7, 4.6)
+    assert one[2] == 1  # one lane: no spacing to measure
+
+
+def test_csv_without_a_unit_suffix_is_feet_only_when_the_lanes_show_it(synth_good_out,
+                                                                       tmp_path):
+    # feet, positions only (no Lane_ID / v_Length / v_Width): the lane spacing shows feet
+    feet = write_csv(tmp_path / "feet.csv", positions_only(synthetic_rows()), POSITIONS_ONLY)
+    m = ngsim.prepare(feet, tmp_path / "ft", progress=False)
+    assert m["periods"]["feet"]["units"] == "ft" and m["periods"]["feet"]["units_from"] == "checks"
+    # the same motion in metres needs --units m, then gives the same scenes
+    metres = write_csv(tmp_path / "metres.csv", positions_only(synthetic_rows(unit=0.3048)),
+                       POSITIONS_ONLY)
+    with pytest.raises(PrepareError, match=r"metres.csv:1: the header gives no unit .* look like "
+                       r"metres.*pass --units m"):
+        ngsim.prepare(metres, tmp_path / "m", progress=False)
+    with pytest.raises(PrepareError, match=r"look like metres, not feet \(units: --units ft; "
+                       r"pass --units m\)"):
+        ngsim.prepare(metres, tmp_path / "m", ngsim.Options(units="ft"), progress=False)
+    assert not (tmp_path / "m").exists()
+    m = ngsim.prepare(metres, tmp_path / "m", ngsim.Options(units="m"), progress=False)
+    assert m["periods"]["metres"]["units_from"] == "--units"
+    for split in SPLITS:
+        a, b = load(tmp_path / "ft" / "ngsim", split), load(tmp_path / "m" / "ngsim", split)
+        assert a["agent_id"] == b["agent_id"] and a["start_frame"] == b["start_frame"], split
+        assert np.allclose(a["y"], b["y"], atol=1e-3, equal_nan=True), split
+
+
+def test_nothing_to_check_needs_units_but_raw_text_is_feet(tmp_path):
+    path, _ = case_one_lane_csv(tmp_path)
+    with pytest.raises(PrepareError, match="bad.csv:1: .*nothing in the data tells feet from "
+                       "metres.*pass --units ft or --units m"):
+        ngsim.prepare(path, tmp_path / "out", progress=False)
+    m = ngsim.prepare(path, tmp_path / "out", ngsim.Options(units="ft"), progress=False)
+    assert m["periods"]["bad"]["units"] == "ft"
+    raw = write_raw(tmp_path / "raw.txt", synthetic_rows(vehicles=range(6, 31, 6)))
+    m = ngsim.prepare(raw, tmp_path / "out", progress=False)
+    assert (m["periods"]["raw"]["units"], m["periods"]["raw"]["units_from"]) == ("ft", "format")
+
+
+def test_subset_without_its_unit_suffix_is_refused_until_units_m(subset, prepared, tmp_path):
+    """The observed defect: metres without ``(m)`` went through as feet (640 train scenes)."""
+    with gzip.open(subset, "rt") as f:
+        header, rest = f.readline(), f.read()
+    p = tmp_path / "us101_subset.csv"
+    p.write_text(header.replace("(m)", "") + rest)
+    with pytest.raises(PrepareError, match=r"us101_subset.csv:1: the header gives no unit for "
+                       r"local_x/local_y and the data look like metres.* 3\.5\d m lanes if "
+                       r"metres, 1\.0\d m if feet"):
+        ngsim.prepare(p, tmp_path / "out", progress=False)
+    assert not (tmp_path / "out").exists()
+    m = ngsim.prepare(p, tmp_path / "out", ngsim.Options(units="m"), progress=False)
+    assert m["splits"] == manifest_of(prepared)["splits"]
+    assert m["splits"]["train"]["scenes"] == 1132
 
 
 def test_bad_options(synth, tmp_path):

@@ -10,6 +10,7 @@ import csv
 import gzip
 import json
 import os
+import random
 import shutil
 import subprocess
 import sys
@@ -270,7 +271,7 @@ def _text(d: Path, eth_files, edit=None) -> tuple[Path, int | None]:
     if edit is not None:
         lines, line = edit(lines)
     p = d / SMALL
-    p.write_text("".join(lines))
+    p.write_bytes("".join(lines).encode("utf-8", "surrogateescape"))
     return p, line
 
 
@@ -313,6 +314,23 @@ def _empty(lines):
     return [], None
 
 
+def _garbage(lines):
+    # str with surrogate escapes: _text writes them back as the raw (non-UTF-8) bytes
+    lines[49] = random.Random(0).randbytes(2000).replace(b"\n", b"").decode(
+        "utf-8", "surrogateescape") + "\n"
+    return lines, 50
+
+
+def _latin1(lines):
+    lines[59] = lines[59].replace("\t", "\udce9\t", 1)  # byte 0xe9 after the frame id
+    return lines, 60
+
+
+def _separator_first_line(lines):
+    lines[0] = lines[0].replace("\t", "\x1f", 1)  # polars' own separator, in line 1
+    return lines, 1
+
+
 TEXT_CASES = {
     "non-numeric": (_field(30, 2, "abc"), "column 2 is not a number: 'abc' (expected a finite"),
     "nan": (_field(31, 3, "nan"), "column 3 is NaN or infinite: 'nan'"),
@@ -325,6 +343,12 @@ TEXT_CASES = {
                  "k * 10"),
     "short line": (_short_line, "expected at least 4 whitespace-separated fields, got 3"),
     "empty file": (_empty, "file is empty"),
+    "binary garbage": (_garbage, "is not UTF-8 text (expected text: rows of frame(column 0)"),
+    "latin-1 byte": (_latin1, "is not UTF-8 text"),
+    "separator byte in line 1": (_separator_first_line, "expected at least 4 "
+                                 "whitespace-separated fields, got 3"),
+    "agent id 1e30": (_field(33, 1, "1e30"), "column 1 is out of range: '1e30' (expected an "
+                      "integer within"),
 }
 
 
@@ -378,6 +402,13 @@ CSV_CASES = {
     "backwards": ("frame,agent,x,y\n0,1,1.0,2.0\n2,1,1.0,2.0\n1,1,1.0,2.0\n", 4,
                   "frame 1 of agent 1 goes backwards (its previous row, line 3, has frame 2)"),
     "header only": ("frame,agent,x,y\n", None, "file has no data rows"),
+    "latin-1 byte": (CSV_GOOD.replace("3.5", "3\udce95"), 5, "byte 0xe9 at column 6 is not "
+                     "UTF-8 text"),
+    "binary garbage": (CSV_GOOD + random.Random(1).randbytes(2000).replace(b"\n", b"").decode(
+        "utf-8", "surrogateescape"), 6, "is not UTF-8 text"),
+    "unclosed quote": (CSV_GOOD.replace("1,1.5", '1,"1.5'), 4, "unclosed double quote"),
+    "agent id 1e30": (CSV_GOOD.replace("1,2,3.5", "1,1e30,3.5"), 5,
+                      "column agent is out of range: '1e30'"),
     "empty": ("", None, "file is empty"),
 }
 
@@ -386,7 +417,7 @@ CSV_CASES = {
 def test_bad_csv(case, tmp_path):
     text, line, expected = CSV_CASES[case]
     p = tmp_path / "walk.csv"
-    p.write_text(text)
+    p.write_bytes(text.encode("utf-8", "surrogateescape"))
     opts = table.Options(name="w", frame="frame", agent="agent", x="x", y="y", units="m",
                          dt=0.1, history=1, future=1)
     with pytest.raises(PrepareError) as e:

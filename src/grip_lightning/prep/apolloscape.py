@@ -209,6 +209,7 @@ def prepare(
     sources = output.describe_sources([*files, test_path], raw)
     fp = output.fingerprint(DATASET, asdict(opts), sources)
     folder = Path(out) / DATASET
+    output.clean_stale(folder)  # leftovers of a killed earlier run
     if not force and output.up_to_date(folder, fp):
         return {**output.json_load(folder / output.MANIFEST), "skipped": True}
 

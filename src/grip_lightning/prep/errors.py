@@ -11,8 +11,9 @@ class PrepareError(Exception):
     def __init__(self, path: str | Path | None, message: str, line: int | None = None) -> None:
         self.path = None if path is None else str(path)
         self.line = line
-        self.message = message
+        # one line whatever the message quotes (a header or value from a garbage file)
+        self.message = message.replace("\r", "\\r").replace("\n", "\\n")
         where = self.path or ""
         if line is not None:
             where = f"{where}:{line}"
-        super().__init__(f"{where}: {message}" if where else message)
+        super().__init__(f"{where}: {self.message}" if where else self.message)

@@ -7,15 +7,22 @@ Inputs (any number of files, each optionally gz-compressed):
   v_Vel v_Acc Lane_ID Preceding Following Space_Headway Time_Headway``, in feet;
 - a CSV export (``*.csv``, ``*.csv.gz``) with a header row: column names in any
   capitalisation, with an optional unit suffix (``local_x(m)``); Vehicle_ID, Frame_ID, Local_X
-  and Local_Y are required, Global_Time, v_Class, Lane_ID and v_Length are used when present
-  (``*.parquet`` with such columns reads the same way).
+  and Local_Y are required, Global_Time, v_Class, Lane_ID, v_Length and v_Width are used when
+  present (``*.parquet`` with such columns reads the same way).
 
-Units: a ``(m)`` / ``(ft)`` suffix on Local_X / Local_Y says the unit; otherwise ``units``
-(``--units``, default ft as in the raw files) does. Everything is converted to metres once, on
-reading (1 ft = 0.3048 m exactly). Mistakes that can be seen are errors: a lane width
-(Local_X extent / number of distinct Lane_ID, when there are >= 2) outside 1.5..6 m, a
-median v_Length outside 2..12 m, or, without Lane_ID, a Local_X extent over 48 m (8 lanes
-of 6 m).
+Units (1 ft = 0.3048 m exactly; everything becomes metres once, after the checks): a ``(m)`` /
+``(ft)`` suffix on Local_X / Local_Y says the unit; else ``units`` (``--units``) does; else raw
+18-column text is feet (the format is defined in feet). A header without a unit suffix and no
+``--units`` is not guessed: it is read as feet (NGSIM's unit) only when the plausibility checks
+below show feet, and is an error otherwise (data that look like metres: pass ``--units m``;
+nothing to check: pass ``--units``). Because a 0.3048 scale error goes through everything else
+silently, each period is checked against road geometry in both readings, and a unit it does not
+fit is an error saying which one it looks like: a lane width (Local_X extent / number of
+distinct Lane_ID, when there are >= 2) outside 1.5..6 m; the lane spacing of Local_X (the
+period, 2.7..4.6 m, on which lateral positions cluster, as vehicles drive at lane centres;
+:func:`lane_spacing`); without Lane_ID, a Local_X extent over 48 m (8 lanes of 6 m); a median
+v_Length outside 2..12 m; a median v_Width outside 1.2..3 m (v_Length / v_Width with their own
+unit suffix are checked in that unit).
 
 Periods (one ``source`` each): the recordings are 15-minute periods whose Frame_ID restarts
 (near 0) and whose Vehicle_IDs are reused. Within a period Global_Time (ms since 1970) is
@@ -118,23 +125,30 @@ ROLES = {
     "v_class": ("v_Class", False, True),
     "lane": ("Lane_ID", False, True),
     "length": ("v_Length", False, False),
+    "width": ("v_Width", False, False),
 }
 V_CLASS_TYPES = {1: 4, 2: 1, 3: 2}
 AGENT_TYPES = {"1": "auto", "2": "truck", "4": "motorcycle"}
 LANE_WIDTH_M = (1.5, 6.0)
+#: Lane centre spacing: 12 ft = 3.66 m lanes in the US, 3..3.75 m elsewhere.
+LANE_SPACING_M = (2.7, 4.6)
 LENGTH_M = (2.0, 12.0)
+WIDTH_M = (1.2, 3.0)
 MAX_EXTENT_M = 48.0
+UNIT_WORDS = {"m": "metres", "ft": "feet"}
 
 
 @dataclass(frozen=True)
 class Options:
     """Everything that changes the prepared output (recorded in the manifest)."""
 
-    units: str = "ft"
+    #: None: from the header's unit suffix, else feet for raw text, else feet only when the
+    #: checks show feet (an error otherwise).
+    units: str | None = None
     stride_s: float = 5.0
 
     def check(self) -> None:
-        if self.units not in UNIT_FACTORS:
+        if self.units is not None and self.units not in UNIT_FACTORS:
             raise PrepareError(None, f"--units must be ft or m, got {self.units!r}")
         steps = self.stride_s / DT_SECONDS
         if not (math.isfinite(steps) and steps >= 1 - 1e-9 and abs(steps - round(steps)) < 1e-6):
@@ -150,15 +164,18 @@ class Options:
 
 @dataclass
 class _File:
-    df: pl.DataFrame  # line + roles, positions in metres
+    df: pl.DataFrame  # line + roles, in the file's units
     names: dict[str, str]
-    units: str
-    units_from: str
+    declared: str | None  # the unit suffix of Local_X / Local_Y, if any
+    kind: str  # "text", "csv" or "parquet"
+    units: str | None = None  # resolved by check_units
+    units_from: str = ""
 
 
-def read_file(path: Path, units: str) -> _File:
-    """One NGSIM file (raw text or CSV/Parquet with a header), positions in metres."""
-    if file_kind(path) == "text":
+def read_file(path: Path) -> _File:
+    """One NGSIM file (raw text or CSV/Parquet with a header), values in the file's units."""
+    kind = file_kind(path)
+    if kind == "text":
         cols = [Col(r, RAW_COLUMNS.index(n), req, integer) for r, (n, req, integer)
                 in ROLES.items()]
         got = read_columns(path, cols, text_fields=len(RAW_COLUMNS), text_names=RAW_COLUMNS)
@@ -171,20 +188,14 @@ def read_file(path: Path, units: str) -> _File:
     if len(declared) > 1:
         raise PrepareError(path, f"columns {got.names['x']} and {got.names['y']} declare "
                            "different units (expected both m or both ft)", 1)
-    unit = declared.pop() if declared else units
-    units_from = "header" if unit_of(got.names["x"]) or unit_of(got.names["y"]) else "--units"
-    f = UNIT_FACTORS[unit]
-    df = got.df.with_columns(pl.col("x") * f, pl.col("y") * f)
-    if "length" in df.columns:
-        lf = UNIT_FACTORS[unit_of(got.names["length"]) or unit]
-        df = df.with_columns(pl.col("length") * lf)
+    df = got.df
     if "v_class" in df.columns:
         bad = df.filter(~pl.col("v_class").is_in(list(V_CLASS_TYPES)))
         if bad.height:
             r = bad.row(0, named=True)
             raise PrepareError(path, f"{got.names['v_class']} {r['v_class']} is not a vehicle "
                                "class (expected 1 motorcycle, 2 auto or 3 truck)", r["line"])
-    return _File(df, got.names, unit, units_from)
+    return _File(df, got.names, declared.pop() if declared else None, kind)
 
 
 def assign_periods(df: pl.DataFrame, base: str) -> pl.DataFrame:
@@ -206,41 +217,181 @@ def assign_periods(df: pl.DataFrame, base: str) -> pl.DataFrame:
     ).drop("off")
 
 
+def lane_spacing(x: np.ndarray, lo: float, hi: float) -> tuple[float, float, int]:
+    """(concentration, period, lanes): how tightly ``x`` clusters on a grid of lane centres
+    with a spacing in ``lo..hi`` (the best one), and how many grid lanes hold >= 2 % of it.
+
+    Concentration is |mean exp(2 pi i x / period)|: near 1 when the lateral positions sit on
+    lane centres that far apart, near 0 when that spacing means nothing. Computed on a
+    histogram (bins of lo / 256, a negligible phase error) so it costs little on any file.
+    """
+    x = x - x.min()
+    extent = float(x.max())
+    if extent <= 0 or extent > 60 * hi:  # one position, or far wider than any road
+        return 0.0, lo, 1
+    width = lo / 256
+    counts = np.bincount(np.floor(x / width).astype(np.int64))
+    where = np.flatnonzero(counts)
+    centres, weights = (where + 0.5) * width, counts[where] / len(x)
+    n = int(np.clip((hi - lo) * 16 * extent / lo**2, 32, 4096))
+    periods = np.linspace(lo, hi, n + 1)
+    z = np.exp(2j * np.pi * centres[None, :] / periods[:, None]) @ weights
+    k = int(np.abs(z).argmax())
+    period = float(periods[k])
+    lane = np.round((centres - np.angle(z[k]) / (2 * np.pi) * period) / period)
+    share = np.bincount((lane - lane.min()).astype(np.int64), weights=weights)
+    return float(abs(z[k])), period, int((share >= 0.02).sum())
+
+
+@dataclass(frozen=True)
+class _Evidence:
+    """One plausibility measure of a period: the position units it fits, why, and where."""
+
+    fits: frozenset[str]
+    text: str
+    line: int
+
+
+def _readings(value: float, lo: float, hi: float, what: str) -> tuple[frozenset[str], str]:
+    """Which units put ``value`` (file units) in lo..hi metres, and both readings in words."""
+    fits = frozenset(u for u, f in UNIT_FACTORS.items() if lo <= value * f <= hi)
+    return fits, (f"{value:.2f} m {what} if metres, {value * FEET_M:.2f} m if feet "
+                  f"(expected {lo}..{hi} m)")
+
+
+def _evidence(d: pl.DataFrame, f: _File, path: Path, src: str) -> list[_Evidence]:
+    """The unit checks one period (rows ``d`` in file units) allows, in reporting order.
+
+    v_Length / v_Width with their own unit suffix are checked here (an error at once)
+    rather than returned: they say nothing about the positions' unit.
+    """
+    out = []
+    widest = int(d.row(int(d["x"].arg_max()), named=True)["line"])
+    first = int(d["line"][0])
+    extent = float(d["x"].max() - d["x"].min())
+    # several files may differ in their columns: a role all null here is absent here
+    present = {r for r in ("lane", "length", "width") if r in d.columns
+               and d[r].null_count() < d.height}
+    lanes = d["lane"].drop_nulls().n_unique() if "lane" in present else 0
+    if lanes >= 2:
+        fits, text = _readings(extent / lanes, *LANE_WIDTH_M, "per lane")
+        out.append(_Evidence(fits, f"Local_X spans {extent:.2f} across {lanes} lanes "
+                             f"(Lane_ID): {text}", widest))
+    if d["agent_id"].n_unique() >= 10:
+        x = d["x"].to_numpy()
+        lo, hi = LANE_SPACING_M
+        r_m, p_m, n_m = lane_spacing(x, lo, hi)
+        r_ft, p_ft, n_ft = lane_spacing(x, lo / FEET_M, hi / FEET_M)
+        # a metre grid read in feet shows as its 3rd..5th multiple (weak unless few lanes are
+        # used); a feet grid read in metres as its 3rd / 4th harmonic (never stronger)
+        spacing = None
+        if r_m >= 0.4 and r_ft <= 0.5 * r_m and n_m >= 3:
+            spacing = p_m
+        elif r_ft >= 0.4 and r_m <= 1.1 * r_ft and n_ft >= 3:
+            spacing = p_ft
+        if spacing is not None:
+            fits, text = _readings(spacing, lo, hi, "lanes")
+            out.append(_Evidence(fits, f"Local_X clusters on lane centres {spacing:.2f} apart: "
+                                 f"{text}", first))
+    if "lane" not in present:
+        fits = frozenset(u for u, k in UNIT_FACTORS.items() if extent * k <= MAX_EXTENT_M)
+        out.append(_Evidence(fits, f"Local_X spans {extent:.1f}: {extent:.1f} m if metres, "
+                             f"{extent * FEET_M:.1f} m if feet (expected at most "
+                             f"{MAX_EXTENT_M:.0f} m across a highway)", widest))
+    for role, (lo, hi) in (("length", LENGTH_M), ("width", WIDTH_M)):
+        if role not in present:
+            continue
+        name = f.names[role]
+        med = float(d[role].drop_nulls().median())
+        own = unit_of(name)
+        fits, text = _readings(med, lo, hi, "long" if role == "length" else "wide")
+        if own is None:
+            out.append(_Evidence(fits, f"median {name} is {text}", first))
+        elif own not in fits:
+            other = "ft" if own == "m" else "m"
+            raise PrepareError(
+                path, f"{src}: median {name} is {med * UNIT_FACTORS[own]:.2f} m (expected "
+                f"{lo}..{hi} m): is it in {UNIT_WORDS[other]}? (the header says {own})", first,
+            )
+    return out
+
+
+def _common(found: Sequence[tuple[str, _Evidence]]) -> frozenset[str]:
+    """The units every check fits."""
+    return frozenset(UNIT_FACTORS).intersection(*(ev.fits for _, ev in found))
+
+
 def check_units(df: pl.DataFrame, files: Sequence[_File], paths: Sequence[Path]) -> None:
-    """Feet read as metres (or the reverse) where the road geometry shows it."""
+    """Sets each file's ``units`` / ``units_from``, or stops where the data contradict them.
+
+    Why: metres read as feet (or the reverse) give plausible-looking but wrong scenes (0.3048
+    times the distances, a different set of centres), so the unit is checked against the road
+    geometry in both readings, and never guessed without such evidence.
+    """
+    evidence: dict[int, list[tuple[str, _Evidence]]] = {i: [] for i in range(len(files))}
     for (src,), d in df.group_by("source", maintain_order=True):
         fi = int(d["file"][0])
-        f, path = files[fi], paths[fi]
-        how = (f"{f.units} from the header ({f.names['x']})" if f.units_from == "header"
-               else f"--units {f.units}")
-        other = "feet" if f.units == "m" else "metres"
-        fix = ("" if f.units_from == "header"
-               else f"; pass --units {'ft' if f.units == 'm' else 'm'}")
-        widest = d.row(int(d["x"].arg_max()), named=True)
-        extent = float(d["x"].max() - d["x"].min())
-        if "lane" in d.columns and d["lane"].n_unique() >= 2:
-            lanes = d["lane"].n_unique()
-            width = extent / lanes
-            if not LANE_WIDTH_M[0] <= width <= LANE_WIDTH_M[1]:
+        evidence[fi] += [(str(src), e) for e in _evidence(d, files[fi], paths[fi], str(src))]
+    for fi, f in enumerate(files):
+        path, found = paths[fi], evidence[fi]
+        xy = f"{f.names['x']}/{f.names['y']}"
+        if f.declared is not None:
+            f.units, f.units_from = f.declared, "header"
+            how = f"{f.declared} from the header ({f.names['x']})"
+        elif f.units is not None:
+            f.units_from, how = "--units", f"--units {f.units}"
+        elif f.kind == "text":
+            f.units, f.units_from = "ft", "format"
+            how = "ft, as the raw NGSIM text format defines"
+        else:
+            fits = _common(found)
+            if fits == {"ft"}:
+                f.units, f.units_from = "ft", "checks"
+                continue
+            if "ft" in fits:  # nothing tells feet from metres
                 raise PrepareError(
-                    path, f"{src}: Local_X spans {extent:.2f} m across {lanes} lanes (Lane_ID), "
-                    f"{width:.2f} m per lane (expected {LANE_WIDTH_M[0]}..{LANE_WIDTH_M[1]} m): "
-                    f"are the positions in {other}? (units: {how}{fix})", widest["line"],
+                    path, f"the header gives no unit for {xy} and nothing in the data tells "
+                    "feet from metres (no Lane_ID, v_Length or v_Width, too few vehicles or "
+                    "lanes for the lane spacing); expected a unit suffix like local_x(m), or "
+                    "pass --units ft or --units m", 1,
                 )
-        elif extent > MAX_EXTENT_M:
+            src, e = next((s, e) for s, e in found if "ft" not in e.fits)
+            looks = ("the data look like metres, not NGSIM's feet" if "m" in fits else
+                     "the data fit neither feet nor metres")
             raise PrepareError(
-                path, f"{src}: Local_X spans {extent:.1f} m (expected at most {MAX_EXTENT_M:.0f} m"
-                f" across a highway): are the positions in feet? (units: {how}{fix})",
-                widest["line"],
+                path, f"the header gives no unit for {xy} and {looks} ({src}: {e.text}); pass "
+                "--units m if they are metres (or name the columns like local_x(m))", 1,
             )
-        if "length" in d.columns:
-            med = float(d["length"].median())
-            if not LENGTH_M[0] <= med <= LENGTH_M[1]:
-                raise PrepareError(
-                    path, f"{src}: median v_Length is {med:.2f} m (expected {LENGTH_M[0]}.."
-                    f"{LENGTH_M[1]} m): is it in {other}? (units: {how}{fix})",
-                    int(d["line"][0]),
-                )
+        assert f.units is not None
+        bad = next(((s, e) for s, e in found if f.units not in e.fits), None)
+        if bad is None:
+            continue
+        src, e = bad
+        other = "ft" if f.units == "m" else "m"
+        fix = "" if f.units_from == "header" else f"; pass --units {other}"
+        if other in _common(found):
+            looks = f"the positions look like {UNIT_WORDS[other]}, not {UNIT_WORDS[f.units]}"
+        elif other in e.fits:  # other checks rule the other unit out: this column differs
+            looks = (f"this looks like {UNIT_WORDS[other]} but other checks rule "
+                     f"{UNIT_WORDS[other]} out (columns in mixed units?)")
+            fix = ""
+        else:
+            looks = "this fits neither feet nor metres"
+        raise PrepareError(path, f"{src}: {e.text}: {looks} (units: {how}{fix})", e.line)
+
+
+def to_metres(df: pl.DataFrame, files: Sequence[_File]) -> pl.DataFrame:
+    """x, y (and v_Length / v_Width) in metres, each file by its resolved unit."""
+    def factor(role: str) -> pl.Expr:
+        per_file = {}
+        for i, f in enumerate(files):
+            assert f.units is not None
+            own = unit_of(f.names[role]) if role in f.names else None
+            per_file[i] = UNIT_FACTORS[own or f.units]
+        return pl.col("file").replace_strict(per_file, return_dtype=pl.Float64)
+
+    roles = [r for r in ("x", "y", "length", "width") if r in df.columns]
+    return df.with_columns(pl.col(r) * factor(r) for r in roles)
 
 
 def pick_centers(cand: pl.DataFrame) -> pl.DataFrame:
@@ -314,13 +465,15 @@ def prepare(
     sources = describe(paths)
     fp = output.fingerprint(DATASET, asdict(opts), sources)
     folder = Path(out) / DATASET
+    output.clean_stale(folder)  # leftovers of a killed earlier run
     if not force and output.up_to_date(folder, fp):
         return {**output.json_load(folder / output.MANIFEST), "skipped": True}
 
     with tqdm(total=len(paths) + 1, desc=DATASET, unit="file", disable=not progress) as bar:
         files, parts = [], []
         for i, (path, base) in enumerate(zip(paths, bases, strict=True)):
-            f = read_file(path, opts.units)
+            f = read_file(path)
+            f.units = opts.units
             files.append(f)
             parts.append(assign_periods(f.df, base).with_columns(
                 pl.lit(i, dtype=pl.Int32).alias("file")))
@@ -329,6 +482,7 @@ def prepare(
         check_tracks(df, paths, what="vehicle",
                      hint=" (a Vehicle_ID reused for two overlapping tracks?)")
         check_units(df, files, paths)
+        df = to_metres(df, files)
         names = df["source"].unique(maintain_order=True).to_list()
         grid = grid_of(df, dict.fromkeys(names, DOWNSAMPLE))
         kept, dropped = to_steps(df, grid)

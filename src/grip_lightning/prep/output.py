@@ -4,6 +4,11 @@ The whole folder is built under a temporary name and renamed into place, so a fa
 the earlier good output untouched and never a half-written one. The manifest holds a
 fingerprint of (inputs, options, code version); a rerun with the same fingerprint and intact
 files does nothing. Nothing time-dependent is written, so the bytes are reproducible.
+
+The temporary names carry the writer's PID (``.NAME.tmp-PID``, ``.NAME.old-PID``). A run that
+was killed leaves them behind; the next run (:func:`clean_stale`) removes those whose process
+is gone, and puts an earlier output back that a killed run had already moved aside, but never
+touches the folders of a run that is still going.
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
 from collections.abc import Callable
 from pathlib import Path
@@ -55,6 +61,51 @@ def json_load(path: str | Path) -> dict[str, Any]:
     return json.loads(Path(path).read_text())
 
 
+def _alive(pid: int) -> bool:
+    """Whether a process with this PID exists (one of another user counts as alive)."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    except OSError:
+        return True  # unknown: keep its folders rather than risk a live run's
+    return True
+
+
+def clean_stale(folder: Path) -> list[Path]:
+    """Remove the temp folders of dead earlier writes of ``folder``; returns what was removed.
+
+    A write killed between its two renames has moved the earlier output to ``.NAME.old-PID``
+    and not yet put the new one in place: that folder is renamed back first, so no good output
+    is lost. Folders of live PIDs (a concurrent run, or a reused PID) are left alone.
+    """
+    folder = Path(folder)
+    parent = folder.parent
+    if not parent.is_dir():
+        return []
+    pattern = re.compile(rf"\.{re.escape(folder.name)}\.(tmp|old)-(\d+)")
+    stale = []
+    for p in sorted(parent.iterdir()):
+        m = pattern.fullmatch(p.name)
+        if m and p.is_dir() and not p.is_symlink() and not _alive(int(m.group(2))):
+            stale.append((m.group(1), p))
+    removed = []
+    for kind, p in stale:
+        if kind == "old" and not folder.exists():
+            try:
+                os.rename(p, folder)
+                continue
+            except OSError:
+                pass
+        shutil.rmtree(p, ignore_errors=True)
+        removed.append(p)
+    return removed
+
+
 def up_to_date(folder: Path, fp: str) -> bool:
     """True when ``folder`` holds a complete output with this fingerprint."""
     try:
@@ -88,6 +139,7 @@ def write_dataset(
     """Write ``{split}.parquet`` + manifest.json into ``folder`` atomically; return manifest."""
     folder = Path(folder)
     folder.parent.mkdir(parents=True, exist_ok=True)
+    clean_stale(folder)
     tmp = folder.parent / f".{folder.name}.tmp-{os.getpid()}"
     old = folder.parent / f".{folder.name}.old-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)

@@ -48,7 +48,7 @@ from tqdm import tqdm
 from grip_lightning.prep import output
 from grip_lightning.prep.errors import PrepareError
 from grip_lightning.prep.scenes import segment
-from grip_lightning.prep.text_table import _read_lines
+from grip_lightning.prep.text_table import MAX_INTEGER, _read_lines
 
 #: One international foot in metres (exact): feet are converted once, on reading.
 FEET_M = 0.3048
@@ -289,8 +289,12 @@ def _read_csv(
         df = pl.read_csv(path, infer_schema=False)
     except pl.exceptions.NoDataError:
         raise PrepareError(path, "file is empty (expected a header row, then data rows)") from None
-    except pl.exceptions.ComputeError as e:
-        raise _ragged_csv(path) or PrepareError(path, f"not a readable CSV file ({e})") from None
+    except (pl.exceptions.PolarsError, OSError) as e:
+        # Polars names no line: find it (bad bytes, a quote, a ragged row) ourselves
+        raise _ragged_csv(path) or PrepareError(
+            path, f"not a readable CSV file ({_first_line(e)}; expected a header row, then "
+            "comma-separated rows)",
+        ) from None
     names = _lookup(df.columns, cols, path, expected)
     # blank lines read as all-null rows: skip them, keep the line numbers (header = line 1)
     df = df.with_row_index("line", offset=2).with_columns(pl.col("line").cast(pl.Int64))
@@ -302,9 +306,23 @@ def _read_csv(
     return raw, names
 
 
+def _first_line(e: BaseException, limit: int = 120) -> str:
+    """A library's exception text cut to its first line (our errors are one line)."""
+    text = str(e).strip()
+    text = text.splitlines()[0] if text else type(e).__name__
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
 def _ragged_csv(path: Path) -> PrepareError | None:
-    """The first line with more comma-separated fields than the header, if any."""
-    lines = _read_lines(path, ["a header"]).filter(pl.col("text").is_not_null())
+    """The first line with an unclosed double quote, else the first one with more
+    comma-separated fields than the header, if any (a line that is not UTF-8 text raises its
+    own PrepareError)."""
+    lines = _read_lines(path, [], rows="comma-separated values under a header row")
+    lines = lines.filter(pl.col("text").is_not_null())
+    quotes = lines.filter(pl.col("text").str.count_matches('"', literal=True) % 2 == 1)
+    if quotes.height:
+        return PrepareError(path, "unclosed double quote (expected comma-separated values, "
+                            "each quoted field closed on its line)", int(quotes["line"][0]))
     n = lines.with_columns((pl.col("text").str.count_matches(",") + 1).alias("n"))
     want = int(n["n"][0])
     hits = n.filter(pl.col("n") > want)
@@ -323,10 +341,13 @@ def _read_parquet(
     try:
         header = list(pl.read_parquet_schema(path))
     except Exception as e:  # noqa: BLE001 - any unreadable file is bad input
-        raise PrepareError(path, f"not a readable Parquet file ({e})") from None
+        raise PrepareError(path, f"not a readable Parquet file ({_first_line(e)})") from None
     names = _lookup(header, cols, path, expected)
     wanted = list(dict.fromkeys(names.values()))
-    df = pl.read_parquet(path, columns=wanted)
+    try:
+        df = pl.read_parquet(path, columns=wanted)
+    except Exception as e:  # noqa: BLE001 - a damaged data page is bad input too
+        raise PrepareError(path, f"not a readable Parquet file ({_first_line(e)})") from None
     if df.height == 0:
         raise PrepareError(path, "file has no rows")
     raw = df.with_row_index("line", offset=1).select(
@@ -358,6 +379,7 @@ def _to_numbers(
         ]
         if c.integer:
             checks.append((val != val.floor()).fill_null(False).alias(f"int:{c.role}"))
+            checks.append((val.abs() > MAX_INTEGER).fill_null(False).alias(f"range:{c.role}"))
     flags = raw.select(*checks)
     any_bad = flags.select(pl.any_horizontal(pl.all()).alias("bad"))["bad"]
     if any_bad.any():
@@ -370,6 +392,8 @@ def _to_numbers(
             "nan": f"column {name} is not a number: {text!r} (expected a finite number)",
             "inf": f"column {name} is NaN or infinite: {_shown(text)} (expected a finite number)",
             "int": f"column {name} must be an integer, got {_shown(text)}",
+            "range": f"column {name} is out of range: {_shown(text)} (expected an integer "
+                     f"within +-{MAX_INTEGER})",
         }[kind]
         raise PrepareError(path, message, int(raw["line"][i]))
     out = raw.select(pl.col("line").cast(pl.Int64), *values)
@@ -676,6 +700,7 @@ def prepare(
     sources = describe(paths)
     fp = output.fingerprint(f"table:{opts.name}", asdict(opts), sources)
     folder = Path(out) / opts.name
+    output.clean_stale(folder)  # leftovers of a killed earlier run
     if not force and output.up_to_date(folder, fp):
         return {**output.json_load(folder / output.MANIFEST), "skipped": True}
 

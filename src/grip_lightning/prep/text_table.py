@@ -2,11 +2,15 @@
 
 Why our own reader and not ``pl.read_csv`` with a schema: Polars reports a ragged or
 non-numeric row without its line number. Here each line is split once in Polars (vectorised)
-and every check names the first offending line, 1-based as an editor shows it.
+and every check names the first offending line, 1-based as an editor shows it. The bytes are
+decoded here too (not by a CSV parser), so binary garbage or non-UTF-8 text is reported with
+its line instead of surfacing as a Polars exception.
 """
 
 from __future__ import annotations
 
+import gzip
+import zlib
 from collections.abc import Callable
 from pathlib import Path
 
@@ -25,19 +29,51 @@ def read_numeric_table(
     return read_numeric_tables([path], columns, integer_columns, min_columns).drop("file")
 
 
-def _read_lines(path: Path, columns: list[str]) -> pl.DataFrame:
+#: Integers beyond this lose precision as float64 (how numbers are parsed) and overflow
+#: nothing downstream; larger "ids" such as 1e30 are garbage, not identifiers.
+MAX_INTEGER = 2**53
+
+
+def read_bytes(path: Path) -> bytes:
+    """The file's bytes, gunzipped when it starts with the gzip magic (as Polars would)."""
+    data = path.read_bytes()
+    if data[:2] == b"\x1f\x8b":
+        try:
+            data = gzip.decompress(data)
+        except (OSError, EOFError, zlib.error) as e:
+            raise PrepareError(path, f"not a readable gzip file ({e})") from None
+    return data
+
+
+def _read_lines(path: Path, columns: list[str], rows: str | None = None) -> pl.DataFrame:
+    """Every line of a text file as ``line`` (1-based) + ``text`` (blank lines kept).
+
+    Decoded here as strict UTF-8: invalid bytes (binary garbage, Latin-1 text) are an error
+    naming the line, where a CSV parser would raise without one or split on a stray byte.
+    ``rows`` describes the expected rows in messages (default: rows of ``columns``).
+    """
     if not path.is_file():
         raise PrepareError(path, "file not found")
+    what = rows or "rows of " + " ".join(columns)
     if path.stat().st_size == 0:
-        raise PrepareError(path, "file is empty (expected rows of " + " ".join(columns) + ")")
-    return pl.read_csv(
-        path,
-        has_header=False,
-        separator="\x1f",
-        quote_char=None,
-        new_columns=["text"],
-        schema_overrides={"text": pl.String},
-    ).with_row_index("line", offset=1)
+        raise PrepareError(path, f"file is empty (expected {what})")
+    data = read_bytes(path)
+    if not data:
+        raise PrepareError(path, f"file is empty (expected {what})")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line_start = data.rfind(b"\n", 0, e.start) + 1
+        raise PrepareError(
+            path, f"byte 0x{data[e.start]:02x} at column {e.start - line_start + 1} is not "
+            f"UTF-8 text (expected text: {what}; a binary or non-UTF-8 file?)",
+            data.count(b"\n", 0, e.start) + 1,
+        ) from None
+    text = text.removeprefix("\ufeff")
+    if text.endswith("\n"):
+        text = text[:-1]
+    lines = pl.Series("text", [text], dtype=pl.String).str.split("\n").explode(empty_as_null=False)
+    return lines.to_frame().with_row_index("line", offset=1)
 
 
 def read_numeric_tables(
@@ -97,6 +133,7 @@ def read_numeric_tables(
         *[(pl.col(c).is_null() | pl.col(c).is_nan() | pl.col(c).is_infinite()).alias(c)
           for c in columns],
         *[(pl.col(c) != pl.col(c).floor()).alias(f"int:{c}") for c in integer_columns],
+        *[(pl.col(c).abs() > MAX_INTEGER).alias(f"range:{c}") for c in integer_columns],
     )
     flags = checks.select(pl.all().any()).row(0, named=True)
     for c in columns:
@@ -108,4 +145,8 @@ def read_numeric_tables(
         if flags[f"int:{c}"]:
             i = int(checks[f"int:{c}"].arg_max())
             raise fail(i, f"column {c} must be an integer, got {df[c][i]!r}")
+        if flags[f"range:{c}"]:
+            i = int(checks[f"range:{c}"].arg_max())
+            raise fail(i, f"column {c} is out of range: {df[c][i]!r} (expected an integer "
+                       f"within +-{MAX_INTEGER})")
     return parsed.with_columns(pl.col(c).cast(pl.Int64) for c in integer_columns)
