@@ -368,17 +368,12 @@ def test_duplicate_names_are_disambiguated(tmp_path: Path) -> None:
 
 
 def test_curves_figure(full_run: Path, test_only_run: Path) -> None:
-    import matplotlib.pyplot as plt
-
     fig = curves_figure([read_run(full_run), read_run(test_only_run)])
-    try:
-        ax_val, ax_train = fig.axes[:2]
-        assert [ln.get_label() for ln in ax_val.get_lines() if len(ln.get_xdata())] == ["full"]
-        legend = [t.get_text() for t in ax_val.get_legend().get_texts()]
-        assert legend[0] == "full" and "cv" in legend[1]
-        assert ax_val.get_xlabel() == "epoch" and ax_train.get_ylabel() == "train/loss_epoch"
-    finally:
-        plt.close(fig)
+    ax_val, ax_train = fig.axes[:2]
+    assert [ln.get_label() for ln in ax_val.get_lines() if len(ln.get_xdata())] == ["full"]
+    legend = [t.get_text() for t in ax_val.get_legend().get_texts()]
+    assert legend[0] == "full" and "cv" in legend[1]
+    assert ax_val.get_xlabel() == "epoch" and ax_train.get_ylabel() == "train/loss_epoch"
 
 
 def test_out_writes_md_csv_png(full_run: Path, no_test_run: Path, tmp_path: Path) -> None:
@@ -428,8 +423,6 @@ def test_out_that_is_a_file(full_run: Path, tmp_path: Path) -> None:
 def test_curves_figure_draws_one_mean_line_per_seed_group(tmp_path: Path) -> None:
     """Two seeds of one config: one line (the per-epoch mean, computed here by hand) and a
     ±std band; a run of another config keeps its own line."""
-    import matplotlib.pyplot as plt
-
     runs = []
     for seed, curve in ((0, [2.0, 1.8]), (1, [2.2, 1.6])):
         rows = [r for e, w in enumerate(curve) for r in epoch_rows(e, w, 1.0)]
@@ -437,12 +430,8 @@ def test_curves_figure_draws_one_mean_line_per_seed_group(tmp_path: Path) -> Non
         runs.append(read_run(write_run(tmp_path / f"a_seed{seed}", rows, cfg)))
     other = [r for e, w in enumerate([2.5, 2.4]) for r in epoch_rows(e, w, 1.0)]
     runs.append(read_run(write_run(tmp_path / "b", other, config_with(**{"model.lr": 0.01}))))
-    fig = curves_figure(runs)
-    try:
-        ax_val = fig.axes[0]
-        lines = {ln.get_label(): list(ln.get_ydata()) for ln in ax_val.get_lines()}
-        assert lines["a (2 seeds)"] == pytest.approx([2.1, 1.7])
-        assert lines["b"] == pytest.approx([2.5, 2.4])
-        assert len(ax_val.collections) == 1  # the band of the seed group only
-    finally:
-        plt.close(fig)
+    ax_val = curves_figure(runs).axes[0]
+    lines = {ln.get_label(): list(ln.get_ydata()) for ln in ax_val.get_lines()}
+    assert lines["a (2 seeds)"] == pytest.approx([2.1, 1.7])
+    assert lines["b"] == pytest.approx([2.5, 2.4])
+    assert len(ax_val.collections) == 1  # the band of the seed group only

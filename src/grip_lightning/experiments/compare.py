@@ -19,16 +19,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import matplotlib
+import polars as pl
+import yaml
+from matplotlib.figure import Figure  # the object API: no pyplot, the caller's backend kept
+from matplotlib.ticker import MaxNLocator
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import polars as pl  # noqa: E402
-import yaml  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
-from matplotlib.ticker import MaxNLocator  # noqa: E402
-
-from grip_lightning.util.atomic import atomic_write  # noqa: E402
+from grip_lightning.util.atomic import atomic_write
 
 EXPECTED_RUN = "expected a run folder written by grip fit/test"
 BEST_BY = "val/wsade"
@@ -475,7 +471,8 @@ def curves_figure(runs: Sequence[RunSummary]) -> Figure:
     seeds at each epoch they all reached) with a band of ± one sample std."""
     labels = run_labels(runs)
     groups = seed_groups(runs)
-    fig, (ax_val, ax_train) = plt.subplots(1, 2, figsize=(12, 4.5))
+    fig = Figure(figsize=(12, 4.5))
+    ax_val, ax_train = fig.subplots(1, 2)
     panels = (
         (ax_val, "val_curve", BEST_BY, "val/wsade (m)", "no val rows"),
         (ax_train, "train_curve", TRAIN_LOSS, "train/loss_epoch", "no train/loss_epoch"),
@@ -549,12 +546,8 @@ def compare(paths: Sequence[str | os.PathLike[str]], out: str | None = None,
     # render everything before writing anything, so a failing figure leaves no partial set
     md = _tables(runs, markdown=True)
     table_csv = _csv_text(runs)
-    fig = curves_figure(runs)
-    try:
-        png = io.BytesIO()
-        fig.savefig(png, format="png", dpi=120)
-    finally:
-        plt.close(fig)
+    png = io.BytesIO()
+    curves_figure(runs).savefig(png, format="png", dpi=120)
     files = [
         (out_dir / "compare.md", lambda tmp: tmp.write_text(md)),
         (out_dir / "compare.csv", lambda tmp: tmp.write_text(table_csv, newline="")),

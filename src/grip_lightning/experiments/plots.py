@@ -2,19 +2,20 @@
 
 Style of the paper's figure: observed history solid black, ground truth red dashed,
 prediction yellow dashed, one marker per agent type, equal axis scale, metres.
+
+Figures are built on matplotlib's ``Figure`` object API, never pyplot: importing or calling
+this module leaves the caller's backend alone (a notebook keeps its inline backend) and
+registers nothing with pyplot, so nothing needs closing. ``fig.savefig`` renders any format.
 """
 
 from __future__ import annotations
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from torch import Tensor
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
-from torch import Tensor  # noqa: E402
-
-from grip_lightning.data.batch import SceneBatch  # noqa: E402
+from grip_lightning.data.batch import SceneBatch
 
 TYPE_NAMES = {1: "small vehicle", 2: "big vehicle", 3: "pedestrian", 4: "bicycle", 5: "other"}
 TYPE_MARKERS = {1: "s", 2: "D", 3: "o", 4: "^", 5: "x"}
@@ -28,7 +29,8 @@ def scenes_figure(batch: SceneBatch, pred: Tensor, n: int = 4, cols: int = 2) ->
     n = min(n, batch.pos.shape[0])
     picks = np.linspace(0, batch.pos.shape[0] - 1, n).round().astype(int)
     rows = max(1, int(np.ceil(n / cols)))
-    fig, axes = plt.subplots(rows, cols, figsize=(5.5 * cols, 5 * rows), squeeze=False)
+    fig = Figure(figsize=(5.5 * cols, 5 * rows))
+    axes = fig.subplots(rows, cols, squeeze=False)
     pos = batch.pos.detach().cpu().numpy()
     valid = batch.valid.detach().cpu().numpy()
     scored = batch.scored.detach().cpu().numpy()
@@ -63,11 +65,11 @@ def scenes_figure(batch: SceneBatch, pred: Tensor, n: int = 4, cols: int = 2) ->
         ax.set_ylabel("y (m)")
         ax.set_title(f"scene {int(batch.scene_id[k])}", fontsize=9)
         handles = [
-            plt.Line2D([], [], color="black", lw=1.2, label="history"),
-            plt.Line2D([], [], color="red", ls="--", label="ground truth"),
-            plt.Line2D([], [], color="gold", ls="--", label="prediction"),
+            Line2D([], [], color="black", lw=1.2, label="history"),
+            Line2D([], [], color="red", ls="--", label="ground truth"),
+            Line2D([], [], color="gold", ls="--", label="prediction"),
         ] + [
-            plt.Line2D([], [], color="black", marker=TYPE_MARKERS[t], ls="", label=TYPE_NAMES[t])
+            Line2D([], [], color="black", marker=TYPE_MARKERS[t], ls="", label=TYPE_NAMES[t])
             for t in sorted(seen_types) if t in TYPE_MARKERS
         ]
         ax.legend(handles=handles, fontsize=7, loc="best")
@@ -83,8 +85,9 @@ def errors_figure(
     ``ade_per_step``: model label -> class -> ADE at steps 1..F (``Evaluation.ade_per_step``).
     """
     classes = list(next(iter(ade_per_step.values())).keys()) if ade_per_step else []
-    fig, axes = plt.subplots(1, max(len(classes), 1), figsize=(4.6 * max(len(classes), 1), 3.8),
-                             squeeze=False, sharey=False)
+    panels = max(len(classes), 1)
+    fig = Figure(figsize=(4.6 * panels, 3.8))
+    axes = fig.subplots(1, panels, squeeze=False, sharey=False)
     for ax, cls in zip(axes[0], classes, strict=False):
         for label, per_class in ade_per_step.items():
             vals = np.asarray(per_class[cls], dtype=float)
