@@ -290,7 +290,7 @@ def test_finished_rows_are_reused_and_table_written(tmp_path, monkeypatch):
     rows = ab.discover(CONFIGS)
     for i, r in enumerate(rows):
         _fake_run(tmp_path / "runs", r, "short", 7, 3.0 - 0.1 * i)
-    monkeypatch.setattr(ab.subprocess, "run", lambda *a, **k: pytest.fail("trained again"))
+    monkeypatch.setattr(ab.subprocess, "Popen", lambda *a, **k: pytest.fail("trained again"))
     md = ab.run(CONFIGS, "short", runs_dir=tmp_path / "runs", out=tmp_path / "out", seeds=[0])
     text = md.read_text()
     assert "| B01 |" in text and "| 7.2352 | 3.0000 | 6.0000 | - | - | 12 |" in text
@@ -312,7 +312,7 @@ def test_rows_over_seeds_show_mean_std_and_mark_steps_inside_the_noise(tmp_path,
                         ("b06", [2.49, 2.59, 2.39])):
         for seed, v in enumerate(values):
             _fake_run(tmp_path / "runs", rows[key], "short", 7, v, seed)
-    monkeypatch.setattr(ab.subprocess, "run", lambda *a, **k: pytest.fail("trained again"))
+    monkeypatch.setattr(ab.subprocess, "Popen", lambda *a, **k: pytest.fail("trained again"))
     md = ab.run(CONFIGS, "short", rows=["b04", "b05", "b06"], runs_dir=tmp_path / "runs",
                 out=tmp_path / "out", seeds=[0, 1, 2], jobs=2)
     text = md.read_text()
@@ -324,15 +324,38 @@ def test_rows_over_seeds_show_mean_std_and_mark_steps_inside_the_noise(tmp_path,
     assert ab.step_in_noise(ab.Stat(1.0, 0.0, 1), ab.Stat(2.0, 0.0, 1)) is None
 
 
-def test_fit_gets_base_and_overlay(tmp_path, monkeypatch):
-    calls = []
+class _FakeFit:
+    """A ``subprocess.Popen`` of ``grip fit`` that writes validation epochs into the run's
+    metrics.csv while it "runs" (one per poll), then exits with ``rc``."""
 
-    def fake(cmd, **kw):
+    def __init__(self, cmd: list[str], stdout, rc: int, epochs: int, calls: list) -> None:
         calls.append(cmd)
-        return subprocess.CompletedProcess(cmd, 1, "", "boom")
+        self.run = Path(cmd[cmd.index("--run.dir") + 1]) / cmd[cmd.index("--run.name") + 1]
+        self.out, self.rc, self.epochs, self.polls = stdout, rc, epochs, 0
+        self.returncode = None
 
-    monkeypatch.setattr(ab.subprocess, "run", fake)
-    with pytest.raises(ab.AblationError, match="training failed .*boom"):
+    def wait(self, timeout=None):  # noqa: ANN001, ANN201
+        if self.polls < self.epochs:
+            self.run.mkdir(parents=True, exist_ok=True)
+            rows = "".join(f"{e},{e},,,{2.0 - 0.1 * e}\n" for e in range(self.polls + 1))
+            (self.run / "metrics.csv").write_text("epoch,step,test/wsade,test/wsfde,"
+                                                  "val/wsade\n" + rows)
+            self.polls += 1
+            raise subprocess.TimeoutExpired("grip fit", timeout)
+        if self.rc:
+            self.out.write("Traceback ...\ngrip: error: boom\nlast words\n")
+        else:
+            with open(self.run / "metrics.csv", "a") as f:
+                f.write(f"{self.epochs - 1},99,1.5,3.0,\n")
+        self.returncode = self.rc
+        return self.rc
+
+
+def test_fit_gets_base_and_overlay(tmp_path, monkeypatch):
+    calls: list = []
+    monkeypatch.setattr(ab.subprocess, "Popen",
+                        lambda cmd, stdout, **k: _FakeFit(cmd, stdout, 1, 0, calls))
+    with pytest.raises(ab.AblationError, match="training failed .*boom .*log: "):
         ab.run(CONFIGS, "short", rows=["b05"], runs_dir=tmp_path / "runs", out=tmp_path / "o",
                seeds=[3])
     (cmd,) = calls
@@ -341,6 +364,21 @@ def test_fit_gets_base_and_overlay(tmp_path, monkeypatch):
                             "--config", str(CONFIGS / "b05_3_blocks.yaml")]
     assert cmd[cmd.index("--run.name") + 1] == "ablation_short_b05_3_blocks_seed3"
     assert cmd[cmd.index("--seed_everything") + 1] == cmd[cmd.index("--data.seed") + 1] == "3"
+
+
+def test_rows_show_progress_and_where_their_log_is(tmp_path, monkeypatch, capsys):
+    calls: list = []
+    monkeypatch.setattr(ab.subprocess, "Popen",
+                        lambda cmd, stdout, **k: _FakeFit(cmd, stdout, 0, 3, calls))
+    monkeypatch.setattr(ab, "train_row", functools.partial(ab.train_row, poll_s=0.01))
+    ab.run(CONFIGS, "short", rows=["b05", "b06"], runs_dir=tmp_path / "runs",
+           out=tmp_path / "o", seeds=[0], epochs=3)
+    out = capsys.readouterr().out
+    log = tmp_path / "runs" / "ablation_short_b05_3_blocks_seed0.log"
+    assert f"[1/2] B05 seed 0: started, log {log}" in out and log.is_file()
+    assert "[1/2] B05 seed 0: epoch 1/3, val/wsade 2.0000" in out
+    assert "[2/2] B06 seed 0: epoch 3/3, val/wsade 1.8000" in out
+    assert "[2/2] B06 seed 0 (" in out and "WSADE 1.5000" in out
 
 
 def test_fingerprint_follows_the_composed_config(tmp_path):

@@ -101,6 +101,37 @@ def test_bad_sampler_and_cli_exit(tmp_path):
     assert p.returncode == 2 and "sampler must be one of" in out
 
 
+def test_misspelt_keys_stop_before_any_trial(tmp_path):
+    path = write_sweep(tmp_path, tmp_path, epoch=3)
+    with pytest.raises(sw.SweepError, match=r"s\.yaml:\d+: unknown key 'epoch' .*did you "
+                       r"mean 'epochs'\?"):
+        sw.load_spec(path)
+    path = write_sweep(tmp_path, tmp_path, objective={"metrics": "val/wsade"})
+    with pytest.raises(sw.SweepError, match=r"unknown key objective.'metrics'"):
+        sw.load_spec(path)
+
+
+def test_a_bad_fit_option_stops_before_any_trial(tmp_path, synthetic_scenes):
+    path = write_sweep(tmp_path, synthetic_scenes, fit_args=[*TINY_FIT,
+                                                             "--trainer.max_epochz=3"])
+    spec = sw.load_spec(path)
+    with pytest.raises(sw.SweepError, match=r"s\.yaml:\d+: grip fit refuses a trial's "
+                       r"options .*max_epochz"):
+        sw.run_sweep(spec)
+    assert not (tmp_path / "runs" / "tiny").exists()  # no study, no trial folder
+
+
+def test_a_sweep_whose_every_trial_failed_exits_non_zero(tmp_path, synthetic_scenes):
+    path = write_sweep(tmp_path, synthetic_scenes, n_trials=2, sampler={"name": "grid"},
+                       space={"model.net.init_args.r": {"type": "categorical",
+                                                        "choices": [0, -1]}})
+    p = grip_sweep(str(path))
+    out, _ = p.communicate(timeout=300)
+    assert p.returncode == 1, out
+    assert "grip: error: study tiny: all 2 trials this worker ran failed" in out
+    assert "r must be an integer >= 1" in out
+
+
 def test_known_paths_include_constructor_arguments(tmp_path):
     path = write_sweep(tmp_path, tmp_path, space={
         "data.alpha": {"type": "float", "low": 0.0001, "high": 0.01, "log": True},  # not in base
@@ -112,12 +143,15 @@ def test_known_paths_include_constructor_arguments(tmp_path):
 
 
 # -- running ----------------------------------------------------------------------------------
-def test_trials_are_runs_failures_do_not_stop_and_report(tmp_path, prepared_apollo):
+def test_trials_are_runs_failures_do_not_stop_and_report(tmp_path, prepared_apollo, capsys):
     path = write_sweep(tmp_path, prepared_apollo, n_trials=3, sampler={"name": "grid"},
                        space={"model.net.init_args.r": {"type": "categorical",
                                                         "choices": [0, 2, 4]}})
     spec = sw.load_spec(path)
     study = sw.run_sweep(spec)
+    said = capsys.readouterr().out  # progress: trial k of n, its run folder, each epoch
+    assert "trial 2 (3 of 3): r=" in said and f"run {tmp_path / 'runs' / 'tiny'}" in said
+    assert said.count("epoch 2/2 val/wsade") == 2 and "failed: r must be" in said
     by_r = {t.params["model.net.init_args.r"]: t for t in study.trials}
     assert by_r[0].state.name == "FAIL"  # r=0 is rejected by the model: recorded, not fatal
     assert by_r[2].state.name == by_r[4].state.name == "COMPLETE"

@@ -31,6 +31,7 @@ from typing import Any
 import yaml
 
 from grip_lightning.experiments.compare import read_run
+from grip_lightning.experiments.progress import latest_epoch
 from grip_lightning.train.seeds import SEED_FLAGS
 from grip_lightning.util.atomic import atomic_write
 
@@ -161,10 +162,11 @@ def _done(run_dir: Path, fingerprint: str) -> bool:
 
 
 def train_row(row: Row, schedule: str, epochs: int, runs_dir: Path, extra: list[str],
-              force: bool = False, seed: int = 0,
-              threads: int | None = None) -> tuple[dict[str, float], float, bool]:
+              force: bool = False, seed: int = 0, threads: int | None = None,
+              poll_s: float = 30.0, tag: str | None = None) -> tuple[dict[str, float], float, bool]:
     """Fit + test one row at one seed (or reuse a finished run); returns (test metrics,
-    seconds, reused). ``threads``: compute threads of the training process."""
+    seconds, reused). ``threads``: compute threads of the training process. Its output
+    goes to ``runs_dir/NAME.log``; every ``poll_s`` a new validation epoch is printed."""
     name = run_name(row, schedule, seed)
     run_dir = runs_dir / name
     fp = _fingerprint(row, epochs, extra, seed)
@@ -180,13 +182,32 @@ def train_row(row: Row, schedule: str, epochs: int, runs_dir: Path, extra: list[
     env = None
     if threads is not None:
         env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+    # the run folder is wiped by --run.overwrite: the log sits beside it
+    log = runs_dir / f"{name}.log"
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    tag = tag or f"{row.key.upper()} seed {seed}"
+    print(f"  {tag}: started, log {log}", flush=True)
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    with open(log, "w") as out:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, text=True, env=env)
+        seen = None
+        while True:
+            try:
+                proc.wait(timeout=poll_s)
+                break
+            except subprocess.TimeoutExpired:
+                now = latest_epoch(run_dir)
+                if now is not None and now != seen:
+                    seen = now
+                    print(f"  {tag}: epoch {now[0] + 1}/{epochs}, val/wsade {now[1]:.4f} "
+                          f"({(time.perf_counter() - t0) / 60:.1f} min)", flush=True)
     seconds = time.perf_counter() - t0
     if proc.returncode != 0:
-        tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["(no output)"]
+        lines = log.read_text(errors="replace").strip().splitlines()
+        errors = [x for x in lines if x.startswith("grip: error:")] or lines[-1:]
         raise AblationError(f"{row.config} (seed {seed}): training failed "
-                            f"(exit {proc.returncode}): {tail[0]}")
+                            f"(exit {proc.returncode}): {(errors or ['(no output)'])[-1]} "
+                            f"(log: {log})")
     test = read_run(run_dir).test
     if "test/wsade" not in test:
         raise AblationError(f"{run_dir}: finished without test metrics")
@@ -298,11 +319,9 @@ def table_markdown(rows: list[Row], results: Results, schedule: str, epochs: int
 
 
 def chart(rows: list[Row], results: Results, schedule: str):  # noqa: ANN201
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    """Paper against ours per row, on a bare ``Figure``: no pyplot, the caller's backend kept."""
     import numpy as np
+    from matplotlib.figure import Figure
 
     keys = [r.key for r in rows]
     stats = [row_stat(results, k, "test/wsade") for k in keys]
@@ -310,7 +329,8 @@ def chart(rows: list[Row], results: Results, schedule: str):  # noqa: ANN201
     err = [st.std if st else 0.0 for st in stats]
     paper = [PAPER_WSADE.get(k if k != "b13t" else "b13", np.nan) for k in keys]
     x = np.arange(len(keys))
-    fig, ax = plt.subplots(figsize=(max(8, 0.8 * len(keys)), 4.2))
+    fig = Figure(figsize=(max(8, 0.8 * len(keys)), 4.2))
+    ax = fig.subplots()
     ax.bar(x - 0.2, paper, 0.4, label="paper (leaderboard)", color="#9aa7b8")
     ax.bar(x + 0.2, ours, 0.4, yerr=err, capsize=2, label=f"ours ({schedule}, held-out test)",
            color="#d9822b")
@@ -365,7 +385,9 @@ def run(config_dir: str | Path = "configs/ablation", schedule: str = "short",
 
     def one(item: tuple[Row, int]) -> tuple[Row, int, dict[str, float], float, bool]:
         r, s = item
-        return (r, s, *train_row(r, schedule, epochs, runs_dir, extra, force, s, threads))
+        tag = f"[{work.index(item) + 1}/{len(work)}] {r.key.upper()} seed {s}"
+        return (r, s, *train_row(r, schedule, epochs, runs_dir, extra, force, s, threads,
+                                 tag=tag))
 
     print(f"ablation: {len(chosen)} rows x {len(seeds)} seeds, {epochs} epochs each, "
           f"{jobs} at a time", flush=True)
@@ -385,10 +407,7 @@ def run(config_dir: str | Path = "configs/ablation", schedule: str = "short",
 
 def write_outputs(rows: list[Row], results: Results, schedule: str, epochs: int,
                   seconds: dict[str, float], out: Path, seeds: list[int] | None = None) -> None:
-    import matplotlib.pyplot as plt
-
     md = table_markdown(rows, results, schedule, epochs, seconds, seeds)
     atomic_write(out / "ablation.md", lambda tmp: tmp.write_text(md))
     fig = chart(rows, results, schedule)
     atomic_write(out / "ablation.png", lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
-    plt.close(fig)

@@ -32,6 +32,10 @@ import yaml
 from grip_lightning.experiments.compare import flatten
 from grip_lightning.train.seeds import SEED_FLAGS
 
+#: every key a sweep file may hold, and those of its ``objective`` section
+TOP_KEYS = ("study", "base_config", "objective", "sampler", "pruner", "epochs", "n_trials",
+            "space", "fit_args", "runs_dir", "heartbeat_s", "seeds")
+OBJECTIVE_KEYS = ("metric", "direction")
 SAMPLERS = ("tpe", "random", "grid")
 PRUNERS = ("median", "threshold", "none")
 TYPES = ("float", "int", "categorical")
@@ -44,6 +48,10 @@ SECTION_CLASSES = {
 
 class SweepError(Exception):
     """A bad sweep file or storage: one line, ``file:line: what was expected``."""
+
+
+class SweepFailed(Exception):
+    """Every trial a worker ran failed: the sweep measured nothing (exit status 1)."""
 
 
 @dataclass
@@ -145,6 +153,9 @@ def load_spec(path: str | Path) -> SweepSpec:
 
     if not isinstance(raw, dict):
         raise SweepError(f"{path}: expected a mapping with study, base_config, space, ...")
+    _refuse_unknown(raw, TOP_KEYS, "", fail)
+    if isinstance(raw.get("objective"), dict):
+        _refuse_unknown(raw["objective"], OBJECTIVE_KEYS, "objective.", fail)
     for key in ("study", "base_config", "space"):
         if key not in raw:
             raise SweepError(f"{path}: missing required key {key!r}")
@@ -210,6 +221,54 @@ def load_spec(path: str | Path) -> SweepSpec:
         runs_dir=Path(raw.get("runs_dir", "runs")),
         heartbeat_s=int(raw.get("heartbeat_s", 30)), seeds=seeds,
     )
+
+
+def _refuse_unknown(section: dict[str, Any], known: tuple[str, ...], prefix: str,
+                    fail: Any) -> None:
+    """A misspelt key (``epoch: 3``) would silently leave its setting at the default."""
+    import difflib
+
+    for key in section:
+        if key not in known:
+            near = difflib.get_close_matches(str(key), known, n=1)
+            hint = f"; did you mean {near[0]!r}?" if near else ""
+            raise fail(f"{prefix}{key}", f"unknown key {prefix}{key!r} (expected one of "
+                       f"{', '.join(known)}){hint}")
+
+
+def check_fit_args(spec: SweepSpec) -> None:
+    """Parse one trial's ``grip fit`` command line (the first value of each parameter) with
+    the real parser before any trial runs: a bad flag in ``fit_args`` would otherwise fail
+    every trial, one by one."""
+    import contextlib
+    import io
+
+    from grip_lightning.train import cli as train_cli
+
+    class Parsed(Exception):
+        pass
+
+    class ParseOnly(train_cli.GripCLI):
+        def parse_arguments(self, parser: Any, args: Any) -> None:
+            super().parse_arguments(parser, args)
+            raise Parsed
+
+    first = {p.path: p.choices[0] if p.type == "categorical" else p.low for p in spec.params}
+    argv = trial_argv(spec, spec.study, 0, first, "", spec.seeds[0] if spec.seeds else None)
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            train_cli.run_lightning_cli(argv, cli_class=ParseOnly)
+    except Parsed:
+        return
+    except SystemExit:
+        said = [x.strip() for x in err.getvalue().splitlines() if "error:" in x]
+        line = _key_lines(spec.file.read_text()).get("fit_args")
+        where = f"{spec.file}:{line}" if line else str(spec.file)
+        raise SweepError(f"{where}: grip fit refuses a trial's options (fit_args or space): "
+                         f"{said[-1].split('error:', 1)[1].strip() if said else 'see above'}"
+                         ) from None
 
 
 def _nested_params(prefix: str, d: dict[str, Any]) -> dict[str, Any]:
@@ -410,22 +469,27 @@ def trial_argv(spec: SweepSpec, study_name: str, number: int, params: dict[str, 
             "--trainer.enable_model_summary", "false", *spec.fit_args]
 
 
-def _tracker(metric: str) -> Any:
-    """A Lightning callback recording ``metric`` after each validation epoch (``.values``)."""
+def _tracker(metric: str, tag: str = "") -> Any:
+    """A Lightning callback recording ``metric`` after each validation epoch (``.values``)
+    and printing it (with ``tag``): the trials' own progress bars are off."""
     from lightning.pytorch.callbacks import Callback
 
     class Track(Callback):
         def __init__(self) -> None:
             self.values: list[float] = []
+            self.t0 = time.perf_counter()
 
         def on_validation_end(self, trainer: Any, pl_module: Any) -> None:
             if not trainer.sanity_checking and metric in trainer.callback_metrics:
                 self.values.append(float(trainer.callback_metrics[metric]))
+                print(f"  {tag}epoch {trainer.current_epoch + 1}/{trainer.max_epochs} "
+                      f"{metric} {self.values[-1]:.4f} "
+                      f"({time.perf_counter() - self.t0:.0f} s)", flush=True)
 
     return Track()
 
 
-def _objective(spec: SweepSpec, study_name: str, storage: str) -> Any:
+def _objective(spec: SweepSpec, study_name: str, storage: str, total: int) -> Any:
     import optuna
     from optuna_integration import PyTorchLightningPruningCallback
 
@@ -439,7 +503,8 @@ def _objective(spec: SweepSpec, study_name: str, storage: str) -> Any:
         trial.set_user_attr("pid", os.getpid())
         trial.set_user_attr("run_dir", str(run_dir))
         shown = " ".join(f"{k.rsplit('.', 1)[-1]}={_fmt(v)}" for k, v in params.items())
-        print(f"trial {trial.number}: {shown} ...", flush=True)
+        print(f"trial {trial.number} ({counted(trial.study) + 1} of {total}): {shown}; run "
+              f"{run_dir}", flush=True)
         seeds: list[int | None] = list(spec.seeds) if spec.seeds else [None]
         bests = []
         for i, seed in enumerate(seeds):
@@ -456,7 +521,7 @@ def _objective(spec: SweepSpec, study_name: str, storage: str) -> Any:
         return bests[0]
 
     def fit_one(trial: Any, params: dict[str, Any], seed: int | None, prune: bool) -> float:
-        track = _tracker(spec.metric)
+        track = _tracker(spec.metric, "" if seed is None else f"seed {seed}: ")
         callbacks = [PyTorchLightningPruningCallback(trial, spec.metric), track] if prune \
             else [track]
         t0 = time.perf_counter()
@@ -470,7 +535,9 @@ def _objective(spec: SweepSpec, study_name: str, storage: str) -> Any:
                   f"{time.perf_counter() - t0:.0f} s)", flush=True)
             raise
         except (Exception, SystemExit) as e:  # LightningCLI exits on a bad argument value
-            print(f"  failed: {type(e).__name__}: {str(e).splitlines()[:1]}", flush=True)
+            said = getattr(e, "message", None) or f"{type(e).__name__}: {e}"
+            print(f"  failed: {said.splitlines()[0] if said else type(e).__name__}", flush=True)
+            trial.set_user_attr("error", said[:300])
             raise RuntimeError(f"trial {trial.number} failed: {e}") from None
         finally:
             _finish_wandb()  # else the next trial's logger would reuse this trial's wandb run
@@ -530,6 +597,7 @@ def run_sweep(spec: SweepSpec, storage: str | None = None, study_name: str | Non
 
     logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
     logging.getLogger("lightning.fabric").setLevel(logging.WARNING)
+    check_fit_args(spec)  # before the study exists: a refused option creates nothing
     study = open_study(spec, url, name)
     study.set_user_attr("sweep_file", str(spec.file))
     dead = fail_dead_trials(study)
@@ -540,11 +608,20 @@ def run_sweep(spec: SweepSpec, storage: str | None = None, study_name: str | Non
     print(f"study {name} on {url}: {done}/{total} trials finished", flush=True)
     if done >= total:
         return study
+    before = {t.number for t in study.get_trials(deepcopy=False)}
     states = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL)
     study.optimize(
-        _objective(spec, name, url), n_trials=None, timeout=timeout, catch=(Exception,),
-        callbacks=[MaxTrialsCallback(total, states=states)], gc_after_trial=True,
+        _objective(spec, name, url, total), n_trials=None, timeout=timeout,
+        catch=(Exception,), callbacks=[MaxTrialsCallback(total, states=states)],
+        gc_after_trial=True,
     )
+    mine = [t for t in study.get_trials(deepcopy=False) if t.number not in before
+            and t.user_attrs.get("pid") == os.getpid()
+            and t.user_attrs.get("host") == socket.gethostname()]
+    if mine and all(t.state == TrialState.FAIL for t in mine):
+        first = mine[0].user_attrs.get("error", "see the trial lines above")
+        raise SweepFailed(f"study {name}: all {len(mine)} trials this worker ran failed; "
+                          f"trial {mine[0].number}: {first}")
     return study
 
 
@@ -613,9 +690,9 @@ def report(spec: SweepSpec, storage: str | None = None, study_name: str | None =
 
 
 def _plots(study: Any, out: Path) -> list[str]:
-    import matplotlib
-
-    matplotlib.use("Agg")
+    """Optuna's plots as PNGs. Optuna draws them with pyplot (it takes no Figure), so pyplot
+    is imported here, but the backend is left as the caller has it (a notebook keeps its
+    own; a headless shell gets matplotlib's Agg fallback) and every figure is closed."""
     import matplotlib.pyplot as plt
     import optuna.visualization.matplotlib as vis
 
@@ -658,4 +735,7 @@ def main_entry(args: Any) -> int:
     except SweepError as e:
         print(f"grip: error: {e}", file=sys.stderr)
         return 2
+    except SweepFailed as e:
+        print(f"grip: error: {e}", file=sys.stderr)
+        return 1
     return 0

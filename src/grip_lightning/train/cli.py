@@ -299,10 +299,19 @@ def run_loggers(opts: RunOptions, run_dir: Path, keep: int | None, fresh: bool,
     return loggers
 
 
+class UsageExit(SystemExit):
+    """Exit status 2 after a printed ``grip: error:`` line; ``message`` keeps that line's
+    text for callers that run the CLI in-process (a sweep records it on the failed trial)."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(2)
+        self.message = message
+
+
 def _usage_error(message: str) -> SystemExit:
     """``grip: error: <message>`` on stderr; the SystemExit (status 2) to raise."""
     print(f"grip: error: {message}", file=sys.stderr)
-    return SystemExit(2)
+    return UsageExit(message)
 
 
 def _refuse_linked_keys(args: Any) -> None:
@@ -362,10 +371,13 @@ def _config_name(argv: list[str]) -> str:
     return "config.yaml" if verb == "fit" else f"config_{verb}.yaml"
 
 
-def run_lightning_cli(argv: list[str], extra_callbacks: list[Callback] | None = None) -> GripCLI:
+def run_lightning_cli(argv: list[str], extra_callbacks: list[Callback] | None = None,
+                      cli_class: type[GripCLI] = GripCLI) -> GripCLI:
+    """``grip fit|validate|test ARGV``; ``cli_class``: a GripCLI subclass (a sweep's
+    parse-only check of its trials' options)."""
     if torch.cuda.is_available():
         torch.set_float32_matmul_precision("high")
-    return GripCLI(
+    return cli_class(
         GripModule,
         ScenesDataModule,
         args=None if argv == sys.argv[1:] else argv,  # None: LightningCLI reads sys.argv

@@ -2,9 +2,10 @@
 
 The model is a plain ``nn.Module`` with the forward signature
 ``(hist_pos, hist_valid, adjacency, agent_mask) -> future positions``; this module never
-looks inside it, so GRIP++ and the baselines run through the same training, evaluation and
-prediction code. The network's constructor config is kept in ``hparams["net"]`` as plain
-data (class path + init args), so checkpoints load in weights-only mode.
+looks inside it, so GRIP++ and the baselines run through the same training and evaluation
+code (forecasts outside training: ``grip_lightning.deploy.Predictor``, behind ``grip
+predict``). The network's constructor config is kept in ``hparams["net"]`` as plain data
+(class path + init args), so checkpoints load in weights-only mode.
 """
 
 from __future__ import annotations
@@ -356,6 +357,8 @@ class GripModule(L.LightningModule):
                                   "test_ade_per_step.png")
 
     def predict_step(self, batch: SceneBatch, batch_idx: int) -> dict[str, Tensor]:
+        """For ``Trainer.predict`` called from Python; ``grip predict`` goes through
+        ``deploy.Predictor`` (files, the official format, exported models) instead."""
         pred = self(batch)
         return {"pred_world": batch.to_world(pred), "batch": batch}  # type: ignore[dict-item]
 
@@ -366,12 +369,11 @@ class GripModule(L.LightningModule):
         self._save_figure(fig, "val/scenes", f"val_scenes_epoch{self.current_epoch:03d}.png")
 
     def _save_figure(self, fig: Any, key: str, name: str) -> None:
-        """PNG under the run's ``figures/``, and to wandb when the run logs there.
+        """PNG under the run's ``figures/``, and to wandb / TensorBoard when the run logs
+        there. The figure is a bare matplotlib ``Figure`` (no pyplot state to close).
 
         Called on every process: ``trainer.log_dir`` is a collective (broadcast) under DDP.
         """
-        import matplotlib.pyplot as plt
-
         log_dir = self.trainer.log_dir or self.trainer.default_root_dir
         if self.trainer.is_global_zero:
             out = Path(log_dir) / "figures"
@@ -380,7 +382,9 @@ class GripModule(L.LightningModule):
             for logger in self.loggers:
                 if type(logger).__name__ == "WandbLogger":
                     logger.log_image(key, [str(out / name)], step=self.global_step)
-        plt.close(fig)
+                elif type(logger).__name__ == "TensorBoardLogger":
+                    logger.experiment.add_figure(key, fig, global_step=self.global_step,
+                                                 close=False)
 
     # -- optimisation ------------------------------------------------------------------------
     def configure_optimizers(self) -> Any:
