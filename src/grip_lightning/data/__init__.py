@@ -1,25 +1,26 @@
-"""Prepared scenes -> batches: the contract reader, the fixed graph, the DataModule."""
+"""Prepared scenes -> batches: the contract reader, the fixed graph, the DataModule.
 
-from grip_lightning.data.batch import SceneBatch
-from grip_lightning.data.contract import ContractError, SceneArrays, load_split
-from grip_lightning.data.collate import SceneCollator
-from grip_lightning.data.graph import fixed_adjacency
+Every name is imported on first use (PEP 562): ``grip prepare`` and the file-based verbs
+reach ``data.contract`` through this package and must not pay for torch / Lightning."""
+
+from importlib import import_module
+from typing import Any
+
+_HOMES = {
+    "ContractError": "contract",
+    "SceneArrays": "contract",
+    "load_split": "contract",
+    "SceneBatch": "batch",
+    "SceneCollator": "collate",
+    "fixed_adjacency": "graph",
+    "ScenesDataModule": "datamodule",
+}
 
 
-def __getattr__(name: str):  # noqa: ANN202 - lazy: the DataModule imports Lightning (slow)
-    if name == "ScenesDataModule":
-        from grip_lightning.data.datamodule import ScenesDataModule
-
-        return ScenesDataModule
-    raise AttributeError(name)
+def __getattr__(name: str) -> Any:
+    if name in _HOMES:
+        return getattr(import_module(f"grip_lightning.data.{_HOMES[name]}"), name)
+    raise AttributeError(f"module 'grip_lightning.data' has no attribute {name!r}")
 
 
-__all__ = [
-    "ContractError",
-    "SceneArrays",
-    "SceneBatch",
-    "SceneCollator",
-    "ScenesDataModule",
-    "fixed_adjacency",
-    "load_split",
-]
+__all__ = sorted(_HOMES)

@@ -14,12 +14,10 @@ from typing import Any
 import numpy as np
 import pyarrow.parquet as pq
 
+from grip_lightning.data.errors import ContractError
+
 REQUIRED = ("scene_id", "source", "start_frame", "agent_id", "agent_type", "scored", "x", "y",
             "valid")
-
-
-class ContractError(Exception):
-    """A prepared folder that is missing or does not follow the scene contract."""
 
 
 @dataclass

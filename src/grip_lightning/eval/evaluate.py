@@ -7,6 +7,7 @@ a file round trip (export-gt + predict + evaluate) and ``grip test`` agree to th
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,10 +32,14 @@ from grip_lightning.prep.errors import PrepareError
 
 @dataclass
 class Evaluation:
-    """Official figures plus the bookkeeping a user needs to trust them."""
+    """Official figures plus the bookkeeping a user needs to trust them.
+
+    Every figure is a finite number: ``evaluate_*`` raise rather than return a mean over no
+    data, so printing or writing strict JSON cannot show a ``nan``.
+    """
 
     metrics: dict[str, float]  # METRIC_KEYS (+ rmse_t* for model evaluation)
-    ade_per_step: dict[str, list[float]]  # class -> ADE at future step 1..F (nan if empty)
+    ade_per_step: dict[str, list[float]]  # class -> ADE at future step 1..F
     counts: dict[str, int] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
@@ -42,9 +47,14 @@ class Evaluation:
 
 
 def evaluate_predictor(
-    predictor: Predictor, arrays: SceneArrays, batch_size: int = 128
+    predictor: Predictor, arrays: SceneArrays, batch_size: int = 128,
+    source: str | Path | None = None,
 ) -> Evaluation:
-    """Score ``predictor`` on a prepared split (the same metric objects ``grip test`` uses)."""
+    """Score ``predictor`` on a prepared split (the same metric objects ``grip test`` uses).
+
+    ``source`` (the split's file) names the split in the error raised when it has no ground
+    truth to score (the submit split) or some figure would be a mean over no data.
+    """
     metrics = ApolloMetrics()
     rmse = RMSEPerStep(arrays.steps - arrays.history)
     steps = ClassErrorPerStep(arrays.steps - arrays.history)
@@ -59,9 +69,44 @@ def evaluate_predictor(
         scenes += b.pos.shape[0]
     values = {k: float(v) for k, v in metrics.compute().items()}
     values.update({f"rmse_t{t}": float(v) for t, v in enumerate(rmse.compute(), start=1)})
-    return Evaluation(values, steps.as_dict(),
-                      {"sequences": scenes, "scored_objects": scored,
-                       "scored_without_ground_truth": no_truth})
+    if not bool(metrics.ade_count.sum()):
+        split = f"split {Path(source).stem!r}" if source is not None else "this split"
+        raise PrepareError(source, f"{split} has no ground-truth future to score ({scored} "
+                           f"scored objects, {no_truth} of them without a future position, "
+                           "none of a scored class with one); score a split with a future "
+                           "(train, val, test), or check a submission for this one with "
+                           "grip check-submission")
+    return _finite(Evaluation(values, steps.as_dict(),
+                              {"sequences": scenes, "scored_objects": scored,
+                               "scored_without_ground_truth": no_truth}), source)
+
+
+def _finite(ev: Evaluation, source: str | Path | None) -> Evaluation:
+    """``ev`` with every figure a number, or the error naming a headline over no data.
+
+    A class no scored object of has ground truth (a vehicles-only dataset: NGSIM, most
+    tables) has no ADE / FDE: its keys and its per-step curve are left out and named in
+    ``counts["classes_without_ground_truth"]``; the official WS* figures weigh it 0 (the
+    rule's weights are not renormalised). A headline WS* or RMSE over no data stops the
+    command: printed or written as JSON a ``nan`` would pass for a score.
+    """
+    empty = sorted({k.split("_", 1)[1] for k, v in ev.metrics.items()
+                    if k[:4] in ("ade_", "fde_") and not math.isfinite(v)}
+                   | {c for c, per in ev.ade_per_step.items()
+                      if not all(math.isfinite(v) for v in per)})
+    for key, v in ev.metrics.items():
+        if math.isfinite(v) or key[:4] in ("ade_", "fde_"):
+            continue
+        where = f"at future step {key[6:]}" if key.startswith("rmse_t") else "at any step"
+        raise PrepareError(source, f"no scored object has ground truth {where}: {key} would "
+                           "be a mean over no data")
+    if not empty:
+        return ev
+    metrics = {k: v for k, v in ev.metrics.items()
+               if not (k[:4] in ("ade_", "fde_") and k.split("_", 1)[1] in empty)}
+    steps = {c: per for c, per in ev.ade_per_step.items() if c not in empty}
+    counts = {**ev.counts, "classes_without_ground_truth": ", ".join(empty)}
+    return Evaluation(metrics, steps, counts)
 
 
 def evaluate_files(
@@ -82,22 +127,21 @@ def evaluate_files(
             gt.path, f"{gt.num_frames} frames, expected {future} per sequence x {n_seq} "
             f"sequences of {objects_path} = {n_seq * future}",
         )
-    pred = read_frames(pred_path)
-    gt_ids, p_ids = gt.frame_ids(), pred.frame_ids()
-    if len(p_ids) > len(gt_ids):
-        k = len(gt_ids)
-        raise PrepareError(
-            pred.path, f"frame {p_ids[k]} belongs to no sequence: the ground truth has only "
-            f"{k} frames", pred.first_line_of_run(k),
-        )
-    bad = np.flatnonzero(p_ids != gt_ids[: len(p_ids)])
-    if len(bad):
-        k = int(bad[0])
-        raise PrepareError(
-            pred.path, f"frame {p_ids[k]} belongs to no sequence here: frame {k + 1} of the "
-            f"ground truth is {gt_ids[k]} (sequence {k // future + 1}, step {k % future + 1}); "
-            "frames must come in the ground truth's order", pred.first_line_of_run(k),
-        )
+    gt_ids = gt.frame_ids().tolist()
+
+    def check_frame(k: int, frame: int) -> str | None:
+        """Checked as each frame of the submission starts: the first bad line is named."""
+        if k >= len(gt_ids):
+            return (f"frame {frame} belongs to no sequence: the ground truth has only "
+                    f"{len(gt_ids)} frames")
+        if frame != gt_ids[k]:
+            return (f"frame {frame} belongs to no sequence here: frame {k + 1} of the ground "
+                    f"truth is {gt_ids[k]} (sequence {k // future + 1}, step "
+                    f"{k % future + 1}); frames must come in the ground truth's order")
+        return None
+
+    pred = read_frames(pred_path, check_frame=check_frame)
+    p_ids = pred.frame_ids()
     lens = np.array([len(o) for o in objects])
     listed = pl.DataFrame({
         "seq": np.repeat(np.arange(n_seq), lens),
@@ -133,8 +177,12 @@ def evaluate_files(
     steps = ClassErrorPerStep(future)
     steps.update(pred_t, target, valid, scored, agent_type, miss)
     values = {k: float(v) for k, v in combine(total).items()}
+    if n == 0 or not bool(total.ade_count.sum()):
+        raise PrepareError(gt.path, f"none of the {int(lens.sum())} objects listed in "
+                           f"{objects_path} has ground truth of a scored class (types 1-4) "
+                           "here: nothing to score")
     missing_objects = int(miss.any(-1).sum())
-    return Evaluation(values, steps.as_dict(), {
+    return _finite(Evaluation(values, steps.as_dict(), {
         "sequences": n_seq,
         "scored_objects": int(lens.sum()),
         "scored_without_ground_truth": int(lens.sum()) - n,
@@ -142,7 +190,7 @@ def evaluate_files(
         "missing_object_frames": int(miss.sum()),
         "ignored_prediction_lines": ignored.height,
         "prediction_frames": len(p_ids),
-    })
+    }), gt.path)
 
 
 def format_evaluation(ev: Evaluation) -> str:
