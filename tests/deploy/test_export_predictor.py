@@ -1,4 +1,5 @@
-"""The on-line Predictor API and ONNX / TorchScript export, on real ApolloScape scenes."""
+"""The on-line Predictor API and ONNX / torch.export / TorchScript export, on real
+ApolloScape scenes."""
 
 from __future__ import annotations
 
@@ -81,7 +82,8 @@ def test_scene_arrays_layout(official_scene):
     assert not a.valid[:, 6:].any() and a.num_scenes == 1
 
 
-@pytest.mark.parametrize("fmt, suffix", [("torchscript", ".ts"), ("onnx", ".onnx")])
+@pytest.mark.parametrize("fmt, suffix", [("torchscript", ".ts"), ("onnx", ".onnx"),
+                                         ("pt2", ".pt2")])
 def test_export_matches_pytorch_with_dynamic_agents(fmt, suffix, small_predictor,
                                                    prepared_apollo, tmp_path):
     test = load_split(prepared_apollo, "test")
@@ -95,7 +97,8 @@ def test_export_matches_pytorch_with_dynamic_agents(fmt, suffix, small_predictor
     np.testing.assert_allclose(a["y"], b["y"], atol=1e-4)
 
 
-@pytest.mark.parametrize("fmt, suffix", [("torchscript", ".ts"), ("onnx", ".onnx")])
+@pytest.mark.parametrize("fmt, suffix", [("torchscript", ".ts"), ("onnx", ".onnx"),
+                                         ("pt2", ".pt2")])
 def test_export_passes_the_extra_inputs(fmt, suffix, prepared_apollo, tmp_path):
     """A net reading agent types and headings (and averaging two turns) exports with those
     inputs after the shared four, and the loaded file is fed them by name."""
@@ -178,3 +181,25 @@ def test_failed_export_keeps_the_earlier_file(small_predictor, prepared_apollo, 
         export(small_predictor, "torchscript", good, test)
     assert good.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == ["m.ts"]
+
+
+def test_pt2_through_the_cli(tmp_path, prepared_apollo, small_predictor, capsys):
+    """grip export --format pt2, then the file wherever --ckpt goes (predict, evaluate)."""
+    from grip_lightning.cli.main import main
+
+    module = GripModule(small_predictor.net)
+    ckpt = tmp_path / "m.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams),
+                "datamodule_hyper_parameters": {"d_close": 12.0}}, ckpt)
+    out = tmp_path / "m.pt2"
+    data = ["--data", str(prepared_apollo)]
+    assert main(["export", "--ckpt", str(ckpt), "--format", "pt2", "--out", str(out), *data]) == 0
+    assert "pt2," in capsys.readouterr().out and out.stat().st_size > 10_000
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.ckpt", "m.pt2"]
+    pred = tmp_path / "p.parquet"
+    assert main(["predict", "--ckpt", str(out), "--out", str(pred), *data]) == 0
+    assert main(["evaluate", "--ckpt", str(out), *data]) == 0
+    got = pl.read_parquet(pred)
+    want = small_predictor.predict_split(load_split(prepared_apollo, "test"))
+    np.testing.assert_allclose(got["x"], want["x"], atol=1e-4)
+    assert "official rule: " in capsys.readouterr().out

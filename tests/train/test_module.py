@@ -81,6 +81,15 @@ def test_net_config_roundtrip():
     assert isinstance(cv, ConstantVelocity) and cv.future == 4
 
 
+@pytest.mark.parametrize("path", ["subprocess.run", "os.getcwd", "builtins.dict",
+                                  "no_such_module.Net", "torch.nn.NoSuchLayer", ""])
+def test_build_net_calls_only_module_classes(path):
+    """A checkpoint names the class to rebuild: anything but an nn.Module class is refused
+    before it is called (``subprocess.run`` with init_args would run a command)."""
+    with pytest.raises(ValueError, match="not an importable torch.nn.Module class"):
+        build_net({"class_path": path, "init_args": {"args": ["true"]}})
+
+
 def test_checkpoint_loads_weights_only(tmp_path, batch):
     module = GripModule(GripPP(hidden_channels=8, r=2, num_seq2seq=2), lr=3e-4)
     with torch.no_grad():

@@ -1,9 +1,12 @@
 """The ``grip`` command: one entry point for preparing, training, benchmarking and more.
 
-``grip fit|validate|test`` go to LightningCLI (configs/*.yaml); the other verbs are plain
-argparse commands (handlers in ``commands.py``). Expected failures (bad input, missing
-folders) print one line and exit with status 2; nothing else is caught, so real bugs keep
-their traceback.
+``grip fit|validate|test`` go to LightningCLI (configs/*.yaml); every other verb is a plain
+argparse command (handlers in ``commands.py``). ``grip predict`` among them: it runs
+``deploy.Predictor`` on a checkpoint or run folder, not LightningCLI's ``predict`` (no
+``--config``, no Trainer), so a forecast needs no training config. The checkpoint flag is one
+flag in every verb: ``--ckpt``, ``--ckpt_path`` and ``--ckpt-path`` all work (see
+``CKPT_FLAGS``). Expected failures (bad input, missing folders) print one line and exit with
+status 2; nothing else is caught, so real bugs keep their traceback.
 """
 
 from __future__ import annotations
@@ -13,12 +16,16 @@ import json
 import os
 import sys
 from collections.abc import Sequence
+from typing import Any
 
-from grip_lightning.data.contract import ContractError
+from grip_lightning.data.errors import ContractError
 from grip_lightning.prep import PrepareError
 from grip_lightning.util.allocator import keep_freed_memory
 
 LIGHTNING_VERBS = ("fit", "validate", "test")
+#: Spellings of the checkpoint flag. LightningCLI's is ``--ckpt_path``, the argparse verbs'
+#: ``--ckpt``; a user who just resumed with one tries it on the other verbs, so all take each.
+CKPT_FLAGS = ("--ckpt", "--ckpt_path", "--ckpt-path")
 BASELINES = ["constant_velocity"]  # parameter-free models usable without a checkpoint
 
 
@@ -112,7 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="grip",
         description="GRIP++ on PyTorch Lightning. Training verbs (fit, validate, test) take "
         "LightningCLI options: `grip fit --help`; `grip fit ... --seeds 0,1,2 [--jobs 2]` "
-        "trains one config over several seeds (runs NAME_seedS, mean ± std at the end).",
+        "trains one config over several seeds (runs NAME_seedS, mean ± std at the end). "
+        "The verbs below are not LightningCLI: predict, evaluate, plot and export take a "
+        "checkpoint or run folder (--ckpt, also spelled --ckpt_path), not a --config.",
     )
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -142,9 +151,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="raw NGSIM text (18 columns, no header) or CSV exports with a header; "
                     ".gz works; several files at once")
     ng.add_argument("--out", default="data/processed", help="output root (writes OUT/ngsim)")
-    ng.add_argument("--units", choices=["ft", "m"], default="ft",
-                    help="position units where the header has no (m)/(ft) suffix (default ft, "
-                    "as the raw files)")
+    ng.add_argument("--units", choices=["ft", "m"], default=None,
+                    help="position units where the header has no (m)/(ft) suffix (default: "
+                    "feet for raw 18-column text; for a header without a suffix, feet only "
+                    "when the lane geometry shows feet, else an error asking for --units)")
     ng.add_argument("--stride-s", type=float, default=5.0,
                     help="seconds between window starts (a multiple of 0.2)")
     _rebuild_args(ng)
@@ -184,8 +194,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("what", nargs="*", default=["prepare", "train"],
                        help="parts: prepare, train, infer, latency, flops (default: "
                        "prepare train)")
-    bench.add_argument("--ckpt", help="model for infer/latency/flops (default: a fresh "
-                       "default GRIP++, same cost)")
+    _ckpt_arg(bench, help="model for infer/latency/flops (default: a fresh "
+              "default GRIP++, same cost)")
     bench.add_argument("--raw", default="../shared/data/apolloscape")
     bench.add_argument("--repeats", type=int, default=5)
     bench.add_argument("--threads", type=int, default=2)
@@ -195,10 +205,27 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _ckpt_arg(p: argparse._ActionsContainer, **kwargs: Any) -> None:
+    """The checkpoint option of an argparse verb, under every ``CKPT_FLAGS`` spelling."""
+    p.add_argument(*CKPT_FLAGS, dest="ckpt", metavar="CKPT", **kwargs)
+
+
+def lightning_ckpt_args(args: Sequence[str]) -> list[str]:
+    """``args`` of ``grip fit|validate|test`` with every ``CKPT_FLAGS`` spelling (``--ckpt X``,
+    ``--ckpt=X``, ``--ckpt-path X``) as LightningCLI's ``--ckpt_path``. Without this
+    jsonargparse takes ``--ckpt`` only as an abbreviation (lost once any other ``--ckpt...``
+    option exists) and refuses ``--ckpt-path``."""
+    out = []
+    for a in args:
+        flag, eq, value = a.partition("=")
+        out.append(f"--ckpt_path{eq}{value}" if flag in CKPT_FLAGS else a)
+    return out
+
+
 def _model_args(p: argparse.ArgumentParser, split: str = "test") -> None:
     which = p.add_mutually_exclusive_group(required=True)
-    which.add_argument("--ckpt", help="checkpoint of grip fit (or a run folder: its best one, "
-                       "or an exported .onnx/.ts file)")
+    _ckpt_arg(which, help="checkpoint of grip fit (or a run folder: its best one, "
+              "or an exported .onnx / .pt2 / .ts file)")
     which.add_argument("--model", choices=BASELINES,
                        help="a parameter-free baseline instead of a checkpoint")
     _data_args(p, split)
@@ -235,7 +262,11 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
         "ablation", "sweep", "export")})
 
     pr = sub.add_parser("predict", help="predictions for every scored agent -> Parquet or "
-                        "an ApolloScape submission file")
+                        "an ApolloScape submission file",
+                        description="Forecast every scored agent of a prepared split with a "
+                        "checkpoint, run folder, exported file or baseline (the graph options "
+                        "come from the checkpoint). Not LightningCLI's predict: it takes no "
+                        "--config and starts no Trainer.")
     _model_args(pr)
     pr.add_argument("--out", required=True, help="output file (.parquet, or .txt = apolloscape)")
     pr.add_argument("--format", choices=["parquet", "apolloscape"],
@@ -256,7 +287,7 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     files.add_argument("--objects", help="scored-objects file, one line per sequence")
     files.add_argument("--future", type=int, default=6, help="frames per sequence")
     model = ev.add_argument_group("on a model (instead of --pred)")
-    model.add_argument("--ckpt", help="checkpoint or run folder")
+    _ckpt_arg(model, help="checkpoint or run folder")
     model.add_argument("--model", choices=BASELINES, help="a baseline instead of --ckpt")
     _data_args(model)
     model.add_argument("--batch-size", type=int, default=128)
@@ -279,7 +310,7 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     ps.add_argument("--out", default="figures", help="output folder")
     ps.set_defaults(func=commands.plot_scenes)
     pe = plot_sub.add_parser("errors", help="ADE per future step per class, models side by side")
-    pe.add_argument("--ckpt", action="append", help="checkpoint or run folder (repeatable)")
+    _ckpt_arg(pe, action="append", help="checkpoint or run folder (repeatable)")
     pe.add_argument("--model", action="append", choices=BASELINES,
                     help="baseline name (repeatable)")
     _data_args(pe)
@@ -296,11 +327,14 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
                       "checkpoint is within them)")
     cmp_.set_defaults(func=commands.compare)
 
-    ex = sub.add_parser("export", help="ONNX / TorchScript export (dynamic scenes and agents), "
-                        "checked against PyTorch")
-    ex.add_argument("--ckpt", required=True, help="checkpoint or run folder")
-    ex.add_argument("--format", choices=["onnx", "torchscript"], required=True)
-    ex.add_argument("--out", required=True, help="output file (.onnx / .ts)")
+    ex = sub.add_parser("export", help="ONNX / torch.export (.pt2) / TorchScript export "
+                        "(dynamic scenes and agents), checked against PyTorch")
+    _ckpt_arg(ex, required=True, help="checkpoint or run folder")
+    ex.add_argument("--format", choices=["onnx", "pt2", "torchscript"], required=True,
+                    help="onnx: ONNX Runtime and other ONNX runtimes; pt2: torch.export "
+                    "(torch.export.load, AOTInductor); torchscript: deprecated upstream "
+                    "(torch.jit.trace), kept for LibTorch C++ apps that torch::jit::load it")
+    ex.add_argument("--out", required=True, help="output file (.onnx / .pt2 / .ts)")
     _data_args(ex)
     ex.set_defaults(func=commands.export)
 
@@ -359,6 +393,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     keep_freed_memory()  # fewer page faults per training / inference step (allocator.py)
     if argv and argv[0] in LIGHTNING_VERBS:
+        argv = [argv[0], *lightning_ckpt_args(argv[1:])]  # before --seeds hands them on
         if argv[0] == "fit" and any(a.split("=")[0] in ("--seeds", "--jobs") for a in argv):
             from grip_lightning.train.seeds import SeedsError, fit_over_seeds, split_seed_args
 

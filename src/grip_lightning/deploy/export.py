@@ -1,6 +1,9 @@
-"""Export a trained network to ONNX or TorchScript, checked against PyTorch on real scenes.
+"""Export a trained network to ONNX, torch.export (.pt2) or TorchScript, checked against
+PyTorch on real scenes.
 
-Both formats take the shared forward signature ``(hist_pos, hist_valid, adjacency,
+TorchScript (``torch.jit.trace``) is deprecated upstream in favour of ``torch.export``; it is
+kept for runtimes that only read TorchScript (LibTorch's ``torch::jit::load`` in C++).
+All formats take the shared forward signature ``(hist_pos, hist_valid, adjacency,
 agent_mask)``, then the net's ``extra_inputs`` in order (``agent_type``, ...), with a dynamic
 number of scenes and agents, and carry the graph options, horizons and extra input names as
 metadata, so ``Predictor.from_exported`` rebuilds the same predictor (graph built in Python,
@@ -9,6 +12,7 @@ the network in the exported runtime).
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -22,10 +26,14 @@ from torch import Tensor, nn
 
 from grip_lightning.data.contract import SceneArrays
 from grip_lightning.deploy.exported import META_KEY
+from grip_lightning.deploy.paths import check_out_file
 from grip_lightning.deploy.predictor import Predictor
 from grip_lightning.util.atomic import atomic_write
 
 INPUT_NAMES = ["hist_pos", "hist_valid", "adjacency", "agent_mask"]
+
+#: the suffixes each format is written under (``Predictor.load`` tells formats by suffix)
+SUFFIXES = {"onnx": (".onnx",), "pt2": (".pt2",), "torchscript": (".ts", ".pt")}
 
 
 class ExportError(Exception):
@@ -76,34 +84,89 @@ def _meta(predictor: Predictor) -> str:
 def export(predictor: Predictor, fmt: str, out: str | Path, arrays: SceneArrays,
            atol: float = 1e-4) -> dict[str, Any]:
     """Write ``out`` and check it on other real scenes; returns the check's figures."""
-    if fmt not in ("onnx", "torchscript"):
-        raise ExportError(f"format must be onnx or torchscript, got {fmt!r}")
+    if fmt not in SUFFIXES:
+        raise ExportError(f"format must be one of {', '.join(SUFFIXES)}, got {fmt!r}")
+    final = Path(out)
+    if final.suffix not in SUFFIXES[fmt]:
+        raise ExportError(f"{final}: a {fmt} export is read back by its suffix: name it "
+                          f"{' or '.join('*' + x for x in SUFFIXES[fmt])}")
+    check_out_file(final, ExportError)
     if arrays.num_scenes < 8:
         raise ExportError("need at least 8 scenes to trace and check the export")
     net = _Positional(predictor.net.eval(), _extra(predictor))
     example = _inputs(predictor, arrays, list(range(4)))
-    final = Path(out)
     # written and checked beside the target, renamed over it only once the check passes:
     # a failed export never costs an earlier good file
     out = final.parent / f".{final.stem}.checking{final.suffix}"
+    try:
+        _write(predictor, fmt, net, example, out)
+    except OSError as e:  # the folder turned unwritable, the disk filled, ...
+        raise ExportError(f"{final}: cannot write ({e.strerror or e})") from None
+    try:
+        worst = _check(predictor, out, arrays)
+    except Exception as e:
+        out.unlink(missing_ok=True)
+        raise ExportError(f"{final}: the exported file does not load or run: "
+                          f"{type(e).__name__}: {e}") from e
+    if not worst <= atol:  # NaN compares False: refused too
+        out.unlink(missing_ok=True)
+        raise ExportError(f"{final}: exported model differs from PyTorch by {worst:.2e} m "
+                          f"(> {atol:.0e}); not written")
+    try:
+        os.replace(out, final)
+    except OSError as e:  # e.g. a folder created at the target meanwhile
+        out.unlink(missing_ok=True)
+        raise ExportError(f"{final}: cannot write ({e.strerror or e})") from None
+    return {"path": str(final), "bytes": final.stat().st_size, "max_abs_diff_m": worst}
+
+
+def _dynamic_shapes(predictor: Predictor, fmt: str = "onnx") -> tuple[Any, ...]:
+    """Scenes (dim 0) and agents dynamic on every input; the extra inputs as one group.
+
+    Up to 4096 of each; for ``pt2`` agents up to the net's cap where it has one (a trainable
+    graph's ``max_agents``): ``torch.export`` refuses a range wider than the net allows,
+    where the ONNX exporter relaxes it."""
+    cap = _agent_cap(predictor) if fmt == "pt2" else 4096
+    b = torch.export.Dim("scenes", min=1, max=4096)
+    n = torch.export.Dim("agents", min=1, max=cap)
+    shapes = ({0: b, 1: n}, {0: b, 1: n}, {0: b, 2: n, 3: n}, {0: b, 1: n},
+              *({0: b, 1: n} for _ in _extra(predictor)))
+    if shapes[4:]:  # the extra inputs arrive as one *args group
+        shapes = (*shapes[:4], shapes[4:])
+    return shapes
+
+
+def _agent_cap(predictor: Predictor) -> int:
+    """Agent slots a .pt2 takes: 4096, or ``max_agents - 1`` with a trainable graph (its
+    ``g_train[:, :n, :n]`` makes torch.export guard ``n != max_agents``)."""
+    if getattr(predictor.net, "trainable_graph", False):
+        return int(getattr(predictor.net, "max_agents", 4097)) - 1
+    return 4096
+
+
+def _write(predictor: Predictor, fmt: str, net: nn.Module, example: tuple[Tensor, ...],
+           out: Path) -> None:
+    """Trace or export ``net`` on ``example`` and write it to ``out`` (atomically)."""
+    extra_files = {f"{META_KEY}.json": _meta(predictor)}
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
         if fmt == "torchscript":
             traced = torch.jit.trace(net, example, check_trace=False)
-            atomic_write(out, lambda tmp: torch.jit.save(
-                traced, str(tmp), _extra_files={f"{META_KEY}.json": _meta(predictor)}))
+            atomic_write(out, lambda tmp: torch.jit.save(traced, str(tmp),
+                                                         _extra_files=extra_files))
+        elif fmt == "pt2":
+            program = torch.export.export(net, example, strict=False,
+                                          dynamic_shapes=_dynamic_shapes(predictor, fmt))
+            buf = io.BytesIO()  # torch.export.save warns on a path not ending in .pt2
+            meta = {**json.loads(_meta(predictor)), "max_agent_slots": _agent_cap(predictor)}
+            torch.export.save(program, buf, extra_files={f"{META_KEY}.json": json.dumps(meta)})
+            atomic_write(out, lambda tmp: tmp.write_bytes(buf.getvalue()))
         else:
-            b, n = torch.export.Dim("scenes", min=1, max=4096), torch.export.Dim("agents",
-                                                                                 min=1, max=4096)
-            shapes = ({0: b, 1: n}, {0: b, 1: n}, {0: b, 2: n, 3: n}, {0: b, 1: n},
-                      *({0: b, 1: n} for _ in _extra(predictor)))
             import contextlib
-            import io
             import logging
 
             logging.getLogger("torch.onnx").setLevel(logging.ERROR)
-            if shapes[4:]:  # the extra inputs arrive as one *args group
-                shapes = (*shapes[:4], shapes[4:])
+            shapes = _dynamic_shapes(predictor)
             with contextlib.redirect_stdout(io.StringIO()):  # the exporter narrates its steps
                 program = torch.onnx.export(
                     net, example, dynamo=True, dynamic_shapes=shapes,
@@ -120,18 +183,6 @@ def export(predictor: Predictor, fmt: str, out: str | Path, arrays: SceneArrays,
                 onnx.save(model, str(tmp))
 
             atomic_write(out, save)
-    try:
-        worst = _check(predictor, out, arrays)
-    except Exception as e:
-        out.unlink(missing_ok=True)
-        raise ExportError(f"{final}: the exported file does not load or run: "
-                          f"{type(e).__name__}: {e}") from e
-    if not worst <= atol:  # NaN compares False: refused too
-        out.unlink(missing_ok=True)
-        raise ExportError(f"{final}: exported model differs from PyTorch by {worst:.2e} m "
-                          f"(> {atol:.0e}); not written")
-    os.replace(out, final)
-    return {"path": str(final), "bytes": final.stat().st_size, "max_abs_diff_m": worst}
 
 
 def _check(predictor: Predictor, path: Path, arrays: SceneArrays) -> float:

@@ -8,7 +8,8 @@ config (``hyper_parameters``) and the data module's graph options
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import pickle
+from collections.abc import Collection, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,6 +23,7 @@ from grip_lightning.data.batch import SceneBatch
 from grip_lightning.data.collate import SceneCollator
 from grip_lightning.data.contract import SceneArrays
 from grip_lightning.data.graph import GraphConfig
+from grip_lightning.deploy.errors import HistoryError, ModelError, first_line
 from grip_lightning.models import MODELS, build_model
 
 
@@ -34,6 +36,10 @@ class SplitPrediction:
     pred: Tensor  # (B, N, future, 2)
 
 
+#: suffixes ``Predictor.load`` reads as files of ``grip export`` (.pt: older TorchScript)
+EXPORTED_SUFFIXES = (".onnx", ".pt2", ".ts", ".pt")
+
+
 class Predictor:
     """Runs a trajectory network on scenes: eval mode, no gradients, the training graph.
 
@@ -41,12 +47,15 @@ class Predictor:
         net: any network with the shared forward signature (``grip_lightning.models``).
         graph: graph options; take them from the checkpoint to match training.
         name: a label for tables and plot legends.
+        source: the file the model came from (what error messages name); default ``name``.
     """
 
-    def __init__(self, net: nn.Module, graph: GraphConfig | None = None, name: str = "model"):
+    def __init__(self, net: nn.Module, graph: GraphConfig | None = None, name: str = "model",
+                 source: str | None = None):
         self.net = net.eval()
         self.graph = graph or GraphConfig()
         self.name = name
+        self.source = source or name
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, map_location: str = "cpu") -> Predictor:
@@ -59,19 +68,25 @@ class Predictor:
         path = best_checkpoint(Path(path)) if Path(path).is_dir() else Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"{path}: checkpoint not found")
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-        module = GripModule.from_checkpoint_dict(ckpt)
-        graph = GraphConfig.from_hparams(ckpt.get("datamodule_hyper_parameters"))
+        ckpt = _read_checkpoint(path, map_location)
+        try:
+            module = GripModule.from_checkpoint_dict(ckpt)
+            graph = GraphConfig.from_hparams(ckpt.get("datamodule_hyper_parameters"))
+        except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as e:
+            # wrong keys, shapes or options: a checkpoint of another code version or model
+            raise ModelError(f"{path}: the checkpoint does not rebuild its model "
+                             f"({first_line(e)})") from e
         run = path.parent.parent.name if path.parent.name == "checkpoints" else path.stem
-        return cls(module.net, graph, name=run)
+        return cls(module.net, graph, name=run, source=str(path))
 
     @classmethod
     def from_exported(cls, path: str | Path) -> Predictor:
-        """An ONNX (.onnx) or TorchScript file written by ``grip export``."""
+        """An ONNX (.onnx), torch.export (.pt2) or TorchScript (.ts) file of ``grip export``."""
         from grip_lightning.deploy.exported import graph_from_meta, load_exported
 
         net, meta = load_exported(path)
-        return cls(net, graph_from_meta(meta), name=meta.get("name") or Path(path).stem)
+        return cls(net, graph_from_meta(meta, path), name=meta.get("name") or Path(path).stem,
+                   source=str(path))
 
     @classmethod
     def from_model(
@@ -88,7 +103,7 @@ class Predictor:
         """A checkpoint path or run folder, an exported file, or a model name."""
         if spec in MODELS:
             return cls.from_model(spec, history, future)
-        if Path(spec).suffix in (".onnx", ".ts", ".pt"):
+        if Path(spec).suffix in EXPORTED_SUFFIXES:
             return cls.from_exported(spec)
         return cls.from_checkpoint(spec)
 
@@ -113,7 +128,7 @@ class Predictor:
 
     def iter_split(self, arrays: SceneArrays, batch_size: int = 128) -> Iterator[SplitPrediction]:
         """Every scene of ``arrays`` in order, ``batch_size`` scenes at a time."""
-        self._check_horizon(arrays)
+        self.check_horizon(arrays)
         laid = self.layout(arrays)
         cap = self.graph.max_agents
         if cap is not None and len(laid.scored):
@@ -128,24 +143,34 @@ class Predictor:
             batch = collate(idx)
             yield SplitPrediction(idx, batch, self.predict_batch(batch))
 
-    def _check_horizon(self, arrays: SceneArrays) -> None:
-        hist = getattr(self.net, "history", None)
+    def check_horizon(self, arrays: SceneArrays) -> None:
+        """Raise ``ModelError`` for data of other horizons than the model's (an NGSIM model
+        on ApolloScape): it would fail deep in the batch code, or quietly read the wrong
+        steps. ``iter_split`` checks; callers of ``predict_batch`` call it themselves."""
+        hist, fut = getattr(self.net, "history", None), self.future
         if hist is not None and hist != arrays.history:
-            raise ValueError(
-                f"{self.name} observes {hist} steps but the data has history {arrays.history}"
-            )
+            raise ModelError(f"{self.source}: the model observes {hist} steps but the data has "
+                             f"history {arrays.history} (a model of another dataset?)")
+        if fut is not None and fut != arrays.steps - arrays.history:
+            raise ModelError(f"{self.source}: the model predicts {fut} steps but the data has "
+                             f"{arrays.steps - arrays.history} future steps (a model of another "
+                             "dataset?)")
 
-    def predict(self, history: Any, frame_step: int = 1) -> pl.DataFrame:
+    def predict(self, history: Any, frame_step: int = 1,
+                agent_types: Collection[int] | None = None) -> pl.DataFrame:
         """On-line use: one scene's last observed rows in, each present agent's future out.
 
         ``history``: agent_id, frame, x, y (world metres), optional agent_type; a Polars or
         pandas frame or a dict of arrays. Returns agent_id, agent_type, step (1..F),
         frame (last + step * frame_step), x, y in world coordinates. The graph is built
-        inside, with the options the model was trained with.
+        inside, with the options the model was trained with. Rows the model cannot read as
+        given raise ``HistoryError`` (see :func:`scene_arrays`; ``agent_types``: the types
+        accepted, default ApolloScape's 1..5).
         """
         hist = int(getattr(self.net, "history", 6))
         fut = int(self.future or 6)
-        arrays = scene_arrays(history, hist + fut, hist, frame_step=frame_step)
+        arrays = scene_arrays(history, hist + fut, hist, frame_step=frame_step,
+                              agent_types=agent_types)
         rows = self.predict_split(arrays)
         last = int(arrays.start_frame[0]) + (hist - 1) * frame_step
         return rows.select(
@@ -164,6 +189,59 @@ class Predictor:
         if not parts:
             return empty_predictions()
         return pl.concat(parts)
+
+
+def _read_checkpoint(path: Path, map_location: str) -> dict[str, Any]:
+    """``torch.load`` weights-only (a pickle that asks for anything but tensors and plain
+    data is refused, never run), with a one-line ``ModelError`` for what is not a checkpoint
+    of ``grip fit``; the network's class must be one of ``grip_lightning.models``, since
+    rebuilding it calls that class."""
+    if path.stat().st_size == 0:
+        raise ModelError(f"{path}: empty file (expected a checkpoint of grip fit)")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as e:  # random bytes, or objects weights-only refuses
+        raise ModelError(f"{path}: not a checkpoint that loads weights-only (nothing in it was "
+                         f"run): {_unpickler_reason(e)}") from None
+    except Exception as e:  # noqa: BLE001 (truncated zip, OSError, EOFError, ...: all unreadable)
+        raise ModelError(f"{path}: not a readable checkpoint (truncated, or not written by "
+                         f"torch.save?): {first_line(e)}") from None
+    hp = ckpt.get("hyper_parameters") if isinstance(ckpt, dict) else None
+    net = hp.get("net") if isinstance(hp, dict) else None
+    if not (isinstance(net, dict) and isinstance(ckpt.get("state_dict"), dict)):
+        raise ModelError(f"{path}: not a checkpoint of grip fit (expected state_dict and "
+                         "hyper_parameters.net in it)")
+    cls = str(net.get("class_path", ""))
+    if not (cls.startswith("grip_lightning.models.") and _is_module_class(cls)):
+        raise ModelError(f"{path}: network class {cls!r} is not one of grip_lightning.models "
+                         "(refused: rebuilding the net would call it)")
+    return ckpt
+
+
+def _is_module_class(class_path: str) -> bool:
+    import importlib
+
+    module, _, name = class_path.rpartition(".")
+    try:
+        obj = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError):
+        return False
+    return isinstance(obj, type) and issubclass(obj, nn.Module)
+
+
+def _unpickler_reason(e: BaseException) -> str:
+    """The weights-only unpickler's own reason, without its advice to load unsafely."""
+    text = str(e)
+    if "WeightsUnpickler error:" in text:
+        text = text.split("WeightsUnpickler error:", 1)[1]
+    else:
+        boiler = ("Weights only load failed", "Please file an issue", "Check the documentation",
+                  "Re-running", "In PyTorch", "(1)", "(2)")
+        text = "\n".join(ln for ln in text.splitlines() if not ln.strip().startswith(boiler))
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    if not lines:
+        return "not a pickle of tensors and plain data"
+    return lines[0].split(". ")[0].rstrip(".")  # not its "add_safe_globals if you trust it"
 
 
 def best_checkpoint(run_dir: Path) -> Path:
@@ -194,7 +272,7 @@ def _trained_without_validation(run_dir: Path) -> bool:
 
 
 def scene_arrays(history: Any, steps: int, history_len: int, dt_seconds: float = 0.5,
-                 frame_step: int = 1) -> SceneArrays:
+                 frame_step: int = 1, agent_types: Collection[int] | None = None) -> SceneArrays:
     """One scene's observed rows -> SceneArrays (future steps empty).
 
     ``history``: a Polars/pandas frame or a dict of arrays with columns ``agent_id``,
@@ -202,6 +280,13 @@ def scene_arrays(history: Any, steps: int, history_len: int, dt_seconds: float =
     (radians, for models with a heading input). The last
     ``history_len`` frames (by frame id, ``frame_step`` apart) are used; agents seen at the
     last frame come first (they are the ones predicted), then by id.
+
+    An agent missing at some frames (a missed detection, or a whole frame missing) is
+    invalid there, as in a prepared scene. Frames that all step by a multiple of
+    ``frame_step`` (ids 200, 202, 204 with ``frame_step=1``) are refused: that is another
+    frame rate, and read as given every other step would be invalid, so the model would
+    see no velocity and predict moving agents standing still. ``agent_types``: the types
+    accepted (default ApolloScape's 1..5, which ``grip prepare`` also enforces).
     """
     df = history if isinstance(history, pl.DataFrame) else pl.DataFrame(
         history if isinstance(history, dict) else history.to_dict(orient="list")
@@ -210,10 +295,12 @@ def scene_arrays(history: Any, steps: int, history_len: int, dt_seconds: float =
     need = {"agent_id", "frame", "x", "y"}
     missing = sorted(need - set(df.columns))
     if missing:
-        raise ValueError(f"history is missing columns {missing} (expected agent_id, frame, x, "
-                         "y and optionally agent_type)")
+        raise HistoryError(f"history is missing columns {missing} (expected agent_id, frame, "
+                           "x, y and optionally agent_type)")
     if df.height == 0:
-        raise ValueError("history has no rows")
+        raise HistoryError("history has no rows")
+    if frame_step < 1:
+        raise HistoryError(f"frame_step={frame_step}: expected an integer >= 1")
     if "agent_type" not in df.columns:
         df = df.with_columns(pl.lit(1).alias("agent_type"))
     has_heading = "heading" in df.columns
@@ -222,14 +309,16 @@ def scene_arrays(history: Any, steps: int, history_len: int, dt_seconds: float =
                    pl.col("y").cast(pl.Float64),
                    *([pl.col("heading").cast(pl.Float64)] if has_heading else []))
     if not np.isfinite(df.select("x", "y").to_numpy()).all():
-        raise ValueError("history has NaN or infinite positions")
+        raise HistoryError("history has NaN or infinite positions")
     if has_heading and not np.isfinite(df["heading"].to_numpy()).all():
-        raise ValueError("history has NaN or infinite headings")
+        raise HistoryError("history has NaN or infinite headings")
     if df.select(pl.struct("agent_id", "frame").is_duplicated().any()).item():
-        raise ValueError("history lists an agent twice in one frame")
+        raise HistoryError("history lists an agent twice in one frame")
+    _check_types(df, agent_types)
     last = int(df["frame"].max())
     first = last - (history_len - 1) * frame_step
     df = df.filter((pl.col("frame") >= first) & ((pl.col("frame") - first) % frame_step == 0))
+    _check_frame_rate(df["frame"], frame_step)
     t = ((df["frame"] - first) // frame_step).to_numpy()
     present = df.filter(pl.col("frame") == last)["agent_id"].to_list()
     ids = sorted(set(df["agent_id"].to_list()), key=lambda i: (i not in present, i))
@@ -251,6 +340,32 @@ def scene_arrays(history: Any, steps: int, history_len: int, dt_seconds: float =
         start_frame=np.array([first], np.int64), source=["online"], history=history_len,
         dt_seconds=dt_seconds, heading=heading,
     )
+
+
+def _check_types(df: pl.DataFrame, agent_types: Collection[int] | None) -> None:
+    if agent_types is None:
+        from grip_lightning.prep.apolloscape import OBJECT_TYPES as agent_types
+    bad = df.filter(~pl.col("agent_type").is_in(list(agent_types)))
+    if bad.height:
+        r = bad.row(0, named=True)
+        raise HistoryError(f"agent {r['agent_id']} at frame {r['frame']} has agent_type "
+                           f"{r['agent_type']} (expected one of {sorted(agent_types)})")
+
+
+def _check_frame_rate(frames: pl.Series, frame_step: int) -> None:
+    """Refuse frame ids that all step by k * frame_step, k > 1 (see :func:`scene_arrays`);
+    a gap among consecutive frames leaves the greatest common step at frame_step."""
+    seen = np.unique(frames.to_numpy())
+    if len(seen) < 2:
+        return
+    step = int(np.gcd.reduce(np.diff(seen)))
+    if step != frame_step:
+        shown = ", ".join(str(f) for f in seen[-4:])
+        raise HistoryError(
+            f"history frames step by {step} (frames {shown}) but frame_step is {frame_step}: "
+            f"expected one row per agent every {frame_step} frame id(s); rows at another "
+            f"frame rate would read as missed steps (pass frame_step={step} only if the ids "
+            "advance that much per model time step)")
 
 
 PREDICTION_SCHEMA: dict[str, Any] = {

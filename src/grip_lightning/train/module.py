@@ -70,9 +70,17 @@ def _plain(value: Any) -> Any:
 
 
 def build_net(config: dict[str, Any]) -> nn.Module:
-    """Inverse of :func:`net_config`."""
-    module, _, name = config["class_path"].rpartition(".")
-    cls = getattr(importlib.import_module(module), name)
+    """Inverse of :func:`net_config`. Only an ``nn.Module`` class is called: the class path
+    comes from a checkpoint, and a weights-only load alone would still let one name any
+    callable (``subprocess.run``) to be run with its init_args."""
+    path = str(config.get("class_path", ""))
+    module, _, name = path.rpartition(".")
+    try:
+        cls = getattr(importlib.import_module(module), name) if module else None
+    except (ImportError, AttributeError):
+        cls = None
+    if not (isinstance(cls, type) and issubclass(cls, nn.Module)):
+        raise ValueError(f"net class_path {path!r} is not an importable torch.nn.Module class")
     return cls(**config.get("init_args", {}))
 
 

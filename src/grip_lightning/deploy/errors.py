@@ -1,0 +1,32 @@
+"""The errors of the deploy code: a model file that does not load, a model that does not fit
+the data, and an on-line history the model cannot read.
+"""
+
+from __future__ import annotations
+
+from grip_lightning.data.contract import ContractError
+
+
+class ModelError(ContractError, ValueError):
+    """A checkpoint or exported file that cannot be loaded, or a model that does not fit the
+    data it is given (history or horizon of other lengths).
+
+    A ``ContractError``, so every ``grip`` verb that takes ``--ckpt`` prints it as one
+    ``grip: error: FILE: ...`` line with exit status 2, without per-verb handling; a
+    ``ValueError``, as the Predictor's checks raised before this class existed.
+    """
+
+
+class HistoryError(ValueError):
+    """On-line history rows (``Predictor.predict``) that the model cannot read as given."""
+
+
+def first_line(e: BaseException, limit: int = 240) -> str:
+    """``Type: first line of the message``, short: library errors run over many lines."""
+    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+    text = lines[0] if lines else ""
+    if len(text) > limit // 2 and ". " in text:  # torch's long messages: the first sentence
+        text = text.split(". ")[0] + "."
+    if len(text) > limit:
+        text = text[: limit - 3] + "..."
+    return f"{type(e).__name__}: {text}" if text else type(e).__name__
