@@ -194,3 +194,19 @@ def test_a_net_without_need_trains_on_every_prediction(batch):
     loss = module.training_loss(batch)
     assert torch.isfinite(loss)
     torch.testing.assert_close(loss, module.compute_loss(module(batch), batch))
+
+
+def test_a_class_without_ground_truth_is_not_logged(batch):
+    """Vehicles only (as NGSIM): no ade/fde_pedestrian or _bicycle key, never a nan; the
+    headline and the vehicle figures stay."""
+    import dataclasses
+    import math
+
+    vehicles = dataclasses.replace(batch, agent_type=torch.where(
+        batch.agent_type > 0, torch.ones_like(batch.agent_type), batch.agent_type))
+    module = GripModule(net=ConstantVelocity(future=vehicles.future))
+    module.validation_step(vehicles, 0)
+    logged = module._log_epoch("val")
+    assert {"val/wsade", "val/ade_vehicle", "val/fde_vehicle"} <= set(logged)
+    assert not any(c in k for k in logged for c in ("pedestrian", "bicycle"))
+    assert all(math.isfinite(v) for v in logged.values())

@@ -298,7 +298,7 @@ def _fmt_num(v: float | int | None) -> str:
         return MISSING
     if isinstance(v, int):
         return str(v)
-    return "nan" if math.isnan(v) else f"{v:.4f}"
+    return MISSING if math.isnan(v) else f"{v:.4f}"  # nan: over no data, never a figure
 
 
 def _fmt_value(v: Any) -> str:

@@ -11,6 +11,7 @@ validate/test of that run reuses it, so two runs never merge into one wandb run.
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import re
@@ -351,6 +352,10 @@ def print_summary(metrics: Any, ckpt: str | None) -> None:
     vals = {k: float(v) for k, v in dict(metrics).items() if k.startswith("test/")}
     if not vals:
         return
+    if not math.isfinite(vals.get("test/wsade", 0.0)):
+        raise _usage_error("test: WSADE is a mean over no data (no scored agent of the test "
+                           "split has a ground-truth future)")
+    vals = {k: v for k, v in vals.items() if math.isfinite(v)}  # a class without data
     if ckpt:
         print(f"checkpoint: {ckpt}")
     keys = ["wsade", "wsfde", "ade_vehicle", "ade_pedestrian", "ade_bicycle", "fde_vehicle",

@@ -325,6 +325,10 @@ class GripModule(L.LightningModule):
             rmse.reset()
         metrics.reset()
         headline = f"{stage}/wsade"
+        # a class without ground truth (pedestrians in NGSIM) has no ADE / FDE: not logged,
+        # rather than a nan column on every dashboard (the values are synced: same keys on
+        # every rank)
+        values = {k: v for k, v in values.items() if k == headline or bool(torch.isfinite(v))}
         self.log(headline, values[headline], prog_bar=True)
         self.log_dict({k: v for k, v in values.items() if k != headline})
         return {k: float(v) for k, v in values.items()}
