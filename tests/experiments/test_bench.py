@@ -1,4 +1,4 @@
-"""`grip bench`: the table has our figure beside the authors' and a consistent ratio."""
+"""`grip bench`: our figures beside the authors' stored reference, never a ratio to it."""
 
 from __future__ import annotations
 
@@ -11,10 +11,16 @@ def test_prepare_bench_table(apollo_raw):
     res = bench.run(["prepare"], raw=str(apollo_raw), repeats=1, threads=1)
     rows = {r["metric"]: r for r in res["rows"]}
     wall = rows["prepare wall (s, median)"]
-    assert wall["ours"] > 0 and wall["speedup"] == pytest.approx(15.4 / wall["ours"], rel=0.05)
+    assert wall["ours"] > 0 and wall["authors"] == bench.AUTHORS["prepare_seconds"]
     assert 0.5 < rows["prepare output (MB)"]["ours"] < 15
+    # a stored figure from another sitting is never divided by today's (speed drifts 2-4x)
+    assert all(r["speedup"] is None for r in res["rows"])
     table = bench.format_table(res)
     assert "torch threads: 1" in table and "prepare wall" in table
+    head = next(line for line in table.splitlines() if line.startswith("metric"))
+    assert head.split() == ["metric", "ours", "authors", "2026-12-14"]  # no ratio column
+    assert f"{res['matmul_gflops']} GFLOP/s in this run" in table
+    assert "330 GFLOP/s when the authors' code was measured" in table
 
 
 def test_unknown_part_is_refused(apollo_raw):

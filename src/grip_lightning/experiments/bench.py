@@ -2,6 +2,12 @@
 
 Each part runs a warm-up, then ``repeats`` timed runs, and reports the median. Threads are
 pinned and printed so figures from different machines can be read side by side.
+
+The authors' figures are a stored reference from one earlier sitting, printed in their own
+labelled column with that sitting's 1024² matmul rate beside today's. No ratio is computed
+against them: this host's speed drifts 2-4x between sittings, so a ratio of today's figure
+to a stored one would look current and be wrong (measured: 5x printed where the same-sitting
+ratio was 13x). Ratios come only from figures measured in the same run.
 """
 
 from __future__ import annotations
@@ -14,8 +20,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-#: The authors' public code measured on the development machine kind, 2026-12-14 (see
-#: docs/performance.md).
+#: The authors' public code measured on the development machine kind, 2026-12-14 (sitting A
+#: of docs/performance.md): a reference, never divided by today's figures.
+AUTHORS_SITTING = {"date": "2026-12-14", "matmul_gflops": 330.0}
 AUTHORS = {
     "prepare_seconds": 15.4,
     "prepare_output_mb": 1290.0,
@@ -52,11 +59,9 @@ def bench_prepare(raw: str, repeats: int) -> list[dict[str, Any]]:
     med = statistics.median(times)
     return [
         {"metric": "prepare wall (s, median)", "ours": round(med, 3),
-         "authors": AUTHORS["prepare_seconds"],
-         "speedup": round(AUTHORS["prepare_seconds"] / med, 1)},
+         "authors": AUTHORS["prepare_seconds"], "speedup": None},
         {"metric": "prepare output (MB)", "ours": round(size / 1e6, 2),
-         "authors": AUTHORS["prepare_output_mb"],
-         "speedup": round(AUTHORS["prepare_output_mb"] / (size / 1e6), 1)},
+         "authors": AUTHORS["prepare_output_mb"], "speedup": None},
         {"metric": "prepare peak RSS (MB)", "ours": round(peak_mb, 1), "authors": None,
          "speedup": None},
     ]
@@ -103,8 +108,7 @@ def bench_train(raw: str, repeats: int, steps: int = 20) -> list[dict[str, Any]]
         rates = [s / dt for s, dt in (run(steps) for _ in range(repeats))]
     med = statistics.median(rates)
     return [{"metric": f"train scenes/s (batch 64, {TRAIN_LOSS})", "ours": round(med, 1),
-             "authors": AUTHORS["train_scenes_per_s"],
-             "speedup": round(med / AUTHORS["train_scenes_per_s"], 1)}]
+             "authors": AUTHORS["train_scenes_per_s"], "speedup": None}]
 
 
 def _prepared(raw: str, tmp: str) -> Path:
@@ -148,7 +152,7 @@ def bench_infer(raw: str, repeats: int, ckpt: str | None = None) -> list[dict[st
             times.append(time.perf_counter() - t0)
         per_1000 = statistics.median(times) / objects * 1000
         rows.append({"metric": f"infer s/1000 objects (batch {bs})", "ours": round(per_1000, 4),
-                     "authors": AUTHORS[key], "speedup": round(AUTHORS[key] / per_1000, 1)})
+                     "authors": AUTHORS[key], "speedup": None})
     return rows
 
 
@@ -298,17 +302,30 @@ def run(what: list[str], raw: str, repeats: int = 5, threads: int = 2,
 
     return {"threads": torch.get_num_threads(), "repeats": repeats, "rows": rows,
             "malloc": "freed memory kept" if kept else "default",
-            "path": GripPP().execution_path()}
+            "path": GripPP().execution_path(),
+            "matmul_gflops": round(matmul_peak_gflops(), 1),
+            "authors_sitting": AUTHORS_SITTING}
 
 
 def format_table(results: dict[str, Any]) -> str:
-    head = f"{'metric':<34} {'ours':>10} {'authors':>10} {'ratio':>8}"
+    """The table: our figures of this run; the authors' stored reference in its own column
+    (with its sitting's matmul rate beside today's); a ratio only where a row holds two
+    figures of this run (none today)."""
+    sitting = results.get("authors_sitting", AUTHORS_SITTING)
+    ref = f"authors {sitting['date']}"
+    ratios = any(r["speedup"] is not None for r in results["rows"])
+    head = f"{'metric':<34} {'ours':>10} {ref:>18}" + (f" {'ratio':>8}" if ratios else "")
     lines = [f"torch threads: {results['threads']}   repeats: {results['repeats']} (median)"
              f"   malloc: {results.get('malloc', 'default')}",
              *([f"GRIP++ training path: {results['path']}"] if results.get("path") else []),
+             f"1024^2 matmul: {results.get('matmul_gflops', '?')} GFLOP/s in this run; "
+             f"{sitting['matmul_gflops']:g} GFLOP/s when the authors' code was measured",
+             f"('{ref}': the authors' code measured then, a stored reference; this host's "
+             "speed drifts 2-4x between sittings, so no ratio is taken against it)",
              head, "-" * len(head)]
     for r in results["rows"]:
         a = "-" if r["authors"] is None else f"{r['authors']:g}"
         s = "-" if r["speedup"] is None else f"{r['speedup']:g}x"
-        lines.append(f"{r['metric']:<34} {r['ours']:>10g} {a:>10} {s:>8}")
+        lines.append(f"{r['metric']:<34} {r['ours']:>10g} {a:>18}" + (f" {s:>8}" if ratios
+                                                                         else ""))
     return "\n".join(lines)
