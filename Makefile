@@ -59,7 +59,7 @@ lint: install ## ruff
 	$(VENV)/bin/ruff check .
 
 bench: install ## speed benchmarks (table beside the authors' figures)
-	$(GRIP) bench prepare train infer latency flops --raw $(RAW) $(ARGS)
+	$(GRIP) bench startup prepare train infer latency flops --raw $(RAW) $(ARGS)
 
 clean: ## remove the venv, prepared data, runs and caches
 	rm -rf $(VENV) $(OUT) $(RUNS) .pytest_cache .ruff_cache wandb lightning_logs

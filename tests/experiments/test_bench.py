@@ -37,3 +37,30 @@ def test_train_bench_times_make_trains_loss():
 
     config = Path(__file__).parents[2] / "configs" / "apolloscape_grip_pp.yaml"
     assert yaml.safe_load(config.read_text())["model"]["loss"] == bench.TRAIN_LOSS
+
+
+def test_startup_bench_times_whole_processes(apollo_raw):
+    res = bench.run(["startup"], raw=str(apollo_raw), repeats=1, threads=1)
+    rows = {r["metric"]: r["ours"] for r in res["rows"]}
+    assert set(rows) == {"start-up s: grip --help", "start-up s: grip prepare (up to date)",
+                         "start-up s: grip prepare --force"}
+    assert all(v > 0 for v in rows.values())
+    assert rows["start-up s: grip prepare --force"] > rows["start-up s: grip --help"]
+
+
+def test_help_and_prepare_do_not_import_torch(apollo_raw, tmp_path):
+    """The preparation never needs torch (seconds of start-up on this machine): neither
+    ``grip --help`` nor a whole ``grip prepare apolloscape`` may import it."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom grip_lightning.cli.main import main\n"
+            "try:\n    main(sys.argv[1:])\nexcept SystemExit:\n    pass\n"
+            "print('torch imported:', 'torch' in sys.modules)\n")
+    for args in (["--help"], ["prepare", "apolloscape", "--raw", str(apollo_raw), "--out",
+                              str(tmp_path), "--quiet"]):
+        r = subprocess.run([sys.executable, "-c", code, *args], capture_output=True,
+                           text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        assert r.stdout.strip().endswith("torch imported: False"), (args, r.stdout[-300:])
+    assert (tmp_path / "apolloscape" / "train.parquet").is_file()

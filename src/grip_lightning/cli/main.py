@@ -192,7 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser("bench", help="speed benchmarks (prints a table)")
     bench.add_argument("what", nargs="*", default=["prepare", "train"],
-                       help="parts: prepare, train, infer, latency, flops (default: "
+                       help="parts: startup, prepare, train, infer, latency, flops (default: "
                        "prepare train)")
     _ckpt_arg(bench, help="model for infer/latency/flops (default: a fresh "
               "default GRIP++, same cost)")
@@ -259,7 +259,7 @@ class _Lazy:
 def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     commands = argparse.Namespace(**{n: _Lazy(n) for n in (
         "predict", "export_gt", "evaluate", "check", "plot_scenes", "plot_errors", "compare",
-        "ablation", "sweep", "export")})
+        "ablation", "sweep", "export", "plot_scenes_models", "plot_location")})
 
     pr = sub.add_parser("predict", help="predictions for every scored agent -> Parquet or "
                         "an ApolloScape submission file",
@@ -300,15 +300,43 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     _data_args(ch, split="submit")
     ch.set_defaults(func=commands.check)
 
-    plot = sub.add_parser("plot", help="PNG figures: scenes, errors per step")
+    plot = sub.add_parser("plot", help="PNG figures: scenes, errors per step, errors by "
+                          "location")
     plot_sub = plot.add_subparsers(dest="figure", required=True)
+
+    class OneOrMany(argparse.Action):
+        """Repeatable, but one use stays a plain value (``plot scenes --ckpt X``: ``X``, as
+        before the option took several); repeated, a list."""
+
+        def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                     values: Any, option_string: str | None = None) -> None:
+            have = getattr(namespace, self.dest, None)
+            setattr(namespace, self.dest, values if have is None else
+                    [*(have if isinstance(have, list) else [have]), values])
+
     ps = plot_sub.add_parser("scenes", help="history (black), truth (red --), prediction "
-                             "(yellow --), in metres")
-    _model_args(ps)
+                             "(yellow --), in metres; several --ckpt/--model: one colour each")
+    _ckpt_arg(ps, action=OneOrMany, help="checkpoint of grip fit (or a run folder: its best "
+              "one, or an exported file); repeatable, each model in its own colour")
+    ps.add_argument("--model", action=OneOrMany, choices=BASELINES,
+                    help="a parameter-free baseline (repeatable; combines with --ckpt)")
+    _data_args(ps)
+    ps.add_argument("--batch-size", type=int, default=128, help="scenes per forward pass")
+    _rotations_arg(ps)
     ps.add_argument("--n", type=int, default=8, help="scenes, spread over the split")
     ps.add_argument("--cols", type=int, default=4)
     ps.add_argument("--out", default="figures", help="output folder")
-    ps.set_defaults(func=commands.plot_scenes)
+    ps.set_defaults(func=commands.plot_scenes_models)
+    plo = plot_sub.add_parser("location", help="RMSE by position along the road around the "
+                              "scene's centre vehicle, one curve per whole-second horizon "
+                              "(NGSIM: needs the center column)")
+    _model_args(plo)
+    plo.add_argument("--bins", type=int, default=12, help="bins over -EXTENT .. EXTENT ft")
+    plo.add_argument("--extent-ft", type=float, default=90.0,
+                     help="half-width of the binned range, feet (NGSIM scenes: +-90 ft)")
+    plo.add_argument("--out", default="figures/location.png", help="output PNG")
+    plo.add_argument("--json", help="also write the per-bin figures as JSON here")
+    plo.set_defaults(func=commands.plot_location)
     pe = plot_sub.add_parser("errors", help="ADE per future step per class, models side by side")
     _ckpt_arg(pe, action="append", help="checkpoint or run folder (repeatable)")
     pe.add_argument("--model", action="append", choices=BASELINES,

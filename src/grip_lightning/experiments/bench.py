@@ -207,6 +207,34 @@ def bench_latency(raw: str, repeats: int, ckpt: str | None = None) -> list[dict[
     return rows
 
 
+def bench_startup(raw: str, repeats: int) -> list[dict[str, Any]]:
+    """Wall time of whole ``grip`` processes, as a user starts them: ``grip --help`` and
+    ``grip prepare apolloscape`` on the full data when it is up to date (the verb's own work
+    is then a fingerprint check, so what is left is imports and start-up)."""
+    import subprocess
+    import sys
+
+    def wall(args: list[str]) -> float:
+        times = []
+        for i in range(repeats + 1):
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "grip_lightning.cli", *args], check=True,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            if i > 0:  # the first run warms the page cache
+                times.append(time.perf_counter() - t0)
+        return statistics.median(times)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        prep = ["prepare", "apolloscape", "--raw", raw, "--out", tmp, "--quiet"]
+        subprocess.run([sys.executable, "-m", "grip_lightning.cli", *prep], check=True,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        rows = [("start-up s: grip --help", ["--help"]),
+                ("start-up s: grip prepare (up to date)", prep),
+                ("start-up s: grip prepare --force", [*prep, "--force"])]
+        return [{"metric": name, "ours": round(wall(args), 3), "authors": None,
+                 "speedup": None} for name, args in rows]
+
+
 def matmul_peak_gflops(n: int = 1024, repeats: int = 20) -> float:
     """This CPU's float32 matrix-multiply rate at the current thread count (best of runs)."""
     import torch
@@ -279,8 +307,8 @@ def bench_flops(raw: str, repeats: int, ckpt: str | None = None) -> list[dict[st
     ]
 
 
-PARTS = {"prepare": bench_prepare, "train": bench_train, "infer": bench_infer,
-         "latency": bench_latency, "flops": bench_flops}
+PARTS = {"startup": bench_startup, "prepare": bench_prepare, "train": bench_train,
+         "infer": bench_infer, "latency": bench_latency, "flops": bench_flops}
 MODEL_PARTS = ("infer", "latency", "flops")
 
 
