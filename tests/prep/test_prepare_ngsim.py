@@ -710,3 +710,207 @@ def test_cli_bad_file_exits_2_with_one_line(tmp_path):
     err = r.stderr.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"grip: error: {path}:{line}: "), r.stderr
     assert not (tmp_path / "out").exists()
+
+
+# ------------------------------------------------------------------ lane and maneuver labels
+LAT = {"keep": 0, "left": 1, "right": 2}
+LON = {"normal": 0, "braking": 1}
+
+
+def reference_maneuvers(lane: np.ndarray, y: np.ndarray, valid: np.ndarray,
+                        history: int = LAST_OBS + 1) -> tuple[int, int]:
+    """Deo & Trivedi's rule for one agent of one window, step by step in plain Python
+    (5 Hz: 4 s = 20 steps, 3 s = 15, 5 s = 25)."""
+    seen = [t for t in range(history) if valid[t]]
+    if not seen:
+        return -1, -1
+    t0 = seen[-1]
+    steps = range(len(valid))
+    later = [t for t in steps if valid[t] and lane[t] >= 1 and t0 < t <= t0 + 20]
+    earlier = [t for t in steps if valid[t] and lane[t] >= 1 and t0 - 20 <= t < t0]
+    lat = -1
+    if lane[t0] >= 1 and (later or earlier):
+        up = later and lane[later[-1]] > lane[t0] or earlier and lane[earlier[0]] < lane[t0]
+        down = later and lane[later[-1]] < lane[t0] or earlier and lane[earlier[0]] > lane[t0]
+        lat = 2 if up else 1 if down else 0
+    fut = [t for t in steps if valid[t] and t0 < t <= t0 + 25]
+    hist = [t for t in steps if valid[t] and t0 - 15 <= t < t0]
+    lon = -1
+    if fut and hist:
+        v_hist = (float(y[t0]) - float(y[hist[0]])) / (t0 - hist[0])
+        v_fut = (float(y[fut[-1]]) - float(y[t0])) / (fut[-1] - t0)
+        if v_hist > 0:
+            lon = 1 if v_fut < 0.8 * v_hist else 0
+    return lat, lon
+
+
+def label_columns(folder: Path, split: str) -> dict:
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(folder / f"{split}.parquet")
+    names = t.column_names
+    if "lane" not in names:
+        return {"lane": None, "lat": None, "lon": None}
+    col = t.column("lane").combine_chunks()
+    return {
+        "lane": col.flatten().to_numpy().reshape(t.num_rows, col.type.list_size),
+        "lane_type": col.type.value_type,
+        "lat": t.column("lat_maneuver").to_pylist(),
+        "lon": t.column("lon_maneuver").to_pylist(),
+        "lat_type": t.schema.field("lat_maneuver").type,
+    }
+
+
+FOUR_CARS = {1: "steady", 2: "left", 3: "right", 4: "braking"}
+
+
+def four_car_rows(lane_id_lag: int = 6) -> list[list[str]]:
+    """Four cars far apart along the road, 10 Hz frames 1..400, feet, 12 ft lanes (Lane_ID 3
+    at x = 30 ft). The first window (frames 1..79) has its last observed step at frame 29;
+    the maneuvers start there: car 2 moves a lane left and car 3 a lane right (x linear over
+    frames 34..54, crossing the 12 ft boundary at frame 44; Lane_ID switches
+    ``lane_id_lag`` frames later, so Lane_ID and Local_X disagree in between), car 4 brakes
+    from 50 to 15 ft/s over frames 29..59; car 1 keeps 50 ft/s in its lane."""
+    rows = []
+    t_ref = 1113433135300
+    for v, kind in FOUR_CARS.items():
+        y = 1000.0 * v
+        for f in range(1, 401):
+            s = min(max((f - 34) / 20, 0.0), 1.0)  # lateral progress 0..1
+            x = 30 + {"left": -12 * s, "right": 12 * s}.get(kind, 0.0)
+            lane = 3 + {"left": -1, "right": 1}.get(kind, 0) * (f >= 44 + lane_id_lag)
+            speed = 50.0
+            if kind == "braking":
+                speed = 50 - 35 * min(max((f - 29) / 30, 0.0), 1.0)
+            if f > 1:
+                y += speed / 10
+            rows.append([
+                str(v), str(f), "400", str(t_ref + 100 * f), f"{x:.3f}", f"{y:.3f}",
+                "6451203.729", "1873252.549", "15.0", "6.40", "2", f"{speed:.2f}", "0.00",
+                str(lane), "0", "0", "0.00", "0.00",
+            ])
+    return rows
+
+
+def first_window_labels(folder: Path) -> dict[int, tuple[int, int, np.ndarray]]:
+    """vehicle -> (lat, lon, lane (T,)) of its scene at the first window start."""
+    c, lab = load(folder, "train"), label_columns(folder, "train")
+    first = min(c["start_frame"])
+    out = {}
+    for i, (sf, v, centre) in enumerate(zip(c["start_frame"], c["agent_id"], c["center"],
+                                            strict=True)):
+        if sf == first and centre:
+            out[v] = (lab["lat"][i], lab["lon"][i], lab["lane"][i])
+    assert first == 1 and sorted(out) == sorted(FOUR_CARS), (first, sorted(out))
+    return out
+
+
+def test_four_cars_get_their_maneuvers_and_lanes_from_lane_id(tmp_path):
+    lag = 6
+    rows = four_car_rows(lag)
+    path = write_raw(tmp_path / "four.txt", rows)
+    m = ngsim.prepare(path, tmp_path / "out", progress=False)
+    assert m["labels"] == ["lane", "lat_maneuver", "lon_maneuver"]
+    assert m["periods"]["four"]["lanes"]["from"] == "Lane_ID"
+    got = first_window_labels(tmp_path / "out" / "ngsim")
+    want = {1: ("keep", "normal"), 2: ("left", "normal"), 3: ("right", "normal"),
+            4: ("keep", "braking")}
+    for v, (lat, lon) in want.items():
+        assert got[v][:2] == (LAT[lat], LON[lon]), (FOUR_CARS[v], got[v][:2])
+    # the lane column is Lane_ID at every step (frame 1 + 2 t), not Local_X's lane
+    lane_id = {(int(r[0]), int(r[1])): int(r[13]) for r in rows}
+    for v in FOUR_CARS:
+        assert got[v][2].tolist() == [lane_id[(v, 1 + 2 * t)] for t in range(STEPS)]
+    # Lane_ID lags Local_X: frame 45 (step 22) is still lane 3 by Lane_ID, 2 by x
+    assert got[2][2][22] == 3 and got[3][2][22] == 3 and got[2][2][25] == 2
+    lab = label_columns(tmp_path / "out" / "ngsim", "train")
+    assert str(lab["lane_type"]) == "int8" and str(lab["lat_type"]) == "int8"
+    counts = m["splits"]["train"]
+    assert sum(counts["lat_maneuver"].values()) == counts["agents"]
+    assert set(counts["lat_maneuver"]) == {"keep", "left", "right", "unknown"}
+    assert set(counts["lon_maneuver"]) == {"normal", "braking", "unknown"}
+
+
+def test_without_lane_id_lanes_come_from_local_x_in_12_ft_lanes(tmp_path):
+    rows = four_car_rows()
+    path = write_csv(tmp_path / "four.csv", positions_only(rows), POSITIONS_ONLY)
+    m = ngsim.prepare(path, tmp_path / "out", ngsim.Options(units="ft"), progress=False)
+    rule = m["periods"]["four"]["lanes"]
+    assert rule["from"] == "Local_X" and rule["rule"] == "12 ft", rule
+    assert rule["width_m"] == round(12 * 0.3048, 4) and rule["first_boundary_m"] == 0.0
+    got = first_window_labels(tmp_path / "out" / "ngsim")
+    x = {(int(r[0]), int(r[1])): float(r[4]) for r in rows}
+    for v in FOUR_CARS:  # floor(x / 12 ft) + 1
+        assert got[v][2].tolist() == [math.floor(x[(v, 1 + 2 * t)] / 12) + 1
+                                      for t in range(STEPS)], v
+    assert [got[v][:2] for v in sorted(FOUR_CARS)] == [(0, 0), (1, 0), (2, 0), (0, 1)]
+
+
+def test_lane_rule_uses_12_ft_or_the_measured_grid():
+    rng = np.random.default_rng(1)
+    lane = rng.integers(0, 5, 20_000)
+    ft12 = 12 * 0.3048
+    # centres at 12 ft lane centres: exactly the 12 ft rule
+    r = ngsim.lane_rule(ft12 * (lane + 0.5) + rng.normal(0, 0.3, lane.size))
+    assert (r["rule"], r["width_m"], r["first_boundary_m"]) == ("12 ft", ft12, 0.0), r
+    # 3.5 m lanes whose centres start at 2.2 m (the shared subset's look): the measured grid,
+    # boundaries half way between the measured centres
+    x = 2.2 + 3.5 * lane + rng.normal(0, 0.3, lane.size)
+    r = ngsim.lane_rule(x)
+    assert r["rule"] == "measured grid" and abs(r["width_m"] - 3.5) < 0.05, r
+    assert abs(r["first_boundary_m"] - 0.45) < 0.1, r
+    got = np.maximum(np.floor((x - r["first_boundary_m"]) / r["width_m"]) + 1, 1)
+    assert (got == lane + 1).mean() > 0.99
+    # 12 ft lanes shifted by a third of a lane: measured too
+    r = ngsim.lane_rule(ft12 * (lane + 0.5) + ft12 / 3 + rng.normal(0, 0.3, lane.size))
+    assert r["rule"] == "measured grid" and abs(r["first_boundary_m"] - ft12 / 3) < 0.1, r
+    # no grid (uniform positions): the 12 ft rule, said so
+    r = ngsim.lane_rule(rng.uniform(0, 18, 20_000))
+    assert r["rule"].startswith("12 ft (no lane grid") and r["width_m"] == ft12
+
+
+def test_an_older_prepared_folder_is_rebuilt_with_labels(tmp_path, monkeypatch):
+    from grip_lightning.prep import output
+
+    path = write_raw(tmp_path / "four.txt", four_car_rows())
+    monkeypatch.setattr(output, "SCHEMA_VERSION", 1)  # as the code before the labels
+    old = ngsim.prepare(path, tmp_path / "out", progress=False)
+    monkeypatch.undo()
+    new = ngsim.prepare(path, tmp_path / "out", progress=False)
+    assert new["skipped"] is False and new["fingerprint"] != old["fingerprint"]
+    assert new["schema_version"] == 2
+
+
+def test_real_subset_has_labels_matching_the_rule(prepared, tables):
+    """The shared subset (no Lane_ID): lanes from the measured Local_X grid, maneuvers as a
+    plain-Python reading of the rule gives them; prints the class counts (docs/datasets.md)."""
+    m = manifest_of(prepared)
+    assert m["labels"] == ["lane", "lat_maneuver", "lon_maneuver"]
+    for src, p in m["periods"].items():
+        assert p["lanes"]["from"] == "Local_X" and p["lanes"]["rule"] == "measured grid", src
+        assert 3.4 < p["lanes"]["width_m"] < 3.6, src
+    lines = []
+    for split in SPLITS:
+        c, lab = tables[split], label_columns(prepared, split)
+        lane = lab["lane"]
+        assert ((lane == -1) == ~c["valid"]).all(), split  # every observed step has a lane
+        assert set(np.unique(lane[c["valid"]])) <= set(range(1, 7)), split
+        for i in range(len(c["agent_id"])):
+            want = reference_maneuvers(lane[i], c["y"][i], c["valid"][i])
+            assert (lab["lat"][i], lab["lon"][i]) == want, (split, i)
+        counts = m["splits"][split]
+        lat, lon = np.array(lab["lat"]), np.array(lab["lon"])
+        assert counts["lat_maneuver"] == {k: int((lat == v).sum()) for k, v in
+                                          {**LAT, "unknown": -1}.items()}
+        assert counts["lon_maneuver"] == {k: int((lon == v).sum()) for k, v in
+                                          {**LON, "unknown": -1}.items()}
+        centre = np.array(c["center"])
+        lines.append(f"{split}: {counts['agents']} vehicles, lat {counts['lat_maneuver']}, "
+                     f"lon {counts['lon_maneuver']}; centres: lat "
+                     f"{np.bincount(lat[centre] + 1, minlength=4).tolist()} (unknown, keep, "
+                     f"left, right), lon {np.bincount(lon[centre] + 1, minlength=3).tolist()} "
+                     "(unknown, normal, braking)")
+    # every class occurs in the training split of this lane-change subset
+    assert all(v > 0 for k, v in m["splits"]["train"]["lat_maneuver"].items() if k != "unknown")
+    assert m["splits"]["train"]["lon_maneuver"]["braking"] > 0
+    print("\n" + "\n".join(lines))

@@ -13,14 +13,75 @@ from dataclasses import dataclass, fields
 import torch
 from torch import Tensor
 
+from grip_lightning.data.contract import (
+    BRAKING_RATIO,
+    LAT_KEEP,
+    LAT_LEFT,
+    LAT_RIGHT,
+    LON_BRAKING,
+    LON_NORMAL,
+    UNKNOWN,
+    label_steps,
+)
 from grip_lightning.data.graph import GraphConfig
+
+
+def maneuver_labels_t(
+    lane: Tensor, y: Tensor, valid: Tensor, history: int, dt_seconds: float
+) -> tuple[Tensor, Tensor]:
+    """:func:`grip_lightning.data.contract.maneuver_labels` on tensors of any leading shape
+    (``(..., T)`` in, ``(...)`` int64 out), on their device: the same rule, step for step."""
+    t = valid.shape[-1]
+    steps = torch.arange(t, device=valid.device)
+    unknown = torch.full(valid.shape[:-1], UNKNOWN, dtype=torch.int64, device=valid.device)
+    if history < 1 or t == 0:
+        return unknown, unknown.clone()
+    k_lat, k_hist, k_fut = label_steps(dt_seconds)
+    lane = lane.long()
+    t0 = torch.where(valid[..., :history], steps[:history], -1).amax(-1)
+    seen = t0 >= 0
+    t0c = t0.clamp_min(0)
+    rel = steps - t0c[..., None]
+    known = valid & (lane >= 1)
+
+    def at(v: Tensor, i: Tensor) -> Tensor:
+        return torch.gather(v, -1, i[..., None]).squeeze(-1)
+
+    def last_in(ok: Tensor) -> tuple[Tensor, Tensor]:
+        i = torch.where(ok, steps, -1).amax(-1)
+        return i.clamp_min(0), i >= 0
+
+    def first_in(ok: Tensor) -> tuple[Tensor, Tensor]:
+        i = torch.where(ok, steps, t).amin(-1)
+        return i.clamp_max(t - 1), i < t
+
+    lane0 = at(lane, t0c)
+    later, has_later = last_in(known & (rel > 0) & (rel <= k_lat))
+    earlier, has_earlier = first_in(known & (rel < 0) & (rel >= -k_lat))
+    l_later, l_earlier = at(lane, later), at(lane, earlier)
+    right = (has_later & (l_later > lane0)) | (has_earlier & (l_earlier < lane0))
+    left = (has_later & (l_later < lane0)) | (has_earlier & (l_earlier > lane0))
+    ok_lat = seen & (lane0 >= 1) & (has_later | has_earlier)
+    lat = torch.where(right, LAT_RIGHT, torch.where(left, LAT_LEFT, LAT_KEEP))
+    lat = torch.where(ok_lat, lat, unknown)
+
+    fut, has_fut = last_in(valid & (rel > 0) & (rel <= k_fut))
+    past, has_past = first_in(valid & (rel < 0) & (rel >= -k_hist))
+    yy = y.double()
+    y0 = at(yy, t0c)
+    v_fut = (at(yy, fut) - y0) / (fut - t0c).clamp_min(1)
+    v_hist = (y0 - at(yy, past)) / (t0c - past).clamp_min(1)
+    ok_lon = seen & has_fut & has_past & (v_hist > 0)
+    lon = torch.where(v_fut < BRAKING_RATIO * v_hist, LON_BRAKING, LON_NORMAL)
+    return lat, torch.where(ok_lon, lon, unknown)
 
 
 @dataclass
 class SceneBatch:
     """A batch of B scenes padded to N agent slots and T = history + future steps.
 
-    pos:        (B, N, T, 2) float32 metres, scene frame (relative to origin, rotated); 0 where invalid
+    pos:        (B, N, T, 2) float32 metres, scene frame (relative to origin, rotated); 0
+                where invalid
     valid:      (B, N, T) bool, agent observed at that step
     agent_mask: (B, N) bool, slot holds a real agent (False = padding)
     scored:     (B, N) bool, agent present at the last observed step (official scoring set)
@@ -34,6 +95,14 @@ class SceneBatch:
     graph:      the settings ``adjacency`` was built with (re-splits rebuild it the same way)
     heading:    (B, N, T) float32 radians in the scene frame (rotation added), 0 where
                 invalid; None when the data has no heading
+    lane:       (B, N, T) int64 lane index (1 = leftmost), -1 where invalid, unknown or
+                padding; None when the data has no lanes (only NGSIM has them)
+    lat_maneuver: (B, N) int64 at each agent's last observed step: 0 keep lane, 1 left,
+                2 right lane change, -1 unknown or padding; None without lanes
+    lon_maneuver: (B, N) int64: 0 normal, 1 braking, -1 unknown or padding; None without
+                lanes. Labels are world facts: a rotated scene keeps them; a re-split at
+                another history recomputes the maneuvers there (:meth:`split_labels`)
+    dt_seconds: the time step (the maneuver horizons are in seconds); None if not given
     """
 
     pos: Tensor
@@ -49,6 +118,10 @@ class SceneBatch:
     history: int
     graph: GraphConfig | None = None
     heading: Tensor | None = None
+    lane: Tensor | None = None
+    lat_maneuver: Tensor | None = None
+    lon_maneuver: Tensor | None = None
+    dt_seconds: float | None = None
 
     @property
     def future(self) -> int:
@@ -74,7 +147,8 @@ class SceneBatch:
             if value is None:
                 raise ValueError(
                     f"the model reads {name!r} but this data has none "
-                    "(a heading input needs a `heading` column in the prepared data)"
+                    "(a heading input needs a `heading` column in the prepared data; lane "
+                    "and maneuver inputs need NGSIM's labels from `grip prepare ngsim`)"
                 )
             out[name] = value
         return out
@@ -86,6 +160,32 @@ class SceneBatch:
     @property
     def fut_valid(self) -> Tensor:
         return self.valid[:, :, self.history :]
+
+    def split_labels(self, history: int) -> dict[str, Tensor | None]:
+        """``lane`` / ``lat_maneuver`` / ``lon_maneuver`` of this batch re-split at
+        ``history`` observed steps with the same future length (the view of the training
+        split views: steps ``:history + future``, padded as unobserved past the window's end):
+        lanes cut and padded with -1, maneuvers recomputed at the new last observed step.
+        All None when the batch has no lanes; pass them to ``dataclasses.replace``."""
+        if self.lane is None:
+            return {"lane": None, "lat_maneuver": None, "lon_maneuver": None}
+        if self.dt_seconds is None:
+            raise ValueError("re-splitting maneuver labels needs the batch's dt_seconds")
+        steps = self.pos.shape[2]
+        end = history + self.future
+        pad = max(end - steps, 0)
+        lane = torch.nn.functional.pad(self.lane[:, :, :end], (0, pad), value=UNKNOWN)
+        valid = torch.nn.functional.pad(self.valid[:, :, :end], (0, pad))
+        pos = self.pos[:, :, :end].double()
+        # along the road = world y: undo the scene rotation (differences only, no origin)
+        c = torch.cos(self.rotation.double())[:, None, None]
+        s = torch.sin(self.rotation.double())[:, None, None]
+        y = torch.nn.functional.pad(-s * pos[..., 0] + c * pos[..., 1], (0, pad))
+        lat, lon = maneuver_labels_t(lane, y, valid & self.agent_mask[:, :, None], history,
+                                     self.dt_seconds)
+        pad_slot = ~self.agent_mask
+        return {"lane": lane, "lat_maneuver": lat.masked_fill(pad_slot, UNKNOWN),
+                "lon_maneuver": lon.masked_fill(pad_slot, UNKNOWN)}
 
     def to(self, device: torch.device | str) -> SceneBatch:
         """Move every tensor (Lightning calls this through ``transfer_batch_to_device``)."""

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from grip_lightning.data.batch import SceneBatch
-from grip_lightning.data.contract import SceneArrays
+from grip_lightning.data.contract import UNKNOWN, SceneArrays, maneuver_labels
 from grip_lightning.data.graph import GraphConfig
 
 Rotation = Literal["uniform", "quarter"]
@@ -49,6 +49,9 @@ class SceneCollator:
         points, 1 .. T-1) instead of the prepared one; the future keeps its length, padded
         as unobserved past the window's end, and the graph, the origin and the scored set
         are taken at the new last observed step.
+
+        Labels (NGSIM): ``lane`` -1 where invalid and in padding, maneuvers -1 in padding; a
+        re-split recomputes the maneuvers at its last observed step; rotation leaves them be.
         """
         a = self.a
         steps = a.pos.shape[1]
@@ -70,6 +73,11 @@ class SceneCollator:
         pos = torch.from_numpy(a.pos[src]).double()
         scored = torch.from_numpy(a.scored[src] & mask)
         heading = None if a.heading is None else torch.from_numpy(a.heading[src]) * valid
+        lane = None if a.lane is None else \
+            torch.from_numpy(a.lane[src].astype(np.int64)).masked_fill(~valid, UNKNOWN)
+        lat, lon = (None if v is None else
+                    torch.from_numpy(np.where(mask, v[src], UNKNOWN).astype(np.int64))
+                    for v in (a.lat_maneuver, a.lon_maneuver))
         if h != a.history:  # a re-split window: h observed steps + the same future length
             end = h + steps - a.history
             pad = max(end - steps, 0)
@@ -78,6 +86,15 @@ class SceneCollator:
             scored = valid[:, :, h - 1].clone()
             if heading is not None:
                 heading = torch.nn.functional.pad(heading[:, :, :end], (0, pad))
+            lat = lon = None  # labels of the prepared split point do not hold here
+            if lane is not None:  # world y, before any rotation: along the road
+                lane = torch.nn.functional.pad(lane[:, :, :end], (0, pad), value=UNKNOWN)
+                lat_np, lon_np = maneuver_labels(
+                    lane.numpy().reshape(-1, lane.shape[-1]),
+                    pos[..., 1].numpy().reshape(-1, lane.shape[-1]),
+                    valid.numpy().reshape(-1, lane.shape[-1]), h, a.dt_seconds)
+                lat = torch.from_numpy(lat_np.astype(np.int64)).reshape(mask.shape)
+                lon = torch.from_numpy(lon_np.astype(np.int64)).reshape(mask.shape)
         last = valid[:, :, h - 1]
         # origin: mean of agents seen at the last observed step (else of all valid points)
         w_last = last.double()
@@ -128,4 +145,8 @@ class SceneCollator:
             history=h,
             graph=self.graph,
             heading=heading,
+            lane=lane,
+            lat_maneuver=lat,
+            lon_maneuver=lon,
+            dt_seconds=a.dt_seconds,
         )

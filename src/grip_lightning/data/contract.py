@@ -2,6 +2,12 @@
 
 A split is read once into CSR-style arrays: all agents of all scenes stacked, with per-scene
 offsets, so batching is pure indexing with no per-item Parquet reads.
+
+Lane and maneuver labels (NGSIM only; None for every other dataset): ``lane`` per (agent,
+step), ``lat_maneuver`` / ``lon_maneuver`` per agent, at its last observed step, by
+:func:`maneuver_labels` (Deo & Trivedi 2018's classes; docs/datasets.md). Anything that
+moves the split point (:func:`observed_as_windows`, the collator's re-split, the training
+views) recomputes the maneuvers with the same function at the new last observed step.
 """
 
 from __future__ import annotations
@@ -18,6 +24,92 @@ from grip_lightning.data.errors import ContractError
 
 REQUIRED = ("scene_id", "source", "start_frame", "agent_id", "agent_type", "scored", "x", "y",
             "valid")
+
+#: Lateral maneuver classes (``lat_maneuver``): keep lane, left / right lane change.
+LAT_KEEP, LAT_LEFT, LAT_RIGHT = 0, 1, 2
+#: Longitudinal maneuver classes (``lon_maneuver``): normal driving, braking.
+LON_NORMAL, LON_BRAKING = 0, 1
+#: A label (lane or maneuver) that is not known; also the padding value in batches.
+UNKNOWN = -1
+#: Deo & Trivedi's horizons: a lane change within 4 s either side of the last observed step;
+#: braking = mean speed over the next 5 s below 0.8 x the mean speed over the last 3 s.
+LAT_HORIZON_S = 4.0
+LON_HISTORY_S = 3.0
+LON_FUTURE_S = 5.0
+BRAKING_RATIO = 0.8
+
+
+def label_steps(dt_seconds: float) -> tuple[int, int, int]:
+    """(lateral horizon, longitudinal history, longitudinal future) in steps of ``dt_seconds``
+    (20, 15, 25 at NGSIM's 5 Hz)."""
+    return tuple(max(1, round(s / dt_seconds))  # type: ignore[return-value]
+                 for s in (LAT_HORIZON_S, LON_HISTORY_S, LON_FUTURE_S))
+
+
+def maneuver_labels(
+    lane: np.ndarray, y: np.ndarray, valid: np.ndarray, history: int, dt_seconds: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(lat_maneuver, lon_maneuver), (A,) int8, of A agents over a window of T steps.
+
+    lane: (A, T) int, lane index (1 = leftmost; < 1 unknown); y: (A, T) longitudinal
+    position (along the road), any value where invalid; valid: (A, T) bool; the first
+    ``history`` steps are observed. Evaluated at each agent's last observed step t0 (an agent
+    with none: -1, -1), on the window's steps only:
+
+    - lateral: the lane at the last step with a known lane in (t0, t0 + 4 s] and at the first
+      one in [t0 - 4 s, t0), against the lane at t0: a higher index later or a lower one
+      earlier is a right change (2), else a lower one later or a higher one earlier a left
+      change (1), else keep (0); -1 when the lane at t0 is unknown or neither step exists;
+    - longitudinal: mean speed from t0 to the last valid step in (t0, t0 + 5 s] against the
+      mean speed from the first valid step in [t0 - 3 s, t0) to t0: braking (1) when the
+      future one is below 0.8 x the history one, else normal (0); -1 when either step is
+      missing or the history speed is <= 0.
+    """
+    lane = np.asarray(lane)
+    valid = np.asarray(valid, dtype=bool)
+    n, t = valid.shape
+    lat = np.full(n, UNKNOWN, dtype=np.int8)
+    lon = np.full(n, UNKNOWN, dtype=np.int8)
+    if n == 0 or history < 1:
+        return lat, lon
+    k_lat, k_hist, k_fut = label_steps(dt_seconds)
+    steps = np.arange(t)
+    t0 = np.where(valid[:, :history], steps[:history], -1).max(axis=1)
+    seen = t0 >= 0
+    t0c = np.maximum(t0, 0)
+    rows = np.arange(n)
+    rel = steps[None, :] - t0c[:, None]
+    known = valid & (lane >= 1)
+
+    def last_in(ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        i = np.where(ok, steps, -1).max(axis=1)
+        return np.maximum(i, 0), i >= 0
+
+    def first_in(ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        i = np.where(ok, steps, t).min(axis=1)
+        return np.minimum(i, t - 1), i < t
+
+    lane0 = lane[rows, t0c].astype(np.int64)
+    later, has_later = last_in(known & (rel > 0) & (rel <= k_lat))
+    earlier, has_earlier = first_in(known & (rel < 0) & (rel >= -k_lat))
+    l_later = lane[rows, later].astype(np.int64)
+    l_earlier = lane[rows, earlier].astype(np.int64)
+    right = (has_later & (l_later > lane0)) | (has_earlier & (l_earlier < lane0))
+    left = (has_later & (l_later < lane0)) | (has_earlier & (l_earlier > lane0))
+    ok_lat = seen & (lane0 >= 1) & (has_later | has_earlier)
+    lat[ok_lat] = np.where(right, LAT_RIGHT, np.where(left, LAT_LEFT, LAT_KEEP))[ok_lat]
+
+    fut, has_fut = last_in(valid & (rel > 0) & (rel <= k_fut))
+    past, has_past = first_in(valid & (rel < 0) & (rel >= -k_hist))
+    yy = np.asarray(y, dtype=np.float64)
+    y0 = yy[rows, t0c]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        v_fut = (yy[rows, fut] - y0) / np.maximum(fut - t0c, 1)
+        v_hist = (y0 - yy[rows, past]) / np.maximum(t0c - past, 1)
+        ok_lon = seen & has_fut & has_past & (v_hist > 0)
+        braking = v_fut < BRAKING_RATIO * v_hist
+    lon[ok_lon] = np.where(braking, LON_BRAKING, LON_NORMAL)[ok_lon]
+    return lat, lon
 
 
 @dataclass
@@ -37,6 +129,11 @@ class SceneArrays:
     dt_seconds: float
     center: np.ndarray | None = None  # (A,) bool: the scene's centre agent (NGSIM), if known
     heading: np.ndarray | None = None  # (A, T) float32 world radians, 0 where invalid; if given
+    #: NGSIM's labels (None elsewhere): lane index per step, 1 = leftmost, -1 where invalid
+    #: or unknown; maneuver classes per agent at its last observed step (see maneuver_labels)
+    lane: np.ndarray | None = None  # (A, T) int16
+    lat_maneuver: np.ndarray | None = None  # (A,) int8: 0 keep, 1 left, 2 right, -1 unknown
+    lon_maneuver: np.ndarray | None = None  # (A,) int8: 0 normal, 1 braking, -1 unknown
 
     @property
     def num_scenes(self) -> int:
@@ -70,7 +167,13 @@ class SceneArrays:
             history=self.history, dt_seconds=self.dt_seconds,
             center=None if self.center is None else self.center[keep],
             heading=None if self.heading is None else self.heading[keep],
+            **{k: None if v is None else v[keep] for k, v in self.labels().items()},
         )
+
+    def labels(self) -> dict[str, np.ndarray | None]:
+        """The per-agent label arrays by field name (each None when the data have none)."""
+        return {"lane": self.lane, "lat_maneuver": self.lat_maneuver,
+                "lon_maneuver": self.lon_maneuver}
 
 
 def score_centers(arrays: SceneArrays) -> SceneArrays:
@@ -126,6 +229,7 @@ def load_split(folder: str | Path, split: str) -> SceneArrays:
                                 "give it at every valid step or at none")
         else:
             heading[~valid] = 0.0
+    labels = _labels(table, valid, path)
     scene = table.column("scene_id").to_numpy()
     if len(scene) and (np.diff(scene) < 0).any():
         raise ContractError(f"{path}: rows not sorted by scene_id")
@@ -148,7 +252,37 @@ def load_split(folder: str | Path, split: str) -> SceneArrays:
         center=(table.column("center").to_numpy(zero_copy_only=False).astype(bool)
                 if "center" in table.column_names else None),
         heading=heading,
+        **labels,
     )
+
+
+#: label column -> the values it may hold
+_LABEL_VALUES = {"lat_maneuver": (UNKNOWN, LAT_KEEP, LAT_LEFT, LAT_RIGHT),
+                 "lon_maneuver": (UNKNOWN, LON_NORMAL, LON_BRAKING)}
+
+
+def _labels(table: Any, valid: np.ndarray, path: Path) -> dict[str, np.ndarray | None]:
+    """The optional ``lane`` (per step) and maneuver (per agent) columns, checked."""
+    names = table.column_names
+    out: dict[str, np.ndarray | None] = {"lane": None, "lat_maneuver": None,
+                                         "lon_maneuver": None}
+    if "lane" in names:
+        lane = _fixed_list(table, "lane", np.int16).copy()
+        if lane.shape != valid.shape:
+            raise ContractError(f"{path}: lane has {lane.shape[1]} steps, x has "
+                                f"{valid.shape[1]}")
+        if (lane < UNKNOWN).any() or (lane == 0).any():
+            raise ContractError(f"{path}: lane holds values below -1 or 0 (expected lane "
+                                "indices >= 1, -1 where unknown)")
+        lane[~valid] = UNKNOWN
+        out["lane"] = lane
+    for name, allowed in _LABEL_VALUES.items():
+        if name in names:
+            v = table.column(name).to_numpy(zero_copy_only=False).astype(np.int8)
+            if not np.isin(v, allowed).all():
+                raise ContractError(f"{path}: {name} holds values outside {list(allowed)}")
+            out[name] = v
+    return out
 
 
 def concat_arrays(parts: list[SceneArrays]) -> SceneArrays:
@@ -159,6 +293,7 @@ def concat_arrays(parts: list[SceneArrays]) -> SceneArrays:
     sizes = np.concatenate([p.sizes for p in parts])
     centers = [p.center for p in parts]
     headings = [p.heading for p in parts]
+    labels = {k: [p.labels()[k] for p in parts] for k in first.labels()}
     return SceneArrays(
         pos=np.concatenate([p.pos for p in parts]),
         valid=np.concatenate([p.valid for p in parts]),
@@ -173,6 +308,9 @@ def concat_arrays(parts: list[SceneArrays]) -> SceneArrays:
         dt_seconds=first.dt_seconds,
         center=None if any(c is None for c in centers) else np.concatenate(centers),
         heading=None if any(h is None for h in headings) else np.concatenate(headings),
+        # a label missing from one part is missing from the whole (like heading)
+        **{k: None if any(v is None for v in vs) else np.concatenate(vs)
+           for k, vs in labels.items()},
     )
 
 
@@ -183,6 +321,7 @@ def observed_as_windows(arrays: SceneArrays, history: int) -> SceneArrays:
     end of the history slots, earlier slots invalid) and the remaining observed steps the
     first future steps: the transductive use of a test input's observed frames. Scored
     agents are those present at the new last observed step; other agents keep their order.
+    Lanes shift with the steps; maneuvers are recomputed at the new last observed step.
     """
     h = arrays.history
     if not 1 <= history < h:
@@ -196,9 +335,15 @@ def observed_as_windows(arrays: SceneArrays, history: int) -> SceneArrays:
     if arrays.heading is not None:
         heading = np.zeros_like(arrays.heading)
         heading[:, shift : shift + h] = arrays.heading[:, :h]
+    lane = lat = lon = None
+    if arrays.lane is not None:
+        lane = np.full_like(arrays.lane, UNKNOWN)
+        lane[:, shift : shift + h] = arrays.lane[:, :h]
+        lat, lon = maneuver_labels(lane, pos[..., 1], valid, h, arrays.dt_seconds)
     return SceneArrays(
         pos=pos, valid=valid, agent_type=arrays.agent_type, agent_id=arrays.agent_id,
         scored=valid[:, h - 1].copy(), offsets=arrays.offsets, scene_id=arrays.scene_id,
         start_frame=arrays.start_frame - shift, source=arrays.source, history=h,
         dt_seconds=arrays.dt_seconds, center=arrays.center, heading=heading,
+        lane=lane, lat_maneuver=lat, lon_maneuver=lon,
     )

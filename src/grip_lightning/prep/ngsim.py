@@ -57,6 +57,21 @@ Local_Y (longitudinal), metres. agent_type from v_Class: 1 motorcycle -> 4, 2 au
 Splits by time within each period: its frame range (first..last Frame_ID) is cut into the
 first 65 % (train), next 10 % (val) and last 25 % (test); a window belongs to a split only if
 all its 40 steps lie in that split's range. The ranges are in the manifest (``periods``).
+
+Labels (the optional ``lane``, ``lat_maneuver`` and ``lon_maneuver`` contract columns, for
+Deo & Trivedi's maneuver-based models). Lane, per row: Lane_ID where the period has it (1 =
+leftmost; a value outside 1..127 or blank is -1, unknown); else from Local_X (measured from
+the road's left edge) in 12 ft lanes, lane = floor(x / 12 ft) + 1, when the period's lane grid
+(:func:`lane_grid`, the measure of the unit check) agrees with it; where the measured grid's
+spacing differs from 12 ft by more than 2 % or its lane boundaries are offset from multiples
+of 12 ft by more than a tenth of a lane, the measured grid is used instead (boundaries half a
+spacing from the measured lane centres, the first one nearest x = 0), and where no grid shows
+(concentration < 0.4 or under 2 lanes) the 12 ft rule is kept; a position left of the first
+boundary is lane 1. The rule used is in the manifest (``periods.<source>.lanes``).
+Maneuvers, per agent, at its last observed step of the window, from its lanes and Local_Y
+within the window (:func:`grip_lightning.data.contract.maneuver_labels`): lateral 0 keep,
+1 left, 2 right lane change (the lane 4 s later / earlier); longitudinal 0 normal, 1 braking
+(mean speed over the next 5 s < 0.8 x that over the last 3 s); -1 unknown.
 """
 
 from __future__ import annotations
@@ -74,8 +89,10 @@ import polars as pl
 import pyarrow as pa
 from tqdm import tqdm
 
+from grip_lightning.data.contract import maneuver_labels
 from grip_lightning.prep import output
 from grip_lightning.prep.errors import PrepareError
+from grip_lightning.prep.scenes import LABELS, with_labels
 from grip_lightning.prep.table import (
     FEET_M,
     SPLITS,
@@ -135,6 +152,15 @@ LANE_SPACING_M = (2.7, 4.6)
 LENGTH_M = (2.0, 12.0)
 WIDTH_M = (1.2, 3.0)
 MAX_EXTENT_M = 48.0
+#: NGSIM's lane width (the lane rule without Lane_ID): 12 ft.
+LANE_M = 12 * FEET_M
+#: A measured lane grid counts when Local_X concentrates this much on >= 2 lanes.
+GRID_CONCENTRATION = 0.4
+#: ... and replaces the 12 ft rule when its spacing is off by more than this fraction, or its
+#: first boundary is further than this many lanes from x = 0.
+GRID_SPACING_TOL = 0.02
+GRID_OFFSET_TOL = 0.1
+LANE_ID_MAX = 127
 UNIT_WORDS = {"m": "metres", "ft": "feet"}
 
 
@@ -225,10 +251,18 @@ def lane_spacing(x: np.ndarray, lo: float, hi: float) -> tuple[float, float, int
     lane centres that far apart, near 0 when that spacing means nothing. Computed on a
     histogram (bins of lo / 256, a negligible phase error) so it costs little on any file.
     """
-    x = x - x.min()
+    r, period, _, lanes = lane_grid(x, lo, hi)
+    return r, period, lanes
+
+
+def lane_grid(x: np.ndarray, lo: float, hi: float) -> tuple[float, float, float, int]:
+    """(concentration, period, centre, lanes) of :func:`lane_spacing`, plus where the grid
+    lies: ``centre`` is a lane centre, in x's coordinates, in ``[0, period)``."""
+    x0 = float(x.min())
+    x = x - x0
     extent = float(x.max())
     if extent <= 0 or extent > 60 * hi:  # one position, or far wider than any road
-        return 0.0, lo, 1
+        return 0.0, lo, x0 % lo, 1
     width = lo / 256
     counts = np.bincount(np.floor(x / width).astype(np.int64))
     where = np.flatnonzero(counts)
@@ -238,9 +272,89 @@ def lane_spacing(x: np.ndarray, lo: float, hi: float) -> tuple[float, float, int
     z = np.exp(2j * np.pi * centres[None, :] / periods[:, None]) @ weights
     k = int(np.abs(z).argmax())
     period = float(periods[k])
-    lane = np.round((centres - np.angle(z[k]) / (2 * np.pi) * period) / period)
+    phase = float(np.angle(z[k])) / (2 * np.pi) * period  # a lane centre, shifted x
+    lane = np.round((centres - phase) / period)
     share = np.bincount((lane - lane.min()).astype(np.int64), weights=weights)
-    return float(abs(z[k])), period, int((share >= 0.02).sum())
+    return float(abs(z[k])), period, (phase + x0) % period, int((share >= 0.02).sum())
+
+
+def lane_rule(x: np.ndarray) -> dict[str, Any]:
+    """How Local_X (metres) becomes a lane index: ``width_m`` and ``first_boundary_m``
+    (lane = floor((x - first_boundary_m) / width_m) + 1, at least 1) and why (``rule``)."""
+    r, period, centre, lanes = lane_grid(x, *LANE_SPACING_M)
+    info: dict[str, Any] = {"from": "Local_X", "concentration": round(r, 3)}
+    nominal = {"rule": "12 ft", "width_m": LANE_M, "first_boundary_m": 0.0}
+    if r < GRID_CONCENTRATION or lanes < 2:
+        return {**info, **nominal, "rule": "12 ft (no lane grid measured)"}
+    first = (centre - period / 2) % period
+    if first > period / 2:
+        first -= period
+    info.update(measured_spacing_m=round(period, 4), measured_first_boundary_m=round(first, 4))
+    if abs(period - LANE_M) <= GRID_SPACING_TOL * LANE_M and abs(first) <= GRID_OFFSET_TOL * LANE_M:
+        return {**info, **nominal}
+    return {**info, "rule": "measured grid", "width_m": period, "first_boundary_m": first}
+
+
+def assign_lanes(df: pl.DataFrame) -> tuple[pl.DataFrame, dict[str, dict[str, Any]]]:
+    """``lane`` (Int16, -1 unknown) for every row (x in metres), and each source's rule.
+
+    Lane_ID where the source has any (a value outside 1..127 or blank: -1), else Local_X by
+    :func:`lane_rule`.
+    """
+    rules: dict[str, dict[str, Any]] = {}
+    width: dict[str, float] = {}
+    first: dict[str, float] = {}
+    for (src,), d in df.group_by("source", maintain_order=True):
+        src = str(src)
+        if "lane" in d.columns and d["lane"].null_count() < d.height:
+            ok = d["lane"].is_between(1, LANE_ID_MAX)
+            rules[src] = {"from": "Lane_ID", "unknown_rows": int((~ok).fill_null(True).sum())}
+            width[src], first[src] = 1.0, 0.0  # unused
+        else:
+            rules[src] = lane_rule(d["x"].to_numpy())
+            width[src], first[src] = rules[src]["width_m"], rules[src]["first_boundary_m"]
+    by_x = ((pl.col("x") - pl.col("source").replace_strict(first, return_dtype=pl.Float64))
+            / pl.col("source").replace_strict(width, return_dtype=pl.Float64)).floor() + 1
+    by_x = by_x.clip(1, LANE_ID_MAX).cast(pl.Int16)
+    from_id = [s for s, r in rules.items() if r["from"] == "Lane_ID"]
+    if from_id:
+        by_id = pl.when(pl.col("lane").is_between(1, LANE_ID_MAX)).then(pl.col("lane")) \
+            .otherwise(-1).cast(pl.Int16)
+        lane = pl.when(pl.col("source").is_in(from_id)).then(by_id).otherwise(by_x)
+    else:
+        lane = by_x
+    for r in rules.values():
+        if r["from"] == "Local_X":
+            r["width_m"], r["first_boundary_m"] = (round(r["width_m"], 4),
+                                                   round(r["first_boundary_m"], 4))
+    return df.with_columns(lane.alias("lane")), rules
+
+
+def labels(table: pa.Table, centers: pl.DataFrame, rows: pl.DataFrame) -> pa.Table:
+    """``table`` (one split) with the lane and maneuver columns: lanes looked up in ``rows``
+    (source, step, agent_id, lane) at the valid steps, maneuvers from them and y."""
+    n = table.num_rows
+    valid = _steps(table, "valid", bool)
+    y = _steps(table, "y", np.float64)
+    i, t = np.nonzero(valid)
+    look = pl.DataFrame({
+        "scene_id": table.column("scene_id").to_numpy()[i],
+        "agent_id": table.column("agent_id").to_numpy()[i], "t": t.astype(np.int64),
+    }).join(centers.select("scene_id", "source", "start_frame"), on="scene_id", how="left",
+            maintain_order="left").with_columns(
+        (pl.col("start_frame") + pl.col("t")).alias("step")
+    ).join(rows.select("source", "step", "agent_id", "lane"), on=["source", "step", "agent_id"],
+           how="left", maintain_order="left")
+    lane = np.full((n, STEPS), -1, dtype=np.int16)
+    lane[i, t] = look["lane"].fill_null(-1).to_numpy()
+    lat, lon = maneuver_labels(lane, y, valid, HISTORY, DT_SECONDS)
+    return with_labels(table, lane, lat, lon)
+
+
+def _steps(table: pa.Table, name: str, dtype: type) -> np.ndarray:
+    col = table.column(name).combine_chunks()
+    flat = col.values.to_numpy(zero_copy_only=False).astype(dtype)
+    return flat.reshape(len(col), col.type.list_size)
 
 
 @dataclass(frozen=True)
@@ -483,6 +597,7 @@ def prepare(
                      hint=" (a Vehicle_ID reused for two overlapping tracks?)")
         check_units(df, files, paths)
         df = to_metres(df, files)
+        df, lane_rules = assign_lanes(df)
         names = df["source"].unique(maintain_order=True).to_list()
         grid = grid_of(df, dict.fromkeys(names, DOWNSAMPLE))
         kept, dropped = to_steps(df, grid)
@@ -490,7 +605,7 @@ def prepare(
                       if "v_class" in kept.columns else pl.lit(1, dtype=pl.Int8))
         rows = kept.select(
             "source", "step", "agent_id", agent_type.alias("agent_type"), "x", "y",
-            pl.lit(float("nan"), dtype=pl.Float32).alias("heading"),
+            pl.lit(float("nan"), dtype=pl.Float32).alias("heading"), "lane",
         )
         ranges = {src: split_ranges(first, last, FRACTIONS)
                   for src, first, last in grid.select("source", "first", "last").iter_rows()}
@@ -500,7 +615,8 @@ def prepare(
         for s in SPLITS:
             c = centers.filter(pl.col("split") == s)
             m = members.join(c.select("scene_id"), on="scene_id", how="semi")
-            splits[s] = segment_steps(rows, c, grid, STEPS, HISTORY, members=m)
+            splits[s] = labels(segment_steps(rows, c, grid, STEPS, HISTORY, members=m), c,
+                               rows)
         bar.update(1)
 
     periods = frame_ranges_manifest(grid, ranges)
@@ -516,7 +632,7 @@ def prepare(
         info.update({
             "file": sources[r["file"]]["name"], "units": f.units, "units_from": f.units_from,
             "rows": r["rows"], "rows_5hz": r["rows"] - dropped.get(r["source"], 0),
-            "vehicles": r["vehicles"],
+            "vehicles": r["vehicles"], "lanes": lane_rules[r["source"]],
         })
         if r.get("t0") is not None:
             info["global_time_utc"] = [_utc(r["t0"]), _utc(r["t1"])]
@@ -536,6 +652,7 @@ def prepare(
         "stride_steps": opts.stride_steps,
         "split_fractions": dict(FRACTIONS),
         "agent_types": AGENT_TYPES,
+        "labels": list(LABELS),
         "periods": periods,
         "recordings": {s: sorted(centers.filter(pl.col("split") == s)["source"].unique()
                                  .to_list()) for s in SPLITS},

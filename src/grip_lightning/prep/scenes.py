@@ -7,16 +7,31 @@ scored bool (present at the last observed step), x, y, heading: fixed-size float
 of history + future steps (NaN where absent), valid: fixed-size bool list. Metres, world frame.
 Optional: center bool (the scene's centre agent, e.g. NGSIM's one vehicle per scene; written
 only by datasets that have one, which then put it in slot 0: it is always scored).
+Optional labels (NGSIM only, :func:`with_labels`): lane, a fixed-size int8 list of history +
+future steps (lane index, 1 = leftmost, -1 where not observed or unknown); lat_maneuver int8
+(0 keep lane, 1 left, 2 right lane change, -1 unknown) and lon_maneuver int8 (0 normal,
+1 braking, -1 unknown), per agent at its last observed step
+(:func:`grip_lightning.data.contract.maneuver_labels`).
 No padding on disk: padding is a batching concern.
 """
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import polars as pl
 import pyarrow as pa
 
-SCHEMA_VERSION = 1
+#: 2: the optional lane / lat_maneuver / lon_maneuver columns (older folders are rebuilt).
+SCHEMA_VERSION = 2
+#: The optional label columns, in the manifest's ``labels``.
+LABELS = ("lane", "lat_maneuver", "lon_maneuver")
+#: Class names of the maneuver columns by value (the manifest's per-split counts).
+MANEUVER_CLASSES = {
+    "lat_maneuver": {0: "keep", 1: "left", 2: "right", -1: "unknown"},
+    "lon_maneuver": {0: "normal", 1: "braking", -1: "unknown"},
+}
 
 #: Columns a long table must have for :func:`segment`.
 LONG_COLUMNS = ("source", "frame", "agent_id", "agent_type", "x", "y", "heading")
@@ -143,13 +158,31 @@ def contract_table(
     return pa.table(columns)
 
 
-def split_counts(table: pa.Table) -> dict[str, int]:
-    """Scenes, agents and scored agents of a contract table (for the manifest)."""
+def with_labels(
+    table: pa.Table, lane: np.ndarray, lat_maneuver: np.ndarray, lon_maneuver: np.ndarray
+) -> pa.Table:
+    """``table`` with the optional label columns: lane (A, T), the maneuvers (A,)."""
+    lane = np.asarray(lane)
+    if lane.shape[0] != table.num_rows or (lane.size and (lane.min() < -1 or lane.max() > 127)):
+        raise ValueError("lane: expected one row per agent, values -1..127")
+    return (table.append_column("lane", _fixed(lane.astype(np.int8), pa.int8()))
+            .append_column("lat_maneuver", pa.array(np.asarray(lat_maneuver, dtype=np.int8)))
+            .append_column("lon_maneuver", pa.array(np.asarray(lon_maneuver, dtype=np.int8))))
+
+
+def split_counts(table: pa.Table) -> dict[str, Any]:
+    """Scenes, agents and scored agents of a contract table (for the manifest); with labels,
+    the agents per maneuver class (``{"lat_maneuver": {"keep": n, ...}, ...}``)."""
     scored = table.column("scored").to_numpy(zero_copy_only=False)
     _, per_scene = np.unique(table.column("scene_id").to_numpy(), return_counts=True)
-    return {
+    out: dict[str, Any] = {
         "scenes": len(per_scene),
         "agents": table.num_rows,
         "scored_agents": int(scored.sum()),
         "max_agents_per_scene": int(per_scene.max(initial=0)),
     }
+    for name, classes in MANEUVER_CLASSES.items():
+        if name in table.column_names:
+            v = table.column(name).to_numpy(zero_copy_only=False)
+            out[name] = {word: int((v == k).sum()) for k, word in classes.items()}
+    return out
