@@ -1,7 +1,9 @@
 """Trajectory predictors: GRIP++ and its baselines, all with one forward signature.
 
 ``forward(hist_pos, hist_valid, adjacency, agent_mask) -> (B, N, future, 2)`` positions in
-the scene frame (see ``grip_lightning.data.batch.SceneBatch``).
+the scene frame (see ``grip_lightning.data.batch.SceneBatch``). Nets with a Gaussian output
+(``VLSTM``, ``CSLSTM``) also have ``training_loss``, which ``GripModule`` calls for
+``loss: nll``.
 """
 
 from __future__ import annotations
@@ -11,11 +13,15 @@ from typing import Any
 from torch import nn
 
 from grip_lightning.models.baselines import ConstantVelocity
+from grip_lightning.models.cslstm import CSLSTM
 from grip_lightning.models.grip_pp import GripPP, build_features
+from grip_lightning.models.vlstm import VLSTM
 
 MODELS: dict[str, type[nn.Module]] = {
     "grip_pp": GripPP,
     "constant_velocity": ConstantVelocity,
+    "vlstm": VLSTM,
+    "cslstm": CSLSTM,
 }
 
 
@@ -28,4 +34,5 @@ def build_model(name: str, **kwargs: Any) -> nn.Module:
     return cls(**kwargs)
 
 
-__all__ = ["MODELS", "ConstantVelocity", "GripPP", "build_features", "build_model"]
+__all__ = ["CSLSTM", "MODELS", "VLSTM", "ConstantVelocity", "GripPP", "build_features",
+           "build_model"]

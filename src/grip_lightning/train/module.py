@@ -32,7 +32,7 @@ from grip_lightning.eval.metrics import (
     agent_class,
 )
 
-LossName = Literal["distance", "wsade", "velocity_l1"]
+LossName = Literal["distance", "wsade", "velocity_l1", "nll"]
 
 
 class NonFiniteLossError(RuntimeError):
@@ -139,7 +139,12 @@ class GripModule(L.LightningModule):
         lr: Adam learning rate.
         weight_decay: Adam weight decay.
         loss: ``distance`` (the paper's mean Euclidean error), ``wsade`` (the same error
-            weighted per class as the official score) or ``velocity_l1`` (the authors').
+            weighted per class as the official score), ``velocity_l1`` (the authors') or
+            ``nll``: the net's own objective for a Gaussian output (``VLSTM``, ``CSLSTM``),
+            through its ``training_loss`` hook (see :meth:`GripModule.net_loss`); val/test
+            ``loss`` is then the mean's distance error (metrics always use the mean).
+        pretrain_epochs: with ``loss: nll``, the first epochs minimise the net's squared
+            error of the mean (``kind="mse"``) before the NLL, as Deo & Trivedi train.
         lr_schedule: ``none``, ``cosine`` (to 0 over max_epochs) or ``step`` (×0.1 at 2/3).
         plot_scenes: validation scenes drawn into a figure each epoch (0: none).
         seed: the global RNG (dropout) is reseeded from (seed, step) before each training
@@ -159,6 +164,7 @@ class GripModule(L.LightningModule):
         plot_scenes: int = 4,
         seed: int = 0,
         train_all_splits: bool = False,
+        pretrain_epochs: int = 0,
     ) -> None:
         super().__init__()
         self.net = net
@@ -170,8 +176,13 @@ class GripModule(L.LightningModule):
             self.save_hyperparameters()
         given = self.hparams.get("net")
         self.hparams["net"] = net_config(net) if isinstance(given, nn.Module) else _plain(given)
-        if loss not in ("distance", "wsade", "velocity_l1"):
-            raise ValueError(f"loss must be distance, wsade or velocity_l1, got {loss!r}")
+        if loss not in ("distance", "wsade", "velocity_l1", "nll"):
+            raise ValueError(f"loss must be distance, wsade, velocity_l1 or nll, got {loss!r}")
+        if loss == "nll" and not callable(getattr(net, "training_loss", None)):
+            raise ValueError(f"loss: nll needs a net with a Gaussian output (a training_loss "
+                             f"method: VLSTM, CSLSTM); {type(net).__name__} has none")
+        if pretrain_epochs < 0:
+            raise ValueError(f"pretrain_epochs must be >= 0, got {pretrain_epochs}")
         self.val_metrics = ApolloMetrics()
         self.test_metrics = ApolloMetrics()
         self.val_rmse: RMSEPerStep | None = None
@@ -235,7 +246,24 @@ class GripModule(L.LightningModule):
         return self._loss_of(batch)
 
     def _loss_of(self, batch: SceneBatch) -> Tensor:
+        if self.hparams.loss == "nll":
+            return self.net_loss(batch)
         return self.compute_loss(self(batch, need=self.loss_horizon(batch)), batch)
+
+    def net_loss(self, batch: SceneBatch) -> Tensor:
+        """``loss: nll``: the net's own objective, ``net.training_loss(hist_pos, hist_valid,
+        adjacency, agent_mask, fut_pos=, fut_mask=, kind=, **inputs)``; kind is ``mse`` for
+        the first ``pretrain_epochs`` epochs, then ``nll``. Inputs: the net's
+        ``extra_inputs`` (required) and ``train_inputs`` (labels such as ``lat_maneuver``;
+        None when the data has no such field, so the net can fall back). The module stays
+        model-agnostic: what the distribution is, and any classification term, is the net's.
+        """
+        kind = "mse" if self.current_epoch < self.hparams.pretrain_epochs else "nll"
+        extra = batch.net_inputs(getattr(self.net, "extra_inputs", ()))
+        labels = {n: getattr(batch, n, None) for n in getattr(self.net, "train_inputs", ())}
+        return self.net.training_loss(
+            batch.hist_pos, batch.hist_valid, batch.adjacency, batch.agent_mask,
+            fut_pos=batch.fut_pos, fut_mask=self.loss_mask(batch), kind=kind, **extra, **labels)
 
     def loss_mask(self, batch: SceneBatch) -> Tensor:
         # agents seen at the last observed step, at future steps where the truth exists
@@ -247,7 +275,7 @@ class GripModule(L.LightningModule):
             return masked_velocity_l1(pred, batch, mask)
         if self.hparams.loss == "wsade":
             return wsade_weighted_distance(pred, batch.fut_pos, mask, batch.agent_type)
-        return masked_distance(pred, batch.fut_pos, mask)
+        return masked_distance(pred, batch.fut_pos, mask)  # distance, and nll's eval loss
 
     @property
     def trainable(self) -> bool:
@@ -274,7 +302,8 @@ class GripModule(L.LightningModule):
             heading = None if batch.heading is None else \
                 torch.nn.functional.pad(batch.heading[:, :, :end], (0, pad))
             views.append(replace(batch, pos=pos, valid=valid, scored=present,
-                                 adjacency=adjacency, history=h, heading=heading))
+                                 adjacency=adjacency, history=h, heading=heading,
+                                 **batch.split_labels(h)))
         return views
 
     def training_step(self, batch: SceneBatch, batch_idx: int) -> Tensor | None:
