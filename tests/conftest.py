@@ -37,6 +37,19 @@ def apollo_raw() -> Path:
     return APOLLO_RAW
 
 
+NGSIM_RAW = SHARED_DATA / "ngsim_us101_subset" / "us101_subset.csv.gz"
+
+
+@pytest.fixture(scope="session")
+def ngsim_raw_file() -> Path:
+    """The real US-101 subset (one CSV, metres in the header)."""
+    if not NGSIM_RAW.is_file():
+        if os.environ.get("CI"):
+            pytest.fail(f"CI: real NGSIM subset missing at {NGSIM_RAW}")
+        pytest.skip(f"real NGSIM subset not found at {NGSIM_RAW}")
+    return NGSIM_RAW
+
+
 @pytest.fixture(scope="session")
 def prepared_apollo(apollo_raw: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """``<tmp>/apolloscape`` prepared once per session with the default options. Read only."""
@@ -263,7 +276,8 @@ def make_synthetic_scenes():
 # =====================================================================================
 
 #: Fixtures (from this file) that read ../shared/data.
-REAL_DATA_FIXTURES = frozenset({"apollo_raw", "prepared_apollo", "apollo_raw_copy"})
+REAL_DATA_FIXTURES = frozenset({"apollo_raw", "prepared_apollo", "apollo_raw_copy",
+                                "ngsim_raw_file"})
 #: Module-local fixtures that read ../shared/data, by test file (those files are not marked
 #: explicitly; an explicit ``pytest.mark.real_data`` there works as well).
 REAL_DATA_MODULE_FIXTURES = {

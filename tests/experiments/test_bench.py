@@ -64,3 +64,17 @@ def test_help_and_prepare_do_not_import_torch(apollo_raw, tmp_path):
         assert r.returncode == 0, r.stderr
         assert r.stdout.strip().endswith("torch imported: False"), (args, r.stdout[-300:])
     assert (tmp_path / "apolloscape" / "train.parquet").is_file()
+
+
+def test_models_bench_is_the_papers_time_table(ngsim_raw_file):
+    """CS-LSTM, GRIP and GRIP++ on the same scenes in one run; the ratio (CS-LSTM's time
+    over the model's) is computed from this run's own figures."""
+    res = bench.run(["models"], raw="", repeats=1, threads=1, ngsim_raw=str(ngsim_raw_file))
+    rows = {r["metric"]: r for r in res["rows"]}
+    for bs in (1, 128):
+        cs = rows[f"NGSIM CS-LSTM s/1000 objects (batch {bs})"]
+        assert cs["ours"] > 0 and cs["speedup"] is None
+        for name in ("GRIP", "GRIP++"):
+            r = rows[f"NGSIM {name} s/1000 objects (batch {bs})"]
+            assert r["speedup"] == pytest.approx(cs["ours"] / r["ours"], rel=0.05, abs=0.06)
+    assert "ratio" in bench.format_table(res).splitlines()[4]

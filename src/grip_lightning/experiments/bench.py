@@ -156,6 +156,55 @@ def bench_infer(raw: str, repeats: int, ckpt: str | None = None) -> list[dict[st
     return rows
 
 
+#: GRIP (the ablation's B1, configs/ngsim_grip.yaml) as GripPP switches
+GRIP_B1 = {"input": "position", "batchnorm": False, "rnn": "lstm", "num_blocks": 10,
+           "decoder_residual": False, "trainable_graph": False, "num_seq2seq": 1, "r": 2}
+NGSIM_RAW = "../shared/data/ngsim_us101_subset/us101_subset.csv.gz"
+
+
+def bench_models(raw: str, repeats: int, ngsim_raw: str = NGSIM_RAW) -> list[dict[str, Any]]:
+    """The paper's computation-time table: CS-LSTM, GRIP and GRIP++ inference per 1000
+    predicted objects at batch 1 and 128, on the same NGSIM test scenes in one run (fresh
+    nets: the cost does not depend on the weights), and each model's time as a ratio to
+    CS-LSTM's, as the paper prints it (same run, so the ratio is meaningful)."""
+    import torch
+
+    from grip_lightning.data.contract import load_split
+    from grip_lightning.data.graph import GraphConfig
+    from grip_lightning.deploy.predictor import Predictor
+    from grip_lightning.models import CSLSTM, GripPP
+    from grip_lightning.prep import ngsim
+
+    with tempfile.TemporaryDirectory() as tmp:
+        ngsim.prepare([ngsim_raw], tmp, progress=False)
+        arrays = load_split(Path(tmp) / "ngsim", "test")
+    h, f = arrays.history, arrays.steps - arrays.history
+    torch.manual_seed(0)
+    nets = {"CS-LSTM": CSLSTM(history=h, future=f),
+            "GRIP": GripPP(history=h, future=f, max_agents=32, **GRIP_B1),
+            "GRIP++": GripPP(history=h, future=f, max_agents=32)}
+    objects = int(arrays.scored.sum())
+    per: dict[tuple[str, int], float] = {}
+    graph = GraphConfig(d_close=7.62, max_agents=32)  # configs/ngsim_grip_pp.yaml's
+    for name, net in nets.items():
+        p = Predictor(net, graph=graph, name=name)
+        for bs in (1, 128):
+            for _ in p.iter_split(arrays, bs):  # warm-up pass
+                pass
+            times = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                for _ in p.iter_split(arrays, bs):
+                    pass
+                times.append(time.perf_counter() - t0)
+            per[name, bs] = statistics.median(times) / objects * 1000
+    return [{"metric": f"NGSIM {name} s/1000 objects (batch {bs})",
+             "ours": round(per[name, bs], 4), "authors": None,
+             "speedup": None if name == "CS-LSTM" else round(per["CS-LSTM", bs] / per[name, bs],
+                                                             1)}
+            for bs in (128, 1) for name in nets]
+
+
 def _scene_of(arrays: Any, agents: int) -> Any:
     """A Polars history frame of one real scene with exactly ``agents`` agents: a real scene of
     that size if there is one, else real scenes side by side (200 m apart) cut to size."""
@@ -308,12 +357,13 @@ def bench_flops(raw: str, repeats: int, ckpt: str | None = None) -> list[dict[st
 
 
 PARTS = {"startup": bench_startup, "prepare": bench_prepare, "train": bench_train,
-         "infer": bench_infer, "latency": bench_latency, "flops": bench_flops}
+         "infer": bench_infer, "latency": bench_latency, "flops": bench_flops,
+         "models": bench_models}
 MODEL_PARTS = ("infer", "latency", "flops")
 
 
 def run(what: list[str], raw: str, repeats: int = 5, threads: int = 2,
-        ckpt: str | None = None) -> dict[str, Any]:
+        ckpt: str | None = None, ngsim_raw: str = NGSIM_RAW) -> dict[str, Any]:
     import torch
 
     from grip_lightning.util.allocator import keep_freed_memory
@@ -325,7 +375,12 @@ def run(what: list[str], raw: str, repeats: int = 5, threads: int = 2,
         raise SystemExit(f"grip bench: unknown part(s) {unknown}; choose from {sorted(PARTS)}")
     rows: list[dict[str, Any]] = []
     for w in what:
-        rows.extend(PARTS[w](raw, repeats, ckpt) if w in MODEL_PARTS else PARTS[w](raw, repeats))
+        if w in MODEL_PARTS:
+            rows.extend(PARTS[w](raw, repeats, ckpt))
+        elif w == "models":
+            rows.extend(bench_models(raw, repeats, ngsim_raw))
+        else:
+            rows.extend(PARTS[w](raw, repeats))
     from grip_lightning.models import GripPP
 
     return {"threads": torch.get_num_threads(), "repeats": repeats, "rows": rows,
@@ -337,8 +392,8 @@ def run(what: list[str], raw: str, repeats: int = 5, threads: int = 2,
 
 def format_table(results: dict[str, Any]) -> str:
     """The table: our figures of this run; the authors' stored reference in its own column
-    (with its sitting's matmul rate beside today's); a ratio only where a row holds two
-    figures of this run (none today)."""
+    (with its sitting's matmul rate beside today's); a ratio only between figures of this
+    run (``models``: CS-LSTM's time / the model's, the paper's speed-up)."""
     sitting = results.get("authors_sitting", AUTHORS_SITTING)
     ref = f"authors {sitting['date']}"
     ratios = any(r["speedup"] is not None for r in results["rows"])
