@@ -58,8 +58,8 @@ test: install ## run the test suite
 lint: install ## ruff
 	$(VENV)/bin/ruff check .
 
-bench: install ## speed benchmarks (table beside the authors' figures)
-	$(GRIP) bench startup prepare train infer latency flops --raw $(RAW) $(ARGS)
+bench: install ## speed benchmarks (table; the authors' figures as a stored reference)
+	$(GRIP) bench startup prepare train infer latency flops models --raw $(RAW) $(ARGS)
 
 clean: ## remove the venv, prepared data, runs and caches
 	rm -rf $(VENV) $(OUT) $(RUNS) .pytest_cache .ruff_cache wandb lightning_logs
