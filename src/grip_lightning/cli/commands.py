@@ -173,6 +173,124 @@ def plot_scenes(args: argparse.Namespace) -> int:
     return 0
 
 
+def _listed(value: str | list[str] | None) -> list[str]:
+    """A ``plot scenes`` option: one use is a plain value, repeated a list (``cli.main``)."""
+    return [] if value is None else [value] if isinstance(value, str) else list(value)
+
+
+def plot_scenes_models(args: argparse.Namespace) -> int:
+    """``plot scenes`` with several ``--ckpt`` / ``--model``: one figure, each model dashed in
+    its own colour (the paper's yellow GRIP++, green CS-LSTM), on the same scenes. One model
+    goes to :func:`plot_scenes`, unchanged."""
+    import numpy as np
+    import torch
+
+    from grip_lightning.experiments.plots import model_colours, model_kind, scenes_figure_models
+
+    ckpts, models = _listed(args.ckpt), _listed(args.model)
+    if not ckpts and not models:
+        _usage_error("plot scenes: give at least one --ckpt or --model")
+    if len(ckpts) + len(models) == 1:
+        args.ckpt, args.model = (ckpts or [None])[0], (models or [None])[0]
+        return plot_scenes(args)
+    _writable(args.out, folder=True)
+    arrays = _split(args)
+    predictors = []
+    for spec, is_ckpt in [*((c, True) for c in ckpts), *((m, False) for m in models)]:
+        one = argparse.Namespace(ckpt=spec if is_ckpt else None, model=None if is_ckpt else spec,
+                                 eval_rotations=args.eval_rotations if is_ckpt else None)
+        p = load_predictor(one, arrays)
+        p.check_horizon(arrays)  # predict_batch below does not
+        predictors.append((spec, p))
+    n = min(args.n, arrays.num_scenes)
+    idx = np.unique(np.linspace(0, arrays.num_scenes - 1, n).round().astype(int))
+    ref = predictors[0][1].collator(predictors[0][1].layout(arrays))(idx)
+    preds, kinds = {}, {}
+    for spec, p in predictors:
+        label = p.name if p.name not in preds else f"{p.name} ({spec})"
+        # each model's own graph and layout; its forecast moved into the drawn batch's slots
+        batch = p.collator(p.layout(arrays))(idx)
+        world = batch.to_world(p.predict_batch(batch))
+        local = world - ref.origin[:, None, None, :]
+        c, s = torch.cos(ref.rotation.double()), torch.sin(ref.rotation.double())
+        local = torch.stack([c[:, None, None] * local[..., 0] - s[:, None, None] * local[..., 1],
+                             s[:, None, None] * local[..., 0] + c[:, None, None] * local[..., 1]],
+                            dim=-1)
+        out = torch.full((*ref.agent_id.shape, world.shape[2], 2), float("nan"),
+                         dtype=torch.float64)
+        for b in range(len(idx)):
+            slot = {int(a): k for k, a in enumerate(ref.agent_id[b].tolist()) if a >= 0}
+            for k, a in enumerate(batch.agent_id[b].tolist()):
+                if a >= 0 and bool(batch.scored[b, k]) and int(a) in slot:
+                    out[b, slot[int(a)]] = local[b, k]
+        preds[label], kinds[label] = out, model_kind(p.net)
+    fig = scenes_figure_models(ref, preds, model_colours(kinds), n=len(idx), cols=args.cols)
+    fig.suptitle(f"{' vs '.join(preds)} on {args.split} ({Path(args.data).name})", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
+    stem = "+".join(p.name for _, p in predictors)
+    target = Path(args.out) / f"scenes_{stem}_{args.split}.png"
+    _writable(str(target))
+    with _write_errors(target):
+        out_path = _save(fig, target)
+    colours = model_colours(kinds)
+    print(f"{out_path}: {len(idx)} scenes, " + ", ".join(
+        f"{label} ({colours[label]} --)" for label in preds))
+    return 0
+
+
+def plot_location(args: argparse.Namespace) -> int:
+    """RMSE by longitudinal position around the scene's centre vehicle, one curve per
+    whole-second horizon (the paper's location figure); needs NGSIM's ``center`` column."""
+    import numpy as np
+
+    from grip_lightning.experiments.plots import (
+        FEET_M,
+        location_errors,
+        location_figure,
+        world_predictions,
+    )
+
+    if args.bins < 1 or not args.extent_ft > 0:
+        _usage_error(f"--bins {args.bins} --extent-ft {args.extent_ft}: expected bins >= 1 "
+                     "and an extent > 0 ft")
+    _writable(args.out)
+    if args.json:
+        _writable(args.json)
+    arrays = _split(args)
+    if arrays.center is None:
+        _usage_error(f"{_split_file(args)}: no `center` column (plot location bins agents by "
+                     "their position relative to each scene's centre vehicle, which grip "
+                     "prepare ngsim writes)")
+    predictor = load_predictor(args, arrays)
+    edges = np.linspace(-args.extent_ft, args.extent_ft, args.bins + 1) * FEET_M
+    bins = location_errors(arrays, world_predictions(predictor, arrays, args.batch_size), edges)
+    if not bins.count.any():
+        _usage_error(f"{_split_file(args)}: no scored agent with ground truth at a whole-second "
+                     f"horizon within ±{args.extent_ft:g} ft of its centre vehicle")
+    fig = location_figure(bins, f"{predictor.name} on {args.split} ({Path(args.data).name})")
+    with _write_errors(args.out):
+        out = _save(fig, Path(args.out))
+    figures = {"model": predictor.name, "split": args.split, "data": str(args.data),
+               **bins.as_dict()}
+    text = json.dumps(figures, indent=2, allow_nan=False)  # empty bins are left out: no nan
+    print(f"{out}: RMSE (m) by position relative to the centre vehicle, {predictor.name}, "
+          f"{int(bins.agents.sum())} agents in {int((bins.agents > 0).sum())} of "
+          f"{len(bins.agents)} bins" + (f" ({bins.outside} outside)" if bins.outside else ""))
+    heads = "".join(f"{f'{s} s':>7}" for s in bins.horizons_s)
+    print(f"  {'bin (ft)':<16}{'agents':>7}{heads}{'n at ' + str(bins.horizons_s[-1]) + ' s':>10}")
+    for b in np.flatnonzero(bins.agents):
+        lo, hi = bins.edges_m[b] / FEET_M, bins.edges_m[b + 1] / FEET_M
+        cells = "".join(f"{v:7.2f}" if n else f"{'-':>7}"
+                        for v, n in zip(bins.rmse[b], bins.count[b], strict=True))
+        print(f"  {f'[{lo:g}, {hi:g})':<16}{int(bins.agents[b]):>7}{cells}"
+              f"{int(bins.count[b, -1]):>10}")
+    if args.json:
+        with _write_errors(args.json):
+            atomic_write(args.json, lambda tmp: tmp.write_text(text))
+        print(f"wrote {args.json}")
+    return 0
+
+
 def plot_errors(args: argparse.Namespace) -> int:
     from grip_lightning.eval.evaluate import evaluate_predictor
     from grip_lightning.experiments.plots import errors_figure

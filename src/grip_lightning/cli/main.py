@@ -100,7 +100,7 @@ def _bench(args: argparse.Namespace) -> int:
     from grip_lightning.experiments import bench
 
     results = bench.run(args.what, raw=args.raw, repeats=args.repeats, threads=args.threads,
-                        ckpt=args.ckpt)
+                        ckpt=args.ckpt, ngsim_raw=args.ngsim_raw)
     print(bench.format_table(results))
     if args.json:
         with open(args.json, "w") as f:
@@ -192,11 +192,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser("bench", help="speed benchmarks (prints a table)")
     bench.add_argument("what", nargs="*", default=["prepare", "train"],
-                       help="parts: startup, prepare, train, infer, latency, flops (default: "
+                       help="parts: startup, prepare, train, infer, latency, flops, "
+                       "models (the paper's CS-LSTM / GRIP / GRIP++ time table) (default: "
                        "prepare train)")
     _ckpt_arg(bench, help="model for infer/latency/flops (default: a fresh "
               "default GRIP++, same cost)")
     bench.add_argument("--raw", default="../shared/data/apolloscape")
+    bench.add_argument("--ngsim-raw", default="../shared/data/ngsim_us101_subset/"
+                       "us101_subset.csv.gz", help="NGSIM raw file for the models part")
     bench.add_argument("--repeats", type=int, default=5)
     bench.add_argument("--threads", type=int, default=2)
     bench.add_argument("--json", help="also write the results as JSON here")
@@ -336,7 +339,7 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
                      help="half-width of the binned range, feet (NGSIM scenes: +-90 ft)")
     plo.add_argument("--out", default="figures/location.png", help="output PNG")
     plo.add_argument("--json", help="also write the per-bin figures as JSON here")
-    plo.set_defaults(func=commands.plot_location)
+    plo.set_defaults(func=commands.plot_location, data="data/processed/ngsim")
     pe = plot_sub.add_parser("errors", help="ADE per future step per class, models side by side")
     _ckpt_arg(pe, action="append", help="checkpoint or run folder (repeatable)")
     pe.add_argument("--model", action="append", choices=BASELINES,
