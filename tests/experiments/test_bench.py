@@ -42,10 +42,10 @@ def test_train_bench_times_make_trains_loss():
 def test_startup_bench_times_whole_processes(apollo_raw):
     res = bench.run(["startup"], raw=str(apollo_raw), repeats=1, threads=1)
     rows = {r["metric"]: r["ours"] for r in res["rows"]}
-    assert set(rows) == {"start-up s: grip --help", "start-up s: grip prepare (up to date)",
-                         "start-up s: grip prepare --force"}
+    assert set(rows) == {"start-up s: grip --help", "start-up s: prepare (up to date)",
+                         "start-up s: prepare --force"}
     assert all(v > 0 for v in rows.values())
-    assert rows["start-up s: grip prepare --force"] > rows["start-up s: grip --help"]
+    assert rows["start-up s: prepare --force"] > rows["start-up s: grip --help"]
 
 
 def test_help_and_prepare_do_not_import_torch(apollo_raw, tmp_path):

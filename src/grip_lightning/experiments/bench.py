@@ -278,8 +278,8 @@ def bench_startup(raw: str, repeats: int) -> list[dict[str, Any]]:
         subprocess.run([sys.executable, "-m", "grip_lightning.cli", *prep], check=True,
                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         rows = [("start-up s: grip --help", ["--help"]),
-                ("start-up s: grip prepare (up to date)", prep),
-                ("start-up s: grip prepare --force", [*prep, "--force"])]
+                ("start-up s: prepare (up to date)", prep),
+                ("start-up s: prepare --force", [*prep, "--force"])]
         return [{"metric": name, "ours": round(wall(args), 3), "authors": None,
                  "speedup": None} for name, args in rows]
 
