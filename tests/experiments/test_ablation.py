@@ -168,9 +168,8 @@ def fit_parser():
         def parse_arguments(self, parser, args):  # noqa: ANN001, ANN202
             raise _ParserBuilt(parser)
 
-    with pytest.MonkeyPatch.context() as mp, pytest.raises(_ParserBuilt) as built:
-        mp.setattr(train_cli, "GripCLI", ParserOnly)
-        train_cli.run_lightning_cli(["fit"])
+    with pytest.raises(_ParserBuilt) as built:
+        train_cli.run_lightning_cli(["fit"], cli_class=ParserOnly)
     return built.value.args[0]
 
 

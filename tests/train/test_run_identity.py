@@ -18,11 +18,15 @@ from grip_lightning.train.cli import wandb_display_name
 
 
 def _fit(cfg: dict, tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
+    """One ``grip fit`` as a user runs it: its own process and its own wandb service (a
+    wandb service token inherited from this test process, left by an in-process wandb
+    run of another test, would make the fits share one service)."""
     path = tmp_path / "tiny.yaml"
     path.write_text(yaml.safe_dump(cfg))
+    env = {k: v for k, v in os.environ.items() if k != "WANDB_SERVICE"}
     return subprocess.run([sys.executable, "-m", "grip_lightning.cli", "fit", "--config",
                            str(path), *args], capture_output=True, text=True, timeout=600,
-                          env={**os.environ, "WANDB_MODE": "offline"})
+                          env={**env, "WANDB_MODE": "offline"})
 
 
 def _offline_runs(run: Path) -> list[str]:

@@ -377,12 +377,12 @@ def _config_name(argv: list[str]) -> str:
 
 
 def run_lightning_cli(argv: list[str], extra_callbacks: list[Callback] | None = None,
-                      cli_class: type[GripCLI] = GripCLI) -> GripCLI:
+                      cli_class: type[GripCLI] | None = None) -> GripCLI:
     """``grip fit|validate|test ARGV``; ``cli_class``: a GripCLI subclass (a sweep's
     parse-only check of its trials' options)."""
     if torch.cuda.is_available():
         torch.set_float32_matmul_precision("high")
-    return cli_class(
+    return (cli_class or GripCLI)(
         GripModule,
         ScenesDataModule,
         args=None if argv == sys.argv[1:] else argv,  # None: LightningCLI reads sys.argv
