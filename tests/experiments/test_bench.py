@@ -72,9 +72,9 @@ def test_models_bench_is_the_papers_time_table(ngsim_raw_file):
     res = bench.run(["models"], raw="", repeats=1, threads=1, ngsim_raw=str(ngsim_raw_file))
     rows = {r["metric"]: r for r in res["rows"]}
     for bs in (1, 128):
-        cs = rows[f"NGSIM CS-LSTM s/1000 objects (batch {bs})"]
+        cs = rows[f"NGSIM CS-LSTM s/1000 obj, batch {bs}"]
         assert cs["ours"] > 0 and cs["speedup"] is None
         for name in ("GRIP", "GRIP++"):
-            r = rows[f"NGSIM {name} s/1000 objects (batch {bs})"]
+            r = rows[f"NGSIM {name} s/1000 obj, batch {bs}"]
             assert r["speedup"] == pytest.approx(cs["ours"] / r["ours"], rel=0.05, abs=0.06)
     assert "ratio" in bench.format_table(res).splitlines()[4]

@@ -198,7 +198,7 @@ def bench_models(raw: str, repeats: int, ngsim_raw: str = NGSIM_RAW) -> list[dic
                     pass
                 times.append(time.perf_counter() - t0)
             per[name, bs] = statistics.median(times) / objects * 1000
-    return [{"metric": f"NGSIM {name} s/1000 objects (batch {bs})",
+    return [{"metric": f"NGSIM {name} s/1000 obj, batch {bs}",
              "ours": round(per[name, bs], 4), "authors": None,
              "speedup": None if name == "CS-LSTM" else round(per["CS-LSTM", bs] / per[name, bs],
                                                              1)}
