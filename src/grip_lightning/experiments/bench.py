@@ -139,21 +139,26 @@ def bench_infer(raw: str, repeats: int, ckpt: str | None = None) -> list[dict[st
     with tempfile.TemporaryDirectory() as tmp:
         arrays = load_split(_prepared(raw, tmp), "test")
     p = _predictor(ckpt)
-    objects = int(arrays.scored.sum())
     rows = []
     for bs, key in ((1, "infer_s_per_1000_b1"), (128, "infer_s_per_1000_b128")):
-        for _ in p.iter_split(arrays, bs):  # warm-up pass
-            pass
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            for _ in p.iter_split(arrays, bs):
-                pass
-            times.append(time.perf_counter() - t0)
-        per_1000 = statistics.median(times) / objects * 1000
+        per_1000 = _seconds_per_1000(p, arrays, bs, repeats)
         rows.append({"metric": f"infer s/1000 objects (batch {bs})", "ours": round(per_1000, 4),
                      "authors": AUTHORS[key], "speedup": None})
     return rows
+
+
+def _seconds_per_1000(p: Any, arrays: Any, batch_size: int, repeats: int) -> float:
+    """Median seconds per 1000 predicted (scored) objects of ``p`` over the whole split,
+    ``batch_size`` scenes per call, after a warm-up pass (collate + graph + forward)."""
+    for _ in p.iter_split(arrays, batch_size):
+        pass
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in p.iter_split(arrays, batch_size):
+            pass
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times) / int(arrays.scored.sum()) * 1000
 
 
 #: GRIP (the ablation's B1, configs/ngsim_grip.yaml) as GripPP switches
@@ -183,21 +188,12 @@ def bench_models(raw: str, repeats: int, ngsim_raw: str = NGSIM_RAW) -> list[dic
     nets = {"CS-LSTM": CSLSTM(history=h, future=f),
             "GRIP": GripPP(history=h, future=f, max_agents=32, **GRIP_B1),
             "GRIP++": GripPP(history=h, future=f, max_agents=32)}
-    objects = int(arrays.scored.sum())
     per: dict[tuple[str, int], float] = {}
     graph = GraphConfig(d_close=7.62, max_agents=32)  # configs/ngsim_grip_pp.yaml's
     for name, net in nets.items():
         p = Predictor(net, graph=graph, name=name)
         for bs in (1, 128):
-            for _ in p.iter_split(arrays, bs):  # warm-up pass
-                pass
-            times = []
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                for _ in p.iter_split(arrays, bs):
-                    pass
-                times.append(time.perf_counter() - t0)
-            per[name, bs] = statistics.median(times) / objects * 1000
+            per[name, bs] = _seconds_per_1000(p, arrays, bs, repeats)
     return [{"metric": f"NGSIM {name} s/1000 obj, batch {bs}",
              "ours": round(per[name, bs], 4), "authors": None,
              "speedup": None if name == "CS-LSTM" else round(per["CS-LSTM", bs] / per[name, bs],

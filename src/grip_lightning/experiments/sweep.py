@@ -418,24 +418,17 @@ def open_study(spec: SweepSpec, storage: str | None = None, name: str | None = N
         raise SweepError(f"storage {url!r}: no study named {study_name!r}") from None
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def fail_dead_trials(study: Any) -> list[int]:
     """Mark RUNNING trials whose worker (this host, gone pid) died as FAIL; their numbers."""
     from optuna.trial import TrialState
 
+    from grip_lightning.util.processes import pid_alive
+
     host = socket.gethostname()
     failed = []
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
-        if t.user_attrs.get("host") == host and not _pid_alive(int(t.user_attrs.get("pid", -1))):
+        pid = t.user_attrs.get("pid")  # None: its worker is between two set_user_attr
+        if t.user_attrs.get("host") == host and pid is not None and not pid_alive(int(pid)):
             study._storage.set_trial_state_values(t._trial_id, state=TrialState.FAIL)
             failed.append(t.number)
     return failed

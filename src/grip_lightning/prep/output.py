@@ -26,6 +26,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from grip_lightning.prep.scenes import SCHEMA_VERSION, split_counts
+from grip_lightning.util.processes import pid_alive
 
 #: Bump when the prepared output for the same inputs and options changes.
 PREP_VERSION = "3"
@@ -61,21 +62,6 @@ def json_load(path: str | Path) -> dict[str, Any]:
     return json.loads(Path(path).read_text())
 
 
-def _alive(pid: int) -> bool:
-    """Whether a process with this PID exists (one of another user counts as alive)."""
-    if pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    except OSError:
-        return True  # unknown: keep its folders rather than risk a live run's
-    return True
-
-
 def clean_stale(folder: Path) -> list[Path]:
     """Remove the temp folders of dead earlier writes of ``folder``; returns what was removed.
 
@@ -91,7 +77,7 @@ def clean_stale(folder: Path) -> list[Path]:
     stale = []
     for p in sorted(parent.iterdir()):
         m = pattern.fullmatch(p.name)
-        if m and p.is_dir() and not p.is_symlink() and not _alive(int(m.group(2))):
+        if m and p.is_dir() and not p.is_symlink() and not pid_alive(int(m.group(2))):
             stale.append((m.group(1), p))
     removed = []
     for kind, p in stale:
