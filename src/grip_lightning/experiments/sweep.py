@@ -263,12 +263,13 @@ def check_fit_args(spec: SweepSpec) -> None:
     except Parsed:
         return
     except SystemExit:
-        said = [x.strip() for x in err.getvalue().splitlines() if "error:" in x]
+        lines = [x.strip() for x in err.getvalue().splitlines() if x.strip()]
+        said = [x.split("error:", 1)[1].strip() for x in lines if "error:" in x] or lines[-1:]
         line = _key_lines(spec.file.read_text()).get("fit_args")
         where = f"{spec.file}:{line}" if line else str(spec.file)
+        # the parser's own message was captured (stderr redirected): it goes into this line
         raise SweepError(f"{where}: grip fit refuses a trial's options (fit_args or space): "
-                         f"{said[-1].split('error:', 1)[1].strip() if said else 'see above'}"
-                         ) from None
+                         f"{said[-1] if said else 'no message'}") from None
 
 
 def _nested_params(prefix: str, d: dict[str, Any]) -> dict[str, Any]:
