@@ -322,3 +322,27 @@ def tiny_fit_config(data_dir: Path, runs_dir: Path, **trainer: object) -> dict:
                   "plot_scenes": 0},
         "data": {"data_dir": str(data_dir), "batch_size": 16, "eval_batch_size": 16},
     }
+
+
+# =====================================================================================
+# The parser `grip fit` builds, for tests of config files (ablation rows, study overlays)
+# =====================================================================================
+
+
+class _ParserBuilt(Exception):
+    pass
+
+
+@pytest.fixture(scope="session")
+def fit_parser():
+    """The parser ``grip fit`` builds (GripCLI, as run_lightning_cli sets it up), stopped
+    before it parses anything: built once, it resolves a config in well under a second."""
+    from grip_lightning.train import cli as train_cli
+
+    class ParserOnly(train_cli.GripCLI):
+        def parse_arguments(self, parser, args):  # noqa: ANN001, ANN202
+            raise _ParserBuilt(parser)
+
+    with pytest.raises(_ParserBuilt) as built:
+        train_cli.run_lightning_cli(["fit"], cli_class=ParserOnly)
+    return built.value.args[0]

@@ -154,25 +154,6 @@ def test_each_composed_row_is_the_papers_row():
     assert cfg("b13")["model"] == base()["model"] and cfg("b13")["data"] == base()["data"]
 
 
-class _ParserBuilt(Exception):
-    pass
-
-
-@pytest.fixture(scope="module")
-def fit_parser():
-    """The parser ``grip fit`` builds (GripCLI, as run_lightning_cli sets it up), stopped
-    before it parses anything: built once, it resolves every row in well under a second."""
-    from grip_lightning.train import cli as train_cli
-
-    class ParserOnly(train_cli.GripCLI):
-        def parse_arguments(self, parser, args):  # noqa: ANN001, ANN202
-            raise _ParserBuilt(parser)
-
-    with pytest.raises(_ParserBuilt) as built:
-        train_cli.run_lightning_cli(["fit"], cli_class=ParserOnly)
-    return built.value.args[0]
-
-
 def test_lightning_cli_composes_each_row_as_intended(fit_parser):
     """jsonargparse composes ``--config BASE --config ROW`` into the row: the overlay's
     partial ``model.net.init_args`` keeps the base's class_path and other init_args."""
