@@ -239,6 +239,67 @@ def test_missing_penalty() -> None:
     assert float(out["wsade"]) == pytest.approx(0.58 * 100.0)
 
 
+
+@pytest.mark.parametrize("per_step", [False, True])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_numpy_and_torch_paths_give_the_same_figures(seed: int, per_step: bool) -> None:
+    """``grip evaluate --pred`` runs the rule on numpy arrays, the metrics on tensors: the
+    same figures (headline and per step) to 1e-9, and both the plain computation here.
+    Missing objects (whole, or at some steps), objects without any ground truth, padding,
+    type 5 and all three classes are in the data."""
+    from grip_lightning.eval.metrics import ClassErrorPerStep
+    from grip_lightning.eval.rule import apollo_stats as np_stats
+    from grip_lightning.eval.rule import combine as np_combine
+    from grip_lightning.eval.rule import step_stats
+
+    g = np.random.default_rng(seed)
+    b, n, tf = 3, 40, 6
+    types = g.integers(0, 6, (b, n))
+    types[0, :5] = [1, 2, 3, 4, 5]
+    scored = (types > 0) & (g.random((b, n)) < 0.8)
+    valid = g.random((b, n, tf)) < 0.7
+    valid[:, 5:9] = False  # scored objects with no ground truth at all
+    scored[:, 5:9] = True
+    target = g.normal(0, 20, (b, n, tf, 2))
+    pred = target + g.normal(0, 3, (b, n, tf, 2))
+    pred[~valid] = np.nan  # never read
+    missing = g.random((b, n, tf) if per_step else (b, n)) < 0.2
+
+    # the independent figure: every error of a class in a list, per step
+    errs = {(c, s): [] for c in TYPE_TO_CLASS.values() for s in range(tf)}
+    for i, j, s in zip(*np.nonzero(valid), strict=True):
+        if not scored[i, j] or int(types[i, j]) not in TYPE_TO_CLASS:
+            continue
+        gone = missing[i, j, s] if per_step else missing[i, j]
+        e = 100.0 if gone else math.dist(pred[i, j, s], target[i, j, s])
+        errs[TYPE_TO_CLASS[int(types[i, j])], s].append(e)
+    classes = ("vehicle", "pedestrian", "bicycle")
+    want = {f"ade_{c}": float(np.mean(sum((errs[c, s] for s in range(tf)), []))) for c in classes}
+    want |= {f"fde_{c}": float(np.mean(errs[c, tf - 1])) for c in classes}
+    for kind in ("ade", "fde"):
+        want[f"ws{kind}"] = sum(w * want[f"{kind}_{c}"]
+                                for c, w in zip(classes, CLASS_WEIGHTS, strict=True))
+    want_steps = np.array([[np.mean(errs[c, s]) for c in classes] for s in range(tf)])
+    assert any(100.0 in v for v in errs.values()), "no missing object was scored"
+
+    args = (pred, target, valid, scored, types, missing)
+    got_np = np_combine(np_stats(*args))
+    steps_np = np.array([[float(np_combine(st)[f"ade_{c}"]) for c in classes]
+                         for st in step_stats(*args)])
+    tensors = [torch.from_numpy(np.ascontiguousarray(x)) for x in args]
+    m, per = ApolloMetrics(), ClassErrorPerStep(tf)
+    m.update(*tensors)
+    per.update(*tensors)
+    got_torch = m.compute()
+    assert all(isinstance(v, torch.Tensor) for v in got_torch.values())
+    assert not any(isinstance(v, torch.Tensor) for v in got_np.values())
+    assert_same(got_np, want)
+    assert_same(got_torch, want)
+    for k in METRIC_KEYS:
+        assert abs(float(got_np[k]) - float(got_torch[k])) <= 1e-9, k
+    np.testing.assert_allclose(steps_np, want_steps, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(per.compute().numpy(), steps_np, rtol=0, atol=1e-9)
+
 def test_ddp_like_merge() -> None:
     t, a = random_scene(33, b=8)
     whole = ApolloMetrics()

@@ -10,14 +10,19 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from grip_lightning.data.contract import SceneArrays, load_split, read_manifest
-from grip_lightning.deploy.predictor import Predictor
 from grip_lightning.util.atomic import atomic_write
+
+if TYPE_CHECKING:  # imported where a model is loaded: evaluate --pred must not load torch
+    from grip_lightning.deploy.predictor import Predictor
 
 
 def load_predictor(args: argparse.Namespace, arrays: SceneArrays) -> Predictor:
     """``--ckpt PATH`` or ``--model NAME`` (a parameter-free baseline)."""
+    from grip_lightning.deploy.predictor import Predictor
+
     spec = getattr(args, "model", None) or args.ckpt
     predictor = Predictor.load(spec, arrays.history, arrays.steps - arrays.history)
     k = getattr(args, "eval_rotations", None)
@@ -292,6 +297,7 @@ def plot_location(args: argparse.Namespace) -> int:
 
 
 def plot_errors(args: argparse.Namespace) -> int:
+    from grip_lightning.deploy.predictor import Predictor
     from grip_lightning.eval.evaluate import evaluate_predictor
     from grip_lightning.experiments.plots import errors_figure
 
@@ -371,6 +377,7 @@ def export(args: argparse.Namespace) -> int:
 
     from grip_lightning.deploy.export import ExportError
     from grip_lightning.deploy.export import export as run_export
+    from grip_lightning.deploy.predictor import Predictor
 
     _writable(args.out)
     predictor = Predictor.from_checkpoint(args.ckpt)

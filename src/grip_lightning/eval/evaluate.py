@@ -1,8 +1,9 @@
 """The official ApolloScape scoring as a command: on files, or straight from a model.
 
-Both paths reduce to :func:`grip_lightning.eval.metrics.apollo_stats` (one home for the rule), so
+Both paths reduce to :func:`grip_lightning.eval.rule.apollo_stats` (one home for the rule), so
 a file round trip (export-gt + predict + evaluate) and ``grip test`` agree to the files'
-0.1 mm rounding.
+0.1 mm rounding. The file path runs the rule on numpy arrays and never imports torch (seconds
+of start-up for ``grip evaluate --pred``); the model path imports it when called.
 """
 
 from __future__ import annotations
@@ -10,24 +11,18 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import polars as pl
-import torch
 
 from grip_lightning.data.contract import SceneArrays
-from grip_lightning.deploy.predictor import Predictor
-from grip_lightning.eval.metrics import (
-    METRIC_KEYS,
-    ApolloMetrics,
-    ClassErrorPerStep,
-    RMSEPerStep,
-    apollo_stats,
-    combine,
-)
+from grip_lightning.eval.rule import CLASS_NAMES, METRIC_KEYS, apollo_stats, combine, step_stats
 from grip_lightning.eval.submission import read_frames, read_objects
 from grip_lightning.prep.errors import PrepareError
+
+if TYPE_CHECKING:
+    from grip_lightning.deploy.predictor import Predictor
 
 
 @dataclass
@@ -55,6 +50,8 @@ def evaluate_predictor(
     ``source`` (the split's file) names the split in the error raised when it has no ground
     truth to score (the submit split) or some figure would be a mean over no data.
     """
+    from grip_lightning.eval.metrics import ApolloMetrics, ClassErrorPerStep, RMSEPerStep
+
     metrics = ApolloMetrics()
     rmse = RMSEPerStep(arrays.steps - arrays.history)
     steps = ClassErrorPerStep(arrays.steps - arrays.history)
@@ -154,35 +151,36 @@ def evaluate_files(
     joined = g_scored.join(p, on=["run", "object_id"], how="left")
     ignored = p.join(g_scored.select("run", "object_id"), on=["run", "object_id"], how="anti")
 
-    # one slot per scored object with ground truth: (1, N, F) tensors for apollo_stats
+    # one slot per scored object with ground truth: (1, N, F) numpy arrays for apollo_stats
     objs = joined.select("seq", "object_id").unique(maintain_order=True).with_row_index("obj")
     joined = joined.join(objs, on=["seq", "object_id"])
     obj_type = joined.group_by("obj").agg(pl.col("object_type").first()).sort("obj")
     n = objs.height
     oi = joined["obj"].to_numpy().astype(np.int64)
     st = np.array(joined["step"].to_numpy(), np.int64)
-    target = torch.zeros(1, n, future, 2, dtype=torch.float64)
-    pred_t = torch.zeros_like(target)
-    valid = torch.zeros(1, n, future, dtype=torch.bool)
-    miss = torch.zeros_like(valid)
-    target[0, oi, st] = torch.from_numpy(np.array(joined.select("x", "y").to_numpy()))
+    target = np.zeros((1, n, future, 2), np.float64)
+    pred_a = np.zeros_like(target)
+    valid = np.zeros((1, n, future), bool)
+    miss = np.zeros_like(valid)
+    target[0, oi, st] = joined.select("x", "y").to_numpy()
     has = joined["px"].is_not_null().to_numpy()
-    pxy = joined.select(pl.col("px").fill_null(0.0), pl.col("py").fill_null(0.0)).to_numpy()
-    pred_t[0, oi, st] = torch.from_numpy(np.array(pxy))
+    pred_a[0, oi, st] = joined.select(pl.col("px").fill_null(0.0),
+                                      pl.col("py").fill_null(0.0)).to_numpy()
     valid[0, oi, st] = True
-    miss[0, oi, st] = torch.from_numpy(~has)
-    agent_type = torch.from_numpy(np.array(obj_type["object_type"].to_numpy(), np.int64))[None]
-    scored = torch.ones(1, n, dtype=torch.bool)
-    total = apollo_stats(pred_t, target, valid, scored, agent_type, miss)
-    steps = ClassErrorPerStep(future)
-    steps.update(pred_t, target, valid, scored, agent_type, miss)
+    miss[0, oi, st] = ~has
+    agent_type = np.array(obj_type["object_type"].to_numpy(), np.int64)[None]
+    scored = np.ones((1, n), bool)
+    total = apollo_stats(pred_a, target, valid, scored, agent_type, miss)
+    # the curve ClassErrorPerStep draws for a model: combine() of each step's stats alone
+    per_step = [combine(s) for s in step_stats(pred_a, target, valid, scored, agent_type, miss)]
+    steps = {c: [float(s[f"ade_{c}"]) for s in per_step] for c in CLASS_NAMES}
     values = {k: float(v) for k, v in combine(total).items()}
     if n == 0 or not bool(total.ade_count.sum()):
         raise PrepareError(gt.path, f"none of the {int(lens.sum())} objects listed in "
                            f"{objects_path} has ground truth of a scored class (types 1-4) "
                            "here: nothing to score")
     missing_objects = int(miss.any(-1).sum())
-    return _finite(Evaluation(values, steps.as_dict(), {
+    return _finite(Evaluation(values, steps, {
         "sequences": n_seq,
         "scored_objects": int(lens.sum()),
         "scored_without_ground_truth": int(lens.sum()) - n,
