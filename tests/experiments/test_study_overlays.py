@@ -38,9 +38,13 @@ def _parsed(parser, *configs: Path) -> dict:
     return flatten(parser.parse_args(args).fit.as_dict())
 
 
+@pytest.fixture(scope="module")
+def base(fit_parser) -> dict:
+    return _parsed(fit_parser, BASE)
+
+
 @pytest.mark.parametrize("overlay", OVERLAYS, ids=[p.stem for p in OVERLAYS])
-def test_overlay_is_the_default_plus_its_own_keys(fit_parser, overlay):
-    base = _parsed(fit_parser, BASE)
+def test_overlay_is_the_default_plus_its_own_keys(fit_parser, base, overlay):
     got = _parsed(fit_parser, BASE, overlay)
     own = {k: v for k, v in flatten(yaml.safe_load(overlay.read_text()) or {}).items()}
     assert own.get("run.name") == f"study_{overlay.stem}"
@@ -56,9 +60,8 @@ def test_authors_recipe_is_items_2_to_7(fit_parser):
     assert got["data.split_points"] is False  # the schedule is its own overlay
 
 
-def test_split_points_overlay_matches_the_defaults_steps(fit_parser):
+def test_split_points_overlay_matches_the_defaults_steps(fit_parser, base):
     """4 epochs of 11 split points ~ the default's 45 epochs of one step per batch."""
-    base = _parsed(fit_parser, BASE)
     got = _parsed(fit_parser, BASE, ROOT / "configs" / "study" / "split_points.yaml")
     assert got["data.split_points"] is True and got["data.split_min_history"] == 1
     steps_per_batch = 12 - got["data.split_min_history"]  # ApolloScape: 12-frame windows
