@@ -300,6 +300,30 @@ def test_runs_without_config_do_not_make_every_key_differ(full_run: Path, tmp_pa
 # ---------------------------------------------------------------------------- table
 
 
+def _timed_run(folder: Path, seed: int, seconds: list[float]) -> Path:
+    """A run whose epochs took ``seconds`` (the last of two time rows per epoch counts, as
+    for every per-epoch column)."""
+    rows = []
+    for e, s in enumerate(seconds):
+        rows += epoch_rows(e, 2.0 - 0.1 * e, 1.0)
+        rows += [{"epoch": e, "step": 10 * e + 9, "time/epoch_s": 1.0},
+                 {"epoch": e, "step": 10 * e + 9, "time/epoch_s": s}]
+    return write_run(folder, rows, config_with(seed_everything=seed),
+                     header=HEADER + ["time/epoch_s"])
+
+
+def test_wall_time_sums_the_counted_epochs(tmp_path: Path) -> None:
+    a = _timed_run(tmp_path / "x_seed0", 0, [60.0, 120.0, 180.0])
+    b = _timed_run(tmp_path / "x_seed1", 1, [120.0, 120.0, 120.0])
+    assert read_run(a).wall_min == pytest.approx(6.0)
+    assert read_run(a, through_epoch=1).wall_min == pytest.approx(3.0)
+    runs = [read_run(a), read_run(b)]
+    text = compare_table(runs)
+    assert next(ln for ln in text.splitlines() if ln.startswith("x_seed0 ")).split()[-1] == "6.0"
+    seeds = next(ln for ln in text.splitlines() if ln.startswith("x "))
+    assert seeds.endswith("6.0 ± 0.0")  # mean ± sample std of 6.0 and 6.0 minutes
+
+
 def test_table_values_and_missing(full_run: Path, no_test_run: Path, test_only_run: Path) -> None:
     runs = [read_run(p) for p in (full_run, no_test_run, test_only_run)]
     text = compare_table(runs)
@@ -308,9 +332,10 @@ def test_table_values_and_missing(full_run: Path, no_test_run: Path, test_only_r
            for name in ("full", "no_test", "cv")}
     best = min(WSADE)
     assert row["full"][1:5] == ["3", "1", f"{best:.4f}", f"{2 * best + 0.1:.4f}"]
-    assert row["full"][5:] == [f"{TEST_ROW[k]:.4f}" for k in (
+    assert row["full"][5:-1] == [f"{TEST_ROW[k]:.4f}" for k in (
         "test/wsade", "test/wsfde", "test/ade_vehicle", "test/ade_pedestrian", "test/ade_bicycle")]
-    assert row["no_test"][5:] == ["-"] * 5
+    assert row["full"][-1] == "-"  # no time/epoch_s logged: no wall time
+    assert row["no_test"][5:] == ["-"] * 6
     assert row["cv"][1:5] == ["0", "-", "-", "-"]
     assert "1.2549" in text and "1.25494" not in text
     # the config diff: one row per differing key, one column per run
@@ -435,3 +460,17 @@ def test_curves_figure_draws_one_mean_line_per_seed_group(tmp_path: Path) -> Non
     assert lines["a (2 seeds)"] == pytest.approx([2.1, 1.7])
     assert lines["b"] == pytest.approx([2.5, 2.4])
     assert len(ax_val.collections) == 1  # the band of the seed group only
+
+
+def test_a_real_fit_logs_its_epoch_times(tmp_path: Path, synthetic_scenes: Path) -> None:
+    """GripModule logs ``time/epoch_s`` once per epoch, so compare has a wall time."""
+    from conftest import tiny_fit_config
+
+    from grip_lightning.train.cli import run_lightning_cli
+
+    cfg = tiny_fit_config(synthetic_scenes, tmp_path / "runs", max_epochs=2,
+                          limit_train_batches=2, limit_val_batches=1)
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(cfg))
+    run_lightning_cli(["fit", "--config", str(tmp_path / "c.yaml")])
+    run = read_run(tmp_path / "runs" / "tiny")
+    assert run.epochs == 2 and run.wall_min is not None and 0 < run.wall_min < 5

@@ -29,6 +29,8 @@ from grip_lightning.util.atomic import atomic_write
 EXPECTED_RUN = "expected a run folder written by grip fit/test"
 BEST_BY = "val/wsade"
 TRAIN_LOSS = "train/loss_epoch"
+#: Logged by GripModule at the end of each training epoch (its wall seconds).
+EPOCH_TIME = "time/epoch_s"
 
 #: Config keys that differ between any two runs without saying anything about them
 #: (names, output folders, loggers and callbacks the CLI fills in). A key also covers
@@ -81,6 +83,9 @@ class RunSummary:
     val_curve: list[tuple[int, float]] = field(default_factory=list)
     #: (epoch, train/loss_epoch) per epoch, sorted, same rule.
     train_curve: list[tuple[int, float]] = field(default_factory=list)
+    #: Wall minutes of the counted epochs (training + validation, ``time/epoch_s`` summed);
+    #: None for runs logged before that column existed.
+    wall_min: float | None = None
 
 
 def flatten(d: dict, prefix: str = "") -> dict[str, Any]:
@@ -231,7 +236,15 @@ def read_run(path: str | os.PathLike[str], through_epoch: int | None = None) -> 
         config=_read_config(p),
         val_curve=_curve(_last_per_epoch(df, BEST_BY), BEST_BY),
         train_curve=_curve(_last_per_epoch(df, TRAIN_LOSS), TRAIN_LOSS),
+        wall_min=_wall_min(df),
     )
+
+
+def _wall_min(df: pl.DataFrame) -> float | None:
+    if EPOCH_TIME not in df.columns:
+        return None
+    per_epoch = _curve(_last_per_epoch(df, EPOCH_TIME), EPOCH_TIME)
+    return sum(s for _, s in per_epoch) / 60 if per_epoch else None
 
 
 def run_labels(runs: Sequence[RunSummary]) -> list[str]:
@@ -293,10 +306,10 @@ def differing_keys(runs: Sequence[RunSummary]) -> list[str]:
     return sorted(out)
 
 
-def _fmt_num(v: float | int | None) -> str:
+def _fmt_num(v: float | int | str | None) -> str:
     if v is None:
         return MISSING
-    if isinstance(v, int):
+    if isinstance(v, int | str):
         return str(v)
     return MISSING if math.isnan(v) else f"{v:.4f}"  # nan: over no data, never a figure
 
@@ -327,11 +340,12 @@ def _summary_rows(runs: Sequence[RunSummary], labels: list[str]) -> list[list[An
         src = {"best_val": r.best_val, "test": r.test}
         rows.append(
             [lab, r.epochs, r.best_epoch] + [src[where].get(key) for key, where in _SUMMARY]
+            + [None if r.wall_min is None else f"{r.wall_min:.1f}"]
         )
     return rows
 
 
-_SUMMARY_HEADER = ["run", "epochs", "best_epoch"] + [key for key, _ in _SUMMARY]
+_SUMMARY_HEADER = ["run", "epochs", "best_epoch"] + [key for key, _ in _SUMMARY] + ["wall_min"]
 _SUMMARY_NOTE = "val/* at the epoch with the lowest val/wsade; test/* from the last test row"
 
 
@@ -415,14 +429,14 @@ def seed_groups(runs: Sequence[RunSummary]) -> list[list[int]]:
     return out
 
 
-def _mean_std(values: list[float]) -> str:
+def _mean_std(values: list[float], digits: int = 4) -> str:
     if not values:
         return MISSING
     mean = sum(values) / len(values)
     if len(values) == 1:
-        return f"{mean:.4f}"
+        return f"{mean:.{digits}f}"
     std = math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1))
-    return f"{mean:.4f} ± {std:.4f}"
+    return f"{mean:.{digits}f} ± {std:.{digits}f}"
 
 
 def _seed_rows(runs: Sequence[RunSummary], labels: list[str]) -> list[list[str]]:
@@ -439,11 +453,13 @@ def _seed_rows(runs: Sequence[RunSummary], labels: list[str]) -> list[list[str]]
             vals = [getattr(runs[i], where).get(key) for i in group]
             vals = [float(v) for v in vals if v is not None and not math.isnan(float(v))]
             cells.append(_mean_std(vals) if len(vals) == len(group) else MISSING)
+        walls = [runs[i].wall_min for i in group if runs[i].wall_min is not None]
+        cells.append(_mean_std(walls, digits=1) if len(walls) == len(group) else MISSING)
         rows.append(cells)
     return rows
 
 
-_SEED_HEADER = ["config", "n", "seeds"] + [key for key, _ in _SUMMARY]
+_SEED_HEADER = ["config", "n", "seeds"] + [key for key, _ in _SUMMARY] + ["wall_min"]
 _SEED_NOTE = "runs that differ only in their seeds: mean ± sample std"
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import importlib
 import inspect
 import math
+import time
 import warnings
 from dataclasses import replace
 from pathlib import Path
@@ -280,6 +281,16 @@ class GripModule(L.LightningModule):
     @property
     def trainable(self) -> bool:
         return any(p.requires_grad for p in self.parameters())
+
+    def on_train_epoch_start(self) -> None:
+        self._epoch_started = time.perf_counter()
+
+    def on_train_epoch_end(self) -> None:
+        # the epoch's wall seconds (training and its validation): grip compare sums them into
+        # a run's wall time, which survives resumes (file times would not)
+        started = getattr(self, "_epoch_started", None)
+        if started is not None:
+            self.log("time/epoch_s", time.perf_counter() - started)
 
     def on_train_batch_start(self, batch: SceneBatch, batch_idx: int) -> None:
         # dropout draws depend on (seed, step) only: a resumed run replays them exactly
