@@ -3,8 +3,16 @@
 # Seq2Seq, r = 2; everything else (data, loss, schedule) as ngsim_grip_pp.yaml.
 #   grip fit --config configs/ngsim_grip.yaml
 #   grip test --config configs/ngsim_grip.yaml --ckpt_path runs/ngsim_grip/checkpoints/last.ckpt --data.score_on center
-# On this 2-core CPU (US-101 subset, 1132 train scenes) one epoch (train + val) takes about
-# 19 s (measured, busy machine), so the 30 epochs take ~10 min (docs/baselines.md: 8 epochs).
+# On this 2-core CPU (US-101 subset, 1132 train scenes) one epoch (train + val) took 4.7 s
+# (measured 2026-12-20, busy machine), the 30 epochs + test 2.7 min with startup.
+# Expect test RMSE 11.4 / 15.2 / 19.6 / 25.2 / 29.4 m at 1..5 s (seed 0): behind standing
+# still at 1 s (9.2 m), far behind constant velocity (0.84 m). Not a scale bug: its 0.2 s
+# error (10.0 m) equals the RMS of the cars' positions about the scene origin (10.0 m), i.e.
+# it forecasts origin + mean drift, ignoring where each car is. The cause is B1's
+# absolute-position decoder (input: position with decoder_residual: false): the LSTM (hidden
+# 2r = 4) must learn to copy its start position and stays at the input-blind solution;
+# position_scale 150 (the authors'), batchnorm or r = 30 do not get past it (r = 30 at
+# lr 1e-2, 15 epochs: val 8.8 m at 1 s).
 seed_everything: 0
 run:
   name: ngsim_grip

@@ -7,16 +7,21 @@ All formats take the shared forward signature ``(hist_pos, hist_valid, adjacency
 agent_mask)``, then the net's ``extra_inputs`` in order (``agent_type``, ...), with a dynamic
 number of scenes and agents, and carry the graph options, horizons and extra input names as
 metadata, so ``Predictor.from_exported`` rebuilds the same predictor (graph built in Python,
-the network in the exported runtime).
+the network in the exported runtime). A net ``torch.export`` cannot trace (the LSTM
+baselines V-LSTM and CS-LSTM: an early return on a data-dependent count) is refused for onnx
+and pt2 with one line saying why and where; TorchScript exports them.
 """
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import math
 import os
+import re
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -99,7 +104,7 @@ def export(predictor: Predictor, fmt: str, out: str | Path, arrays: SceneArrays,
     # a failed export never costs an earlier good file
     out = final.parent / f".{final.stem}.checking{final.suffix}"
     try:
-        _write(predictor, fmt, net, example, out)
+        _write(predictor, fmt, net, example, out, final)
     except OSError as e:  # the folder turned unwritable, the disk filled, ...
         raise ExportError(f"{final}: cannot write ({e.strerror or e})") from None
     try:
@@ -118,6 +123,42 @@ def export(predictor: Predictor, fmt: str, out: str | Path, arrays: SceneArrays,
         out.unlink(missing_ok=True)
         raise ExportError(f"{final}: cannot write ({e.strerror or e})") from None
     return {"path": str(final), "bytes": final.stat().st_size, "max_abs_diff_m": worst}
+
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
+@contextlib.contextmanager
+def _traced(predictor: Predictor, fmt: str, final: Path) -> Iterator[None]:
+    """Around a trace: a net the exporter cannot trace is one ``ExportError`` line saying
+    why and where, not torch's multi-page traceback.
+
+    The usual cause is Python control flow on a data-dependent size (V-LSTM's and
+    CS-LSTM's ``if idx.numel() == 0`` early return): ``torch.export``, behind both onnx and
+    pt2, refuses to guess the branch; ``torch.jit.trace`` records the one taken."""
+    try:
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            yield  # quiet: the ONNX exporter narrates its steps, torch.export dumps the graph
+    except (OSError, ExportError):
+        raise
+    except Exception as e:  # noqa: BLE001 (torch's exporters raise many kinds)
+        root: BaseException = e
+        while root.__cause__ is not None:  # the ONNX exporter wraps torch.export's error
+            root = root.__cause__
+        text = _ANSI.sub("", str(root))
+        where = re.search(r"Caused by: \((.+?)\)", text)  # torch names the user frame
+        expr = re.search(r"data-dependent expression (.+?) \(unhinted", text)
+        if expr:
+            why = f"its forward branches on a data-dependent value ({expr.group(1)})"
+        else:
+            lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+            why = f"{type(root).__name__}: {lines[0][:200] if lines else ''}"
+        at = f" at {where.group(1)}" if where else ""
+        tracer = "torch.jit.trace" if fmt == "torchscript" else "torch.export"
+        hint = "" if fmt == "torchscript" else \
+            "; --format torchscript records the path taken (checked as any export)"
+        raise ExportError(f"{final}: {type(predictor.net).__name__} does not export as {fmt}: "
+                          f"{tracer} cannot trace it: {why}{at}{hint}") from e
 
 
 def _dynamic_shapes(predictor: Predictor, fmt: str = "onnx") -> tuple[Any, ...]:
@@ -145,29 +186,31 @@ def _agent_cap(predictor: Predictor) -> int:
 
 
 def _write(predictor: Predictor, fmt: str, net: nn.Module, example: tuple[Tensor, ...],
-           out: Path) -> None:
-    """Trace or export ``net`` on ``example`` and write it to ``out`` (atomically)."""
+           out: Path, final: Path) -> None:
+    """Trace or export ``net`` on ``example`` and write it to ``out`` (atomically); errors
+    name ``final``, the file asked for."""
     extra_files = {f"{META_KEY}.json": _meta(predictor)}
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
         if fmt == "torchscript":
-            traced = torch.jit.trace(net, example, check_trace=False)
+            with _traced(predictor, fmt, final):
+                traced = torch.jit.trace(net, example, check_trace=False)
             atomic_write(out, lambda tmp: torch.jit.save(traced, str(tmp),
                                                          _extra_files=extra_files))
         elif fmt == "pt2":
-            program = torch.export.export(net, example, strict=False,
-                                          dynamic_shapes=_dynamic_shapes(predictor, fmt))
+            with _traced(predictor, fmt, final):
+                program = torch.export.export(net, example, strict=False,
+                                              dynamic_shapes=_dynamic_shapes(predictor, fmt))
             buf = io.BytesIO()  # torch.export.save warns on a path not ending in .pt2
             meta = {**json.loads(_meta(predictor)), "max_agent_slots": _agent_cap(predictor)}
             torch.export.save(program, buf, extra_files={f"{META_KEY}.json": json.dumps(meta)})
             atomic_write(out, lambda tmp: tmp.write_bytes(buf.getvalue()))
         else:
-            import contextlib
             import logging
 
             logging.getLogger("torch.onnx").setLevel(logging.ERROR)
             shapes = _dynamic_shapes(predictor)
-            with contextlib.redirect_stdout(io.StringIO()):  # the exporter narrates its steps
+            with _traced(predictor, fmt, final):
                 program = torch.onnx.export(
                     net, example, dynamo=True, dynamic_shapes=shapes,
                     input_names=[*INPUT_NAMES, *_extra(predictor)], output_names=["future"],
