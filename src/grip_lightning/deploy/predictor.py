@@ -24,6 +24,7 @@ from grip_lightning.data.collate import SceneCollator
 from grip_lightning.data.contract import SceneArrays
 from grip_lightning.data.graph import GraphConfig
 from grip_lightning.deploy.errors import HistoryError, ModelError, first_line
+from grip_lightning.deploy.lean import LeanGripPP, scene_graph
 from grip_lightning.models import MODELS, build_model
 
 
@@ -56,6 +57,12 @@ class Predictor:
         self.graph = graph or GraphConfig()
         self.name = name
         self.source = source or name
+        self._lean: LeanGripPP | None = None  # the one-scene path's constants (``lean``)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickle / deepcopy without the one-scene path's constants: a cache, rebuilt on
+        use, that holds kernel function pointers."""
+        return {**self.__dict__, "_lean": None}
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, map_location: str = "cpu") -> Predictor:
@@ -130,6 +137,14 @@ class Predictor:
         """Every scene of ``arrays`` in order, ``batch_size`` scenes at a time."""
         self.check_horizon(arrays)
         laid = self.layout(arrays)
+        self._check_agent_cap(laid)
+        collate = self.collator(laid)
+        for lo in range(0, arrays.num_scenes, batch_size):
+            idx = np.arange(lo, min(lo + batch_size, arrays.num_scenes))
+            batch = collate(idx)
+            yield SplitPrediction(idx, batch, self.predict_batch(batch))
+
+    def _check_agent_cap(self, laid: SceneArrays) -> None:
         cap = self.graph.max_agents
         if cap is not None and len(laid.scored):
             scored = np.add.reduceat(laid.scored.astype(np.int64), laid.offsets[:-1])
@@ -137,11 +152,6 @@ class Predictor:
                 s = int(np.argmax(scored))
                 raise ValueError(f"scene {laid.scene_id[s]} has {scored[s]} agents to predict but "
                                  f"the model takes max_agents={cap}: they would be dropped")
-        collate = self.collator(laid)
-        for lo in range(0, arrays.num_scenes, batch_size):
-            idx = np.arange(lo, min(lo + batch_size, arrays.num_scenes))
-            batch = collate(idx)
-            yield SplitPrediction(idx, batch, self.predict_batch(batch))
 
     def check_horizon(self, arrays: SceneArrays) -> None:
         """Raise ``ModelError`` for data of other horizons than the model's (an NGSIM model
@@ -166,17 +176,70 @@ class Predictor:
         inside, with the options the model was trained with. Rows the model cannot read as
         given raise ``HistoryError`` (see :func:`scene_arrays`; ``agent_types``: the types
         accepted, default ApolloScape's 1..5).
+
+        A GRU GripPP runs on the one-scene path (``deploy.lean``: no batch, all turns of
+        ``eval_rotations`` in one pass), other nets through :meth:`predict_split`; both give
+        the same rows, forecasts to float32 rounding.
         """
         hist = int(getattr(self.net, "history", 6))
         fut = int(self.future or 6)
         arrays = scene_arrays(history, hist + fut, hist, frame_step=frame_step,
                               agent_types=agent_types)
-        rows = self.predict_split(arrays)
         last = int(arrays.start_frame[0]) + (hist - 1) * frame_step
-        return rows.select(
-            "agent_id", "agent_type", "step",
-            (last + pl.col("step").cast(pl.Int64) * frame_step).alias("frame"), "x", "y",
+        lean = self.lean()
+        found = None if lean is None else self._predict_lean(lean, arrays)
+        if found is None:  # the batch path (other nets, and the scenes they refuse)
+            rows = self.predict_split(arrays)
+            return rows.select(
+                "agent_id", "agent_type", "step",
+                (last + pl.col("step").cast(pl.Int64) * frame_step).alias("frame"), "x", "y",
+            )
+        ids, types, world = found  # (P,), (P,), (P, F, 2) world metres
+        p, f = world.shape[:2]
+        step = np.repeat(np.arange(1, f + 1, dtype=np.int32), p)  # rows: step, then slot
+        xy = world.transpose(1, 0, 2).reshape(f * p, 2)
+        return pl.DataFrame(
+            {"agent_id": np.tile(ids, f), "agent_type": np.tile(types.astype(np.int8), f),
+             "step": step, "frame": last + step.astype(np.int64) * frame_step,
+             "x": xy[:, 0], "y": xy[:, 1]},
+            schema=ONLINE_SCHEMA,
         )
+
+    def lean(self) -> LeanGripPP | None:
+        """The one-scene path's constants for the net's current weights (rebuilt when they
+        change), or None for nets it does not cover (``LeanGripPP.covers``)."""
+        net = self.net
+        if self._lean is not None and self._lean.current(net):
+            return self._lean
+        self._lean = None
+        if LeanGripPP.covers(net):
+            with torch.inference_mode():
+                self._lean = LeanGripPP(net)
+        return self._lean
+
+    def _predict_lean(self, lean: LeanGripPP, arrays: SceneArrays
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """``predict_split``'s forecasts of the one scene of ``scene_arrays``, without the
+        batch: its collate (slots, origin, graph) for one scene in numpy, then the lean
+        forward. None where the batch path must answer (it raises for those scenes)."""
+        laid = self.layout(arrays)
+        self._check_agent_cap(laid)
+        cap = self.graph.max_agents
+        n = len(laid.agent_id) if cap is None else min(len(laid.agent_id), cap)
+        h = laid.history
+        valid = laid.valid[:n, :h]
+        last = valid[:, h - 1]
+        p = int(last.sum())
+        if (p == 0 or not last[:p].all() or (laid.scored[:n] != last).any()
+                or (lean.max_agents is not None and n > lean.max_agents)):
+            return None
+        pos = laid.pos[:n, :h].astype(np.float64)
+        origin = pos[:p, h - 1].sum(0) / p  # mean of the agents seen at the last step
+        rel = ((pos - origin) * valid[..., None]).astype(np.float32)
+        adj = scene_graph(rel[:, h - 1], last, self.graph)
+        with torch.inference_mode():
+            pred = lean(rel, valid, adj, p, int(self.net.eval_rotations))
+        return laid.agent_id[:p], laid.agent_type[:p], pred.astype(np.float64) + origin
 
     def predict_split(self, arrays: SceneArrays, batch_size: int = 128) -> pl.DataFrame:
         """World-coordinate predictions of every scored agent, one row per (agent, step).
@@ -301,6 +364,79 @@ def scene_arrays(history: Any, steps: int, history_len: int, dt_seconds: float =
         raise HistoryError("history has no rows")
     if frame_step < 1:
         raise HistoryError(f"frame_step={frame_step}: expected an integer >= 1")
+    if any(df[c].null_count() for c in ("agent_id", "frame", "agent_type") if c in df.columns):
+        return _scene_arrays_polars(df, steps, history_len, dt_seconds, frame_step, agent_types)
+    aid, frame = (_numpy(df[c], pl.Int64) for c in ("agent_id", "frame"))
+    types = _numpy(df["agent_type"], pl.Int64) if "agent_type" in df.columns else \
+        np.ones(df.height, np.int64)
+    xy = np.column_stack([_numpy(df[c], pl.Float64) for c in ("x", "y")])
+    heading = _numpy(df["heading"], pl.Float64) if "heading" in df.columns else None
+    if not np.isfinite(xy).all():
+        raise HistoryError("history has NaN or infinite positions")
+    if heading is not None and not np.isfinite(heading).all():
+        raise HistoryError("history has NaN or infinite headings")
+    order = np.lexsort((frame, aid))
+    a_s, f_s = aid[order], frame[order]
+    if ((a_s[1:] == a_s[:-1]) & (f_s[1:] == f_s[:-1])).any():
+        raise HistoryError("history lists an agent twice in one frame")
+    if agent_types is None:
+        from grip_lightning.prep.apolloscape import OBJECT_TYPES as agent_types
+    allowed = list(agent_types)
+    if len(allowed) <= 16:  # a few types: comparisons are cheaper than np.isin's sort
+        ok = np.zeros(len(types), dtype=bool)
+        for v in allowed:
+            ok |= types == v
+    else:
+        ok = np.isin(types, allowed)
+    bad = np.flatnonzero(~ok)
+    if len(bad):
+        i = bad[0]
+        raise HistoryError(f"agent {aid[i]} at frame {frame[i]} has agent_type {types[i]} "
+                           f"(expected one of {sorted(agent_types)})")
+    last = int(frame.max())
+    first = last - (history_len - 1) * frame_step
+    keep = (frame >= first) & ((frame - first) % frame_step == 0)
+    aid, frame, types, xy = aid[keep], frame[keep], types[keep], xy[keep]
+    t = (frame - first) // frame_step
+    _check_frame_rate(first + frame_step * np.flatnonzero(np.bincount(t)), frame_step)
+    uniq, inv = np.unique(aid, return_inverse=True)  # ids in order, and each row's
+    seen = np.zeros(len(uniq), dtype=bool)
+    seen[inv[frame == last]] = True
+    by_slot = np.concatenate([np.flatnonzero(seen), np.flatnonzero(~seen)])  # seen first
+    slot_of = np.empty(len(uniq), dtype=np.int64)
+    slot_of[by_slot] = np.arange(len(uniq))
+    rows = slot_of[inv]
+    pos = np.zeros((len(uniq), steps, 2), dtype=np.float32)
+    valid = np.zeros((len(uniq), steps), dtype=bool)
+    pos[rows, t] = xy.astype(np.float32)
+    valid[rows, t] = True
+    head = None
+    if heading is not None:
+        head = np.zeros((len(uniq), steps), dtype=np.float32)
+        head[rows, t] = heading[keep].astype(np.float32)
+    agent_type = np.empty(len(uniq), dtype=np.int64)
+    agent_type[rows] = types
+    if (agent_type[rows] != types).any():  # a type that changes: its last row's counts
+        _, back = np.unique(rows[::-1], return_index=True)
+        agent_type = types[len(rows) - 1 - back]
+    return SceneArrays(
+        pos=pos, valid=valid, agent_type=agent_type,
+        agent_id=uniq[by_slot], scored=valid[:, history_len - 1].copy(),
+        offsets=np.array([0, len(uniq)], dtype=np.int64), scene_id=np.zeros(1, np.int64),
+        start_frame=np.array([first], np.int64), source=["online"], history=history_len,
+        dt_seconds=dt_seconds, heading=head,
+    )
+
+
+def _numpy(s: pl.Series, dtype: Any) -> np.ndarray:
+    """``s`` cast (strictly, as ``pl.col(...).cast``) to ``dtype``, as numpy."""
+    return (s if s.dtype == dtype else s.cast(dtype)).to_numpy()
+
+
+def _scene_arrays_polars(df: pl.DataFrame, steps: int, history_len: int, dt_seconds: float,
+                         frame_step: int, agent_types: Collection[int] | None) -> SceneArrays:
+    """:func:`scene_arrays` in Polars, for ids, frames or types with nulls: it keeps what
+    Polars does with them (a row of null frame is dropped, a null id fails)."""
     if "agent_type" not in df.columns:
         df = df.with_columns(pl.lit(1).alias("agent_type"))
     has_heading = "heading" in df.columns
@@ -318,7 +454,7 @@ def scene_arrays(history: Any, steps: int, history_len: int, dt_seconds: float =
     last = int(df["frame"].max())
     first = last - (history_len - 1) * frame_step
     df = df.filter((pl.col("frame") >= first) & ((pl.col("frame") - first) % frame_step == 0))
-    _check_frame_rate(df["frame"], frame_step)
+    _check_frame_rate(df["frame"].to_numpy(), frame_step)
     t = ((df["frame"] - first) // frame_step).to_numpy()
     present = df.filter(pl.col("frame") == last)["agent_id"].to_list()
     ids = sorted(set(df["agent_id"].to_list()), key=lambda i: (i not in present, i))
@@ -352,10 +488,10 @@ def _check_types(df: pl.DataFrame, agent_types: Collection[int] | None) -> None:
                            f"{r['agent_type']} (expected one of {sorted(agent_types)})")
 
 
-def _check_frame_rate(frames: pl.Series, frame_step: int) -> None:
+def _check_frame_rate(frames: np.ndarray, frame_step: int) -> None:
     """Refuse frame ids that all step by k * frame_step, k > 1 (see :func:`scene_arrays`);
     a gap among consecutive frames leaves the greatest common step at frame_step."""
-    seen = np.unique(frames.to_numpy())
+    seen = np.unique(frames)
     if len(seen) < 2:
         return
     step = int(np.gcd.reduce(np.diff(seen)))
@@ -371,6 +507,13 @@ def _check_frame_rate(frames: pl.Series, frame_step: int) -> None:
 PREDICTION_SCHEMA: dict[str, Any] = {
     "scene_id": pl.Int64, "source": pl.String, "frame_id": pl.Int64, "step": pl.Int32,
     "agent_id": pl.Int64, "agent_type": pl.Int8, "x": pl.Float64, "y": pl.Float64,
+}
+
+
+#: the columns of ``Predictor.predict``
+ONLINE_SCHEMA: dict[str, Any] = {
+    "agent_id": pl.Int64, "agent_type": pl.Int8, "step": pl.Int32, "frame": pl.Int64,
+    "x": pl.Float64, "y": pl.Float64,
 }
 
 

@@ -1,0 +1,311 @@
+"""``Predictor.predict``'s one-scene path (``deploy.lean``) against the batch path it stands
+in for (``predict_split``, what ``grip predict`` runs): the same rows, forecasts to 1e-5 m."""
+
+from __future__ import annotations
+
+import copy
+import pickle
+
+import numpy as np
+import polars as pl
+import pytest
+import torch
+
+from grip_lightning.data.contract import load_split
+from grip_lightning.data.graph import GraphConfig, fixed_adjacency
+from grip_lightning.deploy import predictor as predictor_mod
+from grip_lightning.deploy.errors import HistoryError
+from grip_lightning.deploy.lean import LeanGripPP, scene_graph
+from grip_lightning.deploy.predictor import Predictor, scene_arrays
+from grip_lightning.models import GripPP
+from grip_lightning.models.fast import native
+
+pytestmark = pytest.mark.skipif(native.library() is None,
+                                reason="the lean path needs the C kernels (a C compiler)")
+
+
+def _net(seed: int = 0, **kw: object) -> GripPP:
+    """A GripPP with random weights everywhere, running statistics and trainable graphs
+    included (a fresh net has G_train = 0 and BatchNorm = identity, which would hide their
+    handling), the same in every run."""
+    torch.manual_seed(seed)
+    net = GripPP(**kw)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(torch.randn_like(p) * 0.1)
+        for name, b in net.named_buffers():
+            if name.endswith("running_var"):
+                b.copy_(torch.rand_like(b) + 0.5)
+            elif name.endswith("running_mean"):
+                b.copy_(torch.randn_like(b) * 0.1)
+    return net.eval()
+
+
+def _batch_path(p: Predictor) -> Predictor:
+    """The same net and graph, answering through ``predict_split`` (the lean path off)."""
+    ref = Predictor(p.net, p.graph, name=p.name)
+    ref.lean = lambda: None  # type: ignore[method-assign]
+    return ref
+
+
+def _history(arrays, scene: int) -> pl.DataFrame:
+    """The observed rows of one prepared scene, as on-line input (frame = window step)."""
+    lo, hi = arrays.offsets[scene], arrays.offsets[scene + 1]
+    parts = []
+    for a in range(lo, hi):
+        t = np.flatnonzero(arrays.valid[a, : arrays.history])
+        parts.append(pl.DataFrame({
+            "agent_id": np.full(len(t), arrays.agent_id[a], np.int64), "frame": 100 + t,
+            "agent_type": np.full(len(t), arrays.agent_type[a], np.int64),
+            "x": arrays.pos[a, t, 0].astype(np.float64),
+            "y": arrays.pos[a, t, 1].astype(np.float64)}))
+    return pl.concat(parts)
+
+
+def _comings_and_goings() -> pl.DataFrame:
+    """Agents seen throughout, vanished before the last frame, appeared late, with a gap,
+    and only at the last frame; rows in no particular order, ids not sorted."""
+    tracks = {9: range(6), 4: range(3), 7: range(4, 6), 2: [0, 1, 3, 4, 5], 5: [5],
+              11: range(1, 6), 3: [0, 2]}
+    rows = [(a, 200 + t, 1 + a % 5, 3.0 * a + 1.1 * t, -2.0 * a + 0.3 * t * t)
+            for a, ts in tracks.items() for t in ts]
+    return pl.DataFrame(rows[::-1], schema=["agent_id", "frame", "agent_type", "x", "y"],
+                        orient="row")
+
+
+def _assert_same(a: pl.DataFrame, b: pl.DataFrame, history: pl.DataFrame) -> None:
+    """Same rows; forecasts to 1e-5 m, or to 2 float32 ulps of the scene's extent about its
+    origin where that is more: the nets compute in float32 relative to it (a scene 150 m
+    across rounds to 1.5e-5 m; the batch path itself moves that much with batch size)."""
+    assert a.schema == b.schema
+    assert a.drop("x", "y").equals(b.drop("x", "y"))
+    seen = history.filter(pl.col("frame") == history["frame"].max())
+    for c in ("x", "y"):
+        got, want = a[c].to_numpy(), b[c].to_numpy()
+        origin = seen[c].mean()
+        extent = max(np.abs(history[c].to_numpy() - origin).max(), np.abs(want - origin).max())
+        np.testing.assert_allclose(got, want, rtol=0, atol=max(1e-5, 2.4e-7 * extent))
+
+
+@pytest.fixture(scope="module")
+def scenes(synthetic_scenes) -> dict[str, pl.DataFrame]:
+    test = load_split(synthetic_scenes, "test").with_history_only()
+    sizes = test.sizes
+    big = int(np.argmax(sizes))
+    assert sizes[big] > 40
+    one = _history(test, big).filter(pl.col("agent_id") == test.agent_id[test.offsets[big]])
+    return {"one agent": one, "one row": one.filter(pl.col("frame") == one["frame"].max()),
+            "many agents": _history(test, big), "comings and goings": _comings_and_goings()}
+
+
+@pytest.fixture(scope="module")
+def default_net() -> GripPP:
+    """The default architecture (configs/apolloscape_grip_pp.yaml's), random weights."""
+    return _net()
+
+
+@pytest.mark.parametrize("rotations", [1, 2, 3])
+@pytest.mark.parametrize("scene", ["one agent", "one row", "many agents", "comings and goings"])
+def test_lean_equals_batch_path(default_net, scenes, scene, rotations, monkeypatch):
+    default_net.eval_rotations = rotations
+    p = Predictor(default_net, GraphConfig())
+    calls = []
+    real_call = LeanGripPP.__call__
+    monkeypatch.setattr(LeanGripPP, "__call__",
+                        lambda self, *a: calls.append(1) or real_call(self, *a))
+    out = p.predict(scenes[scene])
+    assert calls == [1]  # the lean path answered
+    ref = _batch_path(p).predict(scenes[scene])
+    _assert_same(out, ref, scenes[scene])
+    last = scenes[scene].filter(pl.col("frame") == scenes[scene]["frame"].max())
+    assert out.height == last.height * default_net.future
+
+
+@pytest.mark.parametrize("net_kw, graph", [
+    ({"input": "position", "batchnorm": False, "residual": False, "trainable_graph": False,
+      "rnn_layers": 1, "input_batchnorm": True, "temporal_kernel": 5, "hops": 2},
+     GraphConfig(d_close=12.0, hops=2, graph_norm="authors")),
+    ({"num_blocks": 0, "rnn_layers": 3, "num_seq2seq": 1, "decoder_residual": False,
+      "eval_rotations": 2}, GraphConfig(graph_norm="column_per_hop", max_agents=6)),
+    ({"graph_init": "ones", "dropout_at": "decoder", "eval_rotations": 2, "max_agents": 12},
+     GraphConfig(d_close=0.0, max_agents=None)),
+], ids=["position-nobn-hops2", "noblocks-3layers-cap", "ones-nographedges"])
+def test_lean_equals_batch_path_other_architectures(net_kw, graph, scenes):
+    net = _net(1, hidden_channels=16, r=4, **{"num_seq2seq": 2, **net_kw})
+    p = Predictor(net, graph)
+    assert p.lean() is not None
+    for name in ("one agent", "comings and goings"):
+        _assert_same(p.predict(scenes[name]), _batch_path(p).predict(scenes[name]),
+                     scenes[name])
+
+
+def test_lean_with_two_threads_splits_rows_and_agrees(default_net, scenes):
+    """On two threads the recurrent products run on row halves (``LeanGripPP._bmm``)."""
+    default_net.eval_rotations = 2
+    p = Predictor(default_net, GraphConfig())
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        out = p.predict(scenes["many agents"])
+    finally:
+        torch.set_num_threads(before)
+    _assert_same(out, _batch_path(p).predict(scenes["many agents"]), scenes["many agents"])
+
+
+def test_lean_follows_weight_changes(scenes):
+    net = _net(2, hidden_channels=16, r=4, num_seq2seq=2, num_blocks=2)
+    p = Predictor(net, GraphConfig())
+    scene = scenes["comings and goings"]
+    first = p.predict(scene)
+    built = p.lean()
+    assert p.lean() is built  # kept while nothing changed
+    with torch.no_grad():
+        net.seq2seq[1].decoder.weight_hh_l0.mul_(1.5)  # in place: its version moves
+    changed = p.predict(scene)
+    assert p.lean() is not built
+    assert not np.allclose(changed["x"], first["x"], atol=1e-4)
+    _assert_same(changed, _batch_path(p).predict(scene), scene)
+    state = {k: v.clone() * 0.9 for k, v in net.state_dict().items()}
+    net.load_state_dict(state, assign=True)  # new tensors, same versions as before
+    _assert_same(p.predict(scene), _batch_path(p).predict(scene), scene)
+    net.blocks[0].bn_graph.running_var.add_(1.0)
+    _assert_same(p.predict(scene), _batch_path(p).predict(scene), scene)
+    net.train()
+    assert p.lean() is None  # training mode: dropout and batch statistics, the batch path
+    net.eval()
+    assert p.lean() is not None
+
+
+def test_lean_predictor_copies_and_pickles(default_net, scenes):
+    default_net.eval_rotations = 2
+    p = Predictor(default_net, GraphConfig())
+    scene = scenes["comings and goings"]
+    out = p.predict(scene)
+    for other in (copy.deepcopy(p), pickle.loads(pickle.dumps(p))):
+        assert other._lean is None  # the cache stays behind, rebuilt on use
+        _assert_same(other.predict(scene), out, scene)
+        assert other.lean() is not None
+
+
+def test_kernels_turned_off_take_the_batch_path(default_net, scenes):
+    p = Predictor(default_net, GraphConfig())
+    scene = scenes["comings and goings"]
+    assert p.lean() is not None
+    native.set_enabled(False)
+    try:
+        assert p.lean() is None
+        off = p.predict(scene)
+    finally:
+        native.set_enabled(True)
+    _assert_same(p.predict(scene), off, scene)
+
+
+def test_nets_the_lean_path_does_not_cover_take_the_batch_path(scenes):
+    scene = scenes["comings and goings"]
+    small = {"hidden_channels": 8, "r": 2, "num_seq2seq": 1, "num_blocks": 1}
+    for kw in ({"rnn": "lstm"}, {"relu_after_graph": True}, {"agent_types": 5}):
+        p = Predictor(_net(3, **small, **kw), GraphConfig())
+        assert p.lean() is None
+        _assert_same(p.predict(scene), _batch_path(p).predict(scene), scene)
+    cv = Predictor.from_model("constant_velocity", 6, 6)
+    assert cv.lean() is None and cv.predict(scene).height == 5 * 6
+
+
+def test_lean_scene_errors_are_the_batch_paths(scenes):
+    scene = scenes["comings and goings"]  # 5 agents at the last frame, 7 in all
+    small = {"hidden_channels": 8, "r": 2, "num_seq2seq": 1, "num_blocks": 1}
+    capped = Predictor(_net(4, **small), GraphConfig(max_agents=4))
+    assert capped.lean() is not None
+    with pytest.raises(ValueError, match="has 5 agents to predict but the model takes "
+                                         "max_agents=4"):
+        capped.predict(scene)
+    narrow = Predictor(_net(4, **small, max_agents=6), GraphConfig(max_agents=None))
+    assert narrow.lean() is not None
+    with pytest.raises(ValueError, match="7 agent slots but the trainable graph holds "
+                                         "max_agents=6"):
+        narrow.predict(scene)
+
+
+@pytest.mark.parametrize("norm", ["paper", "authors", "column_per_hop"])
+@pytest.mark.parametrize("hops, d_close", [(0, 10.0), (1, 10.0), (2, 6.0), (1, 0.0)])
+def test_scene_graph_equals_fixed_adjacency(norm, hops, d_close):
+    rng = np.random.default_rng(hops)
+    pos = (rng.normal(size=(30, 2)) * 8).astype(np.float32)
+    present = rng.random(30) > 0.2
+    g = GraphConfig(d_close=d_close, hops=hops, graph_norm=norm)
+    ref = fixed_adjacency(torch.from_numpy(pos)[None], torch.from_numpy(present)[None],
+                          d_close, hops, norm, g.alpha, real=torch.ones(1, 30, dtype=torch.bool))
+    got = scene_graph(pos, present, g)
+    assert got.shape == (30, 30, hops + 1) and got.flags.c_contiguous
+    np.testing.assert_array_equal(got, ref[0].permute(2, 1, 0).numpy())
+
+
+def _random_history(rng: np.random.Generator, heading: bool) -> pl.DataFrame:
+    rows = []
+    for a in rng.choice(1000, size=int(rng.integers(1, 25)), replace=False):
+        for f in np.sort(rng.choice(np.arange(100, 110), size=int(rng.integers(1, 10)),
+                                    replace=False)):
+            rows.append((int(a), int(f), int(rng.integers(1, 6)), float(rng.normal() * 40),
+                         float(rng.normal() * 40), float(rng.normal())))
+    df = pl.DataFrame(rows, schema=["agent_id", "frame", "agent_type", "x", "y", "heading"],
+                      orient="row").sample(fraction=1.0, shuffle=True, seed=int(rng.integers(99)))
+    return df if heading else df.drop("heading")
+
+
+def _arrays_or_error(fn, *args, **kw):
+    try:
+        return fn(*args, **kw)
+    except (HistoryError, pl.exceptions.PolarsError) as e:
+        return e
+
+
+def test_scene_arrays_equals_its_polars_reading(scenes):
+    """The numpy reading of the rows is the Polars one (kept for rows with nulls), arrays and
+    errors alike, on random scenes and on broken ones."""
+    rng = np.random.default_rng(0)
+    frames = [_random_history(rng, heading=bool(k % 2)) for k in range(40)]
+    frames += [scenes["many agents"], scenes["comings and goings"]]
+    base = scenes["comings and goings"]
+    frames += [
+        pl.concat([base, base.head(1)]),  # an agent twice in one frame
+        base.with_columns(pl.when(pl.int_range(pl.len()) == 3).then(9)
+                          .otherwise(pl.col("agent_type")).alias("agent_type")),
+        base.with_columns(pl.when(pl.int_range(pl.len()) == 1).then(float("inf"))
+                          .otherwise(pl.col("y")).alias("y")),
+        base.with_columns(pl.col("agent_type").cast(pl.Float64) + 0.5),
+        base.with_columns(pl.col("frame") * 2),  # another frame rate
+        base.with_columns(pl.col("x").cast(pl.String)),
+        base.drop("agent_type"),
+    ]
+    # an agent whose type changes: the last row's wins
+    frames.append(base.with_columns(pl.when(pl.col("frame") == 205).then(2)
+                                    .otherwise(pl.col("agent_type")).alias("agent_type")))
+    errors = compared = 0
+    for df in frames:
+        for step in (1, 2):
+            d = df.with_columns(pl.col("frame") * step) if step > 1 else df
+            got = _arrays_or_error(scene_arrays, d, 12, 6, frame_step=step)
+            want = _arrays_or_error(predictor_mod._scene_arrays_polars, d, 12, 6, 0.5, step,
+                                    None)
+            compared += 1
+            if isinstance(want, Exception):
+                errors += 1
+                assert type(got) is type(want) and str(got).splitlines()[0] == \
+                    str(want).splitlines()[0]
+                continue
+            for f in ("pos", "valid", "agent_type", "agent_id", "scored", "offsets",
+                      "start_frame", "heading"):
+                a, b = getattr(got, f), getattr(want, f)
+                assert (a is None) == (b is None), f
+                if a is not None:
+                    assert a.dtype == b.dtype, f
+                    np.testing.assert_array_equal(a, b, err_msg=f)
+    assert 7 <= errors < compared - 40  # both outcomes were compared
+
+
+def test_scene_arrays_with_nulls_keeps_the_polars_reading():
+    df = pl.DataFrame({"agent_id": [1, 1, 2, 2], "frame": [0, None, 0, 1],
+                       "x": [0.0, 1.0, 5.0, 6.0], "y": [0.0] * 4})
+    a = scene_arrays(df, 12, 6)  # the row of null frame is dropped, as it always was
+    assert a.agent_id.tolist() == [2, 1] and a.valid[:, 4:6].tolist() == [[True, True],
+                                                                          [True, False]]
