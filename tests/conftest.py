@@ -346,3 +346,48 @@ def fit_parser():
     with pytest.raises(_ParserBuilt) as built:
         train_cli.run_lightning_cli(["fit"], cli_class=ParserOnly)
     return built.value.args[0]
+
+
+# =====================================================================================
+# `grip VERB ...` in this process: entry-point tests that are not about the process
+# boundary (each `grip` subprocess pays seconds of torch/lightning import). Tests of what
+# only a process shows (SIGKILL, DDP's launcher, several workers, wandb's own service)
+# keep their subprocess.
+# =====================================================================================
+
+
+def grip_in_process(argv: list, capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
+    """``grip ARGV`` through ``grip_lightning.cli.main.main``, as the console script runs it:
+    (exit status, stdout, stderr). What a fit leaves in the process is put back afterwards:
+    ``os.environ`` (seed_everything's PL_GLOBAL_SEED, wandb's variables), torch's thread
+    count (set to what a ``grip`` subprocess of this test process would get), an open wandb
+    run. Output printed before the call is dropped from what is returned."""
+    import sys
+
+    import torch
+
+    from grip_lightning.cli.main import main
+
+    capsys.readouterr()
+    environ, threads = dict(os.environ), torch.get_num_threads()
+    omp = os.environ.get("OMP_NUM_THREADS", "")
+    torch.set_num_threads(int(omp) if omp.isdigit() and int(omp) > 0 else threads)
+    try:
+        try:
+            rc = main([str(a) for a in argv])
+        except SystemExit as e:  # argparse, LightningCLI and grip's one-line errors
+            if e.code is not None and not isinstance(e.code, int):
+                print(e.code, file=sys.stderr)  # what the interpreter prints on exit
+            rc = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    finally:
+        wandb = sys.modules.get("wandb")
+        if wandb is not None and getattr(wandb, "run", None) is not None:
+            wandb.finish()
+        os.environ.clear()
+        os.environ.update(environ)
+        torch.set_num_threads(threads)
+    out = capsys.readouterr()
+    return int(rc or 0), out.out, out.err
+
+
+# ============================================================ end grip in this process ==

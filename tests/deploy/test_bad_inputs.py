@@ -132,10 +132,16 @@ def _tiny_exports(folder: Path) -> dict[str, Path]:
     return {s: folder / f"full{s}" for s in (".ts", ".pt2", ".onnx")}
 
 
+@pytest.fixture(scope="module")
+def tiny_exports(tmp_path_factory) -> dict[str, Path]:
+    """``_tiny_exports`` made once for the module's tests (they read them, never write)."""
+    return _tiny_exports(tmp_path_factory.mktemp("exports"))
+
+
 @pytest.mark.parametrize("suffix", [".onnx", ".ts", ".pt2"])
 @pytest.mark.parametrize("how", ["truncated", "empty", "random"])
-def test_corrupt_exported_file_is_a_model_error(suffix, how, tmp_path):
-    full = _tiny_exports(tmp_path)[suffix]
+def test_corrupt_exported_file_is_a_model_error(suffix, how, tiny_exports, tmp_path):
+    full = tiny_exports[suffix]
     data = full.read_bytes()
     bad = tmp_path / f"bad{suffix}"
     bad.write_bytes({"truncated": data[: len(data) // 3], "empty": b"",
@@ -147,8 +153,9 @@ def test_corrupt_exported_file_is_a_model_error(suffix, how, tmp_path):
 
 @pytest.mark.parametrize("verb", ["predict", "evaluate"])
 @pytest.mark.parametrize("suffix", [".onnx", ".ts", ".pt2"])
-def test_cli_truncated_exported_file(verb, suffix, synthetic_scenes, tmp_path, capsys):
-    data = _tiny_exports(tmp_path)[suffix].read_bytes()
+def test_cli_truncated_exported_file(verb, suffix, tiny_exports, synthetic_scenes, tmp_path,
+                                    capsys):
+    data = tiny_exports[suffix].read_bytes()
     bad = tmp_path / f"bad{suffix}"
     bad.write_bytes(data[: len(data) // 2])
     argv = ["predict", "--out", tmp_path / "p.parquet"] if verb == "predict" else ["evaluate"]

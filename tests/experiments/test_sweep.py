@@ -1,5 +1,9 @@
 """Optuna sweeps: sweep-file checks, trials as runs, pruning, failures, SIGKILL resume, two
-workers on one storage (SQLite and a real throwaway PostgreSQL server), the report."""
+workers on one storage (SQLite and a real throwaway PostgreSQL server), the report.
+
+``grip sweep`` runs as a subprocess where a process is what is tested (the worker that is
+SIGKILLed, the second worker beside this one, the exit status of a bad file); elsewhere the
+same entry point runs in this process (``grip_in_process``), sparing a torch import each."""
 
 from __future__ import annotations
 
@@ -10,11 +14,13 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import pytest
 import yaml
+from conftest import grip_in_process
 
 from grip_lightning.experiments import sweep as sw
 
@@ -47,6 +53,12 @@ def grip_sweep(*args: str, **kw) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "grip_lightning.cli", "sweep", *args],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env=env, cwd=ROOT, **kw)
+
+
+def grip_sweep_here(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str]:
+    """``grip sweep ARGS`` in this process: (exit status, stdout then stderr)."""
+    rc, out, err = grip_in_process(["sweep", *args], capsys)
+    return rc, out + err
 
 
 def attrs(spec_path: Path, number: int) -> dict:
@@ -121,13 +133,12 @@ def test_a_bad_fit_option_stops_before_any_trial(tmp_path, synthetic_scenes):
     assert not (tmp_path / "runs" / "tiny").exists()  # no study, no trial folder
 
 
-def test_a_sweep_whose_every_trial_failed_exits_non_zero(tmp_path, synthetic_scenes):
+def test_a_sweep_whose_every_trial_failed_exits_non_zero(tmp_path, synthetic_scenes, capsys):
     path = write_sweep(tmp_path, synthetic_scenes, n_trials=2, sampler={"name": "grid"},
                        space={"model.net.init_args.r": {"type": "categorical",
                                                         "choices": [0, -1]}})
-    p = grip_sweep(str(path))
-    out, _ = p.communicate(timeout=300)
-    assert p.returncode == 1, out
+    rc, out = grip_sweep_here(capsys, str(path))
+    assert rc == 1, out
     assert "grip: error: study tiny: all 2 trials this worker ran failed" in out
     assert "r must be an integer >= 1" in out
 
@@ -225,7 +236,7 @@ def test_pruned_trials_are_recorded(tmp_path, prepared_apollo):
     assert t.state.name == "PRUNED" and list(t.intermediate_values) == [0]
 
 
-def test_sigkill_mid_trial_then_resume(tmp_path, prepared_apollo):
+def test_sigkill_mid_trial_then_resume(tmp_path, prepared_apollo, capsys):
     path = write_sweep(tmp_path, prepared_apollo, n_trials=3, epochs=8)
     p = grip_sweep(str(path))
     db = tmp_path / "runs" / "tiny" / "optuna.db"
@@ -247,20 +258,44 @@ def test_sigkill_mid_trial_then_resume(tmp_path, prepared_apollo):
     p.send_signal(signal.SIGKILL)
     p.wait()
     assert states(path) == {0: "COMPLETE", 1: "RUNNING"}
-    p = grip_sweep(str(path))
-    out, _ = p.communicate(timeout=600)
-    assert p.returncode == 0, out
+    rc, out = grip_sweep_here(capsys, str(path))  # the next worker: this process
+    assert rc == 0, out
     assert "marked interrupted trials [1] as failed" in out
     s = states(path)
     assert s[0] == "COMPLETE" and s[1] == "FAIL" and s[2] == "COMPLETE"
 
 
-def _two_workers(path: Path, storage: str | None) -> None:
+def _two_workers(path: Path, storage: str | None, capsys: pytest.CaptureFixture[str]) -> None:
+    """Two workers on one study: a ``grip sweep`` process, and this process once that one
+    has begun its first trial (so that both run trials, however slow the machine)."""
     extra = ["--storage", storage] if storage else []
-    procs = [grip_sweep(str(path), *extra) for _ in range(2)]
-    outs = [p.communicate(timeout=600)[0] for p in procs]
-    assert all(p.returncode == 0 for p in procs), outs
     spec = sw.load_spec(path)
+    p = grip_sweep(str(path), *extra)
+    outs: list[str] = []
+    reader = threading.Thread(target=lambda: outs.append(p.communicate(timeout=600)[0]))
+    reader.start()  # drains its output while this process runs trials
+    deadline = time.time() + 300
+    while time.time() < deadline and p.poll() is None:
+        try:
+            trials = sw.open_study(spec, storage, create=False).get_trials(deepcopy=False)
+        except Exception:  # not created yet
+            trials = []
+        if any(t.user_attrs.get("pid") == p.pid for t in trials):  # its first trial began
+            break
+        time.sleep(0.3)
+    else:
+        p.kill()
+        reader.join()
+        pytest.fail(f"the worker process never ran a trial: {''.join(outs)[-2000:]}")
+    try:
+        rc, here = grip_sweep_here(capsys, str(path), *extra)
+    except BaseException:
+        p.kill()  # no worker left behind by a failing test
+        raise
+    finally:
+        reader.join()
+    outs.append(here)
+    assert p.returncode == 0 and rc == 0, outs
     trials = sw.open_study(spec, storage, create=False).get_trials(deepcopy=False)
     assert sum(t.state.name == "COMPLETE" for t in trials) >= 4
     assert len({t.number for t in trials}) == len(trials)
@@ -269,8 +304,9 @@ def _two_workers(path: Path, storage: str | None) -> None:
     assert len(set(runs)) == len(runs)
 
 
-def test_two_workers_share_sqlite(tmp_path, prepared_apollo):
-    _two_workers(write_sweep(tmp_path, prepared_apollo, n_trials=4), None)
+def test_two_workers_share_sqlite(tmp_path, prepared_apollo, capsys):
+    _two_workers(write_sweep(tmp_path, prepared_apollo, n_trials=4, epochs=1), None,
+                 capsys)
 
 
 # -- PostgreSQL: a throwaway cluster on 127.0.0.1 ----------------------------------------------
@@ -322,8 +358,9 @@ def postgres_url():
         shutil.rmtree(base, ignore_errors=True)
 
 
-def test_two_workers_share_postgresql(tmp_path, prepared_apollo, postgres_url):
-    _two_workers(write_sweep(tmp_path, prepared_apollo, n_trials=4), postgres_url)
+def test_two_workers_share_postgresql(tmp_path, prepared_apollo, postgres_url, capsys):
+    _two_workers(write_sweep(tmp_path, prepared_apollo, n_trials=4, epochs=1), postgres_url,
+                 capsys)
 
 
 def test_sqlite_schema_race_is_retried(tmp_path, monkeypatch):

@@ -5,14 +5,13 @@ from __future__ import annotations
 
 import csv
 import os
-import subprocess
-import sys
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
+from conftest import grip_in_process
 
 from grip_lightning.data.contract import ContractError, score_centers
 from grip_lightning.data.datamodule import ScenesDataModule
@@ -54,7 +53,9 @@ def test_centre_scoring_counts_one_agent_per_scene(ngsim_dir):
         score_centers(replace(test, center=None))
 
 
-def test_ngsim_fit_and_test_print_rmse_by_second(ngsim_dir, tmp_path):
+def test_ngsim_fit_and_test_print_rmse_by_second(ngsim_dir, tmp_path, capsys):
+    """``grip fit`` then ``grip test`` on NGSIM, in this process (the console script's entry
+    point; tests/train/test_train_cli.py runs these verbs as subprocesses)."""
     cfg = yaml.safe_load((ROOT / "configs" / "ngsim_grip_pp.yaml").read_text())
     cfg["data"]["data_dir"] = str(ngsim_dir)
     cfg["run"].update(dir=str(tmp_path / "runs"), loggers=["csv"])
@@ -63,17 +64,14 @@ def test_ngsim_fit_and_test_print_rmse_by_second(ngsim_dir, tmp_path):
     cfg["model"]["net"]["init_args"].update(hidden_channels=8, num_seq2seq=1)
     path = tmp_path / "ngsim.yaml"
     path.write_text(yaml.safe_dump(cfg))
-    env = {**os.environ, "WANDB_MODE": "offline"}
-    r = subprocess.run([sys.executable, "-m", "grip_lightning.cli", "fit", "--config", str(path),
-                        "--run.test_after_fit", "true"], capture_output=True, text=True,
-                       env=env, timeout=600)
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert "test RMSE (m) at 1 s=" in r.stdout and "5 s=" in r.stdout
+    rc, out, err = grip_in_process(["fit", "--config", path, "--run.test_after_fit", "true"],
+                                   capsys)
+    assert rc == 0, err[-3000:]
+    assert "test RMSE (m) at 1 s=" in out and "5 s=" in out
     ckpt = tmp_path / "runs" / "ngsim_grip_pp" / "checkpoints" / "last.ckpt"
-    r = subprocess.run([sys.executable, "-m", "grip_lightning.cli", "test", "--config", str(path),
-                        "--ckpt_path", str(ckpt), "--data.score_on", "center"],
-                       capture_output=True, text=True, env=env, timeout=600)
-    assert r.returncode == 0, r.stderr[-3000:]
+    rc, out, err = grip_in_process(["test", "--config", path, "--ckpt_path", ckpt,
+                                    "--data.score_on", "center"], capsys)
+    assert rc == 0, err[-3000:]
     with open(tmp_path / "runs" / "ngsim_grip_pp" / "metrics.csv", newline="") as f:
         rows = [row for row in csv.DictReader(f) if row.get("test/rmse_5s")]
     assert len(rows) == 2  # all agents, then centres only

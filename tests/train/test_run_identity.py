@@ -1,6 +1,10 @@
 """Run identity and logger choice of `grip fit`: a fresh run gets a fresh wandb id (stored in
 its folder, reused only by a resume), `trainer.logger / default_root_dir / callbacks` from a
-config are honoured, and settings the model or data refuse stop with one line."""
+config are honoured, and settings the model or data refuse stop with one line.
+
+The first fit of the wandb test runs ``grip fit`` as a user does, in its own process (with
+its own wandb service); the other fits call the same entry point in this process
+(``grip_in_process``), sparing a torch import each."""
 
 from __future__ import annotations
 
@@ -12,7 +16,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from conftest import tiny_fit_config
+from conftest import grip_in_process, tiny_fit_config
 
 from grip_lightning.train.cli import wandb_display_name
 
@@ -29,12 +33,20 @@ def _fit(cfg: dict, tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
                           env={**env, "WANDB_MODE": "offline"})
 
 
+def _fit_here(cfg: dict, tmp_path: Path, capsys, *args: str) -> tuple[int, str, str]:
+    """The same ``grip fit`` in this process: (exit status, stdout, stderr)."""
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return grip_in_process(["fit", "--config", path, *args], capsys)
+
+
 def _offline_runs(run: Path) -> list[str]:
     return sorted(p.name.rsplit("-", 1)[1] for p in (run / "wandb").glob("offline-run-*"))
 
 
 @pytest.mark.slow
-def test_fresh_fits_draw_new_wandb_ids_and_a_resume_keeps_its_own(tmp_path, synthetic_scenes):
+def test_fresh_fits_draw_new_wandb_ids_and_a_resume_keeps_its_own(tmp_path, synthetic_scenes,
+                                                                   capsys):
     cfg = tiny_fit_config(synthetic_scenes, tmp_path / "runs", limit_train_batches=2,
                           limit_val_batches=1)
     cfg["run"]["loggers"] = ["csv", "wandb", "tensorboard"]
@@ -45,20 +57,22 @@ def test_fresh_fits_draw_new_wandb_ids_and_a_resume_keeps_its_own(tmp_path, synt
     assert first != "tiny" and _offline_runs(run) == [first]
     assert list((run / "tensorboard").glob("events.out.tfevents.*"))
     # the same name again, overwritten: a new run, so a new id (no merged dashboard curves)
-    r = _fit(cfg, tmp_path, "--run.overwrite", "true")
-    assert r.returncode == 0, r.stderr
+    rc, out, err = _fit_here(cfg, tmp_path, capsys, "--run.overwrite", "true")
+    assert rc == 0, out + err
     second = (run / "wandb_id").read_text().strip()
     assert second != first and _offline_runs(run) == [second]
     # a resume continues that run: same id, and its wandb run resumed, not a new one
-    r = _fit(cfg, tmp_path, "--ckpt_path", "last", "--trainer.max_epochs", "2")
-    assert r.returncode == 0, r.stderr
+    rc, out, err = _fit_here(cfg, tmp_path, capsys, "--ckpt_path", "last",
+                             "--trainer.max_epochs", "2")
+    assert rc == 0, out + err
     assert (run / "wandb_id").read_text().strip() == second
     assert set(_offline_runs(run)) == {second}
 
 
 @pytest.mark.slow
 def test_trainer_logger_root_dir_and_callbacks_from_a_config_are_used(tmp_path,
-                                                                      synthetic_scenes):
+                                                                      synthetic_scenes,
+                                                                      capsys):
     cfg = tiny_fit_config(synthetic_scenes, tmp_path / "runs", limit_train_batches=2,
                           limit_val_batches=1)
     elsewhere = tmp_path / "elsewhere"
@@ -68,8 +82,8 @@ def test_trainer_logger_root_dir_and_callbacks_from_a_config_are_used(tmp_path,
                 "init_args": {"save_dir": str(tmp_path / "extra"), "name": "mine"}},
         callbacks=[{"class_path": "lightning.pytorch.callbacks.LearningRateMonitor"}],
     )
-    r = _fit(cfg, tmp_path)
-    assert r.returncode == 0, r.stderr
+    rc, out, err = _fit_here(cfg, tmp_path, capsys)
+    assert rc == 0, out + err
     assert (elsewhere / "checkpoints" / "last.ckpt").is_file()
     assert (elsewhere / "config.yaml").is_file() and not (tmp_path / "runs" / "tiny").exists()
     with open(elsewhere / "metrics.csv", newline="") as f:
@@ -86,12 +100,12 @@ def test_trainer_logger_root_dir_and_callbacks_from_a_config_are_used(tmp_path,
     ("--run.loggers", "[wandb]", "keep csv"),
 ])
 def test_refused_settings_stop_with_one_line_and_no_run_folder(tmp_path, synthetic_scenes,
-                                                               flag, value, says):
+                                                               flag, value, says, capsys):
     cfg = tiny_fit_config(synthetic_scenes, tmp_path / "runs")
-    r = _fit(cfg, tmp_path, flag, value)
-    assert r.returncode == 2, r.stderr
-    assert r.stderr.strip().splitlines()[-1].startswith("grip: error:")
-    assert says in r.stderr and "Traceback" not in r.stderr
+    rc, _, err = _fit_here(cfg, tmp_path, capsys, flag, value)
+    assert rc == 2, err  # in this process a traceback would have raised out of the call
+    assert err.strip().splitlines()[-1].startswith("grip: error:")
+    assert says in err and "Traceback" not in err
     assert not (tmp_path / "runs" / "tiny" / "checkpoints").exists()
 
 

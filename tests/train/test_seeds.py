@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import yaml
-from conftest import tiny_fit_config
+from conftest import grip_in_process, tiny_fit_config
 
 from grip_lightning.experiments.compare import RunSummary, compare_table, seed_groups
 from grip_lightning.train.seeds import SeedsError, run_section, split_seed_args
@@ -63,20 +60,21 @@ def test_compare_groups_runs_that_differ_only_in_the_seed() -> None:
 
 
 @pytest.mark.slow
-def test_fit_over_two_seeds_side_by_side(tmp_path: Path, synthetic_scenes: Path) -> None:
+def test_fit_over_two_seeds_side_by_side(tmp_path: Path, synthetic_scenes: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
     """Two ordinary runs NAME_seed0 / NAME_seed1 with their seeds in their configs, trained
-    two at a time, and the mean ± std table at the end."""
+    two at a time, and the mean ± std table at the end. Each seed's fit is its own ``grip
+    fit`` process; the ``grip fit --seeds`` that starts them runs in this process."""
     cfg = tiny_fit_config(synthetic_scenes, tmp_path / "runs", limit_train_batches=2,
                           limit_val_batches=1)
     path = tmp_path / "tiny.yaml"
     path.write_text(yaml.safe_dump(cfg))
-    r = subprocess.run([sys.executable, "-m", "grip_lightning.cli", "fit", "--config",
-                        str(path), "--seeds", "0,1", "--jobs", "2"], capture_output=True,
-                       text=True, timeout=600, env={**os.environ, "WANDB_MODE": "offline"})
-    assert r.returncode == 0, r.stdout + r.stderr
+    rc, stdout, stderr = grip_in_process(["fit", "--config", path, "--seeds", "0,1", "--jobs",
+                                          "2"], capsys)
+    assert rc == 0, stdout + stderr
     for s in (0, 1):
         saved = yaml.safe_load((tmp_path / "runs" / f"tiny_seed{s}" / "config.yaml").read_text())
         assert saved["seed_everything"] == saved["model"]["seed"] == saved["data"]["seed"] == s
         assert (tmp_path / "runs" / f"tiny_seed{s}.log").is_file()
-    assert "seed 0: done" in r.stdout and "seed 1: done" in r.stdout
-    assert "over seeds" in r.stdout and "±" in r.stdout
+    assert "seed 0: done" in stdout and "seed 1: done" in stdout
+    assert "over seeds" in stdout and "±" in stdout

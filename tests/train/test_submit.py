@@ -3,14 +3,11 @@ input's histories, keeps only last.ckpt, and predict writes a submission that ch
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import yaml
-from conftest import tiny_fit_config
+from conftest import grip_in_process, tiny_fit_config
 
 from grip_lightning.data import ScenesDataModule
 from grip_lightning.data.contract import load_split
@@ -40,24 +37,24 @@ def test_joined_train_split_and_test_input_histories(synthetic_scenes: Path) -> 
 
 @pytest.mark.slow
 def test_submit_overlay_trains_without_selection_and_predict_checks(
-        tmp_path: Path, synthetic_scenes: Path) -> None:
+        tmp_path: Path, synthetic_scenes: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``grip fit`` and ``grip predict`` as make submit runs them, in this process (the
+    entry point the console script calls; tests/train/test_train_cli.py and
+    tests/eval/test_predict_evaluate.py run these verbs as subprocesses)."""
     cfg = tiny_fit_config(synthetic_scenes, tmp_path / "runs", max_epochs=2,
                           limit_train_batches=2)
     path = tmp_path / "tiny.yaml"
     path.write_text(yaml.safe_dump(cfg))
-    env = {**os.environ, "WANDB_MODE": "offline"}
-    grip = [sys.executable, "-m", "grip_lightning.cli"]
-    r = subprocess.run([*grip, "fit", "--config", str(path), "--config",
-                        str(REPO / "configs" / "submit.yaml"), "--run.dir", str(tmp_path / "runs")],
-                       capture_output=True, text=True, timeout=600, env=env)
-    assert r.returncode == 0, r.stdout + r.stderr
+    rc, out, err = grip_in_process(["fit", "--config", path, "--config",
+                                    REPO / "configs" / "submit.yaml", "--run.dir",
+                                    tmp_path / "runs"], capsys)
+    assert rc == 0, out + err
     run = tmp_path / "runs" / "apolloscape_grip_pp_submit"
     assert [p.name for p in (run / "checkpoints").iterdir()] == ["last.ckpt"]
-    assert "test (official rule)" not in r.stdout  # the test split was trained on
-    out = tmp_path / "submission.txt"
-    r = subprocess.run([*grip, "predict", "--ckpt", str(run), "--data", str(synthetic_scenes),
-                        "--split", "submit", "--out", str(out)],
-                       capture_output=True, text=True, timeout=600, env=env)
-    assert r.returncode == 0, r.stdout + r.stderr
+    assert "test (official rule)" not in out  # the test split was trained on
+    sub = tmp_path / "submission.txt"
+    rc, out, err = grip_in_process(["predict", "--ckpt", run, "--data", synthetic_scenes,
+                                    "--split", "submit", "--out", sub], capsys)
+    assert rc == 0, out + err
     n = load_split(synthetic_scenes, "submit").num_scenes
-    assert f"{n} sequences" in r.stdout and "format check passed" in r.stdout
+    assert f"{n} sequences" in out and "format check passed" in out

@@ -1,5 +1,10 @@
 """`grip fit/test` end to end on real prepared data with a tiny model: run folder contents,
-resume after SIGKILL replays exactly, DDP (gloo, 2 CPU processes) equals one process."""
+resume after SIGKILL replays exactly, DDP (gloo, 2 CPU processes) equals one process.
+
+What is about the process goes through a ``grip`` subprocess: the fit that is SIGKILLed
+(a user's ``grip fit``), DDP's launcher (a user's ``grip test``), ``grip compare``; the other
+commands call the same entry point in this process (``grip_in_process``), sparing a torch
+import each."""
 
 from __future__ import annotations
 
@@ -13,6 +18,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from conftest import grip_in_process
 
 TINY = {
     "seed_everything": 0,
@@ -54,6 +60,15 @@ def _grip(*args: str, check: bool = True, **kw) -> subprocess.CompletedProcess:
     return proc
 
 
+def _grip_here(capsys: pytest.CaptureFixture[str], *args: str,
+               check: bool = True) -> tuple[int, str, str]:
+    """``grip ARGS`` in this process: (exit status, stdout, stderr)."""
+    rc, out, err = grip_in_process(list(args), capsys)
+    if check and rc != 0:
+        raise AssertionError(f"grip {' '.join(args)} failed:\n{out}\n{err}")
+    return rc, out, err
+
+
 def _last_row_with(path: Path, key: str) -> dict[str, str]:
     with open(path, newline="") as f:
         rows = [r for r in csv.DictReader(f) if r.get(key)]
@@ -61,9 +76,9 @@ def _last_row_with(path: Path, key: str) -> dict[str, str]:
     return rows[-1]
 
 
-def test_fit_writes_run_folder_and_tests_best(tmp_path, prepared_apollo):
+def test_fit_writes_run_folder_and_tests_best(tmp_path, prepared_apollo, capsys):
     cfg = _config(tmp_path, prepared_apollo)
-    out = _grip("fit", "--config", str(cfg), "--run.test_after_fit", "true")
+    _, stdout, _ = _grip_here(capsys, "fit", "--config", str(cfg), "--run.test_after_fit", "true")
     run = tmp_path / "runs" / "tiny"
     assert (run / "checkpoints" / "last.ckpt").is_file()
     assert list((run / "checkpoints").glob("best-epoch*.ckpt"))
@@ -71,11 +86,12 @@ def test_fit_writes_run_folder_and_tests_best(tmp_path, prepared_apollo):
     assert list((run / "figures").glob("val_scenes_epoch*.png"))
     row = _last_row_with(run / "metrics.csv", "test/wsade")
     assert float(row["test/wsade"]) > 0
-    assert "test (official rule): WSADE=" in out.stdout
+    assert "test (official rule): WSADE=" in stdout
     assert (run / "figures" / "test_ade_per_step.png").is_file()
     # testing the run again adds a test row: its training curves and config stay
     fit_config = (run / "config.yaml").read_text()
-    _grip("test", "--config", str(cfg), "--ckpt_path", str(run / "checkpoints" / "last.ckpt"))
+    _grip_here(capsys, "test", "--config", str(cfg), "--ckpt_path",
+               str(run / "checkpoints" / "last.ckpt"))
     with open(run / "metrics.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert sum(bool(r.get("val/wsade")) for r in rows) == 2  # both epochs still there
@@ -85,14 +101,15 @@ def test_fit_writes_run_folder_and_tests_best(tmp_path, prepared_apollo):
     table = _grip("compare", str(run)).stdout
     assert "tiny" in table and "val/wsade" in table
     # a fresh fit into the same run folder is refused (no earlier run is lost silently)
-    again = _grip("fit", "--config", str(cfg), check=False)
-    assert again.returncode != 0 and "already holds a run" in (again.stderr + again.stdout)
+    rc, out, err = _grip_here(capsys, "fit", "--config", str(cfg), check=False)
+    assert rc != 0 and "already holds a run" in (err + out)
 
 
-def test_resume_after_sigkill_ends_like_uninterrupted(tmp_path, prepared_apollo):
+def test_resume_after_sigkill_ends_like_uninterrupted(tmp_path, prepared_apollo, capsys):
     kw = {"max_epochs": 3, "limit_train_batches": 12}
     cfg = _config(tmp_path, prepared_apollo, **kw)
-    _grip("fit", "--config", str(cfg), "--run.name", "straight", "--run.test_after_fit", "true")
+    _grip_here(capsys, "fit", "--config", str(cfg), "--run.name", "straight",
+               "--run.test_after_fit", "true")
 
     env = {**os.environ, "WANDB_MODE": "offline"}
     args = [sys.executable, "-m", "grip_lightning.cli", "fit", "--config", str(cfg),
@@ -106,8 +123,8 @@ def test_resume_after_sigkill_ends_like_uninterrupted(tmp_path, prepared_apollo)
     time.sleep(0.3)  # into the next epoch
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    _grip("fit", "--config", str(cfg), "--run.name", "killed", "--ckpt_path", "last",
-          "--run.test_after_fit", "true")
+    _grip_here(capsys, "fit", "--config", str(cfg), "--run.name", "killed", "--ckpt_path",
+               "last", "--run.test_after_fit", "true")
 
     a = _last_row_with(tmp_path / "runs" / "straight" / "metrics.csv", "test/wsade")
     b = _last_row_with(tmp_path / "runs" / "killed" / "metrics.csv", "test/wsade")
@@ -119,11 +136,12 @@ def test_resume_after_sigkill_ends_like_uninterrupted(tmp_path, prepared_apollo)
     assert epochs == ["0", "1", "2"]
 
 
-def test_ddp_two_cpu_processes_equal_single_process(tmp_path, prepared_apollo):
+def test_ddp_two_cpu_processes_equal_single_process(tmp_path, prepared_apollo, capsys):
     cfg = _config(tmp_path, prepared_apollo, max_epochs=1, limit_test_batches=1.0)
-    _grip("fit", "--config", str(cfg), "--run.name", "base")
+    _grip_here(capsys, "fit", "--config", str(cfg), "--run.name", "base")
     ckpt = tmp_path / "runs" / "base" / "checkpoints" / "last.ckpt"
-    _grip("test", "--config", str(cfg), "--run.name", "single", "--ckpt_path", str(ckpt))
+    _grip_here(capsys, "test", "--config", str(cfg), "--run.name", "single", "--ckpt_path",
+               str(ckpt))
     _grip("test", "--config", str(cfg), "--run.name", "ddp", "--ckpt_path", str(ckpt),
           "--trainer.strategy", "ddp", "--trainer.devices", "2")
     a = _last_row_with(tmp_path / "runs" / "single" / "metrics.csv", "test/wsade")
@@ -157,7 +175,8 @@ def test_the_net_takes_hops_max_agents_and_horizons_from_the_data(tmp_path, prep
 
 
 @pytest.mark.parametrize("where", ["flag", "config"])
-def test_a_linked_key_in_the_model_section_is_refused(tmp_path, prepared_apollo, where):
+def test_a_linked_key_in_the_model_section_is_refused(tmp_path, prepared_apollo, where,
+                                                      capsys):
     """Setting model.net.init_args.hops would be silently replaced by the link: an error
     that names the key and its home instead."""
     path = _config(tmp_path, prepared_apollo)
@@ -168,10 +187,10 @@ def test_a_linked_key_in_the_model_section_is_refused(tmp_path, prepared_apollo,
         extra: list[str] = []
     else:
         extra = ["--model.net.init_args.hops=2"]
-    r = _grip("fit", "--config", str(path), *extra, check=False)
-    assert r.returncode == 2, r.stderr
-    assert r.stderr.strip().splitlines()[-1].startswith("grip: error:")
-    assert "data.hops" in r.stderr and "Traceback" not in r.stderr
+    rc, _, err = _grip_here(capsys, "fit", "--config", str(path), *extra, check=False)
+    assert rc == 2, err  # in this process a traceback would have raised out of the call
+    assert err.strip().splitlines()[-1].startswith("grip: error:")
+    assert "data.hops" in err and "Traceback" not in err
 
 
 def test_linked_key_refusal_forms(tmp_path):
