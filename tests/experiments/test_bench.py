@@ -48,22 +48,33 @@ def test_startup_bench_times_whole_processes(apollo_raw):
     assert rows["start-up s: prepare --force"] > rows["start-up s: grip --help"]
 
 
-def test_help_and_prepare_do_not_import_torch(apollo_raw, tmp_path):
-    """The preparation never needs torch (seconds of start-up on this machine): neither
-    ``grip --help`` nor a whole ``grip prepare apolloscape`` may import it."""
+def test_help_prepare_and_file_evaluate_do_not_import_torch(apollo_raw, synthetic_scenes,
+                                                            tmp_path):
+    """The preparation and scoring submission files never need torch (seconds of start-up on
+    this machine): neither ``grip --help``, a whole ``grip prepare apolloscape`` nor
+    ``grip evaluate --pred --gt --objects`` may import it."""
     import subprocess
     import sys
 
+    from grip_lightning.data.contract import load_split
+    from grip_lightning.eval.submission import export_ground_truth
+
+    gt, objects = export_ground_truth(load_split(synthetic_scenes, "test"), tmp_path, "test")
+    pred = tmp_path / "pred.txt"  # every scored object 1 m off in x: WSADE = 1
+    pred.write_text("".join(f"{f} {o} {t} {float(x) + 1:.4f} {y}\n" for f, o, t, x, y in
+                            (line.split() for line in gt.read_text().splitlines())))
     code = ("import sys\nfrom grip_lightning.cli.main import main\n"
             "try:\n    main(sys.argv[1:])\nexcept SystemExit:\n    pass\n"
             "print('torch imported:', 'torch' in sys.modules)\n")
     for args in (["--help"], ["prepare", "apolloscape", "--raw", str(apollo_raw), "--out",
-                              str(tmp_path), "--quiet"]):
+                              str(tmp_path), "--quiet"],
+                 ["evaluate", "--pred", str(pred), "--gt", str(gt), "--objects", str(objects)]):
         r = subprocess.run([sys.executable, "-c", code, *args], capture_output=True,
                            text=True, timeout=300)
         assert r.returncode == 0, r.stderr
         assert r.stdout.strip().endswith("torch imported: False"), (args, r.stdout[-300:])
     assert (tmp_path / "apolloscape" / "train.parquet").is_file()
+    assert "official rule: WSADE=1.0000" in r.stdout, r.stderr  # the last run (evaluate) scored
 
 
 def test_models_bench_is_the_papers_time_table(ngsim_raw_file):
@@ -78,3 +89,107 @@ def test_models_bench_is_the_papers_time_table(ngsim_raw_file):
             r = rows[f"NGSIM {name} s/1000 obj, batch {bs}"]
             assert r["speedup"] == pytest.approx(cs["ours"] / r["ours"], rel=0.05, abs=0.06)
     assert "ratio" in bench.format_table(res).splitlines()[4]
+
+
+
+#: A small GRIP++: the plumbing does not depend on the model's size
+TINY = {"num_blocks": 1, "num_seq2seq": 2, "r": 4, "hidden_channels": 8}
+UNITS = ("train scenes/s b64", "infer s/1000 obj b128", "infer s/1000 obj b1")
+
+
+def _compile_table(rows: list[dict]) -> str:
+    return bench.format_table({"threads": 1, "repeats": 1, "rows": rows})
+
+
+def test_compile_bench_rows(synthetic_scenes):
+    """(a) fused, (b) plain torch, (c) "compiled" (b), on the same batches in one run, each
+    ratio from this run's figures, the compile time apart. torch.compile itself is replaced
+    by the identity here: Dynamo alone takes minutes to trace even this small net on the
+    2-core host (inductor, 15-20 min for the full part); the real compile runs in ``grip
+    bench compile``. What is real: the three variants, the timing, the rows, the table."""
+    import torch
+
+    compiled = []
+
+    def identity(model):
+        compiled.append(model)
+        return model
+
+    torch.set_num_threads(1)
+    rows = bench.bench_compile("", repeats=2, data=synthetic_scenes, net=TINY,
+                               compiler=identity, steps=1, b1_scenes=6, b128_scenes=15)
+    table = _compile_table(rows)
+    print(table)
+    by = {r["metric"]: r for r in rows}
+    # one compiled net for training, one for both inference batch sizes, both plain torch
+    assert [m.backend for m in compiled] == ["torch", "torch"]
+    for unit in UNITS:
+        fused = by[f"{unit}: {bench.FUSED}"]
+        assert fused["ours"] > 0 and fused["speedup"] is None
+        for variant in (bench.PLAIN, bench.COMPILED):
+            r = by[f"{unit}: {variant}"]
+            speed = r["ours"] / fused["ours"] if unit.startswith("train") else \
+                fused["ours"] / r["ours"]
+            assert r["speedup"] == pytest.approx(speed, rel=0.02, abs=0.01), (unit, variant)
+            assert f"{r['speedup']:g}x" in table
+    for name in ("train", "infer b128", "infer b1"):
+        r = by[f"compile s: {name} (c)"]
+        assert isinstance(r["ours"], float) and r["speedup"] is None
+        assert r["note"].endswith("; 0 graph(s) compiled")  # the identity compiles nothing
+        assert r["note"] in table
+    # plain torch computes the fused path's function (to float32 rounding)
+    assert 0 <= by["compiled (c) vs fused: max |pred diff| m"]["ours"] < 1e-3
+
+
+def test_compile_bench_failure_is_a_row(synthetic_scenes):
+    """A compile that fails (here a stand-in that raises, as inductor does without a C++
+    compiler) becomes labelled rows with the reason; the eager variants are still timed."""
+    import torch
+
+    class NoCompiler(torch.nn.Module):
+        def __init__(self, net):
+            super().__init__()
+            self.net = net
+
+        def forward(self, *args, **kwargs):
+            raise RuntimeError("InvalidCxxCompiler: no working C++ compiler found")
+
+    torch.set_num_threads(1)
+    rows = bench.bench_compile("", repeats=1, data=synthetic_scenes, net=TINY,
+                               compiler=NoCompiler, steps=1, b1_scenes=2, b128_scenes=4)
+    by = {r["metric"]: r for r in rows}
+    for unit in UNITS:
+        assert by[f"{unit}: {bench.PLAIN}"]["ours"] > 0
+        failed = by[f"{unit}: {bench.COMPILED}"]
+        assert failed["ours"] == "failed" and failed["speedup"] is None
+        assert failed["note"] == "RuntimeError: InvalidCxxCompiler: no working C++ compiler found"
+    assert by["compile s: train (c)"]["ours"] == "failed"
+    assert by["compiled (c) vs fused: max |pred diff| m"]["ours"] == "n/a"
+    table = _compile_table(rows)
+    print(table)
+    assert "    (RuntimeError: InvalidCxxCompiler: no working C++ compiler found)" in table
+    assert any(line.split()[-3:] == ["failed", "-", "-"] for line in table.splitlines())
+
+
+def test_compile_bench_flags_a_miscompile(synthetic_scenes):
+    """Compiled code that computes something else (inductor did: with ``nonzero`` traced,
+    every decoded step came out as the last, 97 m off) is flagged, not reported as fast.
+    The stand-in here shifts every forecast by 1 cm."""
+    import torch
+
+    class Shifted(torch.nn.Module):
+        def __init__(self, net):
+            super().__init__()
+            self.net = net
+
+        def forward(self, *args, **kwargs):
+            return self.net(*args, **kwargs) + 0.01
+
+    torch.set_num_threads(1)
+    rows = bench.bench_compile("", repeats=1, data=synthetic_scenes, net=TINY,
+                               compiler=Shifted, steps=1, b1_scenes=2, b128_scenes=4)
+    gap = rows[-1]
+    assert gap["metric"] == "compiled (c) vs fused: max |pred diff| m"
+    assert gap["ours"] == pytest.approx(0.01, rel=0.01)
+    assert gap["note"] == "(c) computes another function: its figures do not count"
+    assert gap["note"] in _compile_table(rows)

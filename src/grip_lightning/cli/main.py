@@ -193,7 +193,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="speed benchmarks (prints a table)")
     bench.add_argument("what", nargs="*", default=["prepare", "train"],
                        help="parts: startup, prepare, train, infer, latency, flops, "
-                       "models (the paper's CS-LSTM / GRIP / GRIP++ time table) (default: "
+                       "models (the paper's CS-LSTM / GRIP / GRIP++ time table), compile "
+                       "(torch.compile against the fused kernels; ~20 min) (default: "
                        "prepare train)")
     _ckpt_arg(bench, help="model for infer/latency/flops (default: a fresh "
               "default GRIP++, same cost)")

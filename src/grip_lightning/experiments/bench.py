@@ -352,9 +352,199 @@ def bench_flops(raw: str, repeats: int, ckpt: str | None = None) -> list[dict[st
     ]
 
 
+#: How the ``compile`` part compiles the plain model (``backend="torch"``): dynamic shapes
+#: from the first call (scenes hold any number of agents, so B, N and the real-agent count
+#: M vary; sizes 0 and 1 are still specialised, so batch 1 and one-agent scenes add
+#: graphs), and the GRUs traced into the graph (Dynamo otherwise leaves them eager behind a
+#: graph break). Hitting the recompile limit raises, so the part reports a failure instead
+#: of timing the eager code Dynamo would fall back to. ``nonzero`` (the data-dependent M)
+#: splits the graph: tracing through it (``capture_dynamic_output_shape_ops``) fails in
+#: training (AOTAutograd's cumsum backward guards on the unbacked size) and, in inference,
+#: inductor then miscompiles the decoder (every future step equal to the last: 97 m off,
+#: torch 2.13), which the part's own comparison with (a) caught.
+COMPILE_DYNAMO = {"allow_rnn": True, "fail_on_recompile_limit_hit": True}
+#: Largest forecast difference (m) from the fused path that still counts as the same model
+GAP_TOLERANCE = 1e-3
+FUSED, PLAIN, COMPILED = "fused (a)", "plain torch (b)", "torch.compile (c)"
+
+
+def bench_compile(raw: str, repeats: int, data: str | Path | None = None,
+                  net: dict[str, Any] | None = None, compiler: Any = None,
+                  steps: int = 8, b1_scenes: int = 64, b128_scenes: int = 256,
+                  ) -> list[dict[str, Any]]:
+    """``torch.compile`` against the fused kernels, in one run: the default GRIP++ (a), the
+    same net and weights on plain torch ops (b, ``backend="torch"``) and ``torch.compile``
+    of (b) (c). Training: ``steps`` real batches of 64, forward + loss + backward + Adam;
+    inference: the first ``b128_scenes`` / ``b1_scenes`` test scenes at batch 128 / 1. The
+    batches are collated beforehand (the collate is the same for every variant, so the
+    ratios are of the model's cost alone) and the variants take turns each repeat, so the
+    host's drift hits them alike.
+
+    Each variant's first pass is a warm-up; (c)'s, with a cold compile cache, is where it
+    compiles: its compile time is that pass less a steady one, reported apart. Ratios are
+    speeds relative to (a), from this run's figures. A failed compile (no C++ compiler, an
+    untraceable op, the recompile limit) is a labelled row. ``data``: a prepared folder
+    instead of ``raw``; ``net``: GripPP arguments; ``compiler``: module -> compiled module
+    (default ``torch.compile(m, dynamic=True)``, inductor)."""
+    import copy
+
+    import torch
+    from torch._inductor.runtime.cache_dir_utils import temporary_cache_dir
+
+    from grip_lightning.data import ScenesDataModule
+    from grip_lightning.deploy.predictor import Predictor
+    from grip_lightning.models import GripPP
+    from grip_lightning.train.module import GripModule
+
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(data) if data is not None else _prepared(raw, tmp)
+        dm = ScenesDataModule(str(folder), batch_size=64, rotate_p=0.5)
+        train_batches = [x for _, x in zip(range(steps), dm.train_dataloader(), strict=False)]
+        test = dm.arrays("test")  # the history-only layout, as the Predictor lays it out
+    torch.manual_seed(0)
+    fused = GripPP(**(net or {}))
+    plain = GripPP(**{**fused.init_args, "backend": "torch"})
+    plain.load_state_dict(fused.state_dict())
+
+    def compiled(model: torch.nn.Module) -> Any:
+        return compiler(model) if compiler else torch.compile(model, dynamic=True)
+
+    def trainer(model: torch.nn.Module, compile_it: bool = False) -> Any:
+        module = GripModule(copy.deepcopy(model), loss=TRAIN_LOSS)
+        opt = module.configure_optimizers()
+        if compile_it:
+            module.net = compiled(module.net)
+
+        def train_pass() -> None:
+            for x in train_batches:
+                loss = module.training_loss(x)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+        return train_pass
+
+    # one compiled predictor for both batch sizes, as a process serving both would hold
+    predictors = {FUSED: Predictor(copy.deepcopy(fused)), PLAIN: Predictor(copy.deepcopy(plain)),
+                  COMPILED: Predictor(compiled(copy.deepcopy(plain)))}
+    collate = predictors[FUSED].collator(test)
+    infer = {bs: [collate(list(range(lo, min(lo + bs, n)))) for lo in range(0, n, bs)]
+             for bs, n in ((128, min(b128_scenes, test.num_scenes)),
+                           (1, min(b1_scenes, test.num_scenes)))}
+    work = {"train": ({FUSED: trainer(fused), PLAIN: trainer(plain),
+                       COMPILED: trainer(plain, compile_it=True)},
+                      sum(x.pos.shape[0] for x in train_batches))}
+    for bs, batches in infer.items():
+        work[f"infer b{bs}"] = (
+            {k: (lambda p=p, bb=batches: [p.predict_batch(x) for x in bb])
+             for k, p in predictors.items()},
+            int(sum(int(x.scored.sum()) for x in batches)))
+
+    # forecasts compared with (a): the first batch of 128, and every batch-1 graph
+    checks = {"infer b128": infer[128][:1], "infer b1": infer[1]}
+    rows: list[dict[str, Any]] = []
+    gaps: list[float] = []
+    torch._dynamo.reset()  # nothing compiled before counts, nothing of ours stays after
+    try:
+        with tempfile.TemporaryDirectory() as cache, temporary_cache_dir(cache):
+            for name, (passes, count) in work.items():
+                with torch._dynamo.config.patch(**COMPILE_DYNAMO):
+                    raced = _race(passes, repeats, COMPILED)
+                    rows.extend(_compile_rows(name, count, *raced))
+                    if name in checks and COMPILED not in raced[2]:
+                        gaps += [_max_gap(predictors[FUSED], predictors[COMPILED], x)
+                                 for x in checks[name]]
+    finally:
+        torch._dynamo.reset()
+    gap: dict[str, Any] = {"ours": float(f"{max(gaps):.2g}") if gaps else "n/a"}
+    if gaps and max(gaps) > GAP_TOLERANCE:
+        gap["note"] = "(c) computes another function: its figures do not count"
+    rows.append({"metric": "compiled (c) vs fused: max |pred diff| m", "authors": None,
+                 "speedup": None, **gap})
+    return rows
+
+
+def _max_gap(p: Any, q: Any, batch: Any) -> float:
+    """Largest difference (m) between two predictors' forecasts of the batch's agents."""
+    mask = batch.agent_mask
+    return float((p.predict_batch(batch)[mask] - q.predict_batch(batch)[mask]).abs().max())
+
+
+def _race(passes: dict[str, Any], repeats: int, fallible: str
+          ) -> tuple[dict[str, float], dict[str, float], dict[str, str], tuple[int, int]]:
+    """One warm-up pass of each variant, then ``repeats`` rounds in which every variant runs
+    once in turn. Returns first-pass times, median steady times, the failures of the
+    ``fallible`` variant (any other's error is raised), and the graphs Dynamo compiled in
+    the warm-up and in the timed passes."""
+    from torch._dynamo.utils import counters
+
+    from grip_lightning.deploy.errors import first_line
+
+    first: dict[str, float] = {}
+    times: dict[str, list[float]] = {}
+    failed: dict[str, str] = {}
+    graphs = [0, 0]
+
+    def attempt(name: str, phase: int) -> float | None:
+        before = counters["stats"]["unique_graphs"]
+        try:
+            return _timed(passes[name])
+        except Exception as e:  # torch.compile's errors (dynamo, inductor, gcc) share no base
+            if name != fallible:
+                raise
+            failed[name] = first_line(e)
+            return None
+        finally:
+            graphs[phase] += counters["stats"]["unique_graphs"] - before
+
+    for name in passes:
+        if (t := attempt(name, 0)) is not None:
+            first[name], times[name] = t, []
+    for _ in range(repeats):
+        for name in [n for n in times if n not in failed]:
+            if (t := attempt(name, 1)) is not None:
+                times[name].append(t)
+    steady = {n: statistics.median(t) for n, t in times.items() if n not in failed and t}
+    return first, steady, failed, (graphs[0], graphs[1])
+
+
+def _compile_rows(name: str, count: int, first: dict[str, float], steady: dict[str, float],
+                  failed: dict[str, str], graphs: tuple[int, int]) -> list[dict[str, Any]]:
+    """One setting's rows: each variant's steady figure and its speed relative to the fused
+    path (a), then the compile time of (c)."""
+    train = name == "train"
+
+    def figure(seconds: float) -> float:
+        return count / seconds if train else seconds / count * 1000
+
+    unit = "train scenes/s b64" if train else f"infer s/1000 obj {name.split()[1]}"
+    rows = []
+    for variant in (FUSED, PLAIN, COMPILED):
+        row: dict[str, Any] = {"metric": f"{unit}: {variant}", "authors": None,
+                               "speedup": None}
+        if variant in failed:
+            row.update(ours="failed", note=failed[variant])
+        else:
+            row["ours"] = round(figure(steady[variant]), 1 if train else 4)
+            if variant != FUSED:
+                row["speedup"] = round(steady[FUSED] / steady[variant], 3)
+        rows.append(row)
+    compile_row: dict[str, Any] = {"metric": f"compile s: {name} (c)", "authors": None,
+                                   "speedup": None}
+    if COMPILED in failed:
+        compile_row.update(ours="failed", note=failed[COMPILED])
+    else:
+        note = (f"first pass {first[COMPILED]:.1f} s = compile + one pass; "
+                f"{graphs[0]} graph(s) compiled")
+        if graphs[1]:
+            note += f", {graphs[1]} more in the timed passes (their time includes compiling)"
+        seconds = round(first[COMPILED] - steady[COMPILED], 1) + 0.0  # no "-0"
+        compile_row.update(ours=seconds, note=note)
+    return [*rows, compile_row]
+
+
 PARTS = {"startup": bench_startup, "prepare": bench_prepare, "train": bench_train,
          "infer": bench_infer, "latency": bench_latency, "flops": bench_flops,
-         "models": bench_models}
+         "models": bench_models, "compile": bench_compile}
 MODEL_PARTS = ("infer", "latency", "flops")
 
 
@@ -393,7 +583,8 @@ def format_table(results: dict[str, Any]) -> str:
     sitting = results.get("authors_sitting", AUTHORS_SITTING)
     ref = f"authors {sitting['date']}"
     ratios = any(r["speedup"] is not None for r in results["rows"])
-    head = f"{'metric':<34} {'ours':>10} {ref:>18}" + (f" {'ratio':>8}" if ratios else "")
+    width = max([34, *(len(r["metric"]) for r in results["rows"])])
+    head = f"{'metric':<{width}} {'ours':>10} {ref:>18}" + (f" {'ratio':>8}" if ratios else "")
     lines = [f"torch threads: {results['threads']}   repeats: {results['repeats']} (median)"
              f"   malloc: {results.get('malloc', 'default')}",
              *([f"GRIP++ training path: {results['path']}"] if results.get("path") else []),
@@ -403,8 +594,11 @@ def format_table(results: dict[str, Any]) -> str:
              "speed drifts 2-4x between sittings, so no ratio is taken against it)",
              head, "-" * len(head)]
     for r in results["rows"]:
+        ours = r["ours"] if isinstance(r["ours"], str) else f"{r['ours']:g}"  # "failed"
         a = "-" if r["authors"] is None else f"{r['authors']:g}"
         s = "-" if r["speedup"] is None else f"{r['speedup']:g}x"
-        lines.append(f"{r['metric']:<34} {r['ours']:>10g} {a:>18}" + (f" {s:>8}" if ratios
-                                                                         else ""))
+        lines.append(f"{r['metric']:<{width}} {ours:>10} {a:>18}" + (f" {s:>8}" if ratios
+                                                                       else ""))
+        if r.get("note"):  # what a figure is made of, or why there is none
+            lines.append(f"    ({r['note']})")
     return "\n".join(lines)
