@@ -102,9 +102,9 @@ def test_export_matches_pytorch_with_dynamic_agents(fmt, suffix, small_predictor
 def test_export_passes_the_extra_inputs(fmt, suffix, prepared_apollo, tmp_path):
     """A net reading agent types and headings (and averaging two turns) exports with those
     inputs after the shared four, and the loaded file is fed them by name."""
-    torch.manual_seed(0)
-    net = GripPP(hidden_channels=16, r=4, num_seq2seq=1, num_blocks=1, agent_types=5,
-                 heading_input=True, eval_rotations=2).eval()
+    torch.manual_seed(0)  # one GRU layer: the extra inputs' plumbing, at half the export time
+    net = GripPP(hidden_channels=16, r=4, num_seq2seq=1, num_blocks=1, rnn_layers=1,
+                 agent_types=5, heading_input=True, eval_rotations=2).eval()
     with torch.no_grad():
         for p in net.parameters():
             p.add_(torch.randn_like(p) * 0.05)
@@ -183,11 +183,23 @@ def test_failed_export_keeps_the_earlier_file(small_predictor, prepared_apollo, 
     assert [p.name for p in tmp_path.iterdir()] == ["m.ts"]
 
 
-def test_pt2_through_the_cli(tmp_path, prepared_apollo, small_predictor, capsys):
+@pytest.fixture(scope="module")
+def tiny_predictor() -> Predictor:
+    """The smallest GRIP++ (one block, one Seq2Seq, one GRU layer), for tests of the CLI's
+    plumbing: small_predictor's export (above) is the one of a deeper net."""
+    torch.manual_seed(0)
+    net = GripPP(hidden_channels=8, r=2, num_seq2seq=1, num_blocks=1, rnn_layers=1).eval()
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    return Predictor(net, GraphConfig(d_close=12.0), name="tiny")
+
+
+def test_pt2_through_the_cli(tmp_path, prepared_apollo, tiny_predictor, capsys):
     """grip export --format pt2, then the file wherever --ckpt goes (predict, evaluate)."""
     from grip_lightning.cli.main import main
 
-    module = GripModule(small_predictor.net)
+    module = GripModule(tiny_predictor.net)
     ckpt = tmp_path / "m.ckpt"
     torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams),
                 "datamodule_hyper_parameters": {"d_close": 12.0}}, ckpt)
@@ -200,6 +212,6 @@ def test_pt2_through_the_cli(tmp_path, prepared_apollo, small_predictor, capsys)
     assert main(["predict", "--ckpt", str(out), "--out", str(pred), *data]) == 0
     assert main(["evaluate", "--ckpt", str(out), *data]) == 0
     got = pl.read_parquet(pred)
-    want = small_predictor.predict_split(load_split(prepared_apollo, "test"))
+    want = tiny_predictor.predict_split(load_split(prepared_apollo, "test"))
     np.testing.assert_allclose(got["x"], want["x"], atol=1e-4)
     assert "official rule: " in capsys.readouterr().out

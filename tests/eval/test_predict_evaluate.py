@@ -16,6 +16,7 @@ import numpy as np
 import polars as pl
 import pytest
 import torch
+from conftest import grip_in_process
 
 from grip_lightning.data.contract import load_split
 from grip_lightning.data.graph import GraphConfig
@@ -222,17 +223,20 @@ def test_bad_prediction_files(case, pattern, tmp_path, test_split, exported):
         evaluate_files(_bad(tmp_path, lines), gt, objects)
 
 
-def test_evaluate_cli_errors_are_one_line(tmp_path, exported):
+def test_evaluate_cli_errors_are_one_line(tmp_path, exported, capsys):
+    """The first error through a real ``grip`` process (nothing else reaches its stderr);
+    the others through the same entry point in this process."""
     gt, objects = exported
     bad = _bad(tmp_path, ["1 2 3"])
     r = grip("evaluate", "--pred", str(bad), "--gt", str(gt), "--objects", str(objects))
     assert r.returncode == 2
     assert r.stderr.strip().count("\n") == 0 and "bad.txt:1: expected 5" in r.stderr
-    r = grip("evaluate", "--pred", str(bad), "--gt", str(gt))
-    assert r.returncode == 2 and "needs --pred, --gt and --objects" in r.stderr
-    r = grip("evaluate", "--pred", str(tmp_path / "nope.txt"), "--gt", str(gt),
-             "--objects", str(objects))
-    assert r.returncode == 2 and "nope.txt: file not found" in r.stderr
+    rc, _, err = grip_in_process(["evaluate", "--pred", bad, "--gt", gt], capsys)
+    assert rc == 2 and "needs --pred, --gt and --objects" in err
+    rc, _, err = grip_in_process(["evaluate", "--pred", tmp_path / "nope.txt", "--gt", gt,
+                                  "--objects", objects], capsys)
+    assert rc == 2 and "nope.txt: file not found" in err
+    assert err.strip().count("\n") == 0
 
 
 def test_gt_count_must_match_objects(tmp_path, exported):
@@ -298,29 +302,35 @@ def test_class_error_per_step_matches_numpy():
     np.testing.assert_allclose(got[-1, 1], float(st["fde_pedestrian"]), rtol=1e-12)
 
 
-def test_cli_predict_export_evaluate_plot(tmp_path, prepared_apollo, grip_ckpt):
+def test_cli_predict_export_evaluate_plot(tmp_path, prepared_apollo, grip_ckpt, capsys):
+    """``grip predict`` through a real process (the one end-to-end subprocess of these verbs);
+    export-gt, evaluate and plot through the same entry point in this process."""
     data = ["--data", str(prepared_apollo), "--split", "test"]
-    r = grip("export-gt", *data, "--out", str(tmp_path))
-    assert r.returncode == 0, r.stderr
+    rc, _, err = grip_in_process(["export-gt", *data, "--out", tmp_path], capsys)
+    assert rc == 0, err
     r = grip("predict", "--ckpt", str(grip_ckpt), *data, "--out", str(tmp_path / "p.txt"))
     assert r.returncode == 0 and "format check passed" in r.stdout, r.stderr
-    r = grip("evaluate", "--pred", str(tmp_path / "p.txt"), "--gt", str(tmp_path / "test_gt.txt"),
-             "--objects", str(tmp_path / "test_objects.txt"), "--json", str(tmp_path / "e.json"))
-    assert r.returncode == 0, r.stderr
-    r2 = grip("evaluate", "--ckpt", str(grip_ckpt), *data)
-    wsade_files = float(r.stdout.split("WSADE=")[1].split()[0])
-    wsade_model = float(r2.stdout.split("WSADE=")[1].split()[0])
+    rc, out, err = grip_in_process(["evaluate", "--pred", tmp_path / "p.txt", "--gt",
+                                    tmp_path / "test_gt.txt", "--objects",
+                                    tmp_path / "test_objects.txt", "--json",
+                                    tmp_path / "e.json"], capsys)
+    assert rc == 0, err
+    rc2, out2, err2 = grip_in_process(["evaluate", "--ckpt", grip_ckpt, *data], capsys)
+    assert rc2 == 0, err2
+    wsade_files = float(out.split("WSADE=")[1].split()[0])
+    wsade_model = float(out2.split("WSADE=")[1].split()[0])
     assert wsade_files == pytest.approx(wsade_model, abs=1.5e-4)
     assert (tmp_path / "e.json").stat().st_size > 0
-    r = grip("plot", "scenes", "--model", "constant_velocity", *data, "--n", "4",
-             "--out", str(tmp_path / "figs"))
-    assert r.returncode == 0, r.stderr
+    rc, out, err = grip_in_process(["plot", "scenes", "--model", "constant_velocity", *data,
+                                    "--n", "4", "--out", tmp_path / "figs"], capsys)
+    assert rc == 0, err
     assert (tmp_path / "figs" / "scenes_constant_velocity_test.png").stat().st_size > 10_000
-    r = grip("plot", "errors", "--ckpt", str(grip_ckpt), "--model", "constant_velocity", *data,
-             "--out", str(tmp_path / "figs" / "err.png"))
-    assert r.returncode == 0, r.stderr
+    rc, out, err = grip_in_process(["plot", "errors", "--ckpt", grip_ckpt, "--model",
+                                    "constant_velocity", *data, "--out",
+                                    tmp_path / "figs" / "err.png"], capsys)
+    assert rc == 0, err
     assert (tmp_path / "figs" / "err.png").stat().st_size > 10_000
-    assert "constant_velocity:" in r.stdout and "tiny:" in r.stdout
+    assert "constant_velocity:" in out and "tiny:" in out
 
 
 def test_parquet_predictions_are_checked(tmp_path, test_split, exported):

@@ -5,13 +5,12 @@ from __future__ import annotations
 
 import math
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 import yaml
+from conftest import grip_in_process
 from torch import Tensor
 
 from grip_lightning.data.batch import SceneBatch
@@ -367,7 +366,9 @@ def test_bad_constructor_args():
 
 # -- end to end ---------------------------------------------------------------------------
 @pytest.mark.real_data
-def test_tiny_fit_on_prepared_ngsim(tmp_path):
+def test_tiny_fit_on_prepared_ngsim(tmp_path, capsys):
+    """``grip fit`` through its entry point in this process (tests/train/test_train_cli.py
+    runs a fit as a real subprocess)."""
     if not SUBSET.is_file():
         if os.environ.get("CI"):
             pytest.fail(f"CI: NGSIM subset missing at {SUBSET}")
@@ -384,12 +385,10 @@ def test_tiny_fit_on_prepared_ngsim(tmp_path):
     cfg["model"]["net"]["init_args"].update(CS_SMALL)
     path = tmp_path / "cslstm.yaml"
     path.write_text(yaml.safe_dump(cfg))
-    env = {**os.environ, "WANDB_MODE": "offline"}
-    r = subprocess.run([sys.executable, "-m", "grip_lightning.cli", "fit", "--config", str(path),
-                        "--run.test_after_fit", "true"], capture_output=True, text=True,
-                       env=env, timeout=600)
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert "test RMSE (m) at 1 s=" in r.stdout and "5 s=" in r.stdout
+    rc, out, err = grip_in_process(["fit", "--config", path, "--run.test_after_fit", "true"],
+                                   capsys)
+    assert rc == 0, err[-3000:]
+    assert "test RMSE (m) at 1 s=" in out and "5 s=" in out
     ckpt = tmp_path / "runs" / "ngsim_cslstm" / "checkpoints" / "last.ckpt"
     module = GripModule.from_checkpoint(ckpt)
     assert isinstance(module.net, CSLSTM) and module.net.future == TF
