@@ -443,7 +443,7 @@ def bench_compile(raw: str, repeats: int, data: str | Path | None = None,
     checks = {"infer b128": infer[128][:1], "infer b1": infer[1]}
     rows: list[dict[str, Any]] = []
     gaps: list[float] = []
-    torch._dynamo.reset()  # nothing compiled before counts, nothing of ours stays after
+    torch.compiler.reset()  # nothing compiled before counts, nothing of ours stays after
     try:
         with tempfile.TemporaryDirectory() as cache, temporary_cache_dir(cache):
             for name, (passes, count) in work.items():
@@ -454,7 +454,7 @@ def bench_compile(raw: str, repeats: int, data: str | Path | None = None,
                         gaps += [_max_gap(predictors[FUSED], predictors[COMPILED], x)
                                  for x in checks[name]]
     finally:
-        torch._dynamo.reset()
+        torch.compiler.reset()
     gap: dict[str, Any] = {"ours": float(f"{max(gaps):.2g}") if gaps else "n/a"}
     if gaps and max(gaps) > GAP_TOLERANCE:
         gap["note"] = "(c) computes another function: its figures do not count"
