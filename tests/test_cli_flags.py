@@ -74,7 +74,7 @@ def test_main_translates_before_seeds(monkeypatch) -> None:
 
     seen = []
     monkeypatch.setattr(seeds, "fit_over_seeds",
-                        lambda rest, s, jobs: seen.append((rest, s, jobs)) or 0)
+                        lambda rest, s, jobs, folds: seen.append((rest, s, jobs, folds)) or 0)
     assert cli_main.main(["fit", "--config", "c.yaml", "--seeds", "0,1",
                           "--ckpt-path=last"]) == 0
-    assert seen == [(["--config", "c.yaml", "--ckpt_path=last"], [0, 1], 1)]
+    assert seen == [(["--config", "c.yaml", "--ckpt_path=last"], [0, 1], 1, 0)]

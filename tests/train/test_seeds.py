@@ -9,21 +9,37 @@ import yaml
 from conftest import grip_in_process, tiny_fit_config
 
 from grip_lightning.experiments.compare import RunSummary, compare_table, seed_groups
-from grip_lightning.train.seeds import SeedsError, run_section, split_seed_args
+from grip_lightning.train.seeds import SeedsError, run_section, split_seed_args, variants
 
 
 def test_split_seed_args() -> None:
-    seeds, jobs, rest = split_seed_args(["--config", "a.yaml", "--seeds", "0,1,2", "--jobs=2",
-                                         "--model.lr", "0.01"])
-    assert (seeds, jobs, rest) == ([0, 1, 2], 2, ["--config", "a.yaml", "--model.lr", "0.01"])
-    assert split_seed_args(["--seeds=3"])[:2] == ([3], 1)
+    seeds, folds, jobs, rest = split_seed_args(["--config", "a.yaml", "--seeds", "0,1,2",
+                                                "--jobs=2", "--model.lr", "0.01"])
+    assert (seeds, folds, jobs, rest) == ([0, 1, 2], 0, 2,
+                                          ["--config", "a.yaml", "--model.lr", "0.01"])
+    assert split_seed_args(["--seeds=3"])[:3] == ([3], 0, 1)
+    assert split_seed_args(["--folds", "3", "--jobs", "2"])[:3] == (None, 3, 2)
+    # without --seeds the config's seed stays, and may be given
+    assert split_seed_args(["--folds=3", "--seed_everything=4"])[3] == ["--seed_everything=4"]
     for bad, match in ((["--seeds", "a,b"], "integers"), (["--seeds", "1,1"], "distinct"),
                        (["--seeds", "0", "--jobs", "0"], "jobs"), (["--jobs", "2"], "needs"),
                        (["--jobs", "1"], "needs"),
                        (["--seeds", "0", "--model.seed", "3"], "model.seed"),
-                       (["--seeds"], "expected a value")):
+                       (["--seeds"], "expected a value"),
+                       (["--folds", "1"], "folds"), (["--folds", "x"], "folds"),
+                       (["--folds", "3", "--data.fold=1"], "set by --folds"),
+                       (["--folds", "3", "--run.name_suffix", "_x"], "name_suffix")):
         with pytest.raises(SeedsError, match=match):
             split_seed_args(bad)
+
+
+def test_variants_cross_folds_with_seeds() -> None:
+    assert [v[0] for v in variants([0, 1], 0)] == ["_seed0", "_seed1"]
+    assert variants(None, 2) == [("_fold0", ["--data.folds=2", "--data.fold=0"]),
+                                 ("_fold1", ["--data.folds=2", "--data.fold=1"])]
+    both = variants([5], 2)
+    assert [v[0] for v in both] == ["_fold0_seed5", "_fold1_seed5"]
+    assert "--seed_everything=5" in both[1][1] and "--data.fold=1" in both[1][1]
 
 
 def test_run_section_reads_configs_in_order_then_flags(tmp_path: Path) -> None:
@@ -59,6 +75,22 @@ def test_compare_groups_runs_that_differ_only_in_the_seed() -> None:
     assert "over seeds" not in compare_table(runs[2:3])
 
 
+def test_compare_groups_the_folds_of_one_config() -> None:
+    def fold_run(fold: int, folds: int, wsade: float) -> RunSummary:
+        s = _summary("a", 0, 1e-3, wsade)
+        cfg = {**s.config, "data.folds": folds, "data.fold": fold,
+               "run.name_suffix": f"_fold{fold}"}
+        return RunSummary(name=f"a_fold{fold}", path=Path(f"/r/a_fold{fold}"),
+                          best_val=s.best_val, test=s.test, config=cfg)
+
+    runs = [fold_run(0, 3, 1.0), fold_run(1, 3, 1.2), fold_run(2, 3, 1.4),
+            _summary("a", 0, 1e-3, 5.0)]
+    assert seed_groups(runs) == [[0, 1, 2], [3]]  # the folds one group; no-fold run apart
+    row = next(line for line in compare_table(runs).splitlines()
+               if line.startswith("a ") and "±" in line)
+    assert "f0s0,f1s0,f2s0" in row and "1.2000 ± 0.2000" in row
+
+
 @pytest.mark.slow
 def test_fit_over_two_seeds_side_by_side(tmp_path: Path, synthetic_scenes: Path,
                                          capsys: pytest.CaptureFixture[str]) -> None:
@@ -76,5 +108,23 @@ def test_fit_over_two_seeds_side_by_side(tmp_path: Path, synthetic_scenes: Path,
         saved = yaml.safe_load((tmp_path / "runs" / f"tiny_seed{s}" / "config.yaml").read_text())
         assert saved["seed_everything"] == saved["model"]["seed"] == saved["data"]["seed"] == s
         assert (tmp_path / "runs" / f"tiny_seed{s}.log").is_file()
-    assert "seed 0: done" in stdout and "seed 1: done" in stdout
+    assert "seed0: done" in stdout and "seed1: done" in stdout
     assert "over seeds" in stdout and "±" in stdout
+
+
+@pytest.mark.slow
+def test_fit_over_two_folds(tmp_path: Path, synthetic_scenes: Path,
+                            capsys: pytest.CaptureFixture[str]) -> None:
+    """``--folds 2``: runs NAME_fold0 / NAME_fold1, each validating on its own recordings,
+    one group in the table at the end."""
+    cfg = tiny_fit_config(synthetic_scenes, tmp_path / "runs", limit_train_batches=1,
+                          limit_val_batches=1)
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    rc, stdout, stderr = grip_in_process(["fit", "--config", path, "--folds", "2"], capsys)
+    assert rc == 0, stdout + stderr
+    for f in (0, 1):
+        saved = yaml.safe_load((tmp_path / "runs" / f"tiny_fold{f}" / "config.yaml").read_text())
+        assert (saved["data"]["folds"], saved["data"]["fold"]) == (2, f)
+    assert "fold0: done" in stdout and "fold1: done" in stdout
+    assert "f0s" in stdout and "±" in stdout

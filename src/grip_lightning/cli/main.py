@@ -119,7 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="grip",
         description="GRIP++ on PyTorch Lightning. Training verbs (fit, validate, test) take "
         "LightningCLI options: `grip fit --help`; `grip fit ... --seeds 0,1,2 [--jobs 2]` "
-        "trains one config over several seeds (runs NAME_seedS, mean ± std at the end). "
+        "trains one config over several seeds (runs NAME_seedS, mean ± std at the end), "
+        "`--folds K` over K validation folds of the recordings (runs NAME_foldF). "
         "The verbs below are not LightningCLI: predict, evaluate, plot and export take a "
         "checkpoint or run folder (--ckpt, also spelled --ckpt_path), not a --config.",
     )
@@ -426,16 +427,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     keep_freed_memory()  # fewer page faults per training / inference step (allocator.py)
     if argv and argv[0] in LIGHTNING_VERBS:
         argv = [argv[0], *lightning_ckpt_args(argv[1:])]  # before --seeds hands them on
-        if argv[0] == "fit" and any(a.split("=")[0] in ("--seeds", "--jobs") for a in argv):
+        if argv[0] == "fit" and any(a.split("=")[0] in ("--seeds", "--folds", "--jobs")
+                                    for a in argv):
             from grip_lightning.train.seeds import SeedsError, fit_over_seeds, split_seed_args
 
             try:
-                seeds, jobs, rest = split_seed_args(argv[1:])
+                seeds, folds, jobs, rest = split_seed_args(argv[1:])
             except SeedsError as e:
                 print(f"grip: error: {e}", file=sys.stderr)
                 return 2
-            assert seeds is not None
-            return fit_over_seeds(rest, seeds, jobs)
+            return fit_over_seeds(rest, seeds, jobs, folds)
         from grip_lightning.train.cli import run_lightning_cli
 
         run_lightning_cli(argv)

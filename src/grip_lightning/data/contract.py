@@ -170,6 +170,27 @@ class SceneArrays:
             **{k: None if v is None else v[keep] for k, v in self.labels().items()},
         )
 
+    def select_scenes(self, keep: np.ndarray) -> SceneArrays:
+        """The scenes where ``keep`` (S,) bool is true, in their order (folds of a split)."""
+        keep = np.asarray(keep, dtype=bool)
+        if keep.shape != (self.num_scenes,):
+            raise ValueError(f"keep: expected shape ({self.num_scenes},), got {keep.shape}")
+        agents = np.repeat(keep, self.sizes)
+
+        def pick(v: np.ndarray | None) -> np.ndarray | None:
+            return None if v is None else v[agents]
+
+        return SceneArrays(
+            pos=self.pos[agents], valid=self.valid[agents], agent_type=self.agent_type[agents],
+            agent_id=self.agent_id[agents], scored=self.scored[agents],
+            offsets=np.concatenate([[0], np.cumsum(self.sizes[keep])]).astype(np.int64),
+            scene_id=self.scene_id[keep], start_frame=self.start_frame[keep],
+            source=[s for s, k in zip(self.source, keep, strict=True) if k],
+            history=self.history, dt_seconds=self.dt_seconds,
+            center=pick(self.center), heading=pick(self.heading),
+            **{k: pick(v) for k, v in self.labels().items()},
+        )
+
     def labels(self) -> dict[str, np.ndarray | None]:
         """The per-agent label arrays by field name (each None when the data have none)."""
         return {"lane": self.lane, "lat_maneuver": self.lat_maneuver,

@@ -27,6 +27,7 @@ from grip_lightning.data.contract import (
     observed_as_windows,
     score_centers,
 )
+from grip_lightning.data.folds import fold_mask
 from grip_lightning.data.graph import GraphConfig, GraphNorm
 
 
@@ -157,6 +158,11 @@ class ScenesDataModule(L.LightningDataModule):
         split_min_history: the shortest history of ``split_points`` (the authors': 1).
         train_split (and the others): a split name, or several joined by ``+``
             (``train+val+test``: every labelled recording, for a final submission model).
+        folds, fold: K-fold validation over recordings (0: off, the prepared val split).
+            With ``folds`` K >= 2 the ``train_split`` and ``val_split`` recordings are
+            pooled and cut into K folds of whole recordings (``grip_lightning.data.folds``);
+            fold ``fold`` validates, the other K - 1 train; the test split is untouched.
+            ``grip fit ... --folds K`` trains one run per fold.
         score_on: ``scored`` (every agent present at the last observed step) or ``center``
             (only each scene's centre vehicle, NGSIM): which agents the val/test metrics
             count. Training always uses every scored agent.
@@ -188,6 +194,8 @@ class ScenesDataModule(L.LightningDataModule):
         score_on: Literal["scored", "center"] = "scored",
         split_points: bool = False,
         split_min_history: int = 1,
+        folds: int = 0,
+        fold: int = 0,
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
@@ -200,6 +208,16 @@ class ScenesDataModule(L.LightningDataModule):
             raise ValueError(f"rotate_p must be a probability in [0, 1], got {rotate_p}")
         if rotation not in ROTATIONS:
             raise ValueError(f"rotation must be one of {ROTATIONS}, got {rotation!r}")
+        if folds:
+            if folds < 2 or not 0 <= fold < folds:
+                raise ValueError(f"folds {folds}, fold {fold}: expected folds >= 2 and fold in "
+                                 f"0..folds-1 (folds 0: the prepared val split)")
+            shared = set(train_split.split("+")) & set(val_split.split("+"))
+            if shared:
+                raise ValueError(f"folds: train_split {train_split!r} and val_split "
+                                 f"{val_split!r} share {sorted(shared)} (expected apart)")
+        elif fold:
+            raise ValueError(f"fold {fold} needs folds >= 2")
         self.data_dir = Path(data_dir)
         self._arrays: dict[str, SceneArrays] = {}
 
@@ -222,9 +240,10 @@ class ScenesDataModule(L.LightningDataModule):
         """The split's arrays, loaded once."""
         if split not in self._arrays:
             hp = self.hparams
-            names = split.split("+")
-            a = load_split(self.data_dir, names[0]) if len(names) == 1 else \
-                concat_arrays([load_split(self.data_dir, n) for n in names])
+            if hp.folds and split in (hp.train_split, hp.val_split):
+                a = self._fold_part(validation=split == hp.val_split)
+            else:
+                a = self._load(split)
             if hp.transductive and split == hp.train_split:
                 observed = load_split(self.data_dir, hp.transductive_split)
                 hs = hp.transductive_history
@@ -241,6 +260,19 @@ class ScenesDataModule(L.LightningDataModule):
                 a = score_centers(a)
             self._arrays[split] = a
         return self._arrays[split]
+
+    def _load(self, split: str) -> SceneArrays:
+        names = split.split("+")
+        if len(names) == 1:
+            return load_split(self.data_dir, names[0])
+        return concat_arrays([load_split(self.data_dir, n) for n in names])
+
+    def _fold_part(self, validation: bool) -> SceneArrays:
+        """Fold ``fold`` of the pooled train + val recordings, or the other folds."""
+        hp = self.hparams
+        pool = self._load(f"{hp.train_split}+{hp.val_split}")
+        in_fold = fold_mask(pool.source, hp.folds, hp.fold)
+        return pool.select_scenes(in_fold if validation else ~in_fold)
 
     def collator(self, split: str, train: bool = False) -> SceneCollator:
         rotate_p = self.hparams.rotate_p if train else 0.0

@@ -14,6 +14,7 @@ import io
 import json
 import math
 import os
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,7 +49,8 @@ IGNORED_KEYS = (
 
 #: What differs between runs of one config over several seeds (``grip fit --seeds``): runs
 #: whose configs differ in nothing else are one group, shown as mean ± std.
-SEED_KEYS = ("seed_everything", "model.seed", "data.seed", "run.wandb_group")
+#: ``data.fold`` too (``grip fit --folds``): the K folds of one config are one group.
+SEED_KEYS = ("seed_everything", "model.seed", "data.seed", "data.fold", "run.wandb_group")
 
 #: Summary columns: (header, where the value comes from).
 _SUMMARY = (
@@ -429,6 +431,17 @@ def seed_groups(runs: Sequence[RunSummary]) -> list[list[int]]:
     return out
 
 
+def group_label(label: str) -> str:
+    """A run's label without its ``_fold<F>`` / ``_seed<S>`` suffix: its group's name."""
+    return re.sub(r"(_fold\d+)?(_seed\d+)?$", "", label) or label
+
+
+def _repeat_id(config: dict[str, Any]) -> str:
+    """A run's place in its group: its seed, and ``f<F>`` its fold (``grip fit --folds``)."""
+    seed = str(config.get("seed_everything", "?"))
+    return f"f{config.get('data.fold', 0)}s{seed}" if config.get("data.folds") else seed
+
+
 def _mean_std(values: list[float], digits: int = 4) -> str:
     if not values:
         return MISSING
@@ -445,10 +458,8 @@ def _seed_rows(runs: Sequence[RunSummary], labels: list[str]) -> list[list[str]]
     for group in seed_groups(runs):
         if len(group) < 2:
             continue
-        seeds = [runs[i].config.get("seed_everything", "?") for i in group]
-        label = labels[group[0]]
-        base = label.rsplit("_seed", 1)[0] if "_seed" in label else label
-        cells = [base, str(len(group)), ",".join(map(str, seeds))]
+        cells = [group_label(labels[group[0]]), str(len(group)),
+                 ",".join(_repeat_id(runs[i].config) for i in group)]
         for key, where in _SUMMARY:
             vals = [getattr(runs[i], where).get(key) for i in group]
             vals = [float(v) for v in vals if v is not None and not math.isnan(float(v))]
@@ -460,7 +471,8 @@ def _seed_rows(runs: Sequence[RunSummary], labels: list[str]) -> list[list[str]]
 
 
 _SEED_HEADER = ["config", "n", "seeds"] + [key for key, _ in _SUMMARY] + ["wall_min"]
-_SEED_NOTE = "runs that differ only in their seeds: mean ± sample std"
+_SEED_NOTE = ("runs that differ only in their seeds (or validation folds, f<F>s<S>): "
+              "mean ± sample std")
 
 
 def seed_summary(runs: Sequence[RunSummary]) -> str:
@@ -498,8 +510,8 @@ def curves_figure(runs: Sequence[RunSummary]) -> Figure:
         for i, group in enumerate(groups):
             lab = labels[group[0]]
             if len(group) > 1:
-                base = lab.rsplit("_seed", 1)[0] if "_seed" in lab else lab
-                lab = f"{base} ({len(group)} seeds)"
+                folded = any(runs[j].config.get("data.folds") for j in group)
+                lab = f"{group_label(lab)} ({len(group)} {'runs' if folded else 'seeds'})"
             curves = [dict(getattr(runs[j], attr)) for j in group]
             epochs = sorted(set.intersection(*(set(c) for c in curves)))
             if not epochs:

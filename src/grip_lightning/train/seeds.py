@@ -1,4 +1,4 @@
-"""``grip fit ... --seeds 0,1,2 [--jobs N]``: one config trained over several seeds.
+"""``grip fit ... --seeds 0,1,2 [--folds K] [--jobs N]``: one config over seeds and folds.
 
 Each seed is an ordinary run (``<run.name>_seed<S>``: its own folder, checkpoints and wandb
 id, grouped under ``run.name`` on the dashboard), trained in its own ``grip fit`` process
@@ -6,6 +6,11 @@ with ``seed_everything``, ``model.seed`` and ``data.seed`` all set to S. With ``
 N seeds train side by side, each on cores // N threads (on a small CPU two 1-thread runs
 finish sooner than one 2-thread run after the other). At the end the runs' best validation
 and test figures are printed as mean ± std, as ``grip compare`` groups them.
+
+``--folds K`` trains one run per validation fold of the recordings (``data.folds`` K,
+``data.fold`` F: see ``grip_lightning.data.folds``), ``<run.name>_fold<F>``; with
+``--seeds`` too, every fold at every seed (``<run.name>_fold<F>_seed<S>``). The mean ± std
+over folds then also measures how much a figure depends on which recordings validate.
 """
 
 from __future__ import annotations
@@ -20,21 +25,23 @@ from typing import Any
 import yaml
 
 SEED_FLAGS = ("--seed_everything", "--model.seed", "--data.seed")
+FOLD_FLAGS = ("--data.folds", "--data.fold")
 
 
 class SeedsError(ValueError):
     """Bad ``--seeds`` / ``--jobs`` arguments (one line for users)."""
 
 
-def split_seed_args(argv: list[str]) -> tuple[list[int] | None, int, list[str]]:
-    """(seeds or None, jobs, the other arguments) from a ``grip fit`` command line."""
+def split_seed_args(argv: list[str]) -> tuple[list[int] | None, int, int, list[str]]:
+    """(seeds or None, folds (0: none), jobs, the other arguments) of a ``grip fit`` line."""
     seeds: list[int] | None = None
+    folds = 0
     jobs = 1
     rest: list[str] = []
     it = iter(range(len(argv)))
     for i in it:
         flag, eq, value = argv[i].partition("=")
-        if flag not in ("--seeds", "--jobs"):
+        if flag not in ("--seeds", "--jobs", "--folds"):
             rest.append(argv[i])
             continue
         if not eq:
@@ -49,6 +56,13 @@ def split_seed_args(argv: list[str]) -> tuple[list[int] | None, int, list[str]]:
                 raise SeedsError(f"--seeds {value!r}: expected integers, e.g. 0,1,2") from None
             if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
                 raise SeedsError(f"--seeds {value!r}: expected distinct integers >= 0")
+        elif flag == "--folds":
+            try:
+                folds = int(value)
+            except ValueError:
+                folds = 0
+            if folds < 2:
+                raise SeedsError(f"--folds {value!r}: expected an integer >= 2")
         else:
             try:
                 jobs = int(value)
@@ -56,12 +70,15 @@ def split_seed_args(argv: list[str]) -> tuple[list[int] | None, int, list[str]]:
                 jobs = 0
             if jobs < 1:
                 raise SeedsError(f"--jobs {value!r}: expected an integer >= 1")
-    for flag in SEED_FLAGS + ("--run.name_suffix",):
+    taken = (SEED_FLAGS if seeds is not None else ()) + (FOLD_FLAGS if folds else ())
+    for flag in taken + ("--run.name_suffix",):
         if any(a == flag or a.startswith(flag + "=") for a in rest):
-            raise SeedsError(f"{flag} is set by --seeds for each run; leave it out")
-    if seeds is None:
-        raise SeedsError("--jobs needs --seeds (e.g. --seeds 0,1,2 --jobs 2)")
-    return seeds, jobs, rest
+            by = "--seeds" if flag in SEED_FLAGS else "--folds" if flag in FOLD_FLAGS \
+                else "--seeds / --folds"
+            raise SeedsError(f"{flag} is set by {by} for each run; leave it out")
+    if seeds is None and not folds:
+        raise SeedsError("--jobs needs --seeds or --folds (e.g. --seeds 0,1,2 --jobs 2)")
+    return seeds, folds, jobs, rest
 
 
 def run_section(args: list[str]) -> dict[str, Any]:
@@ -89,8 +106,18 @@ def run_section(args: list[str]) -> dict[str, Any]:
     return run
 
 
-def fit_over_seeds(argv: list[str], seeds: list[int], jobs: int) -> int:
-    """Train ``argv`` (a ``grip fit`` command line without the verb) once per seed."""
+def variants(seeds: list[int] | None, folds: int) -> list[tuple[str, list[str]]]:
+    """(run-name suffix, the flags that make it) per run: each fold at each seed."""
+    fold_part = [(f"_fold{f}", [f"--data.folds={folds}", f"--data.fold={f}"])
+                 for f in range(folds)] if folds else [("", [])]
+    seed_part = [(f"_seed{s}", [f"{flag}={s}" for flag in SEED_FLAGS])
+                 for s in seeds] if seeds is not None else [("", [])]
+    return [(fs + ss, [*fa, *sa]) for fs, fa in fold_part for ss, sa in seed_part]
+
+
+def fit_over_seeds(argv: list[str], seeds: list[int] | None, jobs: int, folds: int = 0) -> int:
+    """Train ``argv`` (a ``grip fit`` command line without the verb) once per seed and
+    fold (:func:`variants`)."""
     run = run_section(argv)
     name, root = str(run["name"]), Path(str(run["dir"]))
     group = [] if any(a.startswith("--run.wandb_group") for a in argv) or run.get(
@@ -101,29 +128,32 @@ def fit_over_seeds(argv: list[str], seeds: list[int], jobs: int) -> int:
     if jobs > 1:
         env.update(OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
     root.mkdir(parents=True, exist_ok=True)
-    pending = list(seeds)
-    running: list[tuple[int, subprocess.Popen, Any, float]] = []
-    failed: list[int] = []
-    print(f"grip fit over seeds {','.join(map(str, seeds))}: runs {root}/{name}_seed<S>, "
+    todo = variants(seeds, folds)
+    pending = list(todo)
+    running: list[tuple[str, subprocess.Popen, Any, float]] = []
+    failed: list[str] = []
+    what = " and ".join(
+        ([f"seeds {','.join(map(str, seeds))}"] if seeds is not None else [])
+        + ([f"{folds} folds"] if folds else []))
+    print(f"grip fit over {what}: runs {root}/{name}{_pattern(seeds, folds)}, "
           f"{jobs} at a time" + (f", {threads} thread(s) each" if jobs > 1 else ""))
     while pending or running:
         while pending and len(running) < jobs:
-            s = pending.pop(0)
-            cmd = [sys.executable, "-m", "grip_lightning.cli", "fit", *argv,
-                   *(f"{flag}={s}" for flag in SEED_FLAGS), f"--run.name_suffix=_seed{s}",
-                   *group]
+            suffix, flags = pending.pop(0)
+            cmd = [sys.executable, "-m", "grip_lightning.cli", "fit", *argv, *flags,
+                   f"--run.name_suffix={suffix}", *group]
             if jobs == 1:  # one at a time: its progress bar in this terminal
                 log, out = None, None
             else:
-                log = root / f"{name}_seed{s}.log"
+                log = root / f"{name}{suffix}.log"
                 out = open(log, "w")  # noqa: SIM115 - closed when the process ends
-                print(f"  seed {s}: started, log {log}")
-            running.append((s, subprocess.Popen(cmd, env=env, stdout=out,
-                                                stderr=subprocess.STDOUT if out else None),
+                print(f"  {suffix[1:]}: started, log {log}")
+            running.append((suffix, subprocess.Popen(cmd, env=env, stdout=out,
+                                                     stderr=subprocess.STDOUT if out else None),
                             out, time.monotonic()))
         time.sleep(0.2 if jobs > 1 else 0)
         for item in list(running):
-            s, proc, out, t0 = item
+            suffix, proc, out, t0 = item
             if jobs == 1:
                 proc.wait()
             if proc.poll() is None:
@@ -133,23 +163,27 @@ def fit_over_seeds(argv: list[str], seeds: list[int], jobs: int) -> int:
                 out.close()
             took = time.monotonic() - t0
             state = "done" if proc.returncode == 0 else f"FAILED (exit {proc.returncode})"
-            print(f"  seed {s}: {state} in {took / 60:.1f} min")
+            print(f"  {suffix[1:]}: {state} in {took / 60:.1f} min")
             if proc.returncode != 0:
-                failed.append(s)
-    done = [s for s in seeds if s not in failed]
+                failed.append(suffix)
+    done = [suffix for suffix, _ in todo if suffix not in failed]
     status = 0
     if done:
         from grip_lightning.experiments.compare import CompareError, read_run, seed_summary
 
         try:
-            runs = [read_run(root / f"{name}_seed{s}") for s in done]
+            runs = [read_run(root / f"{name}{suffix}") for suffix in done]
             print(seed_summary(runs))
         except CompareError as e:
             print(f"grip: error: {e}", file=sys.stderr)
             status = 2
     if failed:
-        print(f"grip: error: seeds {','.join(map(str, failed))} failed"
-              + ("" if jobs == 1 else f" (their logs: {root}/{name}_seed<S>.log)"),
+        print(f"grip: error: runs {', '.join(name + f for f in failed)} failed"
+              + ("" if jobs == 1 else f" (their logs: {root}/<run>.log)"),
               file=sys.stderr)
         return 1
     return status
+
+
+def _pattern(seeds: list[int] | None, folds: int) -> str:
+    return ("_fold<F>" if folds else "") + ("_seed<S>" if seeds is not None else "")
