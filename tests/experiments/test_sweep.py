@@ -209,6 +209,37 @@ def test_trials_over_seeds_score_the_mean(tmp_path, synthetic_scenes):
         sw.load_spec(write_sweep(tmp_path, synthetic_scenes, name="b.yaml", seeds=[1, 1]))
 
 
+def test_trials_over_folds_score_the_mean(tmp_path, synthetic_scenes):
+    """``folds: 2``: each trial is one run per validation fold (trial_NNNN_foldF, the fold
+    in its config), its value the mean of their best val/wsade."""
+    import polars as pl
+
+    path = write_sweep(tmp_path, synthetic_scenes, n_trials=1, epochs=1, folds=2,
+                       space={"model.net.init_args.r": {"type": "categorical", "choices": [2]}})
+    spec = sw.load_spec(path)
+    assert spec.repeats() == [(0, None), (1, None)]
+    (t,) = sw.run_sweep(spec).trials
+    assert t.state.name == "COMPLETE"
+    bests = []
+    for fold in (0, 1):
+        run = tmp_path / "runs" / "tiny" / f"trial_0000_fold{fold}"
+        data = yaml.safe_load((run / "config.yaml").read_text())["data"]
+        assert (data["folds"], data["fold"]) == (2, fold)
+        bests.append(float(pl.read_csv(run / "metrics.csv")["val/wsade"].drop_nulls().min()))
+    assert bests[0] != bests[1]  # two validation sets
+    assert t.value == pytest.approx(sum(bests) / 2, rel=1e-6)
+    assert t.user_attrs["seed_values"] == pytest.approx({"f0": bests[0], "f1": bests[1]})
+    assert "mean over 2 folds ± sample std" in sw.report(spec)
+    for bad, match in (({"folds": 1}, "folds must be"), ({"folds": "3"}, "folds must be"),
+                       ({"folds": 2, "fit_args": ["--data.fold=1"]}, "set per run by folds")):
+        with pytest.raises(sw.SweepError, match=match):
+            sw.load_spec(write_sweep(tmp_path, synthetic_scenes, name="b.yaml", **bad))
+    both = sw.load_spec(write_sweep(tmp_path, synthetic_scenes, name="c.yaml", folds=2,
+                                    seeds=[3]))
+    assert both.repeats() == [(0, 3), (1, 3)]
+    assert "--data.fold" in sw.trial_argv(both, "tiny", 5, {}, "", 3, 1)
+
+
 def test_each_trial_logs_its_own_wandb_run(tmp_path, prepared_apollo, monkeypatch):
     monkeypatch.setenv("WANDB_MODE", "offline")
     fit = [a for a in TINY_FIT if a != "--run.loggers=[csv]"]

@@ -30,11 +30,11 @@ from typing import Any
 import yaml
 
 from grip_lightning.experiments.compare import flatten
-from grip_lightning.train.seeds import SEED_FLAGS
+from grip_lightning.train.seeds import FOLD_FLAGS, SEED_FLAGS
 
 #: every key a sweep file may hold, and those of its ``objective`` section
 TOP_KEYS = ("study", "base_config", "objective", "sampler", "pruner", "epochs", "n_trials",
-            "space", "fit_args", "runs_dir", "heartbeat_s", "seeds")
+            "space", "fit_args", "runs_dir", "heartbeat_s", "seeds", "folds")
 OBJECTIVE_KEYS = ("metric", "direction")
 SAMPLERS = ("tpe", "random", "grid")
 PRUNERS = ("median", "threshold", "none")
@@ -81,6 +81,13 @@ class SweepSpec:
     runs_dir: Path = Path("runs")
     heartbeat_s: int = 30
     seeds: list[int] | None = None  # each trial trained once per seed; objective: the mean
+    folds: int = 0  # each trial trained once per validation fold (and seed); the mean
+
+    def repeats(self) -> list[tuple[int | None, int | None]]:
+        """(fold, seed) of each run of one trial: every fold at every seed."""
+        folds: list[int | None] = list(range(self.folds)) if self.folds else [None]
+        seeds: list[int | None] = list(self.seeds) if self.seeds else [None]
+        return [(f, s) for f in folds for s in seeds]
 
     @property
     def study_dir(self) -> Path:
@@ -214,12 +221,18 @@ def load_spec(path: str | Path) -> SweepSpec:
             not isinstance(seeds, list) or not seeds or len(set(seeds)) != len(seeds)
             or not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in seeds)):
         raise fail("seeds", f"seeds must be a list of distinct integers >= 0, got {seeds!r}")
+    folds = raw.get("folds", 0)
+    if not isinstance(folds, int) or isinstance(folds, bool) or folds == 1 or folds < 0:
+        raise fail("folds", f"folds must be an integer >= 2 (or 0: none), got {folds!r}")
+    for flag in FOLD_FLAGS if folds else ():
+        if any(a == flag or a.startswith(flag + "=") for a in fit_args):
+            raise fail("fit_args", f"{flag} is set per run by folds; leave it out of fit_args")
     return SweepSpec(
         file=path, study=study, base_config=base_path, metric=str(metric), direction=direction,
         epochs=int(raw.get("epochs", 1)), n_trials=int(raw.get("n_trials", 1)),
         sampler=sampler, pruner=pruner, params=params, fit_args=list(fit_args),
         runs_dir=Path(raw.get("runs_dir", "runs")),
-        heartbeat_s=int(raw.get("heartbeat_s", 30)), seeds=seeds,
+        heartbeat_s=int(raw.get("heartbeat_s", 30)), seeds=seeds, folds=folds,
     )
 
 
@@ -254,7 +267,7 @@ def check_fit_args(spec: SweepSpec) -> None:
             raise Parsed
 
     first = {p.path: p.choices[0] if p.type == "categorical" else p.low for p in spec.params}
-    argv = trial_argv(spec, spec.study, 0, first, "", spec.seeds[0] if spec.seeds else None)
+    argv = trial_argv(spec, spec.study, 0, first, "", *spec.repeats()[0][::-1])
     err = io.StringIO()
     try:
         with contextlib.redirect_stderr(err), warnings.catch_warnings():
@@ -446,13 +459,17 @@ def suggest(trial: Any, p: Param) -> Any:
 
 
 def trial_argv(spec: SweepSpec, study_name: str, number: int, params: dict[str, Any],
-               storage: str, seed: int | None = None) -> list[str]:
+               storage: str, seed: int | None = None, fold: int | None = None) -> list[str]:
     """The ``grip fit`` command line of one trial (an ordinary run); with ``seed``, the
-    trial's run at that seed (``trial_NNNN_seedS``, all three seeds set)."""
+    trial's run at that seed (``trial_NNNN_seedS``, all three seeds set); with ``fold``, on
+    that validation fold of ``spec.folds`` (``trial_NNNN_foldF[_seedS]``)."""
     argv = ["fit", "--config", str(spec.base_config)]
     for k, v in params.items():  # JSON for non-strings: null/true/false reach jsonargparse
         argv.append(f"--{k}={v if isinstance(v, str) else json.dumps(v)}")
     name = f"trial_{number:04d}"
+    if fold is not None:
+        name += f"_fold{fold}"
+        argv += ["--data.folds", str(spec.folds), "--data.fold", str(fold)]
     if seed is not None:
         name += f"_seed{seed}"
         argv += [x for flag in SEED_FLAGS for x in (flag, str(seed))]
@@ -491,7 +508,7 @@ def _objective(spec: SweepSpec, study_name: str, storage: str, total: int) -> An
 
     def objective(trial: Any) -> float:
         params = {p.path: suggest(trial, p) for p in spec.params}
-        first = f"_seed{spec.seeds[0]}" if spec.seeds else ""
+        first = _suffix(*spec.repeats()[0])
         run_dir = spec.runs_dir / study_name / f"trial_{trial.number:04d}{first}"
         trial.set_user_attr("host", socket.gethostname())
         trial.set_user_attr("pid", os.getpid())
@@ -499,23 +516,27 @@ def _objective(spec: SweepSpec, study_name: str, storage: str, total: int) -> An
         shown = " ".join(f"{k.rsplit('.', 1)[-1]}={_fmt(v)}" for k, v in params.items())
         print(f"trial {trial.number} ({counted(trial.study) + 1} of {total}): {shown}; run "
               f"{run_dir}", flush=True)
-        seeds: list[int | None] = list(spec.seeds) if spec.seeds else [None]
+        repeats = spec.repeats()
         bests = []
-        for i, seed in enumerate(seeds):
-            # the pruner sees the first seed's curve only (one value per epoch and trial)
-            bests.append(fit_one(trial, params, seed, prune=i == 0))
-        if spec.seeds:
-            trial.set_user_attr("seed_values", dict(zip(map(str, spec.seeds), bests,
-                                                        strict=True)))
+        for i, (fold, seed) in enumerate(repeats):
+            # the pruner sees the first run's curve only (one value per epoch and trial)
+            bests.append(fit_one(trial, params, seed, fold, prune=i == 0))
+        if len(repeats) > 1:
+            # keyed by seed ("0") or fold and seed ("f1s0"); the report's ± reads the values
+            keys = [str(s) if f is None else f"f{f}" if s is None else f"f{f}s{s}"
+                    for f, s in repeats]
+            trial.set_user_attr("seed_values", dict(zip(keys, bests, strict=True)))
             mean = sum(bests) / len(bests)
             std = math.sqrt(sum((b - mean) ** 2 for b in bests) / max(len(bests) - 1, 1))
-            print(f"  {spec.metric} over seeds {spec.seeds}: {mean:.4f} ± {std:.4f}",
-                  flush=True)
+            print(f"  {spec.metric} over {_over(spec)}: {mean:.4f} ± {std:.4f}", flush=True)
             return mean
         return bests[0]
 
-    def fit_one(trial: Any, params: dict[str, Any], seed: int | None, prune: bool) -> float:
-        track = _tracker(spec.metric, "" if seed is None else f"seed {seed}: ")
+    def fit_one(trial: Any, params: dict[str, Any], seed: int | None, fold: int | None,
+                prune: bool) -> float:
+        at = _suffix(fold, seed)[1:].replace("_", " ")
+        at = f"{at}: " if at else ""
+        track = _tracker(spec.metric, at)
         callbacks = [PyTorchLightningPruningCallback(trial, spec.metric), track] if prune \
             else [track]
         t0 = time.perf_counter()
@@ -523,7 +544,7 @@ def _objective(spec: SweepSpec, study_name: str, storage: str, total: int) -> An
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 run_lightning_cli(trial_argv(spec, study_name, trial.number, params, storage,
-                                             seed), extra_callbacks=callbacks)
+                                             seed, fold), extra_callbacks=callbacks)
         except optuna.TrialPruned:
             print(f"  pruned after {len(track.values)} epochs ({_last(track.values)}, "
                   f"{time.perf_counter() - t0:.0f} s)", flush=True)
@@ -539,12 +560,23 @@ def _objective(spec: SweepSpec, study_name: str, storage: str, total: int) -> An
         if not finite:
             raise RuntimeError(f"trial {trial.number}: no finite {spec.metric} was logged")
         best = min(finite) if spec.direction == "minimize" else max(finite)
-        at = "" if seed is None else f"seed {seed}: "
         print(f"  {at}{spec.metric} {best:.4f} ({len(track.values)} epochs, "
               f"{time.perf_counter() - t0:.0f} s)", flush=True)
         return best
 
     return objective
+
+
+def _suffix(fold: int | None, seed: int | None) -> str:
+    """A trial run's name after ``trial_NNNN``: ``_foldF``, ``_seedS``, both or none."""
+    return ("" if fold is None else f"_fold{fold}") + ("" if seed is None else f"_seed{seed}")
+
+
+def _over(spec: SweepSpec) -> str:
+    """What a trial's value is the mean over: ``seeds [0, 1]``, ``3 folds`` or both."""
+    parts = ([f"{spec.folds} folds"] if spec.folds else []) + \
+        ([f"seeds {spec.seeds}"] if spec.seeds else [])
+    return " x ".join(parts)
 
 
 def _seed_spread(trial: Any) -> str:
@@ -644,8 +676,10 @@ def report(spec: SweepSpec, storage: str | None = None, study_name: str | None =
     for k, v in best.params.items():
         lines.append(f"  {k} = {_fmt(v)}")
     lines.append("")
-    lines.append("trials (value = best epoch" + (", mean over seeds " + ",".join(
-        map(str, spec.seeds)) + " ± sample std" if spec.seeds else "")
+    over = ([f"{spec.folds} folds"] if spec.folds else []) + \
+        (["seeds " + ",".join(map(str, spec.seeds))] if spec.seeds else [])
+    lines.append("trials (value = best epoch" + (", mean over " + " x ".join(over)
+                                                 + " ± sample std" if over else "")
         + "; pruned/failed show their last reported value):")
     keys = [p.path for p in spec.params]
     short = [k.rsplit(".", 1)[-1] for k in keys]
