@@ -153,6 +153,10 @@ class GripModule(L.LightningModule):
         train_all_splits: the authors' trick: train each batch at every split point of its
             window (history 2..T-1, the rest as future, graph rebuilt at the new last
             observed step) and average the losses; ~T-2 times the work per step.
+        ema_decay: beyond the paper: an exponential moving average of the weights (and
+            BatchNorm statistics) over the training steps, with this decay per step (0: off).
+            Validation, the checkpoints and so the test and every forecast use the average
+            (Lightning's ``EMAWeightAveraging``); training continues on the raw weights.
     """
 
     def __init__(
@@ -166,6 +170,7 @@ class GripModule(L.LightningModule):
         seed: int = 0,
         train_all_splits: bool = False,
         pretrain_epochs: int = 0,
+        ema_decay: float = 0.0,
     ) -> None:
         super().__init__()
         self.net = net
@@ -182,6 +187,8 @@ class GripModule(L.LightningModule):
         if loss == "nll" and not callable(getattr(net, "training_loss", None)):
             raise ValueError(f"loss: nll needs a net with a Gaussian output (a training_loss "
                              f"method: VLSTM, CSLSTM); {type(net).__name__} has none")
+        if not 0.0 <= ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1) (0: off), got {ema_decay}")
         if pretrain_epochs < 0:
             raise ValueError(f"pretrain_epochs must be >= 0, got {pretrain_epochs}")
         self.val_metrics = ApolloMetrics()
@@ -439,6 +446,14 @@ class GripModule(L.LightningModule):
                                                  close=False)
 
     # -- optimisation ------------------------------------------------------------------------
+    def configure_callbacks(self) -> list[Any]:
+        """The weight average of ``ema_decay`` (none when it is 0)."""
+        if not self.hparams.get("ema_decay"):
+            return []
+        from lightning.pytorch.callbacks import EMAWeightAveraging
+
+        return [EMAWeightAveraging(decay=float(self.hparams.ema_decay))]
+
     def configure_optimizers(self) -> Any:
         params = [p for p in self.parameters() if p.requires_grad]
         if not params:
