@@ -28,7 +28,8 @@ VERBS = [
 def test_argparse_verbs_take_every_spelling(verb, flag) -> None:
     for args in ([flag, "runs/a"], [f"{flag}=runs/a"]):
         ns = build_parser().parse_args([*verb, *args])
-        assert ns.ckpt == (["runs/a"] if verb[:2] == ["plot", "errors"] else "runs/a")
+        repeatable = verb[:2] == ["plot", "errors"] or verb[0] in ("predict", "evaluate")
+        assert ns.ckpt == (["runs/a"] if repeatable else "runs/a")
 
 
 def test_spellings_mix_in_a_repeatable_option() -> None:

@@ -20,11 +20,19 @@ if TYPE_CHECKING:  # imported where a model is loaded: evaluate --pred must not 
 
 
 def load_predictor(args: argparse.Namespace, arrays: SceneArrays) -> Predictor:
-    """``--ckpt PATH`` or ``--model NAME`` (a parameter-free baseline)."""
+    """``--ckpt PATH`` or ``--model NAME`` (a parameter-free baseline); ``--ckpt`` given
+    more than once: the ensemble of those models (``deploy.ensemble``)."""
     from grip_lightning.deploy.predictor import Predictor
 
     spec = getattr(args, "model", None) or args.ckpt
-    predictor = Predictor.load(spec, arrays.history, arrays.steps - arrays.history)
+    specs = spec if isinstance(spec, list) else [spec]
+    loaded = [Predictor.load(s, arrays.history, arrays.steps - arrays.history) for s in specs]
+    if len(loaded) > 1:
+        from grip_lightning.deploy.ensemble import ensemble
+
+        predictor = ensemble(loaded)
+    else:
+        predictor = loaded[0]
     k = getattr(args, "eval_rotations", None)
     if k is not None:
         if not hasattr(predictor.net, "eval_rotations"):

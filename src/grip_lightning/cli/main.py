@@ -227,10 +227,12 @@ def lightning_ckpt_args(args: Sequence[str]) -> list[str]:
     return out
 
 
-def _model_args(p: argparse.ArgumentParser, split: str = "test") -> None:
+def _model_args(p: argparse.ArgumentParser, split: str = "test", many: bool = False) -> None:
     which = p.add_mutually_exclusive_group(required=True)
     _ckpt_arg(which, help="checkpoint of grip fit (or a run folder: its best one, "
-              "or an exported .onnx / .pt2 / .ts file)")
+              "or an exported .onnx / .pt2 / .ts file)"
+              + ("; repeat it for the ensemble of several (their forecasts averaged)"
+                 if many else ""), **({"action": "append"} if many else {}))
     which.add_argument("--model", choices=BASELINES,
                        help="a parameter-free baseline instead of a checkpoint")
     _data_args(p, split)
@@ -272,7 +274,7 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
                         "checkpoint, run folder, exported file or baseline (the graph options "
                         "come from the checkpoint). Not LightningCLI's predict: it takes no "
                         "--config and starts no Trainer.")
-    _model_args(pr)
+    _model_args(pr, many=True)
     pr.add_argument("--out", required=True, help="output file (.parquet, or .txt = apolloscape)")
     pr.add_argument("--format", choices=["parquet", "apolloscape"],
                     help="default: apolloscape for .txt, else parquet")
@@ -292,7 +294,8 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     files.add_argument("--objects", help="scored-objects file, one line per sequence")
     files.add_argument("--future", type=int, default=6, help="frames per sequence")
     model = ev.add_argument_group("on a model (instead of --pred)")
-    _ckpt_arg(model, help="checkpoint or run folder")
+    _ckpt_arg(model, action="append", help="checkpoint or run folder; repeat it for the "
+              "ensemble of several (their forecasts averaged)")
     model.add_argument("--model", choices=BASELINES, help="a baseline instead of --ckpt")
     _data_args(model)
     model.add_argument("--batch-size", type=int, default=128)

@@ -1,0 +1,83 @@
+"""An ensemble of trained models: their forecasts averaged, as one ``Predictor``.
+
+Models trained on different seeds or validation folds (``grip fit --folds``) err
+differently; the mean of their forecasts is usually better than any one of them.
+``grip evaluate`` / ``grip predict`` with ``--ckpt`` given more than once score or write it.
+The members must share what the forecast is built on: the graph options of training, the
+history and the horizon.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+import torch
+from torch import Tensor, nn
+
+from grip_lightning.deploy.errors import ModelError
+
+if TYPE_CHECKING:
+    from grip_lightning.deploy.predictor import Predictor
+
+
+class EnsembleNet(nn.Module):
+    """The mean of ``nets``' forecasts, with the shared forward signature. Each member reads
+    its own extra inputs (``extra_inputs`` is their union)."""
+
+    def __init__(self, nets: Sequence[nn.Module]) -> None:
+        super().__init__()
+        if len(nets) < 2:
+            raise ValueError(f"an ensemble needs two or more nets, got {len(nets)}")
+        self.nets = nn.ModuleList(nets)
+        self.history = getattr(nets[0], "history", None)
+        self.future = getattr(nets[0], "future", None)
+        self.extra_inputs = tuple(dict.fromkeys(
+            name for n in nets for name in getattr(n, "extra_inputs", ())))
+
+    @property
+    def eval_rotations(self) -> int:
+        """The members' eval-time turns (GRIP++ members only; see ``GripPP``)."""
+        ks = {getattr(n, "eval_rotations", None) for n in self.nets}
+        if None in ks:
+            raise AttributeError("eval_rotations: not every member is a GRIP++ net")
+        return max(ks)
+
+    @eval_rotations.setter
+    def eval_rotations(self, k: int) -> None:
+        for n in self.nets:
+            n.eval_rotations = k
+
+    def forward(self, hist_pos: Tensor, hist_valid: Tensor, adjacency: Tensor,
+                agent_mask: Tensor, **extra: Tensor) -> Tensor:
+        total = None
+        for n in self.nets:
+            mine = {k: extra[k] for k in getattr(n, "extra_inputs", ())}
+            out = n(hist_pos, hist_valid, adjacency, agent_mask, **mine)
+            total = out if total is None else total + out
+        return total / len(self.nets)
+
+
+def ensemble(members: Sequence[Predictor]) -> Predictor:
+    """One ``Predictor`` averaging ``members``' forecasts; ``ModelError`` where they do not
+    share the graph options, the history or the horizon (naming the member that differs)."""
+    from grip_lightning.deploy.predictor import Predictor
+
+    first = members[0]
+    for m in members[1:]:
+        if m.graph != first.graph:
+            diff = [f"{k} {getattr(first.graph, k)!r} vs {getattr(m.graph, k)!r}"
+                    for k in first.graph.__dataclass_fields__
+                    if getattr(first.graph, k) != getattr(m.graph, k)]
+            raise ModelError(f"{m.source}: trained with other graph options than "
+                             f"{first.source} ({', '.join(diff)}); an ensemble needs one graph")
+        for what in ("history", "future"):
+            a, b = getattr(first.net, what, None), getattr(m.net, what, None)
+            if a != b:
+                raise ModelError(f"{m.source}: {what} {b} vs {a} of {first.source}; an "
+                                 "ensemble's members forecast the same steps")
+    with torch.no_grad():
+        net = EnsembleNet([m.net for m in members])
+    names = ", ".join(m.name for m in members)
+    return Predictor(net, first.graph, name=f"ensemble of {len(members)} ({names})",
+                     source=" + ".join(m.source for m in members))
