@@ -7,6 +7,7 @@ only the real ApolloScape facts use ``prepared_apollo`` (marked ``real_data``).
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -393,3 +394,34 @@ def test_quarter_rotation_turns_by_multiples_of_90_degrees(synthetic_scenes) -> 
         SceneCollator(arrays, rotation="any")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="rotation must be"):
         ScenesDataModule(str(synthetic_scenes), rotation="half")  # type: ignore[arg-type]
+
+
+def test_mirror_reflects_scenes_and_to_world_undoes_it(synthetic_scenes) -> None:
+    """``mirror_p``: x -> -x after the turn for the drawn scenes, headings pi - theta, the
+    graph unchanged; ``to_world`` gives the world positions back; the rotation draws are
+    those of a run without mirrors; lane data is refused."""
+    arrays = load_split(synthetic_scenes, "train")
+    idx = list(range(24))
+    turned = SceneCollator(arrays, rotate_p=1.0)(idx, seed=3)
+    both = SceneCollator(arrays, rotate_p=1.0, mirror_p=0.5)(idx, seed=3)
+    torch.testing.assert_close(both.rotation, turned.rotation)  # same draws
+    flip = both.mirrored
+    assert flip is not None and 0 < int(flip.sum()) < len(idx)
+    f = flip[:, None, None]
+    want = torch.stack([torch.where(f, -turned.pos[..., 0], turned.pos[..., 0]),
+                        turned.pos[..., 1]], -1)
+    torch.testing.assert_close(both.pos, want)
+    torch.testing.assert_close(both.adjacency, turned.adjacency, atol=1e-5, rtol=0)
+    torch.testing.assert_close(both.heading, torch.where(f, torch.pi - turned.heading,
+                                                         turned.heading) * turned.valid)
+    real = both.valid[..., None]
+    torch.testing.assert_close(both.to_world(both.pos) * real, turned.to_world(turned.pos) * real)
+    assert SceneCollator(arrays)(idx).mirrored is None
+    dm = ScenesDataModule(str(synthetic_scenes), mirror_p=1.0)
+    assert dm.collator("train", train=True).mirror_p == 1.0
+    assert dm.collator("val").mirror_p == 0.0  # training only
+    with pytest.raises(ValueError, match="mirror_p must be"):
+        SceneCollator(arrays, mirror_p=1.5)
+    laned = replace(arrays, lane=np.ones(arrays.valid.shape, np.int16))
+    with pytest.raises(ValueError, match="lane labels"):
+        SceneCollator(laned, mirror_p=0.5)

@@ -90,6 +90,8 @@ class SceneBatch:
     adjacency:  (B, K, N, N) float32, normalised fixed graph, K = hops + 1 (A0 = self)
     origin:     (B, 2) float64 world coordinates of the scene frame's origin
     rotation:   (B,) float32 radians the scene was rotated by (0 without augmentation)
+    mirrored:   (B,) bool, the scene's x negated after the rotation (the mirror
+                augmentation, ``mirror_p``); None: none was
     scene_id:   (B,) int64
     history:    number of observed steps (the rest of T is future)
     graph:      the settings ``adjacency`` was built with (re-splits rebuild it the same way)
@@ -122,6 +124,7 @@ class SceneBatch:
     lat_maneuver: Tensor | None = None
     lon_maneuver: Tensor | None = None
     dt_seconds: float | None = None
+    mirrored: Tensor | None = None
 
     @property
     def future(self) -> int:
@@ -199,6 +202,9 @@ class SceneBatch:
         """Scene-frame positions (B, N, S, 2) -> world coordinates, float64."""
         c, s = torch.cos(self.rotation.double()), torch.sin(self.rotation.double())
         p = pos.double()
+        if self.mirrored is not None:  # undo the mirror first: it came after the turn
+            sign = torch.where(self.mirrored, -1.0, 1.0).double()[:, None, None]
+            p = torch.stack([sign * p[..., 0], p[..., 1]], dim=-1)
         # undo rotation R(theta): world = R(-theta) p + origin
         x = c[:, None, None] * p[..., 0] + s[:, None, None] * p[..., 1]
         y = -s[:, None, None] * p[..., 0] + c[:, None, None] * p[..., 1]

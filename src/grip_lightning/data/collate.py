@@ -25,21 +25,29 @@ class SceneCollator:
 
     ``graph``: slots per scene (``max_agents``) and the fixed graph's settings; ``rotate_p``:
     probability of a random rotation of each scene about its origin (training only), by any
-    angle (``rotation="uniform"``) or by 90, 180 or 270 degrees (``"quarter"``).
+    angle (``rotation="uniform"``) or by 90, 180 or 270 degrees (``"quarter"``);
+    ``mirror_p``: probability of mirroring a scene (x -> -x about its origin, before any
+    rotation; headings theta -> pi - theta), so the scenes a net learns from also come
+    reflected. Not for data with lane labels (NGSIM): left and right would swap.
     """
 
     def __init__(
         self, arrays: SceneArrays, graph: GraphConfig | None = None, rotate_p: float = 0.0,
-        rotation: Rotation = "uniform",
+        rotation: Rotation = "uniform", mirror_p: float = 0.0,
     ) -> None:
-        if not 0.0 <= rotate_p <= 1.0:
-            raise ValueError(f"rotate_p must be a probability in [0, 1], got {rotate_p}")
+        for name, p in (("rotate_p", rotate_p), ("mirror_p", mirror_p)):
+            if not 0.0 <= p <= 1.0:
+                raise ValueError(f"{name} must be a probability in [0, 1], got {p}")
+        if mirror_p > 0 and arrays.lane is not None:
+            raise ValueError("mirror_p: this data has lane labels (NGSIM), whose left and "
+                             "right a mirror would swap; use mirror_p 0")
         if rotation not in ROTATIONS:
             raise ValueError(f"rotation must be one of {ROTATIONS}, got {rotation!r}")
         self.rotation = rotation
         self.a = arrays
         self.graph = graph or GraphConfig()
         self.rotate_p = rotate_p
+        self.mirror_p = mirror_p
 
     def __call__(self, indices: list[int] | np.ndarray, seed: int | None = None,
                  history: int | None = None) -> SceneBatch:
@@ -109,12 +117,13 @@ class SceneCollator:
         rel = (pos - origin[:, None, None, :]) * valid[..., None]
         b = len(idx)
         rotation = torch.zeros(b, dtype=torch.float32)
-        if self.rotate_p > 0:
-            g = torch.Generator()
+        g = torch.Generator()
+        if self.rotate_p > 0 or self.mirror_p > 0:
             if seed is None:
                 g.seed()
             else:
                 g.manual_seed(seed)
+        if self.rotate_p > 0:
             on = torch.rand(b, generator=g) < self.rotate_p
             if self.rotation == "quarter":
                 turns = torch.randint(1, 4, (b,), generator=g).float()
@@ -128,6 +137,15 @@ class SceneCollator:
             rel = torch.stack([c * x - s * y, s * x + c * y], dim=-1)
             if heading is not None:  # a heading turns with the scene
                 heading = (heading + rotation[:, None, None]) * valid
+        if self.mirror_p > 0:  # drawn after the turns: runs without it draw as before
+            flip = (torch.rand(b, generator=g) < self.mirror_p)[:, None, None]
+            # after the turn: the batch's ``to_world`` undoes the mirror, then the turn
+            rel = torch.stack([torch.where(flip, -rel[..., 0], rel[..., 0]), rel[..., 1]], -1)
+            if heading is not None:
+                heading = torch.where(flip, math.pi - heading, heading) * valid
+            mirrored = flip[:, 0, 0]
+        else:
+            mirrored = None
         rel = rel.float()
         mask_t = torch.from_numpy(mask)
         adjacency = self.graph.adjacency(rel[:, :, h - 1], last, real=mask_t)
@@ -141,6 +159,7 @@ class SceneCollator:
             adjacency=adjacency,
             origin=origin,
             rotation=rotation,
+            mirrored=mirrored,
             scene_id=torch.from_numpy(a.scene_id[idx]),
             history=h,
             graph=self.graph,

@@ -143,6 +143,9 @@ class ScenesDataModule(L.LightningDataModule):
         rotate_p: probability of a random rotation of a training scene about its centre.
         rotation: ``uniform`` (any angle, the authors') or ``quarter`` (90, 180 or 270
             degrees: keeps roads on a grid-aligned map on the grid).
+        mirror_p: beyond the paper: probability of mirroring a training scene (x -> -x
+            after its rotation), so the net also learns from reflected scenes; not for data
+            with lane labels (NGSIM).
         bucket_batches: training batches are drawn from size-sorted chunks of this many
             batches (0/1: plain shuffle); cuts the padding, and so the graph cost, ~5x.
         transductive: also train on the observed frames of ``transductive_split`` (the
@@ -181,6 +184,7 @@ class ScenesDataModule(L.LightningDataModule):
         max_agents: int = 120,
         rotate_p: float = 0.0,
         rotation: Rotation = "uniform",
+        mirror_p: float = 0.0,
         seed: int = 0,
         bucket_batches: int = 20,
         history_only: bool = True,
@@ -204,8 +208,9 @@ class ScenesDataModule(L.LightningDataModule):
         if batch_size < 1 or eval_batch_size < 1:
             raise ValueError(f"batch sizes must be >= 1, got batch_size={batch_size}, "
                              f"eval_batch_size={eval_batch_size}")
-        if not 0.0 <= rotate_p <= 1.0:
-            raise ValueError(f"rotate_p must be a probability in [0, 1], got {rotate_p}")
+        for name, p in (("rotate_p", rotate_p), ("mirror_p", mirror_p)):
+            if not 0.0 <= p <= 1.0:
+                raise ValueError(f"{name} must be a probability in [0, 1], got {p}")
         if rotation not in ROTATIONS:
             raise ValueError(f"rotation must be one of {ROTATIONS}, got {rotation!r}")
         if folds:
@@ -275,8 +280,9 @@ class ScenesDataModule(L.LightningDataModule):
         return pool.select_scenes(in_fold if validation else ~in_fold)
 
     def collator(self, split: str, train: bool = False) -> SceneCollator:
-        rotate_p = self.hparams.rotate_p if train else 0.0
-        return SceneCollator(self.arrays(split), self.graph, rotate_p, self.hparams.rotation)
+        hp = self.hparams
+        return SceneCollator(self.arrays(split), self.graph, hp.rotate_p if train else 0.0,
+                             hp.rotation, mirror_p=hp.mirror_p if train else 0.0)
 
     def split_histories(self, split: str) -> list[int] | None:
         """The split points a training batch of ``split`` is trained at (None: its own)."""
