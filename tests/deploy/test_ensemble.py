@@ -101,3 +101,26 @@ def test_several_ckpts_of_other_graphs_are_one_error_line(
                                     "--data", synthetic_scenes, "--split", "test"], capsys)
     assert rc == 2 and err.startswith("grip: error: ") and len(err.strip().splitlines()) == 1
     assert "o.ckpt" in err and "d_close" in err
+
+
+def test_eval_mirror_flag(members: list[Path], synthetic_scenes: Path,
+                          capsys: pytest.CaptureFixture[str]) -> None:
+    """``--eval-mirror on`` scores the mirror-averaged forecast (of one model or all members
+    of an ensemble); a baseline has none to switch."""
+    base = ["--data", synthetic_scenes, "--split", "test"]
+    arrays = load_split(synthetic_scenes, "test")
+    for ckpts in (members[:1], members[:2]):
+        flags = [x for m in ckpts for x in ("--ckpt", m)]
+        loaded = [Predictor.from_checkpoint(m) for m in ckpts]
+        p = loaded[0] if len(loaded) == 1 else ensemble(loaded)
+        p.net.eval_mirror = True
+        want = evaluate_predictor(p, arrays).metrics["wsade"]
+        rc, out, err = grip_in_process(["evaluate", *flags, *base, "--eval-mirror", "on"], capsys)
+        assert rc == 0, err
+        assert f"WSADE={want:.4f}" in out
+        rc, off, err = grip_in_process(["evaluate", *flags, *base, "--eval-mirror", "off"],
+                                       capsys)
+        assert off.splitlines()[0] != out.splitlines()[0]
+    rc, out, err = grip_in_process(["evaluate", "--model", "constant_velocity", *base,
+                                    "--eval-mirror", "on"], capsys)
+    assert rc == 2 and "eval-mirror" in err

@@ -829,3 +829,36 @@ def test_eval_rotations_average_the_forecast_over_turned_scenes() -> None:
     torch.testing.assert_close(a, one(*batch))
     with pytest.raises(ValueError, match="eval_rotations"):
         GripPP(eval_rotations=0)
+
+
+def test_eval_mirror_averages_over_the_mirror_image() -> None:
+    """``eval_mirror``: the forecast is the mean of the scene's and its mirror image's (x ->
+    -x in, mirrored back out), checked by hand, with and without turns; training and the
+    lean one-scene path ignore it / refuse it."""
+    from grip_lightning.deploy.lean import LeanGripPP
+
+    batch = collate([make_scene(6, 1, holes=True), make_scene(1, 2)], 7)
+    one = GripPP(**SMALL).eval()
+    mir = GripPP(**SMALL, eval_mirror=True).eval()
+    mir.load_state_dict(one.state_dict())
+    hist_pos, hist_valid, adj, mask = batch
+
+    def flip(p):
+        return torch.stack([-p[..., 0], p[..., 1]], -1)
+
+    with torch.no_grad():
+        by_hand = (one(*batch) + flip(one(flip(hist_pos), hist_valid, adj, mask))) / 2
+        torch.testing.assert_close(mir(*batch), by_hand, rtol=1e-5, atol=1e-5)
+        assert not torch.allclose(mir(*batch), one(*batch))
+        both = GripPP(**SMALL, eval_mirror=True, eval_rotations=2).eval()
+        both.load_state_dict(one.state_dict())
+        turned = GripPP(**SMALL, eval_rotations=2).eval()
+        turned.load_state_dict(one.state_dict())
+        want = (turned(*batch) + flip(turned(flip(hist_pos), hist_valid, adj, mask))) / 2
+        torch.testing.assert_close(both(*batch), want, rtol=1e-5, atol=1e-5)
+    assert not LeanGripPP.covers(mir)
+    mir.train(), one.train()
+    torch.manual_seed(0)
+    a = mir(*batch)
+    torch.manual_seed(0)
+    torch.testing.assert_close(a, one(*batch))

@@ -52,3 +52,5 @@ def test_ema_checkpoint_holds_the_average_that_validated(
     arrays = load_split(synthetic_scenes, "val").with_history_only()
     p = Predictor.load(str(best), arrays.history, arrays.steps - arrays.history)
     assert evaluate_predictor(p, arrays).metrics["wsade"] == pytest.approx(logged, rel=1e-4)
+    p.net.load_state_dict({k[len("net."):]: v for k, v in raw.items() if k.startswith("net.")})
+    assert evaluate_predictor(p, arrays).metrics["wsade"] != pytest.approx(logged, rel=1e-4)

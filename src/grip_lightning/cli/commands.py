@@ -41,6 +41,12 @@ def load_predictor(args: argparse.Namespace, arrays: SceneArrays) -> Predictor:
         if k < 1:
             _usage_error(f"--eval-rotations {k}: expected an integer >= 1")
         predictor.net.eval_rotations = k
+    mirror = getattr(args, "eval_mirror", None)
+    if mirror is not None:
+        if not hasattr(predictor.net, "eval_mirror"):
+            _usage_error(f"--eval-mirror: {spec} is not a GRIP++ checkpoint (an exported "
+                         "file or a baseline has no eval_mirror)")
+        predictor.net.eval_mirror = mirror == "on"
     return predictor
 
 

@@ -244,6 +244,9 @@ def _rotations_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-rotations", type=int, metavar="K",
                    help="average GRIP++'s forecast over the scene turned K times (360/K "
                    "degrees apart); default: the checkpoint's own eval_rotations")
+    p.add_argument("--eval-mirror", choices=["on", "off"],
+                   help="also average over each turn's mirror image (x -> -x), for GRIP++ "
+                   "trained with data.mirror_p; default: the checkpoint's own eval_mirror")
 
 
 def _data_args(p: argparse.ArgumentParser, split: str = "test") -> None:

@@ -48,6 +48,19 @@ class EnsembleNet(nn.Module):
         for n in self.nets:
             n.eval_rotations = k
 
+    @property
+    def eval_mirror(self) -> bool:
+        """Whether the members also average over mirror images (GRIP++ members only)."""
+        ms = {getattr(n, "eval_mirror", None) for n in self.nets}
+        if None in ms:
+            raise AttributeError("eval_mirror: not every member is a GRIP++ net")
+        return any(ms)
+
+    @eval_mirror.setter
+    def eval_mirror(self, on: bool) -> None:
+        for n in self.nets:
+            n.eval_mirror = on
+
     def forward(self, hist_pos: Tensor, hist_valid: Tensor, adjacency: Tensor,
                 agent_mask: Tensor, **extra: Tensor) -> Tensor:
         total = None

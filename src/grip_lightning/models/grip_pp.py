@@ -109,6 +109,11 @@ def _turn(pos: Tensor, angle: float) -> Tensor:
     return torch.stack([c * x - s * y, s * x + c * y], dim=-1)
 
 
+def _mirror(pos: Tensor) -> Tensor:
+    """Positions (..., 2) mirrored across the y axis (x -> -x)."""
+    return torch.stack([-pos[..., 0], pos[..., 1]], dim=-1)
+
+
 def last_observed_position(hist_pos: Tensor, hist_valid: Tensor) -> Tensor:
     """Position (B, N, 2) at each agent's latest valid history step (0 if never observed).
 
@@ -306,7 +311,9 @@ class GripPP(nn.Module):
     both: ``agent_types`` > 0 feeds a one-hot of the agent type, and ``eval_rotations`` = k > 1
     averages the prediction (in eval mode only) over the scene turned by 360°/k · 0..k-1 and
     each forecast turned back: the net is not exactly rotation-equivariant, and averaging
-    over turns cancels part of its error. ``backend``:
+    over turns cancels part of its error; ``eval_mirror`` also averages over the mirrored
+    scene (x -> -x) of each turn, forecast mirrored back (for nets trained with the mirror
+    augmentation, ``data.mirror_p``). ``backend``:
     ``auto`` runs the modules through ``grip_lightning.models.fast`` (same function,
     faster), ``torch`` runs this file's plain code; it changes no parameter.
     """
@@ -338,6 +345,7 @@ class GripPP(nn.Module):
         heading_input: bool = False,
         agent_types: int = 0,
         eval_rotations: int = 1,
+        eval_mirror: bool = False,
         backend: Backend = "auto",
     ) -> None:
         # constructor arguments as plain data: checkpoints rebuild the net from them
@@ -363,6 +371,7 @@ class GripPP(nn.Module):
         if eval_rotations < 1:
             raise ValueError(f"eval_rotations must be >= 1, got {eval_rotations}")
         self.eval_rotations = eval_rotations
+        self.eval_mirror = bool(eval_mirror)
         if not math.isfinite(position_scale) or position_scale <= 0:
             raise ValueError(f"position_scale must be > 0, got {position_scale}")
         self.backend = backend
@@ -429,7 +438,8 @@ class GripPP(nn.Module):
         (B, N): read when ``heading_input`` / ``agent_types`` ask for them.
         """
         k = 1 if self.training else self.eval_rotations
-        if k == 1:
+        mirrors = (False, True) if self.eval_mirror and not self.training else (False,)
+        if k == 1 and len(mirrors) == 1:
             return self._predict(hist_pos, hist_valid, adjacency, agent_mask, need,
                                  hist_heading, agent_type)
         out = 0
@@ -438,10 +448,15 @@ class GripPP(nn.Module):
             angle = 2 * math.pi * j / k
             turned = _turn(hist_pos, angle) * valid
             heading = None if hist_heading is None else (hist_heading + angle) * hist_valid
-            pred = self._predict(turned, hist_valid, adjacency, agent_mask, need, heading,
-                                 agent_type)
-            out = out + _turn(pred, -angle)
-        return out / k
+            for mirror in mirrors:  # a mirror keeps distances too
+                pos, head = turned, heading
+                if mirror:
+                    pos = _mirror(turned)
+                    head = None if heading is None else (math.pi - heading) * hist_valid
+                pred = self._predict(pos, hist_valid, adjacency, agent_mask, need, head,
+                                     agent_type)
+                out = out + _turn(_mirror(pred) if mirror else pred, -angle)
+        return out / (k * len(mirrors))
 
     def _predict(
         self, hist_pos: Tensor, hist_valid: Tensor, adjacency: Tensor, agent_mask: Tensor,
