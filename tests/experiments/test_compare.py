@@ -474,3 +474,27 @@ def test_a_real_fit_logs_its_epoch_times(tmp_path: Path, synthetic_scenes: Path)
     run_lightning_cli(["fit", "--config", str(tmp_path / "c.yaml")])
     run = read_run(tmp_path / "runs" / "tiny")
     assert run.epochs == 2 and run.wall_min is not None and 0 < run.wall_min < 5
+
+
+def test_a_setting_an_older_run_lacks_counts_as_its_default() -> None:
+    """A run saved before a switch existed ran with it off: its missing key is the
+    constructor's default (net, module, data module), for grouping and for the tables."""
+    from grip_lightning.experiments.compare import seed_groups, with_defaults
+
+    net = {"model.net.class_path": "grip_lightning.models.GripPP", "model.lr": 1e-3}
+    old = RunSummary("old_seed0", Path("o"), config={**net, "seed_everything": 0})
+    new = RunSummary("old_seed1", Path("n"), config={
+        **net, "seed_everything": 1, "model.ema_decay": 0.0, "data.mirror_p": 0.0,
+        "model.net.init_args.eval_mirror": False, "trainer.max_time": None})
+    filled = with_defaults([old, new])[0]
+    assert (filled["model.ema_decay"], filled["data.mirror_p"],
+            filled["model.net.init_args.eval_mirror"]) == (0.0, 0.0, False)
+    assert "trainer.max_time" not in filled  # no constructor to ask: stays missing
+    assert seed_groups([old, new]) == [[0], [1]]  # so that key still differs
+    del new.config["trainer.max_time"]
+    assert seed_groups([old, new]) == [[0, 1]]
+    on = RunSummary("ema", Path("e"), config={**new.config, "model.ema_decay": 0.9})
+    assert seed_groups([old, on]) == [[0], [1]]
+    table = compare_table([old, on])
+    row = next(line for line in table.splitlines() if line.startswith("model.ema_decay"))
+    assert row.split()[1:] == ["0.0", "0.9"]

@@ -288,13 +288,64 @@ def _same(a: Any, b: Any) -> bool:
     return a == b and isinstance(a, bool) == isinstance(b, bool)
 
 
+#: Where a flattened key's default lives, by prefix: (prefix, the key holding the class
+#: path or None, the class when that key is absent).
+_DEFAULT_HOMES = (
+    ("model.net.init_args.", "model.net.class_path", None),
+    ("model.", None, "grip_lightning.train.module.GripModule"),
+    ("data.", None, "grip_lightning.data.datamodule.ScenesDataModule"),
+)
+
+
+def _default(key: str, config: dict[str, Any]) -> tuple[bool, Any]:
+    """(found, value): the constructor default of a setting a run's config lacks, so that a
+    run saved before a switch existed compares as having it off, as it ran."""
+    import importlib
+    import inspect
+
+    for prefix, class_key, fallback in _DEFAULT_HOMES:
+        name = key[len(prefix):]
+        if not key.startswith(prefix) or "." in name:
+            continue
+        path = config.get(class_key) if class_key else fallback
+        if not isinstance(path, str) or "." not in path:
+            return False, None
+        module, _, cls = path.rpartition(".")
+        try:
+            param = inspect.signature(getattr(importlib.import_module(module), cls)).parameters
+        except (ImportError, AttributeError, TypeError, ValueError):
+            return False, None
+        p = param.get(name)
+        if p is None or p.default is inspect.Parameter.empty:
+            return False, None
+        return True, p.default
+    return False, None
+
+
+def with_defaults(runs: Sequence[RunSummary]) -> list[dict[str, Any]]:
+    """The runs' configs, a key some runs lack filled in with its constructor default where
+    there is one (runs saved by an older version, before the setting existed)."""
+    configs = [dict(r.config) if r.config else {} for r in runs]
+    keys: set[str] = set().union(*(c for c in configs if c)) if configs else set()
+    for c in configs:
+        if not c:
+            continue
+        for k in keys - c.keys():
+            if _ignored(k):
+                continue
+            found, value = _default(k, c)
+            if found:
+                c[k] = value
+    return configs
+
+
 def differing_keys(runs: Sequence[RunSummary]) -> list[str]:
     """Flattened config keys whose values differ, or that only some runs have; sorted.
 
     Runs without a config.yaml are left out: their config is unknown, not empty, and would
     otherwise make every key look different. Keys in :data:`IGNORED_KEYS` never count.
     """
-    configs = [r.config for r in runs if r.config]
+    configs = [c for c in with_defaults(runs) if c]
     if len(configs) < 2:
         return []
     keys: set[str] = set().union(*configs)
@@ -352,9 +403,8 @@ _SUMMARY_NOTE = "val/* at the epoch with the lowest val/wsade; test/* from the l
 
 
 def _config_rows(runs: Sequence[RunSummary], keys: list[str]) -> list[list[str]]:
-    return [
-        [k] + [_fmt_value(r.config[k]) if k in r.config else MISSING for r in runs] for k in keys
-    ]
+    configs = with_defaults(runs)
+    return [[k] + [_fmt_value(c[k]) if k in c else MISSING for c in configs] for k in keys]
 
 
 def _text_table(header: list[str], rows: list[list[str]], left: int = 1) -> str:
@@ -418,11 +468,11 @@ def seed_groups(runs: Sequence[RunSummary]) -> list[list[int]]:
     first appearance; runs without a saved config are never grouped."""
     groups: dict[str, list[int]] = {}
     out: list[list[int]] = []
-    for i, r in enumerate(runs):
-        if not r.config:
+    for i, config in enumerate(with_defaults(runs)):
+        if not config:
             out.append([i])
             continue
-        key = repr(sorted((k, repr(v)) for k, v in r.config.items()
+        key = repr(sorted((k, repr(v)) for k, v in config.items()
                           if not _ignored(k) and k not in SEED_KEYS))
         if key not in groups:
             groups[key] = []
@@ -547,9 +597,9 @@ def _csv_text(runs: Sequence[RunSummary]) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(_SUMMARY_HEADER[:1] + ["path"] + _SUMMARY_HEADER[1:] + keys)
-    for r, row in zip(runs, _summary_rows(runs, labels), strict=True):
+    for r, c, row in zip(runs, with_defaults(runs), _summary_rows(runs, labels), strict=True):
         metrics = ["" if v is None else repr(v) if isinstance(v, float) else v for v in row[1:]]
-        cfg = [_fmt_value(r.config[k]) if k in r.config else "" for k in keys]
+        cfg = [_fmt_value(c[k]) if k in c else "" for k in keys]
         w.writerow([row[0], str(r.path)] + metrics + cfg)
     return buf.getvalue()
 
