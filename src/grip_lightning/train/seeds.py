@@ -29,7 +29,17 @@ FOLD_FLAGS = ("--data.folds", "--data.fold")
 
 
 class SeedsError(ValueError):
-    """Bad ``--seeds`` / ``--jobs`` arguments (one line for users)."""
+    """Bad ``--seeds`` / ``--folds`` / ``--jobs`` arguments (one line for users)."""
+
+
+def _int_at_least(flag: str, value: str, low: int) -> int:
+    try:
+        n = int(value)
+    except ValueError:
+        n = low - 1
+    if n < low:
+        raise SeedsError(f"{flag} {value!r}: expected an integer >= {low}")
+    return n
 
 
 def split_seed_args(argv: list[str]) -> tuple[list[int] | None, int, int, list[str]]:
@@ -57,19 +67,9 @@ def split_seed_args(argv: list[str]) -> tuple[list[int] | None, int, int, list[s
             if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
                 raise SeedsError(f"--seeds {value!r}: expected distinct integers >= 0")
         elif flag == "--folds":
-            try:
-                folds = int(value)
-            except ValueError:
-                folds = 0
-            if folds < 2:
-                raise SeedsError(f"--folds {value!r}: expected an integer >= 2")
+            folds = _int_at_least(flag, value, 2)
         else:
-            try:
-                jobs = int(value)
-            except ValueError:
-                jobs = 0
-            if jobs < 1:
-                raise SeedsError(f"--jobs {value!r}: expected an integer >= 1")
+            jobs = _int_at_least(flag, value, 1)
     taken = (SEED_FLAGS if seeds is not None else ()) + (FOLD_FLAGS if folds else ())
     for flag in taken + ("--run.name_suffix",):
         if any(a == flag or a.startswith(flag + "=") for a in rest):
