@@ -79,6 +79,7 @@ def test_datamodule_folds_pool_train_and_val_and_leave_test(synthetic_scenes: Pa
     ({"folds": 1}, "folds >= 2"), ({"folds": 3, "fold": 3}, "fold in"),
     ({"fold": 1}, "needs folds"),
     ({"folds": 2, "train_split": "train+val"}, "share"),
+    ({"folds": 6}, "only 5 recordings"),
 ])
 def test_datamodule_fold_settings_are_checked(synthetic_scenes: Path, kwargs, match) -> None:
     with pytest.raises(ValueError, match=match):

@@ -27,7 +27,7 @@ from grip_lightning.data.contract import (
     observed_as_windows,
     score_centers,
 )
-from grip_lightning.data.folds import fold_mask
+from grip_lightning.data.folds import check_folds, fold_mask
 from grip_lightning.data.graph import GraphConfig, GraphNorm
 
 
@@ -224,6 +224,8 @@ class ScenesDataModule(L.LightningDataModule):
         elif fold:
             raise ValueError(f"fold {fold} needs folds >= 2")
         self.data_dir = Path(data_dir)
+        if folds:
+            check_folds(self.data_dir, [*train_split.split("+"), *val_split.split("+")], folds)
         self._arrays: dict[str, SceneArrays] = {}
 
     @property

@@ -11,6 +11,7 @@ K runs of one config and of another see the same folds.
 from __future__ import annotations
 
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 
@@ -38,3 +39,21 @@ def fold_mask(sources: list[str], folds: int, fold: int) -> np.ndarray:
         raise ValueError(f"fold {fold}: expected 0..{folds - 1} (folds {folds})")
     of = assign_folds(sources, folds)
     return np.array([of[s] == fold for s in sources], dtype=bool)
+
+
+def check_folds(folder: str | Path, splits: list[str], folds: int) -> None:
+    """``ValueError`` now, not at the first epoch, when the pooled splits of ``folder``
+    hold fewer recordings than ``folds`` (splits that are not there are left to the
+    loader's own error)."""
+    import pyarrow.parquet as pq
+
+    names: set[str] = set()
+    for split in splits:
+        path = Path(folder) / f"{split}.parquet"
+        if not path.is_file():
+            return
+        names.update(pq.read_table(path, columns=["source"]).column("source").unique()
+                     .to_pylist())
+    if len(names) < folds:
+        raise ValueError(f"folds {folds}: {folder} has only {len(names)} recordings in "
+                         f"{'+'.join(splits)} to cut into folds (expected >= {folds})")
