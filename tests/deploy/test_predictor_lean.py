@@ -309,3 +309,20 @@ def test_scene_arrays_with_nulls_keeps_the_polars_reading():
     a = scene_arrays(df, 12, 6)  # the row of null frame is dropped, as it always was
     assert a.agent_id.tolist() == [2, 1] and a.valid[:, 4:6].tolist() == [[True, True],
                                                                           [True, False]]
+
+
+def test_eval_mirror_turned_on_after_a_forecast_leaves_the_lean_path() -> None:
+    """The lean path does not mirror: a net whose ``eval_mirror`` is switched on after the
+    path's constants were built must answer through the batch path, as a fresh one does."""
+    net = _net(4, hidden_channels=16, r=4)
+    p = Predictor(net)
+    rows = _comings_and_goings()
+    assert LeanGripPP.covers(net)
+    plain = p.predict(rows)
+    assert p._lean is not None  # the constants are cached
+    net.eval_mirror = True
+    mirrored = p.predict(rows)
+    _assert_same(mirrored, _batch_path(p).predict(rows), rows)
+    assert not np.allclose(mirrored["x"].to_numpy(), plain["x"].to_numpy(), atol=1e-4)
+    net.eval_mirror = False
+    _assert_same(p.predict(rows), plain, rows)

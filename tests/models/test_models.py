@@ -856,7 +856,10 @@ def test_eval_mirror_averages_over_the_mirror_image() -> None:
         turned.load_state_dict(one.state_dict())
         want = (turned(*batch) + flip(turned(flip(hist_pos), hist_valid, adj, mask))) / 2
         torch.testing.assert_close(both(*batch), want, rtol=1e-5, atol=1e-5)
-    assert not LeanGripPP.covers(mir)
+    from grip_lightning.models.fast import native
+
+    if native.library() is not None:  # the path is there, and refuses the mirror
+        assert LeanGripPP.covers(one) and not LeanGripPP.covers(mir)
     mir.train(), one.train()
     torch.manual_seed(0)
     a = mir(*batch)

@@ -26,7 +26,7 @@ class SceneCollator:
     ``graph``: slots per scene (``max_agents``) and the fixed graph's settings; ``rotate_p``:
     probability of a random rotation of each scene about its origin (training only), by any
     angle (``rotation="uniform"``) or by 90, 180 or 270 degrees (``"quarter"``);
-    ``mirror_p``: probability of mirroring a scene (x -> -x about its origin, before any
+    ``mirror_p``: probability of mirroring a scene (x -> -x about its origin, after its
     rotation; headings theta -> pi - theta), so the scenes a net learns from also come
     reflected. Not for data with lane labels (NGSIM): left and right would swap.
     """

@@ -149,12 +149,14 @@ class LeanGripPP:
 
     def current(self, net: nn.Module) -> bool:
         """Whether these constants are still ``net``'s: the same net in eval mode, the
-        kernels still on (``native.set_enabled``), no parameter or buffer replaced
+        kernels still on (``native.set_enabled``), no eval-time switch this path does not
+        compute turned on since (``eval_mirror``), no parameter or buffer replaced
         (``load_state_dict(assign=True)``), none changed in place (optimizer steps and
         ``load_state_dict`` bump its version, ``.data =`` moves its storage). A few
         microseconds: a fraction of a forward."""
         ts = self._tensors
-        return (net is self.net and not net.training and native.library() is not None
+        return (net is self.net and not net.training and not net.eval_mirror
+                and native.library() is not None
                 and all(map(operator.is_, map(dict.get, self._holders, self._names), ts))
                 and [t._version for t in ts] == self._versions
                 and [t.data_ptr() for t in ts] == self._ptrs)
