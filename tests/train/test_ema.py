@@ -24,7 +24,9 @@ def test_ema_decay_is_checked() -> None:
             GripModule(ConstantVelocity(), ema_decay=bad)
     assert GripModule(ConstantVelocity()).configure_callbacks() == []
     (cb,) = GripModule(ConstantVelocity(), ema_decay=0.9).configure_callbacks()
-    assert type(cb).__name__ == "EMAWeightAveraging"
+    from lightning.pytorch.callbacks import EMAWeightAveraging
+
+    assert isinstance(cb, EMAWeightAveraging)
 
 
 @pytest.mark.slow
@@ -36,10 +38,12 @@ def test_ema_checkpoint_holds_the_average_that_validated(
                           limit_train_batches=3)
     cfg["model"]["ema_decay"] = 0.5
     cfg["data"]["rotate_p"] = 0.0
+    cfg["run"]["test_after_fit"] = True
     path = tmp_path / "ema.yaml"
     path.write_text(yaml.safe_dump(cfg))
     rc, out, err = grip_in_process(["fit", "--config", path], capsys)
     assert rc == 0, out + err
+    assert "WeightAveraging" not in out + err  # no warning about a state it need not restore
     run = tmp_path / "runs" / "tiny"
     (best,) = (run / "checkpoints").glob("best-*.ckpt")
     ckpt = torch.load(best, weights_only=True)
@@ -52,5 +56,9 @@ def test_ema_checkpoint_holds_the_average_that_validated(
     arrays = load_split(synthetic_scenes, "val").with_history_only()
     p = Predictor.load(str(best), arrays.history, arrays.steps - arrays.history)
     assert evaluate_predictor(p, arrays).metrics["wsade"] == pytest.approx(logged, rel=1e-4)
+    # test_after_fit scored the average too
+    tested = pl.read_csv(run / "metrics.csv")["test/wsade"].drop_nulls()[-1]
+    test = load_split(synthetic_scenes, "test").with_history_only()
+    assert evaluate_predictor(p, test).metrics["wsade"] == pytest.approx(tested, rel=1e-4)
     p.net.load_state_dict({k[len("net."):]: v for k, v in raw.items() if k.startswith("net.")})
     assert evaluate_predictor(p, arrays).metrics["wsade"] != pytest.approx(logged, rel=1e-4)

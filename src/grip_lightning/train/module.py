@@ -21,6 +21,7 @@ from typing import Any, Literal
 
 import lightning as L
 import torch
+from lightning.pytorch.callbacks import EMAWeightAveraging
 from torch import Tensor, nn
 
 from grip_lightning.data.batch import SceneBatch
@@ -130,6 +131,18 @@ def rmse_at_seconds(per_step: list[float], dt: float | None) -> dict[int, float]
         if abs(step * dt - sec) < 1e-6 and 1 <= step <= len(per_step):
             out[sec] = per_step[step - 1]
     return out
+
+
+class WeightAverage(EMAWeightAveraging):
+    """Lightning's EMA callback, quiet where it has nothing to restore: outside fit (a test
+    or validate, ``run.test_after_fit`` too) a fresh one replaces fit's
+    (``configure_callbacks`` replaces callbacks of the same class), and the checkpoint's
+    ``state_dict`` already holds the average to score."""
+
+    def on_load_checkpoint(self, trainer: L.Trainer, pl_module: L.LightningModule,
+                           checkpoint: dict[str, Any]) -> None:
+        if self._average_model is not None:
+            super().on_load_checkpoint(trainer, pl_module, checkpoint)
 
 
 class GripModule(L.LightningModule):
@@ -450,9 +463,7 @@ class GripModule(L.LightningModule):
         """The weight average of ``ema_decay`` (none when it is 0)."""
         if not self.hparams.get("ema_decay"):
             return []
-        from lightning.pytorch.callbacks import EMAWeightAveraging
-
-        return [EMAWeightAveraging(decay=float(self.hparams.ema_decay))]
+        return [WeightAverage(decay=float(self.hparams.ema_decay))]
 
     def configure_optimizers(self) -> Any:
         params = [p for p in self.parameters() if p.requires_grad]
