@@ -80,7 +80,36 @@ def test_datamodule_folds_pool_train_and_val_and_leave_test(synthetic_scenes: Pa
     ({"fold": 1}, "needs folds"),
     ({"folds": 2, "train_split": "train+val"}, "share"),
     ({"folds": 6}, "only 5 recordings"),
+    ({"folds": 2, "test_split": "val"}, "stay out"),
 ])
 def test_datamodule_fold_settings_are_checked(synthetic_scenes: Path, kwargs, match) -> None:
     with pytest.raises(ValueError, match=match):
         ScenesDataModule(str(synthetic_scenes), **kwargs)
+
+
+def test_too_many_folds_is_one_error_line_of_grip_fit(
+        tmp_path: Path, synthetic_scenes: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import yaml
+    from conftest import grip_in_process, tiny_fit_config
+
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(tiny_fit_config(synthetic_scenes, tmp_path / "runs")))
+    rc, out, err = grip_in_process(["fit", "--config", path, "--data.folds", "9"], capsys)
+    assert rc == 2 and err.strip().splitlines()[-1].startswith("grip: error: folds 9: ")
+    assert "Traceback" not in err and not (tmp_path / "runs" / "tiny" / "checkpoints").exists()
+
+
+def test_mirror_on_lane_data_is_refused_at_start_up(tmp_path: Path, make_synthetic_scenes
+                                                   ) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    folder = make_synthetic_scenes(tmp_path)
+    train = folder / "train.parquet"
+    table = pq.read_table(train)
+    steps = len(table.column("valid")[0])
+    lane = pa.array([[1] * steps] * table.num_rows, pa.list_(pa.int8(), steps))
+    pq.write_table(table.append_column("lane", lane), train)
+    with pytest.raises(ValueError, match="lane labels"):
+        ScenesDataModule(str(folder), mirror_p=0.5)
+    ScenesDataModule(str(folder))  # without the mirror: fine

@@ -124,3 +124,6 @@ def test_eval_mirror_flag(members: list[Path], synthetic_scenes: Path,
     rc, out, err = grip_in_process(["evaluate", "--model", "constant_velocity", *base,
                                     "--eval-mirror", "on"], capsys)
     assert rc == 2 and "eval-mirror" in err
+    rc, out, err = grip_in_process(["evaluate", "--ckpt", members[0], "--model",
+                                    "constant_velocity", *base], capsys)
+    assert rc == 2 and "not both" in err  # never the baseline's score alone

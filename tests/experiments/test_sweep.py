@@ -231,7 +231,10 @@ def test_trials_over_folds_score_the_mean(tmp_path, synthetic_scenes):
     assert t.user_attrs["seed_values"] == pytest.approx({"f0": bests[0], "f1": bests[1]})
     assert "mean over 2 folds ± sample std" in sw.report(spec)
     for bad, match in (({"folds": 1}, "folds must be"), ({"folds": "3"}, "folds must be"),
-                       ({"folds": 2, "fit_args": ["--data.fold=1"]}, "set per run by folds")):
+                       ({"folds": 2, "fit_args": ["--data.fold=1"]}, "set per run by folds"),
+                       ({"folds": 2, "space": {"data.fold": {"type": "categorical",
+                                                              "choices": [0, 1]}}},
+                        "cannot also be searched")):
         with pytest.raises(sw.SweepError, match=match):
             sw.load_spec(write_sweep(tmp_path, synthetic_scenes, name="b.yaml", **bad))
     both = sw.load_spec(write_sweep(tmp_path, synthetic_scenes, name="c.yaml", folds=2,

@@ -860,6 +860,17 @@ def test_eval_mirror_averages_over_the_mirror_image() -> None:
 
     if native.library() is not None:  # the path is there, and refuses the mirror
         assert LeanGripPP.covers(one) and not LeanGripPP.covers(mir)
+    # with a heading input the mirror image's heading is pi - theta
+    hone = GripPP(**SMALL, heading_input=True).eval()
+    hmir = GripPP(**SMALL, heading_input=True, eval_mirror=True).eval()
+    hmir.load_state_dict(hone.state_dict())
+    head = torch.rand(hist_valid.shape) * 6 * hist_valid
+    with torch.no_grad():
+        by_hand = (hone(*batch, hist_heading=head) + flip(hone(
+            flip(hist_pos), hist_valid, adj, mask,
+            hist_heading=(torch.pi - head) * hist_valid))) / 2
+        torch.testing.assert_close(hmir(*batch, hist_heading=head), by_hand, rtol=1e-5,
+                                   atol=1e-5)
     mir.train(), one.train()
     torch.manual_seed(0)
     a = mir(*batch)

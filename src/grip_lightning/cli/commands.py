@@ -33,19 +33,24 @@ def load_predictor(args: argparse.Namespace, arrays: SceneArrays) -> Predictor:
         predictor = ensemble(loaded)
     else:
         predictor = loaded[0]
+    def lacking(switch: str) -> str:
+        """The specs (members of an ensemble) whose net has no ``switch``."""
+        return ", ".join(str(s) for s, p in zip(specs, loaded, strict=True)
+                         if not hasattr(p.net, switch))
+
     k = getattr(args, "eval_rotations", None)
     if k is not None:
         if not hasattr(predictor.net, "eval_rotations"):
-            _usage_error(f"--eval-rotations: {spec} is not a GRIP++ checkpoint (an exported "
-                         "file or a baseline has no eval_rotations)")
+            _usage_error(f"--eval-rotations: {lacking('eval_rotations')} is not a GRIP++ "
+                         "checkpoint (an exported file or a baseline has no eval_rotations)")
         if k < 1:
             _usage_error(f"--eval-rotations {k}: expected an integer >= 1")
         predictor.net.eval_rotations = k
     mirror = getattr(args, "eval_mirror", None)
     if mirror is not None:
         if not hasattr(predictor.net, "eval_mirror"):
-            _usage_error(f"--eval-mirror: {spec} is not a GRIP++ checkpoint (an exported "
-                         "file or a baseline has no eval_mirror)")
+            _usage_error(f"--eval-mirror: {lacking('eval_mirror')} is not a GRIP++ "
+                         "checkpoint (an exported file or a baseline has no eval_mirror)")
         predictor.net.eval_mirror = mirror == "on"
     return predictor
 
@@ -217,7 +222,9 @@ def plot_scenes_models(args: argparse.Namespace) -> int:
     predictors = []
     for spec, is_ckpt in [*((c, True) for c in ckpts), *((m, False) for m in models)]:
         one = argparse.Namespace(ckpt=spec if is_ckpt else None, model=None if is_ckpt else spec,
-                                 eval_rotations=args.eval_rotations if is_ckpt else None)
+                                 eval_rotations=args.eval_rotations if is_ckpt else None,
+                                 eval_mirror=getattr(args, "eval_mirror", None) if is_ckpt
+                                 else None)
         p = load_predictor(one, arrays)
         p.check_horizon(arrays)  # predict_batch below does not
         predictors.append((spec, p))

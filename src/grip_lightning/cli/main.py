@@ -423,6 +423,9 @@ def _evaluate_checked(parser: argparse.ArgumentParser, func):  # noqa: ANN001, A
             parser.error("evaluating files needs --pred, --gt and --objects")
         if not any(on_files) and not (args.ckpt or args.model):
             parser.error("give --pred/--gt/--objects, or --ckpt/--model with --data/--split")
+        if args.ckpt and args.model:
+            parser.error("give either --ckpt (one, or several for an ensemble) or --model, "
+                         "not both")
         return func(args)
 
     return run

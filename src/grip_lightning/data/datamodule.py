@@ -131,6 +131,18 @@ def _collate_identity(batch: SceneBatch) -> SceneBatch:
     return batch
 
 
+def _refuse_lanes(folder: Path, splits: list[str]) -> None:
+    """``mirror_p`` on data with lane labels: one error at start-up (the collator would
+    refuse it at the first batch), from the files' schema alone."""
+    import pyarrow.parquet as pq
+
+    for split in splits:
+        path = folder / f"{split}.parquet"
+        if path.is_file() and "lane" in pq.read_schema(path).names:
+            raise ValueError(f"mirror_p: {path} has lane labels (NGSIM), whose left and "
+                             "right a mirror would swap; use mirror_p 0")
+
+
 class ScenesDataModule(L.LightningDataModule):
     """Serves a prepared dataset folder (``grip prepare`` output) as padded scene batches.
 
@@ -225,7 +237,15 @@ class ScenesDataModule(L.LightningDataModule):
             raise ValueError(f"fold {fold} needs folds >= 2")
         self.data_dir = Path(data_dir)
         if folds:
-            check_folds(self.data_dir, [*train_split.split("+"), *val_split.split("+")], folds)
+            pool = [*train_split.split("+"), *val_split.split("+")]
+            inside = set(test_split.split("+")) & set(pool)
+            if inside:
+                raise ValueError(f"folds: test_split {test_split!r} shares {sorted(inside)} "
+                                 "with the folds' pool (train_split + val_split); the test "
+                                 "split must stay out of it")
+            check_folds(self.data_dir, pool, folds)
+        if mirror_p > 0:
+            _refuse_lanes(self.data_dir, train_split.split("+"))
         self._arrays: dict[str, SceneArrays] = {}
 
     @property

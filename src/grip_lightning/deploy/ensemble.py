@@ -30,8 +30,9 @@ class EnsembleNet(nn.Module):
         if len(nets) < 2:
             raise ValueError(f"an ensemble needs two or more nets, got {len(nets)}")
         self.nets = nn.ModuleList(nets)
-        self.history = getattr(nets[0], "history", None)
-        self.future = getattr(nets[0], "future", None)
+        # the first member that records them (an exported file's may not)
+        self.history = next((n.history for n in nets if getattr(n, "history", None)), None)
+        self.future = next((n.future for n in nets if getattr(n, "future", None)), None)
         self.extra_inputs = tuple(dict.fromkeys(
             name for n in nets for name in getattr(n, "extra_inputs", ())))
 
@@ -86,7 +87,7 @@ def ensemble(members: Sequence[Predictor]) -> Predictor:
                              f"{first.source} ({', '.join(diff)}); an ensemble needs one graph")
         for what in ("history", "future"):
             a, b = getattr(first.net, what, None), getattr(m.net, what, None)
-            if a != b:
+            if a is not None and b is not None and a != b:  # None: not recorded
                 raise ModelError(f"{m.source}: {what} {b} vs {a} of {first.source}; an "
                                  "ensemble's members forecast the same steps")
     with torch.no_grad():

@@ -10,6 +10,7 @@ differences are usually what the comparison is about.
 from __future__ import annotations
 
 import csv
+import functools
 import io
 import json
 import math
@@ -297,12 +298,25 @@ _DEFAULT_HOMES = (
 )
 
 
-def _default(key: str, config: dict[str, Any]) -> tuple[bool, Any]:
-    """(found, value): the constructor default of a setting a run's config lacks, so that a
-    run saved before a switch existed compares as having it off, as it ran."""
+@functools.cache
+def _constructor_defaults(path: str) -> dict[str, Any]:
+    """Keyword defaults of the class at ``path`` (imported once: a net's module imports
+    torch, so only a comparison that needs a default pays for it); {} if it won't load."""
     import importlib
     import inspect
 
+    module, _, cls = path.rpartition(".")
+    try:
+        params = inspect.signature(getattr(importlib.import_module(module), cls)).parameters
+    except (ImportError, AttributeError, TypeError, ValueError):
+        return {}
+    return {k: p.default for k, p in params.items() if p.default is not inspect.Parameter.empty}
+
+
+def _default(key: str, config: dict[str, Any]) -> tuple[bool, Any]:
+    """(found, value): today's constructor default of a setting a run's config lacks, so
+    that a run saved before a switch existed compares as having it as it ran: off, for
+    every switch so far, since new switches default to the old behaviour."""
     for prefix, class_key, fallback in _DEFAULT_HOMES:
         name = key[len(prefix):]
         if not key.startswith(prefix) or "." in name:
@@ -310,15 +324,8 @@ def _default(key: str, config: dict[str, Any]) -> tuple[bool, Any]:
         path = config.get(class_key) if class_key else fallback
         if not isinstance(path, str) or "." not in path:
             return False, None
-        module, _, cls = path.rpartition(".")
-        try:
-            param = inspect.signature(getattr(importlib.import_module(module), cls)).parameters
-        except (ImportError, AttributeError, TypeError, ValueError):
-            return False, None
-        p = param.get(name)
-        if p is None or p.default is inspect.Parameter.empty:
-            return False, None
-        return True, p.default
+        defaults = _constructor_defaults(path)
+        return (True, defaults[name]) if name in defaults else (False, None)
     return False, None
 
 

@@ -227,6 +227,9 @@ def load_spec(path: str | Path) -> SweepSpec:
     for flag in FOLD_FLAGS if folds else ():
         if any(a == flag or a.startswith(flag + "=") for a in fit_args):
             raise fail("fit_args", f"{flag} is set per run by folds; leave it out of fit_args")
+        if flag[2:] in {p.path for p in params}:
+            raise fail(f"space.{flag[2:]}", f"{flag[2:]} is set per run by folds; it cannot "
+                       "also be searched")
     return SweepSpec(
         file=path, study=study, base_config=base_path, metric=str(metric), direction=direction,
         epochs=int(raw.get("epochs", 1)), n_trials=int(raw.get("n_trials", 1)),
