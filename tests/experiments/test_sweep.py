@@ -240,7 +240,9 @@ def test_trials_over_folds_score_the_mean(tmp_path, synthetic_scenes):
     both = sw.load_spec(write_sweep(tmp_path, synthetic_scenes, name="c.yaml", folds=2,
                                     seeds=[3]))
     assert both.repeats() == [(0, 3), (1, 3)]
-    assert "--data.fold" in sw.trial_argv(both, "tiny", 5, {}, "", 3, 1)
+    argv = sw.trial_argv(both, "tiny", 5, {}, "", 3, 1)
+    assert "--data.fold=1" in argv and "--seed_everything=3" in argv
+    assert argv[argv.index("--run.name") + 1] == "trial_0005_fold1_seed3"
 
 
 def test_each_trial_logs_its_own_wandb_run(tmp_path, prepared_apollo, monkeypatch):

@@ -117,8 +117,9 @@ class SceneCollator:
         rel = (pos - origin[:, None, None, :]) * valid[..., None]
         b = len(idx)
         rotation = torch.zeros(b, dtype=torch.float32)
-        g = torch.Generator()
-        if self.rotate_p > 0 or self.mirror_p > 0:
+        g = None
+        if self.rotate_p > 0 or self.mirror_p > 0:  # one generator for both draws
+            g = torch.Generator()
             if seed is None:
                 g.seed()
             else:

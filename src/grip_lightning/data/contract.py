@@ -157,25 +157,20 @@ class SceneArrays:
         keep = self.valid[:, : self.history].any(axis=1)
         if keep.all():
             return self
-        scene_of = np.repeat(np.arange(self.num_scenes), self.sizes)
-        counts = np.bincount(scene_of[keep], minlength=self.num_scenes)
-        return SceneArrays(
-            pos=self.pos[keep], valid=self.valid[keep], agent_type=self.agent_type[keep],
-            agent_id=self.agent_id[keep], scored=self.scored[keep],
-            offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
-            scene_id=self.scene_id, start_frame=self.start_frame, source=self.source,
-            history=self.history, dt_seconds=self.dt_seconds,
-            center=None if self.center is None else self.center[keep],
-            heading=None if self.heading is None else self.heading[keep],
-            **{k: None if v is None else v[keep] for k, v in self.labels().items()},
-        )
+        return self._take(keep, np.ones(self.num_scenes, dtype=bool))
 
     def select_scenes(self, keep: np.ndarray) -> SceneArrays:
         """The scenes where ``keep`` (S,) bool is true, in their order (folds of a split)."""
         keep = np.asarray(keep, dtype=bool)
         if keep.shape != (self.num_scenes,):
             raise ValueError(f"keep: expected shape ({self.num_scenes},), got {keep.shape}")
-        agents = np.repeat(keep, self.sizes)
+        return self._take(np.repeat(keep, self.sizes), keep)
+
+    def _take(self, agents: np.ndarray, scenes: np.ndarray) -> SceneArrays:
+        """The ``agents`` (A,) bool of the ``scenes`` (S,) bool (no kept agent may belong
+        to a dropped scene), offsets recounted."""
+        scene_of = np.repeat(np.arange(self.num_scenes), self.sizes)
+        counts = np.bincount(scene_of[agents], minlength=self.num_scenes)[scenes]
 
         def pick(v: np.ndarray | None) -> np.ndarray | None:
             return None if v is None else v[agents]
@@ -183,9 +178,9 @@ class SceneArrays:
         return SceneArrays(
             pos=self.pos[agents], valid=self.valid[agents], agent_type=self.agent_type[agents],
             agent_id=self.agent_id[agents], scored=self.scored[agents],
-            offsets=np.concatenate([[0], np.cumsum(self.sizes[keep])]).astype(np.int64),
-            scene_id=self.scene_id[keep], start_frame=self.start_frame[keep],
-            source=[s for s, k in zip(self.source, keep, strict=True) if k],
+            offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+            scene_id=self.scene_id[scenes], start_frame=self.start_frame[scenes],
+            source=[s for s, k in zip(self.source, scenes, strict=True) if k],
             history=self.history, dt_seconds=self.dt_seconds,
             center=pick(self.center), heading=pick(self.heading),
             **{k: pick(v) for k, v in self.labels().items()},

@@ -233,20 +233,20 @@ class ScenesDataModule(L.LightningDataModule):
             if shared:
                 raise ValueError(f"folds: train_split {train_split!r} and val_split "
                                  f"{val_split!r} share {sorted(shared)} (expected apart)")
-        elif fold:
-            raise ValueError(f"fold {fold} needs folds >= 2")
-        self.data_dir = Path(data_dir)
-        if folds:
             pool = [*train_split.split("+"), *val_split.split("+")]
             inside = set(test_split.split("+")) & set(pool)
             if inside:
                 raise ValueError(f"folds: test_split {test_split!r} shares {sorted(inside)} "
                                  "with the folds' pool (train_split + val_split); the test "
                                  "split must stay out of it")
-            check_folds(self.data_dir, pool, folds)
+            check_folds(data_dir, pool, folds)
+        elif fold:
+            raise ValueError(f"fold {fold} needs folds >= 2")
+        self.data_dir = Path(data_dir)
         if mirror_p > 0:
             _refuse_lanes(self.data_dir, train_split.split("+"))
         self._arrays: dict[str, SceneArrays] = {}
+        self._pool: SceneArrays | None = None  # the folds' train + val, loaded once
 
     @property
     def dt_seconds(self) -> float:
@@ -297,9 +297,10 @@ class ScenesDataModule(L.LightningDataModule):
     def _fold_part(self, validation: bool) -> SceneArrays:
         """Fold ``fold`` of the pooled train + val recordings, or the other folds."""
         hp = self.hparams
-        pool = self._load(f"{hp.train_split}+{hp.val_split}")
-        in_fold = fold_mask(pool.source, hp.folds, hp.fold)
-        return pool.select_scenes(in_fold if validation else ~in_fold)
+        if self._pool is None:
+            self._pool = self._load(f"{hp.train_split}+{hp.val_split}")
+        in_fold = fold_mask(self._pool.source, hp.folds, hp.fold)
+        return self._pool.select_scenes(in_fold if validation else ~in_fold)
 
     def collator(self, split: str, train: bool = False) -> SceneCollator:
         hp = self.hparams

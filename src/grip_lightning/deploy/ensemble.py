@@ -9,16 +9,33 @@ history and the horizon.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any
 
-import torch
 from torch import Tensor, nn
 
 from grip_lightning.deploy.errors import ModelError
 
 if TYPE_CHECKING:
     from grip_lightning.deploy.predictor import Predictor
+
+
+def _on_every_member(name: str, reduce: Callable[[list[Any]], Any], doc: str) -> property:
+    """A switch of the GRIP++ members (``eval_rotations``, ``eval_mirror``): set on all of
+    them, read as ``reduce`` of theirs; absent (``hasattr`` false) unless every member has
+    it, so the CLI refuses it for an ensemble with a baseline or an exported file in it."""
+
+    def get(self: EnsembleNet) -> Any:
+        values = [getattr(n, name, None) for n in self.nets]
+        if None in values:
+            raise AttributeError(f"{name}: not every member is a GRIP++ net")
+        return reduce(values)
+
+    def put(self: EnsembleNet, value: Any) -> None:
+        for n in self.nets:
+            setattr(n, name, value)
+
+    return property(get, put, doc=doc)
 
 
 class EnsembleNet(nn.Module):
@@ -36,31 +53,9 @@ class EnsembleNet(nn.Module):
         self.extra_inputs = tuple(dict.fromkeys(
             name for n in nets for name in getattr(n, "extra_inputs", ())))
 
-    @property
-    def eval_rotations(self) -> int:
-        """The members' eval-time turns (GRIP++ members only; see ``GripPP``)."""
-        ks = {getattr(n, "eval_rotations", None) for n in self.nets}
-        if None in ks:
-            raise AttributeError("eval_rotations: not every member is a GRIP++ net")
-        return max(ks)
-
-    @eval_rotations.setter
-    def eval_rotations(self, k: int) -> None:
-        for n in self.nets:
-            n.eval_rotations = k
-
-    @property
-    def eval_mirror(self) -> bool:
-        """Whether the members also average over mirror images (GRIP++ members only)."""
-        ms = {getattr(n, "eval_mirror", None) for n in self.nets}
-        if None in ms:
-            raise AttributeError("eval_mirror: not every member is a GRIP++ net")
-        return any(ms)
-
-    @eval_mirror.setter
-    def eval_mirror(self, on: bool) -> None:
-        for n in self.nets:
-            n.eval_mirror = on
+    eval_rotations = _on_every_member("eval_rotations", max, "The members' eval-time turns.")
+    eval_mirror = _on_every_member("eval_mirror", any, "Whether the members also average "
+                                   "over mirror images.")
 
     def forward(self, hist_pos: Tensor, hist_valid: Tensor, adjacency: Tensor,
                 agent_mask: Tensor, **extra: Tensor) -> Tensor:
@@ -90,8 +85,7 @@ def ensemble(members: Sequence[Predictor]) -> Predictor:
             if a is not None and b is not None and a != b:  # None: not recorded
                 raise ModelError(f"{m.source}: {what} {b} vs {a} of {first.source}; an "
                                  "ensemble's members forecast the same steps")
-    with torch.no_grad():
-        net = EnsembleNet([m.net for m in members])
+    net = EnsembleNet([m.net for m in members])
     names = ", ".join(m.name for m in members)
     return Predictor(net, first.graph, name=f"ensemble of {len(members)} ({names})",
                      source=" + ".join(m.source for m in members))

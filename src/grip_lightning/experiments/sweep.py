@@ -30,7 +30,7 @@ from typing import Any
 import yaml
 
 from grip_lightning.experiments.compare import flatten
-from grip_lightning.train.seeds import FOLD_FLAGS, SEED_FLAGS
+from grip_lightning.train.seeds import FOLD_FLAGS, SEED_FLAGS, variant
 
 #: every key a sweep file may hold, and those of its ``objective`` section
 TOP_KEYS = ("study", "base_config", "objective", "sampler", "pruner", "epochs", "n_trials",
@@ -469,14 +469,9 @@ def trial_argv(spec: SweepSpec, study_name: str, number: int, params: dict[str, 
     argv = ["fit", "--config", str(spec.base_config)]
     for k, v in params.items():  # JSON for non-strings: null/true/false reach jsonargparse
         argv.append(f"--{k}={v if isinstance(v, str) else json.dumps(v)}")
-    name = f"trial_{number:04d}"
-    if fold is not None:
-        name += f"_fold{fold}"
-        argv += ["--data.folds", str(spec.folds), "--data.fold", str(fold)]
-    if seed is not None:
-        name += f"_seed{seed}"
-        argv += [x for flag in SEED_FLAGS for x in (flag, str(seed))]
-    return [*argv, "--trainer.max_epochs", str(spec.epochs),
+    suffix, flags = variant(fold, seed, spec.folds)
+    name = f"trial_{number:04d}{suffix}"
+    return [*argv, *flags, "--trainer.max_epochs", str(spec.epochs),
             "--run.dir", str(spec.runs_dir / study_name), "--run.name", name,
             "--run.wandb_group", study_name, "--run.test_after_fit", "false",
             "--run.overwrite", "true", "--trainer.enable_progress_bar", "false",
@@ -511,7 +506,7 @@ def _objective(spec: SweepSpec, study_name: str, storage: str, total: int) -> An
 
     def objective(trial: Any) -> float:
         params = {p.path: suggest(trial, p) for p in spec.params}
-        first = _suffix(*spec.repeats()[0])
+        first = variant(*spec.repeats()[0], spec.folds)[0]
         run_dir = spec.runs_dir / study_name / f"trial_{trial.number:04d}{first}"
         trial.set_user_attr("host", socket.gethostname())
         trial.set_user_attr("pid", os.getpid())
@@ -537,7 +532,7 @@ def _objective(spec: SweepSpec, study_name: str, storage: str, total: int) -> An
 
     def fit_one(trial: Any, params: dict[str, Any], seed: int | None, fold: int | None,
                 prune: bool) -> float:
-        at = _suffix(fold, seed)[1:].replace("_", " ")
+        at = variant(fold, seed, spec.folds)[0][1:].replace("_", " ")
         at = f"{at}: " if at else ""
         track = _tracker(spec.metric, at)
         callbacks = [PyTorchLightningPruningCallback(trial, spec.metric), track] if prune \
@@ -568,11 +563,6 @@ def _objective(spec: SweepSpec, study_name: str, storage: str, total: int) -> An
         return best
 
     return objective
-
-
-def _suffix(fold: int | None, seed: int | None) -> str:
-    """A trial run's name after ``trial_NNNN``: ``_foldF``, ``_seedS``, both or none."""
-    return ("" if fold is None else f"_fold{fold}") + ("" if seed is None else f"_seed{seed}")
 
 
 def _over(spec: SweepSpec) -> str:

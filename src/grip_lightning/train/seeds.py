@@ -106,13 +106,25 @@ def run_section(args: list[str]) -> dict[str, Any]:
     return run
 
 
+def variant(fold: int | None, seed: int | None, folds: int) -> tuple[str, list[str]]:
+    """(run-name suffix, the flags that make it) of one run: ``_foldF`` with ``data.fold``
+    F of ``folds``, ``_seedS`` with every seed set to S, both, or neither (``grip fit``'s
+    runs here, a sweep's trial runs)."""
+    suffix, flags = "", []
+    if fold is not None:
+        suffix += f"_fold{fold}"
+        flags += [f"--data.folds={folds}", f"--data.fold={fold}"]
+    if seed is not None:
+        suffix += f"_seed{seed}"
+        flags += [f"{flag}={seed}" for flag in SEED_FLAGS]
+    return suffix, flags
+
+
 def variants(seeds: list[int] | None, folds: int) -> list[tuple[str, list[str]]]:
-    """(run-name suffix, the flags that make it) per run: each fold at each seed."""
-    fold_part = [(f"_fold{f}", [f"--data.folds={folds}", f"--data.fold={f}"])
-                 for f in range(folds)] if folds else [("", [])]
-    seed_part = [(f"_seed{s}", [f"{flag}={s}" for flag in SEED_FLAGS])
-                 for s in seeds] if seeds is not None else [("", [])]
-    return [(fs + ss, [*fa, *sa]) for fs, fa in fold_part for ss, sa in seed_part]
+    """:func:`variant` of each run: each fold at each seed."""
+    fold_ids: list[int | None] = list(range(folds)) if folds else [None]
+    seed_ids: list[int | None] = list(seeds) if seeds is not None else [None]
+    return [variant(f, s, folds) for f in fold_ids for s in seed_ids]
 
 
 def fit_over_seeds(argv: list[str], seeds: list[int] | None, jobs: int, folds: int = 0) -> int:
