@@ -183,6 +183,15 @@ def test_run_without_val_rows(test_only_run: Path) -> None:
     assert r.test["test/wsade"] == pytest.approx(TEST_ROW["test/wsade"])
 
 
+def test_run_without_validation_counts_its_trained_epochs(tmp_path: Path) -> None:
+    # a refit (configs/refit.yaml): train rows for 3 epochs, no val row, then the test row
+    rows = [r for e in range(3) for r in epoch_rows(e, 2.0, 1.5 - e / 10)
+            if "val/wsade" not in r] + [TEST_ROW]
+    r = read_run(write_run(tmp_path / "refit", rows, BASE_CONFIG))
+    assert r.epochs == 3 and r.best_epoch is None and r.best_val == {}
+    assert r.test["test/wsade"] == pytest.approx(TEST_ROW["test/wsade"])
+
+
 def test_run_without_test_row(no_test_run: Path) -> None:
     r = read_run(no_test_run)
     assert r.test == {}

@@ -229,16 +229,19 @@ def read_run(path: str | os.PathLike[str], through_epoch: int | None = None) -> 
             test = _row_dict(tested.row(-1, named=True), "test/")
 
     name = p.resolve().name or str(p)
+    val_curve = _curve(_last_per_epoch(df, BEST_BY), BEST_BY)
+    train_curve = _curve(_last_per_epoch(df, TRAIN_LOSS), TRAIN_LOSS)
     return RunSummary(
         name=name,
         path=p,
         best_val=best_val,
         best_epoch=best_epoch,
         test=test,
-        epochs=val.height,
+        # trained epochs: a run without validation (configs/refit.yaml) still has them
+        epochs=max(val.height, len({e for e, _ in (*val_curve, *train_curve)})),
         config=_read_config(p),
-        val_curve=_curve(_last_per_epoch(df, BEST_BY), BEST_BY),
-        train_curve=_curve(_last_per_epoch(df, TRAIN_LOSS), TRAIN_LOSS),
+        val_curve=val_curve,
+        train_curve=train_curve,
         wall_min=_wall_min(df),
     )
 
