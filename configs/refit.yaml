@@ -2,8 +2,8 @@
 # (every labelled recording but the test split's: 45 of ApolloScape's 53), so no split is
 # left to select a checkpoint on: the schedule is fixed (the config's max_epochs) and the
 # last weights are the model (last.ckpt; --run.test_after_fit true tests them). On the
-# validation folds the last epoch of the 45-epoch schedule is within 0.005 WSADE of the best
-# one (docs/accuracy.md), so selection buys little and the 5 recordings buy more.
+# default's three validation folds the last epoch of the 45-epoch schedule is 0.0002-0.0136
+# WSADE behind the best one (docs/accuracy.md): selection buys little.
 #   grip fit --config configs/apolloscape_grip_pp.yaml --config configs/refit.yaml \
 #     --run.test_after_fit true --seeds 0,1,2 --jobs 2
 run:

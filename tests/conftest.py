@@ -348,6 +348,15 @@ def fit_parser():
     return built.value.args[0]
 
 
+def parsed_fit_config(parser, *configs: Path) -> dict:  # noqa: ANN001
+    """``grip fit --config A --config B ...`` as ``fit_parser`` resolves it, flattened to
+    ``"a.b.c" -> value`` (what an overlay composes to)."""
+    from grip_lightning.experiments.compare import flatten
+
+    args = ["fit"] + [a for c in configs for a in ("--config", str(c))]
+    return flatten(parser.parse_args(args).fit.as_dict())
+
+
 # =====================================================================================
 # `grip VERB ...` in this process: entry-point tests that are not about the process
 # boundary (each `grip` subprocess pays seconds of torch/lightning import). Tests of what

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from conftest import parsed_fit_config
 
 from grip_lightning.experiments.compare import flatten
 
@@ -33,19 +34,14 @@ AUTHORS_RECIPE = {
 LINKED = {f"model.net.init_args.{k}" for k in ("history", "future", "hops", "max_agents")}
 
 
-def _parsed(parser, *configs: Path) -> dict:
-    args = ["fit"] + [a for c in configs for a in ("--config", str(c))]
-    return flatten(parser.parse_args(args).fit.as_dict())
-
-
 @pytest.fixture(scope="module")
 def base(fit_parser) -> dict:
-    return _parsed(fit_parser, BASE)
+    return parsed_fit_config(fit_parser, BASE)
 
 
 @pytest.mark.parametrize("overlay", OVERLAYS, ids=[p.stem for p in OVERLAYS])
 def test_overlay_is_the_default_plus_its_own_keys(fit_parser, base, overlay):
-    got = _parsed(fit_parser, BASE, overlay)
+    got = parsed_fit_config(fit_parser, BASE, overlay)
     own = {k: v for k, v in flatten(yaml.safe_load(overlay.read_text()) or {}).items()}
     assert own.get("run.name") == f"study_{overlay.stem}"
     for key, value in own.items():
@@ -55,14 +51,14 @@ def test_overlay_is_the_default_plus_its_own_keys(fit_parser, base, overlay):
 
 
 def test_authors_recipe_is_items_2_to_7(fit_parser):
-    got = _parsed(fit_parser, BASE, ROOT / "configs" / "study" / "authors_recipe.yaml")
+    got = parsed_fit_config(fit_parser, BASE, ROOT / "configs" / "study" / "authors_recipe.yaml")
     assert {k: got[k] for k in AUTHORS_RECIPE} == AUTHORS_RECIPE
     assert got["data.split_points"] is False  # the schedule is its own overlay
 
 
 def test_split_points_overlay_matches_the_defaults_steps(fit_parser, base):
     """4 epochs of 11 split points ~ the default's 45 epochs of one step per batch."""
-    got = _parsed(fit_parser, BASE, ROOT / "configs" / "study" / "split_points.yaml")
+    got = parsed_fit_config(fit_parser, BASE, ROOT / "configs" / "study" / "split_points.yaml")
     assert got["data.split_points"] is True and got["data.split_min_history"] == 1
     steps_per_batch = 12 - got["data.split_min_history"]  # ApolloScape: 12-frame windows
     ratio = got["trainer.max_epochs"] * steps_per_batch / base["trainer.max_epochs"]

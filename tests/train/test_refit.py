@@ -8,23 +8,18 @@ from pathlib import Path
 
 import pytest
 import yaml
-from conftest import grip_in_process, tiny_fit_config
+from conftest import grip_in_process, parsed_fit_config, tiny_fit_config
 
 from grip_lightning.data import ScenesDataModule
 from grip_lightning.data.contract import load_split
-from grip_lightning.experiments.compare import flatten
 
 REPO = Path(__file__).resolve().parents[2]
 REFIT = REPO / "configs" / "refit.yaml"
 
 
 def test_refit_overlay_is_the_default_on_train_and_val_without_validation(fit_parser) -> None:
-    def parsed(*configs: Path) -> dict:
-        args = ["fit"] + [a for c in configs for a in ("--config", str(c))]
-        return flatten(fit_parser.parse_args(args).fit.as_dict())
-
-    base = parsed(REPO / "configs" / "apolloscape_grip_pp.yaml")
-    got = parsed(REPO / "configs" / "apolloscape_grip_pp.yaml", REFIT)
+    base = parsed_fit_config(fit_parser, REPO / "configs" / "apolloscape_grip_pp.yaml")
+    got = parsed_fit_config(fit_parser, REPO / "configs" / "apolloscape_grip_pp.yaml", REFIT)
     changed = {k for k in got if got[k] != base.get(k)} - {"config"}
     assert changed == {"run.name", "trainer.limit_val_batches", "trainer.num_sanity_val_steps",
                        "data.train_split"}

@@ -238,7 +238,7 @@ def read_run(path: str | os.PathLike[str], through_epoch: int | None = None) -> 
         best_epoch=best_epoch,
         test=test,
         # trained epochs: a run without validation (configs/refit.yaml) still has them
-        epochs=max(val.height, len({e for e, _ in (*val_curve, *train_curve)})),
+        epochs=len({*val["epoch"].to_list(), *(e for e, _ in train_curve)}),
         config=_read_config(p),
         val_curve=val_curve,
         train_curve=train_curve,
