@@ -7,6 +7,7 @@ only the real ApolloScape facts use ``prepared_apollo`` (marked ``real_data``).
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import replace
 
 import numpy as np
@@ -261,6 +262,40 @@ def test_transductive_adds_the_submit_scenes_to_train(synthetic_scenes):
     # 3 steps of history at the end of the history slots, 3 observed steps as future
     assert not extra[:, :3].any() and not extra[:, 9:].any() and extra[:, 3:9].any()
     assert dm.arrays("val").num_scenes == 15  # other splits untouched
+
+
+def test_extra_train_joins_training_only_and_needs_the_same_time_grid(synthetic_scenes,
+                                                                     tmp_path):
+    plain = ScenesDataModule(str(synthetic_scenes))
+    other = load_split(synthetic_scenes, "val")
+    dm = ScenesDataModule(str(synthetic_scenes),
+                          extra_train=[f"{synthetic_scenes}:val", str(synthetic_scenes)])
+    train = dm.arrays("train")
+    n = plain.arrays("train").num_scenes
+    assert train.num_scenes == 2 * n + other.num_scenes  # FOLDER alone is its train split
+    assert np.array_equal(train.pos[: plain.arrays("train").pos.shape[0]],
+                          plain.arrays("train").pos)
+    for split in ("val", "test"):
+        assert dm.arrays(split).num_scenes == plain.arrays(split).num_scenes
+    # the folds cut data_dir's recordings; the extra scenes only join the training part
+    folds = ScenesDataModule(str(synthetic_scenes), folds=3, fold=0)
+    with_extra = ScenesDataModule(str(synthetic_scenes), folds=3, fold=0,
+                                  extra_train=[f"{synthetic_scenes}:val"])
+    assert (with_extra.arrays("train").num_scenes
+            == folds.arrays("train").num_scenes + other.num_scenes)
+    assert with_extra.arrays("val").num_scenes == folds.arrays("val").num_scenes
+    for key, value in (("dt_seconds", 0.4), ("history", 5)):
+        bad = tmp_path / key
+        shutil.copytree(synthetic_scenes, bad)
+        m = json.loads((bad / "manifest.json").read_text())
+        (bad / "manifest.json").write_text(json.dumps({**m, key: value}))
+        with pytest.raises(ContractError, match=rf"{bad}/manifest.json: extra_train needs "
+                           rf"{key} {m[key]} .* got {value}"):
+            ScenesDataModule(str(synthetic_scenes), extra_train=[str(bad)])
+    with pytest.raises(ContractError, match=r"nope.parquet: not found \(extra_train "):
+        ScenesDataModule(str(synthetic_scenes), extra_train=[f"{synthetic_scenes}:train+nope"])
+    with pytest.raises(ContractError, match="grip prepare"):
+        ScenesDataModule(str(synthetic_scenes), extra_train=[str(tmp_path / "absent")])
 
 
 def test_size_buckets_cover_every_scene_once_and_replay(synthetic_scenes):

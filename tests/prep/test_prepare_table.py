@@ -453,6 +453,80 @@ def test_good_csv_and_options(tmp_path):
                       replace(opts, frame="frame"), progress=False)
 
 
+# ------------------------------------------------------------------ --resample-dt
+def _positions_by_step(c: dict) -> dict[int, dict[int, tuple[float, float]]]:
+    """agent -> new step -> (x, y), from every window's valid steps (start_frame = step)."""
+    out: dict[int, dict[int, tuple[float, float]]] = defaultdict(dict)
+    for i, (sf, a) in enumerate(zip(c["start_frame"], c["agent_id"], strict=True)):
+        for t in np.flatnonzero(c["valid"][i]):
+            out[int(a)][int(sf) + int(t)] = (float(c["x"][i, t]), float(c["y"][i, t]))
+    return dict(out)
+
+
+def test_resample_interpolates_tracks_onto_the_new_step_and_never_across_gaps(tmp_path):
+    # dt 0.4 s -> 0.5 s. Agent 1 walks x = 2 t + 1, y = -t (t in s) over frames 0..10;
+    # agent 2 is seen at frames 0-2 and 5-7 (a gap from 0.8 s to 2.0 s).
+    lines = ["frame,agent,x,y"]
+    for f in range(11):
+        lines.append(f"{f},1,{2 * 0.4 * f + 1},{-0.4 * f}")
+    for f in (0, 1, 2, 5, 6, 7):
+        lines.append(f"{f},2,{10.0 + f},{5.0}")
+    p = tmp_path / "walk.csv"
+    p.write_text("\n".join(lines) + "\n")
+    opts = table.Options(name="r", frame="frame", agent="agent", x="x", y="y", units="m",
+                         dt=0.4, history=1, future=1, val_frac=0.0, test_frac=0.0,
+                         resample_dt=0.5)
+    m = table.prepare([p], tmp_path, opts, progress=False)
+    assert m["dt_seconds"] == 0.5 and m["options"]["resample_dt"] == 0.5
+    got = _positions_by_step(load(tmp_path / "r", "train"))
+    # agent 1: 0.0 .. 4.0 s, every new step, exactly on the line
+    assert sorted(got[1]) == list(range(9))
+    for k, (x, y) in got[1].items():
+        assert x == pytest.approx(2 * 0.5 * k + 1, abs=1e-5)
+        assert y == pytest.approx(-0.5 * k, abs=1e-6)
+    # agent 2: 0.0 and 0.5 s (inside 0-0.8 s), 2.0 s (= frame 5 exactly), 2.5 s (frames 6-7);
+    # 1.0 and 1.5 s fall in the gap and are not made up
+    assert sorted(got[2]) == [0, 1, 4, 5]
+    assert got[2][1][0] == pytest.approx(10.0 + 1.25)  # 0.5 s = frame 1.25
+    assert got[2][4][0] == pytest.approx(15.0)
+    assert got[2][5][0] == pytest.approx(16.25)
+    for bad in (0.0, -0.5, float("nan")):
+        with pytest.raises(PrepareError, match="--resample-dt must be > 0 seconds"):
+            table.prepare([p], tmp_path / "x", replace(opts, resample_dt=bad), progress=False)
+
+
+def test_resampled_eth_ucy_matches_an_interpolation_of_the_raw_files(eth_files, eth_raw,
+                                                                     tmp_path):
+    p = next(f for f in eth_files if f.stem == "crowds_zara01")
+    opts = replace(ETH, name="z", split="time", test_source=None, val_frac=0.0,
+                   test_frac=0.0, history=6, future=6, resample_dt=0.5)
+    table.prepare([p], tmp_path, opts, progress=False)
+    got = _positions_by_step(load(tmp_path / "z", "train"))
+    frames = eth_raw["crowds_zara01"]  # frame -> agent -> (x, y); frames step by 10 = 0.4 s
+    checked = 0
+    for a, steps in got.items():
+        for k, (x, y) in steps.items():
+            f = k * 12.5  # 0.5 s in frames of 0.04 s
+            lo = int(f // 10 * 10)
+            w = (f - lo) / 10
+            ex = frames[lo][a] if w == 0 else tuple(
+                frames[lo][a][i] * (1 - w) + frames[lo + 10][a][i] * w for i in range(2))
+            assert (x, y) == pytest.approx(ex, abs=1e-4)
+            checked += 1
+    # and every new step that has both raw neighbours (or a raw row at it) is there
+    expected = 0
+    for a in {a for fr in frames.values() for a in fr}:
+        seen = sorted(f for f, fr in frames.items() if a in fr)
+        lo_k, hi_k = -(-seen[0] * 2 // 25), seen[-1] * 2 // 25
+        for k in range(lo_k, hi_k + 1):
+            f = k * 12.5
+            lo = int(f // 10 * 10)
+            if f == lo and a in frames.get(lo, {}) or a in frames.get(lo, {}) \
+                    and a in frames.get(lo + 10, {}):
+                expected += 1
+    assert checked == expected > 1000
+
+
 # ------------------------------------------------------------------ CLI
 def test_cli_prepares_eth_ucy(eth_files, eth_prepared, tmp_path):
     script = Path(sys.executable).with_name("grip")

@@ -89,7 +89,7 @@ def _prepare_table(args: argparse.Namespace) -> int:
         type=args.type, units=args.units, dt=args.dt, history=args.history,
         future=args.future, frame_step=args.frame_step, split=args.split,
         test_source=args.test_source, val_frac=args.val_frac, test_frac=args.test_frac,
-        stride=args.stride, default_type=args.default_type,
+        stride=args.stride, default_type=args.default_type, resample_dt=args.resample_dt,
     )
     m = table.prepare(args.raw, args.out, opts, progress=not args.quiet, force=args.force)
     _print_prepared(m, args.out)
@@ -188,6 +188,10 @@ def build_parser() -> argparse.ArgumentParser:
     tb.add_argument("--val-frac", type=float, default=0.1)
     tb.add_argument("--test-frac", type=float, default=0.25)
     tb.add_argument("--stride", type=int, default=1, help="steps between window starts")
+    tb.add_argument("--resample-dt", type=float,
+                    help="seconds per step of the output: each track linearly interpolated "
+                    "onto that grid (ETH/UCY's 0.4 s -> ApolloScape's 0.5 s); --history, "
+                    "--future and --stride then count the new steps")
     _rebuild_args(tb)
     tb.set_defaults(func=_prepare_table)
 

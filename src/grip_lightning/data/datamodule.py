@@ -27,6 +27,7 @@ from grip_lightning.data.contract import (
     observed_as_windows,
     score_centers,
 )
+from grip_lightning.data.errors import ContractError
 from grip_lightning.data.folds import check_folds, fold_mask
 from grip_lightning.data.graph import GraphConfig, GraphNorm
 
@@ -131,6 +132,29 @@ def _collate_identity(batch: SceneBatch) -> SceneBatch:
     return batch
 
 
+def _extra_parts(spec: str) -> tuple[str, list[str]]:
+    """``FOLDER`` or ``FOLDER:split+split`` -> the folder and its splits (default train)."""
+    folder, _, splits = spec.partition(":")
+    return folder, (splits or "train").split("+")
+
+
+def _check_extra(spec: str, data_dir: Path) -> None:
+    """An ``extra_train`` entry must be a prepared folder on ``data_dir``'s time grid, with
+    the splits it names: refused when the data module is made, before any training."""
+    folder, names = _extra_parts(spec)
+    mine, theirs = read_manifest(data_dir), read_manifest(folder)
+    for key in ("history", "future", "dt_seconds"):
+        if theirs.get(key) != mine.get(key):
+            raise ContractError(
+                f"{folder}/manifest.json: extra_train needs {key} {mine.get(key)} as "
+                f"{data_dir} has, got {theirs.get(key)} (grip prepare table --history/"
+                "--future, --resample-dt for another frame rate)")
+    for n in names:
+        if not (Path(folder) / f"{n}.parquet").is_file():
+            raise ContractError(f"{Path(folder) / n}.parquet: not found (extra_train "
+                                f"{spec!r} names split {n!r})")
+
+
 def _refuse_lanes(folder: Path, splits: list[str]) -> None:
     """``mirror_p`` on data with lane labels: one error at start-up (the collator would
     refuse it at the first batch), from the files' schema alone."""
@@ -171,6 +195,11 @@ class ScenesDataModule(L.LightningDataModule):
             graph rebuilt at the new last observed step), each its own optimiser step.
             Multiplies the steps per epoch by the number of split points.
         split_min_history: the shortest history of ``split_points`` (the authors': 1).
+        extra_train: beyond the paper: other prepared folders whose scenes join training
+            (``FOLDER`` takes its train split, ``FOLDER:train+val+test`` the splits named),
+            e.g. ETH/UCY pedestrians prepared at ApolloScape's 0.5 s (``grip prepare table
+            --resample-dt 0.5``). They need the same history, future and seconds per step;
+            validation, test and the folds stay on ``data_dir``.
         train_split (and the others): a split name, or several joined by ``+``
             (``train+val+test``: every labelled recording, for a final submission model).
         folds, fold: K-fold validation over recordings (0: off, the prepared val split).
@@ -212,6 +241,7 @@ class ScenesDataModule(L.LightningDataModule):
         split_min_history: int = 1,
         folds: int = 0,
         fold: int = 0,
+        extra_train: list[str] | None = None,
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
@@ -245,6 +275,8 @@ class ScenesDataModule(L.LightningDataModule):
         self.data_dir = Path(data_dir)
         if mirror_p > 0:
             _refuse_lanes(self.data_dir, train_split.split("+"))
+        for spec in extra_train or []:
+            _check_extra(spec, self.data_dir)
         self._arrays: dict[str, SceneArrays] = {}
         self._pool: SceneArrays | None = None  # the folds' train + val, loaded once
 
@@ -271,6 +303,8 @@ class ScenesDataModule(L.LightningDataModule):
                 a = self._fold_part(validation=split == hp.val_split)
             else:
                 a = self._load(split)
+            if hp.extra_train and split == hp.train_split:
+                a = concat_arrays([a, *(self._extra(spec) for spec in hp.extra_train)])
             if hp.transductive and split == hp.train_split:
                 observed = load_split(self.data_dir, hp.transductive_split)
                 hs = hp.transductive_history
@@ -293,6 +327,11 @@ class ScenesDataModule(L.LightningDataModule):
         if len(names) == 1:
             return load_split(self.data_dir, names[0])
         return concat_arrays([load_split(self.data_dir, n) for n in names])
+
+    def _extra(self, spec: str) -> SceneArrays:
+        """One ``extra_train`` entry's scenes (checked at construction)."""
+        folder, names = _extra_parts(spec)
+        return concat_arrays([load_split(folder, n) for n in names])
 
     def _fold_part(self, validation: bool) -> SceneArrays:
         """Fold ``fold`` of the pooled train + val recordings, or the other folds."""

@@ -8,6 +8,9 @@ guessing), the seconds per time step (``dt``) and the frame-id increment per tim
 consecutive distinct frame ids of each file: ETH/UCY step by 10). With ``frame_step``
 inferred, a frame id off that grid is an error; with ``frame_step`` given, rows off the
 grid ``first frame + k * frame_step`` are dropped (downsampling) and counted in the manifest.
+``resample_dt`` puts every track on another time step by linear interpolation (ETH/UCY's
+0.4 s onto ApolloScape's 0.5 s, so the two can train one model); the output's frame ids
+are then the new steps' numbers (time / resample_dt).
 
 Scenes: a window of history + future steps starts every ``stride`` steps; it needs at least
 one agent at its last observed step and holds every agent present in any of its steps
@@ -37,6 +40,7 @@ import re
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
+from fractions import Fraction
 from pathlib import Path
 from typing import Any, Literal
 
@@ -500,6 +504,55 @@ def to_steps(
     return kept.drop("frame_step", "phase", "first"), counts
 
 
+def resample(rows: pl.DataFrame, dt: float, new_dt: float) -> pl.DataFrame:
+    """Each track linearly interpolated onto the time grid ``k * new_dt`` (k an integer).
+
+    ``rows``: source, agent_id, step (time = step * dt), x, y, optional agent_type. A new
+    step exists where the track is seen at that time, or at both neighbouring steps of the
+    old grid (no interpolation across a gap, nor extrapolation past either end); its type is
+    that of the old step at or before it. Times are compared as exact fractions (0.4 s * 5
+    and 0.5 s * 4 are one time). Returns the same columns with ``step`` = k.
+    """
+    a, b = Fraction(dt).limit_denominator(10**6).as_integer_ratio()
+    c, d = Fraction(new_dt).limit_denominator(10**6).as_integer_ratio()
+    lcm = math.lcm(b, d)
+    unit_old, unit_new = a * (lcm // b), c * (lcm // d)  # one step, in units of 1/lcm s
+    r = rows.sort("source", "agent_id", "step")
+    src = r["source"].to_numpy()
+    aid = r["agent_id"].to_numpy()
+    step = r["step"].to_numpy().astype(np.int64)
+    n = len(step)
+    if n == 0:
+        return r.select(rows.columns)
+    starts = np.flatnonzero(np.r_[True, (src[1:] != src[:-1]) | (aid[1:] != aid[:-1])])
+    ends = np.r_[starts[1:], n] - 1
+    track = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, n]))
+    t = step * unit_old
+    t0 = t.min()
+    span = int(t.max() - t0) + 1
+    key = track * span + (t - t0)
+    k_lo = -(-t[starts] // unit_new)  # ceil: the first new step inside each track
+    k_hi = t[ends] // unit_new
+    count = np.maximum(k_hi - k_lo + 1, 0)
+    q_track = np.repeat(np.arange(len(starts)), count)
+    k = np.repeat(k_lo, count) + (np.arange(count.sum()) - np.repeat(np.cumsum(count) - count,
+                                                                      count))
+    q = q_track * span + (k * unit_new - t0)
+    i = np.searchsorted(key, q, side="right") - 1  # the old step at or before each new one
+    j = np.minimum(i + 1, n - 1)
+    exact = key[i] == q
+    ok = exact | (step[j] == step[i] + 1) & (track[j] == track[i])
+    i, j, k, q, exact = i[ok], j[ok], k[ok], q[ok], exact[ok]
+    w = np.where(exact, 0.0, (q - key[i]) / np.maximum(key[j] - key[i], 1))
+    out = {"source": src[i], "agent_id": aid[i], "step": k}
+    for col in ("x", "y"):
+        v = r[col].to_numpy().astype(np.float64)
+        out[col] = v[i] * (1.0 - w) + v[j] * w
+    if "agent_type" in r.columns:
+        out["agent_type"] = r["agent_type"].to_numpy()[i]
+    return pl.DataFrame(out).cast({c: r.schema[c] for c in out if c not in ("x", "y")})
+
+
 def split_ranges(
     first: int, last: int, fractions: Sequence[tuple[str, float]]
 ) -> dict[str, list[int] | None]:
@@ -613,6 +666,7 @@ class Options:
     test_frac: float = 0.25
     stride: int = 1
     default_type: int = 1
+    resample_dt: float | None = None
 
     def check(self) -> None:
         name = self.name
@@ -621,6 +675,9 @@ class Options:
         unit_factor(self.units)
         if not (self.dt > 0 and math.isfinite(self.dt)):
             raise PrepareError(None, f"--dt must be > 0 seconds, got {self.dt}")
+        r = self.resample_dt
+        if r is not None and not (r > 0 and math.isfinite(r)):
+            raise PrepareError(None, f"--resample-dt must be > 0 seconds, got {r}")
         for opt in ("history", "future", "stride"):
             if getattr(self, opt) < 1:
                 raise PrepareError(None, f"--{opt} must be >= 1, got {getattr(self, opt)}")
@@ -721,6 +778,13 @@ def prepare(
                       else dict.fromkeys(names, opts.frame_step))
         grid = grid_of(df, frame_step)
         kept, dropped = to_steps(df, grid, paths if inferred else None)
+        if opts.resample_dt is not None:
+            kept = resample(kept.select("source", "agent_id", "step", "x", "y",
+                                        *(["agent_type"] if "agent_type" in kept.columns
+                                          else [])), opts.dt, opts.resample_dt)
+            # the new steps are the output's frame ids: one id per step, no phase
+            grid = grid_of(kept.with_columns(pl.col("step").alias("frame")),
+                           dict.fromkeys(names, 1))
         if "agent_type" not in kept.columns:
             kept = kept.with_columns(pl.lit(opts.default_type).alias("agent_type"))
         rows = kept.select(
@@ -748,7 +812,7 @@ def prepare(
         "options": asdict(opts),
         "sources": sources,
         "source_names": dict(zip([s["name"] for s in sources], names, strict=True)),
-        "dt_seconds": opts.dt,
+        "dt_seconds": opts.dt if opts.resample_dt is None else opts.resample_dt,
         "history": opts.history,
         "future": opts.future,
         "units": opts.units,
