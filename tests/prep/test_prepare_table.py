@@ -560,3 +560,17 @@ def test_cli_default_type_and_bad_file(eth_files, tmp_path, capsys):
     assert main([*ARGV, "--raw", str(p2), "--out", str(tmp_path / "o2")]) == 2
     err = capsys.readouterr().err.strip()
     assert err == f"grip: error: {p2}:12: column 2 is not a number: 'x' (expected a finite number)"
+
+
+def test_cli_resample_dt(eth_files, tmp_path, capsys):
+    from grip_lightning.cli.main import main
+
+    p, _ = _text(tmp_path, eth_files)
+    argv = [*ARGV, "--raw", str(p), "--out", str(tmp_path / "out"), "--resample-dt", "0.5"]
+    assert main(argv) == 0
+    m = manifest_of(tmp_path / "out" / "small")
+    assert m["dt_seconds"] == 0.5 and m["options"]["dt"] == 0.4
+    capsys.readouterr()
+    assert main([*argv[:-1], "0"]) == 2
+    assert capsys.readouterr().err.strip() == \
+        "grip: error: --resample-dt must be > 0 seconds, got 0.0"

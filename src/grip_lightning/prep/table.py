@@ -541,7 +541,7 @@ def resample(rows: pl.DataFrame, dt: float, new_dt: float) -> pl.DataFrame:
     i = np.searchsorted(key, q, side="right") - 1  # the old step at or before each new one
     j = np.minimum(i + 1, n - 1)
     exact = key[i] == q
-    ok = exact | (step[j] == step[i] + 1) & (track[j] == track[i])
+    ok = exact | ((step[j] == step[i] + 1) & (track[j] == track[i]))  # no gap between
     i, j, k, q, exact = i[ok], j[ok], k[ok], q[ok], exact[ok]
     w = np.where(exact, 0.0, (q - key[i]) / np.maximum(key[j] - key[i], 1))
     out = {"source": src[i], "agent_id": aid[i], "step": k}
