@@ -521,8 +521,8 @@ def test_resampled_eth_ucy_matches_an_interpolation_of_the_raw_files(eth_files, 
         for k in range(lo_k, hi_k + 1):
             f = k * 12.5
             lo = int(f // 10 * 10)
-            if f == lo and a in frames.get(lo, {}) or a in frames.get(lo, {}) \
-                    and a in frames.get(lo + 10, {}):
+            at_lo, at_hi = a in frames.get(lo, {}), a in frames.get(lo + 10, {})
+            if (f == lo and at_lo) or (at_lo and at_hi):
                 expected += 1
     assert checked == expected > 1000
 

@@ -535,8 +535,8 @@ def resample(rows: pl.DataFrame, dt: float, new_dt: float) -> pl.DataFrame:
     k_hi = t[ends] // unit_new
     count = np.maximum(k_hi - k_lo + 1, 0)
     q_track = np.repeat(np.arange(len(starts)), count)
-    k = np.repeat(k_lo, count) + (np.arange(count.sum()) - np.repeat(np.cumsum(count) - count,
-                                                                      count))
+    first = np.cumsum(count) - count  # each track's first query
+    k = np.arange(count.sum()) + np.repeat(k_lo - first, count)
     q = q_track * span + (k * unit_new - t0)
     i = np.searchsorted(key, q, side="right") - 1  # the old step at or before each new one
     j = np.minimum(i + 1, n - 1)
