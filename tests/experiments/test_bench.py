@@ -193,3 +193,36 @@ def test_compile_bench_flags_a_miscompile(synthetic_scenes):
     assert gap["ours"] == pytest.approx(0.01, rel=0.01)
     assert gap["note"] == "(c) computes another function: its figures do not count"
     assert gap["note"] in _compile_table(rows)
+
+
+def test_latency_rows_give_the_counted_flops_and_their_rate(apollo_raw):
+    """A latency is only as low as the small-matrix rate allows: each row says how much
+    arithmetic a call is and the rate it ran at, beside the run's 1024^2 matmul rate."""
+    import re
+
+    res = bench.run(["latency"], raw=str(apollo_raw), repeats=1, threads=1, device="cpu")
+    assert res["device"] == "cpu"
+    table = bench.format_table(res)
+    assert table.splitlines()[0].endswith("device: cpu")
+    for agents, row in zip((12, 120), res["rows"], strict=True):
+        assert row["metric"] == f"latency ms (1 scene, {agents} agents)" and row["ours"] > 0
+        m = re.fullmatch(r"([\d.]+) MFLOP a call, counted: (\d+) GFLOP/s at the median; "
+                         r"fastest of 20 calls ([\d.]+) ms", row["note"])
+        assert m, row["note"]
+        mflop, rate, fastest = float(m[1]), int(m[2]), float(m[3])
+        assert fastest <= row["ours"]
+        assert abs(mflop / row["ours"] - rate) <= max(1, 0.05 * rate)  # MFLOP/ms = GFLOP/s
+    small, large = (float(r["note"].split()[0]) for r in res["rows"])
+    assert 5 < large / small < 20  # about 10x the agents: about 10x the arithmetic
+
+
+def test_bench_device_cuda_without_a_gpu_is_one_line(apollo_raw, capsys):
+    import torch
+    from conftest import grip_in_process
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a GPU")
+    rc, out, err = grip_in_process(["bench", "latency", "--device", "cuda", "--raw",
+                                    apollo_raw], capsys)
+    assert rc == 2 and out == ""
+    assert err.startswith("grip: error: --device cuda: this torch sees no CUDA GPU")

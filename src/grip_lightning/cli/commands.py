@@ -52,7 +52,18 @@ def load_predictor(args: argparse.Namespace, arrays: SceneArrays) -> Predictor:
             _usage_error(f"--eval-mirror: {lacking('eval_mirror')} is not a GRIP++ "
                          "checkpoint (an exported file or a baseline has no eval_mirror)")
         predictor.net.eval_mirror = mirror == "on"
-    return predictor
+    return _on_device(predictor, args)
+
+
+def _on_device(predictor: Predictor, args: argparse.Namespace) -> Predictor:
+    """``predictor`` moved to ``--device`` (default auto: a GPU when torch sees one)."""
+    from grip_lightning.util.device import DeviceError, resolve_device
+
+    try:
+        return predictor.to(resolve_device(getattr(args, "device", None)))
+    except DeviceError as e:
+        _usage_error(str(e))
+        raise  # not reached: _usage_error exits
 
 
 def _usage_error(message: str) -> None:
@@ -224,7 +235,7 @@ def plot_scenes_models(args: argparse.Namespace) -> int:
         one = argparse.Namespace(ckpt=spec if is_ckpt else None, model=None if is_ckpt else spec,
                                  eval_rotations=args.eval_rotations if is_ckpt else None,
                                  eval_mirror=getattr(args, "eval_mirror", None) if is_ckpt
-                                 else None)
+                                 else None, device=getattr(args, "device", None))
         p = load_predictor(one, arrays)
         p.check_horizon(arrays)  # predict_batch below does not
         predictors.append((spec, p))
@@ -329,7 +340,8 @@ def plot_errors(args: argparse.Namespace) -> int:
     _writable(args.out)
     curves = {}
     for spec in specs:
-        p = Predictor.load(spec, arrays.history, arrays.steps - arrays.history)
+        p = _on_device(Predictor.load(spec, arrays.history, arrays.steps - arrays.history),
+                       args)
         label = p.name if p.name not in curves else f"{p.name} ({spec})"
         curves[label] = evaluate_predictor(p, arrays, args.batch_size,
                                            source=_split_file(args)).ade_per_step

@@ -98,9 +98,15 @@ def _prepare_table(args: argparse.Namespace) -> int:
 
 def _bench(args: argparse.Namespace) -> int:
     from grip_lightning.experiments import bench
+    from grip_lightning.util.device import DeviceError
 
-    results = bench.run(args.what, raw=args.raw, repeats=args.repeats, threads=args.threads,
-                        ckpt=args.ckpt, ngsim_raw=args.ngsim_raw)
+    try:
+        results = bench.run(args.what, raw=args.raw, repeats=args.repeats,
+                            threads=args.threads, ckpt=args.ckpt, ngsim_raw=args.ngsim_raw,
+                            device=args.device)
+    except DeviceError as e:
+        print(f"grip: error: {e}", file=sys.stderr)
+        return 2
     print(bench.format_table(results))
     if args.json:
         with open(args.json, "w") as f:
@@ -208,6 +214,10 @@ def build_parser() -> argparse.ArgumentParser:
                        "us101_subset.csv.gz", help="NGSIM raw file for the models part")
     bench.add_argument("--repeats", type=int, default=5)
     bench.add_argument("--threads", type=int, default=2)
+    bench.add_argument("--device", default="auto", metavar="DEVICE",
+                       help="where train / infer / latency run: auto (a CUDA GPU when torch "
+                       "sees one, else the CPU), cpu, cuda or cuda:N; the other parts time "
+                       "the CPU")
     bench.add_argument("--json", help="also write the results as JSON here")
     bench.set_defaults(func=_bench)
     _add_model_commands(sub)
@@ -242,6 +252,13 @@ def _model_args(p: argparse.ArgumentParser, split: str = "test", many: bool = Fa
     _data_args(p, split)
     p.add_argument("--batch-size", type=int, default=128, help="scenes per forward pass")
     _rotations_arg(p)
+    _device_arg(p)
+
+
+def _device_arg(p: argparse._ActionsContainer) -> None:
+    p.add_argument("--device", default="auto", metavar="DEVICE",
+                   help="where the model runs: auto (a CUDA GPU when torch sees one, else "
+                   "the CPU), cpu, cuda or cuda:N")
 
 
 def _rotations_arg(p: argparse.ArgumentParser) -> None:
@@ -307,6 +324,7 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     _data_args(model)
     model.add_argument("--batch-size", type=int, default=128)
     _rotations_arg(model)
+    _device_arg(model)
     ev.add_argument("--json", help="also write the figures as JSON here")
     ev.set_defaults(func=_evaluate_checked(ev, commands.evaluate))
 
@@ -338,6 +356,7 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     _data_args(ps)
     ps.add_argument("--batch-size", type=int, default=128, help="scenes per forward pass")
     _rotations_arg(ps)
+    _device_arg(ps)
     ps.add_argument("--n", type=int, default=8, help="scenes, spread over the split")
     ps.add_argument("--cols", type=int, default=4)
     ps.add_argument("--out", default="figures", help="output folder")
@@ -358,6 +377,7 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
                     help="baseline name (repeatable)")
     _data_args(pe)
     pe.add_argument("--batch-size", type=int, default=128)
+    _device_arg(pe)
     pe.add_argument("--out", default="figures/errors_per_step.png", help="output PNG")
     pe.set_defaults(func=commands.plot_errors)
 

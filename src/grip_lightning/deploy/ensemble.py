@@ -57,6 +57,11 @@ class EnsembleNet(nn.Module):
     eval_mirror = _on_every_member("eval_mirror", any, "Whether the members also average "
                                    "over mirror images.")
 
+    @property
+    def cpu_only(self) -> bool:
+        """Whether a member runs on the CPU only (an exported file): ``Predictor.to``."""
+        return any(getattr(n, "cpu_only", False) for n in self.nets)
+
     def forward(self, hist_pos: Tensor, hist_valid: Tensor, adjacency: Tensor,
                 agent_mask: Tensor, **extra: Tensor) -> Tensor:
         total = None

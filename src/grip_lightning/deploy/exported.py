@@ -29,6 +29,8 @@ class OnnxNet(nn.Module):
     """An ONNX Runtime session behind the shared forward signature (extra inputs by name,
     fed in the order of ``extra_inputs``)."""
 
+    cpu_only = True  # the session's provider (``Predictor.to`` refuses other devices)
+
     def __init__(self, path: str | Path, history: int | None, future: int | None,
                  extra_inputs: tuple[str, ...] = ()) -> None:
         super().__init__()
@@ -50,6 +52,8 @@ class OnnxNet(nn.Module):
 class ExportedNet(nn.Module):
     """A TorchScript module or a ``torch.export`` program behind the shared forward signature
     (the extra inputs passed after the four shared ones, in the order of ``extra_inputs``)."""
+
+    cpu_only = True  # exported from CPU tensors (``Predictor.to`` refuses other devices)
 
     def __init__(self, module: Any, meta: dict[str, Any], path: Path) -> None:
         super().__init__()

@@ -49,15 +49,33 @@ class Predictor:
         graph: graph options; take them from the checkpoint to match training.
         name: a label for tables and plot legends.
         source: the file the model came from (what error messages name); default ``name``.
+        device: where the network runs (see :meth:`to`); default the CPU.
     """
 
     def __init__(self, net: nn.Module, graph: GraphConfig | None = None, name: str = "model",
-                 source: str | None = None):
+                 source: str | None = None, device: torch.device | str | None = None):
         self.net = net.eval()
         self.graph = graph or GraphConfig()
         self.name = name
         self.source = source or name
         self._lean: LeanGripPP | None = None  # the one-scene path's constants (``lean``)
+        self.device = torch.device("cpu")
+        if device is not None:
+            self.to(device)
+
+    def to(self, device: torch.device | str) -> Predictor:
+        """Run the network on ``device`` (``cuda``: a GPU). Scenes are still collated on the
+        CPU; each batch goes to the device for the forward and its forecast comes back, so
+        everything downstream (metrics, files) is unchanged. An exported file runs where its
+        runtime does (ONNX Runtime's CPU provider, a CPU-traced program): ``ModelError``
+        for another device."""
+        device = torch.device(device)
+        if device.type != "cpu" and getattr(self.net, "cpu_only", False):
+            raise ModelError(f"{self.source}: an exported file runs on the CPU here; use the "
+                             f"checkpoint to run on {device}")
+        self.net.to(device)
+        self.device = device
+        return self
 
     def __getstate__(self) -> dict[str, Any]:
         """Pickle / deepcopy without the one-scene path's constants: a cache, rebuilt on
@@ -65,10 +83,12 @@ class Predictor:
         return {**self.__dict__, "_lean": None}
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, map_location: str = "cpu") -> Predictor:
+    def from_checkpoint(cls, path: str | Path, map_location: str = "cpu",
+                        device: torch.device | str | None = None) -> Predictor:
         """Load a ``grip fit`` checkpoint (weights-only: nothing but tensors and plain data).
 
-        ``path`` may also be a run folder: its best checkpoint is used.
+        ``path`` may also be a run folder: its best checkpoint is used. ``device``: where
+        it runs (:meth:`to`); the weights are read onto ``map_location`` first.
         """
         from grip_lightning.train.module import GripModule
 
@@ -84,7 +104,7 @@ class Predictor:
             raise ModelError(f"{path}: the checkpoint does not rebuild its model "
                              f"({first_line(e)})") from e
         run = path.parent.parent.name if path.parent.name == "checkpoints" else path.stem
-        return cls(module.net, graph, name=run, source=str(path))
+        return cls(module.net, graph, name=run, source=str(path), device=device)
 
     @classmethod
     def from_exported(cls, path: str | Path) -> Predictor:
@@ -126,12 +146,17 @@ class Predictor:
         return SceneCollator(arrays, self.graph)
 
     def predict_batch(self, batch: SceneBatch) -> Tensor:
-        """(B, N, future, 2) positions in the batch's scene frame."""
+        """(B, N, future, 2) positions in the batch's scene frame, on the CPU (the batch
+        is moved to the predictor's device for the forward)."""
+        on_cpu = self.device.type == "cpu"
+        if not on_cpu:
+            batch = batch.to(self.device)
         with torch.inference_mode():  # cheaper dispatch than no_grad
             extra = batch.net_inputs(getattr(self.net, "extra_inputs", ()))
             out = self.net(batch.hist_pos, batch.hist_valid, batch.adjacency, batch.agent_mask,
                            **extra)
-        return out.clone()  # a normal tensor: callers may use it with autograd code
+        # a normal tensor (callers may use it with autograd code), in host memory
+        return out.clone() if on_cpu else out.to("cpu")
 
     def iter_split(self, arrays: SceneArrays, batch_size: int = 128) -> Iterator[SplitPrediction]:
         """Every scene of ``arrays`` in order, ``batch_size`` scenes at a time."""

@@ -67,9 +67,11 @@ def bench_prepare(raw: str, repeats: int) -> list[dict[str, Any]]:
     ]
 
 
-def bench_train(raw: str, repeats: int, steps: int = 20) -> list[dict[str, Any]]:
+def bench_train(raw: str, repeats: int, steps: int = 20, device: Any = None
+                ) -> list[dict[str, Any]]:
     """Training throughput: batch 64, history 6 / future 6, GRIP++ defaults, forward +
-    loss + backward + Adam step, batches served by the DataModule (collate included).
+    loss + backward + Adam step, batches served by the DataModule (collate included; on
+    a GPU each batch is moved there, as Lightning does, and the time waits for the GPU).
 
     The loss is ``make train``'s (``TRAIN_LOSS``, the config's ``model.loss``): which
     predictions a step must make depends on it (``GripModule.loss_horizon``)."""
@@ -79,12 +81,14 @@ def bench_train(raw: str, repeats: int, steps: int = 20) -> list[dict[str, Any]]
     from grip_lightning.models import GripPP
     from grip_lightning.prep import apolloscape
     from grip_lightning.train.module import GripModule
+    from grip_lightning.util.device import synchronize
 
+    device = torch.device(device or "cpu")
     with tempfile.TemporaryDirectory() as tmp:
         apolloscape.prepare(raw, tmp, progress=False)
         dm = ScenesDataModule(str(Path(tmp) / "apolloscape"), batch_size=64, rotate_p=0.5)
         torch.manual_seed(0)
-        module = GripModule(GripPP(), loss=TRAIN_LOSS)
+        module = GripModule(GripPP(), loss=TRAIN_LOSS).to(device)
         opt = module.configure_optimizers()  # the optimizer training uses (fused Adam)
         loader = iter(dm.train_dataloader())
 
@@ -97,11 +101,14 @@ def bench_train(raw: str, repeats: int, steps: int = 20) -> list[dict[str, Any]]
                 except StopIteration:
                     loader = iter(dm.train_dataloader())
                     batch = next(loader)
+                if device.type != "cpu":
+                    batch = batch.to(device)
                 loss = module.training_loss(batch)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
                 scenes += batch.pos.shape[0]
+            synchronize(device)
             return scenes, time.perf_counter() - t0
 
         run(3)  # warm-up
@@ -118,27 +125,30 @@ def _prepared(raw: str, tmp: str) -> Path:
     return Path(tmp) / "apolloscape"
 
 
-def _predictor(ckpt: str | None):  # noqa: ANN202
-    """The trained model when given, else a fresh default GRIP++ (same cost)."""
+def _predictor(ckpt: str | None, device: Any = None):  # noqa: ANN202
+    """The trained model when given, else a fresh default GRIP++ (same cost), on
+    ``device`` (default the CPU)."""
     import torch
 
     from grip_lightning.deploy.predictor import Predictor
     from grip_lightning.models import GripPP
 
     if ckpt:
-        return Predictor.from_checkpoint(ckpt)
+        return Predictor.from_checkpoint(ckpt, device=device)
     torch.manual_seed(0)
-    return Predictor(GripPP(), name="grip_pp")
+    return Predictor(GripPP(), name="grip_pp", device=device)
 
 
-def bench_infer(raw: str, repeats: int, ckpt: str | None = None) -> list[dict[str, Any]]:
+def bench_infer(raw: str, repeats: int, ckpt: str | None = None, device: Any = None
+                ) -> list[dict[str, Any]]:
     """Inference time per 1000 predicted (scored) objects on the test split, at batch 1
-    (one scene per call) and batch 128; collate + graph + forward, as ``grip predict``."""
+    (one scene per call) and batch 128; collate + graph + forward, as ``grip predict``
+    (on a GPU: the forward there, the forecast back in host memory)."""
     from grip_lightning.data.contract import load_split
 
     with tempfile.TemporaryDirectory() as tmp:
         arrays = load_split(_prepared(raw, tmp), "test")
-    p = _predictor(ckpt)
+    p = _predictor(ckpt, device)
     rows = []
     for bs, key in ((1, "infer_s_per_1000_b1"), (128, "infer_s_per_1000_b128")):
         per_1000 = _seconds_per_1000(p, arrays, bs, repeats)
@@ -229,26 +239,39 @@ def _scene_of(arrays: Any, agents: int) -> Any:
     return pl.concat(parts)
 
 
-def bench_latency(raw: str, repeats: int, ckpt: str | None = None) -> list[dict[str, Any]]:
-    """On-line latency of ``Predictor.predict`` (rows in -> futures out) for one scene."""
+def bench_latency(raw: str, repeats: int, ckpt: str | None = None, device: Any = None
+                  ) -> list[dict[str, Any]]:
+    """On-line latency of ``Predictor.predict`` (rows in -> futures out) for one scene.
+
+    Each row's note gives the call's counted FLOPs and the rate they ran at: at these
+    sizes the GEMMs are most of the time, so a latency is only as low as the machine's
+    small-matrix rate allows (compare it with the run's 1024^2 matmul rate)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
     from grip_lightning.data.contract import load_split
 
     with tempfile.TemporaryDirectory() as tmp:
         arrays = load_split(_prepared(raw, tmp), "train")
-    p = _predictor(ckpt)
+    p = _predictor(ckpt, device)
     rows = []
     for agents in (12, 120):
         scene = _scene_of(arrays, agents)
         for _ in range(5):
             p.predict(scene)
+        with FlopCounterMode(display=False) as fc:
+            p.predict(scene)
+        flops = fc.get_total_flops()
         times = []
         for _ in range(max(repeats, 5) * 4):
             t0 = time.perf_counter()
             p.predict(scene)
             times.append(time.perf_counter() - t0)
+        med, fastest = statistics.median(times), min(times)
         rows.append({"metric": f"latency ms (1 scene, {agents} agents)",
-                     "ours": round(statistics.median(times) * 1000, 2), "authors": None,
-                     "speedup": None})
+                     "ours": round(med * 1000, 2), "authors": None, "speedup": None,
+                     "note": f"{flops / 1e6:.1f} MFLOP a call, counted: "
+                             f"{flops / med / 1e9:.0f} GFLOP/s at the median; fastest of "
+                             f"{len(times)} calls {fastest * 1000:.2f} ms"})
     return rows
 
 
@@ -546,14 +569,22 @@ PARTS = {"startup": bench_startup, "prepare": bench_prepare, "train": bench_trai
          "infer": bench_infer, "latency": bench_latency, "flops": bench_flops,
          "models": bench_models, "compile": bench_compile}
 MODEL_PARTS = ("infer", "latency", "flops")
+#: the parts that run on ``--device``; the others time the CPU (flops divides by the CPU's
+#: matmul rate, models and compile are the CPU comparisons of their docs)
+DEVICE_PARTS = ("train", "infer", "latency")
 
 
 def run(what: list[str], raw: str, repeats: int = 5, threads: int = 2,
-        ckpt: str | None = None, ngsim_raw: str = NGSIM_RAW) -> dict[str, Any]:
+        ckpt: str | None = None, ngsim_raw: str = NGSIM_RAW, device: str | None = "cpu"
+        ) -> dict[str, Any]:
+    """The parts ``what``, in order; ``device``: where train / infer / latency run
+    (``util.device.resolve_device``: ``auto`` is a GPU when torch sees one)."""
     import torch
 
     from grip_lightning.util.allocator import keep_freed_memory
+    from grip_lightning.util.device import describe, resolve_device
 
+    dev = resolve_device(device)
     torch.set_num_threads(threads)
     kept = keep_freed_memory()  # as every grip command does: time what training runs with
     unknown = [w for w in what if w not in PARTS]
@@ -561,15 +592,17 @@ def run(what: list[str], raw: str, repeats: int = 5, threads: int = 2,
         raise SystemExit(f"grip bench: unknown part(s) {unknown}; choose from {sorted(PARTS)}")
     rows: list[dict[str, Any]] = []
     for w in what:
+        on = {"device": dev} if w in DEVICE_PARTS else {}
         if w in MODEL_PARTS:
-            rows.extend(PARTS[w](raw, repeats, ckpt))
+            rows.extend(PARTS[w](raw, repeats, ckpt, **on))
         elif w == "models":
             rows.extend(bench_models(raw, repeats, ngsim_raw))
         else:
-            rows.extend(PARTS[w](raw, repeats))
+            rows.extend(PARTS[w](raw, repeats, **on))
     from grip_lightning.models import GripPP
 
     return {"threads": torch.get_num_threads(), "repeats": repeats, "rows": rows,
+            "device": describe(dev),
             "malloc": "freed memory kept" if kept else "default",
             "path": GripPP().execution_path(),
             "matmul_gflops": round(matmul_peak_gflops(), 1),
@@ -586,7 +619,8 @@ def format_table(results: dict[str, Any]) -> str:
     width = max([34, *(len(r["metric"]) for r in results["rows"])])
     head = f"{'metric':<{width}} {'ours':>10} {ref:>18}" + (f" {'ratio':>8}" if ratios else "")
     lines = [f"torch threads: {results['threads']}   repeats: {results['repeats']} (median)"
-             f"   malloc: {results.get('malloc', 'default')}",
+             f"   malloc: {results.get('malloc', 'default')}"
+             + (f"   device: {results['device']}" if results.get("device") else ""),
              *([f"GRIP++ training path: {results['path']}"] if results.get("path") else []),
              f"1024^2 matmul: {results.get('matmul_gflops', '?')} GFLOP/s in this run; "
              f"{sitting['matmul_gflops']:g} GFLOP/s when the authors' code was measured",

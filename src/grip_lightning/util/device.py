@@ -1,0 +1,61 @@
+"""Which torch device a prediction runs on: ``--device auto|cpu|cuda|cuda:N``.
+
+Training picks its device through Lightning (``trainer.accelerator: auto``); the verbs that
+run a trained model outside Lightning (predict, evaluate, plot, bench) take this option.
+``auto`` is the first GPU when torch sees one, else the CPU, so nothing needs a GPU.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+#: the spellings ``--device`` takes (``cuda:N`` too)
+DEVICE_CHOICES = ("auto", "cpu", "cuda")
+
+
+class DeviceError(ValueError):
+    """A device that this machine does not have, or a spelling that names none."""
+
+
+def resolve_device(spec: str | None) -> Any:
+    """``spec`` as a ``torch.device`` this machine has; ``DeviceError`` (one line) if not.
+
+    ``None`` and ``"auto"``: ``cuda`` when ``torch.cuda.is_available()``, else ``cpu``.
+    """
+    import torch
+
+    spec = "auto" if spec is None else str(spec).strip().lower()
+    if spec == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    kind, _, index = spec.partition(":")
+    if kind == "cpu" and not index:
+        return torch.device("cpu")
+    if kind != "cuda" or (index and not index.isdigit()):
+        raise DeviceError(f"--device {spec}: expected auto, cpu, cuda or cuda:N")
+    if not torch.cuda.is_available():
+        raise DeviceError(f"--device {spec}: this torch sees no CUDA GPU "
+                          f"(torch {torch.__version__}, torch.cuda.is_available() is False); "
+                          "use --device cpu, or install a CUDA build of torch")
+    count = torch.cuda.device_count()
+    if index and int(index) >= count:
+        raise DeviceError(f"--device {spec}: there are {count} CUDA device(s), "
+                          f"numbered 0..{count - 1}")
+    return torch.device(spec)
+
+
+def synchronize(device: Any) -> None:
+    """Wait for the device's queued work (a timing on a GPU must; the CPU has none)."""
+    import torch
+
+    if getattr(device, "type", str(device)).startswith("cuda"):
+        torch.cuda.synchronize(device)
+
+
+def describe(device: Any) -> str:
+    """``cpu``, or ``cuda:0 (NVIDIA H100 ...)``: the device line of ``grip bench``."""
+    import torch
+
+    if getattr(device, "type", None) != "cuda":
+        return "cpu"
+    index = device.index if device.index is not None else torch.cuda.current_device()
+    return f"cuda:{index} ({torch.cuda.get_device_name(index)})"

@@ -1,0 +1,134 @@
+"""``--device``: where a trained model runs outside Lightning (predict, evaluate, plot, bench).
+
+This machine has no GPU, so what is tested is the choice of device, the refusals, and that
+a predictor off the CPU sends each batch to its device and brings the forecast back; the
+forward on a real GPU is checked on a GPU machine (docs/performance.md).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import grip_in_process
+from test_bad_inputs import save_ckpt
+from torch import nn
+
+from grip_lightning.data.contract import load_split
+from grip_lightning.deploy.ensemble import ensemble
+from grip_lightning.deploy.errors import ModelError
+from grip_lightning.deploy.predictor import Predictor
+from grip_lightning.models import GripPP
+from grip_lightning.util.device import DeviceError, resolve_device
+
+NO_CUDA = not torch.cuda.is_available()
+
+
+def _fake_cuda(monkeypatch: pytest.MonkeyPatch, count: int) -> None:
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: count)
+
+
+def test_auto_is_the_gpu_when_torch_sees_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert resolve_device("auto") == torch.device("cpu")
+    assert resolve_device(None) == torch.device("cpu")
+    _fake_cuda(monkeypatch, 2)
+    assert resolve_device("auto") == torch.device("cuda")
+    assert resolve_device(" CUDA:1 ") == torch.device("cuda:1")
+    assert resolve_device("cpu") == torch.device("cpu")
+    with pytest.raises(DeviceError, match=r"there are 2 CUDA device\(s\), numbered 0..1"):
+        resolve_device("cuda:2")
+
+
+@pytest.mark.parametrize("spec", ["gpu", "cuda:x", "cpu:0", "mps", ""])
+def test_spellings_that_name_no_device_are_refused(spec: str) -> None:
+    with pytest.raises(DeviceError, match="expected auto, cpu, cuda or cuda:N"):
+        resolve_device(spec)
+
+
+def test_cuda_without_a_gpu_says_so(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(DeviceError, match=r"sees no CUDA GPU .*use --device cpu"):
+        resolve_device("cuda")
+
+
+class _Recorder(nn.Module):
+    """Records the device of the inputs it is given; answers zeros in host memory."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seen: list[torch.device] = []
+
+    def forward(self, hist_pos, hist_valid, adjacency, agent_mask):  # noqa: ANN001, ANN201
+        self.seen += [t.device for t in (hist_pos, hist_valid, adjacency, agent_mask)]
+        b, n = hist_pos.shape[:2]
+        return torch.zeros(b, n, 6, 2)
+
+
+def test_off_the_cpu_each_batch_goes_to_the_device_and_the_forecast_comes_back(
+        synthetic_scenes: Path) -> None:
+    arrays = load_split(synthetic_scenes, "test")
+    net = _Recorder()
+    p = Predictor(net, device="meta")  # a device without memory: no GPU needed to see moves
+    assert p.device == torch.device("meta")
+    split = next(p.iter_split(arrays, batch_size=4))
+    assert set(net.seen) == {torch.device("meta")}
+    assert split.pred.device.type == "cpu" and split.batch.pos.device.type == "cpu"
+
+
+def test_on_the_cpu_the_forecast_is_unchanged(synthetic_scenes: Path) -> None:
+    arrays = load_split(synthetic_scenes, "test")
+    torch.manual_seed(0)
+    net = GripPP(hidden_channels=8, r=2, num_seq2seq=1, num_blocks=1).eval()
+    a = Predictor(net)
+    b = Predictor(net, device="cpu")
+    batch = a.collator(arrays)(np.arange(min(6, arrays.num_scenes)))
+    assert torch.equal(a.predict_batch(batch), b.predict_batch(batch))
+    assert a.to("cpu") is a and a.device == torch.device("cpu")
+
+
+def test_an_exported_file_stays_on_the_cpu(tmp_path: Path) -> None:
+    class Exported(nn.Module):
+        cpu_only = True
+
+        def forward(self, *args):  # noqa: ANN002, ANN201
+            raise AssertionError("not run")
+
+    p = Predictor(Exported(), source="m.onnx")
+    with pytest.raises(ModelError, match=r"m.onnx: an exported file runs on the CPU here"):
+        p.to("cuda")
+    assert p.device == torch.device("cpu")
+    torch.manual_seed(0)
+    both = ensemble([Predictor(GripPP(hidden_channels=8, r=2), source="a.ckpt"), p])
+    with pytest.raises(ModelError, match="runs on the CPU here"):
+        both.to("cuda")  # one member exported: the ensemble cannot move
+
+
+@pytest.mark.skipif(not NO_CUDA, reason="this machine has a GPU")
+@pytest.mark.parametrize("verb", [["evaluate"], ["predict", "--out", "OUT"],
+                                  ["plot", "scenes", "--out", "OUT"],
+                                  ["plot", "errors", "--out", "OUT"]])
+def test_cli_device_cuda_without_a_gpu_is_one_line(verb: list[str], synthetic_scenes: Path,
+                                                   tmp_path: Path, capsys) -> None:
+    torch.manual_seed(0)
+    ckpt = save_ckpt(tmp_path / "m.ckpt", GripPP(hidden_channels=8, r=2).eval())
+    out = tmp_path / ("out.png" if verb[0] == "plot" and verb[1] == "errors" else "out")
+    args = [a if a != "OUT" else out for a in verb]
+    rc, _, err = grip_in_process([*args, "--ckpt", ckpt, "--data", synthetic_scenes,
+                                  "--device", "cuda"], capsys)
+    assert rc == 2, err
+    assert err.strip().splitlines() == [
+        f"grip: error: --device cuda: this torch sees no CUDA GPU (torch {torch.__version__}, "
+        "torch.cuda.is_available() is False); use --device cpu, or install a CUDA build of "
+        "torch"]
+    assert not out.exists()
+
+
+def test_cli_device_cpu_scores_as_the_default(synthetic_scenes: Path, capsys) -> None:
+    base = ["evaluate", "--model", "constant_velocity", "--data", synthetic_scenes]
+    rc_a, out_a, _ = grip_in_process(base, capsys)
+    rc_b, out_b, _ = grip_in_process([*base, "--device", "cpu"], capsys)
+    assert rc_a == rc_b == 0 and out_a == out_b and "WSADE" in out_a
