@@ -7,6 +7,7 @@ forward on a real GPU is checked on a GPU machine (docs/performance.md).
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,7 @@ from torch import nn
 from grip_lightning.data.contract import load_split
 from grip_lightning.deploy.ensemble import ensemble
 from grip_lightning.deploy.errors import ModelError
+from grip_lightning.deploy.lean import LeanGripPP
 from grip_lightning.deploy.predictor import Predictor
 from grip_lightning.models import GripPP
 from grip_lightning.util.device import DeviceError, resolve_device
@@ -132,3 +134,72 @@ def test_cli_device_cpu_scores_as_the_default(synthetic_scenes: Path, capsys) ->
     rc_a, out_a, _ = grip_in_process(base, capsys)
     rc_b, out_b, _ = grip_in_process([*base, "--device", "cpu"], capsys)
     assert rc_a == rc_b == 0 and out_a == out_b and "WSADE" in out_a
+
+
+def _small_net() -> GripPP:
+    torch.manual_seed(0)
+    return GripPP(hidden_channels=8, r=2, num_seq2seq=1, num_blocks=1).eval()
+
+
+def test_precision_bf16_runs_under_autocast_and_answers_float32(synthetic_scenes: Path) -> None:
+    arrays = load_split(synthetic_scenes, "test")
+    net = _small_net()
+    full, mixed = Predictor(net), Predictor(net, precision="bf16")
+    batch = full.collator(arrays)(np.arange(min(8, arrays.num_scenes)))
+    a, b = full.predict_batch(batch), mixed.predict_batch(batch)
+    assert b.dtype == torch.float32 and not b.is_inference()
+    scored = batch.scored
+    gap = (a - b)[scored].abs().max()
+    assert 0 < gap < 0.5  # bfloat16's 8-bit mantissa: a change, not another forecast
+
+
+def test_precision_is_checked(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match=r"precision 'fp8': expected one of 32, bf16, 16"):
+        Predictor(_small_net(), precision="fp8")
+
+    class Exported(nn.Module):
+        cpu_only = True
+
+    with pytest.raises(ModelError, match="an exported file runs in its own precision"):
+        Predictor(Exported(), source="m.onnx").precision = "bf16"
+
+
+def test_online_predict_in_bf16_takes_the_batch_path(synthetic_scenes: Path) -> None:
+    """The one-scene path is float32 only: a mixed precision must not be ignored there."""
+    from grip_lightning.experiments.bench import _scene_of
+
+    arrays = load_split(synthetic_scenes, "test")
+    scene = _scene_of(arrays, 5)
+    p = Predictor(_small_net(), precision="bf16")
+    out = p.predict(scene)
+    assert p._lean is None and out.height == 6 * out["agent_id"].n_unique()
+    p.precision = "32"
+    p.predict(scene)
+    assert (p._lean is not None) == LeanGripPP.covers(p.net)  # float32: the lean path again
+
+
+def test_bench_checks_a_mixed_precision_against_float32(synthetic_scenes: Path) -> None:
+    from grip_lightning.experiments.bench import _against_float32
+
+    arrays = load_split(synthetic_scenes, "test")
+    net = _small_net()
+    rows = {r["metric"]: r["ours"] for r in
+            _against_float32(Predictor(net, precision="bf16"), Predictor(net), arrays, "bf16")}
+    assert set(rows) == {"infer bf16: max |forecast - float32's| m",
+                         "infer bf16: test WSADE - float32's"}
+    assert 0 < rows["infer bf16: max |forecast - float32's| m"] < 0.5
+    assert abs(rows["infer bf16: test WSADE - float32's"]) < 0.05
+
+
+def test_cli_precision_bf16_scores_close_to_float32(synthetic_scenes: Path, tmp_path: Path,
+                                                    capsys) -> None:
+    ckpt = save_ckpt(tmp_path / "m.ckpt", _small_net())
+    base = ["evaluate", "--ckpt", ckpt, "--data", synthetic_scenes, "--json"]
+    figures = []
+    for precision in ("32", "bf16"):
+        out = tmp_path / f"{precision}.json"
+        rc, _, err = grip_in_process([*base, out, "--precision", precision], capsys)
+        assert rc == 0, err
+        figures.append(json.loads(out.read_text()))
+    wsade = [f["metrics"]["wsade"] for f in figures]
+    assert wsade[0] != wsade[1] and abs(wsade[0] - wsade[1]) < 0.05

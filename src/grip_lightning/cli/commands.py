@@ -56,14 +56,16 @@ def load_predictor(args: argparse.Namespace, arrays: SceneArrays) -> Predictor:
 
 
 def _on_device(predictor: Predictor, args: argparse.Namespace) -> Predictor:
-    """``predictor`` moved to ``--device`` (default auto: a GPU when torch sees one)."""
+    """``predictor`` moved to ``--device`` (default auto: a GPU when torch sees one), in
+    ``--precision`` (default 32)."""
     from grip_lightning.util.device import DeviceError, resolve_device
 
     try:
-        return predictor.to(resolve_device(getattr(args, "device", None)))
+        predictor.to(resolve_device(getattr(args, "device", None)))
     except DeviceError as e:
         _usage_error(str(e))
-        raise  # not reached: _usage_error exits
+    predictor.precision = getattr(args, "precision", None) or "32"
+    return predictor
 
 
 def _usage_error(message: str) -> None:
@@ -235,7 +237,8 @@ def plot_scenes_models(args: argparse.Namespace) -> int:
         one = argparse.Namespace(ckpt=spec if is_ckpt else None, model=None if is_ckpt else spec,
                                  eval_rotations=args.eval_rotations if is_ckpt else None,
                                  eval_mirror=getattr(args, "eval_mirror", None) if is_ckpt
-                                 else None, device=getattr(args, "device", None))
+                                 else None, device=getattr(args, "device", None),
+                                 precision=getattr(args, "precision", None))
         p = load_predictor(one, arrays)
         p.check_horizon(arrays)  # predict_batch below does not
         predictors.append((spec, p))

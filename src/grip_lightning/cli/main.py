@@ -103,7 +103,7 @@ def _bench(args: argparse.Namespace) -> int:
     try:
         results = bench.run(args.what, raw=args.raw, repeats=args.repeats,
                             threads=args.threads, ckpt=args.ckpt, ngsim_raw=args.ngsim_raw,
-                            device=args.device)
+                            device=args.device, precision=args.precision)
     except DeviceError as e:
         print(f"grip: error: {e}", file=sys.stderr)
         return 2
@@ -218,6 +218,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="where train / infer / latency run: auto (a CUDA GPU when torch "
                        "sees one, else the CPU), cpu, cuda or cuda:N; the other parts time "
                        "the CPU")
+    bench.add_argument("--precision", choices=["32", "bf16", "16"], default="32",
+                       help="the infer part's: float32 (default), or autocast to bfloat16 / "
+                       "float16, checked against float32 on the test split")
     bench.add_argument("--json", help="also write the results as JSON here")
     bench.set_defaults(func=_bench)
     _add_model_commands(sub)
@@ -259,6 +262,10 @@ def _device_arg(p: argparse._ActionsContainer) -> None:
     p.add_argument("--device", default="auto", metavar="DEVICE",
                    help="where the model runs: auto (a CUDA GPU when torch sees one, else "
                    "the CPU), cpu, cuda or cuda:N")
+    p.add_argument("--precision", choices=["32", "bf16", "16"], default="32",
+                   help="the forward in float32 (default), or under autocast to bfloat16 / "
+                   "float16 (forecasts still float32; see docs/performance.md for what it "
+                   "changes)")
 
 
 def _rotations_arg(p: argparse.ArgumentParser) -> None:

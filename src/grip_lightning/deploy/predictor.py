@@ -8,6 +8,7 @@ config (``hyper_parameters``) and the data module's graph options
 
 from __future__ import annotations
 
+import contextlib
 import pickle
 from collections.abc import Collection, Iterator
 from dataclasses import dataclass
@@ -37,6 +38,9 @@ class SplitPrediction:
     pred: Tensor  # (B, N, future, 2)
 
 
+#: ``Predictor.precision``: the forward in float32, or under autocast to bfloat16 / float16
+PRECISIONS = {"32": None, "bf16": torch.bfloat16, "16": torch.float16}
+
 #: suffixes ``Predictor.load`` reads as files of ``grip export`` (.pt: older TorchScript)
 EXPORTED_SUFFIXES = (".onnx", ".pt2", ".ts", ".pt")
 
@@ -50,18 +54,38 @@ class Predictor:
         name: a label for tables and plot legends.
         source: the file the model came from (what error messages name); default ``name``.
         device: where the network runs (see :meth:`to`); default the CPU.
+        precision: ``"32"`` (default), or ``"bf16"`` / ``"16"``: the forward under
+            ``torch.autocast`` to that type (matrix products in it, forecasts float32).
     """
 
     def __init__(self, net: nn.Module, graph: GraphConfig | None = None, name: str = "model",
-                 source: str | None = None, device: torch.device | str | None = None):
+                 source: str | None = None, device: torch.device | str | None = None,
+                 precision: str = "32"):
         self.net = net.eval()
         self.graph = graph or GraphConfig()
         self.name = name
         self.source = source or name
         self._lean: LeanGripPP | None = None  # the one-scene path's constants (``lean``)
         self.device = torch.device("cpu")
+        self.precision = precision
         if device is not None:
             self.to(device)
+
+    @property
+    def precision(self) -> str:
+        """``"32"``, ``"bf16"`` or ``"16"`` (see the class); a mixed precision runs every
+        scene through the batch path (the one-scene path is float32)."""
+        return self._precision
+
+    @precision.setter
+    def precision(self, value: str) -> None:
+        value = str(value)
+        if value not in PRECISIONS:
+            raise ValueError(f"precision {value!r}: expected one of {', '.join(PRECISIONS)}")
+        if value != "32" and getattr(self.net, "cpu_only", False):
+            raise ModelError(f"{self.source}: an exported file runs in its own precision; "
+                             f"use the checkpoint for precision {value}")
+        self._precision = value
 
     def to(self, device: torch.device | str) -> Predictor:
         """Run the network on ``device`` (``cuda``: a GPU). Scenes are still collated on the
@@ -151,12 +175,15 @@ class Predictor:
         on_cpu = self.device.type == "cpu"
         if not on_cpu:
             batch = batch.to(self.device)
-        with torch.inference_mode():  # cheaper dispatch than no_grad
+        dtype = PRECISIONS[self.precision]
+        mixed = torch.autocast(self.device.type, dtype=dtype) if dtype is not None else \
+            contextlib.nullcontext()
+        with torch.inference_mode(), mixed:
             extra = batch.net_inputs(getattr(self.net, "extra_inputs", ()))
             out = self.net(batch.hist_pos, batch.hist_valid, batch.adjacency, batch.agent_mask,
                            **extra)
-        # a normal tensor (callers may use it with autograd code), in host memory
-        return out.clone() if on_cpu else out.to("cpu")
+        # a normal float32 tensor (callers may use it with autograd code), in host memory
+        return out.to("cpu", torch.float32, copy=True)
 
     def iter_split(self, arrays: SceneArrays, batch_size: int = 128) -> Iterator[SplitPrediction]:
         """Every scene of ``arrays`` in order, ``batch_size`` scenes at a time."""
@@ -211,7 +238,7 @@ class Predictor:
         arrays = scene_arrays(history, hist + fut, hist, frame_step=frame_step,
                               agent_types=agent_types)
         last = int(arrays.start_frame[0]) + (hist - 1) * frame_step
-        lean = self.lean()
+        lean = self.lean() if self.precision == "32" else None
         found = None if lean is None else self._predict_lean(lean, arrays)
         if found is None:  # the batch path (other nets, and the scenes they refuse)
             rows = self.predict_split(arrays)

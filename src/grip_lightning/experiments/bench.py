@@ -125,36 +125,62 @@ def _prepared(raw: str, tmp: str) -> Path:
     return Path(tmp) / "apolloscape"
 
 
-def _predictor(ckpt: str | None, device: Any = None):  # noqa: ANN202
+def _predictor(ckpt: str | None, device: Any = None, precision: str = "32"):  # noqa: ANN202
     """The trained model when given, else a fresh default GRIP++ (same cost), on
-    ``device`` (default the CPU)."""
+    ``device`` (default the CPU) in ``precision``."""
     import torch
 
     from grip_lightning.deploy.predictor import Predictor
     from grip_lightning.models import GripPP
 
     if ckpt:
-        return Predictor.from_checkpoint(ckpt, device=device)
-    torch.manual_seed(0)
-    return Predictor(GripPP(), name="grip_pp", device=device)
+        p = Predictor.from_checkpoint(ckpt, device=device)
+    else:
+        torch.manual_seed(0)
+        p = Predictor(GripPP(), name="grip_pp", device=device)
+    p.precision = precision
+    return p
 
 
-def bench_infer(raw: str, repeats: int, ckpt: str | None = None, device: Any = None
-                ) -> list[dict[str, Any]]:
+def bench_infer(raw: str, repeats: int, ckpt: str | None = None, device: Any = None,
+                precision: str = "32") -> list[dict[str, Any]]:
     """Inference time per 1000 predicted (scored) objects on the test split, at batch 1
     (one scene per call) and batch 128; collate + graph + forward, as ``grip predict``
-    (on a GPU: the forward there, the forecast back in host memory)."""
+    (on a GPU: the forward there, the forecast back in host memory).
+
+    A mixed ``precision`` is checked against float32 on the same split: the largest
+    forecast difference and the change of the official WSADE (with ``--ckpt``, a trained
+    model's; a fresh net's forecasts are not meaningful ones)."""
     from grip_lightning.data.contract import load_split
 
     with tempfile.TemporaryDirectory() as tmp:
         arrays = load_split(_prepared(raw, tmp), "test")
-    p = _predictor(ckpt, device)
+    p = _predictor(ckpt, device, precision)
+    tag = "" if precision == "32" else f", {precision}"
     rows = []
     for bs, key in ((1, "infer_s_per_1000_b1"), (128, "infer_s_per_1000_b128")):
         per_1000 = _seconds_per_1000(p, arrays, bs, repeats)
-        rows.append({"metric": f"infer s/1000 objects (batch {bs})", "ours": round(per_1000, 4),
-                     "authors": AUTHORS[key], "speedup": None})
+        rows.append({"metric": f"infer s/1000 objects (batch {bs}{tag})",
+                     "ours": round(per_1000, 4), "authors": AUTHORS[key] if not tag else None,
+                     "speedup": None})
+    if tag:
+        rows.extend(_against_float32(p, _predictor(ckpt, device), arrays, precision))
     return rows
+
+
+def _against_float32(p: Any, ref: Any, arrays: Any, precision: str) -> list[dict[str, Any]]:
+    """``p`` (a mixed precision) against ``ref`` (the same weights in float32) on
+    ``arrays``: the largest forecast gap over scored objects, and the WSADE change."""
+    from grip_lightning.eval.evaluate import evaluate_predictor
+
+    gap = max(float((a.pred - b.pred)[a.batch.scored].abs().max())
+              for a, b in zip(p.iter_split(arrays), ref.iter_split(arrays), strict=True))
+    d = evaluate_predictor(p, arrays).metrics["wsade"] - \
+        evaluate_predictor(ref, arrays).metrics["wsade"]
+    return [{"metric": f"infer {precision}: max |forecast - float32's| m", "ours": round(gap, 4),
+             "authors": None, "speedup": None},
+            {"metric": f"infer {precision}: test WSADE - float32's", "ours": round(d, 5),
+             "authors": None, "speedup": None}]
 
 
 def _seconds_per_1000(p: Any, arrays: Any, batch_size: int, repeats: int) -> float:
@@ -575,10 +601,11 @@ DEVICE_PARTS = ("train", "infer", "latency")
 
 
 def run(what: list[str], raw: str, repeats: int = 5, threads: int = 2,
-        ckpt: str | None = None, ngsim_raw: str = NGSIM_RAW, device: str | None = "cpu"
-        ) -> dict[str, Any]:
+        ckpt: str | None = None, ngsim_raw: str = NGSIM_RAW, device: str | None = "cpu",
+        precision: str = "32") -> dict[str, Any]:
     """The parts ``what``, in order; ``device``: where train / infer / latency run
-    (``util.device.resolve_device``: ``auto`` is a GPU when torch sees one)."""
+    (``util.device.resolve_device``: ``auto`` is a GPU when torch sees one);
+    ``precision``: the infer part's (``Predictor.precision``)."""
     import torch
 
     from grip_lightning.util.allocator import keep_freed_memory
@@ -593,6 +620,8 @@ def run(what: list[str], raw: str, repeats: int = 5, threads: int = 2,
     rows: list[dict[str, Any]] = []
     for w in what:
         on = {"device": dev} if w in DEVICE_PARTS else {}
+        if w == "infer":
+            on["precision"] = precision
         if w in MODEL_PARTS:
             rows.extend(PARTS[w](raw, repeats, ckpt, **on))
         elif w == "models":
