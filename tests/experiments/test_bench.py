@@ -226,3 +226,35 @@ def test_bench_device_cuda_without_a_gpu_is_one_line(apollo_raw, capsys):
                                     apollo_raw], capsys)
     assert rc == 2 and out == ""
     assert err.startswith("grip: error: --device cuda: this torch sees no CUDA GPU")
+
+
+def test_infer_times_a_mixed_precision_in_turns_with_float32(synthetic_scenes, monkeypatch):
+    """``--precision bf16``: both precisions in the same run (a ratio of one sitting), and
+    the check against float32 on the same split."""
+    import torch
+
+    from grip_lightning.deploy.predictor import Predictor
+    from grip_lightning.models import GripPP
+
+    def small(ckpt, device=None, precision="32"):  # noqa: ANN001, ANN202
+        torch.manual_seed(0)
+        net = GripPP(hidden_channels=8, r=2, num_seq2seq=1, num_blocks=1)
+        return Predictor(net, device=device, precision=precision)
+
+    monkeypatch.setattr(bench, "_prepared", lambda raw, tmp: synthetic_scenes)
+    monkeypatch.setattr(bench, "_predictor", small)
+    rows = {r["metric"]: r for r in bench.bench_infer("unused", repeats=2, precision="bf16")}
+    assert list(rows) == ["infer s/1000 objects (batch 1)", "infer s/1000 objects (batch 1, bf16)",
+                          "infer s/1000 objects (batch 128)",
+                          "infer s/1000 objects (batch 128, bf16)",
+                          "infer bf16: max |forecast - float32's| m",
+                          "infer bf16: test WSADE - float32's"]
+    for bs in (1, 128):
+        full, mixed = rows[f"infer s/1000 objects (batch {bs})"], \
+            rows[f"infer s/1000 objects (batch {bs}, bf16)"]
+        assert full["speedup"] is None and full["authors"] is not None
+        assert mixed["authors"] is None  # the stored reference is float32's
+        assert mixed["speedup"] == pytest.approx(full["ours"] / mixed["ours"], rel=0.01)
+    assert 0 < rows["infer bf16: max |forecast - float32's| m"]["ours"] < 0.5
+    plain = [r["metric"] for r in bench.bench_infer("unused", repeats=1)]
+    assert plain == ["infer s/1000 objects (batch 1)", "infer s/1000 objects (batch 128)"]

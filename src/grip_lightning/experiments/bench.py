@@ -148,23 +148,38 @@ def bench_infer(raw: str, repeats: int, ckpt: str | None = None, device: Any = N
     (one scene per call) and batch 128; collate + graph + forward, as ``grip predict``
     (on a GPU: the forward there, the forecast back in host memory).
 
-    A mixed ``precision`` is checked against float32 on the same split: the largest
-    forecast difference and the change of the official WSADE (with ``--ckpt``, a trained
-    model's; a fresh net's forecasts are not meaningful ones)."""
+    A mixed ``precision`` is timed in turns with float32 (the same weights; every repeat
+    runs each once, so their ratio is of one sitting) and checked against it on the same
+    split: the largest forecast difference and the change of the official WSADE (with
+    ``--ckpt``, a trained model's; a fresh net's forecasts are not meaningful ones)."""
     from grip_lightning.data.contract import load_split
 
     with tempfile.TemporaryDirectory() as tmp:
         arrays = load_split(_prepared(raw, tmp), "test")
-    p = _predictor(ckpt, device, precision)
-    tag = "" if precision == "32" else f", {precision}"
+    ref = _predictor(ckpt, device)
+    variants = {"32": ref}
+    if precision != "32":
+        variants[precision] = _predictor(ckpt, device, precision)
+    objects = int(arrays.scored.sum())
     rows = []
     for bs, key in ((1, "infer_s_per_1000_b1"), (128, "infer_s_per_1000_b128")):
-        per_1000 = _seconds_per_1000(p, arrays, bs, repeats)
-        rows.append({"metric": f"infer s/1000 objects (batch {bs}{tag})",
-                     "ours": round(per_1000, 4), "authors": AUTHORS[key] if not tag else None,
-                     "speedup": None})
-    if tag:
-        rows.extend(_against_float32(p, _predictor(ckpt, device), arrays, precision))
+        for p in variants.values():  # warm-up
+            _whole_split(p, arrays, bs)
+        times: dict[str, list[float]] = {name: [] for name in variants}
+        for _ in range(repeats):
+            for name, p in variants.items():
+                times[name].append(_timed(lambda p=p, bs=bs: _whole_split(p, arrays, bs)))
+        per = {n: statistics.median(t) / objects * 1000 for n, t in times.items()}
+        for name in variants:
+            rows.append({"metric": f"infer s/1000 objects (batch {bs}"
+                                   + ("" if name == "32" else f", {name}") + ")",
+                         "ours": round(per[name], 4),
+                         "authors": AUTHORS[key] if name == "32" else None,
+                         "speedup": None if name == "32" else round(per["32"] / per[name], 2),
+                         **({"note": "speed-up over float32, in turns in this run"}
+                            if name != "32" else {})})
+    if precision != "32":
+        rows.extend(_against_float32(variants[precision], ref, arrays, precision))
     return rows
 
 
@@ -181,6 +196,11 @@ def _against_float32(p: Any, ref: Any, arrays: Any, precision: str) -> list[dict
              "authors": None, "speedup": None},
             {"metric": f"infer {precision}: test WSADE - float32's", "ours": round(d, 5),
              "authors": None, "speedup": None}]
+
+
+def _whole_split(p: Any, arrays: Any, batch_size: int) -> None:
+    for _ in p.iter_split(arrays, batch_size):
+        pass
 
 
 def _seconds_per_1000(p: Any, arrays: Any, batch_size: int, repeats: int) -> float:
@@ -641,7 +661,8 @@ def run(what: list[str], raw: str, repeats: int = 5, threads: int = 2,
 def format_table(results: dict[str, Any]) -> str:
     """The table: our figures of this run; the authors' stored reference in its own column
     (with its sitting's matmul rate beside today's); a ratio only between figures of this
-    run (``models``: CS-LSTM's time / the model's, the paper's speed-up)."""
+    run (``models``: CS-LSTM's time / the model's, the paper's speed-up; ``infer --precision``:
+    float32's time / the mixed precision's, timed in turns)."""
     sitting = results.get("authors_sitting", AUTHORS_SITTING)
     ref = f"authors {sitting['date']}"
     ratios = any(r["speedup"] is not None for r in results["rows"])
