@@ -15,7 +15,7 @@ PYTEST_ARGS ?= -n 2
 SWEEP ?= sweeps/apolloscape_grip_pp.yaml
 SCHEDULE ?= short
 
-.PHONY: help install prepare train submit test lint bench sweep sweep-report ablation clean
+.PHONY: help install prepare train submit test lint bench sweep sweep-report ablation gpu-check clean
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sort | \
@@ -60,6 +60,10 @@ lint: install ## ruff
 
 bench: install ## speed benchmarks (table; the authors' figures as a stored reference)
 	$(GRIP) bench startup prepare train infer latency flops models --raw $(RAW) $(ARGS)
+
+gpu-check: install ## on a CUDA machine: the GPU tests, then train / infer / latency on the GPU (bf16 checked)
+	$(PY) -m pytest tests/deploy/test_cuda.py -p no:cacheprovider -rs
+	$(GRIP) bench train infer latency --device cuda --precision bf16 --raw $(RAW) $(ARGS)
 
 clean: ## remove the venv, prepared data, runs and caches
 	rm -rf $(VENV) $(OUT) $(RUNS) .pytest_cache .ruff_cache wandb lightning_logs
