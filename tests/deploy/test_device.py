@@ -203,3 +203,20 @@ def test_cli_precision_bf16_scores_close_to_float32(synthetic_scenes: Path, tmp_
         figures.append(json.loads(out.read_text()))
     wsade = [f["metrics"]["wsade"] for f in figures]
     assert wsade[0] != wsade[1] and abs(wsade[0] - wsade[1]) < 0.05
+
+
+def test_auto_leaves_an_exported_file_on_the_cpu(monkeypatch: pytest.MonkeyPatch) -> None:
+    """On a GPU machine ``--device auto`` (the default) must not refuse an exported file:
+    it runs where its runtime does; only an explicit ``--device cuda`` is refused."""
+    import argparse
+
+    from grip_lightning.cli.commands import _on_device
+
+    class Exported(nn.Module):
+        cpu_only = True
+
+    _fake_cuda(monkeypatch, 1)
+    p = _on_device(Predictor(Exported(), source="m.onnx"), argparse.Namespace(device="auto"))
+    assert p.device == torch.device("cpu") and p.precision == "32"
+    with pytest.raises(ModelError, match="runs on the CPU here"):
+        _on_device(Predictor(Exported(), source="m.onnx"), argparse.Namespace(device="cuda"))
