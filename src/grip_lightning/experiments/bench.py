@@ -289,9 +289,9 @@ def bench_latency(raw: str, repeats: int, ckpt: str | None = None, device: Any =
                   ) -> list[dict[str, Any]]:
     """On-line latency of ``Predictor.predict`` (rows in -> futures out) for one scene.
 
-    Each row's note gives the call's counted FLOPs and the rate they ran at: at these
-    sizes the GEMMs are most of the time, so a latency is only as low as the machine's
-    small-matrix rate allows (compare it with the run's 1024^2 matmul rate)."""
+    Each row's note gives the call's counted FLOPs and the rate they ran at, to set
+    beside the run's 1024^2 matmul rate: how much of a latency is arithmetic, and how much
+    is the per-op overhead of small products."""
     from torch.utils.flop_counter import FlopCounterMode
 
     from grip_lightning.data.contract import load_split
