@@ -39,12 +39,18 @@ def test_forecasts_on_the_gpu_are_the_cpus(synthetic_scenes: Path) -> None:
     assert ea.metrics["wsade"] == pytest.approx(eb.metrics["wsade"], abs=1e-4)
 
 
+#: GRIP (positions in, no decoder residual: configs/ngsim_grip.yaml, ablation B1/B2) and
+#: GRIP++: their forecasts are assembled differently (``GripPP._predict``)
+NETS = {"grip_pp": {}, "grip_positions": {"input": "position", "decoder_residual": False}}
+
+
+@pytest.mark.parametrize("kind", NETS)
 @pytest.mark.parametrize("precision", ["bf16", "16"])
 def test_mixed_precision_on_the_gpu_scores_close_to_float32(synthetic_scenes: Path,
-                                                            precision: str) -> None:
+                                                            precision: str, kind: str) -> None:
     arrays = load_split(synthetic_scenes, "test")
-    full = Predictor(_net(), device="cuda")
-    mixed = Predictor(_net(), device="cuda", precision=precision)
+    full = Predictor(_net(**NETS[kind]), device="cuda")
+    mixed = Predictor(_net(**NETS[kind]), device="cuda", precision=precision)
     d = evaluate_predictor(mixed, arrays).metrics["wsade"] - \
         evaluate_predictor(full, arrays).metrics["wsade"]
     assert abs(d) < 0.01

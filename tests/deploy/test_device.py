@@ -45,7 +45,8 @@ def test_auto_is_the_gpu_when_torch_sees_one(monkeypatch: pytest.MonkeyPatch) ->
         resolve_device("cuda:2")
 
 
-@pytest.mark.parametrize("spec", ["gpu", "cuda:x", "cpu:0", "mps", ""])
+@pytest.mark.parametrize("spec", ["gpu", "cuda:x", "cuda:", "cuda:01", "cuda:-1", "cpu:0",
+                                  "cpu:", "mps", ""])
 def test_spellings_that_name_no_device_are_refused(spec: str) -> None:
     with pytest.raises(DeviceError, match="expected auto, cpu, cuda or cuda:N"):
         resolve_device(spec)
@@ -58,7 +59,9 @@ def test_cuda_without_a_gpu_says_so(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 class _Recorder(nn.Module):
-    """Records the device of the inputs it is given; answers zeros in host memory."""
+    """Records the device of the inputs it is given; answers float64 zeros in host memory
+    (``meta`` tensors hold no data to copy back, so the way back is tested by the dtype:
+    the forecast must come back float32 whatever the net answers)."""
 
     def __init__(self) -> None:
         super().__init__()
@@ -67,7 +70,7 @@ class _Recorder(nn.Module):
     def forward(self, hist_pos, hist_valid, adjacency, agent_mask):  # noqa: ANN001, ANN201
         self.seen += [t.device for t in (hist_pos, hist_valid, adjacency, agent_mask)]
         b, n = hist_pos.shape[:2]
-        return torch.zeros(b, n, 6, 2)
+        return torch.zeros(b, n, 6, 2, dtype=torch.float64)
 
 
 def test_off_the_cpu_each_batch_goes_to_the_device_and_the_forecast_comes_back(
@@ -79,6 +82,13 @@ def test_off_the_cpu_each_batch_goes_to_the_device_and_the_forecast_comes_back(
     split = next(p.iter_split(arrays, batch_size=4))
     assert set(net.seen) == {torch.device("meta")}
     assert split.pred.device.type == "cpu" and split.batch.pos.device.type == "cpu"
+    assert split.pred.dtype == torch.float32
+
+
+def test_the_device_defaults_to_where_the_weights_are() -> None:
+    net = GripPP(hidden_channels=8, r=2).to("meta")
+    assert Predictor(net).device == torch.device("meta")
+    assert Predictor(_Recorder()).device == torch.device("cpu")  # no weights: the CPU
 
 
 def test_on_the_cpu_the_forecast_is_unchanged(synthetic_scenes: Path) -> None:

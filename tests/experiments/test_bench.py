@@ -254,7 +254,8 @@ def test_infer_times_a_mixed_precision_in_turns_with_float32(synthetic_scenes, m
             rows[f"infer s/1000 objects (batch {bs}, bf16)"]
         assert full["speedup"] is None and full["authors"] is not None
         assert mixed["authors"] is None  # the stored reference is float32's
-        assert mixed["speedup"] == pytest.approx(full["ours"] / mixed["ours"], rel=0.01)
+        # both rounded in the table (to 2 and 4 decimals): compare within that rounding
+        assert mixed["speedup"] == pytest.approx(full["ours"] / mixed["ours"], abs=0.01)
     assert 0 < rows["infer bf16: max |forecast - float32's| m"]["ours"] < 0.5
     plain = [r["metric"] for r in bench.bench_infer("unused", repeats=1)]
     assert plain == ["infer s/1000 objects (batch 1)", "infer s/1000 objects (batch 128)"]

@@ -58,14 +58,14 @@ def load_predictor(args: argparse.Namespace, arrays: SceneArrays) -> Predictor:
 def _on_device(predictor: Predictor, args: argparse.Namespace) -> Predictor:
     """``predictor`` moved to ``--device`` (default auto: a GPU when torch sees one, but
     the CPU for an exported file, which runs there), in ``--precision`` (default 32)."""
-    from grip_lightning.util.device import DeviceError, resolve_device
+    from grip_lightning.util.device import DeviceError, is_auto, resolve_device
 
-    spec = getattr(args, "device", None) or "auto"
+    spec = getattr(args, "device", None)
     try:
         device = resolve_device(spec)
     except DeviceError as e:
         _usage_error(str(e))
-    if spec == "auto" and getattr(predictor.net, "cpu_only", False):
+    if is_auto(spec) and getattr(predictor.net, "cpu_only", False):
         device = "cpu"
     predictor.to(device)
     predictor.precision = getattr(args, "precision", None) or "32"

@@ -214,10 +214,10 @@ def build_parser() -> argparse.ArgumentParser:
                        "us101_subset.csv.gz", help="NGSIM raw file for the models part")
     bench.add_argument("--repeats", type=int, default=5)
     bench.add_argument("--threads", type=int, default=2)
-    bench.add_argument("--device", default="auto", metavar="DEVICE",
-                       help="where train / infer / latency run: auto (a CUDA GPU when torch "
-                       "sees one, else the CPU), cpu, cuda or cuda:N; the other parts time "
-                       "the CPU")
+    bench.add_argument("--device", default="cpu", metavar="DEVICE",
+                       help="where train / infer / latency run: cpu (default: the table "
+                       "beside the authors' CPU figures), cuda, cuda:N or auto (a CUDA GPU "
+                       "when torch sees one); the other parts time the CPU")
     bench.add_argument("--precision", choices=["32", "bf16", "16"], default="32",
                        help="the infer part's: float32 (default), or autocast to bfloat16 / "
                        "float16, checked against float32 on the test split")

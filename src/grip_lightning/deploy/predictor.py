@@ -27,6 +27,7 @@ from grip_lightning.data.graph import GraphConfig
 from grip_lightning.deploy.errors import HistoryError, ModelError, first_line
 from grip_lightning.deploy.lean import LeanGripPP, scene_graph
 from grip_lightning.models import MODELS, build_model
+from grip_lightning.util.device import net_device
 
 
 @dataclass
@@ -53,7 +54,8 @@ class Predictor:
         graph: graph options; take them from the checkpoint to match training.
         name: a label for tables and plot legends.
         source: the file the model came from (what error messages name); default ``name``.
-        device: where the network runs (see :meth:`to`); default the CPU.
+        device: where the network runs (see :meth:`to`); default where its weights are
+            (the CPU for a net without any).
         precision: ``"32"`` (default), or ``"bf16"`` / ``"16"``: the forward under
             ``torch.autocast`` to that type (matrix products in it, forecasts float32).
     """
@@ -66,7 +68,7 @@ class Predictor:
         self.name = name
         self.source = source or name
         self._lean: LeanGripPP | None = None  # the one-scene path's constants (``lean``)
-        self.device = torch.device("cpu")
+        self.device = net_device(net)
         self.precision = precision
         if device is not None:
             self.to(device)

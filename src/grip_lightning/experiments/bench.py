@@ -84,6 +84,8 @@ def bench_train(raw: str, repeats: int, steps: int = 20, device: Any = None
     from grip_lightning.util.device import synchronize
 
     device = torch.device(device or "cpu")
+    if device.type == "cuda":
+        torch.set_float32_matmul_precision("high")  # as grip fit on a GPU (train/cli.py)
     with tempfile.TemporaryDirectory() as tmp:
         apolloscape.prepare(raw, tmp, progress=False)
         dm = ScenesDataModule(str(Path(tmp) / "apolloscape"), batch_size=64, rotate_p=0.5)
@@ -650,10 +652,13 @@ def run(what: list[str], raw: str, repeats: int = 5, threads: int = 2,
             rows.extend(PARTS[w](raw, repeats, **on))
     from grip_lightning.models import GripPP
 
+    on_gpu = dev.type != "cpu" and any(w in DEVICE_PARTS for w in what)
     return {"threads": torch.get_num_threads(), "repeats": repeats, "rows": rows,
-            "device": describe(dev),
+            "device": describe(dev) + (" (train, infer, latency; the rest and the matmul "
+                                       "rate: the CPU)" if on_gpu else ""),
             "malloc": "freed memory kept" if kept else "default",
-            "path": GripPP().execution_path(),
+            "path": "plain torch ops on the GPU (the fused C kernels are CPU-only)" if on_gpu
+            else GripPP().execution_path(),
             "matmul_gflops": round(matmul_peak_gflops(), 1),
             "authors_sitting": AUTHORS_SITTING}
 

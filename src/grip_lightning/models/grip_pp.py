@@ -513,7 +513,9 @@ class GripPP(nn.Module):
             dec = anchor.index_select(0, sel).unsqueeze(1) + pred.cumsum(dim=1)
         else:
             dec = pred * self.position_scale
-        pos = pos.index_copy(0, sel, dec)
+        # under autocast (``Predictor.precision``) ``pred`` may be half: the positions stay
+        # in the anchor's float32 (CUDA's autocast has no promoting index_copy)
+        pos = pos.index_copy(0, sel, dec.to(pos.dtype))
         out = pos.new_zeros(b * n, self.future * 2).index_copy(0, idx, pos.reshape(m, -1))
         return out.view(b, n, self.future, 2)
 

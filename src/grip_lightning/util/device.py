@@ -27,10 +27,10 @@ def resolve_device(spec: str | None) -> Any:
     spec = "auto" if spec is None else str(spec).strip().lower()
     if spec == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    kind, _, index = spec.partition(":")
-    if kind == "cpu" and not index:
+    kind, colon, index = spec.partition(":")
+    if kind == "cpu" and not colon:
         return torch.device("cpu")
-    if kind != "cuda" or (index and not index.isdigit()):
+    if kind != "cuda" or (colon and not (index.isdigit() and str(int(index)) == index)):
         raise DeviceError(f"--device {spec}: expected auto, cpu, cuda or cuda:N")
     if not torch.cuda.is_available():
         raise DeviceError(f"--device {spec}: this torch sees no CUDA GPU "
@@ -40,7 +40,21 @@ def resolve_device(spec: str | None) -> Any:
     if index and int(index) >= count:
         raise DeviceError(f"--device {spec}: there are {count} CUDA device(s), "
                           f"numbered 0..{count - 1}")
-    return torch.device(spec)
+    return torch.device("cuda", int(index)) if index else torch.device("cuda")
+
+
+def is_auto(spec: str | None) -> bool:
+    """Whether ``spec`` leaves the choice to :func:`resolve_device` (``None``, ``auto``)."""
+    return spec is None or str(spec).strip().lower() == "auto"
+
+
+def net_device(net: Any) -> Any:
+    """The device of ``net``'s first parameter or buffer; the CPU for a net with none."""
+    import torch
+
+    for t in (*net.parameters(), *net.buffers()):
+        return t.device
+    return torch.device("cpu")
 
 
 def synchronize(device: Any) -> None:
