@@ -21,6 +21,7 @@ from typing import Any
 from grip_lightning.data.errors import ContractError
 from grip_lightning.prep import PrepareError
 from grip_lightning.util.allocator import keep_freed_memory
+from grip_lightning.util.device import PRECISION_CHOICES
 
 LIGHTNING_VERBS = ("fit", "validate", "test")
 #: Spellings of the checkpoint flag. LightningCLI's is ``--ckpt_path``, the argparse verbs'
@@ -218,7 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="where train / infer / latency run: cpu (default: the table "
                        "beside the authors' CPU figures), cuda, cuda:N or auto (a CUDA GPU "
                        "when torch sees one); the other parts time the CPU")
-    bench.add_argument("--precision", choices=["32", "bf16", "16"], default="32",
+    bench.add_argument("--precision", choices=PRECISION_CHOICES, default="32",
                        help="the infer part's: float32 (default), or autocast to bfloat16 / "
                        "float16, checked against float32 on the test split")
     bench.add_argument("--json", help="also write the results as JSON here")
@@ -262,7 +263,7 @@ def _device_arg(p: argparse._ActionsContainer) -> None:
     p.add_argument("--device", default="auto", metavar="DEVICE",
                    help="where the model runs: auto (a CUDA GPU when torch sees one, else "
                    "the CPU), cpu, cuda or cuda:N")
-    p.add_argument("--precision", choices=["32", "bf16", "16"], default="32",
+    p.add_argument("--precision", choices=PRECISION_CHOICES, default="32",
                    help="the forward in float32 (default), or under autocast to bfloat16 / "
                    "float16 (forecasts still float32; see docs/performance.md for what it "
                    "changes)")

@@ -27,7 +27,7 @@ from grip_lightning.data.graph import GraphConfig
 from grip_lightning.deploy.errors import HistoryError, ModelError, first_line
 from grip_lightning.deploy.lean import LeanGripPP, scene_graph
 from grip_lightning.models import MODELS, build_model
-from grip_lightning.util.device import net_device
+from grip_lightning.util.device import PRECISION_CHOICES, net_device
 
 
 @dataclass
@@ -40,7 +40,7 @@ class SplitPrediction:
 
 
 #: ``Predictor.precision``: the forward in float32, or under autocast to bfloat16 / float16
-PRECISIONS = {"32": None, "bf16": torch.bfloat16, "16": torch.float16}
+PRECISIONS = dict(zip(PRECISION_CHOICES, (None, torch.bfloat16, torch.float16), strict=True))
 
 #: suffixes ``Predictor.load`` reads as files of ``grip export`` (.pt: older TorchScript)
 EXPORTED_SUFFIXES = (".onnx", ".pt2", ".ts", ".pt")

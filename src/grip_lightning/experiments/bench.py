@@ -162,16 +162,9 @@ def bench_infer(raw: str, repeats: int, ckpt: str | None = None, device: Any = N
     variants = {"32": ref}
     if precision != "32":
         variants[precision] = _predictor(ckpt, device, precision)
-    objects = int(arrays.scored.sum())
     rows = []
     for bs, key in ((1, "infer_s_per_1000_b1"), (128, "infer_s_per_1000_b128")):
-        for p in variants.values():  # warm-up
-            _whole_split(p, arrays, bs)
-        times: dict[str, list[float]] = {name: [] for name in variants}
-        for _ in range(repeats):
-            for name, p in variants.items():
-                times[name].append(_timed(lambda p=p, bs=bs: _whole_split(p, arrays, bs)))
-        per = {n: statistics.median(t) / objects * 1000 for n, t in times.items()}
+        per = _seconds_per_1000(variants, arrays, bs, repeats)
         for name in variants:
             rows.append({"metric": f"infer s/1000 objects (batch {bs}"
                                    + ("" if name == "32" else f", {name}") + ")",
@@ -200,23 +193,23 @@ def _against_float32(p: Any, ref: Any, arrays: Any, precision: str) -> list[dict
              "authors": None, "speedup": None}]
 
 
-def _whole_split(p: Any, arrays: Any, batch_size: int) -> None:
-    for _ in p.iter_split(arrays, batch_size):
-        pass
-
-
-def _seconds_per_1000(p: Any, arrays: Any, batch_size: int, repeats: int) -> float:
-    """Median seconds per 1000 predicted (scored) objects of ``p`` over the whole split,
-    ``batch_size`` scenes per call, after a warm-up pass (collate + graph + forward)."""
-    for _ in p.iter_split(arrays, batch_size):
-        pass
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
+def _seconds_per_1000(predictors: dict[str, Any], arrays: Any, batch_size: int,
+                      repeats: int) -> dict[str, float]:
+    """Median seconds per 1000 predicted (scored) objects of each predictor over the whole
+    split, ``batch_size`` scenes per call (collate + graph + forward): a warm-up pass of
+    each, then ``repeats`` rounds in which each runs once in turn (one sitting for all)."""
+    def whole(p: Any) -> None:
         for _ in p.iter_split(arrays, batch_size):
             pass
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times) / int(arrays.scored.sum()) * 1000
+
+    for p in predictors.values():
+        whole(p)
+    times: dict[str, list[float]] = {name: [] for name in predictors}
+    for _ in range(repeats):
+        for name, p in predictors.items():
+            times[name].append(_timed(lambda p=p: whole(p)))
+    objects = int(arrays.scored.sum())
+    return {n: statistics.median(t) / objects * 1000 for n, t in times.items()}
 
 
 #: GRIP (the ablation's B1, configs/ngsim_grip.yaml) as GripPP switches
@@ -251,7 +244,7 @@ def bench_models(raw: str, repeats: int, ngsim_raw: str = NGSIM_RAW) -> list[dic
     for name, net in nets.items():
         p = Predictor(net, graph=graph, name=name)
         for bs in (1, 128):
-            per[name, bs] = _seconds_per_1000(p, arrays, bs, repeats)
+            per[name, bs] = _seconds_per_1000({name: p}, arrays, bs, repeats)[name]
     return [{"metric": f"NGSIM {name} s/1000 obj, batch {bs}",
              "ours": round(per[name, bs], 4), "authors": None,
              "speedup": None if name == "CS-LSTM" else round(per["CS-LSTM", bs] / per[name, bs],

@@ -9,8 +9,9 @@ from __future__ import annotations
 
 from typing import Any
 
-#: the spellings ``--device`` takes (``cuda:N`` too)
-DEVICE_CHOICES = ("auto", "cpu", "cuda")
+#: ``--precision``: float32, or the forward under autocast to bfloat16 / float16
+#: (``deploy.predictor.PRECISIONS`` maps them to dtypes; here without importing torch)
+PRECISION_CHOICES = ("32", "bf16", "16")
 
 
 class DeviceError(ValueError):
@@ -24,9 +25,9 @@ def resolve_device(spec: str | None) -> Any:
     """
     import torch
 
-    spec = "auto" if spec is None else str(spec).strip().lower()
-    if spec == "auto":
+    if is_auto(spec):
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    spec = str(spec).strip().lower()
     kind, colon, index = spec.partition(":")
     if kind == "cpu" and not colon:
         return torch.device("cpu")
@@ -50,11 +51,12 @@ def is_auto(spec: str | None) -> bool:
 
 def net_device(net: Any) -> Any:
     """The device of ``net``'s first parameter or buffer; the CPU for a net with none."""
+    import itertools
+
     import torch
 
-    for t in (*net.parameters(), *net.buffers()):
-        return t.device
-    return torch.device("cpu")
+    first = next(itertools.chain(net.parameters(), net.buffers()), None)
+    return torch.device("cpu") if first is None else first.device
 
 
 def synchronize(device: Any) -> None:
