@@ -8,6 +8,8 @@ from __future__ import annotations
 import functools
 import json
 import subprocess
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -359,6 +361,29 @@ def test_rows_show_progress_and_where_their_log_is(tmp_path, monkeypatch, capsys
     assert "[1/2] B05 seed 0: epoch 1/3, val/wsade 2.0000" in out
     assert "[2/2] B06 seed 0: epoch 3/3, val/wsade 1.8000" in out
     assert "[2/2] B06 seed 0 (" in out and "WSADE 1.5000" in out
+
+
+def test_progress_lines_from_parallel_runs_never_interleave(monkeypatch):
+    """--jobs 2 reports from two threads: each line must reach stdout in one write."""
+    writes: list[str] = []
+
+    class Recorder:
+        def write(self, text: str) -> None:
+            writes.append(text)
+            time.sleep(0.001)  # widen the window a split write would need
+
+        def flush(self) -> None:
+            pass
+
+    monkeypatch.setattr(ab.sys, "stdout", Recorder())
+    threads = [threading.Thread(target=lambda j=j: [ab._say(f"run {j} line {i}")
+                                                   for i in range(20)]) for j in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(writes) == 40 and all(w.endswith("\n") and w.count("\n") == 1 for w in writes)
+    assert sorted(writes) == sorted(f"run {j} line {i}\n" for j in range(2) for i in range(20))
 
 
 def test_fingerprint_follows_the_composed_config(tmp_path):

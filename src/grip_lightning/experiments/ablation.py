@@ -22,6 +22,7 @@ import os
 import statistics
 import subprocess
 import sys
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -161,6 +162,17 @@ def _done(run_dir: Path, fingerprint: str) -> bool:
         return False
 
 
+_SAY_LOCK = threading.Lock()
+
+
+def _say(message: str) -> None:
+    """One progress line, written whole: ``--jobs`` runs report from several threads, and
+    ``print`` writes a line and its newline separately, so two lines could interleave."""
+    with _SAY_LOCK:
+        sys.stdout.write(message + "\n")
+        sys.stdout.flush()
+
+
 def train_row(row: Row, schedule: str, epochs: int, runs_dir: Path, extra: list[str],
               force: bool = False, seed: int = 0, threads: int | None = None,
               poll_s: float = 30.0, tag: str | None = None) -> tuple[dict[str, float], float, bool]:
@@ -186,7 +198,7 @@ def train_row(row: Row, schedule: str, epochs: int, runs_dir: Path, extra: list[
     log = runs_dir / f"{name}.log"
     runs_dir.mkdir(parents=True, exist_ok=True)
     tag = tag or f"{row.key.upper()} seed {seed}"
-    print(f"  {tag}: started, log {log}", flush=True)
+    _say(f"  {tag}: started, log {log}")
     t0 = time.perf_counter()
     with open(log, "w") as out:
         proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, text=True, env=env)
@@ -199,8 +211,8 @@ def train_row(row: Row, schedule: str, epochs: int, runs_dir: Path, extra: list[
                 now = latest_epoch(run_dir)
                 if now is not None and now != seen:
                     seen = now
-                    print(f"  {tag}: epoch {now[0] + 1}/{epochs}, val/wsade {now[1]:.4f} "
-                          f"({(time.perf_counter() - t0) / 60:.1f} min)", flush=True)
+                    _say(f"  {tag}: epoch {now[0] + 1}/{epochs}, val/wsade {now[1]:.4f} "
+                         f"({(time.perf_counter() - t0) / 60:.1f} min)")
     seconds = time.perf_counter() - t0
     if proc.returncode != 0:
         lines = log.read_text(errors="replace").strip().splitlines()
@@ -389,19 +401,19 @@ def run(config_dir: str | Path = "configs/ablation", schedule: str = "short",
         return (r, s, *train_row(r, schedule, epochs, runs_dir, extra, force, s, threads,
                                  tag=tag))
 
-    print(f"ablation: {len(chosen)} rows x {len(seeds)} seeds, {epochs} epochs each, "
-          f"{jobs} at a time", flush=True)
+    _say(f"ablation: {len(chosen)} rows x {len(seeds)} seeds, {epochs} epochs each, "
+         f"{jobs} at a time")
     with ThreadPoolExecutor(max_workers=jobs) as pool:
         for i, (r, s, test, secs, reused) in enumerate(pool.map(one, work), start=1):
             results.setdefault(r.key, []).append(test)
             seconds[r.key] = seconds.get(r.key, 0.0) + secs
-            print(f"[{i}/{len(work)}] {r.key.upper()} seed {s} ({r.label}): WSADE "
-                  f"{test['test/wsade']:.4f}  WSFDE {test['test/wsfde']:.4f}  "
-                  f"({'reused' if reused else f'{secs:.0f} s'})", flush=True)
+            _say(f"[{i}/{len(work)}] {r.key.upper()} seed {s} ({r.label}): WSADE "
+                 f"{test['test/wsade']:.4f}  WSFDE {test['test/wsfde']:.4f}  "
+                 f"({'reused' if reused else f'{secs:.0f} s'})")
             write_outputs(chosen, results, schedule, epochs, seconds, out, seeds)
     total = time.perf_counter() - t_all
-    print(f"ablation: {len(work)} runs in {total / 60:.1f} min -> {out / 'ablation.md'}, "
-          f"{out / 'ablation.png'}")
+    _say(f"ablation: {len(work)} runs in {total / 60:.1f} min -> {out / 'ablation.md'}, "
+         f"{out / 'ablation.png'}")
     return out / "ablation.md"
 
 
