@@ -239,6 +239,24 @@ def test_evaluate_cli_errors_are_one_line(tmp_path, exported, capsys):
     assert err.strip().count("\n") == 0
 
 
+@pytest.mark.parametrize("extra, named", [
+    (["--device", "cuda"], "--device"),
+    (["--precision", "bf16", "--batch-size", "8"], "--batch-size, --precision"),
+    (["--eval-rotations", "2"], "--eval-rotations"),
+    (["--split", "val"], "--split"),
+])
+def test_evaluate_files_refuses_model_only_options(extra, named, tmp_path, test_split,
+                                                   exported, capsys):
+    """A forecast file is scored as it is: a model option beside --pred would change
+    nothing, so it is a mistake named in one line, not silently ignored."""
+    gt, objects = exported
+    args = ["evaluate", "--pred", gt, "--gt", gt, "--objects", objects]
+    rc, _, err = grip_in_process([*args, *extra], capsys)
+    assert rc == 2 and f"{named}: for scoring a model" in err and err.strip().count("\n") == 0
+    rc, out, _ = grip_in_process(args, capsys)  # the defaults are no mistake
+    assert rc == 0 and "WSADE" in out
+
+
 def test_gt_count_must_match_objects(tmp_path, exported):
     gt, objects = exported
     short = tmp_path / "objects.txt"

@@ -334,7 +334,7 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     _rotations_arg(model)
     _device_arg(model)
     ev.add_argument("--json", help="also write the figures as JSON here")
-    ev.set_defaults(func=_evaluate_checked(ev, commands.evaluate))
+    ev.set_defaults(func=_evaluate_checked(ev, commands.evaluate, model))
 
     ch = sub.add_parser("check-submission", help="check a submission covers a split exactly")
     ch.add_argument("file")
@@ -444,8 +444,11 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     ab.set_defaults(func=commands.ablation)
 
 
-def _evaluate_checked(parser: argparse.ArgumentParser, func):  # noqa: ANN001, ANN202
-    """``evaluate`` takes either the three files or a model; say which is missing."""
+def _evaluate_checked(parser: argparse.ArgumentParser, func,  # noqa: ANN001, ANN202
+                      model_group: argparse._ArgumentGroup):
+    """``evaluate`` takes either the three files or a model; say which is missing, and
+    refuse a model-only option given with files (it would change nothing: a forecast
+    file is scored as it is, so ``--device cuda`` there is a mistake, not a request)."""
 
     def run(args: argparse.Namespace) -> int:
         on_files = [args.pred, args.gt, args.objects]
@@ -453,6 +456,13 @@ def _evaluate_checked(parser: argparse.ArgumentParser, func):  # noqa: ANN001, A
             parser.error("give either --pred/--gt/--objects or --ckpt/--model, not both")
         if any(on_files) and not all(on_files):
             parser.error("evaluating files needs --pred, --gt and --objects")
+        if any(on_files):
+            given = [a.option_strings[0] for a in model_group._group_actions
+                     if getattr(args, a.dest, a.default) != a.default]
+            if given:
+                print(f"grip: error: {', '.join(given)}: for scoring a model (--ckpt / "
+                      "--model); --pred files are scored as they are", file=sys.stderr)
+                return 2
         if not any(on_files) and not (args.ckpt or args.model):
             parser.error("give --pred/--gt/--objects, or --ckpt/--model with --data/--split")
         if args.ckpt and args.model:
