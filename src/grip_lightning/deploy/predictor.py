@@ -189,6 +189,8 @@ class Predictor:
 
     def iter_split(self, arrays: SceneArrays, batch_size: int = 128) -> Iterator[SplitPrediction]:
         """Every scene of ``arrays`` in order, ``batch_size`` scenes at a time."""
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"batch size {batch_size!r}: expected an integer >= 1")
         self.check_horizon(arrays)
         laid = self.layout(arrays)
         self._check_agent_cap(laid)
@@ -196,7 +198,18 @@ class Predictor:
         for lo in range(0, arrays.num_scenes, batch_size):
             idx = np.arange(lo, min(lo + batch_size, arrays.num_scenes))
             batch = collate(idx)
-            yield SplitPrediction(idx, batch, self.predict_batch(batch))
+            pred = self.predict_batch(batch)
+            bad = ~torch.isfinite(pred).all(-1).all(-1) & batch.agent_mask
+            if bool(bad.any()):
+                self._not_finite(arrays.scene_id[idx[int(bad.any(1).nonzero()[0])]])
+            yield SplitPrediction(idx, batch, pred)
+
+    def _not_finite(self, scene: Any) -> None:
+        """A NaN / infinite forecast is the model's fault, not the data's (whose loaders
+        refuse non-finite positions): say so before it reaches a file or a metric."""
+        raise ModelError(f"{self.source}: the model's forecast is NaN or infinite (scene "
+                         f"{scene}): its weights are broken (a diverged training or a "
+                         "damaged checkpoint?)")
 
     def _check_agent_cap(self, laid: SceneArrays) -> None:
         cap = self.graph.max_agents
@@ -293,6 +306,8 @@ class Predictor:
         adj = scene_graph(rel[:, h - 1], last, self.graph)
         with torch.inference_mode():
             pred = lean(rel, valid, adj, p, int(self.net.eval_rotations))
+        if not np.isfinite(pred).all():
+            self._not_finite(laid.scene_id[0])
         return laid.agent_id[:p], laid.agent_type[:p], pred.astype(np.float64) + origin
 
     def predict_split(self, arrays: SceneArrays, batch_size: int = 128) -> pl.DataFrame:
@@ -416,8 +431,10 @@ def scene_arrays(history: Any, steps: int, history_len: int, dt_seconds: float =
                            "x, y and optionally agent_type)")
     if df.height == 0:
         raise HistoryError("history has no rows")
-    if frame_step < 1:
-        raise HistoryError(f"frame_step={frame_step}: expected an integer >= 1")
+    if isinstance(frame_step, bool) or not isinstance(frame_step, (int, np.integer)) \
+            or frame_step < 1:
+        raise HistoryError(f"frame_step={frame_step!r}: expected an integer >= 1")
+    _check_dtypes(df)
     if any(df[c].null_count() for c in ("agent_id", "frame", "agent_type") if c in df.columns):
         return _scene_arrays_polars(df, steps, history_len, dt_seconds, frame_step, agent_types)
     aid, frame = (_numpy(df[c], pl.Int64) for c in ("agent_id", "frame"))
@@ -482,6 +499,33 @@ def scene_arrays(history: Any, steps: int, history_len: int, dt_seconds: float =
     )
 
 
+#: columns read as integers (ids, frame numbers, types) and as numbers (metres, radians)
+_INTEGER_COLUMNS = ("agent_id", "frame", "agent_type")
+_NUMBER_COLUMNS = ("x", "y", "heading")
+
+
+def _check_dtypes(df: pl.DataFrame) -> None:
+    """``HistoryError`` for a column that is not what it must be: text or booleans where
+    numbers belong, a fraction where an id, frame or type belongs (a cast would silently
+    truncate 12.7 to frame 12), an id or type missing on a row. O(1) for integer columns,
+    so the on-line path pays nothing for well-typed rows."""
+    for c in (*_INTEGER_COLUMNS, *_NUMBER_COLUMNS):
+        if c not in df.columns:
+            continue
+        s = df[c]
+        if s.dtype == pl.Boolean or not (s.dtype.is_numeric() or s.dtype == pl.Null):
+            raise HistoryError(f"history column {c} has type {s.dtype} (expected numbers)")
+        if c in _INTEGER_COLUMNS and s.dtype.is_float():
+            v = s.drop_nulls().to_numpy()
+            frac = v[np.isfinite(v) & (v != np.round(v))] if len(v) else v
+            if len(frac) or not np.isfinite(v).all():
+                bad = frac[0] if len(frac) else v[~np.isfinite(v)][0]
+                raise HistoryError(f"history column {c} holds {bad} (expected whole numbers)")
+        if c in ("agent_id", "agent_type") and s.null_count():
+            raise HistoryError(f"history column {c} is empty on {s.null_count()} row(s) "
+                               "(expected a value on every row)")
+
+
 def _numpy(s: pl.Series, dtype: Any) -> np.ndarray:
     """``s`` cast (strictly, as ``pl.col(...).cast``) to ``dtype``, as numpy."""
     return (s if s.dtype == dtype else s.cast(dtype)).to_numpy()
@@ -490,7 +534,8 @@ def _numpy(s: pl.Series, dtype: Any) -> np.ndarray:
 def _scene_arrays_polars(df: pl.DataFrame, steps: int, history_len: int, dt_seconds: float,
                          frame_step: int, agent_types: Collection[int] | None) -> SceneArrays:
     """:func:`scene_arrays` in Polars, for ids, frames or types with nulls: it keeps what
-    Polars does with them (a row of null frame is dropped, a null id fails)."""
+    Polars does with them (a row of null frame is dropped; a null id or type is refused)."""
+    _check_dtypes(df)
     if "agent_type" not in df.columns:
         df = df.with_columns(pl.lit(1).alias("agent_type"))
     has_heading = "heading" in df.columns
@@ -498,6 +543,9 @@ def _scene_arrays_polars(df: pl.DataFrame, steps: int, history_len: int, dt_seco
                    pl.col("agent_type").cast(pl.Int64), pl.col("x").cast(pl.Float64),
                    pl.col("y").cast(pl.Float64),
                    *([pl.col("heading").cast(pl.Float64)] if has_heading else []))
+    df = df.filter(pl.col("frame").is_not_null())  # a row without a frame says nothing
+    if df.height == 0:
+        raise HistoryError("history has no row with a frame")
     if not np.isfinite(df.select("x", "y").to_numpy()).all():
         raise HistoryError("history has NaN or infinite positions")
     if has_heading and not np.isfinite(df["heading"].to_numpy()).all():

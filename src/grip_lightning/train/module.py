@@ -223,7 +223,14 @@ class GripModule(L.LightningModule):
         hp = dict(ckpt["hyper_parameters"])
         net = build_net(hp.pop("net"))
         module = cls(net=net, **{k: v for k, v in hp.items() if not k.startswith("_")})
-        module.load_state_dict(ckpt["state_dict"], strict=False)
+        # every tensor or none: a missing or extra one is a corrupt or foreign file, never a
+        # model that runs with a freshly initialised layer
+        found = module.load_state_dict(ckpt["state_dict"], strict=False)
+        for what, keys in (("missing weights", found.missing_keys),
+                           ("weights of no layer of this model", found.unexpected_keys)):
+            if keys:
+                more = f" and {len(keys) - 3} more" if len(keys) > 3 else ""
+                raise ValueError(f"{what}: {', '.join(keys[:3])}{more}")
         return module
 
     # -- forward / loss ----------------------------------------------------------------------
