@@ -360,3 +360,171 @@ def test_export_api_refuses_a_folder(online, synthetic_scenes, tmp_path):
     with pytest.raises(ExportError, match="m.ts: is a folder"):
         export(online, "torchscript", tmp_path / "m.ts", load_split(synthetic_scenes, "test"))
     assert [p.name for p in tmp_path.iterdir()] == ["m.ts"]
+
+
+# -- checkpoints that load but are broken ------------------------------------------------------
+def _edited_ckpt(good: Path, path: Path, edit) -> Path:  # noqa: ANN001
+    ckpt = torch.load(good, weights_only=True)
+    edit(ckpt["state_dict"])
+    torch.save(ckpt, path)
+    return path
+
+
+@pytest.mark.parametrize("edit, pattern", [
+    (lambda sd: sd.pop("net.lift.weight"), r"missing weights: net\.lift\.weight"),
+    (lambda sd: sd.update({"net.extra.weight": torch.zeros(2)}),
+     r"weights of no layer of this model: net\.extra\.weight"),
+])
+def test_checkpoint_with_missing_or_extra_weights_is_refused(edit, pattern, good_ckpt,
+                                                             tmp_path):
+    """A checkpoint must rebuild the whole model: a missing tensor would leave a freshly
+    initialised layer forecasting, with exit status 0."""
+    bad = _edited_ckpt(good_ckpt, tmp_path / "bad.ckpt", edit)
+    with pytest.raises(ModelError,
+                       match=rf"bad\.ckpt: the checkpoint does not rebuild .*{pattern}"):
+        Predictor.from_checkpoint(bad)
+
+
+def _nan_ckpt(good: Path, path: Path) -> Path:
+    def poison(sd: dict) -> None:
+        for v in sd.values():
+            if v.is_floating_point():
+                v.fill_(float("nan"))
+    return _edited_ckpt(good, path, poison)
+
+
+def test_nan_weights_are_a_model_error_not_a_forecast(good_ckpt, synthetic_scenes, tmp_path,
+                                                      capsys):
+    """NaN forecasts are refused before they reach a file or a metric, and a failed run
+    leaves the earlier good output as it was."""
+    from grip_lightning.data.contract import load_split
+
+    bad = _nan_ckpt(good_ckpt, tmp_path / "nan.ckpt")
+    p = Predictor.from_checkpoint(bad)
+    with pytest.raises(ModelError, match=r"nan\.ckpt: the model's forecast is NaN or infinite"):
+        p.predict_split(load_split(synthetic_scenes, "test"))
+    with pytest.raises(ModelError, match="NaN or infinite"):  # the one-scene path too
+        p.predict(_car(list(range(200, 206))))
+    for out in ("keep.txt", "keep.parquet"):
+        (tmp_path / out).write_text("earlier good output\n")
+        rc, err = grip(["predict", "--ckpt", bad, "--data", synthetic_scenes, "--split", "test",
+                        "--out", tmp_path / out], capsys)
+        assert rc == 2 and "NaN or infinite" in err and err.count("\n") == 1
+        assert (tmp_path / out).read_text() == "earlier good output\n"
+    rc, err = grip(["evaluate", "--ckpt", bad, "--data", synthetic_scenes], capsys)
+    assert rc == 2 and "nan.ckpt: the model's forecast is NaN" in err
+
+
+@pytest.mark.parametrize("fmt, out", [("apolloscape", "p.parquet"), ("parquet", "p.txt")])
+def test_predict_format_the_readers_cannot_read_back(fmt, out, synthetic_scenes, tmp_path,
+                                                     capsys):
+    (tmp_path / out).write_text("earlier good output\n")
+    rc, err = grip(["predict", *_quiet_model(synthetic_scenes), "--format", fmt, "--out",
+                    tmp_path / out], capsys)
+    assert rc == 2 and f"--format {fmt} into a {Path(out).suffix} file" in err
+    assert (tmp_path / out).read_text() == "earlier good output\n"
+
+
+# -- bad flag values and paths: one line before any work ----------------------------------------
+@pytest.mark.parametrize("argv, named", [
+    (["predict", "--batch-size", "0", "--out", "p.parquet"],
+     "--batch-size: expected an integer >= 1, got '0'"),
+    (["predict", "--batch-size", "-3", "--out", "p.parquet"],
+     "--batch-size: expected an integer >= 1, got '-3'"),
+    (["evaluate", "--batch-size", "abc"], "--batch-size: expected an integer >= 1, got 'abc'"),
+    (["predict", "--eval-rotations", "1000000", "--out", "p.parquet"],
+     "--eval-rotations: expected an integer from 1 to 360"),
+    (["plot", "scenes", "--cols", "0", "--out", "ps"], "--cols: expected an integer >= 1"),
+    (["plot", "scenes", "--n", "-2", "--out", "ps"], "--n: expected an integer >= 1"),
+    (["plot", "errors", "--batch-size", "0", "--out", "e.png"], "--batch-size: expected"),
+])
+def test_counts_below_one_are_refused_in_one_line(argv, named, synthetic_scenes, tmp_path,
+                                                 capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    rc, err = grip([*argv, *_quiet_model(synthetic_scenes)], capsys)
+    assert rc == 2 and err.startswith("grip: error: grip ") and named in err
+    assert err.count("\n") == 1 and not list(tmp_path.iterdir())
+
+
+def test_usage_errors_are_one_line(capsys):
+    for argv in (["nosuchverb"], ["predict"], ["evaluate", "--precision", "64"]):
+        rc, err = grip(argv, capsys)
+        assert rc == 2 and err.startswith("grip: error: grip") and err.count("\n") == 1, err
+
+
+def test_empty_split_is_an_error_in_every_verb(tmp_path, capsys):
+    """A split grip prepare put no window into: no empty file, blank plot or metric."""
+    from grip_lightning.prep import table
+
+    rows = [f"{f},{a},{a * 3 + 0.5 * f},{a}" for a in range(1, 4) for f in range(30)]
+    (tmp_path / "t.csv").write_text("frame,agent,x,y\n" + "\n".join(rows) + "\n")
+    opts = table.Options(name="d", frame="frame", agent="agent", x="x", y="y", units="m",
+                         dt=0.5, history=6, future=6, val_frac=0.0, test_frac=0.2)
+    table.prepare([tmp_path / "t.csv"], tmp_path, opts, progress=False)
+    data = ["--model", "constant_velocity", "--data", tmp_path / "d", "--split", "val"]
+    for argv in (["predict", "--out", tmp_path / "o" / "e.parquet"],
+                 ["export-gt", "--out", tmp_path / "o"],
+                 ["plot", "scenes", "--out", tmp_path / "o"],
+                 ["plot", "errors", "--out", tmp_path / "o" / "e.png"], ["evaluate"]):
+        args = [a for a in data if argv[0] != "export-gt" or a not in (
+            "--model", "constant_velocity")]
+        rc, err = grip([*argv, *args], capsys)
+        assert rc == 2 and "val.parquet: split 'val' has no scenes" in err, (argv, err)
+        assert err.count("\n") == 1 and not (tmp_path / "o").exists()
+
+
+def test_export_gt_paths_checked_before_writing(synthetic_scenes, tmp_path, capsys):
+    (tmp_path / "afile").write_text("x")
+    rc, err = grip(["export-gt", "--data", synthetic_scenes, "--split", "val", "--out",
+                    tmp_path / "afile"], capsys)
+    assert rc == 2 and "afile: is a file (expected an output folder)" in err
+    (tmp_path / "g" / "val_objects.txt").mkdir(parents=True)  # the second file's place
+    rc, err = grip(["export-gt", "--data", synthetic_scenes, "--split", "val", "--out",
+                    tmp_path / "g"], capsys)
+    assert rc == 2 and "val_objects.txt: is a folder" in err
+    assert sorted(p.name for p in (tmp_path / "g").iterdir()) == ["val_objects.txt"]
+    rc, err = grip(["export-gt", "--data", synthetic_scenes, "--split", "submit", "--out",
+                    tmp_path / "s"], capsys)
+    assert rc == 2 and "submit.parquet: scene" in err and "has no object at future step" in err
+
+
+def test_evaluate_json_into_a_folder_is_refused_before_scoring(synthetic_scenes, tmp_path,
+                                                               capsys):
+    rc, err = grip(["evaluate", *_quiet_model(synthetic_scenes), "--json", tmp_path], capsys)
+    assert rc == 2 and "is a folder (expected an output file path)" in err
+    assert "WSADE" not in capsys.readouterr().out
+
+
+def test_a_folder_where_a_file_belongs_is_named_a_folder(synthetic_scenes, tmp_path, capsys):
+    rc, err = grip(["check-submission", tmp_path, "--data", synthetic_scenes, "--split", "val"],
+                   capsys)
+    assert rc == 2 and f"{tmp_path}: is a folder, not a file" in err
+
+
+# -- on-line histories with columns of the wrong kind -------------------------------------------
+@pytest.mark.parametrize("edit, pattern", [
+    (lambda d: d.with_columns(pl.col("frame") + 0.5), r"column frame holds .*\.5 \(expected whole"),
+    (lambda d: d.with_columns(pl.col("agent_type").cast(pl.Float64) + 0.7),
+     r"column agent_type holds .* \(expected whole numbers\)"),
+    (lambda d: d.with_columns(pl.col("x").cast(pl.String)), r"column x has type String"),
+    (lambda d: d.with_columns(pl.lit(True).alias("y")), r"column y has type Boolean"),
+    (lambda d: d.with_columns(pl.when(pl.int_range(pl.len()) == 0).then(None)
+                              .otherwise(pl.col("agent_id")).alias("agent_id")),
+     r"column agent_id is empty on 1 row"),
+    (lambda d: d.with_columns(pl.when(pl.int_range(pl.len()) == 0).then(None)
+                              .otherwise(pl.col("agent_type")).alias("agent_type")),
+     r"column agent_type is empty on 1 row"),
+])
+def test_online_columns_of_the_wrong_kind(edit, pattern, online):
+    rows = pl.DataFrame({"agent_id": [1, 1, 2, 2], "frame": [4, 5, 4, 5],
+                         "agent_type": [1, 1, 3, 3], "x": [0.0, 1.0, 5.0, 5.5],
+                         "y": [0.0, 0.0, 2.0, 2.0]})
+    online.predict(rows)  # the unedited rows are fine
+    with pytest.raises(HistoryError, match=pattern):
+        online.predict(edit(rows))
+
+
+def test_online_frame_step_must_be_an_integer(online):
+    rows = pl.DataFrame({"agent_id": [1, 1], "frame": [4, 5], "x": [0.0, 1.0], "y": [0.0, 0.0]})
+    with pytest.raises(HistoryError, match=r"frame_step=1\.5: expected an integer >= 1"):
+        online.predict(rows, frame_step=1.5)

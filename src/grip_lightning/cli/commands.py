@@ -43,8 +43,6 @@ def load_predictor(args: argparse.Namespace, arrays: SceneArrays) -> Predictor:
         if not hasattr(predictor.net, "eval_rotations"):
             _usage_error(f"--eval-rotations: {lacking('eval_rotations')} is not a GRIP++ "
                          "checkpoint (an exported file or a baseline has no eval_rotations)")
-        if k < 1:
-            _usage_error(f"--eval-rotations {k}: expected an integer >= 1")
         predictor.net.eval_rotations = k
     mirror = getattr(args, "eval_mirror", None)
     if mirror is not None:
@@ -81,7 +79,15 @@ def _usage_error(message: str) -> None:
 
 
 def _split(args: argparse.Namespace) -> SceneArrays:
-    return load_split(args.data, args.split)
+    """The prepared split; one with no scenes is an error (an empty forecast file, a
+    blank plot or a metric over nothing would each look like a result)."""
+    arrays = load_split(args.data, args.split)
+    if arrays.num_scenes == 0:
+        from grip_lightning.prep.errors import PrepareError
+
+        raise PrepareError(_split_file(args), f"split {args.split!r} has no scenes (grip "
+                           "prepare put no window into it; see the data's manifest.json)")
+    return arrays
 
 
 def _split_file(args: argparse.Namespace) -> Path:
@@ -93,9 +99,15 @@ def predict(args: argparse.Namespace) -> int:
     from grip_lightning.eval.submission import check_submission, write_submission
 
     _writable(args.out)
+    suffix = Path(args.out).suffix
+    fmt = args.format or ("apolloscape" if suffix == ".txt" else "parquet")
+    # the readers (evaluate, check-submission) tell the formats apart by the suffix
+    if (fmt, suffix) in (("apolloscape", ".parquet"), ("parquet", ".txt")):
+        _usage_error(f"{args.out}: --format {fmt} into a {suffix} file could not be read "
+                     f"back; name it {'.txt' if fmt == 'apolloscape' else '.parquet'}, or "
+                     "leave --format out")
     arrays = _split(args)
     predictor = load_predictor(args, arrays)
-    fmt = args.format or ("apolloscape" if Path(args.out).suffix == ".txt" else "parquet")
     rows = predictor.predict_split(arrays, args.batch_size)
     with _write_errors(args.out):
         if fmt == "apolloscape":
@@ -147,8 +159,18 @@ class _write_errors:  # noqa: N801 (used as a context manager, like contextlib's
 def export_gt(args: argparse.Namespace) -> int:
     from grip_lightning.eval.submission import export_ground_truth
 
+    _writable(args.out, folder=True)
+    for name in (f"{args.split}_gt.txt", f"{args.split}_objects.txt"):  # both or neither
+        _writable(str(Path(args.out) / name))
     arrays = _split(args)
-    gt, objects = export_ground_truth(arrays, args.out, args.split)
+    from grip_lightning.data.contract import ContractError
+    from grip_lightning.prep.errors import PrepareError
+
+    try:
+        with _write_errors(args.out):
+            gt, objects = export_ground_truth(arrays, args.out, args.split)
+    except ContractError as e:  # a split without ground truth (submit): name its file
+        raise PrepareError(_split_file(args), str(e)) from None
     print(f"{gt}: ground truth of {arrays.num_scenes} sequences "
           f"x {arrays.steps - arrays.history} frames")
     print(f"{objects}: {int(arrays.scored.sum())} scored objects, one line per sequence")
@@ -158,6 +180,7 @@ def export_gt(args: argparse.Namespace) -> int:
 def evaluate(args: argparse.Namespace) -> int:
     from grip_lightning.eval.evaluate import evaluate_files, evaluate_predictor, format_evaluation
 
+    _writable(args.json)
     if args.pred:
         ev = evaluate_files(args.pred, args.gt, args.objects, future=args.future)
     else:

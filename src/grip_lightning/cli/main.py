@@ -16,7 +16,7 @@ import json
 import os
 import sys
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NoReturn
 
 from grip_lightning.data.errors import ContractError
 from grip_lightning.prep import PrepareError
@@ -121,8 +121,40 @@ def _rebuild_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the project's one-line usage errors: ``grip: error: grip VERB: what``
+    (exit status 2), not argparse's usage block, so a wrong flag reads like every other
+    bad input. Subcommand parsers are of this class too (``add_subparsers`` default)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"grip: error: {self.prog}: {message} (see {self.prog} --help)\n")
+
+
+def _at_least(low: int, high: int | None = None):  # noqa: ANN202 (an argparse type)
+    """An argparse ``type``: an integer in [low, high]; a zero batch size, a negative count
+    or a million eval-time turns is refused before any work starts."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < low or (high is not None and value > high):
+            span = f">= {low}" if high is None else f"from {low} to {high}"
+            raise argparse.ArgumentTypeError(f"expected an integer {span}, got {text!r}")
+        return value
+
+    parse.__name__ = "integer"  # argparse names the type in its own messages
+    return parse
+
+
+POSITIVE = _at_least(1)
+#: eval-time turns: one per degree at most (each is a whole forward pass)
+ROTATIONS = _at_least(1, 360)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="grip",
         description="GRIP++ on PyTorch Lightning. Training verbs (fit, validate, test) take "
         "LightningCLI options: `grip fit --help`; `grip fit ... --seeds 0,1,2 [--jobs 2]` "
@@ -213,8 +245,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--raw", default="../shared/data/apolloscape")
     bench.add_argument("--ngsim-raw", default="../shared/data/ngsim_us101_subset/"
                        "us101_subset.csv.gz", help="NGSIM raw file for the models part")
-    bench.add_argument("--repeats", type=int, default=5)
-    bench.add_argument("--threads", type=int, default=2)
+    bench.add_argument("--repeats", type=POSITIVE, default=5)
+    bench.add_argument("--threads", type=POSITIVE, default=2)
     bench.add_argument("--device", default="cpu", metavar="DEVICE",
                        help="where train / infer / latency run: cpu (default: the table "
                        "beside the authors' CPU figures), cuda, cuda:N or auto (a CUDA GPU "
@@ -254,7 +286,7 @@ def _model_args(p: argparse.ArgumentParser, split: str = "test", many: bool = Fa
     which.add_argument("--model", choices=BASELINES,
                        help="a parameter-free baseline instead of a checkpoint")
     _data_args(p, split)
-    p.add_argument("--batch-size", type=int, default=128, help="scenes per forward pass")
+    p.add_argument("--batch-size", type=POSITIVE, default=128, help="scenes per forward pass")
     _rotations_arg(p)
     _device_arg(p)
 
@@ -270,7 +302,7 @@ def _device_arg(p: argparse._ActionsContainer) -> None:
 
 
 def _rotations_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--eval-rotations", type=int, metavar="K",
+    p.add_argument("--eval-rotations", type=ROTATIONS, metavar="K",
                    help="average GRIP++'s forecast over the scene turned K times (360/K "
                    "degrees apart); default: the checkpoint's own eval_rotations")
     p.add_argument("--eval-mirror", choices=["on", "off"],
@@ -324,13 +356,13 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
                        "or grip predict Parquet")
     files.add_argument("--gt", help="ground-truth file (grip export-gt)")
     files.add_argument("--objects", help="scored-objects file, one line per sequence")
-    files.add_argument("--future", type=int, default=6, help="frames per sequence")
+    files.add_argument("--future", type=POSITIVE, default=6, help="frames per sequence")
     model = ev.add_argument_group("on a model (instead of --pred)")
     _ckpt_arg(model, action="append", help="checkpoint or run folder; repeat it for the "
               "ensemble of several (their forecasts averaged)")
     model.add_argument("--model", choices=BASELINES, help="a baseline instead of --ckpt")
     _data_args(model)
-    model.add_argument("--batch-size", type=int, default=128)
+    model.add_argument("--batch-size", type=POSITIVE, default=128)
     _rotations_arg(model)
     _device_arg(model)
     ev.add_argument("--json", help="also write the figures as JSON here")
@@ -362,18 +394,18 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     ps.add_argument("--model", action=OneOrMany, choices=BASELINES,
                     help="a parameter-free baseline (repeatable; combines with --ckpt)")
     _data_args(ps)
-    ps.add_argument("--batch-size", type=int, default=128, help="scenes per forward pass")
+    ps.add_argument("--batch-size", type=POSITIVE, default=128, help="scenes per forward pass")
     _rotations_arg(ps)
     _device_arg(ps)
-    ps.add_argument("--n", type=int, default=8, help="scenes, spread over the split")
-    ps.add_argument("--cols", type=int, default=4)
+    ps.add_argument("--n", type=POSITIVE, default=8, help="scenes, spread over the split")
+    ps.add_argument("--cols", type=POSITIVE, default=4)
     ps.add_argument("--out", default="figures", help="output folder")
     ps.set_defaults(func=commands.plot_scenes_models)
     plo = plot_sub.add_parser("location", help="RMSE by position along the road around the "
                               "scene's centre vehicle, one curve per whole-second horizon "
                               "(NGSIM: needs the center column)")
     _model_args(plo)
-    plo.add_argument("--bins", type=int, default=12, help="bins over -EXTENT .. EXTENT ft")
+    plo.add_argument("--bins", type=POSITIVE, default=12, help="bins over -EXTENT .. EXTENT ft")
     plo.add_argument("--extent-ft", type=float, default=90.0,
                      help="half-width of the binned range, feet (NGSIM scenes: +-90 ft)")
     plo.add_argument("--out", default="figures/location.png", help="output PNG")
@@ -384,7 +416,7 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     pe.add_argument("--model", action="append", choices=BASELINES,
                     help="baseline name (repeatable)")
     _data_args(pe)
-    pe.add_argument("--batch-size", type=int, default=128)
+    pe.add_argument("--batch-size", type=POSITIVE, default=128)
     _device_arg(pe)
     pe.add_argument("--out", default="figures/errors_per_step.png", help="output PNG")
     pe.set_defaults(func=commands.plot_errors)
@@ -415,7 +447,7 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     sw.add_argument("--storage", help="SQLAlchemy URL (default: sqlite file in runs/STUDY/); "
                     "postgresql://... lets many workers share one study")
     sw.add_argument("--study", help="study name (default: the file's)")
-    sw.add_argument("--n-trials", type=int, help="finished trials the study should reach "
+    sw.add_argument("--n-trials", type=POSITIVE, help="finished trials the study should reach "
                     "(default: the file's n_trials), counted over all workers")
     sw.add_argument("--timeout", type=float, help="stop starting trials after this many s")
     sw.add_argument("--report", action="store_true", help="print best trial, importances, "
@@ -434,10 +466,10 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
                     "apolloscape_grip_pp.yaml in the folder above --configs)")
     ab.add_argument("--runs", default="runs", help="runs folder")
     ab.add_argument("--out", default="ablation", help="folder for ablation.md / ablation.png")
-    ab.add_argument("--epochs", type=int, help="override the schedule's epochs per row")
+    ab.add_argument("--epochs", type=POSITIVE, help="override the schedule's epochs per row")
     ab.add_argument("--force", action="store_true", help="retrain rows that are already done")
     ab.add_argument("--seeds", default="0,1,2", help="seeds per row (mean ± std in the table)")
-    ab.add_argument("--jobs", type=int, default=1, help="trainings side by side (each on "
+    ab.add_argument("--jobs", type=POSITIVE, default=1, help="trainings side by side (each on "
                     "cores // jobs threads)")
     ab.add_argument("fit_args", nargs=argparse.REMAINDER,
                     help="after --: extra grip fit options for every row")
