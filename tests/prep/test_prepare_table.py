@@ -574,3 +574,38 @@ def test_cli_resample_dt(eth_files, tmp_path, capsys):
     assert main([*argv[:-1], "0"]) == 2
     assert capsys.readouterr().err.strip() == \
         "grip: error: --resample-dt must be > 0 seconds, got 0.0"
+
+
+def test_no_window_is_an_error_and_keeps_the_earlier_dataset(tmp_path):
+    """Tracks too short for one window would write an empty dataset over a good one."""
+    p = tmp_path / "walk.csv"
+    p.write_text(CSV_GOOD)
+    opts = table.Options(name="w", frame="frame", agent="agent", x="x", y="y", units="m",
+                         dt=0.1, history=1, future=1, val_frac=0.0, test_frac=0.0)
+    table.prepare([p], tmp_path, opts, progress=False)
+    before = snapshot(tmp_path / "w")
+    with pytest.raises(PrepareError) as e:
+        table.prepare([p], tmp_path, replace(opts, history=6, future=6), progress=False,
+                      force=True)
+    assert str(e.value).startswith(f"{p}: no window of 12 steps (--history 6 + --future 6)")
+    assert "the longest recording spans" in str(e.value)
+    assert snapshot(tmp_path / "w") == before
+
+
+@pytest.mark.parametrize("encoding", ["utf-16", "utf-16-le"])
+def test_utf16_csv_is_named_as_such(encoding, tmp_path):
+    p = tmp_path / "walk.csv"
+    p.write_bytes(CSV_GOOD.encode(encoding))
+    opts = table.Options(name="w", frame="frame", agent="agent", x="x", y="y", units="m",
+                         dt=0.1, history=1, future=1)
+    with pytest.raises(PrepareError,
+                       match=r"walk\.csv:1: not UTF-8 text: its first line is UTF-16") as e:
+        table.prepare([p], tmp_path / "out", opts, progress=False)
+    assert "\x00" not in str(e.value)
+
+
+def test_a_folder_given_as_input_is_named_a_folder(tmp_path):
+    opts = table.Options(name="w", frame="frame", agent="agent", x="x", y="y", units="m",
+                         dt=0.1, history=1, future=1)
+    with pytest.raises(PrepareError, match=r": is a folder, not a file$"):
+        table.prepare([tmp_path], tmp_path / "out", opts, progress=False)

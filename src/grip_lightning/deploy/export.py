@@ -97,7 +97,8 @@ def export(predictor: Predictor, fmt: str, out: str | Path, arrays: SceneArrays,
                           f"{' or '.join('*' + x for x in SUFFIXES[fmt])}")
     check_out_file(final, ExportError)
     if arrays.num_scenes < 8:
-        raise ExportError("need at least 8 scenes to trace and check the export")
+        raise ExportError(f"{final}: the export needs at least 8 scenes of the split to "
+                          f"trace and check it; this split has {arrays.num_scenes}")
     net = _Positional(predictor.net.eval(), _extra(predictor))
     example = _inputs(predictor, arrays, list(range(4)))
     # written and checked beside the target, renamed over it only once the check passes:

@@ -27,7 +27,7 @@ import numpy as np
 import polars as pl
 
 from grip_lightning.data.contract import ContractError, SceneArrays
-from grip_lightning.prep.errors import PrepareError
+from grip_lightning.prep.errors import PrepareError, need_file
 from grip_lightning.util.atomic import atomic_write
 
 FRAME_COLUMNS = ["frame_id", "object_id", "object_type", "x", "y"]
@@ -214,8 +214,7 @@ def read_frames(
 
 def _lines(path: Path, limit: int, expected: str) -> Iterator[tuple[int, str]]:
     """(line number, text) of each line, 1-based; checked for length and UTF-8 on the way."""
-    if not path.is_file():
-        raise PrepareError(path, f"file not found (expected {expected})")
+    need_file(path, expected)
     with path.open("rb") as f:
         no = 0
         while raw := f.readline(limit + 1):
@@ -291,8 +290,7 @@ def _bad_field(fields: list[str]) -> str | None:
 
 def _parquet_records(path: Path) -> Iterator[tuple]:
     """``grip predict`` Parquet as (line, frame_id, object_id, object_type, x, y), checked."""
-    if not path.is_file():
-        raise PrepareError(path, "file not found")
+    need_file(path)
     try:
         df = pl.read_parquet(path)
     except (pl.exceptions.PolarsError, OSError) as e:
@@ -327,8 +325,7 @@ def read_objects(path: str | Path) -> list[np.ndarray]:
     """One line per sequence: the scored object ids (integers, space separated)."""
     path = Path(path)
     expected = "one line of object ids per sequence"
-    if not path.is_file():
-        raise PrepareError(path, "file not found (expected the scored-objects list)")
+    need_file(path, "the scored-objects list")
     out: list[np.ndarray] = []
     blank = 0  # blank lines so far not followed by ids: trailing ones are not sequences
     for no, line in _lines(path, MAX_OBJECTS_LINE_BYTES, expected):

@@ -143,15 +143,19 @@ def recording_windows(df: pl.DataFrame, names: list[str], stride: int) -> pl.Dat
     return pl.concat(out)
 
 
-def assign_splits(names: list[str], opts: Options) -> dict[str, str]:
-    """by-file: recording -> split, deterministic from the seed."""
+def assign_splits(names: list[str], opts: Options, where: Path | None = None
+                  ) -> dict[str, str]:
+    """by-file: recording -> split, deterministic from the seed; ``where``: the folder of
+    the recordings, named in the error when they are too few."""
     order = sorted(names)
     random.Random(opts.seed).shuffle(order)
     n = len(order)
     n_test = max(1, round(n * opts.test_frac)) if opts.test_frac > 0 else 0
     n_val = max(1, round(n * opts.val_frac)) if opts.val_frac > 0 else 0
     if n_test + n_val >= n:
-        raise PrepareError(None, f"{n} recordings are too few for the requested val/test fractions")
+        raise PrepareError(where, f"{n} recording(s) are too few for --val-frac "
+                           f"{opts.val_frac} and --test-frac {opts.test_frac}: by-file splits "
+                           f"take whole recordings (expected at least {n_test + n_val + 1})")
     out = {name: "test" for name in order[:n_test]}
     out.update({name: "val" for name in order[n_test : n_test + n_val]})
     out.update({name: "train" for name in order[n_test + n_val :]})
@@ -219,7 +223,7 @@ def prepare(
         rows = long_table(df, names)
         win = recording_windows(df, names, opts.stride).with_row_index("scene_id")
         win = win.with_columns(pl.col("scene_id").cast(pl.Int64))
-        win = win.with_columns(_split_column(win, names, opts))
+        win = win.with_columns(_split_column(win, names, opts, files[0].parent))
         splits: dict[str, pa.Table] = {}
         for name in ("train", "val", "test"):
             w = win.filter(pl.col("split") == name).select("source", "start_frame", "scene_id")
@@ -249,9 +253,10 @@ def prepare(
     return {**result, "skipped": False, "seconds": time.perf_counter() - t0}
 
 
-def _split_column(win: pl.DataFrame, names: list[str], opts: Options) -> pl.Expr:
+def _split_column(win: pl.DataFrame, names: list[str], opts: Options,
+                  where: Path | None = None) -> pl.Expr:
     if opts.split == "by-file":
-        mapping = assign_splits(names, opts)
+        mapping = assign_splits(names, opts, where)
         return pl.col("source").replace_strict(mapping).alias("split")
     k = pl.int_range(pl.len()).over("source")
     return (

@@ -17,3 +17,15 @@ class PrepareError(Exception):
         if line is not None:
             where = f"{where}:{line}"
         super().__init__(f"{where}: {self.message}" if where else self.message)
+
+
+def need_file(path: str | Path, expected: str | None = None) -> None:
+    """Raise ``PrepareError`` unless ``path`` is a file: a folder given where a file is
+    wanted is named as such, not as a file that is missing."""
+    path = Path(path)
+    if path.is_file():
+        return
+    what = f" (expected {expected})" if expected else ""
+    if path.is_dir():
+        raise PrepareError(path, f"is a folder, not a file{what}")
+    raise PrepareError(path, f"file not found{what}")

@@ -50,7 +50,7 @@ import pyarrow as pa
 from tqdm import tqdm
 
 from grip_lightning.prep import output
-from grip_lightning.prep.errors import PrepareError
+from grip_lightning.prep.errors import PrepareError, need_file
 from grip_lightning.prep.scenes import segment
 from grip_lightning.prep.text_table import MAX_INTEGER, _read_lines
 
@@ -150,8 +150,7 @@ def check_files(paths: Sequence[str | Path]) -> list[Path]:
     if not out:
         raise PrepareError(None, "no input files given (expected --raw FILE [FILE ...])")
     for p in out:
-        if not p.is_file():
-            raise PrepareError(p, "file not found")
+        need_file(p)
     return out
 
 
@@ -289,6 +288,15 @@ def _read_csv(
 ) -> tuple[pl.DataFrame, dict[str, str]]:
     if path.stat().st_size == 0:
         raise PrepareError(path, "file is empty (expected a header row, then data rows)")
+    with path.open("rb") as f:
+        first = f.readline(400)
+    # UTF-16 (a spreadsheet's "Unicode text"): Polars would read NULs into every column
+    # name; binary elsewhere in a file is reported at its line by the UTF-8 check below
+    compressed = first.startswith((b"\x1f\x8b", b"\x28\xb5\x2f\xfd"))  # gzip, zstd
+    if first.startswith((b"\xff\xfe", b"\xfe\xff")) or (
+            not compressed and len(first) >= 4 and first.count(b"\x00") * 3 >= len(first)):
+        raise PrepareError(path, "not UTF-8 text: its first line is UTF-16 (save the table as "
+                           "UTF-8 CSV)", 1)
     try:
         df = pl.read_csv(path, infer_schema=False)
     except pl.exceptions.NoDataError:
@@ -796,6 +804,12 @@ def prepare(
                   for src, first, last in grid.select("source", "first", "last").iter_rows()}
         win = window_starts(grid, ranges, steps, opts.stride)
         win = present_at(rows, win, opts.history - 1)
+        if win.height == 0:  # an empty dataset would replace a good one without a word
+            span = int(grid.select((pl.col("last") - pl.col("first") + 1).max()).item())
+            raise PrepareError(paths[0] if len(paths) == 1 else None,
+                               f"no window of {steps} steps (--history {opts.history} + "
+                               f"--future {opts.future}) with an agent at its last observed "
+                               f"step: the longest recording spans {span} steps")
         win = win.with_row_index("scene_id").with_columns(pl.col("scene_id").cast(pl.Int64))
         splits = {
             s: segment_steps(rows, win.filter(pl.col("split") == s), grid, steps, opts.history)

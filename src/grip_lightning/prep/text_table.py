@@ -16,7 +16,7 @@ from pathlib import Path
 
 import polars as pl
 
-from grip_lightning.prep.errors import PrepareError
+from grip_lightning.prep.errors import PrepareError, need_file
 
 
 def read_numeric_table(
@@ -52,8 +52,7 @@ def _read_lines(path: Path, columns: list[str], rows: str | None = None) -> pl.D
     naming the line, where a CSV parser would raise without one or split on a stray byte.
     ``rows`` describes the expected rows in messages (default: rows of ``columns``).
     """
-    if not path.is_file():
-        raise PrepareError(path, "file not found")
+    need_file(path)
     what = rows or "rows of " + " ".join(columns)
     if path.stat().st_size == 0:
         raise PrepareError(path, f"file is empty (expected {what})")
