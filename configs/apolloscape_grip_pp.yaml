@@ -26,7 +26,10 @@ model:
       hidden_channels: 64
       dropout: 0.5
       decoder_residual: true
-      trainable_graph: true
+      # beyond the paper: no trainable graph. G_train is indexed by agent slot, which means
+      # nothing from scene to scene; it is worse at 45 epochs (docs/ablation.md) and off
+      # here chosen on validation over 3 folds and 3 seeds (docs/accuracy.md)
+      trainable_graph: false
       num_seq2seq: 3
       r: 30
       # beyond the paper: the eval-time forecast averaged over the scene and its 180-degree

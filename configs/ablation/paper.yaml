@@ -5,3 +5,4 @@ model:
   net:
     init_args:
       eval_rotations: 1   # no eval-time rotation averaging (the paper has none)
+      trainable_graph: true   # the paper's G_fixed + G_train (B7 onwards)
