@@ -157,15 +157,14 @@ class _write_errors:  # noqa: N801 (used as a context manager, like contextlib's
 
 
 def export_gt(args: argparse.Namespace) -> int:
+    from grip_lightning.data.contract import ContractError
     from grip_lightning.eval.submission import export_ground_truth
+    from grip_lightning.prep.errors import PrepareError
 
     _writable(args.out, folder=True)
     for name in (f"{args.split}_gt.txt", f"{args.split}_objects.txt"):  # both or neither
         _writable(str(Path(args.out) / name))
     arrays = _split(args)
-    from grip_lightning.data.contract import ContractError
-    from grip_lightning.prep.errors import PrepareError
-
     try:
         with _write_errors(args.out):
             gt, objects = export_ground_truth(arrays, args.out, args.split)

@@ -144,7 +144,6 @@ def _at_least(low: int, high: int | None = None):  # noqa: ANN202 (an argparse t
             raise argparse.ArgumentTypeError(f"expected an integer {span}, got {text!r}")
         return value
 
-    parse.__name__ = "integer"  # argparse names the type in its own messages
     return parse
 
 

@@ -189,7 +189,8 @@ class Predictor:
 
     def iter_split(self, arrays: SceneArrays, batch_size: int = 128) -> Iterator[SplitPrediction]:
         """Every scene of ``arrays`` in order, ``batch_size`` scenes at a time."""
-        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) \
+                or batch_size < 1:
             raise ValueError(f"batch size {batch_size!r}: expected an integer >= 1")
         self.check_horizon(arrays)
         laid = self.layout(arrays)

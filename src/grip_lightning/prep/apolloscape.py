@@ -155,7 +155,8 @@ def assign_splits(names: list[str], opts: Options, where: Path | None = None
     if n_test + n_val >= n:
         raise PrepareError(where, f"{n} recording(s) are too few for --val-frac "
                            f"{opts.val_frac} and --test-frac {opts.test_frac}: by-file splits "
-                           f"take whole recordings (expected at least {n_test + n_val + 1})")
+                           "take whole recordings and train needs one (expected more "
+                           "recordings or smaller fractions)")
     out = {name: "test" for name in order[:n_test]}
     out.update({name: "val" for name in order[n_test : n_test + n_val]})
     out.update({name: "train" for name in order[n_test + n_val :]})
