@@ -491,9 +491,8 @@ def _evaluate_checked(parser: argparse.ArgumentParser, func,  # noqa: ANN001, AN
             given = [a.option_strings[0] for a in model_group._group_actions
                      if getattr(args, a.dest, a.default) != a.default]
             if given:
-                print(f"grip: error: {', '.join(given)}: for scoring a model (--ckpt / "
-                      "--model); --pred files are scored as they are", file=sys.stderr)
-                return 2
+                parser.error(f"{', '.join(given)}: for scoring a model (--ckpt / --model); "
+                             "--pred files are scored as they are")
         if not any(on_files) and not (args.ckpt or args.model):
             parser.error("give --pred/--gt/--objects, or --ckpt/--model with --data/--split")
         if args.ckpt and args.model:

@@ -435,9 +435,9 @@ def scene_arrays(history: Any, steps: int, history_len: int, dt_seconds: float =
     if isinstance(frame_step, bool) or not isinstance(frame_step, (int, np.integer)) \
             or frame_step < 1:
         raise HistoryError(f"frame_step={frame_step!r}: expected an integer >= 1")
-    _check_dtypes(df)
     if any(df[c].null_count() for c in ("agent_id", "frame", "agent_type") if c in df.columns):
         return _scene_arrays_polars(df, steps, history_len, dt_seconds, frame_step, agent_types)
+    _check_dtypes(df)  # (the Polars reading checks them itself)
     aid, frame = (_numpy(df[c], pl.Int64) for c in ("agent_id", "frame"))
     types = _numpy(df["agent_type"], pl.Int64) if "agent_type" in df.columns else \
         np.ones(df.height, np.int64)
