@@ -790,6 +790,31 @@ def test_heading_input_is_cos_sin_so_a_full_turn_changes_nothing() -> None:
         model(*batch)
 
 
+def test_position_input_breaks_translation_equivariance_only_when_on() -> None:
+    """Velocities do not see where a scene is: moving every agent by c moves the forecast
+    by c. With ``position_input`` the scene-frame positions are two more channels, so the
+    forecast depends on them; unobserved steps stay 0 either way."""
+    batch = collate([make_scene(6, 1, holes=True), make_scene(1, 2)], 8)
+    hist_pos, hist_valid, adj, mask = batch
+    shift = torch.tensor([3.0, -2.0])
+    moved = (hist_pos + shift) * hist_valid.unsqueeze(-1)
+    on = GripPP(**SMALL, position_input=True, position_scale=10.0).eval()
+    off = GripPP(**SMALL).eval()
+    assert on.lift.in_features == 5 and off.lift.in_features == 3 and on.extra_inputs == ()
+    keep = mask[:, :, None, None]
+    with torch.no_grad():
+        torch.testing.assert_close(off(moved, hist_valid, adj, mask),
+                                   (off(*batch) + shift) * keep, rtol=1e-4, atol=1e-4)
+        a = on(*batch)
+        b = on(moved, hist_valid, adj, mask)
+    assert not torch.allclose(b, (a + shift) * keep, atol=1e-3)
+    auto, plain = _backend_pair(position_input=True)
+    plain.load_state_dict(auto.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(auto.eval()(*batch), plain.eval()(*batch),
+                                   rtol=1e-4, atol=1e-4)
+
+
 @pytest.mark.parametrize("kwargs", [{"agent_types": 5}, {"heading_input": True,
                                     "agent_types": 3, "input_batchnorm": True}])
 def test_backends_agree_with_extra_inputs(kwargs: dict) -> None:

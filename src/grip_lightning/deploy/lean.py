@@ -100,8 +100,11 @@ class LeanGripPP:
     @staticmethod
     def covers(net: nn.Module) -> bool:
         """Whether this path computes ``net``'s forecast: a GRU GripPP in eval mode reading
-        no extra inputs, with running BatchNorm statistics and the C kernels built."""
+        no extra inputs nor channels beyond the paper's three, with running BatchNorm
+        statistics and the C kernels built."""
         if not isinstance(net, GripPP) or net.training or net.extra_inputs or net.eval_mirror:
+            return False
+        if net.in_channels != 3:  # e.g. ``position_input``: features this path does not build
             return False
         if net.seq2seq[0].lstm or any(b.relu_after_graph for b in net.blocks):
             return False

@@ -81,13 +81,16 @@ def context_features(
     agent_type: Tensor | None = None,
     agent_types: int = 0,
     hist_heading: Tensor | None = None,
+    scene_pos: Tensor | None = None,
 ) -> Tensor | None:
     """Extra input channels (B, N, Th, C) beyond the paper's three, or None.
 
     ``hist_heading`` (radians, scene frame): (cos, sin), 0 where unobserved, so the angle's
     wrap-around is no jump. ``agent_type`` with ``agent_types`` > 0: a one-hot of types
     1..agent_types on every observed step (other ids: all zeros), so one net can tell a
-    parked car from a standing pedestrian, which velocity alone cannot.
+    parked car from a standing pedestrian, which velocity alone cannot. ``scene_pos``
+    (B, N, Th, 2, already scaled): scene-frame positions, 0 where unobserved, so the graph
+    op's neighbour sums carry where the neighbours are, not only how they move.
     """
     parts = []
     mask = hist_valid.float().unsqueeze(-1)
@@ -99,6 +102,8 @@ def context_features(
         ids = torch.arange(1, agent_types + 1, device=agent_type.device)
         onehot = (agent_type.unsqueeze(-1) == ids).float()  # (B, N, types)
         parts.append(onehot.unsqueeze(2) * mask)
+    if scene_pos is not None:
+        parts.append(scene_pos.float() * mask)
     return torch.cat(parts, dim=-1) if parts else None
 
 
@@ -298,9 +303,10 @@ class GripPP(nn.Module):
     ablation steps (B2 adds BatchNorm) can be reproduced one switch at a time. ``hops``
     only fixes K = hops + 1, the number of graph matrices (it sizes the trainable graph);
     the adjacency itself is an input. ``max_agents`` bounds N when the trainable graph is
-    on. ``position_scale`` (metres) normalises positions in ``position`` mode. ``history``
-    is nominal: any Th works (the convs and RNNs do not depend on it), ``future`` is the
-    number of decoded steps. Encoder/decoder hidden size is ``2 * r``.
+    on. ``position_scale`` (metres) normalises positions in ``position`` mode and for
+    ``position_input``. ``history`` is nominal: any Th works (the convs and RNNs do not
+    depend on it), ``future`` is the number of decoded steps. Encoder/decoder hidden size
+    is ``2 * r``.
 
     The authors' code differs from the paper in places (docs/model.md); each is a switch,
     off by default: ``relu_after_graph`` (a ReLU inside each block), ``dropout_at``
@@ -308,14 +314,17 @@ class GripPP(nn.Module):
     its head, the authors'), ``input_batchnorm`` (a BatchNorm over the input channels) and
     ``graph_init`` (``G_train`` starting at ``zeros``, or ``ones`` as theirs), and
     ``heading_input`` (their heading channel, here as cos/sin turned with the scene). Beyond
-    both: ``agent_types`` > 0 feeds a one-hot of the agent type, and ``eval_rotations`` = k > 1
-    averages the prediction (in eval mode only) over the scene turned by 360°/k · 0..k-1 and
-    each forecast turned back: the net is not exactly rotation-equivariant, and averaging
-    over turns cancels part of its error; ``eval_mirror`` also averages over the mirrored
-    scene (x -> -x) of each turn, forecast mirrored back (for nets trained with the mirror
-    augmentation, ``data.mirror_p``). ``backend``:
-    ``auto`` runs the modules through ``grip_lightning.models.fast`` (same function,
-    faster), ``torch`` runs this file's plain code; it changes no parameter.
+    both: ``agent_types`` > 0 feeds a one-hot of the agent type; ``position_input`` feeds
+    the scene-frame positions / ``position_scale`` beside the velocities (the graph op then
+    sums where the neighbours are, not only how they move; the forecast is no longer
+    translation-equivariant); ``eval_rotations`` = k > 1 averages the prediction (in eval
+    mode only) over the scene turned by 360°/k · 0..k-1 and each forecast turned back: the
+    net is not exactly rotation-equivariant, and averaging over turns cancels part of its
+    error; ``eval_mirror`` also averages over the mirrored scene (x -> -x) of each turn,
+    forecast mirrored back (for nets trained with the mirror augmentation,
+    ``data.mirror_p``). ``backend``: ``auto`` runs the modules through
+    ``grip_lightning.models.fast`` (same function, faster), ``torch`` runs this file's
+    plain code; it changes no parameter.
     """
 
     def __init__(
@@ -344,6 +353,7 @@ class GripPP(nn.Module):
         graph_init: GraphInit = "zeros",
         heading_input: bool = False,
         agent_types: int = 0,
+        position_input: bool = False,
         eval_rotations: int = 1,
         eval_mirror: bool = False,
         backend: Backend = "auto",
@@ -384,10 +394,11 @@ class GripPP(nn.Module):
         self.k = hops + 1
         self.agent_types = agent_types
         self.heading_input = heading_input
+        self.position_input = bool(position_input)
         # the batch fields forward() reads beyond the shared four (callers pass them by name)
         self.extra_inputs: tuple[str, ...] = (("hist_heading",) if heading_input else ()) + (
             ("agent_type",) if agent_types else ())
-        self.in_channels = 3 + 2 * heading_input + agent_types
+        self.in_channels = 3 + 2 * heading_input + agent_types + 2 * self.position_input
         self.input_bn: nn.Module = (ChannelBatchNorm(self.in_channels) if input_batchnorm
                                     else nn.Identity())
         self.lift = nn.Linear(self.in_channels, hidden_channels)  # the paper's 1x1 Conv2D
@@ -474,8 +485,10 @@ class GripPP(nn.Module):
         feats = build_features(hist_pos, hist_valid, self.input, self.position_scale)
         if self.heading_input and hist_heading is None:
             raise ValueError("heading_input is on: forward needs hist_heading")
-        extra = context_features(hist_valid, agent_type, self.agent_types,
-                                 hist_heading if self.heading_input else None)
+        extra = context_features(
+            hist_valid, agent_type, self.agent_types,
+            hist_heading if self.heading_input else None,
+            hist_pos / self.position_scale if self.position_input else None)
         if extra is not None:
             feats = torch.cat([feats, extra.to(feats.dtype)], dim=-1)
         idx = agent_mask.reshape(-1).nonzero().squeeze(1)  # (M,) flat indices of real slots
