@@ -504,6 +504,45 @@ def _evaluate_checked(parser: argparse.ArgumentParser, func,  # noqa: ANN001, AN
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The ``grip`` command: its exit status. Ctrl-C ends it with one line and status 130
+    (the shell's convention for SIGINT), not a traceback. Outputs are written through
+    ``util.atomic``, whose temp file goes when the write is interrupted, so the earlier
+    output stays as it was; a SIGTERM to a non-Lightning verb is turned into the same
+    unwinding (status 143), where Python's default would kill it mid-write, temp file left."""
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        print("grip: interrupted", file=sys.stderr)
+        return 130
+    except _Terminated:
+        print("grip: terminated", file=sys.stderr)
+        return 143
+
+
+class _Terminated(BaseException):
+    """Raised by the SIGTERM handler: unwinds like Ctrl-C (``except Exception`` misses it)."""
+
+
+def _on_sigterm(signum: int, frame: object) -> None:
+    raise _Terminated
+
+
+def _run_verb(args: argparse.Namespace) -> int:
+    """Run a parsed non-Lightning verb, unwinding on SIGTERM (main thread only; the earlier
+    handler is put back after, for callers that run ``main`` in-process)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return int(args.func(args))
+    before = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        return int(args.func(args))
+    finally:
+        signal.signal(signal.SIGTERM, before)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     keep_freed_memory()  # fewer page faults per training / inference step (allocator.py)
     if argv and argv[0] in LIGHTNING_VERBS:
@@ -524,7 +563,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     args = build_parser().parse_args(argv)
     try:
-        return int(args.func(args))
+        return _run_verb(args)
     except (PrepareError, ContractError, FileNotFoundError) as e:
         print(f"grip: error: {e}", file=sys.stderr)
         return 2
