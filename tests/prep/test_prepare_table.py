@@ -609,3 +609,26 @@ def test_a_folder_given_as_input_is_named_a_folder(tmp_path):
                          dt=0.1, history=1, future=1)
     with pytest.raises(PrepareError, match=r": is a folder, not a file$"):
         table.prepare([tmp_path], tmp_path / "out", opts, progress=False)
+
+
+def test_a_table_in_another_unit_than_declared_is_refused(tmp_path):
+    """Walkers at 1.4 m/s written in millimetres and read as metres would move at 1400 m/s:
+    refused, naming the file and the likely cause; the same table in metres prepares, and
+    so does the mm table read at a dt that makes it plausible (the check is on speed)."""
+    rows = ["frame,agent,x,y"] + [f"{t},{a},{a * 5000 + 140 * t},{a * 3000}"
+                                   for t in range(4) for a in (1, 2)]  # 1.4 m/s at dt 0.1
+    mm, m = tmp_path / "walk_mm.csv", tmp_path / "walk_m.csv"
+    mm.write_text("\n".join(rows) + "\n")
+    m.write_text("\n".join(r if i == 0 else ",".join(
+        [*r.split(",")[:2], *(str(float(v) / 1000) for v in r.split(",")[2:])])
+        for i, r in enumerate(rows)) + "\n")
+    opts = table.Options(name="w", frame="frame", agent="agent", x="x", y="y", units="m",
+                         dt=0.1, history=1, future=1, val_frac=0.0, test_frac=0.0)
+    with pytest.raises(PrepareError) as e:
+        table.prepare([m, mm], tmp_path / "out", opts, progress=False)
+    msg = str(e.value)
+    assert msg.startswith(f"{mm}: its tracks move at a median 1400 m/s with --units m"), msg
+    assert "is the table in another unit" in msg
+    assert not (tmp_path / "out").exists()
+    table.prepare([m], tmp_path / "ok", opts, progress=False)
+    table.prepare([mm], tmp_path / "slow", replace(opts, dt=100.0), progress=False)

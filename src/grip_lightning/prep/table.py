@@ -417,6 +417,39 @@ def _shown(value: Any) -> str:
 
 
 # ------------------------------------------------------------------ track checks
+#: The median speed (m/s) of a table's moving steps above which its units or ``--dt`` must
+#: be wrong: 250 km/h, past any road user's typical speed (a table in mm read as metres
+#: moves pedestrians at ~1400 m/s, one in cm at ~140).
+MAX_MEDIAN_SPEED = 70.0
+
+
+def check_speeds(rows: pl.DataFrame, dt: float, paths: Sequence[Path], names: Sequence[str],
+                 units: str) -> None:
+    """Refuse a table whose tracks move implausibly fast for the declared units and dt.
+
+    ``rows``: source, agent_id, step, x, y in metres (after the unit factor). Per source,
+    the median speed between consecutive steps of each agent, over steps that move at all
+    (standing agents would hide a wrong scale), must stay under ``MAX_MEDIAN_SPEED``.
+    """
+    key = ["source", "agent_id"]
+    speed = rows.sort(*key, "step").select(
+        "source",
+        ((pl.col("x").diff().over(key) ** 2 + pl.col("y").diff().over(key) ** 2).sqrt()
+         / (pl.col("step").diff().over(key) * dt)).alias("v"),
+    ).filter(pl.col("v") > 0)
+    med = speed.group_by("source").agg(pl.col("v").median()).filter(
+        pl.col("v") > MAX_MEDIAN_SPEED)
+    if not med.height:
+        return
+    src, v = med.sort("v", descending=True).row(0)
+    path = paths[list(names).index(src)] if src in names else None
+    raise PrepareError(
+        path, f"its tracks move at a median {v:.0f} m/s with --units {units} and --dt {dt} s "
+        f"(expected under {MAX_MEDIAN_SPEED:.0f} m/s for road users: is the table in "
+        "another unit, e.g. cm or mm, or is --dt wrong?)",
+    )
+
+
 def check_tracks(
     df: pl.DataFrame, paths: Sequence[Path], what: str = "agent", hint: str = ""
 ) -> None:
@@ -800,6 +833,8 @@ def prepare(
             (pl.col("x") * factor).alias("x"), (pl.col("y") * factor).alias("y"),
             pl.lit(float("nan"), dtype=pl.Float32).alias("heading"),
         )
+        check_speeds(rows, opts.dt if opts.resample_dt is None else opts.resample_dt,
+                     paths, names, opts.units)
         ranges = {src: split_ranges(first, last, plan[src])
                   for src, first, last in grid.select("source", "first", "last").iter_rows()}
         win = window_starts(grid, ranges, steps, opts.stride)
