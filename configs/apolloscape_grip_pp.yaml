@@ -8,7 +8,9 @@ run:
 trainer:
   accelerator: auto
   devices: 1
-  max_epochs: 45
+  # beyond the paper: batch 32 over 28 epochs (the paper's 64 over ~50) keeps the wider
+  # decoder below within make train's time (docs/accuracy.md)
+  max_epochs: 28
   log_every_n_steps: 20
   gradient_clip_val: 5.0
   enable_model_summary: true
@@ -31,7 +33,9 @@ model:
       # here chosen on validation over 3 folds and 3 seeds (docs/accuracy.md)
       trainable_graph: false
       num_seq2seq: 3
-      r: 30
+      # beyond the paper: encoder / decoder GRUs 120 wide (2r), the paper's 60: better on
+      # validation over 3 folds and 3 seeds (docs/accuracy.md)
+      r: 60
       # beyond the paper: the eval-time forecast averaged over the scene and its 180-degree
       # turn (chosen on validation over 3 seeds, docs/accuracy.md)
       eval_rotations: 2
@@ -41,7 +45,7 @@ model:
   plot_scenes: 4
 data:
   data_dir: data/processed/apolloscape
-  batch_size: 64
+  batch_size: 32
   eval_batch_size: 128
   num_workers: 0
   d_close: 10.0

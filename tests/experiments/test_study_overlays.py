@@ -57,9 +57,11 @@ def test_authors_recipe_is_items_2_to_7(fit_parser):
 
 
 def test_split_points_overlay_matches_the_defaults_steps(fit_parser, base):
-    """4 epochs of 11 split points ~ the default's 45 epochs of one step per batch."""
+    """Epochs of 11 split points at the overlay's batch size ~ as many optimiser steps as
+    the default's epochs of one step per batch at its own (steps per epoch ~ 1 / batch)."""
     got = parsed_fit_config(fit_parser, BASE, ROOT / "configs" / "study" / "split_points.yaml")
     assert got["data.split_points"] is True and got["data.split_min_history"] == 1
     steps_per_batch = 12 - got["data.split_min_history"]  # ApolloScape: 12-frame windows
-    ratio = got["trainer.max_epochs"] * steps_per_batch / base["trainer.max_epochs"]
+    ratio = (got["trainer.max_epochs"] * steps_per_batch / got["data.batch_size"]) / (
+        base["trainer.max_epochs"] / base["data.batch_size"])
     assert 0.95 <= ratio <= 1.05
