@@ -630,5 +630,7 @@ def test_a_table_in_another_unit_than_declared_is_refused(tmp_path):
     assert msg.startswith(f"{mm}: its tracks move at a median 1400 m/s with --units m"), msg
     assert "is the table in another unit" in msg
     assert not (tmp_path / "out").exists()
+    with pytest.raises(PrepareError, match=r"median 1400 m/s with --units m and --dt 0.1 s"):
+        table.prepare([mm], tmp_path / "out", replace(opts, resample_dt=0.2), progress=False)
     table.prepare([m], tmp_path / "ok", opts, progress=False)
     table.prepare([mm], tmp_path / "slow", replace(opts, dt=100.0), progress=False)

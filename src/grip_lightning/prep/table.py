@@ -423,11 +423,13 @@ def _shown(value: Any) -> str:
 MAX_MEDIAN_SPEED = 70.0
 
 
-def check_speeds(rows: pl.DataFrame, dt: float, paths: Sequence[Path], names: Sequence[str],
-                 units: str) -> None:
+def check_speeds(rows: pl.DataFrame, step_s: float, paths: Sequence[Path],
+                 names: Sequence[str], units: str, dt: float) -> None:
     """Refuse a table whose tracks move implausibly fast for the declared units and dt.
 
-    ``rows``: source, agent_id, step, x, y in metres (after the unit factor). Per source,
+    ``rows``: source, agent_id, step, x, y in metres (after the unit factor); ``step_s``:
+    the seconds per ``step`` (``--resample-dt`` once resampled, else ``dt``, the file's
+    ``--dt``, which the message names: it sets the times either way). Per source,
     the median speed between consecutive steps of each agent, over steps that move at all
     (standing agents would hide a wrong scale), must stay under ``MAX_MEDIAN_SPEED``.
     """
@@ -435,7 +437,7 @@ def check_speeds(rows: pl.DataFrame, dt: float, paths: Sequence[Path], names: Se
     speed = rows.sort(*key, "step").select(
         "source",
         ((pl.col("x").diff().over(key) ** 2 + pl.col("y").diff().over(key) ** 2).sqrt()
-         / (pl.col("step").diff().over(key) * dt)).alias("v"),
+         / (pl.col("step").diff().over(key) * step_s)).alias("v"),
     ).filter(pl.col("v") > 0)
     med = speed.group_by("source").agg(pl.col("v").median()).filter(
         pl.col("v") > MAX_MEDIAN_SPEED)
@@ -834,7 +836,7 @@ def prepare(
             pl.lit(float("nan"), dtype=pl.Float32).alias("heading"),
         )
         check_speeds(rows, opts.dt if opts.resample_dt is None else opts.resample_dt,
-                     paths, names, opts.units)
+                     paths, names, opts.units, opts.dt)
         ranges = {src: split_ranges(first, last, plan[src])
                   for src, first, last in grid.select("source", "first", "last").iter_rows()}
         win = window_starts(grid, ranges, steps, opts.stride)
