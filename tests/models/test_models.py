@@ -808,15 +808,11 @@ def test_position_input_breaks_translation_equivariance_only_when_on() -> None:
         a = on(*batch)
         b = on(moved, hist_valid, adj, mask)
     assert not torch.allclose(b, (a + shift) * keep, atol=1e-3)
-    auto, plain = _backend_pair(position_input=True)
-    plain.load_state_dict(auto.state_dict())
-    with torch.no_grad():
-        torch.testing.assert_close(auto.eval()(*batch), plain.eval()(*batch),
-                                   rtol=1e-4, atol=1e-4)
 
 
 @pytest.mark.parametrize("kwargs", [{"agent_types": 5}, {"heading_input": True,
-                                    "agent_types": 3, "input_batchnorm": True}])
+                                    "agent_types": 3, "input_batchnorm": True},
+                                    {"position_input": True, "input_batchnorm": True}])
 def test_backends_agree_with_extra_inputs(kwargs: dict) -> None:
     auto, plain = _backend_pair(**kwargs)
     batch = collate([make_scene(7, 1, holes=True), make_scene(1, 2), make_scene(4, 3)], 9)
