@@ -101,12 +101,12 @@ def test_export_matches_pytorch_with_dynamic_agents(fmt, suffix, small_predictor
                                          ("pt2", ".pt2")])
 def test_export_passes_the_extra_inputs(fmt, suffix, prepared_apollo, tmp_path):
     """A net reading agent types and headings (and averaging two turns; positions as input
-    channels too) exports with those inputs after the shared four, and the loaded file is
-    fed them by name."""
+    channels too, turned to the scene's axis) exports with those inputs after the shared
+    four, and the loaded file is fed them by name."""
     torch.manual_seed(0)  # one GRU layer: the extra inputs' plumbing, at half the export time
     net = GripPP(hidden_channels=16, r=4, num_seq2seq=1, num_blocks=1, rnn_layers=1,
                  agent_types=5, heading_input=True, eval_rotations=2,
-                 position_input=True, position_scale=10.0).eval()
+                 position_input=True, position_scale=10.0, canonical_frame=True).eval()
     with torch.no_grad():
         for p in net.parameters():
             p.add_(torch.randn_like(p) * 0.05)

@@ -204,7 +204,7 @@ def test_nets_the_lean_path_does_not_cover_take_the_batch_path(scenes):
     scene = scenes["comings and goings"]
     small = {"hidden_channels": 8, "r": 2, "num_seq2seq": 1, "num_blocks": 1}
     for kw in ({"rnn": "lstm"}, {"relu_after_graph": True}, {"agent_types": 5},
-               {"position_input": True}):
+               {"position_input": True}, {"canonical_frame": True}):
         p = Predictor(_net(3, **small, **kw), GraphConfig())
         assert p.lean() is None
         _assert_same(p.predict(scene), _batch_path(p).predict(scene), scene)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -850,6 +852,57 @@ def test_eval_rotations_average_the_forecast_over_turned_scenes() -> None:
     torch.testing.assert_close(a, one(*batch))
     with pytest.raises(ValueError, match="eval_rotations"):
         GripPP(eval_rotations=0)
+
+
+def _turned(pos: Tensor, angle: float) -> Tensor:
+    c, s = torch.cos(torch.tensor(angle)), torch.sin(torch.tensor(angle))
+    return torch.stack([c * pos[..., 0] - s * pos[..., 1], s * pos[..., 0] + c * pos[..., 1]],
+                       -1)
+
+
+def test_scene_axis_is_the_axis_of_motion_modulo_a_half_turn() -> None:
+    """Agents moving along 30° one way and the other, one standing and a padded slot: the
+    axis is 30°; turned by α it is 30° + α modulo 180°; a still scene's axis is 0."""
+    from grip_lightning.models.grip_pp import scene_axis
+
+    t = torch.arange(TH, dtype=torch.float32)[:, None]
+    d = torch.tensor([math.cos(math.pi / 6), math.sin(math.pi / 6)])
+    pos = torch.stack([t * d, 5 - 2 * t * d, torch.ones(TH, 2), torch.zeros(TH, 2)])[None]
+    valid = torch.ones(1, 4, TH, dtype=torch.bool)
+    valid[0, 3] = False
+    torch.testing.assert_close(scene_axis(pos, valid), torch.tensor([math.pi / 6]))
+    for alpha in (0.5, 1.5, -2.0):
+        got = scene_axis(_turned(pos, alpha), valid)
+        diff = (got - (math.pi / 6 + alpha)) / math.pi
+        assert abs(diff - diff.round()).item() < 1e-5
+    torch.testing.assert_close(scene_axis(torch.ones(1, 4, TH, 2), valid), torch.zeros(1))
+
+
+def test_canonical_frame_turns_each_scene_to_its_axis_and_makes_it_equivariant() -> None:
+    """``canonical_frame``: the forecast is the net's forecast of the scene turned by minus
+    its axis, turned back (checked by hand, two scenes with different axes), so with the
+    half-turn average it follows any turn of the input exactly; without it, it does not."""
+    from grip_lightning.models.grip_pp import scene_axis
+
+    batch = collate([make_scene(6, 1, holes=True), make_scene(3, 2)], 7)
+    hist_pos, hist_valid, adj, mask = batch
+    off = GripPP(**SMALL, eval_rotations=2).eval()
+    on = GripPP(**SMALL, eval_rotations=2, canonical_frame=True).eval()
+    on.load_state_dict(off.state_dict())
+    axis = scene_axis(hist_pos, hist_valid)
+    assert abs(axis[0] - axis[1]) > 0.1
+    keep = hist_valid.unsqueeze(-1)
+    with torch.no_grad():
+        by_hand = torch.cat([_turned(off(_turned(hist_pos[i:i + 1], -a) * keep[i:i + 1],
+                                         hist_valid[i:i + 1], adj[i:i + 1], mask[i:i + 1]), a)
+                             for i, a in enumerate(axis.tolist())])
+        torch.testing.assert_close(on(*batch), by_hand, rtol=1e-4, atol=1e-4)
+        turn = _turned(hist_pos, 0.7) * keep
+        want = _turned(on(*batch), 0.7)
+        torch.testing.assert_close(on(turn, hist_valid, adj, mask), want, rtol=1e-4, atol=1e-4)
+        assert not torch.allclose(off(turn, hist_valid, adj, mask), _turned(off(*batch), 0.7),
+                                  atol=1e-3)
+    assert (on(*batch)[~mask] == 0).all()
 
 
 def test_eval_mirror_averages_over_the_mirror_image() -> None:

@@ -106,6 +106,8 @@ class LeanGripPP:
             return False
         if net.in_channels != 3:  # e.g. ``position_input``: features this path does not build
             return False
+        if net.canonical_frame:  # the per-scene turn is not in this path
+            return False
         if net.seq2seq[0].lstm or any(b.relu_after_graph for b in net.blocks):
             return False
         tensors = [*net.parameters(), *net.buffers()]

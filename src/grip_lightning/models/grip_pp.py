@@ -114,6 +114,30 @@ def _turn(pos: Tensor, angle: float) -> Tensor:
     return torch.stack([c * x - s * y, s * x + c * y], dim=-1)
 
 
+def _turn_each(pos: Tensor, angle: Tensor) -> Tensor:
+    """Positions (B, ..., 2) of each scene b turned by its own ``angle[b]`` radians."""
+    shape = (angle.shape[0],) + (1,) * (pos.dim() - 2)
+    c, s = torch.cos(angle).view(shape), torch.sin(angle).view(shape)
+    x, y = pos[..., 0], pos[..., 1]
+    return torch.stack([c * x - s * y, s * x + c * y], dim=-1)
+
+
+def scene_axis(hist_pos: Tensor, hist_valid: Tensor) -> Tensor:
+    """Each scene's axis of motion (B,), radians in (-pi/2, pi/2]: half the angle of the
+    sum of its observed steps squared as complex numbers, Σ (dx + i dy)².
+
+    Squaring doubles each step's angle, so a step and its reverse count alike (an axis,
+    defined modulo 180°), weighted by the squared length (fast movers, i.e. the lanes,
+    dominate; a standing agent adds nothing). Turning the scene by α turns the axis by α
+    (modulo 180°): a scene turned to its axis looks the same however it was turned. 0 for
+    a scene in which nothing moves.
+    """
+    step = (hist_valid[..., 1:] & hist_valid[..., :-1]).to(hist_pos.dtype)
+    d = (hist_pos[..., 1:, :] - hist_pos[..., :-1, :]) * step.unsqueeze(-1)
+    dx, dy = d[..., 0].flatten(1), d[..., 1].flatten(1)
+    return 0.5 * torch.atan2((2 * dx * dy).sum(1), (dx * dx - dy * dy).sum(1))
+
+
 def _mirror(pos: Tensor) -> Tensor:
     """Positions (..., 2) mirrored across the y axis (x -> -x)."""
     return torch.stack([-pos[..., 0], pos[..., 1]], dim=-1)
@@ -320,11 +344,15 @@ class GripPP(nn.Module):
     translation-equivariant); ``eval_rotations`` = k > 1 averages the prediction (in eval
     mode only) over the scene turned by 360°/k · 0..k-1 and each forecast turned back: the
     net is not exactly rotation-equivariant, and averaging over turns cancels part of its
-    error; ``eval_mirror`` also averages over the mirrored scene (x -> -x) of each turn,
-    forecast mirrored back (for nets trained with the mirror augmentation,
-    ``data.mirror_p``). ``backend``: ``auto`` runs the modules through
-    ``grip_lightning.models.fast`` (same function, faster), ``torch`` runs this file's
-    plain code; it changes no parameter.
+    error; ``canonical_frame`` turns each scene to its axis of motion (``scene_axis``)
+    before the net and the forecast back after it, in training and eval, so the net sees
+    every scene in one of two orientations (the axis is defined modulo 180°: the rotation
+    augmentation then draws which one, ``eval_rotations: 2`` averages the two) and its
+    forecast is rotation-equivariant by construction; ``eval_mirror`` also averages over
+    the mirrored scene (x -> -x) of each turn, forecast mirrored back (for nets trained
+    with the mirror augmentation, ``data.mirror_p``). ``backend``: ``auto`` runs the
+    modules through ``grip_lightning.models.fast`` (same function, faster), ``torch`` runs
+    this file's plain code; it changes no parameter.
     """
 
     def __init__(
@@ -354,6 +382,7 @@ class GripPP(nn.Module):
         heading_input: bool = False,
         agent_types: int = 0,
         position_input: bool = False,
+        canonical_frame: bool = False,
         eval_rotations: int = 1,
         eval_mirror: bool = False,
         backend: Backend = "auto",
@@ -395,6 +424,7 @@ class GripPP(nn.Module):
         self.agent_types = agent_types
         self.heading_input = heading_input
         self.position_input = bool(position_input)
+        self.canonical_frame = bool(canonical_frame)
         # the batch fields forward() reads beyond the shared four (callers pass them by name)
         self.extra_inputs: tuple[str, ...] = (("hist_heading",) if heading_input else ()) + (
             ("agent_type",) if agent_types else ())
@@ -448,6 +478,23 @@ class GripPP(nn.Module):
         it; the torch backend ignores it. ``hist_heading`` (B, N, Th) and ``agent_type``
         (B, N): read when ``heading_input`` / ``agent_types`` ask for them.
         """
+        if self.canonical_frame:  # turn each scene to its axis, the forecast back from it
+            axis = scene_axis(hist_pos, hist_valid)
+            valid = hist_valid.unsqueeze(-1).to(hist_pos.dtype)
+            heading = None if hist_heading is None else (hist_heading - axis.view(-1, 1, 1)
+                                                         ) * hist_valid
+            out = self._turned(_turn_each(hist_pos, -axis) * valid, hist_valid, adjacency,
+                               agent_mask, need, heading, agent_type)
+            return _turn_each(out, axis)
+        return self._turned(hist_pos, hist_valid, adjacency, agent_mask, need, hist_heading,
+                            agent_type)
+
+    def _turned(
+        self, hist_pos: Tensor, hist_valid: Tensor, adjacency: Tensor, agent_mask: Tensor,
+        need: Tensor | None, hist_heading: Tensor | None, agent_type: Tensor | None,
+    ) -> Tensor:
+        """``forward`` in the scene's frame: one pass in training, the average over the
+        eval-time turns (and mirrors) in eval."""
         k = 1 if self.training else self.eval_rotations
         mirrors = (False, True) if self.eval_mirror and not self.training else (False,)
         if k == 1 and len(mirrors) == 1:
