@@ -129,7 +129,10 @@ def test_lean_equals_batch_path(default_net, scenes, scene, rotations, monkeypat
       "eval_rotations": 2}, GraphConfig(graph_norm="column_per_hop", max_agents=6)),
     ({"graph_init": "ones", "dropout_at": "decoder", "eval_rotations": 2, "max_agents": 12},
      GraphConfig(d_close=0.0, max_agents=None)),
-], ids=["position-nobn-hops2", "noblocks-3layers-cap", "ones-nographedges"])
+    ({"canonical_frame": True, "eval_rotations": 2}, GraphConfig()),
+    ({"canonical_frame": True, "trainable_graph": False, "eval_rotations": 3}, GraphConfig()),
+], ids=["position-nobn-hops2", "noblocks-3layers-cap", "ones-nographedges", "canonical",
+        "canonical-nogtrain-3turns"])
 def test_lean_equals_batch_path_other_architectures(net_kw, graph, scenes):
     net = _net(1, hidden_channels=16, r=4, **{"num_seq2seq": 2, **net_kw})
     p = Predictor(net, graph)
@@ -204,7 +207,7 @@ def test_nets_the_lean_path_does_not_cover_take_the_batch_path(scenes):
     scene = scenes["comings and goings"]
     small = {"hidden_channels": 8, "r": 2, "num_seq2seq": 1, "num_blocks": 1}
     for kw in ({"rnn": "lstm"}, {"relu_after_graph": True}, {"agent_types": 5},
-               {"position_input": True}, {"canonical_frame": True}):
+               {"position_input": True}):
         p = Predictor(_net(3, **small, **kw), GraphConfig())
         assert p.lean() is None
         _assert_same(p.predict(scene), _batch_path(p).predict(scene), scene)

@@ -37,7 +37,7 @@ from torch import Tensor, nn
 
 from grip_lightning.data.graph import GraphConfig
 from grip_lightning.models.fast import native
-from grip_lightning.models.grip_pp import GripPP
+from grip_lightning.models.grip_pp import GripPP, scene_axis
 
 
 def scene_graph(pos: np.ndarray, present: np.ndarray, graph: GraphConfig) -> np.ndarray:
@@ -106,8 +106,6 @@ class LeanGripPP:
             return False
         if net.in_channels != 3:  # e.g. ``position_input``: features this path does not build
             return False
-        if net.canonical_frame:  # the per-scene turn is not in this path
-            return False
         if net.seq2seq[0].lstm or any(b.relu_after_graph for b in net.blocks):
             return False
         tensors = [*net.parameters(), *net.buffers()]
@@ -133,6 +131,7 @@ class LeanGripPP:
         self.velocity = net.input == "velocity"
         self.position_scale = net.position_scale
         self.k = net.k
+        self.canonical = net.canonical_frame
         with torch.no_grad():
             self.lift_w = net.lift.weight.detach().contiguous()
             self.lift_b = net.lift.bias.detach().contiguous()
@@ -196,13 +195,20 @@ class LeanGripPP:
     def __call__(self, pos: np.ndarray, valid: np.ndarray, adj: np.ndarray, present: int,
                  rotations: int) -> np.ndarray:
         """Forecast (present, F, 2) float32 in the scene frame, averaged over ``rotations``
-        turns as ``GripPP.forward``.
+        turns as ``GripPP.forward`` (in the scene's axis frame with ``canonical_frame``).
 
         pos: (N, Th, 2) float32 scene-frame history, 0 where invalid; valid: (N, Th) bool;
         adj: :func:`scene_graph`'s (N, N, K); the first ``present`` agents are those seen at
         the last observed step (the only ones decoded).
         """
         n, th, _ = pos.shape
+        if self.canonical:  # GripPP.forward's turn to the scene's axis: its function, its
+            # float32 cosine and sine
+            axis = scene_axis(torch.from_numpy(pos)[None], torch.from_numpy(valid)[None])
+            cos, sin = np.float32(torch.cos(axis)[0]), np.float32(torch.sin(axis)[0])
+            x, y = pos[..., 0], pos[..., 1]
+            pos = np.stack([cos * x + sin * y, cos * y - sin * x], -1) * valid[..., None].astype(
+                np.float32)
         r = rotations
         rows = n * r  # agent-major: row i * r + j is agent i turned by turn j
         turned, feats = self._features(pos, valid, r)
@@ -245,6 +251,9 @@ class LeanGripPP:
                 bx, by = _turn(dec[:, :, j, 0], dec[:, :, j, 1], -(2 * math.pi * j / r))
                 out = out + np.stack([bx, by], -1)
             out = out / np.float32(r)
+        if self.canonical:
+            x, y = out[..., 0], out[..., 1]
+            out = np.stack([cos * x - sin * y, sin * x + cos * y], -1)
         return np.ascontiguousarray(out.transpose(1, 0, 2))
 
     def _features(self, pos: np.ndarray, valid: np.ndarray, r: int
