@@ -400,6 +400,16 @@ def test_fingerprint_follows_the_composed_config(tmp_path):
     fp = ab._fingerprint(r, 7, [])
     (folder / "b05_x.yaml").write_text("# a comment\n" + (folder / "b05_x.yaml").read_text())
     assert ab._fingerprint(r, 7, []) == fp
+    # a net argument written out at its default is the same run, at another value it is not
+    (folder / "b05_x.yaml").write_text((folder / "b05_x.yaml").read_text().replace(
+        "num_seq2seq: 1", "num_seq2seq: 1\n      eval_mirror: false"))
+    assert "eval_mirror" in r.composed()["model"]["net"]["init_args"]
+    assert ab._fingerprint(r, 7, []) == fp
+    (folder / "b05_x.yaml").write_text((folder / "b05_x.yaml").read_text().replace(
+        "eval_mirror: false", "eval_mirror: true"))
+    assert ab._fingerprint(r, 7, []) != fp
+    (folder / "b05_x.yaml").write_text((folder / "b05_x.yaml").read_text().replace(
+        "eval_mirror: true", "eval_mirror: false"))
     (tmp_path / ab.BASE_NAME).write_text(BASE.read_text().replace("lr: 0.001", "lr: 0.002"))
     assert ab._fingerprint(r, 7, []) != fp
 

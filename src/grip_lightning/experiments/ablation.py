@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import importlib
+import inspect
 import json
 import os
 import statistics
@@ -141,9 +143,31 @@ def discover(config_dir: str | Path, base: str | Path | None = None) -> list[Row
     return rows
 
 
+def _without_defaults(cfg: Any) -> Any:
+    """``cfg`` less each ``init_args`` entry equal to its class's default: a switch added
+    to the net and set back to its default for the paper's rows is the same run."""
+    if isinstance(cfg, list):
+        return [_without_defaults(v) for v in cfg]
+    if not isinstance(cfg, dict):
+        return cfg
+    out = {k: _without_defaults(v) for k, v in cfg.items()}
+    args = out.get("init_args")
+    if isinstance(out.get("class_path"), str) and isinstance(args, dict):
+        module, _, name = out["class_path"].rpartition(".")
+        try:
+            params = inspect.signature(getattr(importlib.import_module(module), name)).parameters
+        except (ImportError, AttributeError, ValueError, TypeError):
+            return out  # not importable here: every entry counts
+        out["init_args"] = {k: v for k, v in args.items()
+                            if k not in params or params[k].default != v}
+    return out
+
+
 def _fingerprint(row: Row, epochs: int, extra: list[str], seed: int = 0) -> str:
-    # the composed config, not the file bytes: a changed base retrains, a comment does not
-    h = hashlib.sha256(json.dumps(row.composed(), sort_keys=True, default=str).encode())
+    # the composed config, not the file bytes: a changed base retrains, a comment does not,
+    # nor a net argument written out at its default
+    h = hashlib.sha256(json.dumps(_without_defaults(row.composed()), sort_keys=True,
+                                  default=str).encode())
     h.update(json.dumps([epochs, extra, seed]).encode())
     return h.hexdigest()
 
