@@ -39,6 +39,9 @@ model:
       # beyond the paper: the eval-time forecast averaged over the scene and its 180-degree
       # turn (chosen on validation over 3 seeds, docs/accuracy.md)
       eval_rotations: 2
+      # beyond the paper: each scene turned to its axis of motion, the forecast turned back
+      # (better on validation over 3 folds, docs/accuracy.md)
+      canonical_frame: true
   lr: 0.001
   loss: wsade        # the per-class weighting of the official score (docs/training.md: why)
   lr_schedule: cosine

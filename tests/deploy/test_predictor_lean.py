@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import copy
 import pickle
+from pathlib import Path
 
 import numpy as np
 import polars as pl
 import pytest
 import torch
+import yaml
 
 from grip_lightning.data.contract import load_split
 from grip_lightning.data.graph import GraphConfig, fixed_adjacency
@@ -101,7 +103,9 @@ def scenes(synthetic_scenes) -> dict[str, pl.DataFrame]:
 @pytest.fixture(scope="module")
 def default_net() -> GripPP:
     """The default architecture (configs/apolloscape_grip_pp.yaml's), random weights."""
-    return _net()
+    cfg = yaml.safe_load((Path(__file__).parents[2] / "configs" / "apolloscape_grip_pp.yaml")
+                         .read_text())
+    return _net(**cfg["model"]["net"]["init_args"])
 
 
 @pytest.mark.parametrize("rotations", [1, 2, 3])
