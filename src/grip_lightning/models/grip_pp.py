@@ -1,7 +1,8 @@
 """GRIP++ (Li, Ying, Chuah) in plain torch, in the order of the paper's Sec. IV.
 
 1. Input preprocessing (IV-A): per agent, the last Th observed steps as (motion, mask) features:
-   velocities for GRIP++, scaled positions for GRIP (``build_features``).
+   velocities for GRIP++, scaled positions for GRIP (``build_features``). Beyond the paper,
+   ``canonical_frame`` first turns each scene to its axis of motion (``scene_axis``).
 2. Graph (IV-B): the fixed graph is built from the last observed positions in the data
    pipeline (``grip_lightning.data.graph``) and arrives as ``adjacency`` (B, K, N, N).
 3. Graph convolutional blocks (IV-B, eq. 4): ``GraphOperation`` computes
