@@ -135,8 +135,11 @@ def test_lean_equals_batch_path(default_net, scenes, scene, rotations, monkeypat
      GraphConfig(d_close=0.0, max_agents=None)),
     ({"canonical_frame": True, "eval_rotations": 2}, GraphConfig()),
     ({"canonical_frame": True, "trainable_graph": False, "eval_rotations": 3}, GraphConfig()),
+    ({"agent_types": 5, "canonical_frame": True, "eval_rotations": 2, "input_batchnorm": True},
+     GraphConfig()),
+    ({"agent_types": 3, "num_blocks": 0}, GraphConfig()),
 ], ids=["position-nobn-hops2", "noblocks-3layers-cap", "ones-nographedges", "canonical",
-        "canonical-nogtrain-3turns"])
+        "canonical-nogtrain-3turns", "types-canonical", "3types-noblocks"])
 def test_lean_equals_batch_path_other_architectures(net_kw, graph, scenes):
     net = _net(1, hidden_channels=16, r=4, **{"num_seq2seq": 2, **net_kw})
     p = Predictor(net, graph)
@@ -210,8 +213,8 @@ def test_kernels_turned_off_take_the_batch_path(default_net, scenes):
 def test_nets_the_lean_path_does_not_cover_take_the_batch_path(scenes):
     scene = scenes["comings and goings"]
     small = {"hidden_channels": 8, "r": 2, "num_seq2seq": 1, "num_blocks": 1}
-    for kw in ({"rnn": "lstm"}, {"relu_after_graph": True}, {"agent_types": 5},
-               {"position_input": True}):
+    for kw in ({"rnn": "lstm"}, {"relu_after_graph": True}, {"position_input": True},
+               {"agent_types": 5, "position_input": True}):
         p = Predictor(_net(3, **small, **kw), GraphConfig())
         assert p.lean() is None
         _assert_same(p.predict(scene), _batch_path(p).predict(scene), scene)

@@ -100,11 +100,13 @@ class LeanGripPP:
     @staticmethod
     def covers(net: nn.Module) -> bool:
         """Whether this path computes ``net``'s forecast: a GRU GripPP in eval mode reading
-        no extra inputs nor channels beyond the paper's three, with running BatchNorm
-        statistics and the C kernels built."""
-        if not isinstance(net, GripPP) or net.training or net.extra_inputs or net.eval_mirror:
+        no extra inputs but agent types, nor channels beyond the paper's three and their
+        one-hot, with running BatchNorm statistics and the C kernels built."""
+        if not isinstance(net, GripPP) or net.training or net.eval_mirror:
             return False
-        if net.in_channels != 3:  # e.g. ``position_input``: features this path does not build
+        if net.extra_inputs not in ((), ("agent_type",)):
+            return False  # e.g. a heading: a channel this path does not build
+        if net.in_channels != 3 + net.agent_types:  # e.g. ``position_input``: the same
             return False
         if net.seq2seq[0].lstm or any(b.relu_after_graph for b in net.blocks):
             return False
@@ -132,6 +134,7 @@ class LeanGripPP:
         self.position_scale = net.position_scale
         self.k = net.k
         self.canonical = net.canonical_frame
+        self.agent_types = net.agent_types
         with torch.no_grad():
             self.lift_w = net.lift.weight.detach().contiguous()
             self.lift_b = net.lift.bias.detach().contiguous()
@@ -193,13 +196,14 @@ class LeanGripPP:
 
     # -- the forward ------------------------------------------------------------------------
     def __call__(self, pos: np.ndarray, valid: np.ndarray, adj: np.ndarray, present: int,
-                 rotations: int) -> np.ndarray:
+                 rotations: int, agent_type: np.ndarray | None = None) -> np.ndarray:
         """Forecast (present, F, 2) float32 in the scene frame, averaged over ``rotations``
         turns as ``GripPP.forward`` (in the scene's axis frame with ``canonical_frame``).
 
         pos: (N, Th, 2) float32 scene-frame history, 0 where invalid; valid: (N, Th) bool;
         adj: :func:`scene_graph`'s (N, N, K); the first ``present`` agents are those seen at
-        the last observed step (the only ones decoded).
+        the last observed step (the only ones decoded); agent_type: (N,) ids, read by a net
+        with ``agent_types``.
         """
         n, th, _ = pos.shape
         if self.canonical:  # GripPP.forward's turn to the scene's axis: its function, its
@@ -211,7 +215,7 @@ class LeanGripPP:
                 np.float32)
         r = rotations
         rows = n * r  # agent-major: row i * r + j is agent i turned by turn j
-        turned, feats = self._features(pos, valid, r)
+        turned, feats = self._features(pos, valid, r, agent_type)
         x = torch.from_numpy(feats.reshape(rows * th, -1))
         if not isinstance(self.net.input_bn, nn.Identity):
             x = self.net.input_bn(x.view(rows, th, -1)).view(rows * th, -1)
@@ -256,9 +260,10 @@ class LeanGripPP:
             out = np.stack([cos * x - sin * y, sin * x + cos * y], -1)
         return np.ascontiguousarray(out.transpose(1, 0, 2))
 
-    def _features(self, pos: np.ndarray, valid: np.ndarray, r: int
-                  ) -> tuple[np.ndarray, np.ndarray]:
-        """The turned history (N, r, Th, 2) and ``build_features`` of it (N, r, Th, 3)."""
+    def _features(self, pos: np.ndarray, valid: np.ndarray, r: int,
+                  agent_type: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """The turned history (N, r, Th, 2) and ``build_features`` of it (N, r, Th, 3),
+        with ``context_features``' one-hot of the agent types after it."""
         n, th, _ = pos.shape
         mask = valid.astype(np.float32)[:, None, :, None]
         if r == 1:
@@ -269,7 +274,13 @@ class LeanGripPP:
                 tx, ty = _turn(pos[..., 0], pos[..., 1], 2 * math.pi * j / r)
                 turned[:, j, :, 0], turned[:, j, :, 1] = tx, ty
             turned *= mask
-        feats = np.empty((n, r, th, 3), np.float32)
+        feats = np.empty((n, r, th, 3 + self.agent_types), np.float32)
+        if self.agent_types:
+            if agent_type is None:
+                raise ValueError("agent_types > 0 needs the agent_type input")
+            ids = np.arange(1, self.agent_types + 1)
+            onehot = (np.asarray(agent_type)[:, None] == ids).astype(np.float32)
+            feats[..., 3:] = onehot[:, None, None, :] * mask
         if self.velocity:
             both = (valid[:, 1:] & valid[:, :-1]).astype(np.float32)[:, None, :, None]
             feats[:, :, 0, :2] = 0.0

@@ -306,7 +306,7 @@ class Predictor:
         rel = ((pos - origin) * valid[..., None]).astype(np.float32)
         adj = scene_graph(rel[:, h - 1], last, self.graph)
         with torch.inference_mode():
-            pred = lean(rel, valid, adj, p, int(self.net.eval_rotations))
+            pred = lean(rel, valid, adj, p, int(self.net.eval_rotations), laid.agent_type[:n])
         if not np.isfinite(pred).all():
             self._not_finite(laid.scene_id[0])
         return laid.agent_id[:p], laid.agent_type[:p], pred.astype(np.float64) + origin
