@@ -42,6 +42,9 @@ model:
       # beyond the paper: each scene turned to its axis of motion, the forecast turned back
       # (better on validation over 3 folds, docs/accuracy.md)
       canonical_frame: true
+      # beyond the paper: a one-hot of ApolloScape's five agent types as input channels
+      # (better on validation over 3 folds and 3 seeds; level on test, docs/accuracy.md)
+      agent_types: 5
   lr: 0.001
   loss: wsade        # the per-class weighting of the official score (docs/training.md: why)
   lr_schedule: cosine

@@ -10,5 +10,6 @@ model:
       trainable_graph: true   # the paper's G_fixed + G_train (B7 onwards)
       r: 30                   # the paper's B12 / B13 (B9-B11 set theirs)
       canonical_frame: false  # scenes as they come (the paper's)
+      agent_types: 0          # no agent-type input (the paper's)
 data:
   batch_size: 64              # the paper's (the schedule's epochs are grip ablation's)

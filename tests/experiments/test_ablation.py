@@ -187,7 +187,7 @@ def test_b01_is_grip_and_b13_is_the_default_grip_pp():
     default = yaml.safe_load((ROOT / "configs" / "apolloscape_grip_pp.yaml").read_text())
     b13 = cfg("b13")
     # the default's net but for what goes beyond the paper (paper.yaml puts it back)
-    beyond = {"eval_rotations", "trainable_graph", "r"}
+    beyond = {"eval_rotations", "trainable_graph", "r", "canonical_frame", "agent_types"}
     assert {k: v for k, v in b13["model"]["net"]["init_args"].items() if k not in beyond} == \
         {k: v for k, v in default["model"]["net"]["init_args"].items() if k not in beyond}
     assert b13["model"]["net"]["init_args"]["eval_rotations"] == 1
@@ -195,6 +195,9 @@ def test_b01_is_grip_and_b13_is_the_default_grip_pp():
     assert b13["model"]["net"]["init_args"]["trainable_graph"] is True
     assert default["model"]["net"]["init_args"]["trainable_graph"] is False
     assert b13["model"]["net"]["init_args"]["r"] == 30 < default["model"]["net"]["init_args"]["r"]
+    net13, net = b13["model"]["net"]["init_args"], default["model"]["net"]["init_args"]
+    assert (net13["canonical_frame"], net["canonical_frame"]) == (False, True)
+    assert net13["agent_types"] == 0 < net["agent_types"]
     assert b13["data"]["batch_size"] == 64 > default["data"]["batch_size"]
     for k in ("loss", "lr", "lr_schedule"):
         assert b13["model"][k] == default["model"][k]
