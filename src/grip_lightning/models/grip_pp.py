@@ -484,13 +484,13 @@ class GripPP(nn.Module):
             valid = hist_valid.unsqueeze(-1).to(hist_pos.dtype)
             heading = None if hist_heading is None else (hist_heading - axis.view(-1, 1, 1)
                                                          ) * hist_valid
-            out = self._turned(_turn_each(hist_pos, -axis) * valid, hist_valid, adjacency,
-                               agent_mask, need, heading, agent_type)
+            out = self._over_turns(_turn_each(hist_pos, -axis) * valid, hist_valid,
+                                   adjacency, agent_mask, need, heading, agent_type)
             return _turn_each(out, axis)
-        return self._turned(hist_pos, hist_valid, adjacency, agent_mask, need, hist_heading,
-                            agent_type)
+        return self._over_turns(hist_pos, hist_valid, adjacency, agent_mask, need,
+                                hist_heading, agent_type)
 
-    def _turned(
+    def _over_turns(
         self, hist_pos: Tensor, hist_valid: Tensor, adjacency: Tensor, agent_mask: Tensor,
         need: Tensor | None, hist_heading: Tensor | None, agent_type: Tensor | None,
     ) -> Tensor:
