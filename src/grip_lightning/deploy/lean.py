@@ -87,7 +87,12 @@ def _bn_affine(bn: nn.Module, channels: int) -> tuple[Tensor, Tensor]:
 
 def _turn(x: np.ndarray, y: np.ndarray, angle: float) -> tuple[np.ndarray, np.ndarray]:
     """``grip_pp._turn`` in float32 numpy: the same products and differences."""
-    c, s = np.float32(math.cos(angle)), np.float32(math.sin(angle))
+    return _rotate(x, y, np.float32(math.cos(angle)), np.float32(math.sin(angle)))
+
+
+def _rotate(x: np.ndarray, y: np.ndarray, c: np.float32, s: np.float32
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """(x, y) turned by the angle whose cosine and sine are ``c``, ``s``."""
     return c * x - s * y, s * x + c * y
 
 
@@ -210,9 +215,8 @@ class LeanGripPP:
             # float32 cosine and sine
             axis = scene_axis(torch.from_numpy(pos)[None], torch.from_numpy(valid)[None])
             cos, sin = np.float32(torch.cos(axis)[0]), np.float32(torch.sin(axis)[0])
-            x, y = pos[..., 0], pos[..., 1]
-            pos = np.stack([cos * x + sin * y, cos * y - sin * x], -1) * valid[..., None].astype(
-                np.float32)
+            pos = np.stack(_rotate(pos[..., 0], pos[..., 1], cos, -sin), -1) \
+                * valid[..., None].astype(np.float32)
         r = rotations
         rows = n * r  # agent-major: row i * r + j is agent i turned by turn j
         turned, feats = self._features(pos, valid, r, agent_type)
@@ -256,8 +260,7 @@ class LeanGripPP:
                 out = out + np.stack([bx, by], -1)
             out = out / np.float32(r)
         if self.canonical:
-            x, y = out[..., 0], out[..., 1]
-            out = np.stack([cos * x - sin * y, sin * x + cos * y], -1)
+            out = np.stack(_rotate(out[..., 0], out[..., 1], cos, sin), -1)
         return np.ascontiguousarray(out.transpose(1, 0, 2))
 
     def _features(self, pos: np.ndarray, valid: np.ndarray, r: int,
