@@ -41,7 +41,10 @@ def _fit_here(cfg: dict, tmp_path: Path, capsys, *args: str) -> tuple[int, str, 
 
 
 def _offline_runs(run: Path) -> list[str]:
-    return sorted(p.name.rsplit("-", 1)[1] for p in (run / "wandb").glob("offline-run-*"))
+    """The run id of each wandb offline folder, ``offline-run-<date>_<time>-<id>``; wandb
+    appends ``-N`` to a folder whose name (to the second) is taken already, as a resume
+    started in the same second as its run's last start is."""
+    return sorted(p.name.split("-")[3] for p in (run / "wandb").glob("offline-run-*"))
 
 
 @pytest.mark.slow
