@@ -269,8 +269,8 @@ def _fake_run(runs: Path, row: ab.Row, schedule: str, epochs: int, wsade: float,
     run = runs / ab.run_name(row, schedule, seed)
     run.mkdir(parents=True)
     (run / "metrics.csv").write_text(
-        "epoch,step,test/wsade,test/wsfde,val/wsade\n0,10,,,2.0\n0,10,"
-        f"{wsade},{2 * wsade},\n")
+        "epoch,step,test/wsade,test/wsfde,val/wsade\n0,10,,,9.0\n1,20,,,"
+        f"{wsade + 1}\n1,20,{wsade},{2 * wsade},\n")  # best val (the epoch tested): wsade + 1
     fp = ab._fingerprint(row, epochs, [], seed)
     (run / "ablation.json").write_text(json.dumps({"fingerprint": fp, "seconds": 12.0}))
 
@@ -282,7 +282,7 @@ def test_finished_rows_are_reused_and_table_written(tmp_path, monkeypatch):
     monkeypatch.setattr(ab.subprocess, "Popen", lambda *a, **k: pytest.fail("trained again"))
     md = ab.run(CONFIGS, "short", runs_dir=tmp_path / "runs", out=tmp_path / "out", seeds=[0])
     text = md.read_text()
-    assert "| B01 |" in text and "| 7.2352 | 3.0000 | 6.0000 | - | - | 12 |" in text
+    assert "| B01 |" in text and "| 7.2352 | 4.0000 | 3.0000 | 6.0000 | - | - | 12 |" in text
     assert "| B02 |" in text and "-0.1000 | -0.2381 |" in text
     assert (tmp_path / "out" / "ablation.png").stat().st_size > 5_000
     # a changed schedule is not reused
@@ -308,7 +308,7 @@ def test_rows_over_seeds_show_mean_std_and_mark_steps_inside_the_noise(tmp_path,
     assert "mean ± std over seeds 0, 1, 2" in text
     b05 = next(line for line in text.splitlines() if line.startswith("| B05 |"))
     b06 = next(line for line in text.splitlines() if line.startswith("| B06 |"))
-    assert "| 2.5000 ± 0.1000 |" in b05 and "| -0.5000 |" in b05
+    assert "| 3.5000 ± 0.1000 | 2.5000 ± 0.1000 |" in b05 and "| -0.5000 |" in b05
     assert "| -0.0100 (noise) |" in b06
     assert ab.step_in_noise(ab.Stat(1.0, 0.0, 1), ab.Stat(2.0, 0.0, 1)) is None
 

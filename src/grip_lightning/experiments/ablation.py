@@ -200,15 +200,16 @@ def _say(message: str) -> None:
 def train_row(row: Row, schedule: str, epochs: int, runs_dir: Path, extra: list[str],
               force: bool = False, seed: int = 0, threads: int | None = None,
               poll_s: float = 30.0, tag: str | None = None) -> tuple[dict[str, float], float, bool]:
-    """Fit + test one row at one seed (or reuse a finished run); returns (test metrics,
-    seconds, reused). ``threads``: compute threads of the training process. Its output
-    goes to ``runs_dir/NAME.log``; every ``poll_s`` a new validation epoch is printed."""
+    """Fit + test one row at one seed (or reuse a finished run); returns (test metrics and
+    the best epoch's ``val/wsade``, seconds, reused). ``threads``: compute threads of the
+    training process. Its output goes to ``runs_dir/NAME.log``; every ``poll_s`` a new
+    validation epoch is printed."""
     name = run_name(row, schedule, seed)
     run_dir = runs_dir / name
     fp = _fingerprint(row, epochs, extra, seed)
     if not force and _done(run_dir, fp):
         info = json.loads((run_dir / "ablation.json").read_text())
-        return read_run(run_dir).test, float(info.get("seconds", 0.0)), True
+        return _scores(run_dir), float(info.get("seconds", 0.0)), True
     cmd = [sys.executable, "-m", "grip_lightning.cli", "fit", *row.config_args,
            "--trainer.max_epochs", str(epochs), "--run.name", name, "--run.dir", str(runs_dir),
            "--run.overwrite", "true", "--run.test_after_fit", "true",
@@ -244,12 +245,20 @@ def train_row(row: Row, schedule: str, epochs: int, runs_dir: Path, extra: list[
         raise AblationError(f"{row.config} (seed {seed}): training failed "
                             f"(exit {proc.returncode}): {(errors or ['(no output)'])[-1]} "
                             f"(log: {log})")
-    test = read_run(run_dir).test
-    if "test/wsade" not in test:
+    scores = _scores(run_dir)
+    if "test/wsade" not in scores:
         raise AblationError(f"{run_dir}: finished without test metrics")
     text = json.dumps({"fingerprint": fp, "seconds": seconds, "epochs": epochs, "seed": seed})
     atomic_write(run_dir / "ablation.json", lambda tmp: tmp.write_text(text))
-    return test, seconds, False
+    return scores, seconds, False
+
+
+def _scores(run_dir: Path) -> dict[str, float]:
+    """A finished row's test metrics and the validation WSADE of its best epoch (the
+    checkpoint tested): rows are compared on validation, test is reported beside it."""
+    summary = read_run(run_dir)
+    val = {k: v for k, v in summary.best_val.items() if k == "val/wsade"}
+    return {**summary.test, **val}
 
 
 @dataclass
@@ -299,7 +308,7 @@ def changed_keys(rows: list[Row]) -> list[set[str]]:
     return out
 
 
-Results = dict[str, list[dict[str, float]]]  # row key -> test metrics, one per seed
+Results = dict[str, list[dict[str, float]]]  # row key -> test + best val metrics, per seed
 
 
 def row_stat(results: Results, key: str, metric: str) -> Stat | None:
@@ -313,15 +322,17 @@ def table_markdown(rows: list[Row], results: Results, schedule: str, epochs: int
             else f"seed {seeds[0]}")
     lines = [
         f"# Ablation, {schedule} schedule ({epochs} epochs per row, {over}, by-file split; "
-        "test split, official rule)",
+        "WSADE / WSFDE on the test split, official rule; val: the best epoch's, the "
+        "checkpoint tested)",
         "",
-        "| row | change from the previous row | paper WSADE | our WSADE | our WSFDE "
-        "| ours Δ vs prev | paper Δ vs prev | train+test (s) |",
-        "|---|---|---:|---:|---:|---:|---:|---:|",
+        "| row | change from the previous row | paper WSADE | our val WSADE | our WSADE "
+        "| our WSFDE | ours Δ vs prev | paper Δ vs prev | train+test (s) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     prev_ours = prev_paper = None
     for r in rows:
         ours, fde = row_stat(results, r.key, "test/wsade"), row_stat(results, r.key, "test/wsfde")
+        val = row_stat(results, r.key, "val/wsade")
         paper = r.paper if r.key != "b13t" else PAPER_WSADE["b13"]
 
         def f(v: float | None) -> str:
@@ -338,7 +349,8 @@ def table_markdown(rows: list[Row], results: Results, schedule: str, epochs: int
         paper_d = "-" if r.key == "b13t" or paper is None or base_paper is None else \
             f"{paper - base_paper:+.4f}"
         lines.append(
-            f"| {r.key.upper()} | {r.label} | {f(paper)} | {ours.text() if ours else '-'} | "
+            f"| {r.key.upper()} | {r.label} | {f(paper)} | {val.text() if val else '-'} | "
+            f"{ours.text() if ours else '-'} | "
             f"{fde.text() if fde else '-'} | {d(ours, base_ours)} | {paper_d} | "
             f"{seconds.get(r.key, 0):.0f} |"
         )
