@@ -10,6 +10,7 @@ import json
 import subprocess
 import threading
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -430,3 +431,14 @@ def test_unknown_rows_and_schedule():
         ab.discover(ROOT / "tests")
     with pytest.raises(ab.AblationError, match="base config not found"):
         ab.discover(CONFIGS, base=ROOT / "configs" / "nope.yaml")
+
+
+def test_chart_of_one_row_shows_its_bars_without_a_layout_warning():
+    # a log axis autoscaled to bar tops cropped a lone row's bars and put its value label
+    # outside the axes, so tight_layout warned (seen on `grip ablation --rows b11`)
+    rows = [r for r in ab.discover(CONFIGS) if r.key == "b11"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        fig = ab.chart(rows, {"b11": [{"test/wsade": 1.3057}]}, "full")
+    low, high = fig.axes[0].get_ylim()
+    assert low < 1.3057 / 1.5 and high > 1.3227 * 1.03  # bars and their label inside

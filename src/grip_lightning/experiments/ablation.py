@@ -389,6 +389,13 @@ def chart(rows: list[Row], results: Results, schedule: str):  # noqa: ANN201
     for xi, v in zip(x, ours, strict=True):
         if np.isfinite(v):
             ax.text(xi + 0.2, v * 1.03, f"{v:.2f}", ha="center", fontsize=7)
+    # explicit limits: on a log axis bars start at -inf, so autoscaling would crop to their
+    # tops (with a few close rows the bars vanish and the value labels fall outside)
+    tops = [v for v in (*(o + e for o, e in zip(ours, err, strict=True)), *paper)
+            if np.isfinite(v) and v > 0]
+    if tops:
+        low = min(v for v in (*ours, *paper) if np.isfinite(v) and v > 0)
+        ax.set_ylim(low / 2, max(tops) * 1.4)
     ax.legend(fontsize=8)
     ax.grid(axis="y", alpha=0.3, which="both")
     fig.tight_layout()
