@@ -257,8 +257,8 @@ def _scores(run_dir: Path) -> dict[str, float]:
     """A finished row's test metrics and the validation WSADE of its best epoch (the
     checkpoint tested): rows are compared on validation, test is reported beside it."""
     summary = read_run(run_dir)
-    val = {k: v for k, v in summary.best_val.items() if k == "val/wsade"}
-    return {**summary.test, **val}
+    best = summary.best_val.get("val/wsade")
+    return {**summary.test, **({} if best is None else {"val/wsade": best})}
 
 
 @dataclass
