@@ -1,5 +1,6 @@
 """``Predictor.predict``'s one-scene path (``deploy.lean``) against the batch path it stands
-in for (``predict_split``, what ``grip predict`` runs): the same rows, forecasts to 1e-5 m."""
+in for (``predict_split``, what ``grip predict`` runs): the same rows, forecasts to 1e-5 m
+(or a few float32 ulps of a large scene's extent)."""
 
 from __future__ import annotations
 
@@ -76,9 +77,12 @@ def _comings_and_goings() -> pl.DataFrame:
 
 
 def _assert_same(a: pl.DataFrame, b: pl.DataFrame, history: pl.DataFrame) -> None:
-    """Same rows; forecasts to 1e-5 m, or to 2 float32 ulps of the scene's extent about its
+    """Same rows; forecasts to 1e-5 m, or to 8 float32 ulps of the scene's extent about its
     origin where that is more: the nets compute in float32 relative to it (a scene 150 m
-    across rounds to 1.5e-5 m; the batch path itself moves that much with batch size)."""
+    across rounds to 1.5e-5 m; the batch path itself moves that much with batch size), and
+    the two paths sum in orders that depend on the CPU (the C kernels' and the GEMM
+    library's blocking): on an AMD EPYC without AVX-512 the position-input net's forecasts
+    differ by 4 ulps (1.5e-5 m at 50 m) after its six autoregressive steps."""
     assert a.schema == b.schema
     assert a.drop("x", "y").equals(b.drop("x", "y"))
     seen = history.filter(pl.col("frame") == history["frame"].max())
@@ -86,7 +90,7 @@ def _assert_same(a: pl.DataFrame, b: pl.DataFrame, history: pl.DataFrame) -> Non
         got, want = a[c].to_numpy(), b[c].to_numpy()
         origin = seen[c].mean()
         extent = max(np.abs(history[c].to_numpy() - origin).max(), np.abs(want - origin).max())
-        np.testing.assert_allclose(got, want, rtol=0, atol=max(1e-5, 2.4e-7 * extent))
+        np.testing.assert_allclose(got, want, rtol=0, atol=max(1e-5, 8 * 1.2e-7 * extent))
 
 
 @pytest.fixture(scope="module")
