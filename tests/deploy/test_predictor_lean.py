@@ -76,6 +76,10 @@ def _comings_and_goings() -> pl.DataFrame:
                         orient="row")
 
 
+#: float32's relative spacing at 1 (one ulp of a value, relative to it)
+ULP32 = float(np.finfo(np.float32).eps)
+
+
 def _assert_same(a: pl.DataFrame, b: pl.DataFrame, history: pl.DataFrame) -> None:
     """Same rows; forecasts to 1e-5 m, or to 8 float32 ulps of the scene's extent about its
     origin where that is more: the nets compute in float32 relative to it (a scene 150 m
@@ -90,7 +94,7 @@ def _assert_same(a: pl.DataFrame, b: pl.DataFrame, history: pl.DataFrame) -> Non
         got, want = a[c].to_numpy(), b[c].to_numpy()
         origin = seen[c].mean()
         extent = max(np.abs(history[c].to_numpy() - origin).max(), np.abs(want - origin).max())
-        np.testing.assert_allclose(got, want, rtol=0, atol=max(1e-5, 8 * 1.2e-7 * extent))
+        np.testing.assert_allclose(got, want, rtol=0, atol=max(1e-5, 8 * ULP32 * extent))
 
 
 @pytest.fixture(scope="module")

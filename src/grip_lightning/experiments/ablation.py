@@ -257,8 +257,10 @@ def _scores(run_dir: Path) -> dict[str, float]:
     """A finished row's test metrics and the validation WSADE of its best epoch (the
     checkpoint tested): rows are compared on validation, test is reported beside it."""
     summary = read_run(run_dir)
-    best = summary.best_val.get("val/wsade")
-    return {**summary.test, **({} if best is None else {"val/wsade": best})}
+    scores = dict(summary.test)
+    if (best := summary.best_val.get("val/wsade")) is not None:
+        scores["val/wsade"] = best
+    return scores
 
 
 @dataclass
