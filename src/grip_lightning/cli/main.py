@@ -18,10 +18,9 @@ import sys
 from collections.abc import Sequence
 from typing import Any, NoReturn
 
-from grip_lightning.data.errors import ContractError
-from grip_lightning.prep import PrepareError
 from grip_lightning.util.allocator import keep_freed_memory
 from grip_lightning.util.device import PRECISION_CHOICES
+from grip_lightning.util.errors import GripError
 
 LIGHTNING_VERBS = ("fit", "validate", "test")
 #: Spellings of the checkpoint flag. LightningCLI's is ``--ckpt_path``, the argparse verbs'
@@ -564,7 +563,7 @@ def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return _run_verb(args)
-    except (PrepareError, ContractError, FileNotFoundError) as e:
+    except (GripError, FileNotFoundError) as e:
         print(f"grip: error: {e}", file=sys.stderr)
         return 2
 

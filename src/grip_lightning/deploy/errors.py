@@ -5,6 +5,7 @@ the data, and an on-line history the model cannot read.
 from __future__ import annotations
 
 from grip_lightning.data.contract import ContractError
+from grip_lightning.util.errors import GripError
 
 
 class ModelError(ContractError, ValueError):
@@ -17,7 +18,7 @@ class ModelError(ContractError, ValueError):
     """
 
 
-class HistoryError(ValueError):
+class HistoryError(GripError, ValueError):
     """On-line history rows (``Predictor.predict``) that the model cannot read as given."""
 
 

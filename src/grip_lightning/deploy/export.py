@@ -34,6 +34,7 @@ from grip_lightning.deploy.exported import META_KEY
 from grip_lightning.deploy.paths import check_out_file
 from grip_lightning.deploy.predictor import Predictor
 from grip_lightning.util.atomic import atomic_write
+from grip_lightning.util.errors import GripError
 
 INPUT_NAMES = ["hist_pos", "hist_valid", "adjacency", "agent_mask"]
 
@@ -41,7 +42,7 @@ INPUT_NAMES = ["hist_pos", "hist_valid", "adjacency", "agent_mask"]
 SUFFIXES = {"onnx": (".onnx",), "pt2": (".pt2",), "torchscript": (".ts", ".pt")}
 
 
-class ExportError(Exception):
+class ExportError(GripError):
     """Export failed or the exported model disagrees with PyTorch."""
 
 

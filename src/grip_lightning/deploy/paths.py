@@ -8,8 +8,10 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from grip_lightning.util.errors import GripError
 
-class OutPathError(Exception):
+
+class OutPathError(GripError):
     """An output path that cannot be written (the CLI prints it as ``grip: error: ...``)."""
 
 

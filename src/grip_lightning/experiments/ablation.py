@@ -37,6 +37,7 @@ from grip_lightning.experiments.compare import read_run
 from grip_lightning.experiments.progress import latest_epoch
 from grip_lightning.train.seeds import SEED_FLAGS
 from grip_lightning.util.atomic import atomic_write
+from grip_lightning.util.errors import GripError
 
 #: the base config next to the overlay folder (``configs/ablation`` -> ``configs/...``)
 BASE_NAME = "apolloscape_grip_pp.yaml"
@@ -52,7 +53,7 @@ PAPER_WSADE = {
 }
 
 
-class AblationError(Exception):
+class AblationError(GripError):
     """A missing/odd ablation config folder or a row whose training failed."""
 
 

@@ -27,6 +27,7 @@ from matplotlib.figure import Figure  # the object API: no pyplot, the caller's 
 from matplotlib.ticker import MaxNLocator
 
 from grip_lightning.util.atomic import atomic_write
+from grip_lightning.util.errors import GripError
 
 EXPECTED_RUN = "expected a run folder written by grip fit/test"
 BEST_BY = "val/wsade"
@@ -67,7 +68,7 @@ _MAX_VALUE = 24
 MISSING = "-"
 
 
-class CompareError(Exception):
+class CompareError(GripError):
     """An expected failure (missing folder, no or unreadable metrics.csv): one line for users."""
 
 

@@ -31,6 +31,7 @@ import yaml
 
 from grip_lightning.experiments.compare import flatten
 from grip_lightning.train.seeds import FOLD_FLAGS, SEED_FLAGS, variant
+from grip_lightning.util.errors import GripError
 
 #: every key a sweep file may hold, and those of its ``objective`` section
 TOP_KEYS = ("study", "base_config", "objective", "sampler", "pruner", "epochs", "n_trials",
@@ -46,7 +47,7 @@ SECTION_CLASSES = {
 }
 
 
-class SweepError(Exception):
+class SweepError(GripError):
     """A bad sweep file or storage: one line, ``file:line: what was expected``."""
 
 

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from grip_lightning.util.errors import GripError
 
-class PrepareError(Exception):
+
+class PrepareError(GripError):
     """Bad raw input or a missing folder. ``str()`` is the one-line message the CLI prints."""
 
     def __init__(self, path: str | Path | None, message: str, line: int | None = None) -> None:

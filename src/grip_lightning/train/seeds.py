@@ -24,11 +24,13 @@ from typing import Any
 
 import yaml
 
+from grip_lightning.util.errors import GripError
+
 SEED_FLAGS = ("--seed_everything", "--model.seed", "--data.seed")
 FOLD_FLAGS = ("--data.folds", "--data.fold")
 
 
-class SeedsError(ValueError):
+class SeedsError(GripError, ValueError):
     """Bad ``--seeds`` / ``--folds`` / ``--jobs`` arguments (one line for users)."""
 
 

@@ -9,12 +9,14 @@ from __future__ import annotations
 
 from typing import Any
 
+from grip_lightning.util.errors import GripError
+
 #: ``--precision``: float32, or the forward under autocast to bfloat16 / float16
 #: (``deploy.predictor.PRECISIONS`` maps them to dtypes; here without importing torch)
 PRECISION_CHOICES = ("32", "bf16", "16")
 
 
-class DeviceError(ValueError):
+class DeviceError(GripError, ValueError):
     """A device that this machine does not have, or a spelling that names none."""
 
 
