@@ -210,7 +210,16 @@ def test_linked_key_refusal_forms(tmp_path):
         with pytest.raises(SystemExit) as e:
             _refuse_linked_keys(args)
         assert e.value.code == 2, args
-    for data in ({"model": None}, {"model": {"net": {"class_path": "x"}}}, {"model": "m.yaml"},
-                 {"model": {"net": {"init_args": None}}}, [1, 2]):
+    for data in ({"model": None}, {"model": {"net": {"class_path": "GripPP"}}},
+                 {"model": {"net": {"class_path": "grip_lightning.models.VLSTM"}}},
+                 {"model": "m.yaml"}, {"model": {"net": {"init_args": None}}}):
         _refuse_linked_keys(["--config", cfg("ok.yaml", data)])
     _refuse_linked_keys(["--model.net.init_args.r=4", "--data.hops=2"])
+    # a net that is not grip's is refused before jsonargparse imports its module; a config
+    # that is not a mapping before LightningCLI reads it
+    for args in (["--config", cfg("x.yaml", {"model": {"net": {"class_path": "x"}}})],
+                 ["--model.net.class_path", "torch.nn.Identity"], ["--model.net=os.system"],
+                 ["--config", cfg("list.yaml", [1, 2])]):
+        with pytest.raises(SystemExit) as e:
+            _refuse_linked_keys(args)
+        assert e.value.code == 2, args

@@ -12,7 +12,7 @@ status 2; nothing else is caught, so real bugs keep their traceback.
 from __future__ import annotations
 
 import argparse
-import json
+import errno
 import os
 import sys
 from collections.abc import Sequence
@@ -21,6 +21,7 @@ from typing import Any, NoReturn
 from grip_lightning.util.allocator import keep_freed_memory
 from grip_lightning.util.device import PRECISION_CHOICES
 from grip_lightning.util.errors import GripError
+from grip_lightning.util.processes import die_with_parent
 
 LIGHTNING_VERBS = ("fit", "validate", "test")
 #: Spellings of the checkpoint flag. LightningCLI's is ``--ckpt_path``, the argparse verbs'
@@ -98,19 +99,16 @@ def _prepare_table(args: argparse.Namespace) -> int:
 
 def _bench(args: argparse.Namespace) -> int:
     from grip_lightning.experiments import bench
-    from grip_lightning.util.device import DeviceError
 
-    try:
-        results = bench.run(args.what, raw=args.raw, repeats=args.repeats,
-                            threads=args.threads, ckpt=args.ckpt, ngsim_raw=args.ngsim_raw,
-                            device=args.device, precision=args.precision)
-    except DeviceError as e:
-        print(f"grip: error: {e}", file=sys.stderr)
-        return 2
+    # the request and the --json path checked before the parts run (they take minutes)
+    bench.check_json(args.json, [args.raw, args.ngsim_raw, args.ckpt])
+    bench.check_inputs(args.what, args.raw, args.ckpt, args.ngsim_raw)
+    results = bench.run(args.what, raw=args.raw, repeats=args.repeats, threads=args.threads,
+                        ckpt=args.ckpt, ngsim_raw=args.ngsim_raw, device=args.device,
+                        precision=args.precision)  # a DeviceError: one line (a GripError)
     print(bench.format_table(results))
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(results, f, indent=2)
+        bench.write_json(args.json, results)
     return 0
 
 
@@ -147,6 +145,17 @@ def _at_least(low: int, high: int | None = None):  # noqa: ANN202 (an argparse t
 
 
 POSITIVE = _at_least(1)
+
+
+def _seconds(text: str) -> float:
+    """An argparse ``type``: a finite number of seconds > 0 (``nan``, ``inf``, 0 refused)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (0 < value < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a number of seconds > 0, got {text!r}")
+    return value
 #: eval-time turns: one per degree at most (each is a whole forward pass)
 ROTATIONS = _at_least(1, 360)
 
@@ -447,7 +456,7 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     sw.add_argument("--study", help="study name (default: the file's)")
     sw.add_argument("--n-trials", type=POSITIVE, help="finished trials the study should reach "
                     "(default: the file's n_trials), counted over all workers")
-    sw.add_argument("--timeout", type=float, help="stop starting trials after this many s")
+    sw.add_argument("--timeout", type=_seconds, help="stop starting trials after this many s")
     sw.add_argument("--report", action="store_true", help="print best trial, importances, "
                     "per-choice summaries (no training)")
     sw.add_argument("--out", help="with --report: folder for the PNG plots")
@@ -508,14 +517,33 @@ def main(argv: Sequence[str] | None = None) -> int:
     ``util.atomic``, whose temp file goes when the write is interrupted, so the earlier
     output stays as it was; a SIGTERM to a non-Lightning verb is turned into the same
     unwinding (status 143), where Python's default would kill it mid-write, temp file left."""
+    die_with_parent()  # a child of --seeds / --folds / ablation / sweep: go when it goes
     try:
         return _main(argv)
+    except BrokenPipeError:
+        # the reader went away (`grip ... | head`): stop quietly, as `cat` does
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141
+    except OSError as e:
+        if e.errno not in _ENVIRONMENT_ERRNOS:
+            raise
+        where = e.filename if e.filename is not None else "output"
+        print(f"grip: error: {where}: {e.strerror or e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("grip: interrupted", file=sys.stderr)
         return 130
     except _Terminated:
         print("grip: terminated", file=sys.stderr)
         return 143
+
+
+#: OSErrors that are the machine's state, not a bug: a full or read-only disk, a path the
+#: user may not write, a missing or misshapen path. One line (the path and the reason).
+_ENVIRONMENT_ERRNOS = frozenset(getattr(errno, n) for n in (
+    "ENOSPC", "EDQUOT", "EACCES", "EPERM", "EROFS", "ENOTDIR", "EISDIR", "ENAMETOOLONG",
+    "ELOOP", "ENOENT", "EEXIST", "EIO", "EFBIG", "EMFILE") if hasattr(errno, n))
 
 
 class _Terminated(BaseException):

@@ -38,6 +38,7 @@ from grip_lightning.experiments.progress import latest_epoch
 from grip_lightning.train.seeds import SEED_FLAGS
 from grip_lightning.util.atomic import atomic_write
 from grip_lightning.util.errors import GripError
+from grip_lightning.util.processes import child_env
 
 #: the base config next to the overlay folder (``configs/ablation`` -> ``configs/...``)
 BASE_NAME = "apolloscape_grip_pp.yaml"
@@ -227,7 +228,9 @@ def train_row(row: Row, schedule: str, epochs: int, runs_dir: Path, extra: list[
     _say(f"  {tag}: started, log {log}")
     t0 = time.perf_counter()
     with open(log, "w") as out:
-        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, text=True, env=env)
+        # child_env: the row's training ends with this process (util.processes)
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, text=True,
+                                env=child_env(env))
         seen = None
         while True:
             try:

@@ -16,7 +16,6 @@ import os
 import platform
 import re
 import secrets
-import shutil
 import sys
 from dataclasses import dataclass, field, replace
 from operator import attrgetter
@@ -25,14 +24,19 @@ from typing import Any, Literal
 
 import lightning as L
 import torch
+from lightning.fabric.plugins import TorchCheckpointIO
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 from lightning.pytorch.cli import LightningCLI
 
 from grip_lightning.data.contract import ContractError
 from grip_lightning.data.datamodule import ScenesDataModule
+from grip_lightning.deploy.errors import first_line
+from grip_lightning.train import run_folder
+from grip_lightning.train.checkpoint_io import AtomicCheckpointIO
 from grip_lightning.train.csvlog import ResumableCSVLogger
 from grip_lightning.train.module import GripModule
 from grip_lightning.util.atomic import atomic_write
+from grip_lightning.util.errors import GripError
 
 LoggerName = Literal["csv", "wandb", "tensorboard"]
 #: the file in a run folder holding its wandb id
@@ -103,12 +107,33 @@ def _is_rank_zero_launch() -> bool:
     return os.environ.get("LOCAL_RANK", "0") == "0" and os.environ.get("NODE_RANK", "0") == "0"
 
 
-def _resumed_epoch(run_dir: Path, ckpt_path: str) -> int | None:
-    """The epoch stored in the checkpoint a fit resumes from (``last`` = this run's)."""
-    path = run_dir / "checkpoints" / "last.ckpt" if ckpt_path == "last" else Path(ckpt_path)
+def _check_seed(seed: Any) -> None:
+    """``seed_everything``: true, false or a whole number numpy accepts (0 .. 2**32 - 1)."""
+    if isinstance(seed, bool) or seed is None:
+        return
+    if not isinstance(seed, int) or not 0 <= seed < 2**32:
+        raise GripError(f"seed_everything {seed!r}: expected true, false or a whole number "
+                        "from 0 to 4294967295")
+
+
+def read_checkpoint(path: Path, resuming: bool) -> dict[str, Any] | None:
+    """The checkpoint a fit resumes from or a validate/test reads, loaded once up front so
+    that a missing, truncated or foreign file is one line naming it, not a traceback after
+    the data is loaded. ``None`` for a resume of a run with no checkpoint yet (Lightning
+    then says so itself)."""
     if not path.is_file():
-        return None
-    return int(torch.load(path, map_location="cpu", weights_only=True).get("epoch", -1))
+        if resuming and path.name == "last.ckpt" and not path.exists():
+            return None
+        what = "a folder" if path.is_dir() else "missing"
+        raise GripError(f"{path}: {what} (expected a checkpoint file)")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises RuntimeError, EOFError, UnpicklingError, ...
+        raise GripError(f"{path}: not a readable checkpoint (truncated or not a torch "
+                        f"checkpoint: {first_line(e)})") from None
+    if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
+        raise GripError(f"{path}: not a Lightning checkpoint (no state_dict)")
+    return ckpt
 
 
 KEEP_ALL = 1 << 62
@@ -132,11 +157,32 @@ class GripCLI(LightningCLI):
     def __init__(self, *args: Any, extra_callbacks: list[Callback] | None = None,
                  **kwargs: Any) -> None:
         self.extra_callbacks = list(extra_callbacks or [])
+        self._checkpoint: dict[str, Any] | None = None
         super().__init__(*args, **kwargs)
 
     def parse_arguments(self, parser: Any, args: Any) -> None:
         _refuse_linked_keys(sys.argv[1:] if args is None else args)
         super().parse_arguments(parser, args)
+        verb = self.config.get("subcommand")  # self.subcommand is set after this returns
+        cfg = self.config[verb] if verb else self.config
+        try:
+            _check_seed(cfg.get("seed_everything"))
+            self._checkpoint = self._read_given_checkpoint(cfg, verb)
+        except GripError as e:
+            raise _usage_error(str(e)) from None
+
+    def _read_given_checkpoint(self, cfg: Any, verb: str | None) -> dict[str, Any] | None:
+        """The ``ckpt_path`` checkpoint, read before LightningCLI reads its hyperparameters
+        (``_parse_ckpt_path``), so that a bad file is one line."""
+        ckpt = cfg.get("ckpt_path")
+        if not ckpt or ckpt in ("best", "hpc") or str(ckpt).startswith("registry"):
+            return None
+        if ckpt == "last":
+            root = (cfg.get("trainer") or {}).get("default_root_dir")
+            opts = RunOptions(**dict(cfg["run"]))
+            run_dir = Path(root) if root else Path(opts.dir) / (opts.name + opts.name_suffix)
+            ckpt = run_dir / "checkpoints" / "last.ckpt"
+        return read_checkpoint(Path(ckpt), resuming=verb == "fit")
 
     def add_arguments_to_parser(self, parser: Any) -> None:
         parser.add_class_arguments(RunOptions, "run")
@@ -160,23 +206,29 @@ class GripCLI(LightningCLI):
 
     def instantiate_trainer(self, **kwargs: Any) -> L.Trainer:
         opts = self._run_options()
-        if not re.fullmatch(r"[A-Za-z0-9._-]+", opts.name):
-            raise _usage_error(f"run.name {opts.name!r}: use letters, digits, . _ -")
         init = self.config_init[self.subcommand] if self.subcommand else self.config_init
         trainer_cfg = init.get("trainer") or {}
         root = trainer_cfg.get("default_root_dir")
-        run_dir = Path(root) if root else run_dir_of(opts)
+        flag = "trainer.default_root_dir" if root else "run.name or run.dir"
         cfg = self.config[self.subcommand] if self.subcommand else self.config
         resuming = self.subcommand == "fit" and cfg.get("ckpt_path")
         fresh = self.subcommand == "fit" and not resuming and _is_rank_zero_launch()
-        if fresh and (run_dir / "checkpoints").exists():
-            if not opts.overwrite:
-                raise _usage_error(
-                    f"run folder {run_dir} already holds a run; resume it with "
-                    "--ckpt_path last, pick another --run.name, or pass --run.overwrite true"
-                )
-            shutil.rmtree(run_dir)
-        keep = _resumed_epoch(run_dir, cfg.get("ckpt_path")) if resuming else None
+        try:
+            if not root:
+                run_folder.check_run_name(opts.name)
+            run_dir = Path(root) if root else run_dir_of(opts)
+            if _is_rank_zero_launch():
+                run_folder.claim(run_dir, flag)
+            if fresh and (run_dir / "checkpoints").exists():
+                if not opts.overwrite:
+                    raise run_folder.RunFolderError(
+                        f"run folder {run_dir} already holds a run; resume it with "
+                        f"--ckpt_path last, pick another {flag}, or pass --run.overwrite true")
+                run_folder.clear(run_dir)
+        except GripError as e:
+            raise _usage_error(str(e)) from None
+        checked = self._checkpoint
+        keep = int(checked.get("epoch", -1)) if resuming and checked is not None else None
         if self.subcommand in ("validate", "test"):
             keep = KEEP_ALL  # evaluating a trained run adds rows, never wipes its curves
         loggers = run_loggers(opts, run_dir, keep, fresh=fresh,
@@ -207,7 +259,11 @@ class GripCLI(LightningCLI):
         kwargs.setdefault("callbacks", [*configured, *callbacks, *self.extra_callbacks])
         kwargs.setdefault("logger", loggers)
         kwargs.setdefault("default_root_dir", str(run_dir))
-        return super().instantiate_trainer(**kwargs)
+        trainer = super().instantiate_trainer(**kwargs)
+        if type(trainer.strategy.checkpoint_io) is TorchCheckpointIO:
+            # written beside and renamed into place: a full disk keeps the last good one
+            trainer.strategy.checkpoint_io = AtomicCheckpointIO()
+        return trainer
 
     def instantiate_classes(self) -> None:
         """Settings that the model or data refuse (a negative ``r``, ``batch_size 0``, a
@@ -315,35 +371,86 @@ def _usage_error(message: str) -> SystemExit:
     return UsageExit(message)
 
 
-def _refuse_linked_keys(args: Any) -> None:
-    """Stop when a config file or flag sets a linked key in the model section: the link
-    would silently replace it. Says where to set it instead."""
-    if not isinstance(args, (list, tuple)):
+def _allowed_nets() -> set[str]:
+    """The ``model.net`` class paths grip trains: its own nets, by any of their names."""
+    from grip_lightning.models import MODELS
+
+    return {name for cls in MODELS.values() for name in (
+        cls.__name__, f"grip_lightning.models.{cls.__name__}", f"{cls.__module__}.{cls.__name__}")}
+
+
+def _check_net(where: str, class_path: Any) -> None:
+    """Refuse a ``model.net`` class path that is not one of grip's nets *before*
+    jsonargparse imports it (an import runs the module's code)."""
+    if class_path is None:
         return
+    allowed = _allowed_nets()
+    if not isinstance(class_path, str) or class_path not in allowed:
+        names = ", ".join(sorted(n for n in allowed if n.startswith("grip_lightning.models.")
+                                 and n.count(".") == 2))
+        raise _usage_error(f"{where}: model.net.class_path {class_path!r}: expected one of "
+                           f"{names}")
+
+
+def _read_config(path: str) -> Any:
+    """A ``--config`` file as YAML, or one line saying why it cannot be one."""
     import yaml
 
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise _usage_error(f"{path}: no such config file") from None
+    except IsADirectoryError:
+        raise _usage_error(f"{path}: is a folder (expected a YAML config file)") from None
+    except UnicodeDecodeError:
+        raise _usage_error(f"{path}: not a text file (expected a YAML config)") from None
+    except OSError as e:
+        raise _usage_error(f"{path}: cannot be read ({e.strerror})") from None
+    if "\x00" in text:
+        raise _usage_error(f"{path}: not a text file (expected a YAML config)")
+    try:
+        cfg = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        line = f":{mark.line + 1}" if mark is not None else ""
+        problem = getattr(e, "problem", None) or "not valid YAML"
+        raise _usage_error(f"{path}{line}: invalid YAML ({problem})") from None
+    if cfg is not None and not isinstance(cfg, dict):
+        raise _usage_error(f"{path}: expected a mapping of config keys, got a "
+                           f"{type(cfg).__name__}")
+    return cfg
+
+
+def _refuse_linked_keys(args: Any) -> None:
+    """Check the command line before LightningCLI parses it: config files readable YAML
+    mappings, ``model.net`` one of grip's nets, and no linked key set in the model section
+    (the link would silently replace it; the message says where to set it instead)."""
+    if not isinstance(args, (list, tuple)):
+        return
     homes = {**{k: f"data.{k}; set that instead" for k in LINKED_FROM_DATA},
              **{k: "the prepared data's manifest" for k in LINKED_FROM_MANIFEST}}
     args = [str(a) for a in args]
     for i, arg in enumerate(args):
-        flag, _, value = arg.partition("=")
+        flag, eq, value = arg.partition("=")
+        if not eq and i + 1 < len(args):
+            value = args[i + 1]
         m = re.fullmatch(r"--model\.net\.(?:init_args\.)?(\w+)", flag)
         if m and m.group(1) in homes:
             raise _usage_error(f"{flag}: {m.group(1)} is taken from "
                              f"{homes[m.group(1)]}")
+        if flag in ("--model.net.class_path", "--model.net") and not value.lstrip().startswith(
+                ("{", "class_path")):
+            _check_net(flag, value)
         if flag not in ("--config", "-c"):
             continue
-        path = value or (args[i + 1] if i + 1 < len(args) else "")
-        try:
-            cfg = yaml.safe_load(Path(path).read_text())
-        except (OSError, yaml.YAMLError, UnicodeDecodeError):
-            continue  # LightningCLI reports an unreadable config itself
+        cfg = _read_config(value)
         cfg = cfg.get("fit", cfg) if isinstance(cfg, dict) else None  # a subcommand section
         model = cfg.get("model") if isinstance(cfg, dict) else None
         net = model.get("net") if isinstance(model, dict) else None
+        _check_net(value, net.get("class_path") if isinstance(net, dict) else net)
         init = net.get("init_args") if isinstance(net, dict) else None
         for key in sorted(set(init if isinstance(init, dict) else {}) & set(homes)):
-            raise _usage_error(f"{path}: remove model.net.init_args.{key}: it is "
+            raise _usage_error(f"{value}: remove model.net.init_args.{key}: it is "
                              f"taken from {homes[key]}")
 
 

@@ -15,16 +15,22 @@ over folds then also measures how much a figure depends on which recordings vali
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import yaml
 
 from grip_lightning.util.errors import GripError
+from grip_lightning.util.processes import child_env, stop_children
 
 SEED_FLAGS = ("--seed_everything", "--model.seed", "--data.seed")
 FOLD_FLAGS = ("--data.folds", "--data.fold")
@@ -83,12 +89,15 @@ def split_seed_args(argv: list[str]) -> tuple[list[int] | None, int, int, list[s
     return seeds, folds, jobs, rest
 
 
-def run_section(args: list[str]) -> dict[str, Any]:
-    """The ``run`` settings a command line gives (its --config files in order, then
-    ``--run.*`` flags); defaults of ``RunOptions`` for what is not given."""
-    from grip_lightning.train.cli import RunOptions
+#: keys whose values stay strings ("007"), as LightningCLI keeps them
+_TEXT_KEYS = ("name", "dir", "name_suffix", "wandb_group", "wandb_project", "data_dir",
+              "train_split", "val_split", "test_split")
 
-    run: dict[str, Any] = dict(vars(RunOptions()))
+
+def config_section(args: list[str], section: str, defaults: dict[str, Any]) -> dict[str, Any]:
+    """The ``section`` settings a command line gives (its --config files in order, then
+    ``--SECTION.*`` flags); ``defaults`` for what is not given."""
+    out = dict(defaults)
     for i, arg in enumerate(args):
         flag, eq, value = arg.partition("=")
         if not eq and i + 1 < len(args):
@@ -98,14 +107,40 @@ def run_section(args: list[str]) -> dict[str, Any]:
                 cfg = yaml.safe_load(Path(value).read_text()) or {}
             except (OSError, yaml.YAMLError, UnicodeDecodeError):
                 continue  # the fit itself reports an unreadable config
-            if isinstance(cfg, dict) and isinstance(cfg.get("run"), dict):
-                run.update(cfg["run"])
-        elif flag.startswith("--run."):
-            key = flag[len("--run."):]
-            # names and folders stay strings ("007"), as LightningCLI keeps them
-            text_keys = ("name", "dir", "name_suffix", "wandb_group", "wandb_project")
-            run[key] = value if key in text_keys or not value else yaml.safe_load(value)
-    return run
+            if isinstance(cfg, dict) and isinstance(cfg.get(section), dict):
+                part = cfg[section]
+                inner = part.get("init_args")
+                out.update(inner if isinstance(inner, dict) else part)
+        elif flag.startswith(f"--{section}."):
+            key = flag[len(f"--{section}."):]
+            out[key] = value if key in _TEXT_KEYS or not value else yaml.safe_load(value)
+    return out
+
+
+def run_section(args: list[str]) -> dict[str, Any]:
+    """The ``run`` settings a command line gives; defaults of ``RunOptions``."""
+    from grip_lightning.train.cli import RunOptions
+
+    return config_section(args, "run", dict(vars(RunOptions())))
+
+
+def check_fold_count(args: list[str], folds: int) -> None:
+    """Refuse ``--folds K`` before any run starts when the data has fewer recordings to cut
+    (each run would otherwise start and fail in turn, for hours)."""
+    import inspect
+
+    from grip_lightning.data.datamodule import ScenesDataModule
+    from grip_lightning.data.folds import check_folds
+
+    defaults = {k: v.default for k, v in
+                inspect.signature(ScenesDataModule.__init__).parameters.items()
+                if v.default is not inspect.Parameter.empty}
+    data = config_section(args, "data", defaults)
+    pool = [*str(data["train_split"]).split("+"), *str(data["val_split"]).split("+")]
+    try:
+        check_folds(str(data["data_dir"]), pool, folds)
+    except ValueError as e:
+        raise SeedsError(f"--folds {folds}: {str(e).split(': ', 1)[-1]}") from None
 
 
 def variant(fold: int | None, seed: int | None, folds: int) -> tuple[str, list[str]]:
@@ -131,7 +166,9 @@ def variants(seeds: list[int] | None, folds: int) -> list[tuple[str, list[str]]]
 
 def fit_over_seeds(argv: list[str], seeds: list[int] | None, jobs: int, folds: int = 0) -> int:
     """Train ``argv`` (a ``grip fit`` command line without the verb) once per seed and
-    fold (:func:`variants`)."""
+    fold (:func:`variants`). A SIGTERM or Ctrl-C to this process stops the running runs
+    with the same signal (each keeps its checkpoint, resumable), and each run also ends if
+    this process is killed outright (``util.processes.die_with_parent``)."""
     run = run_section(argv)
     name, root = str(run["name"]), Path(str(run["dir"]))
     group = [] if any(a.startswith("--run.wandb_group") for a in argv) or run.get(
@@ -141,45 +178,26 @@ def fit_over_seeds(argv: list[str], seeds: list[int] | None, jobs: int, folds: i
     env = {**os.environ}
     if jobs > 1:
         env.update(OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
+    if folds:
+        check_fold_count(argv, folds)
     root.mkdir(parents=True, exist_ok=True)
     todo = variants(seeds, folds)
-    pending = list(todo)
-    running: list[tuple[str, subprocess.Popen, Any, float]] = []
-    failed: list[str] = []
+    batch = _Batch(argv, list(todo), jobs, child_env(env), root, name, group)
     what = " and ".join(
         ([f"seeds {','.join(map(str, seeds))}"] if seeds is not None else [])
         + ([f"{folds} folds"] if folds else []))
     print(f"grip fit over {what}: runs {root}/{name}{_pattern(seeds, folds)}, "
           f"{jobs} at a time" + (f", {threads} thread(s) each" if jobs > 1 else ""))
-    while pending or running:
-        while pending and len(running) < jobs:
-            suffix, flags = pending.pop(0)
-            cmd = [sys.executable, "-m", "grip_lightning.cli", "fit", *argv, *flags,
-                   f"--run.name_suffix={suffix}", *group]
-            if jobs == 1:  # one at a time: its progress bar in this terminal
-                log, out = None, None
-            else:
-                log = root / f"{name}{suffix}.log"
-                out = open(log, "w")  # noqa: SIM115 - closed when the process ends
-                print(f"  {suffix[1:]}: started, log {log}")
-            running.append((suffix, subprocess.Popen(cmd, env=env, stdout=out,
-                                                     stderr=subprocess.STDOUT if out else None),
-                            out, time.monotonic()))
-        time.sleep(0.2 if jobs > 1 else 0)
-        for item in list(running):
-            suffix, proc, out, t0 = item
-            if jobs == 1:
-                proc.wait()
-            if proc.poll() is None:
-                continue
-            running.remove(item)
-            if out is not None:
-                out.close()
-            took = time.monotonic() - t0
-            state = "done" if proc.returncode == 0 else f"FAILED (exit {proc.returncode})"
-            print(f"  {suffix[1:]}: {state} in {took / 60:.1f} min")
-            if proc.returncode != 0:
-                failed.append(suffix)
+    try:
+        with signals_as_exceptions():
+            batch.run()
+    except _Stopped as stop:
+        names = ", ".join(name + r.suffix for r in batch.running)
+        stop_children([r.proc for r in batch.running], stop.signum)
+        print(f"grip: {stop.what}: stopped {names or 'no running run'} (resume a run with "
+              "its --run.name and --ckpt_path last)", file=sys.stderr, flush=True)
+        return 128 + stop.signum
+    failed = batch.failed
     done = [suffix for suffix, _ in todo if suffix not in failed]
     status = 0
     if done:
@@ -197,6 +215,91 @@ def fit_over_seeds(argv: list[str], seeds: list[int] | None, jobs: int, folds: i
               file=sys.stderr)
         return 1
     return status
+
+
+@dataclass
+class _Running:
+    suffix: str
+    proc: subprocess.Popen
+    out: Any
+    t0: float
+
+
+@dataclass
+class _Batch:
+    """The runs of one ``grip fit --seeds/--folds``: started ``jobs`` at a time;
+    ``running`` and ``failed`` stay current, so a signal can stop what runs."""
+
+    argv: list[str]
+    pending: list[tuple[str, list[str]]]
+    jobs: int
+    env: dict[str, str]
+    root: Path
+    name: str
+    group: list[str]
+    running: list[_Running] = field(default_factory=list)
+    failed: list[str] = field(default_factory=list)
+
+    def start(self, suffix: str, flags: list[str]) -> None:
+        cmd = [sys.executable, "-m", "grip_lightning.cli", "fit", *self.argv, *flags,
+               f"--run.name_suffix={suffix}", *self.group]
+        if self.jobs == 1:  # one at a time: its progress bar in this terminal
+            out = None
+        else:
+            log = self.root / f"{self.name}{suffix}.log"
+            out = open(log, "w")  # noqa: SIM115 - closed when the process ends
+            print(f"  {suffix[1:]}: started, log {log}", flush=True)
+        # its own session: a Ctrl-C in the terminal reaches this process alone, which
+        # passes it on once (a second SIGINT would cut short the run's checkpointing)
+        proc = subprocess.Popen(cmd, env=self.env, stdout=out, start_new_session=True,
+                                stderr=subprocess.STDOUT if out else None)
+        self.running.append(_Running(suffix, proc, out, time.monotonic()))
+
+    def run(self) -> None:
+        while self.pending or self.running:
+            while self.pending and len(self.running) < self.jobs:
+                self.start(*self.pending.pop(0))
+            time.sleep(0.2)
+            for r in list(self.running):
+                if r.proc.poll() is None:
+                    continue
+                self.running.remove(r)
+                if r.out is not None:
+                    r.out.close()
+                took = time.monotonic() - r.t0
+                code = r.proc.returncode
+                state = "done" if code == 0 else f"FAILED (exit {code})"
+                print(f"  {r.suffix[1:]}: {state} in {took / 60:.1f} min", flush=True)
+                if code != 0:
+                    self.failed.append(r.suffix)
+
+
+class _Stopped(BaseException):
+    """SIGTERM or Ctrl-C reached the parent of the runs."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = int(signum)
+        self.what = "interrupted" if signum == signal.SIGINT else "terminated"
+
+
+@contextlib.contextmanager
+def signals_as_exceptions() -> Iterator[None]:
+    """SIGTERM and SIGINT raise :class:`_Stopped` here (main thread only), so the runs
+    are stopped with the same signal instead of being left to train as orphans."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: object) -> None:
+        raise _Stopped(signum)
+
+    before = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield
+    finally:
+        for sig, h in before.items():
+            signal.signal(sig, h)
 
 
 def _pattern(seeds: list[int] | None, folds: int) -> str:
