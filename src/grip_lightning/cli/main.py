@@ -576,14 +576,14 @@ def _main(argv: Sequence[str] | None) -> int:
         argv = [argv[0], *lightning_ckpt_args(argv[1:])]  # before --seeds hands them on
         if argv[0] == "fit" and any(a.split("=")[0] in ("--seeds", "--folds", "--jobs")
                                     for a in argv):
-            from grip_lightning.train.seeds import SeedsError, fit_over_seeds, split_seed_args
+            from grip_lightning.train.seeds import fit_over_seeds, split_seed_args
 
             try:
                 seeds, folds, jobs, rest = split_seed_args(argv[1:])
-            except SeedsError as e:
+                return fit_over_seeds(rest, seeds, jobs, folds)
+            except GripError as e:
                 print(f"grip: error: {e}", file=sys.stderr)
                 return 2
-            return fit_over_seeds(rest, seeds, jobs, folds)
         from grip_lightning.train.cli import run_lightning_cli
 
         run_lightning_cli(argv)
