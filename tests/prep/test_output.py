@@ -8,6 +8,7 @@ moved aside, and never touches the folders of a run that is still alive.
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -37,20 +38,21 @@ def raw(tmp_path) -> Path:
 
 
 def make_dir(path: Path) -> Path:
+    """What a grip write killed mid-way leaves: its marker, a half-written file."""
     path.mkdir()
+    (path / output.WRITING).write_text("1\n")
     (path / "train.parquet").write_bytes(b"half written")
     return path
 
 
 def test_killed_run_leftovers_are_removed_by_the_next_run(raw, tmp_path):
     out = tmp_path / "out"
-    out.mkdir()
+    table.prepare([raw], out, OPTS, progress=False)
     pid, pid2 = dead_pid(), dead_pid()
     make_dir(out / f".walk.tmp-{pid}")
-    make_dir(out / f".walk.old-{pid2}")  # the swap finished but its clean-up did not
-    make_dir(out / "walk")
+    shutil.copytree(out / "walk", out / f".walk.old-{pid2}")  # swapped, clean-up not done
     make_dir(out / f".other.tmp-{pid}")  # another dataset's: left to its own next run
-    table.prepare([raw], out, OPTS, progress=False)
+    table.prepare([raw], out, OPTS, progress=False, force=True)
     assert sorted(os.listdir(out)) == [f".other.tmp-{pid}", "walk"]
     assert output.up_to_date(out / "walk", table.prepare([raw], out, OPTS,
                                                          progress=False)["fingerprint"])
@@ -76,6 +78,22 @@ def test_a_live_run_keeps_its_temp_folder(raw, tmp_path):
     finally:
         live.kill()
         live.wait()
+
+
+def test_folders_of_grips_temp_names_that_grip_did_not_write_are_kept(raw, tmp_path):
+    """A user's folder named like a temp folder of a dead PID (no marker, not grip's output)
+    is neither removed nor renamed into place."""
+    out = tmp_path / "out"
+    out.mkdir()
+    pid = dead_pid()
+    for kind in ("tmp", "old"):
+        mine = out / f".walk.{kind}-{pid}"
+        mine.mkdir()
+        (mine / "notes.txt").write_text("mine\n")
+    table.prepare([raw], out, OPTS, progress=False)
+    for kind in ("tmp", "old"):
+        assert (out / f".walk.{kind}-{pid}" / "notes.txt").read_text() == "mine\n"
+    assert (out / "walk" / output.MANIFEST).is_file()
 
 
 def test_a_swap_killed_between_renames_gets_the_earlier_output_back(raw, tmp_path):

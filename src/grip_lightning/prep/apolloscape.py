@@ -4,6 +4,9 @@ Raw layout (as the official archives extract): ``prediction_train/result_*_frame
 recording each, and ``prediction_test/prediction_test.txt``, the official test input (every
 6 consecutive distinct frame ids form one sequence). Rows: ``frame_id object_id object_type
 position_x position_y position_z object_length object_width object_height heading``.
+Frame ids step by 1 (0.5 s) within a recording, as in every official file; a recording whose
+ids step by more (another frame rate) is refused (:func:`check_frame_steps`), and so is a
+value that is not finite or beyond float32, and a recording present twice (a copy or link).
 
 Windows: 6 observed + 6 future frames, every ``stride``-th start frame of each recording.
 Splits: ``by-file`` (default) puts whole recordings into train/val/test, so no window is
@@ -27,7 +30,7 @@ import pyarrow as pa
 from tqdm import tqdm
 
 from grip_lightning.prep import output
-from grip_lightning.prep.errors import PrepareError
+from grip_lightning.prep.errors import PrepareError, need_file
 from grip_lightning.prep.scenes import segment
 from grip_lightning.prep.text_table import read_numeric_tables
 
@@ -103,6 +106,36 @@ def read_raw(paths: list[Path], on_file: Callable[[Path], None] | None = None) -
     return df
 
 
+def check_frame_steps(df: pl.DataFrame, paths: list[Path]) -> None:
+    """Each recording's consecutive distinct frame ids step by 1, as ApolloScape numbers its
+    frames (one id per 0.5 s; every official recording does). A recording whose ids step by
+    k > 1 (ids 200, 202, 204: another frame rate) would give scenes whose agents are valid
+    every k-th step only, so a model learns that they stand still; it is refused, as
+    ``deploy.Predictor``'s ``scene_arrays`` refuses such history (``frame_step``). The most
+    common step must be 1 (a few gaps, missed frames, are fine: absent steps are invalid).
+    ``df``: read_raw's rows (file, line, frame_id; frame ids non-decreasing per file)."""
+    d = df.select("file", "line", "frame_id").unique(
+        ["file", "frame_id"], keep="first", maintain_order=True
+    ).with_columns(
+        pl.col("frame_id").shift(1).over("file").alias("prev"),
+    ).with_columns((pl.col("frame_id") - pl.col("prev")).alias("step")).drop_nulls("step")
+    if d.height == 0:
+        return
+    counts = d.group_by("file", "step").len()
+    modal = counts.sort(["file", "len", "step"], descending=[False, True, False]).unique(
+        "file", keep="first").filter(pl.col("step") != 1).sort("file")
+    if modal.height == 0:
+        return
+    f, step = int(modal["file"][0]), int(modal["step"][0])
+    r = d.filter((pl.col("file") == f) & (pl.col("step") == step)).row(0, named=True)
+    raise PrepareError(
+        paths[f], f"frame_id {r['frame_id']} follows {r['prev']}: this recording's frame ids "
+        f"step by {step} (expected steps of 1, one frame id per {DT_SECONDS} s as ApolloScape "
+        f"numbers them; read at another rate, an agent would be valid at only one "
+        f"step in {step})", r["line"],
+    )
+
+
 def train_files(raw: Path) -> list[Path]:
     folder = raw / TRAIN_DIR
     if not folder.is_dir():
@@ -110,6 +143,8 @@ def train_files(raw: Path) -> list[Path]:
     files = sorted(folder.glob("*.txt"))
     if not files:
         raise PrepareError(folder, "no .txt recordings in it (expected result_*_frame.txt)")
+    for p in files:  # a folder named *.txt, or a named pipe that would block the reading
+        need_file(p, "a recording result_*_frame.txt")
     return files
 
 
@@ -189,6 +224,9 @@ def locate_raw(raw: Path, url: str | None) -> Path:
     """The raw folder, downloading the official archives into it when it is missing."""
     if (raw / TRAIN_DIR).is_dir():
         return raw
+    if raw.exists() and not raw.is_dir():
+        raise PrepareError(raw, f"is a file, not a folder (expected --raw to be a folder with "
+                           f"{TRAIN_DIR}/ and prediction_test/)")
     from grip_lightning.prep.download import fetch_apolloscape
 
     fetch_apolloscape(raw, url or DEFAULT_URL)
@@ -206,21 +244,22 @@ def prepare(
     """Prepare ApolloScape into ``out/apolloscape``; returns the manifest (+ ``skipped``)."""
     t0 = time.perf_counter()
     opts.check()
+    # before any work: raw and output apart, nothing in the way (and stale temp folders gone)
+    folder = output.target(out, DATASET, folders=[Path(raw)])
     raw = locate_raw(Path(raw), url)
     files = train_files(raw)
     test_path = raw / TEST_FILE
-    if not test_path.is_file():
-        raise PrepareError(test_path, "file not found (expected the official test input)")
+    need_file(test_path, "the official test input")
     sources = output.describe_sources([*files, test_path], raw)
     fp = output.fingerprint(DATASET, asdict(opts), sources)
-    folder = Path(out) / DATASET
-    output.clean_stale(folder)  # leftovers of a killed earlier run
-    if not force and output.up_to_date(folder, fp):
-        return {**output.json_load(folder / output.MANIFEST), "skipped": True}
+    done = output.existing(folder, fp, force)
+    if done is not None:
+        return done
 
     names = [p.name for p in files]
     with tqdm(total=len(files) + 1, desc="apolloscape", unit="file", disable=not progress) as bar:
         df = read_raw(files, on_file=lambda _: bar.update(1))
+        check_frame_steps(df, files)
         rows = long_table(df, names)
         win = recording_windows(df, names, opts.stride).with_row_index("scene_id")
         win = win.with_columns(pl.col("scene_id").cast(pl.Int64))

@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import os
 import shutil
+import tempfile
 import urllib.error
 import urllib.request
 import zipfile
@@ -18,7 +19,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from grip_lightning.prep.errors import PrepareError
+from grip_lightning.prep.errors import PrepareError, os_reason
 
 #: The official archives and their SHA-256 (as distributed by ApolloScape).
 ARCHIVES = {
@@ -68,10 +69,15 @@ def fetch_apolloscape(raw: Path, url: str, timeout: float = 60.0) -> None:
     """Download, check and extract both archives into ``raw`` (which must not exist yet)."""
     raw = Path(raw)
     base = url if url.endswith("/") else url + "/"
-    raw.parent.mkdir(parents=True, exist_ok=True)
-    tmp = raw.parent / f".{raw.name}.download-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
+    try:
+        raw.parent.mkdir(parents=True, exist_ok=True)
+        # a fresh name of its own: never an existing folder (one of the user's) to clear
+        tmp = Path(tempfile.mkdtemp(prefix=f".{raw.name}.download-{os.getpid()}-",
+                                    dir=raw.parent))
+    except OSError as e:
+        raise PrepareError(raw, f"cannot create the raw folder ({os_reason(e)}; expected a "
+                           "writable place for the download, or --raw to a folder that has "
+                           "the data)") from None
     try:
         for name, digest in ARCHIVES.items():
             archive = tmp / name
@@ -92,5 +98,10 @@ def fetch_apolloscape(raw: Path, url: str, timeout: float = 60.0) -> None:
                     os.rename(item, raw / item.name)
         else:
             os.rename(extracted, raw)
+    except (OSError, zipfile.BadZipFile) as e:  # a full disk while extracting, ...
+        reason = os_reason(e) if isinstance(e, OSError) else str(e)
+        raise PrepareError(raw, f"cannot download into it ({reason}); nothing was kept "
+                           "(expected a writable folder with free space, or --raw to a folder "
+                           "that has the data)") from None
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

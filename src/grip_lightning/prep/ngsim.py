@@ -575,13 +575,13 @@ def prepare(
     t0 = time.perf_counter()
     opts.check()
     paths = check_files([raw] if isinstance(raw, (str, Path)) else raw)
+    folder = output.target(out, DATASET, files=paths)  # before any work (see output.py)
     bases = source_names(paths)
     sources = describe(paths)
     fp = output.fingerprint(DATASET, asdict(opts), sources)
-    folder = Path(out) / DATASET
-    output.clean_stale(folder)  # leftovers of a killed earlier run
-    if not force and output.up_to_date(folder, fp):
-        return {**output.json_load(folder / output.MANIFEST), "skipped": True}
+    done = output.existing(folder, fp, force)
+    if done is not None:
+        return done
 
     with tqdm(total=len(paths) + 1, desc=DATASET, unit="file", disable=not progress) as bar:
         files, parts = [], []

@@ -52,7 +52,7 @@ from tqdm import tqdm
 from grip_lightning.prep import output
 from grip_lightning.prep.errors import PrepareError, need_file
 from grip_lightning.prep.scenes import segment
-from grip_lightning.prep.text_table import MAX_INTEGER, _read_lines
+from grip_lightning.prep.text_table import MAX_FLOAT, MAX_INTEGER, _read_lines
 
 #: One international foot in metres (exact): feet are converted once, on reading.
 FEET_M = 0.3048
@@ -392,6 +392,8 @@ def _to_numbers(
         if c.integer:
             checks.append((val != val.floor()).fill_null(False).alias(f"int:{c.role}"))
             checks.append((val.abs() > MAX_INTEGER).fill_null(False).alias(f"range:{c.role}"))
+        else:  # beyond float32 it would be stored as inf (whatever the storage type, refused)
+            checks.append((val.abs() > MAX_FLOAT).fill_null(False).alias(f"float:{c.role}"))
     flags = raw.select(*checks)
     any_bad = flags.select(pl.any_horizontal(pl.all()).alias("bad"))["bad"]
     if any_bad.any():
@@ -406,6 +408,8 @@ def _to_numbers(
             "int": f"column {name} must be an integer, got {_shown(text)}",
             "range": f"column {name} is out of range: {_shown(text)} (expected an integer "
                      f"within +-{MAX_INTEGER})",
+            "float": f"column {name} is out of range: {_shown(text)} (expected a finite "
+                     f"number within +-{MAX_FLOAT:.1e}, storable as float32)",
         }[kind]
         raise PrepareError(path, message, int(raw["line"][i]))
     out = raw.select(pl.col("line").cast(pl.Int64), *values)
@@ -795,14 +799,14 @@ def prepare(
     t0 = time.perf_counter()
     opts.check()
     paths = check_files([raw] if isinstance(raw, (str, Path)) else raw)
+    folder = output.target(out, opts.name, files=paths)  # before any work (see output.py)
     names = source_names(paths)
     plan = fraction_plan(names, opts)
     sources = describe(paths)
     fp = output.fingerprint(f"table:{opts.name}", asdict(opts), sources)
-    folder = Path(out) / opts.name
-    output.clean_stale(folder)  # leftovers of a killed earlier run
-    if not force and output.up_to_date(folder, fp):
-        return {**output.json_load(folder / output.MANIFEST), "skipped": True}
+    done = output.existing(folder, fp, force)
+    if done is not None:
+        return done
 
     factor = unit_factor(opts.units)
     steps = opts.history + opts.future

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import polars as pl
 
-from grip_lightning.prep.errors import PrepareError, need_file
+from grip_lightning.prep.errors import PrepareError, need_file, os_reason
 
 
 def read_numeric_table(
@@ -32,11 +32,17 @@ def read_numeric_table(
 #: Integers beyond this lose precision as float64 (how numbers are parsed) and overflow
 #: nothing downstream; larger "ids" such as 1e30 are garbage, not identifiers.
 MAX_INTEGER = 2**53
+#: The largest float32 (3.4e38): a coordinate beyond it is stored as inf in float32 (with
+#: only a RuntimeWarning), so it is refused on reading, whatever the storage type.
+MAX_FLOAT = 3.4028234663852886e38
 
 
 def read_bytes(path: Path) -> bytes:
     """The file's bytes, gunzipped when it starts with the gzip magic (as Polars would)."""
-    data = path.read_bytes()
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise PrepareError(path, f"cannot read it ({os_reason(e)})") from None
     if data[:2] == b"\x1f\x8b":
         try:
             data = gzip.decompress(data)
@@ -88,7 +94,8 @@ def read_numeric_tables(
     Blank lines are skipped (but counted for line numbers). ``min_columns`` allows extra
     trailing columns (ignored); by default the count must equal ``len(columns)``.
     Raises PrepareError on an empty file, a wrong field count, a non-numeric, NaN or
-    infinite field, or a non-integer value in ``integer_columns``. ``on_file`` is called
+    infinite field, one beyond float32's range (:data:`MAX_FLOAT`), or a non-integer value in
+    ``integer_columns``. ``on_file`` is called
     after each file is read (progress bars).
     """
     paths = [Path(p) for p in paths]
@@ -133,6 +140,8 @@ def read_numeric_tables(
           for c in columns],
         *[(pl.col(c) != pl.col(c).floor()).alias(f"int:{c}") for c in integer_columns],
         *[(pl.col(c).abs() > MAX_INTEGER).alias(f"range:{c}") for c in integer_columns],
+        *[(pl.col(c).abs() > MAX_FLOAT).alias(f"float:{c}") for c in columns
+          if c not in integer_columns],
     )
     flags = checks.select(pl.all().any()).row(0, named=True)
     for c in columns:
@@ -148,4 +157,9 @@ def read_numeric_tables(
             i = int(checks[f"range:{c}"].arg_max())
             raise fail(i, f"column {c} is out of range: {df[c][i]!r} (expected an integer "
                        f"within +-{MAX_INTEGER})")
+    for c in columns:
+        if flags.get(f"float:{c}"):
+            i = int(checks[f"float:{c}"].arg_max())
+            raise fail(i, f"column {c} is out of range: {df[c][i]!r} (expected a finite number "
+                       f"within +-{MAX_FLOAT:.1e}, storable as float32)")
     return parsed.with_columns(pl.col(c).cast(pl.Int64) for c in integer_columns)
