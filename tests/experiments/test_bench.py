@@ -24,8 +24,45 @@ def test_prepare_bench_table(apollo_raw):
 
 
 def test_unknown_part_is_refused(apollo_raw):
-    with pytest.raises(SystemExit, match="unknown part"):
+    with pytest.raises(bench.BenchError, match=r"^part: 'nope': expected one of startup, "):
         bench.run(["nope"], raw=str(apollo_raw))
+
+
+def test_inputs_and_json_path_are_checked_before_any_part(tmp_path):
+    with pytest.raises(bench.BenchError, match=r"^--raw: '.*nothing': expected the raw "):
+        bench.check_inputs(["prepare"], str(tmp_path / "nothing"))
+    bench.check_inputs(["models"], str(tmp_path / "nothing"), ngsim_raw=str(tmp_path))
+    with pytest.raises(bench.BenchError, match=r"^--ckpt: '.*last\.ckpt': expected a "):
+        bench.check_inputs(["infer"], str(tmp_path), ckpt=str(tmp_path / "last.ckpt"))
+    with pytest.raises(bench.BenchError, match=r"^--json: .*: is a folder"):
+        bench.check_json(str(tmp_path))
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(bench.BenchError, match=r"^--json: .*f: is a file \(expected a folder"):
+        bench.check_json(str(tmp_path / "f" / "out.json"))
+    with pytest.raises(bench.BenchError, match=r"^--json: .*: is an input of this bench"):
+        bench.check_json(str(tmp_path / "f"), [str(tmp_path / "f")])
+    bench.check_json(str(tmp_path / "raw.json"), [str(tmp_path)])  # beside the inputs: fine
+    assert (tmp_path / "f").read_text() == "x"
+    out = tmp_path / "new" / "deeper" / "bench.json"  # a missing folder is made, as mkdir -p
+    bench.check_json(str(out))
+    bench.write_json(out, {"rows": [{"metric": "m", "ours": 1.5}]})
+    assert '"ours": 1.5' in out.read_text()
+    assert [p.name for p in out.parent.iterdir()] == ["bench.json"]  # no temp file left
+
+
+def test_prepare_removes_only_its_own_folders(tmp_path):
+    own = tmp_path / "own"
+    (own / "run0").mkdir(parents=True)
+    user = tmp_path / "user"
+    user.mkdir()
+    (user / "keep").write_text("x")
+    (own / "link").symlink_to(user)
+    for folder in (user, own / "link", own, own / "run0" / ".." / ".." / "user"):
+        with pytest.raises(AssertionError, match="refusing to remove"):
+            bench._remove_own(folder, own)
+    assert (user / "keep").read_text() == "x"
+    bench._remove_own(own / "run0", own)
+    assert not (own / "run0").exists()
 
 
 def test_train_bench_times_make_trains_loss():

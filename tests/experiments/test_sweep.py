@@ -86,16 +86,53 @@ def test_repository_sweep_file_is_valid():
 
 
 @pytest.mark.parametrize("space, pattern", [
-    ({"data.d_closer": {"type": "float", "low": 0, "high": 5}}, r"s\.yaml:\d+: unknown parameter"),
-    ({"data.d_close": {"type": "float", "low": 5, "high": 5}}, r"s\.yaml:\d+: .*empty range"),
-    ({"data.d_close": {"type": "categorical", "choices": []}}, r"s\.yaml:\d+: .*empty choices"),
+    ({"data.d_closer": {"type": "float", "low": 0, "high": 5}},
+     r"s\.yaml:\d+: space\.data\.d_closer: \{.*\}: unknown parameter"),
+    ({"data.d_close": {"type": "float", "low": 5, "high": 5}},
+     r"s\.yaml:\d+: space\.data\.d_close\.high: 5: expected a number above low \(5\): the "
+     r"range is empty"),
+    ({"data.d_close": {"type": "float", "low": 5, "high": 1}}, r"d_close\.high: 1: .*empty"),
+    ({"data.d_close": {"type": "categorical", "choices": []}},
+     r"s\.yaml:\d+: space\.data\.d_close\.choices: \[\]: expected a non-empty list"),
     ({"model.net.init_args.rnn": {"type": "float", "low": 0, "high": 1}},
-     r"s\.yaml:\d+: .*use type: categorical"),
+     r"s\.yaml:\d+: space\.model\.net\.init_args\.rnn\.type: 'float': a float range for a "
+     r"str setting .*expected type: categorical"),
     ({"model.net.init_args.num_blocks": {"type": "int", "low": 1.5, "high": 3}},
-     r"int range needs integer bounds"),
-    ({"data.d_close": {"type": "normal", "low": 0, "high": 1}}, r"expected type: float\|int"),
-    ({"model.lr": {"type": "float", "low": 0, "high": 1, "log": True}}, r"log range needs"),
-    ({"data.d_close": {"type": "categorical", "choices": ["near", 5]}}, r"not a number"),
+     r"num_blocks\.low: 1\.5: expected an integer \(an int range\)"),
+    ({"data.d_close": {"type": "normal", "low": 0, "high": 1}},
+     r"d_close\.type: 'normal': expected one of float, int, categorical"),
+    ({"model.lr": {"type": "float", "low": 0, "high": 1, "log": True}},
+     r"lr\.low: 0: expected a number > 0 \(a log range\)"),
+    ({"data.d_close": {"type": "categorical", "choices": ["near", 5]}},
+     r"d_close\.choices: 'near': not a number: expected numbers"),
+    # values a trial would only fail on (with no word) without these checks
+    ({"data.d_close": {"type": "float", "low": 0, "high": float("inf")}},
+     r"s\.yaml:\d+: space\.data\.d_close\.high: \.inf: expected a finite number"),
+    ({"data.d_close": {"type": "float", "low": float("nan"), "high": 1}},
+     r"d_close\.low: \.nan: expected a finite number"),
+    ({"data.d_close": {"type": "float", "low": 0, "high": 5, "step": 0}},
+     r"d_close\.step: 0: expected a finite number > 0"),
+    ({"data.d_close": {"type": "float", "low": 0, "high": 5, "step": -1}},
+     r"d_close\.step: -1: expected a finite number > 0"),
+    ({"data.d_close": {"type": "float", "low": 0, "high": 5, "step": 6}},
+     r"d_close\.step: 6: expected at most high - low \(5\)"),
+    ({"model.net.init_args.num_blocks": {"type": "int", "low": 1, "high": 3, "step": 0.5}},
+     r"num_blocks\.step: 0\.5: expected an integer"),
+    ({"model.lr": {"type": "float", "low": 0.001, "high": 1, "log": True, "step": 0.1}},
+     r"lr\.step: 0\.1: expected no step with log: true"),
+    ({"model.lr": {"type": "float", "low": 0.001, "high": 1, "log": "yes"}},
+     r"lr\.log: 'yes': expected true or false"),
+    ({"data.d_close": {"type": "float", "low": "0", "high": 5}},
+     r"d_close\.low: '0': expected a finite number"),
+    ({"data.d_close": {"low": 0, "high": 5}}, r"d_close\.type: missing: expected one of"),
+    ({"data.d_close": {"type": "float", "low": 0, "high": 5, "choices": [1]}},
+     r"d_close\.choices: \[1\]: unknown key \(expected one of type, low, high, log, step\)"),
+    ({"data.d_close": {"type": "categorical", "choices": [[1, 2]]}},
+     r"d_close\.choices: \[\[1, 2\]\]: expected a non-empty list of numbers, strings"),
+    ({"data.d_close": "5"}, r"space\.data\.d_close: '5': expected a mapping: type:"),
+    ({"data.d_close": {"type": "categorical", "choices": [1]},
+      "data": {"d_close": {"type": "categorical", "choices": [2]}}},
+     r"space\.data\.d_close: .*given twice"),
 ])
 def test_bad_sweep_files_fail_before_any_trial(space, pattern, tmp_path):
     path = write_sweep(tmp_path, tmp_path, space=space)
@@ -106,20 +143,26 @@ def test_bad_sweep_files_fail_before_any_trial(space, pattern, tmp_path):
 
 def test_bad_sampler_and_cli_exit(tmp_path):
     path = write_sweep(tmp_path, tmp_path, sampler={"name": "cmaes-ish"})
-    with pytest.raises(sw.SweepError, match=r"s\.yaml:\d+: sampler must be one of"):
+    with pytest.raises(sw.SweepError, match=r"s\.yaml:\d+: sampler\.name: 'cmaes-ish': "
+                       r"expected one of tpe, random, grid$"):
         sw.load_spec(path)
     p = grip_sweep(str(path))
     out, _ = p.communicate(timeout=120)
-    assert p.returncode == 2 and "sampler must be one of" in out
+    assert p.returncode == 2 and "expected one of tpe, random, grid" in out
+    assert out.count("grip: error:") == 1 and "Traceback" not in out
 
 
 def test_misspelt_keys_stop_before_any_trial(tmp_path):
     path = write_sweep(tmp_path, tmp_path, epoch=3)
-    with pytest.raises(sw.SweepError, match=r"s\.yaml:\d+: unknown key 'epoch' .*did you "
+    with pytest.raises(sw.SweepError, match=r"s\.yaml:\d+: epoch: 3: unknown key .*did you "
                        r"mean 'epochs'\?"):
         sw.load_spec(path)
     path = write_sweep(tmp_path, tmp_path, objective={"metrics": "val/wsade"})
-    with pytest.raises(sw.SweepError, match=r"unknown key objective.'metrics'"):
+    with pytest.raises(sw.SweepError, match=r"objective\.metrics: 'val/wsade': unknown key"):
+        sw.load_spec(path)
+    path = write_sweep(tmp_path, tmp_path, pruner={"name": "median", "n_warmup": 1})
+    with pytest.raises(sw.SweepError, match=r"pruner\.n_warmup: 1: unknown key .*did you mean "
+                       r"'n_warmup_steps'\?"):
         sw.load_spec(path)
 
 
@@ -141,6 +184,32 @@ def test_a_sweep_whose_every_trial_failed_exits_non_zero(tmp_path, synthetic_sce
     assert rc == 1, out
     assert "grip: error: study tiny: all 2 trials this worker ran failed" in out
     assert "r must be an integer >= 1" in out
+
+
+def test_a_trial_failing_before_its_run_says_why(tmp_path, synthetic_scenes, capsys,
+                                                 monkeypatch):
+    """A trial that fails outside its grip fit (here: drawing its values) prints why, and
+    counts as this worker's: every trial failed, so the worker exits 1 with the reason
+    (such a trial once had no host/pid yet: exit 0 and no word)."""
+    path = write_sweep(tmp_path, synthetic_scenes, n_trials=1)
+
+    def refuse(trial, p):
+        raise ValueError(f"cannot draw {p.path}")
+
+    monkeypatch.setattr(sw, "suggest", refuse)
+    rc, out = grip_sweep_here(capsys, str(path))
+    assert rc == 1, out
+    assert "  failed: ValueError: cannot draw data.d_close" in out
+    assert ("grip: error: study tiny: all 1 trials this worker ran failed; trial 0: "
+            "ValueError: cannot draw data.d_close") in out
+    assert states(path) == {0: "FAIL"}
+
+
+def test_report_on_a_study_that_never_ran_writes_nothing(tmp_path, capsys):
+    path = write_sweep(tmp_path, tmp_path)
+    rc, out = grip_sweep_here(capsys, str(path), "--report")
+    assert rc == 2 and "storage: 'sqlite:///" in out and "no such file" in out, out
+    assert not (tmp_path / "runs").exists()  # no empty optuna.db, no study folder
 
 
 def test_known_paths_include_constructor_arguments(tmp_path):
@@ -205,7 +274,8 @@ def test_trials_over_seeds_score_the_mean(tmp_path, synthetic_scenes):
     assert t.user_attrs["seed_values"] == pytest.approx({"0": bests[0], "1": bests[1]})
     text = sw.report(spec)
     assert "mean over seeds 0,1 ± sample std" in text and "±" in text.split("best:")[1]
-    with pytest.raises(sw.SweepError, match="seeds must be"):
+    with pytest.raises(sw.SweepError, match=r"seeds: \[1, 1\]: expected a non-empty list of "
+                       "distinct"):
         sw.load_spec(write_sweep(tmp_path, synthetic_scenes, name="b.yaml", seeds=[1, 1]))
 
 
@@ -230,7 +300,8 @@ def test_trials_over_folds_score_the_mean(tmp_path, synthetic_scenes):
     assert t.value == pytest.approx(sum(bests) / 2, rel=1e-6)
     assert t.user_attrs["seed_values"] == pytest.approx({"f0": bests[0], "f1": bests[1]})
     assert "mean over 2 folds ± sample std" in sw.report(spec)
-    for bad, match in (({"folds": 1}, "folds must be"), ({"folds": "3"}, "folds must be"),
+    for bad, match in (({"folds": 1}, "folds: 1: expected an integer >= 2"),
+                       ({"folds": "3"}, "folds: '3': expected an integer >= 2"),
                        ({"folds": 2, "fit_args": ["--data.fold=1"]}, "set per run by folds"),
                        ({"folds": 2, "space": {"data.fold": {"type": "categorical",
                                                               "choices": [0, 1]}}},
@@ -423,7 +494,8 @@ def test_sqlite_schema_race_is_retried(tmp_path, monkeypatch):
 
 def test_unreachable_storage_is_one_line(tmp_path):
     path = write_sweep(tmp_path, tmp_path)
-    with pytest.raises(sw.SweepError, match=r"storage 'postgresql\+psycopg2://.*OperationalError"):
+    with pytest.raises(sw.SweepError,
+                       match=r"storage: 'postgresql\+psycopg2://.*OperationalError"):
         sw.open_study(sw.load_spec(path), "postgresql+psycopg2://nobody@127.0.0.1:1/none")
 
 
@@ -440,5 +512,5 @@ def test_large_seeds_and_null_choices(tmp_path):
     assert "--trainer.max_time=null" in argv and "--data.seed=3" in argv
     assert "--model.loss=wsade" in argv
     bad = write_sweep(tmp_path, tmp_path, name="b.yaml", sampler={"name": "tpe", "seed": -1})
-    with pytest.raises(sw.SweepError, match="seed must be a non-negative integer"):
+    with pytest.raises(sw.SweepError, match=r"sampler\.seed: -1: expected an integer from 0 "):
         sw.load_spec(bad)

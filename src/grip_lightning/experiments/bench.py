@@ -12,13 +12,23 @@ ratio was 13x). Ratios come only from figures measured in the same run.
 
 from __future__ import annotations
 
+import os
 import resource
 import shutil
 import statistics
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+from grip_lightning.util.errors import GripError
+
+
+class BenchError(GripError):
+    """A bad ``grip bench`` request (a part, an input, the ``--json`` path): one line,
+    before any part runs."""
+
 
 #: The authors' public code measured on the development machine kind, 2026-12-14 (sitting A
 #: of docs/performance.md): a reference, never divided by today's figures.
@@ -40,21 +50,35 @@ def _dir_bytes(folder: Path) -> int:
     return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
 
 
+def _remove_own(folder: Path, own: Path) -> None:
+    """Remove ``folder``, which bench made directly inside its own temporary folder ``own``
+    (a ``mkdtemp``); anything else, a link included, is refused: bench never deletes a
+    path a user gave it."""
+    folder, own = Path(folder), Path(own)
+    if folder.is_symlink() or folder.parent != own or \
+            Path(os.path.realpath(folder)).parent != Path(os.path.realpath(own)):
+        raise AssertionError(f"bench: refusing to remove {folder} (not inside its own "
+                             f"temporary folder {own})")
+    shutil.rmtree(folder)
+
+
 def bench_prepare(raw: str, repeats: int) -> list[dict[str, Any]]:
-    """Full training set + test input, from raw text to Parquet, forced rebuild each time."""
+    """Full training set + test input, from raw text to Parquet, forced rebuild each time
+    (each into a fresh folder inside bench's own temporary one, removed after)."""
     from grip_lightning.prep import apolloscape
 
     times = []
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory(prefix="grip-bench-") as tmp:
+        own = Path(tmp)
         for i in range(repeats + 1):
-            out = Path(tmp) / f"run{i}"
+            out = own / f"run{i}"
             t0 = time.perf_counter()
             apolloscape.prepare(raw, out, progress=False, force=True)
             dt = time.perf_counter() - t0
             if i > 0:  # the first run is the warm-up
                 times.append(dt)
             size = _dir_bytes(out / "apolloscape")
-            shutil.rmtree(out)
+            _remove_own(out, own)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     med = statistics.median(times)
     return [
@@ -615,6 +639,55 @@ MODEL_PARTS = ("infer", "latency", "flops")
 DEVICE_PARTS = ("train", "infer", "latency")
 
 
+def check_inputs(what: list[str], raw: str, ckpt: str | None = None,
+                 ngsim_raw: str = NGSIM_RAW) -> None:
+    """``BenchError`` before any part runs: an unknown part, or an input a requested part
+    reads that is not there (else it would surface only when that part starts, minutes in)."""
+    unknown = [w for w in what if w not in PARTS]
+    if unknown:
+        raise BenchError(f"part: {unknown[0]!r}: expected one of {', '.join(PARTS)}")
+    needs = [("--raw", raw, "the raw ApolloScape folder",
+              any(w != "models" for w in what)),
+             ("--ngsim-raw", ngsim_raw, "the raw NGSIM file", "models" in what),
+             ("--ckpt", ckpt, "a checkpoint or run folder",
+              ckpt is not None and any(w in MODEL_PARTS for w in what))]
+    for flag, value, what_it_is, needed in needs:
+        if needed and not Path(value).exists():
+            raise BenchError(f"{flag}: {value!r}: expected {what_it_is} (not found)")
+
+
+def check_json(path: str | None, inputs: Sequence[str | None] = ()) -> None:
+    """``--json``: a path that can become a file (not a folder, no file in the way, a
+    folder this user may write in) and is none of ``inputs`` (a checkpoint, the raw data):
+    checked before the parts run, not after."""
+    from grip_lightning.deploy.paths import OutPathError, check_out_file
+
+    if path is None:
+        return
+    try:
+        check_out_file(path)
+    except OutPathError as e:
+        raise BenchError(f"--json: {e}") from None
+    target = Path(os.path.realpath(path))
+    for given in inputs:
+        if given is not None and Path(os.path.realpath(given)) == target:
+            raise BenchError(f"--json: {path!r}: is an input of this bench ({given}): "
+                             "expected another output path")
+
+
+def write_json(path: str | Path, results: dict[str, Any]) -> Path:
+    """``results`` as JSON at ``path``, whole or not at all (``util.atomic``)."""
+    import json
+
+    from grip_lightning.util.atomic import atomic_write
+
+    text = json.dumps(results, indent=2) + "\n"  # a value JSON cannot hold fails before
+    try:
+        return atomic_write(path, lambda tmp: tmp.write_text(text))
+    except OSError as e:
+        raise BenchError(f"--json: {path}: cannot write ({e.strerror or e})") from None
+
+
 def run(what: list[str], raw: str, repeats: int = 5, threads: int = 2,
         ckpt: str | None = None, ngsim_raw: str = NGSIM_RAW, device: str | None = "cpu",
         precision: str = "32") -> dict[str, Any]:
@@ -626,12 +699,10 @@ def run(what: list[str], raw: str, repeats: int = 5, threads: int = 2,
     from grip_lightning.util.allocator import keep_freed_memory
     from grip_lightning.util.device import describe, resolve_device
 
+    check_inputs(what, raw, ckpt, ngsim_raw)
     dev = resolve_device(device)
     torch.set_num_threads(threads)
     kept = keep_freed_memory()  # as every grip command does: time what training runs with
-    unknown = [w for w in what if w not in PARTS]
-    if unknown:
-        raise SystemExit(f"grip bench: unknown part(s) {unknown}; choose from {sorted(PARTS)}")
     rows: list[dict[str, Any]] = []
     for w in what:
         on = {"device": dev} if w in DEVICE_PARTS else {}

@@ -19,6 +19,7 @@ import json
 import logging
 import math
 import os
+import re
 import socket
 import sys
 import time
@@ -33,10 +34,6 @@ from grip_lightning.experiments.compare import flatten
 from grip_lightning.train.seeds import FOLD_FLAGS, SEED_FLAGS, variant
 from grip_lightning.util.errors import GripError
 
-#: every key a sweep file may hold, and those of its ``objective`` section
-TOP_KEYS = ("study", "base_config", "objective", "sampler", "pruner", "epochs", "n_trials",
-            "space", "fit_args", "runs_dir", "heartbeat_s", "seeds", "folds")
-OBJECTIVE_KEYS = ("metric", "direction")
 SAMPLERS = ("tpe", "random", "grid")
 PRUNERS = ("median", "threshold", "none")
 TYPES = ("float", "int", "categorical")
@@ -99,32 +96,256 @@ class SweepSpec:
 
 
 # -- reading and checking a sweep file --------------------------------------------------------
+# The sweep file's schema as data: every key, what its value must be (a predicate and the
+# words for it), its default. ``load_spec`` checks each section against its table, then the
+# few rules that tie keys together (a range's bounds, flags set per run, ...). A refusal is
+# one line: ``file:line: key: value: expected ...``.
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_num(v: Any) -> bool:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:  # an integer of 309+ digits: no float holds it
+        return False
+
+
+def _is_name(v: Any) -> bool:
+    return (isinstance(v, str) or _is_int(v)) and bool(re.fullmatch(NAME, str(v))) \
+        and str(v).strip(".") != ""
+
+
+#: a study name (a folder under runs_dir, a wandb group): no path separators
+NAME = r"[A-Za-z0-9._-]+"
+NAME_WORDS = "a name of letters, digits, . _ - (a folder under runs_dir)"
+SCALAR = "numbers, strings, true/false or null"
+MAX_SEED = 2**32 - 1  # numpy's and Lightning's seeds
+
+
+@dataclass(frozen=True)
+class Field:
+    """One key of a sweep-file section: ``test`` says whether a value is good, ``expected``
+    says what a good one is; ``section`` (a table like this) makes it a nested mapping,
+    whose missing keys take their defaults (a null section: all defaults)."""
+
+    expected: str
+    test: Any = None  # value -> bool
+    default: Any = None
+    required: bool = False
+    section: dict[str, Field] | None = None
+
+
+OBJECTIVE = {
+    "metric": Field("a validation metric (val/...)", lambda v: isinstance(v, str)
+                    and v.startswith("val/") and len(v) > 4, "val/wsade"),
+    "direction": Field("minimize or maximize", lambda v: v in ("minimize", "maximize"),
+                       "minimize"),
+}
+SAMPLER = {
+    "name": Field(f"one of {', '.join(SAMPLERS)}", lambda v: v in SAMPLERS, "tpe"),
+    "seed": Field(f"an integer from 0 to {MAX_SEED}", lambda v: _is_int(v)
+                  and 0 <= v <= MAX_SEED, 0),
+    "n_startup_trials": Field("an integer >= 0", lambda v: _is_int(v) and v >= 0, 5),
+}
+PRUNER = {
+    "name": Field(f"one of {', '.join(PRUNERS)}", lambda v: v in PRUNERS, "median"),
+    "n_startup_trials": Field("an integer >= 0", lambda v: _is_int(v) and v >= 0, 3),
+    "n_warmup_steps": Field("an integer >= 0", lambda v: _is_int(v) and v >= 0, 1),
+    "lower": Field("a finite number or null", lambda v: v is None or _is_num(v)),
+    "upper": Field("a finite number or null", lambda v: v is None or _is_num(v)),
+}
+TOP = {
+    "study": Field(NAME_WORDS, _is_name, required=True),
+    "base_config": Field("a path to a YAML config file", lambda v: isinstance(v, str)
+                         and v.strip() != "", required=True),
+    "objective": Field("a mapping (metric, direction)", section=OBJECTIVE),
+    "sampler": Field(f"a mapping (name: {'|'.join(SAMPLERS)}, seed, ...)", section=SAMPLER),
+    "pruner": Field(f"a mapping (name: {'|'.join(PRUNERS)}, ...)", section=PRUNER),
+    "epochs": Field("an integer >= 1", lambda v: _is_int(v) and v >= 1, 1),
+    "n_trials": Field("an integer >= 1", lambda v: _is_int(v) and v >= 1, 1),
+    "space": Field("a mapping of config keys to ranges (at least one)",
+                   lambda v: isinstance(v, dict) and len(v) > 0, required=True),
+    "fit_args": Field("a list of strings (grip fit options)", lambda v: v is None or (
+        isinstance(v, list) and all(isinstance(a, str) for a in v)), []),
+    "runs_dir": Field("a folder path", lambda v: isinstance(v, str) and v.strip() != "",
+                      "runs"),
+    "heartbeat_s": Field("an integer >= 1 (seconds)", lambda v: _is_int(v) and v >= 1, 30),
+    "seeds": Field(f"a non-empty list of distinct integers from 0 to {MAX_SEED}",
+                   lambda v: v is None or (isinstance(v, list) and len(v) > 0
+                                           and all(_is_int(x) and 0 <= x <= MAX_SEED
+                                                   for x in v)
+                                           and len(set(v)) == len(v))),
+    "folds": Field("an integer >= 2 (or 0: none)", lambda v: _is_int(v) and (v == 0 or v >= 2),
+                   0),
+}
+#: the keys of one parameter of ``space``, by its type
+RANGE = {
+    "type": Field(f"one of {', '.join(TYPES)}", lambda v: v in TYPES, required=True),
+    "low": Field("a finite number", _is_num, required=True),
+    "high": Field("a finite number", _is_num, required=True),
+    "log": Field("true or false", lambda v: isinstance(v, bool), False),
+    "step": Field("a finite number > 0 or null", lambda v: v is None or (_is_num(v) and v > 0)),
+}
+PARAM = {
+    "float": RANGE, "int": RANGE,
+    "categorical": {
+        "type": RANGE["type"],
+        "choices": Field(f"a non-empty list of {SCALAR}", lambda v: isinstance(v, list)
+                         and len(v) > 0 and all(c is None or isinstance(c, (bool, str))
+                                                or _is_num(c) for c in v), required=True),
+    },
+}
+#: every key a sweep file may hold, and those of its ``objective`` section
+TOP_KEYS = tuple(TOP)
+OBJECTIVE_KEYS = tuple(OBJECTIVE)
+
+
+def _show(v: Any) -> str:
+    """A value as the sweep file spells it (``.inf``, ``null``, ``[1, 2]``; strings quoted)."""
+    if isinstance(v, str):
+        text = repr(v)
+    else:
+        try:
+            text = yaml.safe_dump(v, default_flow_style=True, width=10**6)
+        except yaml.YAMLError:
+            text = repr(v)
+        text = text.removesuffix("\n").removesuffix("\n...").strip()
+    return text if len(text) <= 200 else text[:197] + "..."  # a path stays whole
+
+
+class _Where:
+    """Turns a key's problem into the one-line ``SweepError`` (with the key's line)."""
+
+    def __init__(self, path: Path, lines: dict[str, int]) -> None:
+        self.path, self.lines = path, lines
+
+    def line(self, key: str) -> int | None:
+        while key:  # the key's own line, else its section's
+            if key in self.lines:
+                return self.lines[key]
+            key = key.rpartition(".")[0]
+        return None
+
+    def __call__(self, key: str, value: Any, expected: str) -> SweepError:
+        line = self.line(key)
+        where = f"{self.path}:{line}" if line else str(self.path)
+        shown = "missing" if value is _MISSING else _show(value)
+        return SweepError(f"{where}: {key}: {shown}: {expected}")
+
+
+_MISSING = object()
+
+
 def _key_lines(text: str) -> dict[str, int]:
     """1-based line of every mapping key, by dotted path (``space.data.d_close``)."""
+    return _compose(text)[0]
+
+
+def _compose(text: str) -> tuple[dict[str, int], list[tuple[str, int, int]]]:
+    """Every key's line, and the keys given twice in one mapping (path, line, first line):
+    YAML would keep the last one silently."""
     lines: dict[str, int] = {}
+    twice: list[tuple[str, int, int]] = []
 
     def walk(node: yaml.Node, prefix: str) -> None:
         if isinstance(node, yaml.MappingNode):
+            seen: dict[str, int] = {}
             for k, v in node.value:
-                path = f"{prefix}{k.value}"
-                lines[path] = k.start_mark.line + 1
+                if not isinstance(k, yaml.ScalarNode):
+                    continue
+                path, line = f"{prefix}{k.value}", k.start_mark.line + 1
+                if path in seen and k.value != "<<":
+                    twice.append((path, line, seen[path]))
+                seen[path] = line
+                lines.setdefault(path, line)
                 walk(v, path + ".")
 
     try:
         root = yaml.compose(text)
     except yaml.YAMLError:
-        return lines
+        return lines, twice
     if root is not None:
         walk(root, "")
-    return lines
+    return lines, twice
+
+
+def _section(raw: Any, fields: dict[str, Field], prefix: str, fail: _Where) -> dict[str, Any]:
+    """``raw`` checked against ``fields``: unknown keys (with a "did you mean"), missing
+    required ones, each value's type and range; the missing ones take their defaults."""
+    import difflib
+
+    raw = {} if raw is None else raw
+    for key, value in raw.items():
+        if key not in fields:
+            near = difflib.get_close_matches(str(key), list(fields), n=1)
+            hint = f"; did you mean {near[0]!r}?" if near else ""
+            raise fail(f"{prefix}{key}", value, f"unknown key (expected one of "
+                       f"{', '.join(fields)}){hint}")
+    out: dict[str, Any] = {}
+    for key, f in fields.items():
+        if key not in raw:
+            if f.required:
+                raise fail(f"{prefix}{key}", _MISSING, f"expected {f.expected}")
+            out[key] = f.default if f.section is None else \
+                _section(None, f.section, f"{prefix}{key}.", fail)
+            continue
+        value = raw[key]
+        if f.section is not None:
+            if value is not None and not isinstance(value, dict):
+                raise fail(f"{prefix}{key}", value, f"expected {f.expected}")
+            out[key] = _section(value, f.section, f"{prefix}{key}.", fail)
+        elif not f.test(value):
+            raise fail(f"{prefix}{key}", value, f"expected {f.expected}")
+        else:
+            out[key] = f.default if value is None else value
+    return out
+
+
+class _NotYaml(Exception):
+    """A file that is no YAML text: ``problem`` (one line) and its 1-based ``line``."""
+
+    def __init__(self, problem: str, line: int | None = None) -> None:
+        super().__init__(problem)
+        self.problem, self.line = problem, line
+
+
+def _read_yaml(path: Path) -> tuple[str, Any]:
+    """The text of ``path`` and its YAML, or ``_NotYaml`` saying why there is none."""
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise _NotYaml(f"cannot read it ({e.strerror or e})") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise _NotYaml(f"not a UTF-8 text file (byte {data[e.start]:#04x} at offset "
+                       f"{e.start})") from None
+    try:
+        return text, yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        said = getattr(e, "problem", None) or getattr(e, "context", None) or str(e)
+        raise _NotYaml(f"not valid YAML ({str(said).splitlines()[0]})",
+                       mark.line + 1 if mark else None) from None
 
 
 def _signature_params(class_path: str) -> set[str]:
     import importlib
 
     module, _, name = class_path.rpartition(".")
-    cls = getattr(importlib.import_module(module), name)
+    try:
+        cls = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError, ValueError) as e:
+        raise _Unknown(f"its class {class_path!r} cannot be imported ({type(e).__name__})") \
+            from None
     return {n for n in inspect.signature(cls.__init__).parameters if n != "self"}
+
+
+class _Unknown(Exception):
+    """A parameter's section class that cannot be looked up (its message says why)."""
 
 
 def _known(path: str, base: dict[str, Any]) -> bool:
@@ -135,122 +356,151 @@ def _known(path: str, base: dict[str, Any]) -> bool:
     head, _, rest = path.partition(".")
     if head == "model" and rest.startswith("net.init_args."):
         cp = flat.get("model.net.class_path")
-        return bool(cp) and rest.split(".", 2)[2] in _signature_params(cp)
+        return isinstance(cp, str) and rest.split(".", 2)[2] in _signature_params(cp)
     if head in SECTION_CLASSES and rest and "." not in rest:
         return rest in _signature_params(SECTION_CLASSES[head])
     return False
 
 
 def load_spec(path: str | Path) -> SweepSpec:
-    """Read and check a sweep file; every problem is a one-line ``SweepError``."""
+    """Read and check a sweep file; every problem is a one-line ``SweepError``
+    (``file:line: key: value: expected ...``), raised before anything is written."""
     path = Path(path)
     if not path.is_file():
-        raise SweepError(f"{path}: sweep file not found")
-    text = path.read_text()
-    lines = _key_lines(text)
+        raise SweepError(f"{path}: sweep file not found" if not path.exists() else
+                         f"{path}: not a file (expected a YAML sweep file)")
     try:
-        raw = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f"{path}:{mark.line + 1}" if mark else str(path)
-        raise SweepError(f"{where}: not valid YAML ({getattr(e, 'problem', e)})") from None
-
-    def fail(key: str, msg: str) -> SweepError:
-        line = lines.get(key)
-        return SweepError(f"{path}:{line}: {msg}" if line else f"{path}: {msg}")
-
+        text, raw = _read_yaml(path)
+    except _NotYaml as e:
+        where = f"{path}:{e.line}" if e.line else str(path)
+        raise SweepError(f"{where}: {e.problem}: expected a YAML sweep file") from None
+    lines, twice = _compose(text)
+    fail = _Where(path, lines)
+    if twice:
+        key, line, first = twice[0]
+        raise SweepError(f"{path}:{line}: {key}: given twice (first at line {first}): "
+                         "expected each key once")
     if not isinstance(raw, dict):
-        raise SweepError(f"{path}: expected a mapping with study, base_config, space, ...")
-    _refuse_unknown(raw, TOP_KEYS, "", fail)
-    if isinstance(raw.get("objective"), dict):
-        _refuse_unknown(raw["objective"], OBJECTIVE_KEYS, "objective.", fail)
-    for key in ("study", "base_config", "space"):
-        if key not in raw:
-            raise SweepError(f"{path}: missing required key {key!r}")
-    base_path = Path(raw["base_config"])
+        raise SweepError(f"{path}: {'empty' if raw is None else _show(raw)}: expected a "
+                         "mapping with study, base_config, space, ...")
+    top = _section(raw, TOP, "", fail)
+    base_path = Path(top["base_config"])
     if not base_path.is_file():
-        raise fail("base_config", f"base_config {str(base_path)!r} not found")
-    base = yaml.safe_load(base_path.read_text()) or {}
-    objective = raw.get("objective", {}) or {}
-    direction = objective.get("direction", "minimize")
-    if direction not in ("minimize", "maximize"):
-        raise fail("objective.direction", f"direction must be minimize or maximize, got "
-                   f"{direction!r}")
-    metric = objective.get("metric", "val/wsade")
-    if not str(metric).startswith("val/"):
-        raise fail("objective.metric", f"metric must be a validation metric (val/...), got "
-                   f"{metric!r}")
-    sampler = dict(raw.get("sampler", {}) or {"name": "tpe"})
-    seed = sampler.get("seed", 0)
-    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-        raise fail("sampler.seed", f"sampler seed must be a non-negative integer, got {seed!r}")
-    if sampler.get("name", "tpe") not in SAMPLERS:
-        raise fail("sampler.name", f"sampler must be one of {list(SAMPLERS)}, got "
-                   f"{sampler.get('name')!r}")
-    pruner = dict(raw.get("pruner", {}) or {"name": "median"})
-    if pruner.get("name", "median") not in PRUNERS:
-        raise fail("pruner.name", f"pruner must be one of {list(PRUNERS)}, got "
-                   f"{pruner.get('name')!r}")
-    for key in ("epochs", "n_trials"):
-        v = raw.get(key, 1)
-        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-            raise fail(key, f"{key} must be a positive integer, got {v!r}")
-    space = raw["space"]
-    if not isinstance(space, dict) or not space:
-        raise fail("space", "space must map config keys to ranges (at least one)")
-    flat_space = {}
-    for k, v in space.items():  # nested (data: {d_close: ...}) or dotted keys
-        if isinstance(v, dict) and "type" not in v:
-            flat_space.update(_nested_params(k, v))
-        else:
-            flat_space[k] = v
-    params = [_param(name, spec, base, lambda m, n=name: fail(f"space.{n}", m))
-              for name, spec in flat_space.items()]
-    if sampler.get("name") == "grid" and any(p.type != "categorical" for p in params):
-        raise fail("sampler.name", "the grid sampler needs categorical parameters only")
-    fit_args = raw.get("fit_args", []) or []
-    if not isinstance(fit_args, list) or not all(isinstance(a, str) for a in fit_args):
-        raise fail("fit_args", "fit_args must be a list of strings (grip fit options)")
-    study = str(raw["study"])
-    if not study.replace("-", "").replace("_", "").replace(".", "").isalnum():
-        raise fail("study", f"study {study!r}: use letters, digits, . _ -")
-    seeds = raw.get("seeds")
-    for flag in SEED_FLAGS if seeds else ():
-        if any(a == flag or a.startswith(flag + "=") for a in fit_args):
-            raise fail("fit_args", f"{flag} is set per run by seeds; leave it out of fit_args")
-    if seeds is not None and (
-            not isinstance(seeds, list) or not seeds or len(set(seeds)) != len(seeds)
-            or not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in seeds)):
-        raise fail("seeds", f"seeds must be a list of distinct integers >= 0, got {seeds!r}")
-    folds = raw.get("folds", 0)
-    if not isinstance(folds, int) or isinstance(folds, bool) or folds == 1 or folds < 0:
-        raise fail("folds", f"folds must be an integer >= 2 (or 0: none), got {folds!r}")
-    for flag in FOLD_FLAGS if folds else ():
-        if any(a == flag or a.startswith(flag + "=") for a in fit_args):
-            raise fail("fit_args", f"{flag} is set per run by folds; leave it out of fit_args")
-        if flag[2:] in {p.path for p in params}:
-            raise fail(f"space.{flag[2:]}", f"{flag[2:]} is set per run by folds; it cannot "
-                       "also be searched")
+        raise fail("base_config", top["base_config"], "expected a path to a YAML config file "
+                   "(not found)" if not base_path.exists() else "expected a file, not a folder")
+    try:
+        base = _read_yaml(base_path)[1] or {}
+    except _NotYaml as e:
+        at = f" at line {e.line}" if e.line else ""
+        raise fail("base_config", top["base_config"], f"{e.problem}{at}: expected a YAML "
+                   "config (data:, model:, trainer:)") from None
+    if not isinstance(base, dict):
+        raise fail("base_config", top["base_config"], f"holds {_show(base)}: expected a "
+                   "YAML config mapping (data:, model:, trainer:)")
+    sampler, pruner, fit_args = top["sampler"], top["pruner"], top["fit_args"]
+    params = [_param(name, spec, base, fail) for name, spec in _flat_space(top["space"], fail)]
+    if sampler["name"] == "grid":
+        ranged = next((p for p in params if p.type != "categorical"), None)
+        if ranged is not None:
+            raise fail("sampler.name", "grid", f"expected categorical parameters only with "
+                       f"the grid sampler ({ranged.path} is type: {ranged.type})")
+    if pruner["name"] == "threshold":
+        lo, hi = pruner["lower"], pruner["upper"]
+        if lo is None and hi is None:
+            raise fail("pruner.name", "threshold", "expected pruner.lower or pruner.upper "
+                       "(the threshold pruner needs a bound)")
+        if lo is not None and hi is not None and lo > hi:
+            raise fail("pruner.upper", hi, f"expected a number >= pruner.lower ({_show(lo)})")
+    searched = {p.path for p in params}
+    for key, flags in (("seeds", SEED_FLAGS), ("folds", FOLD_FLAGS)):
+        for flag in flags if top[key] else ():
+            given = next((a for a in fit_args if a == flag or a.startswith(flag + "=")), None)
+            if given is not None:
+                raise fail("fit_args", given, f"{flag} is set per run by {key}; expected it "
+                           "left out of fit_args")
+            if key == "folds" and flag[2:] in searched:
+                raise fail(f"space.{flag[2:]}", flag[2:], f"{flag[2:]} is set per run by "
+                           "folds; it cannot also be searched")
     return SweepSpec(
-        file=path, study=study, base_config=base_path, metric=str(metric), direction=direction,
-        epochs=int(raw.get("epochs", 1)), n_trials=int(raw.get("n_trials", 1)),
-        sampler=sampler, pruner=pruner, params=params, fit_args=list(fit_args),
-        runs_dir=Path(raw.get("runs_dir", "runs")),
-        heartbeat_s=int(raw.get("heartbeat_s", 30)), seeds=seeds, folds=folds,
+        file=path, study=str(top["study"]), base_config=base_path,
+        metric=top["objective"]["metric"], direction=top["objective"]["direction"],
+        epochs=top["epochs"], n_trials=top["n_trials"], sampler=sampler, pruner=pruner,
+        params=params, fit_args=list(fit_args), runs_dir=Path(top["runs_dir"]),
+        heartbeat_s=top["heartbeat_s"], seeds=top["seeds"], folds=top["folds"],
     )
 
 
-def _refuse_unknown(section: dict[str, Any], known: tuple[str, ...], prefix: str,
-                    fail: Any) -> None:
-    """A misspelt key (``epoch: 3``) would silently leave its setting at the default."""
-    import difflib
+#: the keys of any parameter (a mapping holding only these is a parameter, not a section)
+PARAM_KEYS = set(RANGE) | set(PARAM["categorical"])
 
-    for key in section:
-        if key not in known:
-            near = difflib.get_close_matches(str(key), known, n=1)
-            hint = f"; did you mean {near[0]!r}?" if near else ""
-            raise fail(f"{prefix}{key}", f"unknown key {prefix}{key!r} (expected one of "
-                       f"{', '.join(known)}){hint}")
+
+def _is_param(v: Any) -> bool:
+    return isinstance(v, dict) and ("type" in v or (
+        bool(v) and all(k in PARAM_KEYS and not isinstance(x, dict) for k, x in v.items())))
+
+
+def _flat_space(space: dict[str, Any], fail: _Where, prefix: str = "") -> list[tuple[str, Any]]:
+    """(dotted config key, its parameter) of every parameter of ``space``, whose keys are
+    dotted (``data.d_close: ...``) or nested (``data: {d_close: ...}``)."""
+    out: list[tuple[str, Any]] = []
+    for k, v in space.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, dict) and v and not _is_param(v):
+            found = _flat_space(v, fail, name + ".")
+        else:
+            found = [(name, v)]
+        for n, p in found:
+            if any(n == m for m, _ in out):
+                raise fail(f"space.{n}", p, "given twice (dotted and nested): expected each "
+                           "parameter once")
+            out.append((n, p))
+    return out
+
+
+def _param(name: str, spec: Any, base: dict[str, Any], fail: _Where) -> Param:
+    """One parameter of ``space``, checked against its table and the base config."""
+    key = f"space.{name}"
+    try:
+        known = _known(name, base)
+    except _Unknown as e:
+        raise fail(key, spec, f"expected a key of the base config; {e}") from None
+    if not known:
+        raise fail(key, spec, "unknown parameter (expected a key of the base config or an "
+                   "argument of its section)")
+    if not isinstance(spec, dict):
+        raise fail(key, spec, "expected a mapping: type: float|int with low and high, or "
+                   "type: categorical with choices")
+    kind = spec.get("type", _MISSING)
+    if kind not in TYPES:
+        raise fail(f"{key}.type", kind, f"expected {RANGE['type'].expected}")
+    p = _section(spec, PARAM[kind], f"{key}.", fail)
+    current = flatten(base).get(name)
+    if kind == "categorical":
+        numeric = isinstance(current, (int, float)) and not isinstance(current, bool)
+        bad = [c for c in p["choices"] if numeric and not _is_num(c)]
+        if bad:
+            raise fail(f"{key}.choices", bad[0], f"not a number: expected numbers, like the "
+                       f"base config's value {_show(current)}")
+        return Param(name, kind, choices=p["choices"])
+    low, high, step, log = p["low"], p["high"], p["step"], p["log"]
+    if isinstance(current, (str, bool)):
+        raise fail(f"{key}.type", kind, f"a {kind} range for a {type(current).__name__} "
+                   f"setting ({_show(current)}): expected type: categorical")
+    for k in ("low", "high", "step") if kind == "int" else ():
+        if p[k] is not None and not float(p[k]).is_integer():
+            raise fail(f"{key}.{k}", p[k], "expected an integer (an int range)")
+    if not low < high:
+        raise fail(f"{key}.high", high, f"expected a number above low ({_show(low)}): the "
+                   "range is empty")
+    if log and low <= 0:
+        raise fail(f"{key}.low", low, "expected a number > 0 (a log range)")
+    if step is not None and log and not (kind == "int" and step == 1):
+        raise fail(f"{key}.step", step, "expected no step with log: true (optuna samples a "
+                   "log range without one)")
+    if step is not None and step > high - low:
+        raise fail(f"{key}.step", step, f"expected at most high - low ({high - low:.6g})")
+    num = float if kind == "float" else int
+    return Param(name, kind, num(low), num(high), log, None if step is None else num(step))
 
 
 def check_fit_args(spec: SweepSpec) -> None:
@@ -289,60 +539,15 @@ def check_fit_args(spec: SweepSpec) -> None:
                          f"{said[-1] if said else 'no message'}") from None
 
 
-def _nested_params(prefix: str, d: dict[str, Any]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        if isinstance(v, dict) and "type" not in v:
-            out.update(_nested_params(f"{prefix}.{k}", v))
-        else:
-            out[f"{prefix}.{k}"] = v
-    return out
-
-
-def _param(name: str, spec: Any, base: dict[str, Any], fail: Any) -> Param:
-    if not _known(name, base):
-        raise fail(f"unknown parameter {name!r} (not in the base config nor an argument of "
-                   "its section)")
-    if not isinstance(spec, dict) or spec.get("type") not in TYPES:
-        raise fail(f"{name}: expected type: float|int|categorical with low/high or choices")
-    kind = spec["type"]
-    current = flatten(base).get(name)
-    if kind == "categorical":
-        choices = spec.get("choices")
-        if not isinstance(choices, list) or not choices:
-            raise fail(f"{name}: empty choices (expected a non-empty list)")
-        if isinstance(current, (int, float)) and not isinstance(current, bool):
-            bad = [c for c in choices
-                   if not isinstance(c, (int, float)) or isinstance(c, bool)]
-            if bad:
-                raise fail(f"{name}: choice {bad[0]!r} is not a number like the base value "
-                           f"{current!r}")
-        return Param(name, kind, choices=choices)
-    low, high = spec.get("low"), spec.get("high")
-    nums = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (low, high))
-    if not nums:
-        raise fail(f"{name}: low and high must be numbers, got {low!r}, {high!r}")
-    if isinstance(current, (str, bool)):
-        raise fail(f"{name}: a {kind} range for a {type(current).__name__} setting "
-                   f"({current!r}); use type: categorical")
-    if kind == "int" and not (float(low).is_integer() and float(high).is_integer()):
-        raise fail(f"{name}: int range needs integer bounds, got {low!r}, {high!r}")
-    if not low < high:
-        raise fail(f"{name}: empty range: low {low!r} must be below high {high!r}")
-    log = bool(spec.get("log", False))
-    if log and low <= 0:
-        raise fail(f"{name}: a log range needs low > 0, got {low!r}")
-    return Param(name, kind, float(low) if kind == "float" else int(low),
-                 float(high) if kind == "float" else int(high), log, spec.get("step"))
-
-
 # -- storage and the study -------------------------------------------------------------------
 def make_storage(url: str, heartbeat_s: int = 30) -> Any:
     import optuna
 
     kwargs: dict[str, Any] = {}
+    db = _check_sqlite_path(url)
+    if db is not None:
+        db.parent.mkdir(parents=True, exist_ok=True)
     if url.startswith("sqlite:///"):
-        Path(url[len("sqlite:///"):]).parent.mkdir(parents=True, exist_ok=True)
         kwargs["engine_kwargs"] = {"connect_args": {"timeout": 60}}
     from sqlalchemy.exc import IntegrityError, OperationalError, ProgrammingError
 
@@ -366,9 +571,30 @@ def make_storage(url: str, heartbeat_s: int = 30) -> Any:
     raise AssertionError("unreachable")
 
 
+def _sqlite_file(url: str) -> Path | None:
+    """The file of an ``sqlite:///PATH`` storage URL; None for others and in-memory ones."""
+    if not url.startswith("sqlite:///"):
+        return None
+    name = url[len("sqlite:///"):].split("?", 1)[0]
+    return None if name in ("", ":memory:") else Path(name)
+
+
+def _check_sqlite_path(url: str) -> Path | None:
+    """The file of an SQLite storage, if it can be one (not a folder, no file in the way)."""
+    from grip_lightning.deploy.paths import OutPathError, check_out_file
+
+    db = _sqlite_file(url)
+    if db is not None:
+        try:
+            check_out_file(db)
+        except OutPathError as e:
+            raise SweepError(f"storage: {url!r}: expected an SQLite file path ({e})") from None
+    return db
+
+
 def _storage_error(url: str, e: Exception) -> SweepError:
     msg = str(e).splitlines()[0] if str(e) else ""
-    return SweepError(f"storage {url!r}: {type(e).__name__}: {msg}")
+    return SweepError(f"storage: {url!r}: {type(e).__name__}: {msg}")
 
 
 def _trial_seeded(cls: type, seed: int) -> type:
@@ -423,6 +649,10 @@ def open_study(spec: SweepSpec, storage: str | None = None, name: str | None = N
     import optuna
 
     url = storage or spec.default_storage()
+    db = _sqlite_file(url)
+    if not create and db is not None and not db.is_file():  # an SQLite file is made on opening
+        raise SweepError(f"storage: {url!r}: no such file: expected the storage of a study "
+                         "that has run (grip sweep FILE [--storage URL])")
     st = make_storage(url, spec.heartbeat_s)
     study_name = name or spec.study
     if create:
@@ -433,7 +663,10 @@ def open_study(spec: SweepSpec, storage: str | None = None, name: str | None = N
         return optuna.load_study(study_name=study_name, storage=st, sampler=_sampler(spec),
                                  pruner=_pruner(spec))
     except KeyError:
-        raise SweepError(f"storage {url!r}: no study named {study_name!r}") from None
+        names = optuna.get_all_study_names(storage=st)
+        held = ", ".join(map(repr, names[:10])) if names else "no study"
+        raise SweepError(f"storage: {url!r}: no study named {study_name!r} (it holds {held}; "
+                         "--study picks one)") from None
 
 
 def fail_dead_trials(study: Any) -> list[int]:
@@ -499,18 +732,43 @@ def _tracker(metric: str, tag: str = "") -> Any:
     return Track()
 
 
-def _objective(spec: SweepSpec, study_name: str, storage: str, total: int) -> Any:
+class _TrialFailed(Exception):
+    """A trial's run failed; ``said``: why (the first line is what the trial prints)."""
+
+    def __init__(self, said: str) -> None:
+        super().__init__(said)
+        self.said = said
+
+
+def _objective(spec: SweepSpec, study_name: str, storage: str, total: int,
+               ran: list[int] | None = None) -> Any:
+    """The trial function; it appends each trial's number to ``ran`` (this worker's), and
+    a trial that fails for any reason prints why (``failed: ...``) and records it."""
     import optuna
     from optuna_integration import PyTorchLightningPruningCallback
 
     from grip_lightning.train.cli import run_lightning_cli
 
     def objective(trial: Any) -> float:
+        if ran is not None:
+            ran.append(trial.number)
+        try:
+            trial.set_user_attr("host", socket.gethostname())
+            trial.set_user_attr("pid", os.getpid())
+            return run_trial(trial)
+        except optuna.TrialPruned:
+            raise
+        except Exception as e:  # recorded as FAIL by optuna (catch=): say why here
+            said = e.said if isinstance(e, _TrialFailed) else f"{type(e).__name__}: {e}"
+            print(f"  failed: {said.splitlines()[0] if said.strip() else type(e).__name__}",
+                  flush=True)
+            trial.set_user_attr("error", said[:300])
+            raise RuntimeError(f"trial {trial.number} failed: {said}") from None
+
+    def run_trial(trial: Any) -> float:
         params = {p.path: suggest(trial, p) for p in spec.params}
         first = variant(*spec.repeats()[0], spec.folds)[0]
         run_dir = spec.runs_dir / study_name / f"trial_{trial.number:04d}{first}"
-        trial.set_user_attr("host", socket.gethostname())
-        trial.set_user_attr("pid", os.getpid())
         trial.set_user_attr("run_dir", str(run_dir))
         shown = " ".join(f"{k.rsplit('.', 1)[-1]}={_fmt(v)}" for k, v in params.items())
         print(f"trial {trial.number} ({counted(trial.study) + 1} of {total}): {shown}; run "
@@ -550,14 +808,13 @@ def _objective(spec: SweepSpec, study_name: str, storage: str, total: int) -> An
             raise
         except (Exception, SystemExit) as e:  # LightningCLI exits on a bad argument value
             said = getattr(e, "message", None) or f"{type(e).__name__}: {e}"
-            print(f"  failed: {said.splitlines()[0] if said else type(e).__name__}", flush=True)
-            trial.set_user_attr("error", said[:300])
-            raise RuntimeError(f"trial {trial.number} failed: {e}") from None
+            raise _TrialFailed(str(said)) from None
         finally:
             _finish_wandb()  # else the next trial's logger would reuse this trial's wandb run
         finite = [v for v in track.values if math.isfinite(v)]
         if not finite:
-            raise RuntimeError(f"trial {trial.number}: no finite {spec.metric} was logged")
+            raise _TrialFailed(f"no finite {spec.metric} was logged ({len(track.values)} "
+                               "validation epochs)")
         best = min(finite) if spec.direction == "minimize" else max(finite)
         print(f"  {at}{spec.metric} {best:.4f} ({len(track.values)} epochs, "
               f"{time.perf_counter() - t0:.0f} s)", flush=True)
@@ -612,6 +869,9 @@ def run_sweep(spec: SweepSpec, storage: str | None = None, study_name: str | Non
 
     url = storage or spec.default_storage()
     name = study_name or spec.study
+    check_study_name(name)
+    _check_study_dir(spec, name)  # cheap checks first: the next ones import Lightning
+    _check_sqlite_path(url)
     optuna.logging.set_verbosity(optuna.logging.ERROR)  # trials print their own lines
     import lightning.pytorch  # noqa: F401  (sets its loggers to INFO on import: quiet them after)
 
@@ -628,21 +888,39 @@ def run_sweep(spec: SweepSpec, storage: str | None = None, study_name: str | Non
     print(f"study {name} on {url}: {done}/{total} trials finished", flush=True)
     if done >= total:
         return study
-    before = {t.number for t in study.get_trials(deepcopy=False)}
+    ran: list[int] = []  # the trials this worker ran (the objective adds each)
     states = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL)
     study.optimize(
-        _objective(spec, name, url, total), n_trials=None, timeout=timeout,
+        _objective(spec, name, url, total, ran), n_trials=None, timeout=timeout,
         catch=(Exception,), callbacks=[MaxTrialsCallback(total, states=states)],
         gc_after_trial=True,
     )
-    mine = [t for t in study.get_trials(deepcopy=False) if t.number not in before
-            and t.user_attrs.get("pid") == os.getpid()
-            and t.user_attrs.get("host") == socket.gethostname()]
+    mine = [t for t in study.get_trials(deepcopy=False) if t.number in set(ran)]
     if mine and all(t.state == TrialState.FAIL for t in mine):
-        first = mine[0].user_attrs.get("error", "see the trial lines above")
+        said = str(mine[0].user_attrs.get("error") or "").strip()
+        first = said.splitlines()[0] if said else "see the trial lines above"
         raise SweepFailed(f"study {name}: all {len(mine)} trials this worker ran failed; "
                           f"trial {mine[0].number}: {first}")
     return study
+
+
+def check_study_name(name: str) -> None:
+    """A study name from the command line (``--study``): a folder under runs_dir."""
+    if not _is_name(name):
+        raise SweepError(f"--study: {_show(name)}: expected {NAME_WORDS}")
+
+
+def _check_study_dir(spec: SweepSpec, name: str) -> None:
+    """The study's folder (trials' runs, the default SQLite file) can be made, before any
+    trial: a file in the way is one line naming runs_dir, not a failure of every trial."""
+    from grip_lightning.deploy.paths import OutPathError, check_out_dir
+
+    try:
+        check_out_dir(spec.runs_dir / name)
+    except OutPathError as e:
+        fail = _Where(spec.file, _key_lines(spec.file.read_text(errors="replace")))
+        raise fail("runs_dir", str(spec.runs_dir), f"expected a folder for the study's runs "
+                   f"({e})") from None
 
 
 # -- report -----------------------------------------------------------------------------------
@@ -745,9 +1023,32 @@ def _plots(study: Any, out: Path) -> list[str]:
     return written
 
 
+def check_args(args: Any) -> None:
+    """``grip sweep``'s options, before the sweep file is read: an option that would do
+    nothing, a ``--study`` that is no folder name, a ``--out`` that cannot be a folder."""
+    from grip_lightning.deploy.paths import OutPathError, check_out_dir
+
+    if args.study is not None:
+        check_study_name(args.study)
+    given = {"--out": args.out} if not args.report else \
+        {"--n-trials": args.n_trials, "--timeout": args.timeout}
+    for flag, value in given.items():
+        if value is not None:
+            raise SweepError(f"{flag}: {_show(value)}: expected "
+                             + ("--report with it (the folder for the report's plots)"
+                                if flag == "--out" else "no --report (it trains nothing)"))
+    if args.out is not None:
+        try:
+            check_out_dir(args.out)
+        except OutPathError as e:
+            raise SweepError(f"--out: {e}") from None
+
+
 def main_entry(args: Any) -> int:
-    """``grip sweep`` (called from the CLI)."""
+    """``grip sweep`` (called from the CLI): a bad option, file or storage is one line
+    (status 2), a worker whose every trial failed status 1."""
     try:
+        check_args(args)
         spec = load_spec(args.sweep)
         if args.report:
             print(report(spec, args.storage, args.study, args.out))
