@@ -104,6 +104,19 @@ CASES = [
          message=r"nope\.yaml: no such config file", keep=("{root}",)),
     Case("a config folder", ("fit", "--config", "{root}"),
          message=r"is a folder", keep=("{root}",)),
+    *(Case(f"{flag} {value}", ("fit", "-c", "{config}", "--run.name", "v", flag, value),
+           message=message, keep=("{root}",)) for flag, value, message in (
+        ("--model.lr", "-1", r"lr must be a finite number > 0, got -1"),
+        ("--model.weight_decay", "-1", r"weight_decay must be .* >= 0"),
+        ("--model.plot_scenes", "-1", r"plot_scenes must be >= 0"),
+        ("--model.net.init_args.dropout", "2", r"dropout .* \[0, 1\], got 2"),
+        ("--model.net.init_args.r", "0", r"r must be an integer >= 1"),
+        ("--data.batch_size", "0", r"batch sizes must be >= 1"),
+        ("--data.d_close", "-3", r"d_close must be a distance >= 0"),
+        ("--trainer.max_epochs", "-5", r"trainer: `max_epochs` must be"),
+        ("--trainer.gradient_clip_val", "-1", r"trainer\.gradient_clip_val -1\.0: expected"),
+        ("--trainer.log_every_n_steps", "0", r"trainer\.log_every_n_steps 0: expected"),
+    )),
     Case("--folds above the recordings", ("fit", "-c", "{config}", "--folds", "1000"),
          message=r"--folds 1000: .*recordings", keep=("{root}",)),
 ]
@@ -271,3 +284,15 @@ def test_seed_runs_die_with_their_parent(sig, world: dict, tmp_path) -> None:
     while time.monotonic() < end and any(_alive(k) for k in kids):
         time.sleep(0.5)
     assert not any(_alive(k) for k in kids), "a run outlived its parent"
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"lr": float("nan")}, "lr must be a finite"), ({"lr": 0.0}, "lr must be"),
+    ({"weight_decay": -0.1}, "weight_decay"), ({"plot_scenes": -2}, "plot_scenes"),
+    ({"lr_schedule": "linear"}, "lr_schedule"), ({"ema_decay": 1.0}, "ema_decay")])
+def test_the_python_api_refuses_the_same_values(kwargs, message) -> None:
+    from grip_lightning.models import GripPP
+    from grip_lightning.train.module import GripModule
+
+    with pytest.raises(ValueError, match=message):
+        GripModule(GripPP(hidden_channels=8, r=2, num_seq2seq=1, num_blocks=1), **kwargs)

@@ -25,6 +25,7 @@ from typing import Any, Literal
 import lightning as L
 import torch
 from lightning.fabric.plugins import TorchCheckpointIO
+from lightning.fabric.utilities.exceptions import MisconfigurationException
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 from lightning.pytorch.cli import LightningCLI
 
@@ -105,6 +106,22 @@ class RunInfo(Callback):
 def _is_rank_zero_launch() -> bool:
     # DDP's subprocess launcher re-runs this command with LOCAL_RANK set in the children
     return os.environ.get("LOCAL_RANK", "0") == "0" and os.environ.get("NODE_RANK", "0") == "0"
+
+
+#: trainer keys Lightning takes without a range check, and the range they need
+_TRAINER_RANGES = {"gradient_clip_val": 0.0, "accumulate_grad_batches": 1,
+                   "check_val_every_n_epoch": 1, "log_every_n_steps": 1}
+
+
+def _check_trainer(trainer_cfg: dict[str, Any]) -> None:
+    """Values Lightning would accept and act on wrongly (a negative clip, no logging)."""
+    for key, low in _TRAINER_RANGES.items():
+        value = trainer_cfg.get(key)
+        if value is None:
+            continue
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
+                math.isfinite(value) and value >= low):
+            raise _usage_error(f"trainer.{key} {value!r}: expected a number >= {low}")
 
 
 def _check_seed(seed: Any) -> None:
@@ -259,7 +276,11 @@ class GripCLI(LightningCLI):
         kwargs.setdefault("callbacks", [*configured, *callbacks, *self.extra_callbacks])
         kwargs.setdefault("logger", loggers)
         kwargs.setdefault("default_root_dir", str(run_dir))
-        trainer = super().instantiate_trainer(**kwargs)
+        _check_trainer(trainer_cfg)
+        try:
+            trainer = super().instantiate_trainer(**kwargs)
+        except (MisconfigurationException, ValueError) as e:
+            raise _usage_error(f"trainer: {_root_message(e)}") from None
         if type(trainer.strategy.checkpoint_io) is TorchCheckpointIO:
             # written beside and renamed into place: a full disk keeps the last good one
             trainer.strategy.checkpoint_io = AtomicCheckpointIO()

@@ -204,6 +204,15 @@ class GripModule(L.LightningModule):
             raise ValueError(f"ema_decay must be in [0, 1) (0: off), got {ema_decay}")
         if pretrain_epochs < 0:
             raise ValueError(f"pretrain_epochs must be >= 0, got {pretrain_epochs}")
+        # checked here, not at the first optimiser step minutes later
+        if not (math.isfinite(lr) and lr > 0):
+            raise ValueError(f"lr must be a finite number > 0, got {lr}")
+        if not (math.isfinite(weight_decay) and weight_decay >= 0):
+            raise ValueError(f"weight_decay must be a finite number >= 0, got {weight_decay}")
+        if plot_scenes < 0:
+            raise ValueError(f"plot_scenes must be >= 0 (0: none), got {plot_scenes}")
+        if lr_schedule not in ("none", "cosine", "step"):
+            raise ValueError(f"lr_schedule must be none, cosine or step, got {lr_schedule!r}")
         self.val_metrics = ApolloMetrics()
         self.test_metrics = ApolloMetrics()
         self.val_rmse: RMSEPerStep | None = None
