@@ -141,12 +141,12 @@ def check_positions(c: dict, raw: dict[str, dict], split: str) -> None:
                 ev[i, t] = True
     bad = np.argwhere(c["valid"] != ev)
     assert not len(bad), f"{split}: valid mask differs from raw rows at (row, step) {bad[:5]}"
-    ex32 = ex.astype(np.float32)
     for k, name in enumerate(("x", "y", "heading")):
         got = c[name]
+        want = ex if name != "heading" else ex.astype(np.float32)  # positions: float64, exact
         assert np.isnan(got[~ev]).all(), f"{split}: {name} not NaN at an invalid step"
-        diff = np.argwhere(got[ev] != ex32[..., k][ev])
-        assert not len(diff), f"{split}: {name} != float32(raw) at {diff[:5].ravel()}"
+        diff = np.argwhere(got[ev] != want[..., k][ev])
+        assert not len(diff), f"{split}: {name} != raw ({want.dtype}) at {diff[:5].ravel()}"
 
 
 def check_order(c: dict, split: str) -> None:
@@ -190,7 +190,7 @@ def test_every_stored_position_is_its_raw_row(prepared_apollo, raw_train):
     scene_ids: list[int] = []
     for split in SPLITS:
         table = pq.read_table(prepared_apollo / f"{split}.parquet")
-        assert table.schema.field("x").type == pa.list_(pa.float32(), STEPS)
+        assert table.schema.field("x").type == pa.list_(pa.float64(), STEPS)
         c = columns(table)
         check_order(c, split)
         check_positions(c, raw_train, split)

@@ -226,7 +226,7 @@ def test_positions_are_the_raw_metres_every_second_frame(raw, tables):
         assert (c["valid"] == ev).all(), f"{split}: valid differs from the raw rows"
         for k, name in enumerate(("x", "y")):
             assert np.isnan(c[name][~ev]).all()
-            assert (c[name][ev] == ex[..., k][ev].astype(np.float32)).all(), split
+            assert (c[name][ev] == ex[..., k][ev]).all(), split  # float64: exact
         assert np.isnan(c["heading"]).all()
         assert set(c["agent_type"]) == {1}  # no v_Class column: all autos
     # one sampled vehicle and frame, spelled out
@@ -234,8 +234,8 @@ def test_positions_are_the_raw_metres_every_second_frame(raw, tables):
     i = len(c["agent_id"]) // 2
     src, sf, v = c["source"][i], c["start_frame"][i], c["agent_id"][i]
     t = int(np.flatnonzero(c["valid"][i])[0])
-    assert c["x"][i, t] == np.float32(raw[src][sf + 2 * t][v][0])
-    assert c["y"][i, t] == np.float32(raw[src][sf + 2 * t][v][1])
+    assert c["x"][i, t] == raw[src][sf + 2 * t][v][0]
+    assert c["y"][i, t] == raw[src][sf + 2 * t][v][1]
 
 
 def test_a_gap_in_a_track_gives_invalid_steps(subset, tables, tmp_path):
@@ -330,8 +330,8 @@ def test_raw_feet_become_metres_and_csv_reads_the_same(synth, synth_good_out, tm
         assert c["agent_type"][i] == {1: 4, 2: 1, 3: 2}[vclass[v]]
         for t in np.flatnonzero(c["valid"][i]):
             x, y = pos[(v, sf + 2 * t)]
-            assert c["x"][i, t] == np.float32(x * 0.3048)
-            assert c["y"][i, t] == np.float32(y * 0.3048)
+            assert c["x"][i, t] == x * 0.3048
+            assert c["y"][i, t] == y * 0.3048
             assert math.isclose(c["y"][i, t], y / 3.28084, rel_tol=1e-6)
     # the same rows as a CSV export with the names in other capitalisations, gz-compressed
     plain = write_csv(tmp_path / "trajectories-0400-0415.csv", rows)
@@ -878,7 +878,7 @@ def test_an_older_prepared_folder_is_rebuilt_with_labels(tmp_path, monkeypatch):
     monkeypatch.undo()
     new = ngsim.prepare(path, tmp_path / "out", progress=False)
     assert new["skipped"] is False and new["fingerprint"] != old["fingerprint"]
-    assert new["schema_version"] == 2
+    assert new["schema_version"] == 3
 
 
 def test_real_subset_has_labels_matching_the_rule(prepared, tables):

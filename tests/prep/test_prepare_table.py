@@ -92,7 +92,7 @@ def check_positions(c: dict, raw: dict[str, dict], step: int) -> None:
     assert (c["valid"] == ev).all()
     for k, name in enumerate(("x", "y")):
         assert np.isnan(c[name][~ev]).all()
-        assert (c[name][ev] == ex[..., k][ev].astype(np.float32)).all(), name
+        assert (c[name][ev] == ex[..., k][ev]).all(), name  # float64: exact
 
 
 def manifest_of(folder: Path) -> dict:
@@ -229,7 +229,7 @@ def test_explicit_frame_step_downsamples(eth_files, eth_raw, tmp_path):
     assert all((sf - first) % 20 == 0 for sf in c["start_frame"])
     for i, (sf, a) in enumerate(zip(c["start_frame"], c["agent_id"], strict=True)):
         for t in np.flatnonzero(c["valid"][i]):
-            assert c["x"][i, t] == np.float32(frames[sf + 20 * t][a][0])
+            assert c["x"][i, t] == frames[sf + 20 * t][a][0]
     # time split: val and test are the later 10 % and 25 % of the frame range
     r = m["frame_ranges"]["crowds_zara01"]["splits"]
     n = max(frames) - first + 1

@@ -95,10 +95,38 @@ def _split_file(args: argparse.Namespace) -> Path:
     return Path(args.data) / f"{args.split}.parquet"
 
 
+def _inputs(args: argparse.Namespace) -> list[Path]:
+    """The files a model verb reads: the split and manifest of ``--data``, each ``--ckpt``
+    (a run folder: its checkpoints), ``--pred`` / ``--gt`` / ``--objects``."""
+    found: list[Path] = []
+    if getattr(args, "data", None) is not None and getattr(args, "split", None) is not None:
+        found += [_split_file(args), Path(args.data) / "manifest.json"]
+    ckpt = getattr(args, "ckpt", None)
+    for spec in ckpt if isinstance(ckpt, list) else [ckpt]:
+        if spec is None:
+            continue
+        p = Path(spec)
+        found += sorted((p / "checkpoints").glob("*")) if p.is_dir() else [p]
+    found += [Path(v) for v in (getattr(args, k, None) for k in ("pred", "gt", "objects"))
+              if v is not None]
+    return found
+
+
+def _apart(out: str | Path | None, args: argparse.Namespace) -> None:
+    """An output file must not be a file of a prepared dataset folder nor one of the
+    command's inputs (``deploy.paths.check_out_apart``): ``grip: error``, exit 2, before
+    any work and with nothing written."""
+    from grip_lightning.deploy.paths import check_out_apart
+
+    if out is not None:
+        check_out_apart(out, _inputs(args))
+
+
 def predict(args: argparse.Namespace) -> int:
     from grip_lightning.eval.submission import check_submission, write_submission
 
     _writable(args.out)
+    _apart(args.out, args)
     suffix = Path(args.out).suffix
     fmt = args.format or ("apolloscape" if suffix == ".txt" else "parquet")
     # the readers (evaluate, check-submission) tell the formats apart by the suffix
@@ -164,6 +192,7 @@ def export_gt(args: argparse.Namespace) -> int:
     _writable(args.out, folder=True)
     for name in (f"{args.split}_gt.txt", f"{args.split}_objects.txt"):  # both or neither
         _writable(str(Path(args.out) / name))
+        _apart(Path(args.out) / name, args)
     arrays = _split(args)
     try:
         with _write_errors(args.out):
@@ -180,6 +209,7 @@ def evaluate(args: argparse.Namespace) -> int:
     from grip_lightning.eval.evaluate import evaluate_files, evaluate_predictor, format_evaluation
 
     _writable(args.json)
+    _apart(args.json, args)
     if args.pred:
         ev = evaluate_files(args.pred, args.gt, args.objects, future=args.future)
     else:

@@ -586,7 +586,11 @@ def _main(argv: Sequence[str] | None) -> int:
                 return 2
         from grip_lightning.train.cli import run_lightning_cli
 
-        run_lightning_cli(argv)
+        try:
+            run_lightning_cli(argv)
+        except GripError as e:  # raised inside the Trainer (a split file that is damaged)
+            print(f"grip: error: {e}", file=sys.stderr)
+            return 2
         return 0
     args = build_parser().parse_args(argv)
     try:

@@ -78,6 +78,9 @@ class SceneCollator:
         src = np.where(mask, start[:, None] + slot[None, :], 0)
 
         valid = torch.from_numpy(a.valid[src] & mask[:, :, None])
+        # world metres in float64 (load_split's): the origin and the centring below stay in
+        # float64, and only the centred positions become float32 (UTM-sized x ~ 4.4e6 m
+        # would lose up to 0.25 m as float32 before the centring)
         pos = torch.from_numpy(a.pos[src]).double()
         scored = torch.from_numpy(a.scored[src] & mask)
         heading = None if a.heading is None else torch.from_numpy(a.heading[src]) * valid

@@ -8,16 +8,29 @@ step), ``lat_maneuver`` / ``lon_maneuver`` per agent, at its last observed step,
 :func:`maneuver_labels` (Deo & Trivedi 2018's classes; docs/datasets.md). Anything that
 moves the split point (:func:`observed_as_windows`, the collator's re-split, the training
 views) recomputes the maneuvers with the same function at the new last observed step.
+
+Positions are world metres in float64, on disk (contract schema 3) and in
+:class:`SceneArrays`: UTM-sized coordinates (x ~ 4.4e6 m) keep their raw values exactly,
+where float32 rounded them by up to 0.25 m. The models work in float32 on positions centred
+on each scene, centred in float64 first (``collate.SceneCollator``, the one-scene path of
+``deploy.predictor``), and forecasts go back to world coordinates in float64.
+
+A file that cannot be read as the contract (a truncated or foreign Parquet file, a
+manifest.json that is not grip's JSON) raises :class:`ContractError` naming the file and
+what was expected; the ``grip`` entry point prints it as one ``grip: error:`` line.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import re
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 
 from grip_lightning.data.errors import ContractError
@@ -114,9 +127,10 @@ def maneuver_labels(
 
 @dataclass
 class SceneArrays:
-    """One split: A agents of S scenes, T steps. ``pos`` is world metres, 0 where invalid."""
+    """One split: A agents of S scenes, T steps. ``pos`` is world metres, 0 where invalid
+    (float64, as read by :func:`load_split`: world coordinates of any size stay exact)."""
 
-    pos: np.ndarray  # (A, T, 2) float32
+    pos: np.ndarray  # (A, T, 2) float64 (float32 is accepted: the collator centres in float64)
     valid: np.ndarray  # (A, T) bool
     agent_type: np.ndarray  # (A,) int64
     agent_id: np.ndarray  # (A,) int64
@@ -199,44 +213,138 @@ def score_centers(arrays: SceneArrays) -> SceneArrays:
     return replace(arrays, scored=arrays.center & arrays.valid[:, arrays.history - 1])
 
 
+#: Manifest keys every reader needs, with what each must be.
+_MANIFEST_KEYS = {"history": "an integer >= 1", "future": "an integer >= 0",
+                  "dt_seconds": "a number > 0"}
+
+
 def read_manifest(folder: str | Path) -> dict[str, Any]:
+    """``folder/manifest.json`` as written by ``grip prepare``; ``ContractError`` (naming the
+    file and what was expected) when it is missing, unreadable, not JSON, not an object, or
+    lacks a usable ``history`` / ``future`` / ``dt_seconds``."""
     path = Path(folder) / "manifest.json"
     if not path.is_file():
         raise ContractError(
             f"{path}: not found (expected a prepared dataset folder; run `grip prepare` first)"
         )
-    return json.loads(path.read_text())
+    expected = "expected the manifest.json that grip prepare writes; run it again"
+    try:
+        manifest = json.loads(path.read_bytes())
+    except OSError as e:
+        raise ContractError(f"{path}: cannot read ({e.strerror or e}); {expected}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ContractError(f"{path}: not valid JSON ({_first_line(e)}); {expected}") from None
+    except RecursionError:
+        raise ContractError(f"{path}: JSON nested too deeply; {expected}") from None
+    if not isinstance(manifest, dict):
+        raise ContractError(f"{path}: holds a JSON {type(manifest).__name__}, not an object; "
+                            f"{expected}")
+    for key, what in _MANIFEST_KEYS.items():
+        v = manifest.get(key)
+        number = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        ok = number and (v > 0 if key == "dt_seconds" else
+                         float(v).is_integer() and v >= (1 if key == "history" else 0))
+        if not ok:
+            got = "nothing" if key not in manifest else json.dumps(v)[:40]
+            raise ContractError(f"{path}: {key} is {got} (expected {what}); {expected}")
+    return manifest
 
 
-def _fixed_list(table: Any, name: str, dtype: type) -> np.ndarray:
+def _first_line(e: BaseException) -> str:
+    """The first line of ``e``'s message, without pyarrow's repeat of the file's name."""
+    text = re.sub(r"^Could not open Parquet input source '.*?': ", "", str(e).strip())
+    return text.splitlines()[0][:160] if text else type(e).__name__
+
+
+#: What a split file must be, in the errors that say it is not.
+_PARQUET = "expected a Parquet file of the scene contract that grip prepare writes; run it again"
+
+
+def read_table(path: str | Path, columns: list[str] | None = None) -> pa.Table:
+    """``pq.read_table`` with ``ContractError`` for a file that is not readable Parquet
+    (truncated, damaged, another format): one line naming the file."""
+    path = Path(path)
+    try:
+        return pq.read_table(path, columns=columns)
+    except (pa.ArrowException, OSError, ValueError) as e:  # ArrowInvalid, ArrowIOError, ...
+        raise ContractError(f"{path}: not a readable Parquet file ({_first_line(e)}); "
+                            f"{_PARQUET}") from None
+
+
+def read_schema(path: str | Path) -> pa.Schema:
+    """``pq.read_schema`` with :func:`read_table`'s one-line ``ContractError``."""
+    path = Path(path)
+    try:
+        return pq.read_schema(path)
+    except (pa.ArrowException, OSError, ValueError) as e:
+        raise ContractError(f"{path}: not a readable Parquet file ({_first_line(e)}); "
+                            f"{_PARQUET}") from None
+
+
+def _fixed_list(table: Any, name: str, dtype: type, path: Path | None = None) -> np.ndarray:
     col = table.column(name).combine_chunks()
+    if not pa.types.is_fixed_size_list(col.type):
+        raise ContractError(f"{path}: column {name} has type {col.type} (expected a "
+                            f"fixed-size list per agent); {_PARQUET}")
     width = col.type.list_size
-    flat = col.values.to_numpy(zero_copy_only=False).astype(dtype, copy=False)
+    try:
+        flat = col.values.to_numpy(zero_copy_only=False).astype(dtype, copy=False)
+    except (pa.ArrowException, ValueError, TypeError) as e:
+        raise ContractError(f"{path}: column {name} holds {col.type.value_type} "
+                            f"({_first_line(e)}); {_PARQUET}") from None
     return flat.reshape(len(col), width)
 
 
+#: The per-agent columns of the contract and the Arrow type test each must pass.
+_SCALAR_TYPES = {"scene_id": pa.types.is_integer, "start_frame": pa.types.is_integer,
+                 "agent_id": pa.types.is_integer, "agent_type": pa.types.is_integer,
+                 "scored": pa.types.is_boolean}
+
+
+def _check_columns(table: pa.Table, path: Path) -> None:
+    """The contract's columns present, of their types, without nulls (``ContractError``)."""
+    missing = [c for c in REQUIRED if c not in table.column_names]
+    if missing:
+        raise ContractError(f"{path}: missing contract columns {missing}")
+    for name, ok in _SCALAR_TYPES.items():
+        typ = table.schema.field(name).type
+        if not ok(typ):
+            raise ContractError(f"{path}: column {name} has type {typ}; {_PARQUET}")
+    for name in REQUIRED:
+        if table.column(name).null_count:
+            raise ContractError(f"{path}: column {name} has empty (null) rows; {_PARQUET}")
+
+
 def load_split(folder: str | Path, split: str) -> SceneArrays:
-    """Load ``folder/{split}.parquet`` (contract v1) into :class:`SceneArrays`."""
+    """Load ``folder/{split}.parquet`` (the scene contract) into :class:`SceneArrays`.
+
+    Positions come back float64 (schema 3 stores them so; an older float32 file is widened
+    as it was written)."""
     folder = Path(folder)
     manifest = read_manifest(folder)
     path = folder / f"{split}.parquet"
     if not path.is_file():
         have = sorted(p.stem for p in folder.glob("*.parquet"))
         raise ContractError(f"{path}: split {split!r} not found (this folder has {have})")
-    table = pq.read_table(path)
-    missing = [c for c in REQUIRED if c not in table.column_names]
-    if missing:
-        raise ContractError(f"{path}: missing contract columns {missing}")
-    x = _fixed_list(table, "x", np.float32)
-    y = _fixed_list(table, "y", np.float32)
-    valid = _fixed_list(table, "valid", bool)
+    table = read_table(path)
+    _check_columns(table, path)
+    x = _fixed_list(table, "x", np.float64, path)
+    y = _fixed_list(table, "y", np.float64, path)
+    valid = _fixed_list(table, "valid", bool, path)
+    if x.shape != y.shape or x.shape != valid.shape:
+        raise ContractError(f"{path}: x, y and valid have {x.shape[1]}, {y.shape[1]} and "
+                            f"{valid.shape[1]} steps (expected the same number)")
+    history = int(manifest["history"])
+    if len(valid) and history > valid.shape[1]:
+        raise ContractError(f"{path}: {valid.shape[1]} steps per agent, fewer than the "
+                            f"manifest's history {history}")
     pos = np.stack([x, y], axis=-1)
     pos[~valid] = 0.0
     if not np.isfinite(pos).all():
         raise ContractError(f"{path}: non-finite positions at valid steps")
     heading = None
     if "heading" in table.column_names:  # NaN where absent (NGSIM has none at all)
-        heading = _fixed_list(table, "heading", np.float32).copy()
+        heading = _fixed_list(table, "heading", np.float32, path).copy()
         known = np.isfinite(heading) & valid
         if not known.any():
             heading = None
@@ -263,7 +371,7 @@ def load_split(folder: str | Path, split: str) -> SceneArrays:
         scene_id=scene[starts] if len(scene) else scene,
         start_frame=table.column("start_frame").to_numpy()[starts] if len(scene) else scene,
         source=[source[i] for i in starts],
-        history=int(manifest["history"]),
+        history=history,
         dt_seconds=float(manifest["dt_seconds"]),
         center=(table.column("center").to_numpy(zero_copy_only=False).astype(bool)
                 if "center" in table.column_names else None),
@@ -283,7 +391,7 @@ def _labels(table: Any, valid: np.ndarray, path: Path) -> dict[str, np.ndarray |
     out: dict[str, np.ndarray | None] = {"lane": None, "lat_maneuver": None,
                                          "lon_maneuver": None}
     if "lane" in names:
-        lane = _fixed_list(table, "lane", np.int16).copy()
+        lane = _fixed_list(table, "lane", np.int16, path).copy()
         if lane.shape != valid.shape:
             raise ContractError(f"{path}: lane has {lane.shape[1]} steps, x has "
                                 f"{valid.shape[1]}")

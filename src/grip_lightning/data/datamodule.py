@@ -7,7 +7,6 @@ item, so worker processes hand over finished batches.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Literal
 
@@ -23,8 +22,9 @@ from grip_lightning.data.contract import (
     SceneArrays,
     concat_arrays,
     load_split,
-    read_manifest,
     observed_as_windows,
+    read_manifest,
+    read_schema,
     score_centers,
 )
 from grip_lightning.data.errors import ContractError
@@ -158,11 +158,9 @@ def _check_extra(spec: str, data_dir: Path) -> None:
 def _refuse_lanes(folder: Path, splits: list[str]) -> None:
     """``mirror_p`` on data with lane labels: one error at start-up (the collator would
     refuse it at the first batch), from the files' schema alone."""
-    import pyarrow.parquet as pq
-
     for split in splits:
         path = folder / f"{split}.parquet"
-        if path.is_file() and "lane" in pq.read_schema(path).names:
+        if path.is_file() and "lane" in read_schema(path).names:
             raise ValueError(f"mirror_p: {path} has lane labels (NGSIM), whose left and "
                              "right a mirror would swap; use mirror_p 0")
 

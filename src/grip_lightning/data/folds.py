@@ -45,14 +45,14 @@ def check_folds(folder: str | Path, splits: list[str], folds: int) -> None:
     """``ValueError`` now, not at the first epoch, when the pooled splits of ``folder``
     hold fewer recordings than ``folds`` (splits that are not there are left to the
     loader's own error)."""
-    import pyarrow.parquet as pq
+    from grip_lightning.data.contract import read_table
 
     names: set[str] = set()
     for split in splits:
         path = Path(folder) / f"{split}.parquet"
         if not path.is_file():
             return
-        names.update(pq.read_table(path, columns=["source"]).column("source").unique()
+        names.update(read_table(path, columns=["source"]).column("source").unique()
                      .to_pylist())
     if len(names) < folds:
         raise ValueError(f"folds {folds}: {folder} has only {len(names)} recordings in "

@@ -301,8 +301,9 @@ class Predictor:
         if (p == 0 or not last[:p].all() or (laid.scored[:n] != last).any()
                 or (lean.max_agents is not None and n > lean.max_agents)):
             return None
-        pos = laid.pos[:n, :h].astype(np.float64)
+        pos = laid.pos[:n, :h].astype(np.float64)  # world metres (float64: exact)
         origin = pos[:p, h - 1].sum(0) / p  # mean of the agents seen at the last step
+        # centred in float64, then cast: float32 holds offsets from the scene, not UTM sizes
         rel = ((pos - origin) * valid[..., None]).astype(np.float32)
         adj = scene_graph(rel[:, h - 1], last, self.graph)
         with torch.inference_mode():
@@ -478,9 +479,9 @@ def scene_arrays(history: Any, steps: int, history_len: int, dt_seconds: float =
     slot_of = np.empty(len(uniq), dtype=np.int64)
     slot_of[by_slot] = np.arange(len(uniq))
     rows = slot_of[inv]
-    pos = np.zeros((len(uniq), steps, 2), dtype=np.float32)
+    pos = np.zeros((len(uniq), steps, 2), dtype=np.float64)  # world: float64, exact
     valid = np.zeros((len(uniq), steps), dtype=bool)
-    pos[rows, t] = xy.astype(np.float32)
+    pos[rows, t] = xy
     valid[rows, t] = True
     head = None
     if heading is not None:
@@ -563,9 +564,9 @@ def _scene_arrays_polars(df: pl.DataFrame, steps: int, history_len: int, dt_seco
     ids = sorted(set(df["agent_id"].to_list()), key=lambda i: (i not in present, i))
     slot = {a: k for k, a in enumerate(ids)}
     rows = np.array([slot[a] for a in df["agent_id"].to_list()], dtype=np.int64)
-    pos = np.zeros((len(ids), steps, 2), dtype=np.float32)
+    pos = np.zeros((len(ids), steps, 2), dtype=np.float64)  # world: float64, exact
     valid = np.zeros((len(ids), steps), dtype=bool)
-    pos[rows, t] = df.select("x", "y").to_numpy().astype(np.float32)
+    pos[rows, t] = df.select("x", "y").to_numpy().astype(np.float64)
     valid[rows, t] = True
     heading = None
     if has_heading:

@@ -3,8 +3,9 @@
 Contract: one row per (scene, agent), sorted by scene_id then slot; agents of a scene are
 scored-first, then by agent_id (the trainable graph is indexed by slot). Columns:
 scene_id int64, source string, start_frame int64, agent_id int64, agent_type int8,
-scored bool (present at the last observed step), x, y, heading: fixed-size float32 lists
-of history + future steps (NaN where absent), valid: fixed-size bool list. Metres, world frame.
+scored bool (present at the last observed step), x, y: fixed-size float64 lists of
+history + future steps, heading: the same in float32 (NaN where absent), valid: fixed-size
+bool list. Metres (radians), world frame.
 Optional: center bool (the scene's centre agent, e.g. NGSIM's one vehicle per scene; written
 only by datasets that have one, which then put it in slot 0: it is always scored).
 Optional labels (NGSIM only, :func:`with_labels`): lane, a fixed-size int8 list of history +
@@ -13,6 +14,16 @@ future steps (lane index, 1 = leftmost, -1 where not observed or unknown); lat_m
 1 braking, -1 unknown), per agent at its last observed step
 (:func:`grip_lightning.data.contract.maneuver_labels`).
 No padding on disk: padding is a batching concern.
+
+Why float64 positions (schema 3): world coordinates of UTM size (x ~ 4.4e6 m) lost up to
+0.25 m in float32, and a forecast moved by metres. Storing the raw float64 values is exact
+and was the cheaper of the two fixes measured on the real ApolloScape data (the four splits
+prepared; read = ``pq.read_table`` + the x / y arrays, best of 15): float32 2.38 MB, 38 ms;
+float64 2.95 MB (+24 %), 45 ms; float32 offsets from a float64 per-scene origin 4.73 MB
+(+99 %: the offsets' low bits compress worse than the raw 3-decimal values), 48 ms, and not
+exact (7.6e-6 m off the raw values). A second sitting gave 50 / 57 / 59 ms; the whole
+``load_split`` of the four splits took 0.27 s either way, and the train split's positions
+in memory grow from 8.5 to 17.0 MB. Headings stay float32 (radians, nothing large).
 """
 
 from __future__ import annotations
@@ -23,8 +34,9 @@ import numpy as np
 import polars as pl
 import pyarrow as pa
 
-#: 2: the optional lane / lat_maneuver / lon_maneuver columns (older folders are rebuilt).
-SCHEMA_VERSION = 2
+#: 2: the optional lane / lat_maneuver / lon_maneuver columns (older folders are rebuilt);
+#: 3: x and y in float64 (were float32: UTM-sized coordinates lost up to 0.25 m).
+SCHEMA_VERSION = 3
 #: The optional label columns, in the manifest's ``labels``.
 LABELS = ("lane", "lat_maneuver", "lon_maneuver")
 #: Class names of the maneuver columns by value (the manifest's per-split counts).
@@ -98,9 +110,9 @@ def segment(
     row = placed["row"].to_numpy().astype(np.int64)
     t = placed["t"].to_numpy()
     arrays = {}
-    for name in ("x", "y", "heading"):
-        a = np.full((n, steps), np.nan, dtype=np.float32)
-        a[row, t] = placed[name].to_numpy().astype(np.float32)
+    for name, dtype in (("x", np.float64), ("y", np.float64), ("heading", np.float32)):
+        a = np.full((n, steps), np.nan, dtype=dtype)
+        a[row, t] = placed[name].to_numpy().astype(dtype)
         arrays[name] = a
     valid = np.zeros((n, steps), dtype=bool)
     valid[row, t] = True
@@ -148,8 +160,8 @@ def contract_table(
         "agent_id": pa.array(np.asarray(agent_id, dtype=np.int64)),
         "agent_type": pa.array(np.asarray(agent_type, dtype=np.int8)),
         "scored": pa.array(np.asarray(scored, dtype=bool)),
-        "x": _fixed(x, pa.float32()),
-        "y": _fixed(y, pa.float32()),
+        "x": _fixed(np.asarray(x, dtype=np.float64), pa.float64()),
+        "y": _fixed(np.asarray(y, dtype=np.float64), pa.float64()),
         "heading": _fixed(heading, pa.float32()),
         "valid": _fixed(valid, pa.bool_()),
     }
