@@ -83,7 +83,7 @@ def _corrupt(kind: str, good: Path, folder: Path) -> Path:
     ("truncated", "not a readable checkpoint"),
     ("random", "not a checkpoint that loads weights-only"),
     ("tensor", "not a checkpoint of grip fit"),
-    ("foreign_class", "is not one of grip_lightning.models"),
+    ("foreign_class", "is not one of grip's nets"),
     ("wrong_shapes", "does not rebuild its model"),
     ("malicious", "not a checkpoint that loads weights-only"),
 ])

@@ -14,7 +14,15 @@ from conftest import grip_in_process
 from torch import Tensor
 
 from grip_lightning.data.batch import SceneBatch
-from grip_lightning.models import CSLSTM, MODELS, VLSTM, ConstantVelocity, build_model
+from grip_lightning.models import (
+    CSLSTM,
+    MODELS,
+    VLSTM,
+    ConstantVelocity,
+    build_model,
+    build_net,
+    net_config,
+)
 from grip_lightning.models.cslstm import grid_cells
 from grip_lightning.models.lstm_parts import (
     CELL_LENGTH,
@@ -23,7 +31,7 @@ from grip_lightning.models.lstm_parts import (
     bivariate_nll,
     masked_gaussian_loss,
 )
-from grip_lightning.train.module import GripModule, build_net, net_config
+from grip_lightning.train.module import GripModule
 
 ROOT = Path(__file__).resolve().parents[2]
 SUBSET = ROOT.parent / "shared" / "data" / "ngsim_us101_subset" / "us101_subset.csv.gz"

@@ -92,7 +92,7 @@ CASES = [
          message=r"seed_everything 4294967296", keep=("{root}",)),
     Case("a net that is not grip's", ("fit", "-c", "{config}", "--run.name", "n",
                                       "--model.net.class_path", "torch.nn.Identity"),
-         message=r"model\.net\.class_path 'torch\.nn\.Identity': expected one of",
+         message=r"model\.net class_path 'torch\.nn\.Identity' is not one of grip's nets",
          keep=("{root}",)),
     Case("a class path with import side effects",
          ("fit", "-c", "{config}", "--run.name", "n", "--model.net.class_path",
@@ -296,3 +296,14 @@ def test_the_python_api_refuses_the_same_values(kwargs, message) -> None:
 
     with pytest.raises(ValueError, match=message):
         GripModule(GripPP(hidden_channels=8, r=2, num_seq2seq=1, num_blocks=1), **kwargs)
+
+
+def test_deploying_a_model_needs_no_lightning() -> None:
+    """``grip_lightning.deploy`` (the Predictor, checkpoint loading) imports no Lightning:
+    a checkpoint's net is rebuilt by ``models.registry``."""
+    code = ("import sys, grip_lightning.deploy.predictor, grip_lightning.deploy.export; "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in "
+            "('lightning', 'pytorch_lightning')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.strip()
+    assert out == "[]", out

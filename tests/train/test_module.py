@@ -7,14 +7,12 @@ import pytest
 import torch
 
 from grip_lightning.data import SceneCollator, load_split
-from grip_lightning.models import ConstantVelocity, GripPP
+from grip_lightning.models import ConstantVelocity, GripPP, build_net, net_config
 from grip_lightning.train.module import (
     GripModule,
     NonFiniteLossError,
-    build_net,
     masked_distance,
     masked_velocity_l1,
-    net_config,
 )
 
 
@@ -82,12 +80,18 @@ def test_net_config_roundtrip():
 
 
 @pytest.mark.parametrize("path", ["subprocess.run", "os.getcwd", "builtins.dict",
-                                  "no_such_module.Net", "torch.nn.NoSuchLayer", ""])
+                                  "no_such_module.Net", "torch.nn.NoSuchLayer", "",
+                                  "torch.nn.Linear", "antigravity.Net", None, 3])
 def test_build_net_calls_only_module_classes(path):
-    """A checkpoint names the class to rebuild: anything but an nn.Module class is refused
-    before it is called (``subprocess.run`` with init_args would run a command)."""
-    with pytest.raises(ValueError, match="not an importable torch.nn.Module class"):
+    """A checkpoint names the class to rebuild: anything but one of grip's nets is refused
+    before it is called (``subprocess.run`` with init_args would run a command) and before
+    its module is imported (``antigravity`` opens a browser on import)."""
+    import sys
+
+    sys.modules.pop("antigravity", None)
+    with pytest.raises(ValueError, match="is not one of grip's nets"):
         build_net({"class_path": path, "init_args": {"args": ["true"]}})
+    assert "antigravity" not in sys.modules
 
 
 def test_checkpoint_loads_weights_only(tmp_path, batch):

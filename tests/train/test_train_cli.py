@@ -159,8 +159,9 @@ def test_the_net_takes_hops_max_agents_and_horizons_from_the_data(tmp_path, prep
     import json
 
     from grip_lightning.data.datamodule import ScenesDataModule
+    from grip_lightning.models import build_net
     from grip_lightning.train.cli import GripCLI
-    from grip_lightning.train.module import GripModule, build_net
+    from grip_lightning.train.module import GripModule
 
     cli = GripCLI(GripModule, ScenesDataModule, run=False,
                   args=["--config", str(_config(tmp_path, prepared_apollo)),

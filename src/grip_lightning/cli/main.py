@@ -185,7 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
                      "every-5th-window split (leaks, for comparison only)")
     apo.add_argument("--val-frac", type=float, default=0.1)
     apo.add_argument("--test-frac", type=float, default=0.15)
-    apo.add_argument("--seed", type=int, default=0)
+    apo.add_argument("--seed", type=_at_least(0), default=0,
+                     help="the random split's seed (--split grip)")
     apo.add_argument("--url", default=os.environ.get("GRIP_APOLLO_URL"),
                      help="base URL of prediction_train.zip / prediction_test.zip "
                      "(default: ApolloScape's; env GRIP_APOLLO_URL)")

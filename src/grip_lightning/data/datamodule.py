@@ -248,6 +248,11 @@ class ScenesDataModule(L.LightningDataModule):
         if batch_size < 1 or eval_batch_size < 1:
             raise ValueError(f"batch sizes must be >= 1, got batch_size={batch_size}, "
                              f"eval_batch_size={eval_batch_size}")
+        if num_workers < 0:
+            raise ValueError(f"num_workers must be >= 0 (0: load in the main process), got "
+                             f"{num_workers}")
+        if seed < 0:
+            raise ValueError(f"seed must be >= 0, got {seed}")
         for name, p in (("rotate_p", rotate_p), ("mirror_p", mirror_p)):
             if not 0.0 <= p <= 1.0:
                 raise ValueError(f"{name} must be a probability in [0, 1], got {p}")

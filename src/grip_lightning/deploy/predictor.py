@@ -26,7 +26,8 @@ from grip_lightning.data.contract import SceneArrays
 from grip_lightning.data.graph import GraphConfig
 from grip_lightning.deploy.errors import HistoryError, ModelError, first_line
 from grip_lightning.deploy.lean import LeanGripPP, scene_graph
-from grip_lightning.models import MODELS, build_model
+from grip_lightning.models import MODELS, build_model, net_from_checkpoint
+from grip_lightning.models.registry import NETS
 from grip_lightning.util.device import PRECISION_CHOICES, net_device
 
 
@@ -116,21 +117,19 @@ class Predictor:
         ``path`` may also be a run folder: its best checkpoint is used. ``device``: where
         it runs (:meth:`to`); the weights are read onto ``map_location`` first.
         """
-        from grip_lightning.train.module import GripModule
-
         path = best_checkpoint(Path(path)) if Path(path).is_dir() else Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"{path}: checkpoint not found")
         ckpt = _read_checkpoint(path, map_location)
         try:
-            module = GripModule.from_checkpoint_dict(ckpt)
+            net = net_from_checkpoint(ckpt)
             graph = GraphConfig.from_hparams(ckpt.get("datamodule_hyper_parameters"))
         except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as e:
             # wrong keys, shapes or options: a checkpoint of another code version or model
             raise ModelError(f"{path}: the checkpoint does not rebuild its model "
                              f"({first_line(e)})") from e
         run = path.parent.parent.name if path.parent.name == "checkpoints" else path.stem
-        return cls(module.net, graph, name=run, source=str(path), device=device)
+        return cls(net, graph, name=run, source=str(path), device=device)
 
     @classmethod
     def from_exported(cls, path: str | Path) -> Predictor:
@@ -345,22 +344,10 @@ def _read_checkpoint(path: Path, map_location: str) -> dict[str, Any]:
     if not (isinstance(net, dict) and isinstance(ckpt.get("state_dict"), dict)):
         raise ModelError(f"{path}: not a checkpoint of grip fit (expected state_dict and "
                          "hyper_parameters.net in it)")
-    cls = str(net.get("class_path", ""))
-    if not (cls.startswith("grip_lightning.models.") and _is_module_class(cls)):
-        raise ModelError(f"{path}: network class {cls!r} is not one of grip_lightning.models "
-                         "(refused: rebuilding the net would call it)")
+    if net.get("class_path") not in NETS:
+        raise ModelError(f"{path}: network class {net.get('class_path')!r} is not one of "
+                         "grip's nets (refused: rebuilding the net would call it)")
     return ckpt
-
-
-def _is_module_class(class_path: str) -> bool:
-    import importlib
-
-    module, _, name = class_path.rpartition(".")
-    try:
-        obj = getattr(importlib.import_module(module), name)
-    except (ImportError, AttributeError):
-        return False
-    return isinstance(obj, type) and issubclass(obj, nn.Module)
 
 
 def _unpickler_reason(e: BaseException) -> str:

@@ -15,14 +15,8 @@ from torch import nn
 from grip_lightning.models.baselines import ConstantVelocity
 from grip_lightning.models.cslstm import CSLSTM
 from grip_lightning.models.grip_pp import GripPP, build_features
+from grip_lightning.models.registry import MODELS, build_net, net_config, net_from_checkpoint
 from grip_lightning.models.vlstm import VLSTM
-
-MODELS: dict[str, type[nn.Module]] = {
-    "grip_pp": GripPP,
-    "constant_velocity": ConstantVelocity,
-    "vlstm": VLSTM,
-    "cslstm": CSLSTM,
-}
 
 
 def build_model(name: str, **kwargs: Any) -> nn.Module:
@@ -35,4 +29,4 @@ def build_model(name: str, **kwargs: Any) -> nn.Module:
 
 
 __all__ = ["CSLSTM", "MODELS", "VLSTM", "ConstantVelocity", "GripPP", "build_features",
-           "build_model"]
+           "build_model", "build_net", "net_config", "net_from_checkpoint"]

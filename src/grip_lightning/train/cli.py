@@ -32,6 +32,7 @@ from lightning.pytorch.cli import LightningCLI
 from grip_lightning.data.contract import ContractError
 from grip_lightning.data.datamodule import ScenesDataModule
 from grip_lightning.deploy.errors import first_line
+from grip_lightning.models.registry import net_class
 from grip_lightning.train import run_folder
 from grip_lightning.train.checkpoint_io import AtomicCheckpointIO
 from grip_lightning.train.csvlog import ResumableCSVLogger
@@ -392,25 +393,15 @@ def _usage_error(message: str) -> SystemExit:
     return UsageExit(message)
 
 
-def _allowed_nets() -> set[str]:
-    """The ``model.net`` class paths grip trains: its own nets, by any of their names."""
-    from grip_lightning.models import MODELS
-
-    return {name for cls in MODELS.values() for name in (
-        cls.__name__, f"grip_lightning.models.{cls.__name__}", f"{cls.__module__}.{cls.__name__}")}
-
-
 def _check_net(where: str, class_path: Any) -> None:
     """Refuse a ``model.net`` class path that is not one of grip's nets *before*
     jsonargparse imports it (an import runs the module's code)."""
     if class_path is None:
         return
-    allowed = _allowed_nets()
-    if not isinstance(class_path, str) or class_path not in allowed:
-        names = ", ".join(sorted(n for n in allowed if n.startswith("grip_lightning.models.")
-                                 and n.count(".") == 2))
-        raise _usage_error(f"{where}: model.net.class_path {class_path!r}: expected one of "
-                           f"{names}")
+    try:
+        net_class(class_path)
+    except ValueError as e:
+        raise _usage_error(f"{where}: model.{e}") from None
 
 
 def _read_config(path: str) -> Any:

@@ -10,7 +10,6 @@ predict``). The network's constructor config is kept in ``hparams["net"]`` as pl
 
 from __future__ import annotations
 
-import importlib
 import inspect
 import math
 import time
@@ -33,57 +32,13 @@ from grip_lightning.eval.metrics import (
     RMSEPerStep,
     agent_class,
 )
+from grip_lightning.models.registry import net_config, net_from_checkpoint, plain
 
 LossName = Literal["distance", "wsade", "velocity_l1", "nll"]
 
 
 class NonFiniteLossError(RuntimeError):
     """Training produced a NaN/inf loss: stop rather than train on garbage."""
-
-
-def net_config(net: nn.Module) -> dict[str, Any]:
-    """Plain-data description of ``net``: its class path and constructor arguments.
-
-    Networks record their arguments in ``init_args`` (see ``grip_lightning.models``); the
-    signature's defaults fill anything missing.
-    """
-    cls = type(net)
-    recorded = dict(getattr(net, "init_args", {}))
-    args: dict[str, Any] = {}
-    for name, p in inspect.signature(cls.__init__).parameters.items():
-        if name == "self" or p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD):
-            continue
-        if name in recorded:
-            args[name] = recorded[name]
-        elif p.default is not inspect.Parameter.empty:
-            args[name] = p.default
-    return {"class_path": f"{cls.__module__}.{cls.__qualname__}", "init_args": args}
-
-
-def _plain(value: Any) -> Any:
-    """jsonargparse Namespaces / nested configs -> plain dicts (weights-only loadable)."""
-    if hasattr(value, "as_dict"):
-        value = value.as_dict()
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    return value
-
-
-def build_net(config: dict[str, Any]) -> nn.Module:
-    """Inverse of :func:`net_config`. Only an ``nn.Module`` class is called: the class path
-    comes from a checkpoint, and a weights-only load alone would still let one name any
-    callable (``subprocess.run``) to be run with its init_args."""
-    path = str(config.get("class_path", ""))
-    module, _, name = path.rpartition(".")
-    try:
-        cls = getattr(importlib.import_module(module), name) if module else None
-    except (ImportError, AttributeError):
-        cls = None
-    if not (isinstance(cls, type) and issubclass(cls, nn.Module)):
-        raise ValueError(f"net class_path {path!r} is not an importable torch.nn.Module class")
-    return cls(**config.get("init_args", {}))
 
 
 def masked_distance(pred: Tensor, target: Tensor, mask: Tensor) -> Tensor:
@@ -194,7 +149,7 @@ class GripModule(L.LightningModule):
             warnings.filterwarnings("ignore", message=".*is an instance of `nn.Module`")
             self.save_hyperparameters()
         given = self.hparams.get("net")
-        self.hparams["net"] = net_config(net) if isinstance(given, nn.Module) else _plain(given)
+        self.hparams["net"] = net_config(net) if isinstance(given, nn.Module) else plain(given)
         if loss not in ("distance", "wsade", "velocity_l1", "nll"):
             raise ValueError(f"loss must be distance, wsade, velocity_l1 or nll, got {loss!r}")
         if loss == "nll" and not callable(getattr(net, "training_loss", None)):
@@ -228,19 +183,12 @@ class GripModule(L.LightningModule):
 
     @classmethod
     def from_checkpoint_dict(cls, ckpt: dict[str, Any]) -> GripModule:
-        """:meth:`from_checkpoint` for a checkpoint already loaded (weights-only)."""
+        """:meth:`from_checkpoint` for a checkpoint already loaded (weights-only); every
+        weight is loaded (``models.registry.net_from_checkpoint``)."""
         hp = dict(ckpt["hyper_parameters"])
-        net = build_net(hp.pop("net"))
-        module = cls(net=net, **{k: v for k, v in hp.items() if not k.startswith("_")})
-        # every tensor or none: a missing or extra one is a corrupt or foreign file, never a
-        # model that runs with a freshly initialised layer
-        found = module.load_state_dict(ckpt["state_dict"], strict=False)
-        for what, keys in (("missing weights", found.missing_keys),
-                           ("weights of no layer of this model", found.unexpected_keys)):
-            if keys:
-                more = f" and {len(keys) - 3} more" if len(keys) > 3 else ""
-                raise ValueError(f"{what}: {', '.join(keys[:3])}{more}")
-        return module
+        hp.pop("net")
+        net = net_from_checkpoint(ckpt)
+        return cls(net=net, **{k: v for k, v in hp.items() if not k.startswith("_")})
 
     # -- forward / loss ----------------------------------------------------------------------
     def forward(self, batch: SceneBatch, need: Tensor | None = None) -> Tensor:
