@@ -155,12 +155,23 @@ def predict(args: argparse.Namespace) -> int:
 def _writable(out: str | None, folder: bool = False) -> None:
     """``--out`` checked before minutes of work: a folder where a file is wanted, a file
     where a folder is, or no permission is ``grip: error``, exit 2, nothing written."""
-    from grip_lightning.deploy.paths import OutPathError, check_out_dir, check_out_file
+    from grip_lightning.deploy.paths import (
+        OutPathError,
+        check_out_apart,
+        check_out_dir,
+        check_out_file,
+        prepared_folder_of,
+    )
 
     if out is None:
         return
     try:
         (check_out_dir if folder else check_out_file)(out)
+        if not folder:
+            check_out_apart(out)  # never a file of a prepared dataset folder
+        elif (inside := prepared_folder_of(out)) is not None:
+            raise OutPathError(f"{out}: is inside the prepared dataset folder {inside} (its "
+                               "files belong to grip prepare; write outputs elsewhere)")
     except OutPathError as e:
         _usage_error(str(e))
 
@@ -472,6 +483,7 @@ def export(args: argparse.Namespace) -> int:
     from grip_lightning.deploy.predictor import Predictor
 
     _writable(args.out)
+    _apart(args.out, args)  # never over the checkpoint it exports
     predictor = Predictor.from_checkpoint(args.ckpt)
     try:
         r = run_export(predictor, args.format, args.out, _split(args))
