@@ -39,7 +39,7 @@ def test_inputs_and_json_path_are_checked_before_any_part(tmp_path):
     (tmp_path / "f").write_text("x")
     with pytest.raises(bench.BenchError, match=r"^--json: .*f: is a file \(expected a folder"):
         bench.check_json(str(tmp_path / "f" / "out.json"))
-    with pytest.raises(bench.BenchError, match=r"^--json: .*: is an input of this bench"):
+    with pytest.raises(bench.BenchError, match=r"^--json: .*: is an input of this command"):
         bench.check_json(str(tmp_path / "f"), [str(tmp_path / "f")])
     bench.check_json(str(tmp_path / "raw.json"), [str(tmp_path)])  # beside the inputs: fine
     assert (tmp_path / "f").read_text() == "x"

@@ -234,7 +234,7 @@ ROWS: list[tuple[Case, Any]] = [
                   r"new\.json\)$"), None),
     (Case("bench-json-is-the-ckpt", ("bench", "infer", "--raw", "{tmp}", "--ckpt",
                                      "{tmp}/model.ckpt", "--json", "{tmp}/model.ckpt"),
-          message=r"--json: '.*model\.ckpt': is an input of this bench"), None),
+          message=r"--json: .*model\.ckpt: is an input of this command"), None),
     (Case("bench-unknown-part", ("bench", "prepare", "fastest", "--json", "{tmp}/results.json"),
           message=r"^grip: error: part: 'fastest': expected one of startup, prepare, "), None),
     (Case("bench-raw-missing", ("bench", "prepare", "--raw", "{tmp}/no_raw", "--json",

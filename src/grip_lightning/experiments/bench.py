@@ -660,19 +660,15 @@ def check_json(path: str | None, inputs: Sequence[str | None] = ()) -> None:
     """``--json``: a path that can become a file (not a folder, no file in the way, a
     folder this user may write in) and is none of ``inputs`` (a checkpoint, the raw data):
     checked before the parts run, not after."""
-    from grip_lightning.deploy.paths import OutPathError, check_out_file
+    from grip_lightning.deploy.paths import OutPathError, check_out_apart, check_out_file
 
     if path is None:
         return
     try:
         check_out_file(path)
+        check_out_apart(path, inputs)
     except OutPathError as e:
         raise BenchError(f"--json: {e}") from None
-    target = Path(os.path.realpath(path))
-    for given in inputs:
-        if given is not None and Path(os.path.realpath(given)) == target:
-            raise BenchError(f"--json: {path!r}: is an input of this bench ({given}): "
-                             "expected another output path")
 
 
 def write_json(path: str | Path, results: dict[str, Any]) -> Path:
