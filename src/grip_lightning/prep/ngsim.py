@@ -91,25 +91,27 @@ from tqdm import tqdm
 
 from grip_lightning.data.contract import maneuver_labels
 from grip_lightning.prep import output
-from grip_lightning.prep.errors import PrepareError
-from grip_lightning.prep.scenes import LABELS, with_labels
-from grip_lightning.prep.table import (
+from grip_lightning.prep.columns import (
     FEET_M,
-    SPLITS,
     UNIT_FACTORS,
     Col,
     check_files,
-    check_tracks,
     describe,
     file_kind,
+    read_columns,
+    source_names,
+    unit_of,
+)
+from grip_lightning.prep.errors import PrepareError
+from grip_lightning.prep.scenes import LABELS, with_labels
+from grip_lightning.prep.tracks import (
+    SPLITS,
+    check_tracks,
     frame_ranges_manifest,
     grid_of,
-    read_columns,
     segment_steps,
-    source_names,
     split_ranges,
     to_steps,
-    unit_of,
     window_starts,
 )
 
