@@ -1,0 +1,424 @@
+"""The fused C kernels of GRIP++ as torch custom operators (namespace ``grip``).
+
+Why operators: GripPP has one forward. Its modules call ``grip::gru_cell``,
+``grip::norm_drop_shift`` and ``grip::norm_add_relu`` like any torch op, and which kernel
+runs is the operator's business: the C kernel of ``native`` (CPU float32, the layouts it
+takes), else the same math in torch ops (CUDA, other dtypes, no C compiler,
+``GRIP_NATIVE=0``). Each operator has a fake (meta) implementation and a registered
+backward (itself an operator, ``*_backward``), so ``torch.compile`` and ``torch.export``
+see one opaque node per call instead of failing on a ctypes call or an
+``autograd.Function``; the tests run ``torch.library.opcheck`` on each.
+
+``reference`` holds the same three functions in plain torch ops (autograd differentiates
+them): ``GripPP(backend="torch")`` calls those, the contract the equivalence tests check.
+Traces for other runtimes (``torch.jit.trace``, the ONNX exporter) also get the plain ops,
+since TorchScript and ONNX readers know no ``grip::`` operators.
+"""
+
+from __future__ import annotations
+
+import ctypes
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from grip_lightning.models.fast import native
+
+
+def capturing() -> bool:
+    """Inside torch.compile / torch.export / torch.jit.trace: the eager-only shortcuts of
+    the callers (weight caches, row splits that need a concrete agent count) stand down."""
+    exporting = getattr(torch.compiler, "is_exporting", lambda: False)()
+    return torch.jit.is_tracing() or exporting or torch.compiler.is_compiling()
+
+
+def _foreign_trace() -> bool:
+    """A trace for a runtime without ``grip::`` operators (TorchScript, ONNX)."""
+    return torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()
+
+
+# -- the math in torch ops (the operators' fallbacks and the reference) ----------------------
+def gru_math(gi: Tensor, gh: Tensor, b_hn: Tensor, h: Tensor, b_i: Tensor | None = None
+             ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """PyTorch's GRU step (the gate layout of ``nn.GRU``) -> (h', rz, ghn, n); ``gi``
+    (+ ``b_i`` if given) holds b_ih and b_hr/b_hz, ``gh`` = h W_hh^T without bias.
+
+    r, z = σ(gi_rz + gh_rz); n = tanh(gi_n + r (gh_n + b_hn)); h' = n + z (h - n).
+    """
+    dt = gh.dtype  # the matmul's dtype: under autocast, gi / h / b_hn may differ
+    if b_i is not None:
+        gi = gi + b_i
+    gi, b_hn, h = gi.to(dt), b_hn.to(dt), h.to(dt)
+    hid = h.shape[-1]
+    rz = torch.add(gi[..., : 2 * hid], gh[..., : 2 * hid]).sigmoid_()
+    ghn = gh[..., 2 * hid :] + b_hn
+    n = torch.addcmul(gi[..., 2 * hid :], rz[..., :hid], ghn).tanh_()
+    return torch.lerp(n, h, rz[..., hid:]), rz, ghn, n
+
+
+def _gru_backward_math(g: Tensor, rz: Tensor, ghn: Tensor, n: Tensor, h: Tensor,
+                       with_b_i: bool) -> tuple[Tensor, ...]:
+    """The GRU step's gradients written out (autograd's version adds zero-fills and
+    concatenations for the sliced gates): (d_gi, d_gh, d_b_hn, d_h, d_b_i or empty)."""
+    hid = h.shape[-1]
+    r, z = rz[..., :hid], rz[..., hid:]
+    d_gi = g.new_empty(*g.shape[:-1], 3 * hid)
+    d_ar, d_az, d_an = d_gi.split(hid, dim=-1)
+    gz = g * z  # dh' / dh through the update gate
+    aten = torch.ops.aten
+    aten.tanh_backward.grad_input(g - gz, n, grad_input=d_an)
+    aten.sigmoid_backward.grad_input(g * (h - n), z, grad_input=d_az)
+    aten.sigmoid_backward.grad_input(d_an * ghn, r, grad_input=d_ar)
+    d_gh = torch.empty_like(d_gi)
+    d_gh[..., : 2 * hid] = d_gi[..., : 2 * hid]
+    d_ghn = torch.mul(d_an, r, out=d_gh[..., 2 * hid :])
+    d_bi = d_gi.sum(dim=-2, keepdim=True) if with_b_i else g.new_empty(0)
+    return d_gi, d_gh, d_ghn.sum(dim=-2, keepdim=True), gz, d_bi
+
+
+def unpack_bits(bits: Tensor, n: int) -> Tensor:
+    """The first n bits of uint8 ``bits`` as 0/1 uint8, most significant bit of each byte
+    first (numpy's ``unpackbits`` order, the one the C kernels read)."""
+    shifts = torch.arange(7, -1, -1, dtype=torch.uint8, device=bits.device)
+    return ((bits[:, None] >> shifts) & 1).reshape(-1)[:n]
+
+
+def shifted_columns(x: Tensor, k: int) -> Tensor:
+    """(M, T, C) -> (M, T, k*C): block j holds x[:, t + j - k//2] (0 outside), same padding."""
+    t = x.shape[1]
+    xp = F.pad(x, (0, 0, k // 2, k // 2))
+    return torch.cat([xp[:, j : j + t] for j in range(k)], dim=-1)
+
+
+def _batch_stats(x: Tensor, eps: float) -> tuple[Tensor, Tensor, Tensor]:
+    """Per-channel mean, biased variance and 1/sqrt(var + eps) of x (R, C)."""
+    var, mean = torch.var_mean(x, dim=0, correction=0)
+    return mean, var, (var + eps).rsqrt()
+
+
+def norm_drop_shift_math(y: Tensor, gamma: Tensor, beta: Tensor, bits: Tensor | None, k: int,
+                         t: int, eps: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """y (R = M*T, C) -> (cols (R, k*C), mean, var, rstd): BatchNorm with batch statistics,
+    dropout 1/2 keeping element i where bit i of ``bits`` is set (None: no dropout), then the
+    time-shifted copies of ``shifted_columns`` that the temporal conv's GEMM reads."""
+    r, c = y.shape
+    mean, var, rstd = _batch_stats(y, eps)
+    a = (y - mean) * (rstd * gamma) + beta
+    if bits is not None:
+        a = a * (unpack_bits(bits, r * c).view(r, c).to(a.dtype) * 2)
+    return shifted_columns(a.view(r // t, t, c), k).view(r, k * c), mean, var, rstd
+
+
+def norm_add_relu_math(u: Tensor, gamma: Tensor, beta: Tensor, res: Tensor | None, eps: float
+                       ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """u, res (R, C) -> (relu(BatchNorm(u) + res), mean, var, rstd), batch statistics."""
+    mean, var, rstd = _batch_stats(u, eps)
+    v = (u - mean) * (rstd * gamma) + beta
+    return torch.relu(v if res is None else v + res), mean, var, rstd
+
+
+def _bn_backward_math(g: Tensor, x: Tensor, gamma: Tensor, mean: Tensor, rstd: Tensor
+                      ) -> tuple[Tensor, Tensor, Tensor]:
+    """BatchNorm's backward (batch statistics): g at its output -> (at its input, d_gamma,
+    d_beta)."""
+    r = x.shape[0]
+    xhat = (x - mean) * rstd
+    d_beta, d_gamma = g.sum(0), (g * xhat).sum(0)
+    return gamma * rstd * (g - d_beta / r - xhat * (d_gamma / r)), d_gamma, d_beta
+
+
+# -- the kernels' calls (ctypes) -------------------------------------------------------------
+def _partial(c: int) -> Tensor:
+    """Per-thread slots for the kernels' deterministic sums (threads x 2C doubles)."""
+    return torch.empty(torch.get_num_threads() * 2 * c, dtype=torch.float64)
+
+
+def _stats(x: Tensor, eps: float) -> tuple[Tensor, Tensor, Tensor]:
+    r, c = x.shape
+    mean, var, rstd = (x.new_empty(c) for _ in range(3))
+    partial = _partial(c)  # held here: a temporary's memory could be reused mid-call
+    native.call("bn_stats", x, r, c, eps, partial, torch.get_num_threads(), mean, var, rstd)
+    return mean, var, rstd
+
+
+def _bn_backward(g: Tensor, x: Tensor, gamma: Tensor, mean: Tensor, rstd: Tensor,
+                 partial: Tensor, used: ctypes.c_int64) -> tuple[Tensor, Tensor]:
+    """BatchNorm's backward from pass 1's per-thread sums: turns g (the gradient at the
+    BatchNorm output) into the input's gradient in place; returns (d_gamma, d_beta)."""
+    r, c = x.shape
+    sum_g, sum_gh = (g.new_empty(c) for _ in range(2))
+    native.call("reduce_partials", partial, used.value, c, sum_g, sum_gh)
+    native.call("bn_backward_apply", g, x, mean, rstd, gamma.contiguous(), sum_g, sum_gh, r, c)
+    return sum_gh, sum_g
+
+
+def _block_kernel_usable(*tensors: Tensor | None, bits: Tensor | None = None) -> bool:
+    """The block kernels take float32 CPU tensors and uint8 CPU bits, once the library
+    has loaded."""
+    return (native.library() is not None
+            and all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors
+                    if t is not None)
+            and (bits is None or (bits.device.type == "cpu" and bits.dtype == torch.uint8)))
+
+
+# -- grip::gru_cell --------------------------------------------------------------------------
+@torch.library.custom_op("grip::gru_cell", mutates_args=(),
+                         schema="(Tensor gi, Tensor gh, Tensor b_hn, Tensor h, Tensor? b_i)"
+                                " -> (Tensor, Tensor, Tensor, Tensor)")
+def _gru_cell_op(gi, gh, b_hn, h, b_i):  # noqa: ANN001, ANN202
+    """One GRU step of S stacked nets: (h', rz, ghn, n), the last three for the backward.
+    One fused C pass where ``native.usable`` (float32 CPU), ``gru_math`` elsewhere."""
+    h = h if h.dtype == gh.dtype else h.to(gh.dtype)
+    if native.usable(gi, gh, b_hn, h, b_i):
+        return native.gru_forward(gi, gh, b_hn, h, b_i)
+    return tuple(x.contiguous() for x in gru_math(gi, gh, b_hn, h, b_i))
+
+
+@_gru_cell_op.register_fake
+def _(gi, gh, b_hn, h, b_i):  # noqa: ANN001, ANN202
+    hid = h.shape[-1]
+    lead = h.shape[:-1]
+    return (gh.new_empty(*lead, hid), gh.new_empty(*lead, 2 * hid), gh.new_empty(*lead, hid),
+            gh.new_empty(*lead, hid))
+
+
+@torch.library.custom_op("grip::gru_cell_backward", mutates_args=(),
+                         schema="(Tensor g, Tensor rz, Tensor ghn, Tensor n, Tensor h, "
+                                "bool with_b_i) -> (Tensor, Tensor, Tensor, Tensor, Tensor)")
+def _gru_cell_backward_op(g, rz, ghn, n, h, with_b_i):  # noqa: ANN001, ANN202
+    """(d_gi, d_gh, d_b_hn, d_h, d_b_i) of ``grip::gru_cell`` (d_b_i empty without b_i);
+    one fused C pass where the kernel takes the tensors."""
+    if native.backward_usable(g, rz, ghn, n, h):
+        d_gi, d_gh, d_bi, d_b, d_h = native.gru_backward(g, rz, ghn, n, h, with_b_i)
+        return d_gi, d_gh, d_b, d_h, d_bi if with_b_i else g.new_empty(0)
+    return tuple(x.contiguous() for x in _gru_backward_math(g, rz, ghn, n, h, with_b_i))
+
+
+@_gru_cell_backward_op.register_fake
+def _(g, rz, ghn, n, h, with_b_i):  # noqa: ANN001, ANN202
+    s, hid = h.shape[0], h.shape[-1]
+    lead = h.shape[:-1]
+    d_bi = g.new_empty(s, 1, 3 * hid) if with_b_i else g.new_empty(0)
+    return (g.new_empty(*lead, 3 * hid), g.new_empty(*lead, 3 * hid), g.new_empty(s, 1, hid),
+            g.new_empty(*lead, hid), d_bi)
+
+
+def _gru_setup(ctx, inputs, output) -> None:  # noqa: ANN001
+    gi, gh, b_hn, h, b_i = inputs
+    _, rz, ghn, n = output
+    ctx.save_for_backward(rz, ghn, n, h if h.dtype == gh.dtype else h.to(gh.dtype))
+    ctx.with_b_i = b_i is not None
+    ctx.mark_non_differentiable(rz, ghn, n)
+
+
+def _gru_backward(ctx, g, *_):  # noqa: ANN001, ANN202
+    rz, ghn, n, h = ctx.saved_tensors
+    d_gi, d_gh, d_bhn, d_h, d_bi = torch.ops.grip.gru_cell_backward(g, rz, ghn, n, h,
+                                                                    ctx.with_b_i)
+    return d_gi, d_gh, d_bhn, d_h, d_bi if ctx.with_b_i else None
+
+
+_gru_cell_op.register_autograd(_gru_backward, setup_context=_gru_setup)
+
+
+# -- grip::norm_drop_shift -------------------------------------------------------------------
+@torch.library.custom_op("grip::norm_drop_shift", mutates_args=(),
+                         schema="(Tensor y, Tensor gamma, Tensor beta, Tensor? bits, int k, "
+                                "int t, float eps) -> (Tensor, Tensor, Tensor, Tensor)")
+def _norm_drop_shift_op(y, gamma, beta, bits, k, t, eps):  # noqa: ANN001, ANN202
+    """(cols, mean, var, rstd) of ``norm_drop_shift_math``: in C one statistics pass and
+    one apply pass, where eager torch makes ~12 passes over y."""
+    if not _block_kernel_usable(y, gamma, beta, bits=bits):
+        return tuple(x.contiguous() for x in
+                     norm_drop_shift_math(y, gamma, beta, bits, k, t, eps))
+    y = y.contiguous()
+    r, c = y.shape
+    mean, var, rstd = _stats(y, eps)
+    scale = rstd * gamma
+    shift = beta - mean * scale
+    cols = y.new_empty(r, k * c)
+    native.call("norm_drop_shift", y, scale, shift, None if bits is None else bits.contiguous(),
+                cols, r, t, c, k)
+    return cols, mean, var, rstd
+
+
+@_norm_drop_shift_op.register_fake
+def _(y, gamma, beta, bits, k, t, eps):  # noqa: ANN001, ANN202
+    r, c = y.shape
+    return y.new_empty(r, k * c), y.new_empty(c), y.new_empty(c), y.new_empty(c)
+
+
+@torch.library.custom_op("grip::norm_drop_shift_backward", mutates_args=(),
+                         schema="(Tensor d_cols, Tensor y, Tensor gamma, Tensor mean, "
+                                "Tensor rstd, Tensor? bits, int k, int t) "
+                                "-> (Tensor, Tensor, Tensor)")
+def _norm_drop_shift_backward_op(d_cols, y, gamma, mean, rstd, bits, k, t):  # noqa: ANN001, ANN202
+    """(d_y, d_gamma, d_beta) of ``grip::norm_drop_shift``: two C passes."""
+    r, c = y.shape
+    if not _block_kernel_usable(d_cols, y, gamma, mean, rstd, bits=bits):
+        d = d_cols.reshape(r // t, t, k, c)
+        p = k // 2
+        g = d[:, :, p].clone()  # block j read step t + j - p: its gradient goes back there
+        for j in range(k):
+            s = j - p
+            if s < 0:
+                g[:, : t + s] += d[:, -s:, j]
+            elif s > 0:
+                g[:, s:] += d[:, : t - s, j]
+        g = g.reshape(r, c)
+        if bits is not None:
+            g = g * (unpack_bits(bits, r * c).view(r, c).to(g.dtype) * 2)
+        return tuple(x.contiguous() for x in _bn_backward_math(g, y, gamma, mean, rstd))
+    d_cols, y = d_cols.contiguous(), y.contiguous()
+    bits = None if bits is None else bits.contiguous()
+    g_y, partial, used = torch.empty_like(y), _partial(c), ctypes.c_int64(1)
+    native.call("norm_drop_shift_backward1", d_cols, y, mean, rstd, bits, g_y, r, t, c, k,
+                partial, torch.get_num_threads(), used)
+    d_gamma, d_beta = _bn_backward(g_y, y, gamma, mean, rstd, partial, used)
+    return g_y, d_gamma, d_beta
+
+
+@_norm_drop_shift_backward_op.register_fake
+def _(d_cols, y, gamma, mean, rstd, bits, k, t):  # noqa: ANN001, ANN202
+    c = y.shape[1]
+    return torch.empty_like(y, memory_format=torch.contiguous_format), y.new_empty(c), \
+        y.new_empty(c)
+
+
+def _nds_setup(ctx, inputs, output) -> None:  # noqa: ANN001
+    y, gamma, _, bits, k, t, _ = inputs
+    _, mean, var, rstd = output
+    ctx.save_for_backward(y, gamma, mean, rstd, bits)
+    ctx.k, ctx.t = k, t
+    ctx.mark_non_differentiable(mean, var, rstd)
+
+
+def _nds_backward(ctx, d_cols, *_):  # noqa: ANN001, ANN202
+    y, gamma, mean, rstd, bits = ctx.saved_tensors
+    g_y, d_gamma, d_beta = torch.ops.grip.norm_drop_shift_backward(
+        d_cols, y, gamma, mean, rstd, bits, ctx.k, ctx.t)
+    return g_y, d_gamma, d_beta, None, None, None, None
+
+
+_norm_drop_shift_op.register_autograd(_nds_backward, setup_context=_nds_setup)
+
+
+# -- grip::norm_add_relu ---------------------------------------------------------------------
+@torch.library.custom_op("grip::norm_add_relu", mutates_args=(),
+                         schema="(Tensor u, Tensor gamma, Tensor beta, Tensor? res, float eps)"
+                                " -> (Tensor, Tensor, Tensor, Tensor)")
+def _norm_add_relu_op(u, gamma, beta, res, eps):  # noqa: ANN001, ANN202
+    """(out, mean, var, rstd) of ``norm_add_relu_math``: two C passes."""
+    if not _block_kernel_usable(u, gamma, beta, res):
+        return tuple(x.contiguous() for x in norm_add_relu_math(u, gamma, beta, res, eps))
+    u = u.contiguous()
+    r, c = u.shape
+    mean, var, rstd = _stats(u, eps)
+    scale = rstd * gamma
+    shift = beta - mean * scale
+    out = torch.empty_like(u)
+    native.call("norm_add_relu", u, scale, shift, None if res is None else res.contiguous(),
+                out, r, c)
+    return out, mean, var, rstd
+
+
+@_norm_add_relu_op.register_fake
+def _(u, gamma, beta, res, eps):  # noqa: ANN001, ANN202
+    c = u.shape[1]
+    return (torch.empty_like(u, memory_format=torch.contiguous_format), u.new_empty(c),
+            u.new_empty(c), u.new_empty(c))
+
+
+@torch.library.custom_op("grip::norm_add_relu_backward", mutates_args=(),
+                         schema="(Tensor g_out, Tensor out, Tensor u, Tensor gamma, "
+                                "Tensor mean, Tensor rstd, bool has_res) "
+                                "-> (Tensor, Tensor, Tensor, Tensor)")
+def _norm_add_relu_backward_op(g_out, out, u, gamma, mean, rstd, has_res):  # noqa: ANN001, ANN202
+    """(d_u, d_gamma, d_beta, d_res) of ``grip::norm_add_relu`` (d_res empty without res)."""
+    r, c = u.shape
+    if not _block_kernel_usable(g_out, out, u, gamma, mean, rstd):
+        g_v = torch.where(out > 0, g_out, torch.zeros_like(g_out))
+        g_u, d_gamma, d_beta = _bn_backward_math(g_v, u, gamma, mean, rstd)
+        g_res = g_v.clone() if has_res else g_out.new_empty(0)
+        return g_u.contiguous(), d_gamma, d_beta, g_res.contiguous()
+    g_out, out, u = g_out.contiguous(), out.contiguous(), u.contiguous()
+    g_u, partial, used = torch.empty_like(u), _partial(c), ctypes.c_int64(1)
+    g_res = torch.empty_like(u) if has_res else None
+    native.call("norm_add_relu_backward1", g_out, out, u, mean, rstd, g_u, g_res, r, c,
+                partial, torch.get_num_threads(), used)
+    d_gamma, d_beta = _bn_backward(g_u, u, gamma, mean, rstd, partial, used)
+    return g_u, d_gamma, d_beta, g_res if has_res else u.new_empty(0)
+
+
+@_norm_add_relu_backward_op.register_fake
+def _(g_out, out, u, gamma, mean, rstd, has_res):  # noqa: ANN001, ANN202
+    c = u.shape[1]
+    full = torch.empty_like(u, memory_format=torch.contiguous_format)
+    res = torch.empty_like(full) if has_res else u.new_empty(0)
+    return full, u.new_empty(c), u.new_empty(c), res
+
+
+def _nar_setup(ctx, inputs, output) -> None:  # noqa: ANN001
+    u, gamma, _, res, _ = inputs
+    out, mean, var, rstd = output
+    ctx.save_for_backward(u, out, gamma, mean, rstd)
+    ctx.has_res = res is not None
+    ctx.mark_non_differentiable(mean, var, rstd)
+
+
+def _nar_backward(ctx, g_out, *_):  # noqa: ANN001, ANN202
+    u, out, gamma, mean, rstd = ctx.saved_tensors
+    g_u, d_gamma, d_beta, g_res = torch.ops.grip.norm_add_relu_backward(
+        g_out, out, u, gamma, mean, rstd, ctx.has_res)
+    return g_u, d_gamma, d_beta, g_res if ctx.has_res else None, None
+
+
+_norm_add_relu_op.register_autograd(_nar_backward, setup_context=_nar_setup)
+
+
+# -- what the model calls --------------------------------------------------------------------
+_GRU = torch.ops.grip.gru_cell.default
+_NDS = torch.ops.grip.norm_drop_shift.default
+_NAR = torch.ops.grip.norm_add_relu.default
+
+
+def gru_cell(gi: Tensor, gh: Tensor, b_hn: Tensor, h: Tensor, b_i: Tensor | None = None
+             ) -> Tensor:
+    """h' of one GRU step of S stacked nets (``gru_math``), through ``grip::gru_cell``."""
+    if _foreign_trace():
+        return gru_math(gi, gh, b_hn, h, b_i)[0]
+    return _GRU(gi, gh, b_hn, h, b_i)[0]
+
+
+def norm_drop_shift(y: Tensor, gamma: Tensor, beta: Tensor, bits: Tensor | None, k: int,
+                    t: int, eps: float) -> tuple[Tensor, Tensor, Tensor]:
+    """(cols, mean, var) of ``norm_drop_shift_math``, through ``grip::norm_drop_shift``."""
+    if _foreign_trace():
+        return norm_drop_shift_math(y, gamma, beta, bits, k, t, eps)[:3]
+    return _NDS(y, gamma, beta, bits, k, t, eps)[:3]
+
+
+def norm_add_relu(u: Tensor, gamma: Tensor, beta: Tensor, res: Tensor | None, eps: float
+                  ) -> tuple[Tensor, Tensor, Tensor]:
+    """(out, mean, var) of ``norm_add_relu_math``, through ``grip::norm_add_relu``."""
+    if _foreign_trace():
+        return norm_add_relu_math(u, gamma, beta, res, eps)[:3]
+    return _NAR(u, gamma, beta, res, eps)[:3]
+
+
+class Ops(NamedTuple):
+    """The three fused steps a GripPP calls: the operators, or their plain-torch math."""
+
+    gru_cell: object
+    norm_drop_shift: object
+    norm_add_relu: object
+
+
+#: the operators (``GripPP(backend="auto")``)
+operators = Ops(gru_cell, norm_drop_shift, norm_add_relu)
+#: the same math in plain torch ops, differentiated by autograd (``backend="torch"``)
+reference = Ops(lambda gi, gh, b_hn, h, b_i=None: gru_math(gi, gh, b_hn, h, b_i)[0],
+                lambda *a: norm_drop_shift_math(*a)[:3],
+                lambda *a: norm_add_relu_math(*a)[:3])

@@ -1,0 +1,165 @@
+"""The ``grip::`` custom operators: opcheck, the C kernels against their torch fallbacks,
+the fallbacks against autograd over the plain math."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from grip_lightning.models.fast import native, ops
+
+GRU = torch.ops.grip.gru_cell.default
+NDS = torch.ops.grip.norm_drop_shift.default
+NAR = torch.ops.grip.norm_add_relu.default
+
+
+def _gru_inputs(s: int, m: int, h: int, b_i: bool, dtype: torch.dtype = torch.float32,
+                seed: int = 0) -> tuple:
+    g = torch.Generator().manual_seed(seed)
+
+    def rnd(*shape: int) -> torch.Tensor:
+        return torch.randn(*shape, generator=g, dtype=dtype).requires_grad_()
+
+    return rnd(s, m, 3 * h), rnd(s, m, 3 * h), rnd(s, 1, h), rnd(s, m, h), \
+        (rnd(s, 1, 3 * h) if b_i else None)
+
+
+def _detached(inputs: tuple) -> tuple:
+    return tuple(t.detach() if isinstance(t, torch.Tensor) else t for t in inputs)
+
+
+def _block_inputs(r: int, c: int, dtype: torch.dtype = torch.float32, seed: int = 0) -> tuple:
+    g = torch.Generator().manual_seed(seed)
+    y = (torch.randn(r, c, generator=g, dtype=dtype) * 3 + 1).requires_grad_()
+    gamma = (torch.rand(c, generator=g, dtype=dtype) + 0.5).requires_grad_()
+    beta = torch.randn(c, generator=g, dtype=dtype).requires_grad_()
+    bits = torch.randint(0, 256, ((r * c + 7) // 8,), generator=g, dtype=torch.uint8)
+    res = torch.randn(r, c, generator=g, dtype=dtype).relu().requires_grad_()
+    return y, gamma, beta, bits, res
+
+
+def _both_ways(fn):  # noqa: ANN001, ANN202
+    """fn() with the kernels on (where they load) and with them off (torch fallbacks)."""
+    on = fn()
+    native.set_enabled(False)
+    try:
+        off = fn()
+    finally:
+        native.set_enabled(True)
+    return on, off
+
+
+@pytest.mark.parametrize("kernels", [True, False])
+def test_opcheck_every_operator(kernels: bool) -> None:
+    """Schema, autograd registration, fake tensors and AOT dispatch, for the forward
+    operators and their backward operators, on the C kernels and on the fallbacks."""
+    if kernels and native.library() is None:
+        pytest.skip("native kernels unavailable")
+    if not kernels:
+        native.set_enabled(False)
+    try:
+        for b_i in (True, False):
+            torch.library.opcheck(GRU, _gru_inputs(3, 7, 5, b_i))
+        y, gamma, beta, bits, res = _block_inputs(12, 8)
+        for b in (bits, None):
+            torch.library.opcheck(NDS, (y, gamma, beta, b, 3, 6, 1e-5))
+        for r in (res, None):
+            torch.library.opcheck(NAR, (y, gamma, beta, r, 1e-5))
+        # the backward operators on their own (what the registered backwards call)
+        gi, gh, b_hn, h, _ = _detached(_gru_inputs(2, 4, 3, True))
+        _, rz, ghn, n = GRU(gi, gh, b_hn, h, None)
+        for with_b_i in (True, False):
+            torch.library.opcheck(torch.ops.grip.gru_cell_backward.default,
+                                  (torch.randn_like(h), rz, ghn, n, h, with_b_i))
+        y, gamma = y.detach(), gamma.detach()
+        _, mean, _, rstd = NDS(y, gamma, beta.detach(), bits, 3, 6, 1e-5)
+        torch.library.opcheck(torch.ops.grip.norm_drop_shift_backward.default,
+                              (torch.randn(12, 24), y, gamma, mean, rstd, bits, 3, 6))
+        out, mean, _, rstd = NAR(y, gamma, beta.detach(), res.detach(), 1e-5)
+        for has_res in (True, False):
+            torch.library.opcheck(torch.ops.grip.norm_add_relu_backward.default,
+                                  (torch.randn(12, 8), out, y, gamma, mean, rstd, has_res))
+    finally:
+        native.set_enabled(True)
+
+
+def _grads(op, inputs: tuple, weights: tuple) -> list:  # noqa: ANN001
+    outs = op(*inputs)
+    outs = outs if isinstance(outs, tuple) else (outs,)
+    loss = sum((o * w).sum() for o, w in zip(outs, weights, strict=False))
+    leaves = [t for t in inputs if isinstance(t, torch.Tensor) and t.requires_grad]
+    return [o.detach() for o in outs] + list(torch.autograd.grad(loss, leaves))
+
+
+@pytest.mark.parametrize(("s", "m", "h"), [(3, 659, 60), (1, 1, 5), (3, 7, 17)])
+@pytest.mark.parametrize("b_i", [False, True])
+def test_gru_cell_kernel_equals_fallback_equals_autograd(s: int, m: int, h: int, b_i: bool
+                                                         ) -> None:
+    """h' and every input's gradient: the C kernel, the torch fallback and autograd over
+    ``gru_math`` (the reference) agree; float64 goes to the fallback and is exact against
+    autograd up to float64 rounding."""
+    inputs = _gru_inputs(s, m, h, b_i)
+    w = (torch.randn(s, m, h, generator=torch.Generator().manual_seed(1)),)
+    on, off = _both_ways(lambda: _grads(lambda *a: GRU(*a)[0], inputs, w))
+    ref = _grads(lambda *a: ops.gru_math(*a)[0], inputs, w)
+    for a, b, c in zip(on, off, ref, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
+        torch.testing.assert_close(b, c, atol=1e-5, rtol=1e-4)
+    inputs = _gru_inputs(s, m, h, b_i, torch.float64)
+    got = _grads(lambda *a: GRU(*a)[0], inputs, (w[0].double(),))
+    want = _grads(lambda *a: ops.gru_math(*a)[0], inputs, (w[0].double(),))
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b)
+
+
+@pytest.mark.parametrize(("r", "t", "k", "c", "dropout"),
+                         [(240, 6, 3, 16, True), (12, 2, 3, 16, False), (18, 6, 5, 12, True),
+                          (2400, 6, 3, 12, True), (6, 6, 1, 8, True)])
+def test_block_operators_kernel_equals_fallback_equals_autograd(r: int, t: int, k: int, c: int,
+                                                                dropout: bool) -> None:
+    """Both block operators: outputs, batch statistics and gradients of the C kernels, the
+    fallbacks and autograd over the plain math (channels that are not whole bytes of bits,
+    histories shorter than the kernel, sizes for the threaded branches)."""
+    y, gamma, beta, bits, res = _block_inputs(r, c)
+    bits = bits if dropout else None
+    g = torch.Generator().manual_seed(2)
+    w_cols = (torch.randn(r, k * c, generator=g),)
+    w_out = (torch.randn(r, c, generator=g),)
+    cases = [
+        (lambda *a: NDS(*a)[:3], lambda *a: ops.norm_drop_shift_math(*a)[:3],
+         (y, gamma, beta, bits, k, t, 1e-5), w_cols),
+        (lambda *a: NAR(*a)[:3], lambda *a: ops.norm_add_relu_math(*a)[:3],
+         (y, gamma, beta, res, 1e-5), w_out),
+        (lambda *a: NAR(*a)[:3], lambda *a: ops.norm_add_relu_math(*a)[:3],
+         (y, gamma, beta, None, 1e-5), w_out),
+    ]
+    for op, math, inputs, w in cases:
+        on, off = _both_ways(lambda op=op, inputs=inputs, w=w: _grads(op, inputs, w))
+        ref = _grads(math, inputs, w)
+        for a, b, c_ in zip(on, off, ref, strict=True):
+            scale = float(c_.abs().max()) + 1e-6
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5 * scale)
+            torch.testing.assert_close(b, c_, rtol=1e-4, atol=1e-5 * scale)
+
+
+def test_kernel_arguments_of_other_layouts_fall_back() -> None:
+    """A strided (transposed) input, or float64, goes to the fallback or is made
+    contiguous inside the operator: the same values either way."""
+    y, gamma, beta, bits, res = _block_inputs(12, 8)
+    yt = y.detach().t().contiguous().t()  # same values, column-major
+    a = NAR(yt, gamma.detach(), beta.detach(), res.detach(), 1e-5)[0]
+    b = NAR(y.detach(), gamma.detach(), beta.detach(), res.detach(), 1e-5)[0]
+    torch.testing.assert_close(a, b)
+    gi, gh, b_hn, h, _ = _detached(_gru_inputs(2, 5, 4, False))
+    assert not native.usable(gi.double(), gh.double(), b_hn.double(), h.double())
+    torch.testing.assert_close(GRU(gi.double(), gh.double(), b_hn.double(), h.double(), None)[0],
+                               GRU(gi, gh, b_hn, h, None)[0].double(), atol=1e-6, rtol=1e-5)
+
+
+def test_the_model_functions_use_the_operators_and_plain_ops_for_foreign_traces() -> None:
+    """``ops.gru_cell`` runs ``grip::gru_cell``; under torch.jit.trace (TorchScript readers
+    know no grip:: operators) it records the plain ops."""
+    gi, gh, b_hn, h, _ = _detached(_gru_inputs(2, 3, 4, False))
+    traced = torch.jit.trace(lambda a, b, c, d: ops.gru_cell(a, b, c, d), (gi, gh, b_hn, h))
+    assert "grip::" not in str(traced.graph)
+    torch.testing.assert_close(traced(gi, gh, b_hn, h), ops.gru_cell(gi, gh, b_hn, h))
