@@ -439,15 +439,15 @@ def test_good_csv_and_options(tmp_path):
     assert c["x"][:, 1].tolist() == [np.float32(1.5 * 0.3048), np.float32(3.5 * 0.3048)]
     assert table.prepare([p], tmp_path, opts, progress=False)["skipped"] is True
     for bad, msg in [
-        (replace(opts, split="leave-one-out"), "needs --test-source"),
-        (replace(opts, split="leave-one-out", test_source="nope"), "is not one of the sources"),
-        (replace(opts, x="0"), "missing required column 0"),
-        (replace(opts, units="yd"), "--units must be m or ft"),
-        (replace(opts, history=0), "--history must be >= 1"),
-        (replace(opts, name="a/b"), "--name must be a plain folder name"),
-    ]:
+        ({"split": "leave-one-out"}, "needs --test-source"),
+        ({"split": "leave-one-out", "test_source": "nope"}, "is not one of the sources"),
+        ({"x": "0"}, "missing required column 0"),
+        ({"units": "yd"}, "--units must be m or ft"),
+        ({"history": 0}, "--history must be >= 1"),
+        ({"name": "a/b"}, "--name must be a plain folder name"),
+    ]:  # a bad value is refused building the options (their __post_init__), or by prepare
         with pytest.raises(PrepareError, match=msg):
-            table.prepare([p], tmp_path / "x", bad, progress=False)
+            table.prepare([p], tmp_path / "x", replace(opts, **bad), progress=False)
     with pytest.raises(PrepareError, match="this file has no header"):
         table.prepare([p.rename(tmp_path / "walk.txt")], tmp_path / "x",
                       replace(opts, frame="frame"), progress=False)

@@ -18,6 +18,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any, NoReturn
 
+from grip_lightning.cli.options import add_dataclass_flags, at_least, options_from_args
 from grip_lightning.util.allocator import keep_freed_memory
 from grip_lightning.util.device import PRECISION_CHOICES
 from grip_lightning.util.errors import GripError
@@ -33,10 +34,7 @@ BASELINES = ["constant_velocity"]  # parameter-free models usable without a chec
 def _prepare(args: argparse.Namespace) -> int:
     from grip_lightning.prep import apolloscape
 
-    opts = apolloscape.Options(
-        stride=args.stride, split=args.split, val_frac=args.val_frac, test_frac=args.test_frac,
-        seed=args.seed,
-    )
+    opts = options_from_args(apolloscape.Options, args)
     m = apolloscape.prepare(
         args.raw, args.out, opts, url=args.url, progress=not args.quiet, force=args.force
     )
@@ -76,7 +74,7 @@ def _print_prepared(m: dict, out: str) -> None:
 def _prepare_ngsim(args: argparse.Namespace) -> int:
     from grip_lightning.prep import ngsim
 
-    opts = ngsim.Options(units=args.units, stride_s=args.stride_s)
+    opts = options_from_args(ngsim.Options, args)
     m = ngsim.prepare(args.raw, args.out, opts, progress=not args.quiet, force=args.force)
     _print_prepared(m, args.out)
     return 0
@@ -85,13 +83,7 @@ def _prepare_ngsim(args: argparse.Namespace) -> int:
 def _prepare_table(args: argparse.Namespace) -> int:
     from grip_lightning.prep import table
 
-    opts = table.Options(
-        name=args.name, frame=args.frame, agent=args.agent, x=args.x, y=args.y,
-        type=args.type, units=args.units, dt=args.dt, history=args.history,
-        future=args.future, frame_step=args.frame_step, split=args.split,
-        test_source=args.test_source, val_frac=args.val_frac, test_frac=args.test_frac,
-        stride=args.stride, default_type=args.default_type, resample_dt=args.resample_dt,
-    )
+    opts = options_from_args(table.Options, args)
     m = table.prepare(args.raw, args.out, opts, progress=not args.quiet, force=args.force)
     _print_prepared(m, args.out)
     return 0
@@ -112,6 +104,47 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_prepare(sub: argparse._SubParsersAction) -> None:
+    """``grip prepare apolloscape|ngsim|table``: each dataset's options are the flags of its
+    ``prep.options`` dataclass (help, types, defaults and checks live there); --raw, --out,
+    --url, --force and --quiet are the verb's own."""
+    from grip_lightning.prep.options import ApolloscapeOptions, NgsimOptions, TableOptions
+
+    prep = sub.add_parser("prepare", help="raw data -> Parquet scenes + manifest.json")
+    prep_sub = prep.add_subparsers(dest="dataset", required=True)
+    apo = prep_sub.add_parser("apolloscape", help="ApolloScape trajectory (2 Hz, 6 + 6 frames)")
+    apo.add_argument("--raw", default="data/raw/apolloscape",
+                     help="folder with prediction_train/ and prediction_test/ (downloaded when "
+                     "missing)")
+    apo.add_argument("--out", default="data/processed", help="output root (writes OUT/apolloscape)")
+    add_dataclass_flags(apo, ApolloscapeOptions)
+    apo.add_argument("--url", default=os.environ.get("GRIP_APOLLO_URL"),
+                     help="base URL of prediction_train.zip / prediction_test.zip "
+                     "(default: ApolloScape's; env GRIP_APOLLO_URL)")
+    _rebuild_args(apo)
+    apo.set_defaults(func=_prepare)
+
+    ng = prep_sub.add_parser("ngsim", help="NGSIM I-80 / US-101 (10 Hz -> 5 Hz, 15 + 25 steps, "
+                             "one centre vehicle per scene)")
+    ng.add_argument("--raw", nargs="+", required=True,
+                    help="raw NGSIM text (18 columns, no header) or CSV exports with a header; "
+                    ".gz works; several files at once")
+    ng.add_argument("--out", default="data/processed", help="output root (writes OUT/ngsim)")
+    add_dataclass_flags(ng, NgsimOptions)
+    _rebuild_args(ng)
+    ng.set_defaults(func=_prepare_ngsim)
+
+    tb = prep_sub.add_parser("table", help="any trajectory table (CSV, Parquet, whitespace "
+                             "text) -> scenes of every agent in a window")
+    tb.add_argument("--raw", nargs="+", required=True,
+                    help="files, one source each (named by stem): CSV with a header, Parquet, "
+                    "or whitespace/tab text without a header")
+    tb.add_argument("--out", default="data/processed", help="output root (writes OUT/NAME)")
+    add_dataclass_flags(tb, TableOptions)
+    _rebuild_args(tb)
+    tb.set_defaults(func=_prepare_table)
+
+
 def _rebuild_args(p: argparse.ArgumentParser) -> None:
     """The options every ``grip prepare`` dataset shares."""
     p.add_argument("--force", action="store_true", help="rebuild even if up to date")
@@ -127,24 +160,7 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"grip: error: {self.prog}: {message} (see {self.prog} --help)\n")
 
 
-def _at_least(low: int, high: int | None = None):  # noqa: ANN202 (an argparse type)
-    """An argparse ``type``: an integer in [low, high]; a zero batch size, a negative count
-    or a million eval-time turns is refused before any work starts."""
-
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            value = None
-        if value is None or value < low or (high is not None and value > high):
-            span = f">= {low}" if high is None else f"from {low} to {high}"
-            raise argparse.ArgumentTypeError(f"expected an integer {span}, got {text!r}")
-        return value
-
-    return parse
-
-
-POSITIVE = _at_least(1)
+POSITIVE = at_least(1)
 
 
 def _seconds(text: str) -> float:
@@ -157,7 +173,7 @@ def _seconds(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a number of seconds > 0, got {text!r}")
     return value
 #: eval-time turns: one per degree at most (each is a whole forward pass)
-ROTATIONS = _at_least(1, 360)
+ROTATIONS = at_least(1, 360)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -172,75 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = p.add_subparsers(dest="command", required=True)
 
-    prep = sub.add_parser("prepare", help="raw data -> Parquet scenes + manifest.json")
-    prep_sub = prep.add_subparsers(dest="dataset", required=True)
-    apo = prep_sub.add_parser("apolloscape", help="ApolloScape trajectory (2 Hz, 6 + 6 frames)")
-    apo.add_argument("--raw", default="data/raw/apolloscape",
-                     help="folder with prediction_train/ and prediction_test/ (downloaded when "
-                     "missing)")
-    apo.add_argument("--out", default="data/processed", help="output root (writes OUT/apolloscape)")
-    apo.add_argument("--stride", type=int, default=1, help="frames between window starts")
-    apo.add_argument("--split", choices=["by-file", "grip"], default="by-file",
-                     help="by-file: whole recordings per split; grip: the authors' interleaved "
-                     "every-5th-window split (leaks, for comparison only)")
-    apo.add_argument("--val-frac", type=float, default=0.1)
-    apo.add_argument("--test-frac", type=float, default=0.15)
-    apo.add_argument("--seed", type=_at_least(0), default=0,
-                     help="the random split's seed (--split grip)")
-    apo.add_argument("--url", default=os.environ.get("GRIP_APOLLO_URL"),
-                     help="base URL of prediction_train.zip / prediction_test.zip "
-                     "(default: ApolloScape's; env GRIP_APOLLO_URL)")
-    _rebuild_args(apo)
-    apo.set_defaults(func=_prepare)
-
-    ng = prep_sub.add_parser("ngsim", help="NGSIM I-80 / US-101 (10 Hz -> 5 Hz, 15 + 25 steps, "
-                             "one centre vehicle per scene)")
-    ng.add_argument("--raw", nargs="+", required=True,
-                    help="raw NGSIM text (18 columns, no header) or CSV exports with a header; "
-                    ".gz works; several files at once")
-    ng.add_argument("--out", default="data/processed", help="output root (writes OUT/ngsim)")
-    ng.add_argument("--units", choices=["ft", "m"], default=None,
-                    help="position units where the header has no (m)/(ft) suffix (default: "
-                    "feet for raw 18-column text; for a header without a suffix, feet only "
-                    "when the lane geometry shows feet, else an error asking for --units)")
-    ng.add_argument("--stride-s", type=float, default=5.0,
-                    help="seconds between window starts (a multiple of 0.2)")
-    _rebuild_args(ng)
-    ng.set_defaults(func=_prepare_ngsim)
-
-    tb = prep_sub.add_parser("table", help="any trajectory table (CSV, Parquet, whitespace "
-                             "text) -> scenes of every agent in a window")
-    tb.add_argument("--raw", nargs="+", required=True,
-                    help="files, one source each (named by stem): CSV with a header, Parquet, "
-                    "or whitespace/tab text without a header")
-    tb.add_argument("--out", default="data/processed", help="output root (writes OUT/NAME)")
-    tb.add_argument("--name", required=True, help="dataset name (the output folder)")
-    for col in ("frame", "agent", "x", "y"):
-        tb.add_argument(f"--{col}", required=True,
-                        help=f"{col} column: a header name, or a 0-based index in text files")
-    tb.add_argument("--type", help="agent type column (integers); default --default-type")
-    tb.add_argument("--default-type", type=int, default=1,
-                    help="agent type without --type (1 vehicle, 3 pedestrian, ...)")
-    tb.add_argument("--units", choices=["m", "ft"], required=True, help="position units")
-    tb.add_argument("--dt", type=float, required=True, help="seconds per time step")
-    tb.add_argument("--history", type=int, required=True, help="observed steps")
-    tb.add_argument("--future", type=int, required=True, help="predicted steps")
-    tb.add_argument("--frame-step", type=int,
-                    help="frame-id increment per time step (default: the most common one of "
-                    "each file); given, rows off that grid are dropped (downsampling)")
-    tb.add_argument("--split", choices=["time", "leave-one-out"], default="time",
-                    help="time: per source by frame range; leave-one-out: --test-source is the "
-                    "test split")
-    tb.add_argument("--test-source", help="with leave-one-out: the source (file stem) to test on")
-    tb.add_argument("--val-frac", type=float, default=0.1)
-    tb.add_argument("--test-frac", type=float, default=0.25)
-    tb.add_argument("--stride", type=int, default=1, help="steps between window starts")
-    tb.add_argument("--resample-dt", type=float,
-                    help="seconds per step of the output: each track linearly interpolated "
-                    "onto that grid (ETH/UCY's 0.4 s -> ApolloScape's 0.5 s); --history, "
-                    "--future and --stride then count the new steps")
-    _rebuild_args(tb)
-    tb.set_defaults(func=_prepare_table)
+    _add_prepare(sub)
 
     bench = sub.add_parser("bench", help="speed benchmarks (prints a table)")
     bench.add_argument("what", nargs="*", default=["prepare", "train"],

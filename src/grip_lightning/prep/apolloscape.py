@@ -20,9 +20,9 @@ from __future__ import annotations
 import random
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import polars as pl
@@ -31,6 +31,7 @@ from tqdm import tqdm
 
 from grip_lightning.prep import output
 from grip_lightning.prep.errors import PrepareError, need_file
+from grip_lightning.prep.options import ApolloscapeOptions as Options
 from grip_lightning.prep.scenes import segment
 from grip_lightning.prep.text_table import read_numeric_tables
 
@@ -47,32 +48,6 @@ TEST_FILE = "prediction_test/prediction_test.txt"
 DATASET = "apolloscape"
 #: ApolloScape's own download location; override with --url or GRIP_APOLLO_URL.
 DEFAULT_URL = "https://ad-apolloscape.cdn.bcebos.com/trajectory/"
-
-Split = Literal["by-file", "grip"]
-
-
-@dataclass(frozen=True)
-class Options:
-    """Everything that changes the prepared output (recorded in the manifest)."""
-
-    stride: int = 1
-    split: Split = "by-file"
-    val_frac: float = 0.1
-    test_frac: float = 0.15
-    seed: int = 0
-
-    def check(self) -> None:
-        if self.stride < 1:
-            raise PrepareError(None, f"--stride must be >= 1, got {self.stride}")
-        if self.split not in ("by-file", "grip"):
-            raise PrepareError(None, f"--split must be by-file or grip, got {self.split!r}")
-        for name in ("val_frac", "test_frac"):
-            v = getattr(self, name)
-            if not 0.0 <= v < 1.0:
-                raise PrepareError(None, f"--{name.replace('_', '-')} must be in [0, 1), got {v}")
-        if self.val_frac + self.test_frac >= 1.0:
-            raise PrepareError(None, "--val-frac + --test-frac must be < 1 (train would be empty)")
-
 
 def read_raw(paths: list[Path], on_file: Callable[[Path], None] | None = None) -> pl.DataFrame:
     """Read and validate raw files together; COLUMNS plus ``file`` (index) and ``line``."""
@@ -243,7 +218,6 @@ def prepare(
 ) -> dict[str, Any]:
     """Prepare ApolloScape into ``out/apolloscape``; returns the manifest (+ ``skipped``)."""
     t0 = time.perf_counter()
-    opts.check()
     # before any work: raw and output apart, nothing in the way (and stale temp folders gone)
     folder = output.target(out, DATASET, folders=[Path(raw)])
     raw = locate_raw(Path(raw), url)

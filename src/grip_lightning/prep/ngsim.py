@@ -76,7 +76,6 @@ within the window (:func:`grip_lightning.data.contract.maneuver_labels`): latera
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -103,6 +102,7 @@ from grip_lightning.prep.columns import (
     unit_of,
 )
 from grip_lightning.prep.errors import PrepareError
+from grip_lightning.prep.options import NgsimOptions as Options
 from grip_lightning.prep.scenes import LABELS, with_labels
 from grip_lightning.prep.tracks import (
     SPLITS,
@@ -164,30 +164,6 @@ GRID_SPACING_TOL = 0.02
 GRID_OFFSET_TOL = 0.1
 LANE_ID_MAX = 127
 UNIT_WORDS = {"m": "metres", "ft": "feet"}
-
-
-@dataclass(frozen=True)
-class Options:
-    """Everything that changes the prepared output (recorded in the manifest)."""
-
-    #: None: from the header's unit suffix, else feet for raw text, else feet only when the
-    #: checks show feet (an error otherwise).
-    units: str | None = None
-    stride_s: float = 5.0
-
-    def check(self) -> None:
-        if self.units is not None and self.units not in UNIT_FACTORS:
-            raise PrepareError(None, f"--units must be ft or m, got {self.units!r}")
-        steps = self.stride_s / DT_SECONDS
-        if not (math.isfinite(steps) and steps >= 1 - 1e-9 and abs(steps - round(steps)) < 1e-6):
-            raise PrepareError(
-                None, f"--stride-s must be a positive multiple of {DT_SECONDS} s, got "
-                f"{self.stride_s}",
-            )
-
-    @property
-    def stride_steps(self) -> int:
-        return round(self.stride_s / DT_SECONDS)
 
 
 @dataclass
@@ -575,7 +551,6 @@ def prepare(
 ) -> dict[str, Any]:
     """Prepare NGSIM files into ``out/ngsim``; returns the manifest (+ ``skipped``)."""
     t0 = time.perf_counter()
-    opts.check()
     paths = check_files([raw] if isinstance(raw, (str, Path)) else raw)
     folder = output.target(out, DATASET, files=paths)  # before any work (see output.py)
     bases = source_names(paths)

@@ -33,12 +33,11 @@ options, the split plan, and :func:`prepare`.
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import polars as pl
 from tqdm import tqdm
@@ -55,6 +54,7 @@ from grip_lightning.prep.columns import (
     unit_of,
 )
 from grip_lightning.prep.errors import PrepareError
+from grip_lightning.prep.options import TableOptions as Options
 from grip_lightning.prep.tracks import (
     SPLITS,
     check_speeds,
@@ -70,62 +70,8 @@ from grip_lightning.prep.tracks import (
     window_starts,
 )
 
-Split = Literal["time", "leave-one-out"]
-
 
 # ------------------------------------------------------------------ grip prepare table
-@dataclass(frozen=True)
-class Options:
-    """Everything that changes the prepared output (recorded in the manifest)."""
-
-    name: str
-    frame: str | int
-    agent: str | int
-    x: str | int
-    y: str | int
-    units: str
-    dt: float
-    history: int
-    future: int
-    type: str | int | None = None
-    frame_step: int | None = None
-    split: Split = "time"
-    test_source: str | None = None
-    val_frac: float = 0.1
-    test_frac: float = 0.25
-    stride: int = 1
-    default_type: int = 1
-    resample_dt: float | None = None
-
-    def check(self) -> None:
-        name = self.name
-        if not name or name in (".", "..") or "/" in name or "\\" in name:
-            raise PrepareError(None, f"--name must be a plain folder name, got {name!r}")
-        unit_factor(self.units)
-        if not (self.dt > 0 and math.isfinite(self.dt)):
-            raise PrepareError(None, f"--dt must be > 0 seconds, got {self.dt}")
-        r = self.resample_dt
-        if r is not None and not (r > 0 and math.isfinite(r)):
-            raise PrepareError(None, f"--resample-dt must be > 0 seconds, got {r}")
-        for opt in ("history", "future", "stride"):
-            if getattr(self, opt) < 1:
-                raise PrepareError(None, f"--{opt} must be >= 1, got {getattr(self, opt)}")
-        if self.frame_step is not None and self.frame_step < 1:
-            raise PrepareError(None, f"--frame-step must be >= 1, got {self.frame_step}")
-        if not -128 <= self.default_type <= 127:
-            raise PrepareError(None, f"--default-type must fit int8, got {self.default_type}")
-        if self.split not in ("time", "leave-one-out"):
-            raise PrepareError(None, f"--split must be time or leave-one-out, got {self.split!r}")
-        for opt in ("val_frac", "test_frac"):
-            v = getattr(self, opt)
-            if not 0.0 <= v < 1.0:
-                raise PrepareError(None, f"--{opt.replace('_', '-')} must be in [0, 1), got {v}")
-        if self.split == "time" and self.val_frac + self.test_frac >= 1.0:
-            raise PrepareError(None, "--val-frac + --test-frac must be < 1 (train would be empty)")
-        if self.split == "leave-one-out" and not self.test_source:
-            raise PrepareError(None, "--split leave-one-out needs --test-source NAME")
-
-
 def fraction_plan(
     names: Sequence[str], opts: Options
 ) -> dict[str, list[tuple[str, float]]]:
@@ -179,7 +125,6 @@ def prepare(
 ) -> dict[str, Any]:
     """Prepare trajectory tables into ``out/<opts.name>``; returns the manifest (+ skipped)."""
     t0 = time.perf_counter()
-    opts.check()
     paths = check_files([raw] if isinstance(raw, (str, Path)) else raw)
     folder = output.target(out, opts.name, files=paths)  # before any work (see output.py)
     names = source_names(paths)
