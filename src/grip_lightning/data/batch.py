@@ -26,6 +26,21 @@ from grip_lightning.data.contract import (
 from grip_lightning.data.graph import GraphConfig
 
 
+def rotate(pos: Tensor, angle: Tensor, inverse: bool = False) -> Tensor:
+    """Points ``pos`` (B, ..., 2) turned about the origin by ``angle`` (B,) radians, one angle
+    per scene: R(angle) p, counter-clockwise (x, y) -> (c x - s y, s x + c y); ``inverse``:
+    R(-angle) p, which undoes it. The one rotation of ``grip_lightning.data``: the collator's
+    augmentation, :meth:`SceneBatch.to_world` and :meth:`SceneBatch.split_labels`. cos and
+    sin are taken in float64 (the result is float64 for float32 or float64 ``pos``)."""
+    shape = (*angle.shape, *(1,) * (pos.dim() - 2))
+    c = torch.cos(angle.double()).reshape(shape)
+    s = torch.sin(angle.double()).reshape(shape)
+    if inverse:
+        s = -s
+    x, y = pos[..., 0], pos[..., 1]
+    return torch.stack([c * x - s * y, s * x + c * y], dim=-1)
+
+
 def maneuver_labels_t(
     lane: Tensor, y: Tensor, valid: Tensor, history: int, dt_seconds: float
 ) -> tuple[Tensor, Tensor]:
@@ -181,9 +196,7 @@ class SceneBatch:
         valid = torch.nn.functional.pad(self.valid[:, :, :end], (0, pad))
         pos = self.pos[:, :, :end].double()
         # along the road = world y: undo the scene rotation (differences only, no origin)
-        c = torch.cos(self.rotation.double())[:, None, None]
-        s = torch.sin(self.rotation.double())[:, None, None]
-        y = torch.nn.functional.pad(-s * pos[..., 0] + c * pos[..., 1], (0, pad))
+        y = torch.nn.functional.pad(rotate(pos, self.rotation, inverse=True)[..., 1], (0, pad))
         lat, lon = maneuver_labels_t(lane, y, valid & self.agent_mask[:, :, None], history,
                                      self.dt_seconds)
         pad_slot = ~self.agent_mask
@@ -200,12 +213,9 @@ class SceneBatch:
 
     def to_world(self, pos: Tensor) -> Tensor:
         """Scene-frame positions (B, N, S, 2) -> world coordinates, float64."""
-        c, s = torch.cos(self.rotation.double()), torch.sin(self.rotation.double())
         p = pos.double()
         if self.mirrored is not None:  # undo the mirror first: it came after the turn
             sign = torch.where(self.mirrored, -1.0, 1.0).double()[:, None, None]
             p = torch.stack([sign * p[..., 0], p[..., 1]], dim=-1)
         # undo rotation R(theta): world = R(-theta) p + origin
-        x = c[:, None, None] * p[..., 0] + s[:, None, None] * p[..., 1]
-        y = -s[:, None, None] * p[..., 0] + c[:, None, None] * p[..., 1]
-        return torch.stack([x, y], dim=-1) + self.origin[:, None, None, :]
+        return rotate(p, self.rotation, inverse=True) + self.origin[:, None, None, :]

@@ -7,12 +7,14 @@ DataModule wraps it for training.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Literal, get_args
 
 import numpy as np
 import torch
+from torch import Tensor
 
-from grip_lightning.data.batch import SceneBatch
+from grip_lightning.data.batch import SceneBatch, rotate
 from grip_lightning.data.contract import UNKNOWN, SceneArrays, maneuver_labels
 from grip_lightning.data.graph import GraphConfig
 
@@ -60,6 +62,10 @@ class SceneCollator:
 
         Labels (NGSIM): ``lane`` -1 where invalid and in padding, maneuvers -1 in padding; a
         re-split recomputes the maneuvers at its last observed step; rotation leaves them be.
+
+        The steps: :meth:`_gather` the scenes' agents into padded slots, :func:`_resplit`
+        them at ``history``, centre them on :func:`scene_origin`, :meth:`_augment` (turn,
+        mirror), then the fixed graph at the last observed step.
         """
         a = self.a
         steps = a.pos.shape[1]
@@ -67,6 +73,41 @@ class SceneCollator:
         if not 1 <= h < steps:
             raise ValueError(f"history {h}: a split point must be in 1..{steps - 1}")
         idx = np.asarray(indices, dtype=np.int64)
+        s = self._gather(idx)
+        if h != a.history:
+            _resplit(s, h, a.history, a.dt_seconds)
+        last = s.valid[:, :, h - 1]
+        origin = scene_origin(s.pos, s.valid, h)
+        rel = (s.pos - origin[:, None, None, :]) * s.valid[..., None]
+        rel, heading, rotation, mirrored = self._augment(rel, s.heading, s.valid, seed)
+        rel = rel.float()
+        mask_t = torch.from_numpy(s.mask)
+        adjacency = self.graph.adjacency(rel[:, :, h - 1], last, real=mask_t)
+        return SceneBatch(
+            pos=rel,
+            valid=s.valid,
+            agent_mask=mask_t,
+            scored=s.scored,
+            agent_type=torch.from_numpy(np.where(s.mask, a.agent_type[s.src], 0)),
+            agent_id=torch.from_numpy(np.where(s.mask, a.agent_id[s.src], -1)),
+            adjacency=adjacency,
+            origin=origin,
+            rotation=rotation,
+            mirrored=mirrored,
+            scene_id=torch.from_numpy(a.scene_id[idx]),
+            history=h,
+            graph=self.graph,
+            heading=heading,
+            lane=s.lane,
+            lat_maneuver=s.lat,
+            lon_maneuver=s.lon,
+            dt_seconds=a.dt_seconds,
+        )
+
+    def _gather(self, idx: np.ndarray) -> _Slots:
+        """The agents of scenes ``idx`` in padded slots (at most ``graph.max_agents`` each),
+        as the split stores them."""
+        a = self.a
         start = a.offsets[idx]
         n = a.offsets[idx + 1] - start
         if self.graph.max_agents is not None:
@@ -78,7 +119,7 @@ class SceneCollator:
         src = np.where(mask, start[:, None] + slot[None, :], 0)
 
         valid = torch.from_numpy(a.valid[src] & mask[:, :, None])
-        # world metres in float64 (load_split's): the origin and the centring below stay in
+        # world metres in float64 (load_split's): the origin and the centring stay in
         # float64, and only the centred positions become float32 (UTM-sized x ~ 4.4e6 m
         # would lose up to 0.25 m as float32 before the centring)
         pos = torch.from_numpy(a.pos[src]).double()
@@ -89,36 +130,15 @@ class SceneCollator:
         lat, lon = (None if v is None else
                     torch.from_numpy(np.where(mask, v[src], UNKNOWN).astype(np.int64))
                     for v in (a.lat_maneuver, a.lon_maneuver))
-        if h != a.history:  # a re-split window: h observed steps + the same future length
-            end = h + steps - a.history
-            pad = max(end - steps, 0)
-            valid = torch.nn.functional.pad(valid[:, :, :end], (0, pad))
-            pos = torch.nn.functional.pad(pos[:, :, :end], (0, 0, 0, pad))
-            scored = valid[:, :, h - 1].clone()
-            if heading is not None:
-                heading = torch.nn.functional.pad(heading[:, :, :end], (0, pad))
-            lat = lon = None  # labels of the prepared split point do not hold here
-            if lane is not None:  # world y, before any rotation: along the road
-                lane = torch.nn.functional.pad(lane[:, :, :end], (0, pad), value=UNKNOWN)
-                lat_np, lon_np = maneuver_labels(
-                    lane.numpy().reshape(-1, lane.shape[-1]),
-                    pos[..., 1].numpy().reshape(-1, lane.shape[-1]),
-                    valid.numpy().reshape(-1, lane.shape[-1]), h, a.dt_seconds)
-                lat = torch.from_numpy(lat_np.astype(np.int64)).reshape(mask.shape)
-                lon = torch.from_numpy(lon_np.astype(np.int64)).reshape(mask.shape)
-        last = valid[:, :, h - 1]
-        # origin: mean of agents seen at the last observed step (else of all valid points)
-        w_last = last.double()
-        w_any = valid.double()
-        sum_last = (pos[:, :, h - 1] * w_last[..., None]).sum(1)
-        sum_any = (pos * w_any[..., None]).sum((1, 2))
-        cnt_last = w_last.sum(1, keepdim=True)
-        cnt_any = w_any.sum((1, 2))[:, None]
-        origin = torch.where(
-            cnt_last > 0, sum_last / cnt_last.clamp_min(1), sum_any / cnt_any.clamp_min(1)
-        )
-        rel = (pos - origin[:, None, None, :]) * valid[..., None]
-        b = len(idx)
+        return _Slots(mask, src, valid, pos, scored, heading, lane, lat, lon)
+
+    def _augment(
+        self, rel: Tensor, heading: Tensor | None, valid: Tensor, seed: int | None
+    ) -> tuple[Tensor, Tensor | None, Tensor, Tensor | None]:
+        """The random turn (``rotate_p``), then the mirror (``mirror_p``), of each centred
+        scene: (rel, heading, rotation, mirrored). One generator draws both, the turns
+        first, so runs without a mirror draw as before it existed."""
+        b = rel.shape[0]
         rotation = torch.zeros(b, dtype=torch.float32)
         g = None
         if self.rotate_p > 0 or self.mirror_p > 0:  # one generator for both draws
@@ -128,48 +148,78 @@ class SceneCollator:
             else:
                 g.manual_seed(seed)
         if self.rotate_p > 0:
-            on = torch.rand(b, generator=g) < self.rotate_p
-            if self.rotation == "quarter":
-                turns = torch.randint(1, 4, (b,), generator=g).float()
-                angle = turns * (math.pi / 2)
-            else:
-                angle = torch.rand(b, generator=g) * (2 * math.pi)
-            rotation = torch.where(on, angle, rotation)
-            c = torch.cos(rotation.double())[:, None, None]
-            s = torch.sin(rotation.double())[:, None, None]
-            x, y = rel[..., 0], rel[..., 1]
-            rel = torch.stack([c * x - s * y, s * x + c * y], dim=-1)
+            on = torch.rand(b, generator=g) < self.rotate_p  # drawn before the angles
+            rotation = torch.where(on, self._draw_angles(b, g), rotation)
+            rel = rotate(rel, rotation)
             if heading is not None:  # a heading turns with the scene
                 heading = (heading + rotation[:, None, None]) * valid
+        mirrored = None
         if self.mirror_p > 0:  # drawn after the turns: runs without it draw as before
-            flip = (torch.rand(b, generator=g) < self.mirror_p)[:, None, None]
+            mirrored = torch.rand(b, generator=g) < self.mirror_p
+            flip = mirrored[:, None, None]
             # after the turn: the batch's ``to_world`` undoes the mirror, then the turn
             rel = torch.stack([torch.where(flip, -rel[..., 0], rel[..., 0]), rel[..., 1]], -1)
             if heading is not None:
                 heading = torch.where(flip, math.pi - heading, heading) * valid
-            mirrored = flip[:, 0, 0]
-        else:
-            mirrored = None
-        rel = rel.float()
-        mask_t = torch.from_numpy(mask)
-        adjacency = self.graph.adjacency(rel[:, :, h - 1], last, real=mask_t)
-        return SceneBatch(
-            pos=rel,
-            valid=valid,
-            agent_mask=mask_t,
-            scored=scored,
-            agent_type=torch.from_numpy(np.where(mask, a.agent_type[src], 0)),
-            agent_id=torch.from_numpy(np.where(mask, a.agent_id[src], -1)),
-            adjacency=adjacency,
-            origin=origin,
-            rotation=rotation,
-            mirrored=mirrored,
-            scene_id=torch.from_numpy(a.scene_id[idx]),
-            history=h,
-            graph=self.graph,
-            heading=heading,
-            lane=lane,
-            lat_maneuver=lat,
-            lon_maneuver=lon,
-            dt_seconds=a.dt_seconds,
-        )
+        return rel, heading, rotation, mirrored
+
+    def _draw_angles(self, b: int, g: torch.Generator | None) -> Tensor:
+        """A turn for each of ``b`` scenes (float32 radians): any angle, or 90/180/270
+        degrees (``rotation="quarter"``)."""
+        if self.rotation == "quarter":
+            turns = torch.randint(1, 4, (b,), generator=g).float()
+            return turns * (math.pi / 2)
+        return torch.rand(b, generator=g) * (2 * math.pi)
+
+
+@dataclass
+class _Slots:
+    """A batch's agents in padded slots (B scenes x N slots), before centring: ``mask``
+    real agents, ``src`` their rows in the split; positions in world metres (float64)."""
+
+    mask: np.ndarray
+    src: np.ndarray
+    valid: Tensor
+    pos: Tensor
+    scored: Tensor
+    heading: Tensor | None
+    lane: Tensor | None
+    lat: Tensor | None
+    lon: Tensor | None
+
+
+def _resplit(s: _Slots, h: int, history: int, dt_seconds: float | None) -> None:
+    """Re-split the windows of ``s`` (prepared at ``history`` observed steps) at ``h``:
+    steps ``:h + future``, padded as unobserved past the window's end; the scored set and
+    the maneuver labels taken at the new last observed step (in place)."""
+    steps = s.pos.shape[2]
+    end = h + steps - history
+    pad = max(end - steps, 0)
+    s.valid = torch.nn.functional.pad(s.valid[:, :, :end], (0, pad))
+    s.pos = torch.nn.functional.pad(s.pos[:, :, :end], (0, 0, 0, pad))
+    s.scored = s.valid[:, :, h - 1].clone()
+    if s.heading is not None:
+        s.heading = torch.nn.functional.pad(s.heading[:, :, :end], (0, pad))
+    s.lat = s.lon = None  # labels of the prepared split point do not hold here
+    if s.lane is not None:  # world y, before any rotation: along the road
+        s.lane = torch.nn.functional.pad(s.lane[:, :, :end], (0, pad), value=UNKNOWN)
+        t = s.lane.shape[-1]
+        lat_np, lon_np = maneuver_labels(
+            s.lane.numpy().reshape(-1, t), s.pos[..., 1].numpy().reshape(-1, t),
+            s.valid.numpy().reshape(-1, t), h, dt_seconds)
+        s.lat = torch.from_numpy(lat_np.astype(np.int64)).reshape(s.mask.shape)
+        s.lon = torch.from_numpy(lon_np.astype(np.int64)).reshape(s.mask.shape)
+
+
+def scene_origin(pos: Tensor, valid: Tensor, h: int) -> Tensor:
+    """(B, 2) float64: each scene's origin, the mean of its agents seen at the last observed
+    step ``h - 1``, else (none seen there) of all its valid points."""
+    w_last = valid[:, :, h - 1].double()
+    w_any = valid.double()
+    sum_last = (pos[:, :, h - 1] * w_last[..., None]).sum(1)
+    sum_any = (pos * w_any[..., None]).sum((1, 2))
+    cnt_last = w_last.sum(1, keepdim=True)
+    cnt_any = w_any.sum((1, 2))[:, None]
+    return torch.where(
+        cnt_last > 0, sum_last / cnt_last.clamp_min(1), sum_any / cnt_any.clamp_min(1)
+    )
