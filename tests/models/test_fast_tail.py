@@ -1,4 +1,5 @@
-"""The fused training-mode block tail (gcn_block.c) against the fast path op by op."""
+"""A graph-conv block's fused training-mode tail (grip::norm_drop_shift / norm_add_relu,
+gcn_block.c) against the block op by op."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import pytest
 import torch
 
 from grip_lightning.models.fast import block as fast_block
-from grip_lightning.models.fast import native, tail
+from grip_lightning.models.fast import native
 from grip_lightning.models.grip_pp import GraphConvBlock
 
 C = 16
@@ -18,7 +19,7 @@ pytestmark = pytest.mark.skipif(
 
 
 def reference_tail(block: GraphConvBlock, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """The fast path's tail op by op: the same dropout bits as the fused kernel."""
+    """The block's tail op by op: the same dropout bits as the fused operators."""
     out = fast_block.dropout(block.bn_graph(y), block.dropout.p, True)
     out = block.bn_temporal(fast_block.temporal_conv(block.temporal, out))
     return torch.relu(out + x if block.residual else out)
@@ -57,7 +58,7 @@ def test_fused_tail_equals_module_path(m: int, t: int, k: int, p: float, residua
     y = torch.randn(m, t, c, generator=g) * 3 + 1
     grad = torch.randn(m, t, c, generator=g)
     results = []
-    for block, fn in ((fused, fast_block._fused_tail), (plain, reference_tail)):
+    for block, fn in ((fused, GraphConvBlock._fused_tail), (plain, reference_tail)):
         xx, yy = x.clone().requires_grad_(), y.clone().requires_grad_()
         torch.manual_seed(7)  # the same dropout bits for both
         out = fn(block, xx, yy)
@@ -83,7 +84,7 @@ def test_cumulative_running_average_when_momentum_is_none() -> None:
     x, y = torch.randn(9, 6, C).relu(), torch.randn(9, 6, C)
     for step in range(3):
         torch.manual_seed(step)
-        fast_block._fused_tail(fused, x, y)
+        fused._fused_tail(x, y)
         torch.manual_seed(step)
         reference_tail(plain, x, y)
     for (name, s1), s2 in zip(fused.named_buffers(), plain.buffers(), strict=True):
@@ -92,10 +93,10 @@ def test_cumulative_running_average_when_momentum_is_none() -> None:
 
 def test_block_uses_the_fused_tail_in_training_only(monkeypatch) -> None:
     """Training mode with BatchNorm and p in {0, 1/2} takes the fused tail; eval mode, other
-    dropout rates, no BatchNorm, or autocast take the module path."""
+    dropout rates, no BatchNorm, or autocast run op by op."""
     calls = []
-    orig = fast_block._fused_tail
-    monkeypatch.setattr(fast_block, "_fused_tail",
+    orig = GraphConvBlock._fused_tail
+    monkeypatch.setattr(GraphConvBlock, "_fused_tail",
                         lambda block, x, y: calls.append(1) or orig(block, x, y))
     graph_t = torch.eye(4).repeat(1, 2)[None]  # (1, N_w, N_v * K): self-loops
     idx = torch.arange(4)
@@ -103,7 +104,7 @@ def test_block_uses_the_fused_tail_in_training_only(monkeypatch) -> None:
 
     def run(block: GraphConvBlock) -> int:
         calls.clear()
-        fast_block.block_forward(block, x, graph_t, idx, 1, 4)
+        block(x, graph_t, idx, 1, 4)
         return len(calls)
 
     assert run(make_block(3, 0.5, True)) == 1
@@ -116,7 +117,9 @@ def test_block_uses_the_fused_tail_in_training_only(monkeypatch) -> None:
     assert run(GraphConvBlock(C, 2, 3, 0.5, False, True, True, 8).train()) == 0
     with torch.autocast("cpu", dtype=torch.bfloat16):
         assert run(make_block(3, 0.5, True)) == 0
-    assert tail.usable(x, make_block(3, 0.5, True).bn_graph, 0.5)
+    assert make_block(3, 0.5, True).fuses_tail()
+    assert not GraphConvBlock(C, 2, 3, 0.5, True, True, True, 8, relu_after_graph=True
+                              ).fuses_tail()
 
 
 def test_non_finite_values_reach_the_output_as_through_the_modules() -> None:
@@ -125,7 +128,7 @@ def test_non_finite_values_reach_the_output_as_through_the_modules() -> None:
     block = make_block(3, 0.0, True)
     x, y = torch.randn(5, 6, C).relu(), torch.randn(5, 6, C)
     y[2, 3, 4] = float("nan")
-    fused = fast_block._fused_tail(block, x, y)
+    fused = block._fused_tail(x, y)
     plain = reference_tail(copy.deepcopy(make_block(3, 0.0, True)), x, y)
     assert torch.isnan(plain).any() and torch.equal(torch.isnan(fused), torch.isnan(plain))
 
@@ -134,6 +137,5 @@ def test_single_row_is_refused_as_batchnorm_does() -> None:
     """One agent with one step: BatchNorm refuses training on it; so does the block."""
     block = make_block(3, 0.5, True)
     x = torch.randn(1, 1, C)
-    assert not tail.usable(x, block.bn_graph, 0.5)
     with pytest.raises(ValueError, match="more than 1 value"):
-        fast_block.block_forward(block, x, torch.ones(1, 1, 2), torch.arange(1), 1, 1)
+        block(x, torch.ones(1, 1, 2), torch.arange(1), 1, 1)

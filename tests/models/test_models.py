@@ -11,10 +11,8 @@ from torch import Tensor, nn
 
 from grip_lightning.data.graph import fixed_adjacency
 from grip_lightning.models import ConstantVelocity, GripPP, build_features, build_model
-from grip_lightning.models.fast import fused_seq2seq
 from grip_lightning.models.fast.block import _TemporalConvFn, dropout, temporal_conv
-from grip_lightning.models.fast.gru import _GRUCell
-from grip_lightning.models.grip_pp import Seq2Seq, TemporalConv
+from grip_lightning.models.grip_pp import Seq2Seq, Seq2SeqEnsemble, TemporalConv
 
 TH, TF = 6, 6
 D_CLOSE = 10.0
@@ -377,17 +375,20 @@ def test_adam_steps_reduce_loss_on_constant_velocity_data() -> None:
     assert loss_fn().item() < 0.7 * first
 
 
-# ---------------------------------------------------------------- fast paths = references
+# ---------------------------------------------------------------- fast pieces = references
 
 
 @pytest.mark.parametrize("rnn", ["gru", "lstm"])
-def test_fused_seq2seq_equals_separate_nets(rnn: str) -> None:
+@pytest.mark.parametrize("rows", [20, 7])
+def test_stacked_ensemble_equals_separate_nets(rnn: str, rows: int) -> None:
+    """The stacked ensemble (grip::gru_cell steps) is the average of the nets, each on its
+    own nn.GRU / nn.LSTM modules: forward and every gradient, odd and even row counts."""
     torch.manual_seed(0)
     nets = [Seq2Seq(16, 10, 2, rnn, True) for _ in range(3)]  # type: ignore[arg-type]
-    feat = torch.randn(20, TH, 16, requires_grad=True)
-    start = torch.randn(20, 2)
+    feat = torch.randn(rows, TH, 16, requires_grad=True)
+    start = torch.randn(rows, 2)
     ref = sum(net(feat, start, TF) for net in nets) / 3
-    fused = fused_seq2seq(nets, feat, start, TF)
+    fused = Seq2SeqEnsemble(nets)(feat, start, TF)
     torch.testing.assert_close(fused, ref, atol=1e-5, rtol=1e-5)
     params = [p for net in nets for p in net.parameters()] + [feat]
     g_ref = torch.autograd.grad(ref.square().sum(), params)
@@ -454,7 +455,13 @@ def test_fast_dropout(p: float) -> None:
 
 
 def test_gru_cell_backward_gradcheck() -> None:
+    """grip::gru_cell's registered backward (float64: the torch fallback) against finite
+    differences."""
     torch.manual_seed(0)
+
+    def cell(*a: Tensor) -> Tensor:
+        return torch.ops.grip.gru_cell(*a, *([None] if len(a) == 4 else []))[0]
+
     s, m, h = 2, 3, 4
     args = (
         torch.randn(s, m, 3 * h, dtype=torch.float64, requires_grad=True),
@@ -462,9 +469,9 @@ def test_gru_cell_backward_gradcheck() -> None:
         torch.randn(s, 1, h, dtype=torch.float64, requires_grad=True),
         torch.randn(s, m, h, dtype=torch.float64, requires_grad=True),
     )
-    assert torch.autograd.gradcheck(_GRUCell.apply, args)
+    assert torch.autograd.gradcheck(cell, args)
     b_i = torch.randn(s, 1, 3 * h, dtype=torch.float64, requires_grad=True)  # decoder form
-    assert torch.autograd.gradcheck(_GRUCell.apply, (*args, b_i))
+    assert torch.autograd.gradcheck(cell, (*args, b_i))
 
 
 # ---------------------------------------------------------------- export
@@ -570,15 +577,15 @@ def test_need_as_steps_stops_each_agents_decoder_at_its_horizon(rnn: str) -> Non
 def test_unsorted_horizon_is_refused() -> None:
     model = GripPP(**SMALL)
     with pytest.raises(ValueError, match="non-increasing"):
-        fused_seq2seq(list(model.seq2seq), torch.randn(3, TH, 16), torch.randn(3, 2), TF,
-                      torch.tensor([2, 6, 1]))
+        model.seq2seq(torch.randn(3, TH, 16), torch.randn(3, 2), TF, torch.tensor([2, 6, 1]))
 
 
 # ---------------------------------------------------------------- backends: the contract
 
 
 def _backend_pair(seed: int = 0, **kwargs) -> tuple[GripPP, GripPP]:
-    """The same parameters under both backends (``auto``: the fast path, ``torch``: plain)."""
+    """The same parameters under both backends (``auto``: the grip:: operators, ``torch``:
+    the same forward on their plain-torch math, gradients by autograd)."""
     torch.manual_seed(seed)
     args = {**SMALL, **kwargs}
     auto = GripPP(**args)
@@ -642,23 +649,49 @@ def test_backends_agree_in_training(kwargs: dict) -> None:
         torch.testing.assert_close(a.grad, b.grad, rtol=1e-3, atol=1e-5 * scale, msg=name)
 
 
-def test_backend_switch_changes_the_path_not_the_parameters(monkeypatch) -> None:
-    """``backend='torch'`` never enters the fast layer; ``auto`` does; one state dict."""
-    from grip_lightning.models import fast
+def _grip_ops_called(fn) -> set[str]:  # noqa: ANN001
+    """Names of the grip:: operators that ``fn()`` runs (forward and backward)."""
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+        fn()
+    return {e.name for e in prof.events() if e.name.startswith("grip::")}
 
-    calls: list[str] = []
-    monkeypatch.setattr(fast, "fused_seq2seq",
-                        lambda *a, **k: calls.append("seq") or fused_seq2seq(*a, **k))
-    auto, plain = _backend_pair()
+
+def test_backend_switch_changes_the_path_not_the_parameters() -> None:
+    """``backend='torch'`` runs no grip:: operator; ``auto`` runs each, forward and
+    backward, in training; one state dict."""
+    auto, plain = _backend_pair(dropout=0.5)
     assert auto.state_dict().keys() == plain.state_dict().keys()
-    batch = collate([make_scene(5)], 6)
+    batch = collate([make_scene(5), make_scene(3, 1)], 6)
+
+    def step(model: GripPP) -> None:
+        model.train()(*batch).square().sum().backward()
+
+    assert _grip_ops_called(lambda: step(plain)) == set()
+    assert _grip_ops_called(lambda: step(auto)) == {
+        f"grip::{name}{part}" for name in ("gru_cell", "norm_drop_shift", "norm_add_relu")
+        for part in ("", "_backward")}
     with torch.no_grad():
-        plain.eval()(*batch)
-        assert calls == []
-        auto.eval()(*batch)
-        assert calls == ["seq"]
+        assert _grip_ops_called(lambda: auto.eval()(*batch)) == {"grip::gru_cell"}
     with pytest.raises(ValueError, match="backend"):
         GripPP(backend="cuda")  # type: ignore[arg-type]
+
+
+def test_backends_agree_in_training_with_block_dropout() -> None:
+    """Block dropout draws the same bits in both backends (one random bit per element):
+    the training forward and its gradients agree with dropout on."""
+    auto, plain = _backend_pair(dropout=0.5)
+    batch = collate([make_scene(8, 4, holes=True), make_scene(5, 5)], 10)
+    outs = []
+    for model in (auto, plain):
+        torch.manual_seed(3)
+        out = model.train()(*batch)
+        out.square().sum().backward()
+        outs.append(out)
+    torch.testing.assert_close(outs[0], outs[1], rtol=1e-4, atol=1e-4)
+    scale = max(float(p.grad.abs().max()) for p in plain.parameters() if p.grad is not None)
+    for (name, a), b in zip(auto.named_parameters(), plain.parameters(), strict=True):
+        if b.grad is not None:
+            torch.testing.assert_close(a.grad, b.grad, rtol=1e-3, atol=1e-5 * scale, msg=name)
 
 
 # ---------------------------------------------------------------- the authors' switches
@@ -670,7 +703,8 @@ def test_relu_after_graph_feeds_the_temporal_conv_non_negative_values() -> None:
     seen: list[Tensor] = []
     for on in (False, True):
         torch.manual_seed(0)
-        model = GripPP(**SMALL, relu_after_graph=on, dropout=0.0, backend="torch").train()
+        # eval: the block runs op by op (its fused training tail has no conv module call)
+        model = GripPP(**SMALL, relu_after_graph=on, dropout=0.0, backend="torch").eval()
         hook = model.blocks[0].temporal.register_forward_pre_hook(
             lambda mod, args: seen.append(args[0].detach()))
         model(*collate([make_scene(6, 1), make_scene(3, 2)], 8))
@@ -731,14 +765,16 @@ def test_graph_init_ones_starts_the_trainable_graph_at_ones() -> None:
 
 
 def test_execution_path_says_which_code_runs() -> None:
-    assert GripPP(backend="torch").execution_path() == "plain torch modules"
-    assert "fast ops" in GripPP(relu_after_graph=True).execution_path()
-    assert "plain (decoder dropout)" in GripPP(dropout_at="decoder").execution_path()
+    assert GripPP(backend="torch").execution_path().startswith("reference: plain torch ops")
+    assert "blocks: grip:: operators" in GripPP().execution_path()
+    assert "stacked ensemble, grip::gru_cell" in GripPP().execution_path()
+    assert "blocks: op by op" in GripPP(relu_after_graph=True).execution_path()
+    assert "net by net (decoder dropout)" in GripPP(dropout_at="decoder").execution_path()
 
 
 def test_decoder_dropout_in_training_falls_back_to_the_plain_decoders() -> None:
-    """The stacked ensemble draws no decoder dropout: in training the fast backend then runs
-    the plain Seq2Seq modules, with the same draws as the torch backend."""
+    """The stacked ensemble draws no decoder dropout: in training the decoders then run net
+    by net (Seq2Seq.forward), with the same draws in both backends."""
     auto, plain = _backend_pair(dropout=0.5, dropout_at="decoder")
     batch = collate([make_scene(7, 3), make_scene(4, 4)], 8)
     torch.manual_seed(5)

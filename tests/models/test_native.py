@@ -10,7 +10,12 @@ import torch
 
 from grip_lightning.models import GripPP
 from grip_lightning.models.fast import native
-from grip_lightning.models.fast.gru import _gru_math, _GRUCell
+from grip_lightning.models.fast.ops import gru_math as _gru_math
+
+
+def _gru_cell(*a: torch.Tensor) -> torch.Tensor:
+    """h' of grip::gru_cell (b_i optional), through its registered backward."""
+    return torch.ops.grip.gru_cell(*a, *([None] if len(a) == 4 else []))[0]
 
 pytestmark = pytest.mark.skipif(native.library() is None, reason="no C compiler here")
 
@@ -44,10 +49,10 @@ def test_backward_equals_torch_ops(s: int, m: int, h: int, with_b_i: bool) -> No
     inputs = [*_inputs(s, m, h)] + ([torch.randn(s, 1, 3 * h)] if with_b_i else [])
     inputs = [t.detach().clone().requires_grad_() for t in inputs]
     up = torch.randn(s, m, h, generator=torch.Generator().manual_seed(1))
-    got = torch.autograd.grad(_GRUCell.apply(*inputs), inputs, up)
+    got = torch.autograd.grad(_gru_cell(*inputs), inputs, up)
     native.set_enabled(False)
     try:
-        want = torch.autograd.grad(_GRUCell.apply(*inputs), inputs, up)
+        want = torch.autograd.grad(_gru_cell(*inputs), inputs, up)
     finally:
         native.set_enabled(True)
     for a, b in zip(got, want, strict=True):

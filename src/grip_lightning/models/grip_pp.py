@@ -28,21 +28,32 @@ of ``grip_lightning.data.graph`` is a mean over neighbours; the paper's normalis
 symmetric, where the convention does not matter. ``docs/model.md`` lists where the
 authors' code differs from the paper.
 
-Backend. This file is the reference: ``GripPP(backend="torch")`` runs exactly the code
-below. ``backend="auto"`` (the default) runs the same modules and parameters through
-``grip_lightning.models.fast`` (fused CPU kernels, the stacked Seq2Seq ensemble), which
-computes the same function faster; the equivalence tests are the contract between the two.
+One forward. The modules below are the model as it runs: a block's training-mode
+BatchNorm / dropout / shift / skip / ReLU passes are two custom operators
+(``grip::norm_drop_shift``, ``grip::norm_add_relu``), the ``num_seq2seq`` nets run as one
+stacked ensemble (``Seq2SeqEnsemble``: every matmul serves all nets) whose GRU steps are
+``grip::gru_cell``. Which kernel runs is the operators' business
+(``grip_lightning.models.fast.ops``: C on CPU float32, torch ops elsewhere), and
+``torch.compile`` / ``torch.export`` see them as ops. ``backend="torch"`` runs the same code
+with the operators replaced by their plain-torch math (autograd differentiates it): the
+reference the equivalence tests compare with. ``Seq2Seq.forward`` is one net on its own
+``nn.GRU`` modules: the definition the ensemble is tested against, and what runs in
+training with decoder dropout (each net draws its own).
 """
 
 from __future__ import annotations
 
 import math
-from typing import Literal
+from collections.abc import Sequence
+from typing import Any, Literal
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
-from grip_lightning.models import fast
+from grip_lightning.models.fast import native, ops
+from grip_lightning.models.fast.block import dropout as bit_dropout
+from grip_lightning.models.fast.block import half_keep_bits, temporal_conv
 
 InputMode = Literal["velocity", "position"]
 RnnKind = Literal["gru", "lstm"]
@@ -239,6 +250,12 @@ class GraphConvBlock(nn.Module):
     non-negative instead of growing with depth. ``relu_after_graph`` adds the authors'
     ReLU between the graph op and the temporal conv (without it the block is one linear
     spatio-temporal map and one nonlinearity, as the paper's text reads).
+
+    In training (BatchNorm on batch statistics, dropout 0 or 1/2) everything after the graph
+    op but the conv's GEMM is two operators, ``ops.norm_drop_shift`` and
+    ``ops.norm_add_relu`` (~26 passes over the block's tensors become 8 in C). Otherwise it
+    runs op by op; dropout draws one random bit per element either way (the same bits).
+    ``ops``: the operators, or their plain math (``GripPP(backend="torch")``).
     """
 
     def __init__(
@@ -264,15 +281,61 @@ class GraphConvBlock(nn.Module):
         self.temporal = TemporalConv(channels, temporal_kernel)
         self.bn_temporal: nn.Module = ChannelBatchNorm(channels) if batchnorm else nn.Identity()
         self.residual = residual
+        self.ops: ops.Ops = ops.operators
+
+    def fuses_tail(self) -> bool:
+        """Whether the block's settings let its training-mode tail run as the two fused
+        operators (``forward`` also needs training mode and more than one row)."""
+        return (all(isinstance(bn, nn.BatchNorm1d) and bn.affine
+                    for bn in (self.bn_graph, self.bn_temporal))
+                and self.dropout.p in (0.0, 0.5) and not self.relu_after_graph)
 
     def forward(self, x: Tensor, graph_t: Tensor, idx: Tensor, b: int, n: int) -> Tensor:
-        y = self.bn_graph(self.graph(x, graph_t, idx, b, n))
+        y = self.graph(x, graph_t, idx, b, n)
+        # one row (M = T = 1) is left to BatchNorm, which refuses it in training
+        if (self.bn_graph.training and self.bn_temporal.training and self.dropout.training
+                and self.fuses_tail() and y.shape[0] * y.shape[1] > 1
+                and not torch.is_autocast_enabled(y.device.type)):
+            return self._fused_tail(x, y)
+        y = self.bn_graph(y)
         if self.relu_after_graph:
             y = torch.relu(y)
-        y = self.bn_temporal(self.temporal(self.dropout(y)))
+        y = bit_dropout(y, self.dropout.p, self.dropout.training)
+        reference = self.ops is ops.reference
+        y = self.bn_temporal(self.temporal(y) if reference else temporal_conv(self.temporal, y))
         if self.residual:
             y = y + x
         return torch.relu(y)
+
+    def _fused_tail(self, x: Tensor, y: Tensor) -> Tensor:
+        """BN -> dropout -> temporal conv -> BN -> (+ x) -> ReLU in training mode: the
+        pointwise passes in two operators around the conv's one GEMM."""
+        m, t, c = y.shape
+        conv, bn1, bn2 = self.temporal, self.bn_graph, self.bn_temporal
+        k = conv.kernel_size[0]
+        bits = half_keep_bits(y.numel(), y.device) if self.dropout.p else None
+        cols, mean, var = self.ops.norm_drop_shift(y.reshape(m * t, c).contiguous(),
+                                                   bn1.weight, bn1.bias, bits, k, t, bn1.eps)
+        _update_running(bn1, mean, var, m * t)
+        w = conv.weight.permute(0, 2, 1).reshape(c, k * c)  # cols' order: block j, channel
+        u = torch.addmm(conv.bias, cols, w.t())
+        res = x.reshape(m * t, c).contiguous() if self.residual else None
+        out, mean, var = self.ops.norm_add_relu(u.contiguous(), bn2.weight, bn2.bias, res,
+                                                bn2.eps)
+        _update_running(bn2, mean, var, m * t)
+        return out.view(m, t, c)
+
+
+def _update_running(bn: nn.BatchNorm1d, mean: Tensor, var: Tensor, rows: int) -> None:
+    """``nn.BatchNorm1d``'s training-mode update: momentum (or cumulative) average of the
+    batch mean and the unbiased batch variance."""
+    if not bn.track_running_stats or bn.running_mean is None:
+        return
+    with torch.no_grad():
+        bn.num_batches_tracked.add_(1)
+        mom = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
+        bn.running_mean.lerp_(mean, mom)
+        bn.running_var.lerp_(var * (rows / max(rows - 1, 1)), mom)
 
 
 # -- 4. trajectory prediction ----------------------------------------------------------------
@@ -318,6 +381,198 @@ class Seq2Seq(nn.Module):
         return torch.stack(outs, dim=1)
 
 
+def _lstm_cell(gates: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
+    """PyTorch's LSTM step (gate order i, f, g, o); ``gates`` include both biases."""
+    i, f, g, o = gates.chunk(4, dim=-1)
+    c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+    return torch.sigmoid(o) * torch.tanh(c), c
+
+
+def _bmm(x: Tensor, w: Tensor, w2: Tensor) -> Tensor:
+    """``torch.bmm(x, w)`` for x (S, R, In), w (S, In, Out); ``w2`` is w with each net's
+    matrix twice.
+
+    With S = 3 nets on 2 threads, the batched GEMM hands one thread two matrices and the
+    other one; splitting every net's rows into two halves makes it 6 even pieces (~20 %
+    faster, and so is its backward). Needs an even R (the ensemble pads M) and a
+    reshape-able x; under compile / export (M symbolic) the plain call.
+    """
+    s, r, _ = x.shape
+    if ops.capturing() or r % 2:
+        return torch.bmm(x, w)
+    return torch.bmm(x.reshape(2 * s, r // 2, x.shape[-1]), w2).view(s, r, w.shape[-1])
+
+
+class _StackedRNN:
+    """One RNN layer's weights stacked over S nets, in the layout the ensemble's loop needs.
+
+    GRU: ``bias_i`` = b_ih + (b_hr, b_hz, 0) and ``b_hn`` separate (it sits inside r * ...),
+    so the recurrent matmul needs no bias. LSTM: ``bias_i`` = b_ih + b_hh.
+    """
+
+    def __init__(self, rnns: list[nn.Module], layer: int, lstm: bool, gru_cell: Any) -> None:
+        def stacked(name: str) -> Tensor:
+            return torch.stack([getattr(r, f"{name}_l{layer}") for r in rnns])
+
+        self.lstm = lstm
+        self.gru_cell = gru_cell
+        self.w_ih = stacked("weight_ih")  # (S, G*H, In)
+        self.w_hh_t = stacked("weight_hh").transpose(1, 2)  # (S, H, G*H)
+        b_ih, b_hh = stacked("bias_ih"), stacked("bias_hh")  # (S, G*H)
+        if lstm:
+            self.bias_i = b_ih + b_hh
+            self.b_hn = b_ih.new_zeros(0)
+        else:
+            hid = self.w_hh_t.shape[1]
+            zeros = b_hh.new_zeros(b_hh.shape[0], hid)
+            self.bias_i = b_ih + torch.cat([b_hh[:, : 2 * hid], zeros], dim=1)
+            self.b_hn = b_hh[:, None, 2 * hid :]  # (S, 1, H)
+
+        # each net's weight twice, for matmuls over (2S, M/2) row halves (``_bmm``)
+        self.w_hh_t2 = self.w_hh_t.repeat_interleave(2, dim=0)
+        self.w_ih_t2 = self.w_ih.mT.repeat_interleave(2, dim=0)
+
+    def step(self, gi: Tensor, h: Tensor, c: Tensor, add_bias: bool = False,
+             zero_state: bool = False) -> tuple[Tensor, Tensor]:
+        """One step; ``add_bias``: ``gi`` lacks ``bias_i`` (the cell adds it, in one pass).
+        ``zero_state``: h (and c) are the all-zero initial state, so h W_hh is skipped."""
+        b_i = self.bias_i[:, None] if add_bias else None
+        if self.lstm:
+            gates = gi if b_i is None else gi + b_i
+            return _lstm_cell(gates if zero_state else gates + _bmm(h, self.w_hh_t,
+                                                                    self.w_hh_t2), c)
+        if zero_state:  # one zero row block shared by all nets (stride 0): no matmul
+            gh = h.new_zeros(1, *gi.shape[1:]).expand(gi.shape)
+        else:
+            gh = _bmm(h, self.w_hh_t, self.w_hh_t2)
+        return self.gru_cell(gi, gh, self.b_hn, h, b_i), c
+
+
+class Seq2SeqEnsemble(nn.ModuleList):
+    """The ``num_seq2seq`` Seq2Seq nets, run as one stacked ensemble.
+
+    Each net keeps its own ``nn.GRU`` / ``nn.LSTM`` modules (standard parameters, state dict
+    keys ``seq2seq.<i>.encoder...``); ``forward`` stacks their weights along a leading net
+    dimension S, so every gate op and matmul serves all nets at once (batched matmuls): the
+    average of ``net(feat, start, future)`` over the nets (``Seq2Seq.forward``, which the
+    tests compare with) at a fraction of the per-op cost that dominates small RNNs on CPU.
+    GRU steps are ``ops.gru_cell`` (``grip::gru_cell``). It also stops each row at its
+    horizon.
+    """
+
+    ops: ops.Ops = ops.operators
+
+    def stacked_weights(self) -> tuple[Any, ...]:
+        """Stacked encoder/decoder/head weights; cached while no gradient is tracked.
+
+        Stacking is ~30 small ops per forward: noticeable at batch 1. With gradients enabled
+        the stacks are rebuilt each call (they are part of the autograd graph); without,
+        they are reused until any parameter changes (its ``_version``) or moves. Under
+        compile / export they are part of the graph.
+        """
+        nets: Sequence[nn.Module] = list(self)
+        first = nets[0]
+        layers, lstm = first.encoder.num_layers, first.lstm
+        params = [p for net in nets for p in net.parameters()]
+        cacheable = not (torch.is_grad_enabled() or ops.capturing())
+        key = (tuple(id(p) for p in params), tuple(p._version for p in params),
+               tuple(p.data_ptr() for p in params), params[0].device, params[0].dtype,
+               self.ops is ops.reference) if cacheable else None
+        cached = self.__dict__.get("_stack_cache")
+        if key is not None and cached is not None and cached[0] == key:
+            return cached[1]
+        cell = self.ops.gru_cell
+        enc = [_StackedRNN([net.encoder for net in nets], k, lstm, cell) for k in range(layers)]
+        dec = [_StackedRNN([net.decoder for net in nets], k, lstm, cell) for k in range(layers)]
+        head_w = torch.stack([net.head.weight for net in nets]).mT  # (S, H, 2)
+        head_b = torch.stack([net.head.bias for net in nets])[:, None]
+        out = (enc, dec, head_w, head_b)
+        if key is not None:
+            self.__dict__["_stack_cache"] = (key, out)
+        return out
+
+    def drop_cache(self) -> None:
+        """Forget the inference-time stacked weights (``stacked_weights``): optimizers that
+        update weights without bumping their version counter (fused Adam, ``p.data``
+        writes) would otherwise leave the cache stale."""
+        self.__dict__.pop("_stack_cache", None)
+
+    def forward(self, feat: Tensor, start: Tensor, future: int,  # type: ignore[override]
+                horizon: Tensor | None = None) -> Tensor:
+        """Average of ``net(feat, start, future)`` over the nets, computed for all at once.
+
+        feat: (M, T, C); start: (M, 2) -> (M, future, 2). An odd M gets one zero row
+        (dropped from the result) so that ``_bmm`` can split rows evenly. ``horizon`` (M,),
+        non-increasing: decode row i for its first horizon[i] steps only (decoder step k
+        runs on the prefix of rows still needed); later outputs are 0. Under compile /
+        export (M symbolic) every row runs every step.
+        """
+        s = len(self)
+        m_real = feat.shape[0]
+        eager = not ops.capturing()
+        if eager and m_real % 2:  # an even row count lets every matmul split evenly
+            feat = torch.cat([feat, feat.new_zeros(1, *feat.shape[1:])])
+            start = torch.cat([start, start.new_zeros(1, 2)])
+        m = feat.shape[0]
+        rows = [m] * future
+        if horizon is not None and eager:
+            if horizon.numel() > 1 and bool((horizon[1:] > horizon[:-1]).any()):
+                raise ValueError("Seq2SeqEnsemble: horizon must be non-increasing (sort the "
+                                 "rows)")
+            needed = (horizon[:, None] > torch.arange(future, device=horizon.device)).sum(0)
+            rows = [min(m, k + k % 2) for k in needed.tolist()]  # even, for ``_bmm``'s halves
+        first = self[0]
+        lstm, residual = first.lstm, first.decoder_residual
+        hid = first.encoder.hidden_size
+        enc, dec, head_w, head_b = self.stacked_weights()
+
+        hs: list[Tensor] = []
+        cs: list[Tensor] = []
+        # encoder, layer by layer, each step's input projection its own (b)mm: one GEMM over
+        # all T steps would leave autograd to stack the T per-step gradients back into its
+        # (S, T, M, G*H) input in the backward (unbind's backward), an extra pass over the
+        # largest tensor of the net; per step, each gradient goes straight into its GEMM.
+        # The bias is added by the step (inside the fused kernel) rather than broadcast first.
+        xs = list(feat.transpose(0, 1).contiguous().unbind(0))  # T x (M, C), shared by all nets
+        for k, rnn in enumerate(enc):
+            h = feat.new_zeros(s, m, hid)
+            c = feat.new_zeros(s, m, hid) if lstm else h
+            outs = []
+            for step, x_t in enumerate(xs):
+                if k == 0:  # the same input for every net: a stride-0 batch
+                    gi = torch.bmm(x_t.expand(s, *x_t.shape), rnn.w_ih.mT)
+                else:
+                    gi = _bmm(x_t, rnn.w_ih.mT, rnn.w_ih_t2)
+                h, c = rnn.step(gi, h, c, add_bias=True, zero_state=step == 0)
+                outs.append(h)
+            xs = outs
+            hs.append(h)
+            cs.append(c)
+
+        # decoder, autoregressive, all layers per step
+        prev = start.unsqueeze(0).expand(s, m, 2)
+        preds = []
+        for step in range(future):
+            if rows[step] < prev.shape[1]:  # rows past their horizon drop out (a prefix)
+                if rows[step] == 0:
+                    break
+                prev = prev[:, : rows[step]]
+                hs = [x[:, : rows[step]] for x in hs]
+                cs = [x[:, : rows[step]] for x in cs]
+            inp = prev
+            for k, rnn in enumerate(dec):
+                gi = _bmm(inp, rnn.w_ih.mT, rnn.w_ih_t2)  # bias_i is added inside the step
+                hs[k], cs[k] = rnn.step(gi, hs[k], cs[k], add_bias=True)
+                inp = hs[k]
+            out = torch.baddbmm(head_b, inp, head_w)
+            if residual:
+                out = prev + out
+            preds.append(out if out.shape[1] == m else F.pad(out, (0, 0, 0, m - out.shape[1])))
+            prev = out
+        preds += [prev.new_zeros(s, m, 2)] * (future - len(preds))
+        return torch.stack(preds, dim=2).mean(dim=0)[:m_real]
+
+
 class GripPP(nn.Module):
     """GRIP++ trajectory predictor; defaults are the paper's final model.
 
@@ -351,9 +606,9 @@ class GripPP(nn.Module):
     augmentation then draws which one, ``eval_rotations: 2`` averages the two) and its
     forecast is rotation-equivariant by construction; ``eval_mirror`` also averages over
     the mirrored scene (x -> -x) of each turn, forecast mirrored back (for nets trained
-    with the mirror augmentation, ``data.mirror_p``). ``backend``: ``auto`` runs the
-    modules through ``grip_lightning.models.fast`` (same function, faster), ``torch`` runs
-    this file's plain code; it changes no parameter.
+    with the mirror augmentation, ``data.mirror_p``). ``backend``: ``auto`` calls the
+    ``grip::`` operators (C kernels where they apply), ``torch`` the same code on their
+    plain-torch math (the reference; exports to plain ops); it changes no parameter.
     """
 
     def __init__(
@@ -449,13 +704,18 @@ class GripPP(nn.Module):
             )
             for _ in range(num_blocks)
         )
-        self.seq2seq = nn.ModuleList(
+        self.seq2seq = Seq2SeqEnsemble(
             Seq2Seq(hidden_channels, 2 * r, rnn_layers, rnn, decoder_residual, decoder_p)
             for _ in range(num_seq2seq)
         )
+        # the operators, or their plain math for the reference (the one place that picks)
+        fused = ops.operators if backend == "auto" else ops.reference
+        for block in self.blocks:
+            block.ops = fused
+        self.seq2seq.ops = fused
 
     def train(self, mode: bool = True) -> GripPP:
-        fast.drop_cache(self.seq2seq)  # the fast path's inference-time weight stacks
+        self.seq2seq.drop_cache()  # the ensemble's inference-time weight stacks
         return super().train(mode)
 
     def forward(
@@ -471,12 +731,11 @@ class GripPP(nn.Module):
         padded slots.
 
         ``need`` (optional; training passes what the loss reads): per agent, the number of
-        leading future steps whose prediction is used (int), or a bool for all or none. A
-        hint for the fast backend, which then skips the decoders for agents needing none
-        (they are held where last seen) and stops them early for agents needing fewer
-        steps (their later steps are filler, not a forecast). Decoder rows are
-        independent, so every used prediction and every gradient is the same as without
-        it; the torch backend ignores it. ``hist_heading`` (B, N, Th) and ``agent_type``
+        leading future steps whose prediction is used (int), or a bool for all or none. The
+        decoders then skip agents needing none (they are held where last seen) and stop
+        early for agents needing fewer steps (their later steps are filler, not a
+        forecast). Decoder rows are independent, so every used prediction and every
+        gradient is the same as without it. ``hist_heading`` (B, N, Th) and ``agent_type``
         (B, N): read when ``heading_input`` / ``agent_types`` ask for them.
         """
         if self.canonical_frame:  # turn each scene to its axis, the forecast back from it
@@ -551,19 +810,16 @@ class GripPP(nn.Module):
 
         maskf = agent_mask.to(adjacency.dtype)
         pair_mask = (maskf[:, :, None] * maskf[:, None, :]).unsqueeze(1)  # (B, 1, N, N)
-        use_fast = self.backend == "auto"
         h = self.lift(self.input_bn(x))  # (M, Th, C): the paper's 1x1 Conv2D, channels-last
         for block in self.blocks:
-            graph_t = block.graph.prepare(adjacency, pair_mask)
-            h = fast.block_forward(block, h, graph_t, idx, b, n) if use_fast else \
-                block(h, graph_t, idx, b, n)
+            h = block(h, block.graph.prepare(adjacency, pair_mask), idx, b, n)
 
         # Decode only agents present at the last observed step (the scored set). The others
         # have no current position to predict from; they are held where last seen.
         present = hist_valid[:, :, -1].reshape(b * n).index_select(0, idx)
-        if use_fast and not self._decoder_dropout_active():
-            sel, pred = self._decode_fast(h, start, present, idx, need)
-        else:
+        if not self._decoder_dropout_active():
+            sel, pred = self._decode(h, start, present, idx, need)
+        else:  # decoder dropout in training: each net on its own, drawing its own
             sel = present.nonzero().squeeze(1)
             feat_s, start_s = h.index_select(0, sel), start.index_select(0, sel)
             # (S, Tf, 2) velocities / normalised positions, averaged over the nets
@@ -582,31 +838,33 @@ class GripPP(nn.Module):
 
     def _decoder_dropout_active(self) -> bool:
         """Decoder dropout in training: the stacked ensemble does not draw it, so the
-        decoders then run on the plain modules (same parameters)."""
+        decoders then run net by net (``Seq2Seq.forward``, same parameters)."""
         net = self.seq2seq[0] if len(self.seq2seq) else None
         return net is not None and net.dropout.p > 0 and net.dropout.training
 
     def execution_path(self) -> str:
         """Which code runs this model's training step (``grip bench`` prints it)."""
         if self.backend == "torch":
-            return "plain torch modules"
+            return "reference: plain torch ops (no grip:: operators)"
+        kernels = "C kernels" if native.library() is not None else "torch fallbacks"
         block = self.blocks[0] if len(self.blocks) else None
         if block is None:
             blocks = "no blocks"
-        elif block.relu_after_graph or not fast.tail.usable_for(block):
-            blocks = "blocks: fast ops"
+        elif not block.fuses_tail():
+            blocks = "blocks: op by op"
         else:
-            blocks = "blocks: fused C tail"
+            blocks = f"blocks: grip:: operators ({kernels})"
         net = self.seq2seq[0]
-        seq = "seq2seq: plain (decoder dropout)" if net.dropout.p > 0 else \
-            "seq2seq: stacked ensemble"
+        seq = "seq2seq: net by net (decoder dropout)" if net.dropout.p > 0 else \
+            f"seq2seq: stacked ensemble, grip::gru_cell ({kernels})" if not net.lstm else \
+            "seq2seq: stacked ensemble (LSTM, torch ops)"
         return f"{blocks}, {seq}"
 
-    def _decode_fast(self, h: Tensor, start: Tensor, present: Tensor, idx: Tensor,
-                     need: Tensor | None) -> tuple[Tensor, Tensor]:
-        """The rows to decode and their averaged predictions, on the fast path: only rows
-        with ``need`` > 0, sorted by steps needed (most first) so every decoder step runs
-        on a prefix of the rows."""
+    def _decode(self, h: Tensor, start: Tensor, present: Tensor, idx: Tensor,
+                need: Tensor | None) -> tuple[Tensor, Tensor]:
+        """The rows to decode and their averaged predictions: only rows with ``need`` > 0,
+        sorted by steps needed (most first) so every decoder step runs on a prefix of the
+        rows."""
         horizon = None
         if need is not None:
             steps = need.long() * self.future if need.dtype == torch.bool else need.long()
@@ -617,6 +875,6 @@ class GripPP(nn.Module):
             horizon = steps.index_select(0, sel)
             horizon, order = horizon.clamp(max=self.future).sort(descending=True, stable=True)
             sel = sel.index_select(0, order)
-        pred = fast.fused_seq2seq(list(self.seq2seq), h.index_select(0, sel),
-                                  start.index_select(0, sel), self.future, horizon)
+        pred = self.seq2seq(h.index_select(0, sel), start.index_select(0, sel), self.future,
+                            horizon)
         return sel, pred

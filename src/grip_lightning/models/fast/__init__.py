@@ -1,22 +1,18 @@
-"""The CPU speed layer of GRIP++: drop-in fast paths for the modules of ``grip_pp``.
+"""The speed layer of GRIP++: fused C kernels behind torch custom operators.
 
-``GripPP(backend="auto")`` runs its modules through these functions; ``backend="torch"``
-runs the modules' own ``forward`` (plain torch, the reference). Both compute the same
-function of the same parameters (one state dict), which the equivalence tests check:
+``GripPP`` (``grip_lightning.models.grip_pp``) has one forward; its modules call
 
-* ``block_forward``: a graph-conv block with a cheaper dropout mask, the temporal conv as
-  one GEMM, and in training the BatchNorm / dropout / shift / ReLU passes fused in C;
-* ``fused_seq2seq``: the Seq2Seq ensemble with its nets' weights stacked (one batched
-  matmul for all nets), GRU steps in C, decoders stopped at each row's horizon.
+* ``ops``: ``grip::gru_cell`` (a GRU step of the stacked Seq2Seq ensemble),
+  ``grip::norm_drop_shift`` and ``grip::norm_add_relu`` (a graph-conv block's
+  training-mode BatchNorm / dropout / shift / skip / ReLU passes), each with a fake
+  implementation and a registered backward; inside, the C kernel (``native``: CPU float32)
+  or the same math in torch ops (elsewhere, or with ``GRIP_NATIVE=0``);
+* ``block``: the op-by-op pieces of a block where the fused operators do not apply (bit-mask
+  dropout, the temporal conv as one GEMM).
 
-The C kernels (``gru_cell.c``, ``gcn_block.c``) are compiled on first use and loaded by
-``native``; without a compiler, or with ``GRIP_NATIVE=0``, the fast path uses torch ops
-in their place. Under tracing / export / compile it uses plain ops too (``tracing``).
+The C sources (``gru_cell.c``, ``gcn_block.c``) are compiled on first use by ``native``.
 """
 
-from grip_lightning.models.fast import tail
-from grip_lightning.models.fast.block import block_forward
-from grip_lightning.models.fast.seq2seq import drop_cache, fused_seq2seq
-from grip_lightning.models.fast.tracing import tracing
+from grip_lightning.models.fast import ops
 
-__all__ = ["block_forward", "drop_cache", "fused_seq2seq", "tail", "tracing"]
+__all__ = ["ops"]

@@ -1,13 +1,10 @@
-"""The graph-conv block of GRIP++ on the fast path: same modules, fewer passes.
+"""Op-by-op pieces of a graph-conv block (``grip_pp.GraphConvBlock``) where its fused
+operators do not apply (eval mode, ``relu_after_graph``, frozen BatchNorm, autocast):
 
-``block_forward(block, ...)`` computes exactly ``block(...)`` (``grip_pp.GraphConvBlock``):
-graph op -> [BN] -> dropout -> temporal conv -> [BN] -> (+ skip) -> ReLU, with
-
-* the dropout mask drawn from one random bit per element (``dropout``),
-* the temporal conv as one GEMM on time-shifted columns with a hand-written backward
-  (``temporal_conv``),
-* in training mode on CPU float32, the BatchNorm / dropout / shift / skip / ReLU passes
-  fused in C (``tail``): ~2x fewer passes over memory.
+* ``dropout``: the mask drawn from one random bit per element (``half_keep_bits``, the
+  bits ``grip::norm_drop_shift`` reads too, so both paths draw alike),
+* ``temporal_conv``: the temporal conv as one GEMM on time-shifted columns with a
+  hand-written backward.
 """
 
 from __future__ import annotations
@@ -17,14 +14,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from grip_lightning.models.fast import tail
-from grip_lightning.models.fast.tracing import tracing
+from grip_lightning.models.fast.ops import capturing, shifted_columns, unpack_bits
 
 
-def _half_keep_bits(n: int) -> Tensor:
+def half_keep_bits(n: int, device: torch.device | str = "cpu") -> Tensor:
     """n fair random bits (uint8 bytes, at least n/8 of them) from torch's generator
     (``manual_seed`` reproduces them), 64 per draw."""
-    words = torch.empty((n + 63) // 64, dtype=torch.int64)
+    words = torch.empty((n + 63) // 64, dtype=torch.int64, device=device)
     words.random_(-(2**63), 2**63 - 1)  # full 64-bit range: every bit is a fair coin
     return words.view(torch.uint8)
 
@@ -32,12 +28,15 @@ def _half_keep_bits(n: int) -> Tensor:
 def _half_keep_mask(x: Tensor) -> Tensor:
     """Bernoulli(1/2) keep mask (uint8, shape of ``x``) from one random bit per element.
 
-    numpy unpacks the bits of ``_half_keep_bits`` (most significant bit of each byte
+    numpy unpacks the bits of ``half_keep_bits`` (most significant bit of each byte
     first; the fused block kernel reads them in the same order). ~10x cheaper than
-    ``rand_like`` + compare, which draws and converts one float per element.
+    ``rand_like`` + compare, which draws and converts one float per element. (Under
+    torch.compile / export: the same bits unpacked by torch ops.)
     """
-    bits = np.unpackbits(_half_keep_bits(x.numel()).numpy(), count=x.numel())
-    return torch.from_numpy(bits).view(x.shape)  # CPU only (the caller checks)
+    bits = half_keep_bits(x.numel())
+    if capturing():
+        return unpack_bits(bits, x.numel()).view(x.shape)
+    return torch.from_numpy(np.unpackbits(bits.numpy(), count=x.numel())).view(x.shape)
 
 
 def dropout(x: Tensor, p: float, training: bool) -> Tensor:
@@ -58,13 +57,6 @@ def dropout(x: Tensor, p: float, training: bool) -> Tensor:
     return x * keep.mul_(1.0 / (1.0 - p))  # one saved mask, one mul each way
 
 
-def _shifted_columns(x: Tensor, k: int) -> Tensor:
-    """(M, T, C) -> (M, T, k*C): block j holds x[:, t + j - k//2] (0 outside), same padding."""
-    t = x.shape[1]
-    xp = F.pad(x, (0, 0, k // 2, k // 2))
-    return torch.cat([xp[:, j : j + t] for j in range(k)], dim=-1)
-
-
 class _TemporalConvFn(torch.autograd.Function):
     """Temporal conv as one GEMM on shifted columns, with a hand-written backward.
 
@@ -76,7 +68,7 @@ class _TemporalConvFn(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x: Tensor, w: Tensor, bias: Tensor | None, k: int) -> Tensor:  # type: ignore[override]
         m, t, c = x.shape
-        cols = _shifted_columns(x, k).view(m * t, k * c)
+        cols = shifted_columns(x, k).view(m * t, k * c)
         ctx.save_for_backward(cols, w)
         ctx.k, ctx.has_bias = k, bias is not None
         out = cols @ w.t() if bias is None else torch.addmm(bias, cols, w.t())
@@ -115,37 +107,4 @@ def temporal_conv(conv: nn.Conv1d, x: Tensor) -> Tensor:
     w = conv.weight.permute(0, 2, 1).reshape(conv.out_channels, -1)  # (C_out, k*C_in)
     if torch.is_grad_enabled() and (x.requires_grad or w.requires_grad):
         return _TemporalConvFn.apply(x, w, conv.bias, k)
-    return F.linear(_shifted_columns(x, k), w, conv.bias)  # inference / export
-
-
-def block_forward(block: nn.Module, x: Tensor, graph_t: Tensor, idx: Tensor, b: int,
-                  n: int) -> Tensor:
-    """``block(x, graph_t, idx, b, n)`` for a ``grip_pp.GraphConvBlock``, on the fast path."""
-    y = block.graph(x, graph_t, idx, b, n)
-    p = block.dropout.p
-    training = block.bn_graph.training and block.bn_temporal.training and block.dropout.training
-    if training and not block.relu_after_graph and not tracing() and \
-            tail.usable(y, block.bn_graph, p):
-        return _fused_tail(block, x, y)  # (frozen BatchNorm / dropout: the modules)
-    y = block.bn_graph(y)
-    if block.relu_after_graph:  # not in the fused tail: op by op
-        y = torch.relu(y)
-    y = dropout(y, p, block.dropout.training)
-    y = block.bn_temporal(temporal_conv(block.temporal, y))
-    if block.residual:
-        y = y + x
-    return torch.relu(y)
-
-
-def _fused_tail(block: nn.Module, x: Tensor, y: Tensor) -> Tensor:
-    """BN -> dropout -> temporal conv -> BN -> (+ x) -> ReLU in training mode, the pointwise
-    passes fused in C (``tail``) around the conv's one GEMM."""
-    m, t, c = y.shape
-    conv = block.temporal
-    k = conv.kernel_size[0]
-    bits = _half_keep_bits(y.numel()) if block.dropout.p else None
-    cols = tail.norm_drop_shift(y, block.bn_graph, bits, k)
-    w = conv.weight.permute(0, 2, 1).reshape(c, k * c)  # temporal_conv's order
-    u = torch.addmm(conv.bias, cols, w.t())
-    res = x.reshape(m * t, c) if block.residual else None
-    return tail.norm_add_relu(u, block.bn_temporal, res).view(m, t, c)
+    return F.linear(shifted_columns(x, k), w, conv.bias)  # inference / export
