@@ -71,7 +71,7 @@ def test_main_hands_lightning_the_translated_flag(verb, monkeypatch) -> None:
 
 
 def test_main_translates_before_seeds(monkeypatch) -> None:
-    from grip_lightning.train import seeds
+    from grip_lightning.experiments import seeds
 
     seen = []
     monkeypatch.setattr(seeds, "fit_over_seeds",

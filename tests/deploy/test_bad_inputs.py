@@ -13,14 +13,15 @@ import torch
 from torch import nn
 
 from grip_lightning.cli.main import main
-from grip_lightning.data.contract import ContractError
 from grip_lightning.data.graph import GraphConfig
+from grip_lightning.data.online import scene_arrays
 from grip_lightning.deploy.errors import HistoryError, ModelError
 from grip_lightning.deploy.export import ExportError, export
 from grip_lightning.deploy.exported import ExportedNet, load_exported
-from grip_lightning.deploy.predictor import Predictor, scene_arrays
+from grip_lightning.deploy.predictor import Predictor
 from grip_lightning.models import GripPP
 from grip_lightning.train.module import GripModule
+from grip_lightning.util.errors import GripError
 
 
 def grip(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
@@ -94,7 +95,8 @@ def test_corrupt_checkpoint_is_a_model_error_and_runs_nothing(kind, pattern, goo
         Predictor.from_checkpoint(path)
     assert str(info.value).startswith(f"{path}: ")
     assert "\n" not in str(info.value) and "weights_only` set to `False" not in str(info.value)
-    assert isinstance(info.value, ContractError)  # what grip main prints as one line
+    assert isinstance(info.value, GripError)  # what grip main prints as one line
+    assert isinstance(info.value, ValueError)  # as the Predictor's checks always were
     assert not (tmp_path / "RAN").exists()
 
 

@@ -14,8 +14,9 @@ import torch
 
 from grip_lightning.data.contract import load_split
 from grip_lightning.data.graph import GraphConfig
+from grip_lightning.data.online import scene_arrays
 from grip_lightning.deploy.export import ExportError, export
-from grip_lightning.deploy.predictor import Predictor, scene_arrays
+from grip_lightning.deploy.predictor import Predictor
 from grip_lightning.experiments import bench
 from grip_lightning.models import GripPP
 from grip_lightning.train.module import GripModule

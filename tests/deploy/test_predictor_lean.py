@@ -14,12 +14,13 @@ import pytest
 import torch
 import yaml
 
+from grip_lightning.data import online
 from grip_lightning.data.contract import load_split
 from grip_lightning.data.graph import GraphConfig, fixed_adjacency
-from grip_lightning.deploy import predictor as predictor_mod
+from grip_lightning.data.online import scene_arrays
 from grip_lightning.deploy.errors import HistoryError
 from grip_lightning.deploy.lean import LeanGripPP, scene_graph
-from grip_lightning.deploy.predictor import Predictor, scene_arrays
+from grip_lightning.deploy.predictor import Predictor
 from grip_lightning.models import GripPP
 from grip_lightning.models.fast import native
 
@@ -304,7 +305,7 @@ def test_scene_arrays_equals_its_polars_reading(scenes):
         for step in (1, 2):
             d = df.with_columns(pl.col("frame") * step) if step > 1 else df
             got = _arrays_or_error(scene_arrays, d, 12, 6, frame_step=step)
-            want = _arrays_or_error(predictor_mod._scene_arrays_polars, d, 12, 6, 0.5, step,
+            want = _arrays_or_error(online._scene_arrays_polars, d, 12, 6, 0.5, step,
                                     None)
             compared += 1
             if isinstance(want, Exception):

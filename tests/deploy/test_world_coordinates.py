@@ -20,7 +20,8 @@ import torch
 from conftest import grip_in_process
 
 from grip_lightning.data.contract import load_split
-from grip_lightning.deploy.predictor import Predictor, scene_arrays
+from grip_lightning.data.online import scene_arrays
+from grip_lightning.deploy.predictor import Predictor
 from grip_lightning.eval.submission import read_frames
 from grip_lightning.models import GripPP
 from grip_lightning.prep import apolloscape

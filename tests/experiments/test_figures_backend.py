@@ -23,7 +23,8 @@ SCRIPT = textwrap.dedent("""
 
     out = Path(sys.argv[1])
     BACKEND = "module://notebook_like"
-    from grip_lightning.experiments import ablation, compare, plots, sweep  # noqa: F401
+    from grip_lightning.eval import figures
+    from grip_lightning.experiments import ablation, compare, sweep  # noqa: F401
 
     # two scenes, three agents, 3 history + 2 future steps
     g = torch.Generator().manual_seed(0)
@@ -33,8 +34,8 @@ SCRIPT = textwrap.dedent("""
         agent_type=torch.tensor([[1, 3, 4], [2, 1, 5]]), scene_id=torch.tensor([7, 8]),
         history=3)
     figs = {
-        "scenes": plots.scenes_figure(batch, torch.randn(2, 3, 2, 2, generator=g), n=2),
-        "errors": plots.errors_figure({"cv": {"vehicle": [0.5, 1.0]}}),
+        "scenes": figures.scenes_figure(batch, torch.randn(2, 3, 2, 2, generator=g), n=2),
+        "errors": figures.errors_figure({"cv": {"vehicle": [0.5, 1.0]}}),
         "curves": compare.curves_figure([compare.RunSummary(
             "a", Path("a"), val_curve=[(0, 2.0), (1, 1.8)], train_curve=[(0, 3.0)])]),
     }

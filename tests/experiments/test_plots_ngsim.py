@@ -20,7 +20,8 @@ import torch
 from grip_lightning.cli.main import main
 from grip_lightning.data.contract import SceneArrays, load_split
 from grip_lightning.deploy.predictor import Predictor
-from grip_lightning.experiments import plots, sweep
+from grip_lightning.eval import figures
+from grip_lightning.experiments import sweep
 from grip_lightning.models import GripPP
 from grip_lightning.prep import ngsim
 from grip_lightning.train.module import GripModule
@@ -109,7 +110,7 @@ def reference_bins(arrays: SceneArrays, pred: np.ndarray, steps: dict[int, int])
 
 def test_location_bins_match_a_plain_loop() -> None:
     arrays, pred = handmade()
-    got = plots.location_errors(arrays, pred)
+    got = figures.location_errors(arrays, pred)
     assert got.horizons_s == [1, 2]
     ref = reference_bins(arrays, pred, {1: 1, 2: 3})
     assert ref, "the hand-made scenes give figures"
@@ -124,13 +125,13 @@ def test_location_bins_match_a_plain_loop() -> None:
     assert got.count[11].sum() >= 1  # the agent exactly at +90 ft is in the last bin
     assert got.outside == 1  # the one at +95 ft
     # the edges-m argument: 2 bins of 90 ft give the pooled figures of the 12
-    two = plots.location_errors(arrays, pred, np.array([-90, 0, 90]) * FT)
+    two = figures.location_errors(arrays, pred, np.array([-90, 0, 90]) * FT)
     assert two.count[:, 0].sum() == got.count[:, 0].sum()
 
 
 def test_empty_bins_are_left_out_of_json_and_figure() -> None:
     arrays, pred = handmade()
-    bins = plots.location_errors(arrays, pred)
+    bins = figures.location_errors(arrays, pred)
     assert (bins.agents == 0).any(), "some of the 12 bins are empty here"
     d = bins.as_dict()
     text = json.dumps(d, allow_nan=False)  # raises on a nan
@@ -141,7 +142,7 @@ def test_empty_bins_are_left_out_of_json_and_figure() -> None:
         assert b["agents"] > 0 and all(v["count"] > 0 for v in b["horizons"].values())
     # agent 6 has no truth at 2 s: its bin holds fewer 2 s figures than agents
     assert any(b["horizons"].get("2s", {"count": 0})["count"] < b["agents"] for b in d["bins"])
-    fig = plots.location_figure(bins)
+    fig = figures.location_figure(bins)
     lines = fig.axes[0].get_lines()
     assert len(lines) == 2
     for line in lines:
@@ -150,9 +151,9 @@ def test_empty_bins_are_left_out_of_json_and_figure() -> None:
 
 
 def test_whole_second_steps() -> None:
-    assert plots.whole_second_steps(25, 0.2) == {1: 4, 2: 9, 3: 14, 4: 19, 5: 24}
-    assert plots.whole_second_steps(6, 0.5) == {1: 1, 2: 3, 3: 5}
-    assert plots.whole_second_steps(1, 0.5) == {}
+    assert figures.whole_second_steps(25, 0.2) == {1: 4, 2: 9, 3: 14, 4: 19, 5: 24}
+    assert figures.whole_second_steps(6, 0.5) == {1: 1, 2: 3, 3: 5}
+    assert figures.whole_second_steps(1, 0.5) == {}
 
 
 def test_no_centre_column_is_a_contract_error() -> None:
@@ -161,7 +162,7 @@ def test_no_centre_column_is_a_contract_error() -> None:
     arrays, pred = handmade()
     arrays.center = None
     with pytest.raises(ContractError, match="center"):
-        plots.location_errors(arrays, pred)
+        figures.location_errors(arrays, pred)
 
 
 # ------------------------------------------------------------------ synthetic NGSIM, CLI
@@ -236,7 +237,7 @@ def test_cli_location_without_centres_is_one_line(synthetic_scenes, tmp_path, ca
 def test_world_predictions_align_with_predict_split(ngsim_like) -> None:
     arrays = load_split(ngsim_like, "val")
     p = Predictor.from_model("constant_velocity", arrays.history, arrays.steps - arrays.history)
-    world = plots.world_predictions(p, arrays, batch_size=7)
+    world = figures.world_predictions(p, arrays, batch_size=7)
     rows = p.predict_split(arrays)
     row_of = {(int(s), int(a)): r for s in range(arrays.num_scenes)
               for r, a in enumerate(arrays.agent_id) if arrays.offsets[s] <= r
@@ -263,11 +264,11 @@ def test_scenes_figure_models_one_style_per_model_and_legend() -> None:
     g = torch.Generator().manual_seed(1)
     preds = {name: torch.randn(2, 3, 2, 2, generator=g)
              for name in ("ngsim_grip_pp", "cs_lstm", "constant_velocity")}
-    colours = plots.model_colours({"ngsim_grip_pp": "grip_pp", "cs_lstm": "cs_lstm",
+    colours = figures.model_colours({"ngsim_grip_pp": "grip_pp", "cs_lstm": "cs_lstm",
                                    "constant_velocity": "constant_velocity"})
     assert colours == {"ngsim_grip_pp": "gold", "cs_lstm": "green",
                        "constant_velocity": "tab:blue"}
-    fig = plots.scenes_figure_models(_batch(), preds, colours, n=2, cols=2)
+    fig = figures.scenes_figure_models(_batch(), preds, colours, n=2, cols=2)
     for ax in fig.axes:
         legend = [t.get_text() for t in ax.get_legend().get_texts()]
         assert legend[:5] == ["history", "ground truth", *preds]
@@ -287,11 +288,11 @@ def test_scenes_figure_models_one_style_per_model_and_legend() -> None:
 
 
 def test_model_colours_each_once() -> None:
-    c = plots.model_colours({"a": "grip_pp", "b": "grip_pp", "c": "constant_velocity",
+    c = figures.model_colours({"a": "grip_pp", "b": "grip_pp", "c": "constant_velocity",
                              "d": "other"})
     assert c["a"] == "gold" and c["c"] == "tab:blue"
     assert len(set(c.values())) == 4
-    assert plots.model_kind(GripPP(hidden_channels=8, r=2, num_seq2seq=1)) == "grip_pp"
+    assert figures.model_kind(GripPP(hidden_channels=8, r=2, num_seq2seq=1)) == "grip_pp"
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ import yaml
 from conftest import grip_in_process, tiny_fit_config
 
 from grip_lightning.experiments.compare import RunSummary, compare_table, seed_groups
-from grip_lightning.train.seeds import SeedsError, run_section, split_seed_args, variants
+from grip_lightning.experiments.seeds import SeedsError, run_section, split_seed_args, variants
 
 
 def test_split_seed_args() -> None:

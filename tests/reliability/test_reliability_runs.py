@@ -297,13 +297,3 @@ def test_the_python_api_refuses_the_same_values(kwargs, message) -> None:
     with pytest.raises(ValueError, match=message):
         GripModule(GripPP(hidden_channels=8, r=2, num_seq2seq=1, num_blocks=1), **kwargs)
 
-
-def test_deploying_a_model_needs_no_lightning() -> None:
-    """``grip_lightning.deploy`` (the Predictor, checkpoint loading) imports no Lightning:
-    a checkpoint's net is rebuilt by ``models.registry``."""
-    code = ("import sys, grip_lightning.deploy.predictor, grip_lightning.deploy.export; "
-            "print(sorted(m for m in sys.modules if m.split('.')[0] in "
-            "('lightning', 'pytorch_lightning')))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True).stdout.strip()
-    assert out == "[]", out

@@ -247,7 +247,7 @@ def check(args: argparse.Namespace) -> int:
 
 
 def _save(fig, path: Path) -> Path:  # noqa: ANN001 (matplotlib Figure)
-    # a bare Figure (experiments.plots): pyplot never held it, so there is nothing to close
+    # a bare Figure (eval.figures): pyplot never held it, so there is nothing to close
     atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     return path
 
@@ -255,7 +255,7 @@ def _save(fig, path: Path) -> Path:  # noqa: ANN001 (matplotlib Figure)
 def plot_scenes(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from grip_lightning.experiments.plots import scenes_figure
+    from grip_lightning.eval.figures import scenes_figure
 
     _writable(args.out, folder=True)
     arrays = _split(args)
@@ -289,7 +289,7 @@ def plot_scenes_models(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
 
-    from grip_lightning.experiments.plots import model_colours, model_kind, scenes_figure_models
+    from grip_lightning.eval.figures import model_colours, model_kind, scenes_figure_models
 
     ckpts, models = _listed(args.ckpt), _listed(args.model)
     if not ckpts and not models:
@@ -350,7 +350,7 @@ def plot_location(args: argparse.Namespace) -> int:
     whole-second horizon (the paper's location figure); needs NGSIM's ``center`` column."""
     import numpy as np
 
-    from grip_lightning.experiments.plots import (
+    from grip_lightning.eval.figures import (
         FEET_M,
         location_errors,
         location_figure,
@@ -401,7 +401,7 @@ def plot_location(args: argparse.Namespace) -> int:
 def plot_errors(args: argparse.Namespace) -> int:
     from grip_lightning.deploy.predictor import Predictor
     from grip_lightning.eval.evaluate import evaluate_predictor
-    from grip_lightning.experiments.plots import errors_figure
+    from grip_lightning.eval.figures import errors_figure
 
     arrays = _split(args)
     specs = [*(args.ckpt or []), *(args.model or [])]

@@ -525,7 +525,7 @@ def _main(argv: Sequence[str] | None) -> int:
         argv = [argv[0], *lightning_ckpt_args(argv[1:])]  # before --seeds hands them on
         if argv[0] == "fit" and any(a.split("=")[0] in ("--seeds", "--folds", "--jobs")
                                     for a in argv):
-            from grip_lightning.train.seeds import fit_over_seeds, split_seed_args
+            from grip_lightning.experiments.seeds import fit_over_seeds, split_seed_args
 
             try:
                 seeds, folds, jobs, rest = split_seed_args(argv[1:])

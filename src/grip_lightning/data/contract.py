@@ -37,6 +37,10 @@ from grip_lightning.data.errors import ContractError
 
 REQUIRED = ("scene_id", "source", "start_frame", "agent_id", "agent_type", "scored", "x", "y",
             "valid")
+#: ``agent_type`` codes: ApolloScape's object types (1 small vehicle, 2 big vehicle,
+#: 3 pedestrian, 4 bicycle, 5 other), which ``grip prepare`` enforces and NGSIM's vehicle
+#: classes map onto; the on-line reader (``data.online``) accepts these by default.
+AGENT_TYPES = (1, 2, 3, 4, 5)
 
 #: Lateral maneuver classes (``lat_maneuver``): keep lane, left / right lane change.
 LAT_KEEP, LAT_LEFT, LAT_RIGHT = 0, 1, 2

@@ -1,25 +1,24 @@
 """The errors of the deploy code: a model file that does not load, a model that does not fit
-the data, and an on-line history the model cannot read.
+the data, and (``HistoryError``, raised by ``data.online``) an on-line history the model
+cannot read.
 """
 
 from __future__ import annotations
 
-from grip_lightning.data.contract import ContractError
+from grip_lightning.data.errors import HistoryError
 from grip_lightning.util.errors import GripError
 
+__all__ = ["HistoryError", "ModelError", "first_line"]
 
-class ModelError(ContractError, ValueError):
+
+class ModelError(GripError, ValueError):
     """A checkpoint or exported file that cannot be loaded, or a model that does not fit the
     data it is given (history or horizon of other lengths).
 
-    A ``ContractError``, so every ``grip`` verb that takes ``--ckpt`` prints it as one
+    A ``GripError``, so every ``grip`` verb that takes ``--ckpt`` prints it as one
     ``grip: error: FILE: ...`` line with exit status 2, without per-verb handling; a
     ``ValueError``, as the Predictor's checks raised before this class existed.
     """
-
-
-class HistoryError(GripError, ValueError):
-    """On-line history rows (``Predictor.predict``) that the model cannot read as given."""
 
 
 def first_line(e: BaseException, limit: int = 240) -> str:

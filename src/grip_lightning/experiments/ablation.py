@@ -35,7 +35,7 @@ import yaml
 
 from grip_lightning.experiments.compare import read_run
 from grip_lightning.experiments.progress import latest_epoch
-from grip_lightning.train.seeds import SEED_FLAGS
+from grip_lightning.experiments.seeds import SEED_FLAGS
 from grip_lightning.util.atomic import atomic_write
 from grip_lightning.util.errors import GripError
 from grip_lightning.util.processes import child_env

@@ -31,7 +31,7 @@ from typing import Any
 import yaml
 
 from grip_lightning.experiments.compare import flatten
-from grip_lightning.train.seeds import FOLD_FLAGS, SEED_FLAGS, variant
+from grip_lightning.experiments.seeds import FOLD_FLAGS, SEED_FLAGS, variant
 from grip_lightning.util.errors import GripError
 
 SAMPLERS = ("tpe", "random", "grid")

@@ -29,6 +29,7 @@ import polars as pl
 import pyarrow as pa
 from tqdm import tqdm
 
+from grip_lightning.data.contract import AGENT_TYPES
 from grip_lightning.prep import output
 from grip_lightning.prep.errors import PrepareError, need_file
 from grip_lightning.prep.options import ApolloscapeOptions as Options
@@ -39,7 +40,7 @@ COLUMNS = [
     "frame_id", "object_id", "object_type", "x", "y", "z", "length", "width", "height", "heading",
 ]
 INT_COLUMNS = ("frame_id", "object_id", "object_type")
-OBJECT_TYPES = (1, 2, 3, 4, 5)
+OBJECT_TYPES = AGENT_TYPES  # the contract's agent_type codes are ApolloScape's
 HISTORY = 6
 FUTURE = 6
 DT_SECONDS = 0.5
@@ -86,7 +87,7 @@ def check_frame_steps(df: pl.DataFrame, paths: list[Path]) -> None:
     frames (one id per 0.5 s; every official recording does). A recording whose ids step by
     k > 1 (ids 200, 202, 204: another frame rate) would give scenes whose agents are valid
     every k-th step only, so a model learns that they stand still; it is refused, as
-    ``deploy.Predictor``'s ``scene_arrays`` refuses such history (``frame_step``). The most
+    ``data.online.scene_arrays`` (``Predictor.predict``) refuses such history. The most
     common step must be 1 (a few gaps, missed frames, are fine: absent steps are invalid).
     ``df``: read_raw's rows (file, line, frame_id; frame ids non-decreasing per file)."""
     d = df.select("file", "line", "frame_id").unique(

@@ -387,7 +387,7 @@ class GripModule(L.LightningModule):
             per_step = self.test_steps.as_dict()  # synced across processes
             self.test_steps.reset()
             if self.hparams.plot_scenes > 0:
-                from grip_lightning.experiments.plots import errors_figure
+                from grip_lightning.eval.figures import errors_figure
 
                 self._save_figure(errors_figure({"test": per_step}), "test/ade_per_step",
                                   "test_ade_per_step.png")
@@ -399,7 +399,7 @@ class GripModule(L.LightningModule):
         return {"pred_world": batch.to_world(pred), "batch": batch}  # type: ignore[dict-item]
 
     def _log_figure(self, batch: SceneBatch, pred: Tensor) -> None:
-        from grip_lightning.experiments.plots import scenes_figure
+        from grip_lightning.eval.figures import scenes_figure
 
         fig = scenes_figure(batch, pred, n=self.hparams.plot_scenes)
         self._save_figure(fig, "val/scenes", f"val_scenes_epoch{self.current_epoch:03d}.png")
