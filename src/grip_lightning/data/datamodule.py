@@ -242,7 +242,7 @@ class ScenesDataModule(L.LightningDataModule):
         extra_train: list[str] | None = None,
     ) -> None:
         super().__init__()
-        self.save_hyperparameters()
+        self.save_hyperparameters(logger=False)  # the full config is logged (train/dashboards)
         self.graph = GraphConfig(d_close=d_close, hops=hops, graph_norm=graph_norm, alpha=alpha,
                                  max_agents=max_agents, history_only=history_only)
         if batch_size < 1 or eval_batch_size < 1:

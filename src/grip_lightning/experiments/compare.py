@@ -26,11 +26,13 @@ import yaml
 from matplotlib.figure import Figure  # the object API: no pyplot, the caller's backend kept
 from matplotlib.ticker import MaxNLocator
 
+from grip_lightning.train.run_summary import BEST_BY, flatten, last_test, read_metrics
+from grip_lightning.train.run_summary import best as _best
+from grip_lightning.train.run_summary import val_rows as _val_rows
 from grip_lightning.util.atomic import atomic_write
 from grip_lightning.util.errors import GripError
 
 EXPECTED_RUN = "expected a run folder written by grip fit/test"
-BEST_BY = "val/wsade"
 TRAIN_LOSS = "train/loss_epoch"
 #: Logged by GripModule at the end of each training epoch (its wall seconds).
 EPOCH_TIME = "time/epoch_s"
@@ -92,52 +94,13 @@ class RunSummary:
     wall_min: float | None = None
 
 
-def flatten(d: dict, prefix: str = "") -> dict[str, Any]:
-    """Nested dicts to ``"a.b.c" -> value``, so configs can be compared key by key.
-
-    Lists stay whole values (a list of callbacks is one setting); an empty dict is kept as a
-    value so that it is not silently lost.
-    """
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        key = f"{prefix}.{k}" if prefix else str(k)
-        if isinstance(v, dict) and v:
-            out.update(flatten(v, key))
-        else:
-            out[key] = v
-    return out
-
-
 def _first_line(e: BaseException) -> str:
     lines = [s.strip() for s in str(e).splitlines() if s.strip()]
     return lines[0] if lines else type(e).__name__
 
 
 def _read_metrics(csv_path: Path) -> pl.DataFrame:
-    """All of metrics.csv as Float64 (empty cells null), whatever polars would infer.
-
-    Read as text first: a column that is empty in the first rows (test/* before the test
-    row) would otherwise be typed wrongly; a cell that is not a number is an error, not a
-    silent null.
-    """
-    try:
-        raw = pl.read_csv(csv_path, infer_schema=False)
-    except pl.exceptions.NoDataError:
-        raise CompareError(f"{csv_path}: empty (expected a CSV header and metric rows)") from None
-    except (pl.exceptions.PolarsError, OSError, UnicodeDecodeError) as e:
-        raise CompareError(f"{csv_path}: cannot be read as CSV ({_first_line(e)})") from None
-    if raw.height == 0:
-        raise CompareError(f"{csv_path}: no rows (expected at least one row of logged metrics)")
-    if "epoch" not in raw.columns:
-        raise CompareError(f"{csv_path}: no 'epoch' column (expected a Lightning CSV log)")
-    text = raw.with_columns(pl.all().str.strip_chars())
-    num = text.select(pl.all().cast(pl.Float64, strict=False))
-    for c in raw.columns:
-        bad = text[c].is_not_null() & (text[c] != "") & num[c].is_null()
-        if bad.any():
-            value = text[c].filter(bad)[0]
-            raise CompareError(f"{csv_path}: column {c!r} holds {value!r} (expected numbers)")
-    return num
+    return read_metrics(csv_path, CompareError)
 
 
 def _last_per_epoch(df: pl.DataFrame, column: str) -> pl.DataFrame:
@@ -154,10 +117,6 @@ def _curve(rows: pl.DataFrame, column: str) -> list[tuple[int, float]]:
     return [(int(e), float(v)) for e, v in rows.select("epoch", column).iter_rows()]
 
 
-def _row_dict(row: dict[str, Any], prefix: str) -> dict[str, float]:
-    return {k: float(v) for k, v in row.items() if k.startswith(prefix) and v is not None}
-
-
 def _read_config(path: Path) -> dict[str, Any]:
     cfg_path = path / "config.yaml"
     if not cfg_path.is_file():
@@ -171,27 +130,6 @@ def _read_config(path: Path) -> dict[str, Any]:
     if not isinstance(cfg, dict):
         raise CompareError(f"{cfg_path}: not a mapping (expected the config LightningCLI saved)")
     return flatten(cfg)
-
-
-def _val_rows(df: pl.DataFrame) -> pl.DataFrame:
-    """The last validation row of each epoch, in epoch order."""
-    val_cols = [c for c in df.columns if c.startswith("val/")]
-    if not val_cols:
-        return df.clear()
-    has_val = pl.any_horizontal([pl.col(c).is_not_null() for c in val_cols])
-    return (df.filter(has_val & pl.col("epoch").is_not_null())
-            .group_by("epoch", maintain_order=True).last().sort("epoch"))
-
-
-def _best(val: pl.DataFrame) -> tuple[dict[str, float], int | None]:
-    """(val/* metrics, epoch) of the epoch with the lowest val/wsade."""
-    if BEST_BY in val.columns:
-        # NaN (a diverged epoch) is never the best; polars would sort it last anyway, be explicit
-        scored = val.filter(pl.col(BEST_BY).is_not_null() & pl.col(BEST_BY).is_not_nan())
-        if scored.height:
-            row = scored.row(int(scored[BEST_BY].arg_min()), named=True)
-            return _row_dict(row, "val/"), int(row["epoch"])
-    return {}, None
 
 
 def read_run(path: str | os.PathLike[str], through_epoch: int | None = None) -> RunSummary:
@@ -222,12 +160,7 @@ def read_run(path: str | os.PathLike[str], through_epoch: int | None = None) -> 
     val = _val_rows(df)
     best_val, best_epoch = _best(val)
 
-    test: dict[str, float] = {}
-    test_cols = [c for c in df.columns if c.startswith("test/")]
-    if test_cols:
-        tested = df.filter(pl.any_horizontal([pl.col(c).is_not_null() for c in test_cols]))
-        if tested.height:
-            test = _row_dict(tested.row(-1, named=True), "test/")
+    test = last_test(df)
 
     name = p.resolve().name or str(p)
     val_curve = _curve(_last_per_epoch(df, BEST_BY), BEST_BY)

@@ -36,6 +36,7 @@ from grip_lightning.models.registry import net_class
 from grip_lightning.train import run_folder
 from grip_lightning.train.checkpoint_io import AtomicCheckpointIO
 from grip_lightning.train.csvlog import ResumableCSVLogger
+from grip_lightning.train.dashboards import DashboardSummary, plain_tree
 from grip_lightning.train.module import GripModule
 from grip_lightning.util.atomic import atomic_write
 from grip_lightning.util.errors import GripError
@@ -268,7 +269,9 @@ class GripCLI(LightningCLI):
                 dirpath=run_dir / "checkpoints", filename="best-epoch{epoch:03d}",
                 monitor="val/wsade", mode="min", save_last=True, auto_insert_metric_name=False,
             )
-        callbacks = [checkpoint, RunInfo(run_dir)]
+        full = plain_tree(cfg)
+        full.pop("config", None)  # the config files' paths: the values are what counts
+        callbacks = [checkpoint, RunInfo(run_dir), DashboardSummary(full, run_dir)]
         configured = trainer_cfg.get("callbacks") or []
         if not isinstance(configured, list):
             configured = [configured]

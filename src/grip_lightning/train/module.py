@@ -147,7 +147,7 @@ class GripModule(L.LightningModule):
         # warning about saving an nn.Module does not apply: it is replaced just below).
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message=".*is an instance of `nn.Module`")
-            self.save_hyperparameters()
+            self.save_hyperparameters(logger=False)  # the full config is logged (train/dashboards)
         given = self.hparams.get("net")
         self.hparams["net"] = net_config(net) if isinstance(given, nn.Module) else plain(given)
         if loss not in ("distance", "wsade", "velocity_l1", "nll"):
