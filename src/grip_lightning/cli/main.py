@@ -38,30 +38,19 @@ def _prepare(args: argparse.Namespace) -> int:
     m = apolloscape.prepare(
         args.raw, args.out, opts, url=args.url, progress=not args.quiet, force=args.force
     )
-    folder = os.path.join(args.out, m["dataset"])
-    if m["skipped"]:
-        print(f"{folder}: up to date (same inputs and options), nothing rebuilt")
-    else:
-        print(f"{folder}: written in {m['seconds']:.2f} s")
-    order = ["train", "val", "test", "submit"]
-    for split, c in sorted(m["splits"].items(), key=lambda kv: order.index(kv[0])):
-        size = m["files"][f"{split}.parquet"]["bytes"]
-        print(
-            f"  {split:<7} {c['scenes']:>6} scenes {c['agents']:>7} agents "
-            f"{c['scored_agents']:>7} scored  max {c['max_agents_per_scene']:>3}/scene  "
-            f"{size / 1e6:6.2f} MB"
-        )
+    _print_prepared(m, args.out, ("train", "val", "test", "submit"))
     return 0
 
 
-def _print_prepared(m: dict, out: str) -> None:
-    """The per-split summary of a prepare (as ``_prepare`` prints it)."""
+def _print_prepared(m: dict, out: str, splits: Sequence[str] = ("train", "val", "test")
+                    ) -> None:
+    """The summary of a prepare: written or up to date, then one line per split."""
     folder = os.path.join(out, m["dataset"])
     if m["skipped"]:
         print(f"{folder}: up to date (same inputs and options), nothing rebuilt")
     else:
         print(f"{folder}: written in {m['seconds']:.2f} s")
-    for split in ("train", "val", "test"):
+    for split in splits:
         c = m["splits"][split]
         size = m["files"][f"{split}.parquet"]["bytes"]
         print(
@@ -108,10 +97,17 @@ def _add_prepare(sub: argparse._SubParsersAction) -> None:
     """``grip prepare apolloscape|ngsim|table``: each dataset's options are the flags of its
     ``prep.options`` dataclass (help, types, defaults and checks live there); --raw, --out,
     --url, --force and --quiet are the verb's own."""
-    from grip_lightning.prep.options import ApolloscapeOptions, NgsimOptions, TableOptions
-
     prep = sub.add_parser("prepare", help="raw data -> Parquet scenes + manifest.json")
     prep_sub = prep.add_subparsers(dest="dataset", required=True)
+    _add_prepare_apolloscape(prep_sub)
+    _add_prepare_ngsim(prep_sub)
+    _add_prepare_table(prep_sub)
+
+
+def _add_prepare_apolloscape(prep_sub: argparse._SubParsersAction) -> None:
+    """``grip prepare apolloscape``."""
+    from grip_lightning.prep.options import ApolloscapeOptions
+
     apo = prep_sub.add_parser("apolloscape", help="ApolloScape trajectory (2 Hz, 6 + 6 frames)")
     apo.add_argument("--raw", default="data/raw/apolloscape",
                      help="folder with prediction_train/ and prediction_test/ (downloaded when "
@@ -124,6 +120,11 @@ def _add_prepare(sub: argparse._SubParsersAction) -> None:
     _rebuild_args(apo)
     apo.set_defaults(func=_prepare)
 
+
+def _add_prepare_ngsim(prep_sub: argparse._SubParsersAction) -> None:
+    """``grip prepare ngsim``."""
+    from grip_lightning.prep.options import NgsimOptions
+
     ng = prep_sub.add_parser("ngsim", help="NGSIM I-80 / US-101 (10 Hz -> 5 Hz, 15 + 25 steps, "
                              "one centre vehicle per scene)")
     ng.add_argument("--raw", nargs="+", required=True,
@@ -133,6 +134,11 @@ def _add_prepare(sub: argparse._SubParsersAction) -> None:
     add_dataclass_flags(ng, NgsimOptions)
     _rebuild_args(ng)
     ng.set_defaults(func=_prepare_ngsim)
+
+
+def _add_prepare_table(prep_sub: argparse._SubParsersAction) -> None:
+    """``grip prepare table``."""
+    from grip_lightning.prep.options import TableOptions
 
     tb = prep_sub.add_parser("table", help="any trajectory table (CSV, Parquet, whitespace "
                              "text) -> scenes of every agent in a window")
@@ -187,9 +193,15 @@ def build_parser() -> argparse.ArgumentParser:
         "checkpoint or run folder (--ckpt, also spelled --ckpt_path), not a --config.",
     )
     sub = p.add_subparsers(dest="command", required=True)
+    for add in (_add_prepare, _add_bench, _add_predict, _add_export_gt, _add_evaluate,
+                _add_check_submission, _add_plot, _add_compare, _add_export, _add_sweep,
+                _add_ablation):  # the order of `grip --help`
+        add(sub)
+    return p
 
-    _add_prepare(sub)
 
+def _add_bench(sub: argparse._SubParsersAction) -> None:
+    """``grip bench``: speed benchmarks."""
     bench = sub.add_parser("bench", help="speed benchmarks (prints a table)")
     bench.add_argument("what", nargs="*", default=["prepare", "train"],
                        help="parts: startup, prepare, train, infer, latency, flops, "
@@ -212,8 +224,6 @@ def build_parser() -> argparse.ArgumentParser:
                        "float16, checked against float32 on the test split")
     bench.add_argument("--json", help="also write the results as JSON here")
     bench.set_defaults(func=_bench)
-    _add_model_commands(sub)
-    return p
 
 
 def _ckpt_arg(p: argparse._ActionsContainer, **kwargs: Any) -> None:
@@ -283,11 +293,8 @@ class _Lazy:
         return getattr(commands, self.name)(args)
 
 
-def _add_model_commands(sub: argparse._SubParsersAction) -> None:
-    commands = argparse.Namespace(**{n: _Lazy(n) for n in (
-        "predict", "export_gt", "evaluate", "check", "plot_scenes", "plot_errors", "compare",
-        "ablation", "sweep", "export", "plot_scenes_models", "plot_location")})
-
+def _add_predict(sub: argparse._SubParsersAction) -> None:
+    """``grip predict``: forecasts of a split -> Parquet or a submission file."""
     pr = sub.add_parser("predict", help="predictions for every scored agent -> Parquet or "
                         "an ApolloScape submission file",
                         description="Forecast every scored agent of a prepared split with a "
@@ -298,14 +305,20 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     pr.add_argument("--out", required=True, help="output file (.parquet, or .txt = apolloscape)")
     pr.add_argument("--format", choices=["parquet", "apolloscape"],
                     help="default: apolloscape for .txt, else parquet")
-    pr.set_defaults(func=commands.predict)
+    pr.set_defaults(func=_Lazy("predict"))
 
+
+def _add_export_gt(sub: argparse._SubParsersAction) -> None:
+    """``grip export-gt``: a split's future as official ground-truth files."""
     gt = sub.add_parser("export-gt", help="a prepared split's future as official ground-truth "
                         "and scored-objects files")
     _data_args(gt)
     gt.add_argument("--out", required=True, help="folder for SPLIT_gt.txt and SPLIT_objects.txt")
-    gt.set_defaults(func=commands.export_gt)
+    gt.set_defaults(func=_Lazy("export_gt"))
 
+
+def _add_evaluate(sub: argparse._SubParsersAction) -> None:
+    """``grip evaluate``: the official rule, on files or on a model."""
     ev = sub.add_parser("evaluate", help="the official ApolloScape rule, on files or a model")
     files = ev.add_argument_group("on files")
     files.add_argument("--pred", help="submission file (frame_id object_id object_type x y) "
@@ -322,32 +335,45 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     _rotations_arg(model)
     _device_arg(model)
     ev.add_argument("--json", help="also write the figures as JSON here")
-    ev.set_defaults(func=_evaluate_checked(ev, commands.evaluate, model))
+    ev.set_defaults(func=_evaluate_checked(ev, _Lazy("evaluate"), model))
 
+
+def _add_check_submission(sub: argparse._SubParsersAction) -> None:
+    """``grip check-submission``: a submission covers a split exactly."""
     ch = sub.add_parser("check-submission", help="check a submission covers a split exactly")
     ch.add_argument("file")
     _data_args(ch, split="submit")
-    ch.set_defaults(func=commands.check)
+    ch.set_defaults(func=_Lazy("check"))
 
+
+def _add_plot(sub: argparse._SubParsersAction) -> None:
+    """``grip plot scenes|location|errors``: PNG figures."""
     plot = sub.add_parser("plot", help="PNG figures: scenes, errors per step, errors by "
                           "location")
     plot_sub = plot.add_subparsers(dest="figure", required=True)
+    _add_plot_scenes(plot_sub)
+    _add_plot_location(plot_sub)
+    _add_plot_errors(plot_sub)
 
-    class OneOrMany(argparse.Action):
-        """Repeatable, but one use stays a plain value (``plot scenes --ckpt X``: ``X``, as
-        before the option took several); repeated, a list."""
 
-        def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
-                     values: Any, option_string: str | None = None) -> None:
-            have = getattr(namespace, self.dest, None)
-            setattr(namespace, self.dest, values if have is None else
-                    [*(have if isinstance(have, list) else [have]), values])
+class _OneOrMany(argparse.Action):
+    """Repeatable, but one use stays a plain value (``plot scenes --ckpt X``: ``X``, as
+    before the option took several); repeated, a list."""
 
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: Any, option_string: str | None = None) -> None:
+        have = getattr(namespace, self.dest, None)
+        setattr(namespace, self.dest, values if have is None else
+                [*(have if isinstance(have, list) else [have]), values])
+
+
+def _add_plot_scenes(plot_sub: argparse._SubParsersAction) -> None:
+    """``grip plot scenes``: scenes with their forecasts."""
     ps = plot_sub.add_parser("scenes", help="history (black), truth (red --), prediction "
                              "(yellow --), in metres; several --ckpt/--model: one colour each")
-    _ckpt_arg(ps, action=OneOrMany, help="checkpoint of grip fit (or a run folder: its best "
+    _ckpt_arg(ps, action=_OneOrMany, help="checkpoint of grip fit (or a run folder: its best "
               "one, or an exported file); repeatable, each model in its own colour")
-    ps.add_argument("--model", action=OneOrMany, choices=BASELINES,
+    ps.add_argument("--model", action=_OneOrMany, choices=BASELINES,
                     help="a parameter-free baseline (repeatable; combines with --ckpt)")
     _data_args(ps)
     ps.add_argument("--batch-size", type=POSITIVE, default=128, help="scenes per forward pass")
@@ -356,7 +382,11 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     ps.add_argument("--n", type=POSITIVE, default=8, help="scenes, spread over the split")
     ps.add_argument("--cols", type=POSITIVE, default=4)
     ps.add_argument("--out", default="figures", help="output folder")
-    ps.set_defaults(func=commands.plot_scenes_models)
+    ps.set_defaults(func=_Lazy("plot_scenes_models"))
+
+
+def _add_plot_location(plot_sub: argparse._SubParsersAction) -> None:
+    """``grip plot location``: RMSE by position along the road."""
     plo = plot_sub.add_parser("location", help="RMSE by position along the road around the "
                               "scene's centre vehicle, one curve per whole-second horizon "
                               "(NGSIM: needs the center column)")
@@ -366,7 +396,11 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
                      help="half-width of the binned range, feet (NGSIM scenes: +-90 ft)")
     plo.add_argument("--out", default="figures/location.png", help="output PNG")
     plo.add_argument("--json", help="also write the per-bin figures as JSON here")
-    plo.set_defaults(func=commands.plot_location, data="data/processed/ngsim")
+    plo.set_defaults(func=_Lazy("plot_location"), data="data/processed/ngsim")
+
+
+def _add_plot_errors(plot_sub: argparse._SubParsersAction) -> None:
+    """``grip plot errors``: ADE per future step, models side by side."""
     pe = plot_sub.add_parser("errors", help="ADE per future step per class, models side by side")
     _ckpt_arg(pe, action="append", help="checkpoint or run folder (repeatable)")
     pe.add_argument("--model", action="append", choices=BASELINES,
@@ -375,8 +409,11 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     pe.add_argument("--batch-size", type=POSITIVE, default=128)
     _device_arg(pe)
     pe.add_argument("--out", default="figures/errors_per_step.png", help="output PNG")
-    pe.set_defaults(func=commands.plot_errors)
+    pe.set_defaults(func=_Lazy("plot_errors"))
 
+
+def _add_compare(sub: argparse._SubParsersAction) -> None:
+    """``grip compare``: metrics, config differences and curves of runs."""
     cmp_ = sub.add_parser("compare", help="best val/test metrics, differing config keys and "
                           "validation curves of runs")
     cmp_.add_argument("runs", nargs="+", help="run folders (runs/NAME)")
@@ -384,8 +421,11 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     cmp_.add_argument("--through-epoch", type=int, metavar="N",
                       help="count epochs 0..N only (test figures kept where the run's best "
                       "checkpoint is within them)")
-    cmp_.set_defaults(func=commands.compare)
+    cmp_.set_defaults(func=_Lazy("compare"))
 
+
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    """``grip export``: ONNX / torch.export / TorchScript files."""
     ex = sub.add_parser("export", help="ONNX / torch.export (.pt2) / TorchScript export "
                         "(dynamic scenes and agents), checked against PyTorch")
     _ckpt_arg(ex, required=True, help="checkpoint or run folder")
@@ -395,8 +435,11 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
                     "(torch.jit.trace), kept for LibTorch C++ apps that torch::jit::load it")
     ex.add_argument("--out", required=True, help="output file (.onnx / .pt2 / .ts)")
     _data_args(ex)
-    ex.set_defaults(func=commands.export)
+    ex.set_defaults(func=_Lazy("export"))
 
+
+def _add_sweep(sub: argparse._SubParsersAction) -> None:
+    """``grip sweep``: an Optuna search, or its report."""
     sw = sub.add_parser("sweep", help="Optuna hyper-parameter search (sweeps/*.yaml); "
                         "--report summarises a study")
     sw.add_argument("sweep", help="sweep file, e.g. sweeps/apolloscape_grip_pp.yaml")
@@ -409,8 +452,11 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
     sw.add_argument("--report", action="store_true", help="print best trial, importances, "
                     "per-choice summaries (no training)")
     sw.add_argument("--out", help="with --report: folder for the PNG plots")
-    sw.set_defaults(func=commands.sweep)
+    sw.set_defaults(func=_Lazy("sweep"))
 
+
+def _add_ablation(sub: argparse._SubParsersAction) -> None:
+    """``grip ablation``: the paper's ablation rows, trained and scored."""
     ab = sub.add_parser("ablation", help="train + score the paper's ablation rows B1..B13, "
                         "write ablation.md and a bar chart")
     ab.add_argument("--schedule", choices=["short", "full"], default="short",
@@ -429,7 +475,7 @@ def _add_model_commands(sub: argparse._SubParsersAction) -> None:
                     "cores // jobs threads)")
     ab.add_argument("fit_args", nargs=argparse.REMAINDER,
                     help="after --: extra grip fit options for every row")
-    ab.set_defaults(func=commands.ablation)
+    ab.set_defaults(func=_Lazy("ablation"))
 
 
 def _evaluate_checked(parser: argparse.ArgumentParser, func,  # noqa: ANN001, ANN202
