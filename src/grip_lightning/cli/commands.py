@@ -255,7 +255,7 @@ def _save(fig, path: Path) -> Path:  # noqa: ANN001 (matplotlib Figure)
 def plot_scenes(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from grip_lightning.eval.figures import scenes_figure
+    from grip_lightning.eval.figures import scenes_figure, titled
 
     _writable(args.out, folder=True)
     arrays = _split(args)
@@ -267,8 +267,7 @@ def plot_scenes(args: argparse.Namespace) -> int:
     batch = predictor.collator(predictor.layout(arrays))(idx)
     pred = predictor.predict_batch(batch)
     fig = scenes_figure(batch, pred, n=len(idx), cols=args.cols)
-    fig.suptitle(f"{predictor.name} on {args.split} ({Path(args.data).name})", fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1, 0.97))
+    titled(fig, f"{predictor.name} on {args.split} ({Path(args.data).name})", top=0.97)
     target = Path(args.out) / f"scenes_{predictor.name}_{args.split}.png"
     _writable(str(target))  # the name is known only now; a folder there is refused too
     with _write_errors(target):
@@ -289,7 +288,12 @@ def plot_scenes_models(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
 
-    from grip_lightning.eval.figures import model_colours, model_kind, scenes_figure_models
+    from grip_lightning.eval.figures import (
+        model_colours,
+        model_kind,
+        scenes_figure_models,
+        titled,
+    )
 
     ckpts, models = _listed(args.ckpt), _listed(args.model)
     if not ckpts and not models:
@@ -332,8 +336,7 @@ def plot_scenes_models(args: argparse.Namespace) -> int:
                     out[b, slot[int(a)]] = local[b, k]
         preds[label], kinds[label] = out, model_kind(p.net)
     fig = scenes_figure_models(ref, preds, model_colours(kinds), n=len(idx), cols=args.cols)
-    fig.suptitle(f"{' vs '.join(preds)} on {args.split} ({Path(args.data).name})", fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1, 0.97))
+    titled(fig, f"{' vs '.join(preds)} on {args.split} ({Path(args.data).name})", top=0.97)
     stem = "+".join(p.name for _, p in predictors)
     target = Path(args.out) / f"scenes_{stem}_{args.split}.png"
     _writable(str(target))
@@ -401,7 +404,7 @@ def plot_location(args: argparse.Namespace) -> int:
 def plot_errors(args: argparse.Namespace) -> int:
     from grip_lightning.deploy.predictor import Predictor
     from grip_lightning.eval.evaluate import evaluate_predictor
-    from grip_lightning.eval.figures import errors_figure
+    from grip_lightning.eval.figures import errors_figure, titled
 
     arrays = _split(args)
     specs = [*(args.ckpt or []), *(args.model or [])]
@@ -417,8 +420,7 @@ def plot_errors(args: argparse.Namespace) -> int:
                                            source=_split_file(args)).ade_per_step
     dt = float(read_manifest(args.data).get("dt_seconds", 0.5))
     fig = errors_figure(curves, dt)
-    fig.suptitle(f"ADE per future step, {args.split} split", fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1, 0.94))
+    titled(fig, f"ADE per future step, {args.split} split", top=0.94)
     with _write_errors(args.out):
         out = _save(fig, Path(args.out))
     print(f"{out}: {', '.join(curves)}")

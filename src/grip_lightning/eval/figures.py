@@ -118,13 +118,15 @@ def scenes_figure_models(batch: SceneBatch, preds: dict[str, Tensor],
     types = batch.agent_type.detach().cpu().numpy()
     ps = {k: v.detach().cpu().numpy() for k, v in preds.items()}
     h = batch.history
+    # baselines under the learned forecasts: a forecast is never hidden by the baseline
+    order = sorted(ps, key=lambda label: 0 if "constant_velocity" in label else 1)
+    seen_types: set[int] = set()
     for slot in range(rows * cols):
         ax = axes[slot // cols][slot % cols]
         if slot >= n:
             ax.axis("off")
             continue
         k = int(picks[slot])
-        seen_types = set()
         for a in np.flatnonzero(batch.agent_mask[k].cpu().numpy()):
             hv = valid[k, a, :h]
             if hv.any():
@@ -139,23 +141,39 @@ def scenes_figure_models(batch: SceneBatch, preds: dict[str, Tensor],
             if fv.any():
                 gt = np.vstack([last, pos[k, a, h:][fv]])
                 ax.plot(gt[:, 0], gt[:, 1], "--", color="red", lw=1.2)
-            for label, p in ps.items():
-                pr = np.vstack([last, p[k, a]])
-                ax.plot(pr[:, 0], pr[:, 1], "--", color=colours[label], lw=1.5, label="_" + label)
+            for z, label in enumerate(order):
+                pr = np.vstack([last, ps[label][k, a]])
+                ax.plot(pr[:, 0], pr[:, 1], "--", color=colours[label], lw=1.5,
+                        label="_" + label, zorder=3 + z)
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.set_title(f"scene {int(batch.scene_id[k])}", fontsize=9)
-        handles = [
-            Line2D([], [], color="black", lw=1.2, label="history"),
-            Line2D([], [], color="red", ls="--", label="ground truth"),
-            *(Line2D([], [], color=colours[label], ls="--", label=label) for label in ps),
-        ] + [
-            Line2D([], [], color="black", marker=TYPE_MARKERS[t], ls="", label=TYPE_NAMES[t])
-            for t in sorted(seen_types) if t in TYPE_MARKERS
-        ]
-        ax.legend(handles=handles, fontsize=7, loc="best")
-    fig.tight_layout()
+    # one legend for the figure, below the panels: a legend in each panel repeated the same
+    # entries and covered trajectories
+    handles = [
+        Line2D([], [], color="black", lw=1.2, label="history"),
+        Line2D([], [], color="red", ls="--", label="ground truth"),
+        *(Line2D([], [], color=colours[label], ls="--", label=label) for label in ps),
+    ] + [
+        Line2D([], [], color="black", marker=TYPE_MARKERS[t], ls="", label=TYPE_NAMES[t])
+        for t in sorted(seen_types) if t in TYPE_MARKERS
+    ]
+    per_row = max(4, 4 * cols)
+    lines = -(-len(handles) // per_row)
+    fig.legend(handles=handles, fontsize=8, loc="lower center", ncol=min(len(handles), per_row),
+               frameon=False)
+    # room for the legend's lines (about 0.25 in each) below the panels' axis labels
+    fig.grip_legend_room = (0.15 + 0.25 * lines) / fig.get_figheight()
+    fig.tight_layout(rect=(0, fig.grip_legend_room, 1, 1))
+    return fig
+
+
+def titled(fig: Figure, title: str, top: float = 0.97) -> Figure:
+    """``fig`` with a title above its panels, laid out again keeping the room a figure-wide
+    legend below them needs (:func:`scenes_figure_models` sets it)."""
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout(rect=(0, getattr(fig, "grip_legend_room", 0.0), 1, top))
     return fig
 
 
