@@ -3,9 +3,13 @@ SHELL := /bin/bash
 VENV ?= .venv
 PY := $(VENV)/bin/python
 GRIP := $(VENV)/bin/grip
-# The torch build to install first. The default is the CPU wheel; for a GPU, install your CUDA
-# build of torch into the venv yourself and run `make install TORCH=` (empty: keep it).
+# The torch build to install first, and the index it comes from. On Linux, PyPI's torch wheel
+# is the CUDA build (GBs of NVIDIA libraries): for the CPU build say where it is,
+#   make install TORCH_INDEX=https://download.pytorch.org/whl/cpu
+# and for a GPU the CUDA index that matches your driver (e.g. .../whl/cu128). Empty (the
+# default): pip's own configuration decides. TORCH= (empty) keeps a torch already there.
 TORCH ?= torch==2.13.0
+TORCH_INDEX ?=
 # Raw ApolloScape folder: the shared copy beside the project when present, else data/raw.
 RAW ?= $(if $(wildcard ../shared/data/apolloscape/prediction_train),../shared/data/apolloscape,data/raw/apolloscape)
 OUT ?= data/processed
@@ -24,7 +28,7 @@ help: ## list the targets
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
 	$(VENV)/bin/pip install -q --upgrade pip
-	$(if $(TORCH),$(VENV)/bin/pip install -q "$(TORCH)")
+	$(if $(TORCH),$(VENV)/bin/pip install -q $(if $(TORCH_INDEX),--index-url "$(TORCH_INDEX)") "$(TORCH)")
 	$(VENV)/bin/pip install -q -e '.[dev]'
 	touch $@
 
