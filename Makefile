@@ -19,7 +19,7 @@ PYTEST_ARGS ?= -n 2
 SWEEP ?= sweeps/apolloscape_grip_pp.yaml
 SCHEDULE ?= short
 
-.PHONY: help install prepare train submit test lint bench sweep sweep-report ablation gpu-check clean
+.PHONY: help install prepare train submit test lint bench sweep sweep-report ablation dashboard gpu-check clean
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sort | \
@@ -58,6 +58,9 @@ ablation: prepare ## the paper's ablation B1..B13 over seeds 0,1,2, SCHEDULE=sho
 
 test: install ## run the test suite
 	$(PY) -m pytest $(PYTEST_ARGS)
+
+dashboard: install ## TensorBoard over $(RUNS) (+ optuna-dashboard: ARGS="--sweep FILE"); prints URLs
+	$(GRIP) dashboard --runs $(RUNS) $(ARGS)
 
 lint: install ## ruff
 	$(VENV)/bin/ruff check .

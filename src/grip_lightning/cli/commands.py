@@ -495,3 +495,19 @@ def export(args: argparse.Namespace) -> int:
     print(f"{r['path']}: {args.format}, {r['bytes'] / 1e6:.2f} MB; checked on real "
           f"{args.split} scenes (1, 7, 32 scenes at once): max |diff| {r['max_abs_diff_m']:.2e} m")
     return 0
+
+
+def dashboard(args: argparse.Namespace) -> int:
+    from grip_lightning.experiments.dashboard import serve
+
+    storage = args.storage
+    if args.sweep:
+        from grip_lightning.experiments.sweep import load_spec, sqlite_file
+
+        storage = load_spec(args.sweep).default_storage()
+        db = sqlite_file(storage)
+        if db is not None and not db.is_file():
+            _usage_error(f"{args.sweep}: its study has no storage yet ({db}): run grip sweep "
+                         f"{args.sweep} first, or give --storage")
+    return serve(Path(args.runs), storage, args.host, args.tensorboard_port,
+                 args.optuna_port, once=args.once)

@@ -195,7 +195,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     for add in (_add_prepare, _add_bench, _add_predict, _add_export_gt, _add_evaluate,
                 _add_check_submission, _add_plot, _add_compare, _add_export, _add_sweep,
-                _add_ablation):  # the order of `grip --help`
+                _add_ablation, _add_dashboard):  # the order of `grip --help`
         add(sub)
     return p
 
@@ -429,11 +429,13 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     ex = sub.add_parser("export", help="ONNX / torch.export (.pt2) / TorchScript export "
                         "(dynamic scenes and agents), checked against PyTorch")
     _ckpt_arg(ex, required=True, help="checkpoint or run folder")
-    ex.add_argument("--format", choices=["onnx", "pt2", "torchscript"], required=True,
+    ex.add_argument("--format", choices=["onnx", "pt2", "torchscript", "weights"],
+                    required=True,
                     help="onnx: ONNX Runtime and other ONNX runtimes; pt2: torch.export "
                     "(torch.export.load, AOTInductor); torchscript: deprecated upstream "
-                    "(torch.jit.trace), kept for LibTorch C++ apps that torch::jit::load it")
-    ex.add_argument("--out", required=True, help="output file (.onnx / .pt2 / .ts)")
+                    "(torch.jit.trace), kept for LibTorch C++ apps that torch::jit::load it; "
+                    "weights: a weights-only .ckpt (no training state) that --ckpt takes")
+    ex.add_argument("--out", required=True, help="output file (.onnx / .pt2 / .ts / .ckpt)")
     _data_args(ex)
     ex.set_defaults(func=_Lazy("export"))
 
@@ -453,6 +455,23 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
                     "per-choice summaries (no training)")
     sw.add_argument("--out", help="with --report: folder for the PNG plots")
     sw.set_defaults(func=_Lazy("sweep"))
+
+
+def _add_dashboard(sub: argparse._SubParsersAction) -> None:
+    """``grip dashboard``: TensorBoard over the runs, optuna-dashboard over a study."""
+    d = sub.add_parser("dashboard", help="TensorBoard over the runs folder and "
+                       "optuna-dashboard over a sweep's study; prints their URLs")
+    d.add_argument("--runs", default="runs", help="the runs folder (default: runs)")
+    which = d.add_mutually_exclusive_group()
+    which.add_argument("--sweep", help="a sweep file: its study's default storage")
+    which.add_argument("--storage", help="an Optuna storage URL (sqlite:///..., "
+                       "postgresql://...)")
+    d.add_argument("--host", default="127.0.0.1", help="address to serve on (default: this "
+                   "machine only)")
+    d.add_argument("--tensorboard-port", type=POSITIVE, help="default: a free port")
+    d.add_argument("--optuna-port", type=POSITIVE, help="default: a free port")
+    d.add_argument("--once", action="store_true", help="stop once both answer (a check)")
+    d.set_defaults(func=_Lazy("dashboard"))
 
 
 def _add_ablation(sub: argparse._SubParsersAction) -> None:

@@ -571,7 +571,7 @@ def make_storage(url: str, heartbeat_s: int = 30) -> Any:
     raise AssertionError("unreachable")
 
 
-def _sqlite_file(url: str) -> Path | None:
+def sqlite_file(url: str) -> Path | None:
     """The file of an ``sqlite:///PATH`` storage URL; None for others and in-memory ones."""
     if not url.startswith("sqlite:///"):
         return None
@@ -583,7 +583,7 @@ def _check_sqlite_path(url: str) -> Path | None:
     """The file of an SQLite storage, if it can be one (not a folder, no file in the way)."""
     from grip_lightning.deploy.paths import OutPathError, check_out_file
 
-    db = _sqlite_file(url)
+    db = sqlite_file(url)
     if db is not None:
         try:
             check_out_file(db)
@@ -649,7 +649,7 @@ def open_study(spec: SweepSpec, storage: str | None = None, name: str | None = N
     import optuna
 
     url = storage or spec.default_storage()
-    db = _sqlite_file(url)
+    db = sqlite_file(url)
     if not create and db is not None and not db.is_file():  # an SQLite file is made on opening
         raise SweepError(f"storage: {url!r}: no such file: expected the storage of a study "
                          "that has run (grip sweep FILE [--storage URL])")
