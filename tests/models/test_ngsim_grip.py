@@ -71,9 +71,10 @@ def test_position_decoder_starts_from_the_scaled_last_position():
     torch.manual_seed(0)
     net = GripPP(**B1, backend="torch").eval()
     seen: list[torch.Tensor] = []
-    net.seq2seq[0].decoder.register_forward_hook(lambda m, args, out: seen.append(args[0]))
+    # the decoders' first input: the ``start`` the stacked ensemble is called with
+    net.seq2seq.register_forward_hook(lambda m, args, out: seen.append(args[1]))
     pos, valid, adj, mask = _highway()
     with torch.no_grad():
         net(pos, valid, adj, mask)
-    assert len(seen) == net.future
-    torch.testing.assert_close(seen[0][:, 0], pos[:, :, -1].reshape(-1, 2) / 100.0)
+    assert len(seen) == 1
+    torch.testing.assert_close(seen[0], pos[:, :, -1].reshape(-1, 2) / 100.0)

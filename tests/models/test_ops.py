@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+import torch._inductor.config
 
 from grip_lightning.models.fast import native, ops
 
@@ -163,3 +164,57 @@ def test_the_model_functions_use_the_operators_and_plain_ops_for_foreign_traces(
     traced = torch.jit.trace(lambda a, b, c, d: ops.gru_cell(a, b, c, d), (gi, gh, b_hn, h))
     assert "grip::" not in str(traced.graph)
     torch.testing.assert_close(traced(gi, gh, b_hn, h), ops.gru_cell(gi, gh, b_hn, h))
+
+
+# ---------------------------------------------------------------- compile / export
+
+
+def _tiny_model() -> tuple:
+    from test_models import collate, make_scene
+
+    from grip_lightning.models import GripPP
+
+    torch.manual_seed(0)
+    model = GripPP(hidden_channels=8, r=2, num_seq2seq=2, num_blocks=1, max_agents=8,
+                   eval_rotations=2, canonical_frame=True)
+    return model, collate([make_scene(5, 1), make_scene(3, 2)], 6)
+
+
+def test_export_keeps_the_operators_in_the_graph() -> None:
+    model, batch = _tiny_model()
+    program = torch.export.export(model.eval(), batch)
+    names = {str(n.target) for n in program.graph.nodes if n.op == "call_function"}
+    assert "grip.gru_cell.default" in names
+    with torch.no_grad():
+        torch.testing.assert_close(program.module()(*batch), model(*batch))
+
+
+@torch._dynamo.config.patch(allow_rnn=True)  # the nn.GRU modules only hold parameters here
+@torch._inductor.config.patch(fallback_random=True)  # eager's RNG: the same dropout bits
+def test_compile_fullgraph_eval_model_and_training_pieces() -> None:
+    """The whole model in eval under torch.compile(fullgraph=True) (aot_eager: inductor
+    cannot lower a bmm over the data-dependent agent count); in training the stacked
+    ensemble and a block, on inductor: outputs and gradients equal eager."""
+    from grip_lightning.models.grip_pp import GraphConvBlock
+
+    torch._dynamo.reset()
+    model, batch = _tiny_model()
+    compiled = torch.compile(model, fullgraph=True, backend="aot_eager")
+    with torch.no_grad():
+        torch.testing.assert_close(compiled.eval()(*batch), model.eval()(*batch))
+    ens = model.seq2seq.train()
+    feat = torch.randn(6, 6, 8, requires_grad=True)
+    start = torch.randn(6, 2)
+    block = GraphConvBlock(8, 2, 3, 0.5, True, True, False, 8).train()
+    graph_t = torch.eye(4).repeat(1, 2)[None]
+    x = torch.randn(4, 6, 8, requires_grad=True)
+    cases = [(ens, (feat, start, 6), feat), (block, (x, graph_t, torch.arange(4), 1, 4), x)]
+    for module, args, leaf in cases:
+        results = []
+        for run in (module, torch.compile(module, fullgraph=True)):
+            torch.manual_seed(5)
+            out = run(*args)
+            params = [leaf, *module.parameters()]
+            results.append([out, *torch.autograd.grad(out.square().sum(), params)])
+        for a, b in zip(*results, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)

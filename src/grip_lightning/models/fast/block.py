@@ -20,8 +20,12 @@ from grip_lightning.models.fast.ops import capturing, shifted_columns, unpack_bi
 def half_keep_bits(n: int, device: torch.device | str = "cpu") -> Tensor:
     """n fair random bits (uint8 bytes, at least n/8 of them) from torch's generator
     (``manual_seed`` reproduces them), 64 per draw."""
-    words = torch.empty((n + 63) // 64, dtype=torch.int64, device=device)
-    words.random_(-(2**63), 2**63 - 1)  # full 64-bit range: every bit is a fair coin
+    size = ((n + 63) // 64,)
+    if capturing():  # Dynamo takes no in-place random_: randint draws the same (from, to)
+        words = torch.randint(-(2**63), 2**63 - 1, size, dtype=torch.int64, device=device)
+    else:
+        words = torch.empty(size, dtype=torch.int64, device=device)
+        words.random_(-(2**63), 2**63 - 1)  # full 64-bit range: every bit is a fair coin
     return words.view(torch.uint8)
 
 
