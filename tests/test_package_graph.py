@@ -25,7 +25,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("eval",),  # the official rule, submission files, evaluate, figures
     ("deploy",),  # Predictor, export; no Lightning
     ("models", "data", "prep"),  # nets; the contract and batches; raw formats -> contract
-    ("util",),  # atomic writes, errors, devices, processes
+    ("util", "pretrained"),  # atomic writes, errors, devices, processes; released weights
 ]
 #: imports allowed inside one layer (importer, imported): prep writes the contract data reads
 SIDEWAYS = {("prep", "data")}

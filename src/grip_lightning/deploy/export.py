@@ -39,7 +39,8 @@ from grip_lightning.util.errors import GripError
 INPUT_NAMES = ["hist_pos", "hist_valid", "adjacency", "agent_mask"]
 
 #: the suffixes each format is written under (``Predictor.load`` tells formats by suffix)
-SUFFIXES = {"onnx": (".onnx",), "pt2": (".pt2",), "torchscript": (".ts", ".pt")}
+SUFFIXES = {"onnx": (".onnx",), "pt2": (".pt2",), "torchscript": (".ts", ".pt"),
+            "weights": (".ckpt",)}
 
 
 class ExportError(GripError):
@@ -194,7 +195,10 @@ def _write(predictor: Predictor, fmt: str, net: nn.Module, example: tuple[Tensor
     extra_files = {f"{META_KEY}.json": _meta(predictor)}
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        if fmt == "torchscript":
+        if fmt == "weights":
+            slim = weights_checkpoint(predictor)
+            atomic_write(out, lambda tmp: torch.save(slim, tmp))
+        elif fmt == "torchscript":
             with _traced(predictor, fmt, final):
                 traced = torch.jit.trace(net, example, check_trace=False)
             atomic_write(out, lambda tmp: torch.jit.save(traced, str(tmp),
@@ -230,9 +234,27 @@ def _write(predictor: Predictor, fmt: str, net: nn.Module, example: tuple[Tensor
             atomic_write(out, save)
 
 
+def weights_checkpoint(predictor: Predictor) -> dict[str, Any]:
+    """The net's weights and what rebuilds it (its class and arguments, the graph options),
+    nothing of the training state: a checkpoint ``Predictor.from_checkpoint`` loads, a third
+    of a ``grip fit`` checkpoint's size (no optimiser moments). What the released model is."""
+    from grip_lightning.models.registry import net_config
+
+    net = predictor.net
+    return {
+        "state_dict": {f"net.{k}": v.detach().cpu().contiguous()
+                       for k, v in net.state_dict().items()},
+        "hyper_parameters": {"net": net_config(net)},
+        "datamodule_hyper_parameters": predictor.graph.as_dict(),
+        "grip_export": {"name": predictor.name, "source": Path(predictor.source).name
+                        if predictor.source else None},
+    }
+
+
 def _check(predictor: Predictor, path: Path, arrays: SceneArrays) -> float:
     """Largest |exported - PyTorch| over real agents of scene sets unlike the trace example."""
-    loaded = Predictor.from_exported(path)
+    loaded = (Predictor.from_checkpoint(path) if path.suffix == ".ckpt"
+              else Predictor.from_exported(path))
     rng = np.random.default_rng(0)
     worst = 0.0
     for k in (1, 7, 32):

@@ -29,6 +29,7 @@ from grip_lightning.deploy.errors import ModelError, first_line
 from grip_lightning.deploy.lean import LeanGripPP, scene_graph
 from grip_lightning.models import MODELS, build_model, net_from_checkpoint
 from grip_lightning.models.registry import NETS
+from grip_lightning.pretrained import resolve as resolve_released
 from grip_lightning.util.device import PRECISION_CHOICES, net_device
 
 
@@ -118,6 +119,7 @@ class Predictor:
         ``path`` may also be a run folder: its best checkpoint is used. ``device``: where
         it runs (:meth:`to`); the weights are read onto ``map_location`` first.
         """
+        path = resolve_released(path) or path  # "pretrained": the released model
         path = best_checkpoint(Path(path)) if Path(path).is_dir() else Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"{path}: checkpoint not found")
