@@ -442,3 +442,21 @@ def test_chart_of_one_row_shows_its_bars_without_a_layout_warning():
         fig = ab.chart(rows, {"b11": [{"test/wsade": 1.3057}]}, "full")
     low, high = fig.axes[0].get_ylim()
     assert low < 1.3057 / 1.5 and high > 1.3227 * 1.03  # bars and their label inside
+
+
+def test_chart_names_each_row_and_keeps_a_wide_whisker_on_the_axis():
+    """Tick labels say what each row changes (not a bare B01); a std above the mean (B01's
+    over three seeds) keeps its lower whisker above zero on the log axis."""
+    rows = [r for r in ab.discover(CONFIGS) if r.key in ("b01", "b05")]
+    results = {"b01": [{"test/wsade": 2.0}, {"test/wsade": 30.0}, {"test/wsade": 1.0}],
+               "b05": [{"test/wsade": 1.6}, {"test/wsade": 1.55}, {"test/wsade": 1.62}]}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        fig = ab.chart(rows, results, "full")
+    ax = fig.axes[0]
+    ticks = [t.get_text() for t in ax.get_xticklabels()]
+    assert ticks == ["B01\ngrip", "B05\n3 blocks"]
+    low, _ = ax.get_ylim()
+    assert low > 0
+    mean = (2.0 + 30.0 + 1.0) / 3
+    assert low <= mean * 0.1  # the clipped lower whisker's end is inside the axis

@@ -372,6 +372,13 @@ def table_markdown(rows: list[Row], results: Results, schedule: str, epochs: int
     return "\n".join(lines)
 
 
+def row_tick(row: Row) -> str:
+    """``B05`` over what the row changes (``3 blocks``), from its overlay's file name: a bare
+    code says nothing to a reader of the chart."""
+    _, _, what = row.config.stem.partition("_")
+    return f"{row.key.upper()}\n{what.replace('_', ' ')}" if what else row.key.upper()
+
+
 def chart(rows: list[Row], results: Results, schedule: str):  # noqa: ANN201
     """Paper against ours per row, on a bare ``Figure``: no pyplot, the caller's backend kept."""
     import numpy as np
@@ -386,10 +393,13 @@ def chart(rows: list[Row], results: Results, schedule: str):  # noqa: ANN201
     fig = Figure(figsize=(max(8, 0.8 * len(keys)), 4.2))
     ax = fig.subplots()
     ax.bar(x - 0.2, paper, 0.4, label="paper (leaderboard)", color="#9aa7b8")
-    ax.bar(x + 0.2, ours, 0.4, yerr=err, capsize=2, label=f"ours ({schedule}, held-out test)",
-           color="#d9822b")
+    # a log axis has no zero: a whisker of mean - std <= 0 ran off the axis, so the lower one
+    # stops at a tenth of the mean (the table has the exact std)
+    lower = [min(e, 0.9 * o) if np.isfinite(o) else 0.0 for o, e in zip(ours, err, strict=True)]
+    ax.bar(x + 0.2, ours, 0.4, yerr=[lower, err], capsize=2,
+           label=f"ours ({schedule}, held-out test, ± std over seeds)", color="#d9822b")
     ax.set_yscale("log")
-    ax.set_xticks(x, [k.upper() for k in keys])
+    ax.set_xticks(x, [row_tick(r) for r in rows], fontsize=7)
     ax.set_ylabel("WSADE (m, log scale)")
     ax.set_title("GRIP -> GRIP++ ablation: WSADE per row")
     for xi, v in zip(x, ours, strict=True):
@@ -400,7 +410,8 @@ def chart(rows: list[Row], results: Results, schedule: str):  # noqa: ANN201
     tops = [v for v in (*(o + e for o, e in zip(ours, err, strict=True)), *paper)
             if np.isfinite(v) and v > 0]
     if tops:
-        low = min(v for v in (*ours, *paper) if np.isfinite(v) and v > 0)
+        bottoms = [o - lo for o, lo in zip(ours, lower, strict=True)]
+        low = min(v for v in (*ours, *paper, *bottoms) if np.isfinite(v) and v > 0)
         ax.set_ylim(low / 2, max(tops) * 1.4)
     ax.legend(fontsize=8)
     ax.grid(axis="y", alpha=0.3, which="both")
