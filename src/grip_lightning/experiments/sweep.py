@@ -670,7 +670,8 @@ def open_study(spec: SweepSpec, storage: str | None = None, name: str | None = N
 
 
 def fail_dead_trials(study: Any) -> list[int]:
-    """Mark RUNNING trials whose worker (this host, gone pid) died as FAIL; their numbers."""
+    """Mark RUNNING trials whose worker (this host, gone pid) died as FAIL; their numbers.
+    ``study.tell`` by trial number: the public way to finish a trial another process began."""
     from optuna.trial import TrialState
 
     from grip_lightning.util.processes import pid_alive
@@ -680,7 +681,7 @@ def fail_dead_trials(study: Any) -> list[int]:
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
         pid = t.user_attrs.get("pid")  # None: its worker is between two set_user_attr
         if t.user_attrs.get("host") == host and pid is not None and not pid_alive(int(pid)):
-            study._storage.set_trial_state_values(t._trial_id, state=TrialState.FAIL)
+            study.tell(t.number, state=TrialState.FAIL, skip_if_finished=True)
             failed.append(t.number)
     return failed
 
