@@ -128,3 +128,26 @@ def test_fit_over_two_folds(tmp_path: Path, synthetic_scenes: Path,
         assert (saved["data"]["folds"], saved["data"]["fold"]) == (2, f)
     assert "fold0: done" in stdout and "fold1: done" in stdout
     assert "f0s" in stdout and "±" in stdout
+
+
+def test_runs_side_by_side_report_each_new_validation_epoch(tmp_path: Path, capsys) -> None:
+    """``--jobs 2`` writes each run to its log: the parent prints a line per new epoch."""
+    import subprocess
+    import sys
+
+    from grip_lightning.experiments.seeds import _Batch, _Running
+
+    run = tmp_path / "tiny_seed1"
+    run.mkdir()
+    (run / "metrics.csv").write_text("epoch,step,val/wsade\n0,10,2.5\n")
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    batch = _Batch([], [], 2, {}, tmp_path, "tiny", [])
+    batch.running.append(_Running("_seed1", proc, None, 0.0))
+    batch.report()
+    batch.report()  # nothing new: no second line
+    (run / "metrics.csv").write_text("epoch,step,val/wsade\n0,10,2.5\n1,20,2.25\n")
+    batch.report()
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.strip()]
+    assert [ln.split("(")[0].strip() for ln in lines] == [
+        "seed1: epoch 1, val/wsade 2.5000", "seed1: epoch 2, val/wsade 2.2500"]

@@ -29,6 +29,7 @@ from typing import Any
 
 import yaml
 
+from grip_lightning.experiments.progress import latest_epoch
 from grip_lightning.util.errors import GripError
 from grip_lightning.util.processes import child_env, stop_children
 
@@ -223,6 +224,7 @@ class _Running:
     proc: subprocess.Popen
     out: Any
     t0: float
+    seen: tuple[int, float] | None = None  # the last validation epoch reported
 
 
 @dataclass
@@ -255,11 +257,25 @@ class _Batch:
                                 stderr=subprocess.STDOUT if out else None)
         self.running.append(_Running(suffix, proc, out, time.monotonic()))
 
-    def run(self) -> None:
+    def report(self) -> None:
+        """Runs side by side write to their logs: a line for each new validation epoch
+        (from their metrics.csv), so the terminal shows they are alive and how they do."""
+        for r in self.running:
+            now = latest_epoch(self.root / f"{self.name}{r.suffix}")
+            if now is not None and now != r.seen:
+                r.seen = now
+                print(f"  {r.suffix[1:]}: epoch {now[0] + 1}, val/wsade {now[1]:.4f} "
+                      f"({(time.monotonic() - r.t0) / 60:.1f} min)", flush=True)
+
+    def run(self, poll_s: float = 30.0) -> None:
+        polled = time.monotonic()
         while self.pending or self.running:
             while self.pending and len(self.running) < self.jobs:
                 self.start(*self.pending.pop(0))
             time.sleep(0.2)
+            if self.jobs > 1 and time.monotonic() - polled >= poll_s:
+                polled = time.monotonic()
+                self.report()
             for r in list(self.running):
                 if r.proc.poll() is None:
                     continue
