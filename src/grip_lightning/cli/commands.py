@@ -416,6 +416,7 @@ def plot_errors(args: argparse.Namespace) -> int:
         p = _on_device(Predictor.load(spec, arrays.history, arrays.steps - arrays.history),
                        args)
         label = p.name if p.name not in curves else f"{p.name} ({spec})"
+        print(f"scoring {label} on {arrays.num_scenes} {args.split} scenes ...", flush=True)
         curves[label] = evaluate_predictor(p, arrays, args.batch_size,
                                            source=_split_file(args)).ade_per_step
     dt = float(read_manifest(args.data).get("dt_seconds", 0.5))
@@ -488,7 +489,8 @@ def export(args: argparse.Namespace) -> int:
     _apart(args.out, args)  # never over the checkpoint it exports
     predictor = Predictor.from_checkpoint(args.ckpt)
     try:
-        r = run_export(predictor, args.format, args.out, _split(args))
+        r = run_export(predictor, args.format, args.out, _split(args),
+                       progress=lambda line: print(line, flush=True))
     except ExportError as e:
         print(f"grip: error: {e}", file=sys.stderr)
         return 2

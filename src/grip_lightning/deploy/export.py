@@ -21,7 +21,7 @@ import math
 import os
 import re
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -89,8 +89,11 @@ def _meta(predictor: Predictor) -> str:
 
 
 def export(predictor: Predictor, fmt: str, out: str | Path, arrays: SceneArrays,
-           atol: float = 1e-4) -> dict[str, Any]:
-    """Write ``out`` and check it on other real scenes; returns the check's figures."""
+           atol: float = 1e-4, progress: Callable[[str], None] | None = None
+           ) -> dict[str, Any]:
+    """Write ``out`` and check it on other real scenes; returns the check's figures.
+    ``progress``: told each step (tracing and checking take a minute or two)."""
+    say = progress or (lambda line: None)
     if fmt not in SUFFIXES:
         raise ExportError(f"format must be one of {', '.join(SUFFIXES)}, got {fmt!r}")
     final = Path(out)
@@ -106,10 +109,13 @@ def export(predictor: Predictor, fmt: str, out: str | Path, arrays: SceneArrays,
     # written and checked beside the target, renamed over it only once the check passes:
     # a failed export never costs an earlier good file
     out = final.parent / f".{final.stem}.checking{final.suffix}"
+    how = "its weights" if fmt == "weights" else "traced on 4 scenes of the split"
+    say(f"exporting {predictor.name} to {final} as {fmt} ({how}) ...")
     try:
         _write(predictor, fmt, net, example, out, final)
     except OSError as e:  # the folder turned unwritable, the disk filled, ...
         raise ExportError(f"{final}: cannot write ({e.strerror or e})") from None
+    say("checking the exported file against PyTorch on 1, 7 and 32 other scenes ...")
     try:
         worst = _check(predictor, out, arrays)
     except Exception as e:
