@@ -271,7 +271,7 @@ def _check(predictor: Predictor, path: Path, arrays: SceneArrays) -> float:
         kwargs = dict(zip(names, args[4:], strict=True))
         with torch.no_grad():
             ref = predictor.net(*args[:4], **kwargs)
-        got = loaded.net(*args[:4], **kwargs)
+            got = loaded.net(*args[:4], **kwargs)
         diff = (got - ref).abs()[args[3]]  # real slots only
         d = float(diff.max()) if diff.numel() else 0.0
         if math.isnan(d) or not torch.isfinite(got[args[3]]).all():
