@@ -444,14 +444,16 @@ def test_counts_below_one_are_refused_in_one_line(argv, named, synthetic_scenes,
                                                  capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     rc, err = grip([*argv, *_quiet_model(synthetic_scenes)], capsys)
-    assert rc == 2 and err.startswith("grip: error: grip ") and named in err
+    assert rc == 2 and err.startswith(f"grip: error: {argv[0]}") and named in err
+    assert not err.startswith("grip: error: grip")
     assert err.count("\n") == 1 and not list(tmp_path.iterdir())
 
 
 def test_usage_errors_are_one_line(capsys):
     for argv in (["nosuchverb"], ["predict"], ["evaluate", "--precision", "64"]):
         rc, err = grip(argv, capsys)
-        assert rc == 2 and err.startswith("grip: error: grip") and err.count("\n") == 1, err
+        assert rc == 2 and err.startswith("grip: error: ") and err.count("\n") == 1, err
+        assert not err.startswith("grip: error: grip"), err  # the tool's name once
 
 
 def test_empty_split_is_an_error_in_every_verb(tmp_path, capsys):

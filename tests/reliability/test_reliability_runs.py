@@ -117,6 +117,15 @@ CASES = [
         ("--trainer.gradient_clip_val", "-1", r"trainer\.gradient_clip_val -1\.0: expected"),
         ("--trainer.log_every_n_steps", "0", r"trainer\.log_every_n_steps 0: expected"),
     )),
+    Case("a misspelt trainer key", ("fit", "-c", "{config}", "--trainer.max_epocs", "3"),
+         message=r"^grip: error: fit: unrecognized arguments: --trainer\.max_epocs 3; did you "
+                 r"mean --trainer\.max_epochs\?", keep=("{root}",)),
+    Case("a misspelt net argument", ("fit", "-c", "{config}",
+                                     "--model.net.init_args.hiden_channels", "3"),
+         message=r"'hiden_channels' is not accepted; did you mean hidden_channels\?",
+         keep=("{root}",)),
+    Case("not a number", ("fit", "-c", "{config}", "--model.lr", "fast"),
+         message=r"model\.lr.*fast", keep=("{root}",)),
     Case("--folds above the recordings", ("fit", "-c", "{config}", "--folds", "1000"),
          message=r"--folds 1000: .*recordings", keep=("{root}",)),
 ]
@@ -297,3 +306,16 @@ def test_the_python_api_refuses_the_same_values(kwargs, message) -> None:
     with pytest.raises(ValueError, match=message):
         GripModule(GripPP(hidden_channels=8, r=2, num_seq2seq=1, num_blocks=1), **kwargs)
 
+
+
+def test_every_verb_is_listed_and_fit_help_starts_with_grip_s_options(capsys) -> None:
+    rc, out, _ = grip_in_process(["--help"], capsys)
+    assert rc == 0
+    listed = out.split("positional arguments:")[1]
+    for verb in ("fit", "validate", "test", "prepare", "predict", "dashboard"):
+        assert f"\n    {verb} " in listed, verb
+    rc, out, _ = grip_in_process(["fit", "--help"], capsys)
+    assert rc == 0
+    head = out[:1500]
+    assert out.startswith("grip fit:") and "--seeds" in head and "--folds" in head
+    assert "--jobs" in head and "usage: grip" in out

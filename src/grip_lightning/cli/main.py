@@ -163,7 +163,9 @@ class _Parser(argparse.ArgumentParser):
     bad input. Subcommand parsers are of this class too (``add_subparsers`` default)."""
 
     def error(self, message: str) -> NoReturn:
-        self.exit(2, f"grip: error: {self.prog}: {message} (see {self.prog} --help)\n")
+        verb = self.prog.removeprefix("grip").strip()  # "grip prepare apolloscape" -> ...
+        where = f"{verb}: " if verb else ""
+        self.exit(2, f"grip: error: {where}{message} (see {self.prog} --help)\n")
 
 
 POSITIVE = at_least(1)
@@ -182,6 +184,32 @@ def _seconds(text: str) -> float:
 ROTATIONS = at_least(1, 360)
 
 
+#: the training verbs as ``grip --help`` lists them (LightningCLI parses their options)
+LIGHTNING_HELP = {
+    "fit": "train a config (LightningCLI: --config FILE, --key value ...; --seeds, --folds, "
+           "--jobs: several runs)",
+    "validate": "validate a trained run (LightningCLI, --ckpt_path)",
+    "test": "test a trained run on the test split, the official rule (LightningCLI, "
+            "--ckpt_path)",
+}
+
+#: what ``grip fit --help`` shows above LightningCLI's own list: the project's options
+FIT_HELP = """grip fit: train GRIP++ (or another net) with LightningCLI. The project's own options:
+
+  --config FILE          a config (configs/*.yaml); several compose left to right
+  --seeds 0,1,2          one run per seed (runs NAME_seedS), mean +- std at the end
+  --folds K              one run per validation fold of the recordings (runs NAME_foldF)
+  --jobs N               runs of --seeds / --folds side by side (one thread each on 2 cores)
+  --ckpt_path last|FILE  resume a run (also --ckpt, --ckpt-path)
+  --run.name NAME        the run folder, runs/NAME (--run.dir moves the root)
+  --run.overwrite true   train anew over a run of that name (removes only grip's files)
+  --run.test_after_fit true   test the best checkpoint at the end (the official rule)
+  --run.loggers '[csv, wandb, tensorboard]'   where metrics go (CSV always)
+  Every other option is a config key: --trainer.max_epochs 28, --model.lr 0.001,
+  --model.net.init_args.r 60, --data.batch_size 32 (docs/training.md). LightningCLI's list:
+"""
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog="grip",
@@ -193,6 +221,8 @@ def build_parser() -> argparse.ArgumentParser:
         "checkpoint or run folder (--ckpt, also spelled --ckpt_path), not a --config.",
     )
     sub = p.add_subparsers(dest="command", required=True)
+    for verb, what in LIGHTNING_HELP.items():  # listed here; LightningCLI parses them
+        sub.add_parser(verb, help=what, add_help=False)
     for add in (_add_prepare, _add_bench, _add_predict, _add_export_gt, _add_evaluate,
                 _add_check_submission, _add_plot, _add_compare, _add_export, _add_sweep,
                 _add_ablation, _add_dashboard):  # the order of `grip --help`
@@ -587,6 +617,8 @@ def _main(argv: Sequence[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     keep_freed_memory()  # fewer page faults per training / inference step (allocator.py)
     if argv and argv[0] in LIGHTNING_VERBS:
+        if argv[0] == "fit" and any(a in ("-h", "--help") for a in argv[1:]):
+            print(FIT_HELP, flush=True)
         argv = [argv[0], *lightning_ckpt_args(argv[1:])]  # before --seeds hands them on
         if argv[0] == "fit" and any(a.split("=")[0] in ("--seeds", "--folds", "--jobs")
                                     for a in argv):

@@ -10,6 +10,8 @@ validate/test of that run reuses it, so two runs never merge into one wandb run.
 
 from __future__ import annotations
 
+import difflib
+import inspect
 import json
 import math
 import os
@@ -20,14 +22,14 @@ import sys
 from dataclasses import dataclass, field, replace
 from operator import attrgetter
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NoReturn
 
 import lightning as L
 import torch
 from lightning.fabric.plugins import TorchCheckpointIO
 from lightning.fabric.utilities.exceptions import MisconfigurationException
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
-from lightning.pytorch.cli import LightningCLI
+from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 from grip_lightning.data.contract import ContractError
 from grip_lightning.data.datamodule import ScenesDataModule
@@ -164,6 +166,37 @@ LINKED_FROM_MANIFEST = ("history", "future")
 
 def run_dir_of(opts: RunOptions) -> Path:
     return Path(opts.dir) / opts.name
+
+
+class GripArgumentParser(LightningArgumentParser):
+    """LightningCLI's parser, whose refusals are one ``grip: error:`` line (exit 2) naming
+    the closest valid key for a misspelt one, instead of 80 lines of usage."""
+
+    def error(self, message: str, ex: Exception | None = None) -> NoReturn:
+        if not self.exit_on_error:  # parsing for a check (a sweep's trial): raise as usual
+            super().error(message, ex)
+        parser = getattr(ex, "subcommand_parser", None) or self
+        text = " ".join(str(message).split())
+        hints = []
+        known = [o for a in parser._actions for o in a.option_strings if o.startswith("--")]
+        for flag in re.findall(r"--[\w.\-]+", text) if "nrecognized" in text else []:
+            close = difflib.get_close_matches(flag, known, n=1, cutoff=0.75)
+            if close:
+                hints.append(f"did you mean {close[0]}?")
+        # a misspelt argument of the net: its class's own parameters
+        m = re.search(r"class_path '([\w.]+)': Option '(\w+)' is not accepted", text)
+        if m:
+            try:
+                params = list(inspect.signature(net_class(m.group(1)).__init__).parameters)
+            except ValueError:
+                params = []
+            close = difflib.get_close_matches(m.group(2), params, n=1, cutoff=0.75)
+            if close:
+                hints.append(f"did you mean {close[0]}?")
+        prog = parser.prog.replace(" [options]", "")
+        raise _usage_error(f"{prog.removeprefix('grip ')}: {text}"
+                           + (f"; {' '.join(hints)}" if hints else "")
+                           + f" ({prog} --help lists the options)")
 
 
 class GripCLI(LightningCLI):
@@ -507,6 +540,8 @@ def run_lightning_cli(argv: list[str], extra_callbacks: list[Callback] | None = 
     return (cli_class or GripCLI)(
         GripModule,
         ScenesDataModule,
+        parser_class=GripArgumentParser,
+        parser_kwargs={"prog": "grip"},  # not sys.argv[0] (python -m, a test runner)
         args=None if argv == sys.argv[1:] else argv,  # None: LightningCLI reads sys.argv
         # fit owns config.yaml; validate/test of the same run keep theirs beside it
         save_config_kwargs={"overwrite": True, "config_filename": _config_name(argv)},
