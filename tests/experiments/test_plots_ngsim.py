@@ -269,9 +269,13 @@ def test_scenes_figure_models_one_style_per_model_and_legend() -> None:
     assert colours == {"ngsim_grip_pp": "gold", "cs_lstm": "green",
                        "constant_velocity": "tab:blue"}
     fig = figures.scenes_figure_models(_batch(), preds, colours, n=2, cols=2)
+    # one legend for the figure (a legend per panel repeated itself and hid trajectories)
+    assert all(ax.get_legend() is None for ax in fig.axes) and len(fig.legends) == 1
+    legend = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert legend[:5] == ["history", "ground truth", *preds]
+    handles = {h.get_label(): h.get_color() for h in fig.legends[0].legend_handles}
+    assert all(handles[m] == colours[m] for m in preds)
     for ax in fig.axes:
-        legend = [t.get_text() for t in ax.get_legend().get_texts()]
-        assert legend[:5] == ["history", "ground truth", *preds]
         styles: dict[str, set] = {}
         for line in ax.get_lines():
             if line.get_label().lstrip("_") in preds:
@@ -280,8 +284,10 @@ def test_scenes_figure_models_one_style_per_model_and_legend() -> None:
         assert set(styles) == set(preds)
         assert all(len(s) == 1 and next(iter(s))[1] == "--" for s in styles.values())
         assert len({next(iter(s)) for s in styles.values()}) == 3  # one style per model
-        handles = {h.get_label(): h.get_color() for h in ax.get_legend().legend_handles}
-        assert all(handles[m] == colours[m] for m in preds)
+        # the baseline under the learned forecasts
+        z = {ln.get_label().lstrip("_"): ln.get_zorder() for ln in ax.get_lines()
+             if ln.get_label().lstrip("_") in preds}
+        assert z["constant_velocity"] < min(z["ngsim_grip_pp"], z["cs_lstm"])
     # scene 7's third agent is not scored: no forecast of it is drawn
     n_pred = sum(1 for ln in fig.axes[0].get_lines() if ln.get_label().lstrip("_") in preds)
     assert n_pred == 2 * 3

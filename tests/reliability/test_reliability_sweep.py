@@ -202,7 +202,7 @@ ROWS: list[tuple[Case, Any]] = [
     (Case("study-option-path", ("sweep", "{s}", "--study", "../../x"),
           message=r"^grip: error: --study: '\.\./\.\./x': expected a name of letters"), None),
     (Case("timeout-nan", ("sweep", "{s}", "--timeout", "nan"),
-          message=r"grip sweep: argument --timeout: expected a number of seconds > 0, got "
+          message=r"error: sweep: argument --timeout: expected a number of seconds > 0, got "
                   r"'nan'"), None),
     (Case("out-without-report", ("sweep", "{s}", "--out", "{tmp}/plots"),
           message=r"--out: '.*plots': expected --report with it"), None),

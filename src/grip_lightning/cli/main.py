@@ -158,7 +158,7 @@ def _rebuild_args(p: argparse.ArgumentParser) -> None:
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse with the project's one-line usage errors: ``grip: error: grip VERB: what``
+    """argparse with the project's one-line usage errors: ``grip: error: VERB: what``
     (exit status 2), not argparse's usage block, so a wrong flag reads like every other
     bad input. Subcommand parsers are of this class too (``add_subparsers`` default)."""
 
