@@ -650,10 +650,31 @@ def test_backends_agree_in_training(kwargs: dict) -> None:
 
 
 def _grip_ops_called(fn) -> set[str]:  # noqa: ANN001
-    """Names of the grip:: operators that ``fn()`` runs (forward and backward)."""
-    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+    """Names of the grip:: operators whose implementation ``fn()`` runs (forward and
+    backward): in eager mode through their eager twins (no dispatcher), so counted at the
+    implementations, not in the profiler."""
+    from grip_lightning.models.fast import ops
+
+    defs = [ops._gru_cell_op, ops._gru_cell_backward_op, ops._norm_drop_shift_op,
+            ops._norm_drop_shift_backward_op, ops._norm_add_relu_op,
+            ops._norm_add_relu_backward_op]
+    called: set[str] = set()
+    saved = [d._init_fn for d in defs]
+
+    def counting(d, impl):  # noqa: ANN001, ANN202
+        def run(*args):  # noqa: ANN002, ANN202
+            called.add(d._qualname)
+            return impl(*args)
+        return run
+
+    try:
+        for d, impl in zip(defs, saved, strict=True):
+            d._init_fn = counting(d, impl)
         fn()
-    return {e.name for e in prof.events() if e.name.startswith("grip::")}
+    finally:
+        for d, impl in zip(defs, saved, strict=True):
+            d._init_fn = impl
+    return called
 
 
 def test_backend_switch_changes_the_path_not_the_parameters() -> None:

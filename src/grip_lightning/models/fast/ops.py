@@ -18,7 +18,8 @@ since TorchScript and ONNX readers know no ``grip::`` operators.
 from __future__ import annotations
 
 import ctypes
-from typing import NamedTuple
+import functools
+from typing import Any, NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -163,6 +164,34 @@ def _block_kernel_usable(*tensors: Tensor | None, bits: Tensor | None = None) ->
             and (bits is None or (bits.device.type == "cpu" and bits.dtype == torch.uint8)))
 
 
+def _eager(forward: Any, setup_context: Any, backward: Any, backward_op: Any) -> Any:
+    """An operator's eager twin: its implementation, setup and backward (with the backward
+    operator's implementation) in an ``autograd.Function``, so eager calls skip the
+    dispatcher (~50 µs a call, 60 calls a training step: measured 25 % of a paper-size
+    step) and compute the same numbers with the same code. Under compile / export the
+    registered operator runs instead; which one is the operator's business, not the
+    model's."""
+    # looked up at each call, as the forward's: one definition, whatever wraps it
+    backward = functools.partial(backward, bwd=lambda *a: backward_op._init_fn(*a))
+
+    class Eager(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx: Any, *inputs: Any) -> Any:  # type: ignore[override]
+            out = forward._init_fn(*inputs)
+            setup_context(ctx, inputs, out)
+            return out
+
+        @staticmethod
+        def backward(ctx: Any, *grads: Any) -> Any:  # type: ignore[override]
+            return backward(ctx, *grads)
+
+    def call(*inputs: Any) -> Any:
+        # no autograd at inference (no_grad): the implementation itself, no Function either
+        return Eager.apply(*inputs) if torch.is_grad_enabled() else forward._init_fn(*inputs)
+
+    return call
+
+
 # -- grip::gru_cell --------------------------------------------------------------------------
 @torch.library.custom_op("grip::gru_cell", mutates_args=(),
                          schema="(Tensor gi, Tensor gh, Tensor b_hn, Tensor h, Tensor? b_i)"
@@ -213,10 +242,10 @@ def _gru_setup(ctx, inputs, output) -> None:  # noqa: ANN001
     ctx.mark_non_differentiable(rz, ghn, n)
 
 
-def _gru_backward(ctx, g, *_):  # noqa: ANN001, ANN202
+def _gru_backward(ctx, g, *_, bwd=None):  # noqa: ANN001, ANN202
     rz, ghn, n, h = ctx.saved_tensors
-    d_gi, d_gh, d_bhn, d_h, d_bi = torch.ops.grip.gru_cell_backward(g, rz, ghn, n, h,
-                                                                    ctx.with_b_i)
+    bwd = bwd or torch.ops.grip.gru_cell_backward
+    d_gi, d_gh, d_bhn, d_h, d_bi = bwd(g, rz, ghn, n, h, ctx.with_b_i)
     return d_gi, d_gh, d_bhn, d_h, d_bi if ctx.with_b_i else None
 
 
@@ -295,10 +324,10 @@ def _nds_setup(ctx, inputs, output) -> None:  # noqa: ANN001
     ctx.mark_non_differentiable(mean, var, rstd)
 
 
-def _nds_backward(ctx, d_cols, *_):  # noqa: ANN001, ANN202
+def _nds_backward(ctx, d_cols, *_, bwd=None):  # noqa: ANN001, ANN202
     y, gamma, mean, rstd, bits = ctx.saved_tensors
-    g_y, d_gamma, d_beta = torch.ops.grip.norm_drop_shift_backward(
-        d_cols, y, gamma, mean, rstd, bits, ctx.k, ctx.t)
+    bwd = bwd or torch.ops.grip.norm_drop_shift_backward
+    g_y, d_gamma, d_beta = bwd(d_cols, y, gamma, mean, rstd, bits, ctx.k, ctx.t)
     return g_y, d_gamma, d_beta, None, None, None, None
 
 
@@ -368,10 +397,10 @@ def _nar_setup(ctx, inputs, output) -> None:  # noqa: ANN001
     ctx.mark_non_differentiable(mean, var, rstd)
 
 
-def _nar_backward(ctx, g_out, *_):  # noqa: ANN001, ANN202
+def _nar_backward(ctx, g_out, *_, bwd=None):  # noqa: ANN001, ANN202
     u, out, gamma, mean, rstd = ctx.saved_tensors
-    g_u, d_gamma, d_beta, g_res = torch.ops.grip.norm_add_relu_backward(
-        g_out, out, u, gamma, mean, rstd, ctx.has_res)
+    bwd = bwd or torch.ops.grip.norm_add_relu_backward
+    g_u, d_gamma, d_beta, g_res = bwd(g_out, out, u, gamma, mean, rstd, ctx.has_res)
     return g_u, d_gamma, d_beta, g_res if ctx.has_res else None, None
 
 
@@ -382,11 +411,17 @@ _norm_add_relu_op.register_autograd(_nar_backward, setup_context=_nar_setup)
 _GRU = torch.ops.grip.gru_cell.default
 _NDS = torch.ops.grip.norm_drop_shift.default
 _NAR = torch.ops.grip.norm_add_relu.default
+_GRU_EAGER = _eager(_gru_cell_op, _gru_setup, _gru_backward, _gru_cell_backward_op)
+_NDS_EAGER = _eager(_norm_drop_shift_op, _nds_setup, _nds_backward,
+                    _norm_drop_shift_backward_op)
+_NAR_EAGER = _eager(_norm_add_relu_op, _nar_setup, _nar_backward, _norm_add_relu_backward_op)
 
 
 def gru_cell(gi: Tensor, gh: Tensor, b_hn: Tensor, h: Tensor, b_i: Tensor | None = None
              ) -> Tensor:
     """h' of one GRU step of S stacked nets (``gru_math``), through ``grip::gru_cell``."""
+    if not capturing():  # eager: checked first, it is the cheap test (0.6 µs, the other 3)
+        return _GRU_EAGER(gi, gh, b_hn, h, b_i)[0]
     if _foreign_trace():
         return gru_math(gi, gh, b_hn, h, b_i)[0]
     return _GRU(gi, gh, b_hn, h, b_i)[0]
@@ -395,6 +430,8 @@ def gru_cell(gi: Tensor, gh: Tensor, b_hn: Tensor, h: Tensor, b_i: Tensor | None
 def norm_drop_shift(y: Tensor, gamma: Tensor, beta: Tensor, bits: Tensor | None, k: int,
                     t: int, eps: float) -> tuple[Tensor, Tensor, Tensor]:
     """(cols, mean, var) of ``norm_drop_shift_math``, through ``grip::norm_drop_shift``."""
+    if not capturing():  # eager: checked first, it is the cheap test (0.6 µs, the other 3)
+        return _NDS_EAGER(y, gamma, beta, bits, k, t, eps)[:3]
     if _foreign_trace():
         return norm_drop_shift_math(y, gamma, beta, bits, k, t, eps)[:3]
     return _NDS(y, gamma, beta, bits, k, t, eps)[:3]
@@ -403,6 +440,8 @@ def norm_drop_shift(y: Tensor, gamma: Tensor, beta: Tensor, bits: Tensor | None,
 def norm_add_relu(u: Tensor, gamma: Tensor, beta: Tensor, res: Tensor | None, eps: float
                   ) -> tuple[Tensor, Tensor, Tensor]:
     """(out, mean, var) of ``norm_add_relu_math``, through ``grip::norm_add_relu``."""
+    if not capturing():  # eager: checked first, it is the cheap test (0.6 µs, the other 3)
+        return _NAR_EAGER(u, gamma, beta, res, eps)[:3]
     if _foreign_trace():
         return norm_add_relu_math(u, gamma, beta, res, eps)[:3]
     return _NAR(u, gamma, beta, res, eps)[:3]
