@@ -20,6 +20,7 @@ import json
 import math
 import os
 import re
+import tempfile
 import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -108,13 +109,24 @@ def export(predictor: Predictor, fmt: str, out: str | Path, arrays: SceneArrays,
     example = _inputs(predictor, arrays, list(range(4)))
     # written and checked beside the target, renamed over it only once the check passes:
     # a failed export never costs an earlier good file
-    out = final.parent / f".{final.stem}.checking{final.suffix}"
     how = "its weights" if fmt == "weights" else "traced on 4 scenes of the split"
     say(f"exporting {predictor.name} to {final} as {fmt} ({how}) ...")
     try:
+        # a name of its own (mkstemp): never a file of the user's that happens to be there
+        fd, tmp = tempfile.mkstemp(prefix=f".{final.stem}.checking-", suffix=final.suffix,
+                                   dir=final.parent)
+        os.close(fd)
+        out = Path(tmp)
+    except OSError as e:
+        raise ExportError(f"{final}: cannot write ({e.strerror or e})") from None
+    try:
         _write(predictor, fmt, net, example, out, final)
     except OSError as e:  # the folder turned unwritable, the disk filled, ...
+        out.unlink(missing_ok=True)
         raise ExportError(f"{final}: cannot write ({e.strerror or e})") from None
+    except BaseException:  # a net the exporter cannot trace, Ctrl-C: nothing left behind
+        out.unlink(missing_ok=True)
+        raise
     say("checking the exported file against PyTorch on 1, 7 and 32 other scenes ...")
     try:
         worst = _check(predictor, out, arrays)
