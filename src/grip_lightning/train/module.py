@@ -34,7 +34,10 @@ from grip_lightning.eval.metrics import (
 )
 from grip_lightning.models.registry import net_config, net_from_checkpoint, plain
 
-LossName = Literal["distance", "wsade", "velocity_l1", "nll"]
+LossName = Literal["distance", "wsade", "velocity_l1", "nll", "position_mse"]
+
+#: the metres positions are divided by in ``position_mse`` (the authors' 2019-05-15 code)
+POSITION_MSE_SCALE = 150.0
 
 
 class NonFiniteLossError(RuntimeError):
@@ -76,6 +79,15 @@ def masked_velocity_l1(pred: Tensor, batch: SceneBatch, mask: Tensor) -> Tensor:
     return (dv * vmask).sum() / vmask.sum().clamp_min(1)
 
 
+def masked_position_mse(pred: Tensor, target: Tensor, mask: Tensor,
+                        scale: float = POSITION_MSE_SCALE) -> Tensor:
+    """The authors' loss at their commit of 2019-05-15 (their training script): the squared
+    error of (x, y) / ``scale`` summed over the (agent, future step) points in ``mask``,
+    over the number of those points."""
+    err = ((pred - target) / scale).square().sum(-1)
+    return (err * mask).sum() / mask.sum().clamp_min(1)
+
+
 def rmse_at_seconds(per_step: list[float], dt: float | None) -> dict[int, float]:
     """RMSE at whole-second horizons (NGSIM reports 1..5 s) from the per-step RMSE."""
     if not dt:
@@ -111,7 +123,10 @@ class GripModule(L.LightningModule):
             weighted per class as the official score), ``velocity_l1`` (the authors') or
             ``nll``: the net's own objective for a Gaussian output (``VLSTM``, ``CSLSTM``),
             through its ``training_loss`` hook (see :meth:`GripModule.net_loss`); val/test
-            ``loss`` is then the mean's distance error (metrics always use the mean).
+            ``loss`` is then the mean's distance error (metrics always use the mean); or
+            ``position_mse``: the authors' earlier loss (their commit of 2019-05-15, row B1
+            as their code had it, ``AuthorsGRIP``): the squared error of (x, y) / 150 m
+            summed over the masked future points, over their count.
         pretrain_epochs: with ``loss: nll``, the first epochs minimise the net's squared
             error of the mean (``kind="mse"``) before the NLL, as Deo & Trivedi train.
         lr_schedule: ``none``, ``cosine`` (to 0 over max_epochs) or ``step`` (×0.1 at 2/3).
@@ -150,8 +165,9 @@ class GripModule(L.LightningModule):
             self.save_hyperparameters(logger=False)  # the full config is logged (train/dashboards)
         given = self.hparams.get("net")
         self.hparams["net"] = net_config(net) if isinstance(given, nn.Module) else plain(given)
-        if loss not in ("distance", "wsade", "velocity_l1", "nll"):
-            raise ValueError(f"loss must be distance, wsade, velocity_l1 or nll, got {loss!r}")
+        if loss not in ("distance", "wsade", "velocity_l1", "nll", "position_mse"):
+            raise ValueError(f"loss must be distance, wsade, velocity_l1, nll or position_mse, "
+                             f"got {loss!r}")
         if loss == "nll" and not callable(getattr(net, "training_loss", None)):
             raise ValueError(f"loss: nll needs a net with a Gaussian output (a training_loss "
                              f"method: VLSTM, CSLSTM); {type(net).__name__} has none")
@@ -260,6 +276,8 @@ class GripModule(L.LightningModule):
             return masked_velocity_l1(pred, batch, mask)
         if self.hparams.loss == "wsade":
             return wsade_weighted_distance(pred, batch.fut_pos, mask, batch.agent_type)
+        if self.hparams.loss == "position_mse":
+            return masked_position_mse(pred, batch.fut_pos, mask)
         return masked_distance(pred, batch.fut_pos, mask)  # distance, and nll's eval loss
 
     @property
