@@ -12,6 +12,7 @@ from typing import Any
 
 from torch import nn
 
+from grip_lightning.models.authors_grip import AuthorsGRIP
 from grip_lightning.models.baselines import ConstantVelocity
 from grip_lightning.models.cslstm import CSLSTM
 from grip_lightning.models.grip_pp import GripPP, build_features
@@ -28,5 +29,5 @@ def build_model(name: str, **kwargs: Any) -> nn.Module:
     return cls(**kwargs)
 
 
-__all__ = ["CSLSTM", "MODELS", "VLSTM", "ConstantVelocity", "GripPP", "build_features",
-           "build_model", "build_net", "net_config", "net_from_checkpoint"]
+__all__ = ["CSLSTM", "MODELS", "VLSTM", "AuthorsGRIP", "ConstantVelocity", "GripPP",
+           "build_features", "build_model", "build_net", "net_config", "net_from_checkpoint"]

@@ -15,6 +15,7 @@ from typing import Any
 
 from torch import nn
 
+from grip_lightning.models.authors_grip import AuthorsGRIP
 from grip_lightning.models.baselines import ConstantVelocity
 from grip_lightning.models.cslstm import CSLSTM
 from grip_lightning.models.grip_pp import GripPP
@@ -26,6 +27,7 @@ MODELS: dict[str, type[nn.Module]] = {
     "constant_velocity": ConstantVelocity,
     "vlstm": VLSTM,
     "cslstm": CSLSTM,
+    "authors_grip": AuthorsGRIP,
 }
 
 
