@@ -15,8 +15,10 @@ item below is read from that commit (their model, layers, feeder and training sc
 - Graph (their feeder / graph code): D_close 10 m at the last observed frame, max_hop 1
   (hop 0 = self, hop 1 = neighbours), the combined adjacency divided by its column degrees
   (A D^-1), then split per hop: the data's ``graph_norm: authors``. A slot with no agent
-  keeps its hop-0 self entry of 1 there (the hop matrices start from A^0 = I); the batch's
-  graph gives padding none, so this net puts it back.
+  is given a hop-0 self entry of 1, as a graph whose hop 0 is A^0 = I over all 120 slots
+  has it (the batch's graph gives padding none). This one is inferred from how such hop
+  matrices are built, not read off their code: it only moves what padded slots feed the
+  scene-level Seq2Seq.
 - Quirk (their model): every scene of a batch is convolved with the *first* scene's graph,
   ``A[0]`` of the batch, times the edge importance.
 - Edge importance (their model): one trainable (2, 120, 120) tensor per block, initialised
