@@ -234,23 +234,155 @@ def test_compile_bench_flags_a_miscompile(synthetic_scenes):
 
 def test_latency_rows_give_the_counted_flops_and_their_rate(apollo_raw):
     """A latency is only as low as the small-matrix rate allows: each row says how much
-    arithmetic a call is and the rate it ran at, beside the run's 1024^2 matmul rate."""
+    arithmetic a call is and the rate it ran at, beside the run's 1024^2 matmul rate; for
+    the paper-size net and the net of the default config (make train's), each named."""
     import re
 
     res = bench.run(["latency"], raw=str(apollo_raw), repeats=1, threads=1, device="cpu")
     assert res["device"] == "cpu"
     table = bench.format_table(res)
     assert table.splitlines()[0].endswith("device: cpu")
-    for agents, row in zip((12, 120), res["rows"], strict=True):
-        assert row["metric"] == f"latency ms (1 scene, {agents} agents)" and row["ours"] > 0
-        m = re.fullmatch(r"([\d.]+) MFLOP a call, counted: (\d+) GFLOP/s at the median; "
-                         r"fastest of 20 calls ([\d.]+) ms", row["note"])
+    names = [(net, agents) for net in ("paper-size", "default config") for agents in (12, 120)]
+    assert [r["metric"] for r in res["rows"]] == [
+        f"latency ms ({net}, 1 scene, {agents} agents)" for net, agents in names]
+    for row in res["rows"]:
+        assert row["ours"] > 0
+        m = re.fullmatch(r"([\d.]+) MFLOP a call, counted by FlopCounterMode over one call; "
+                         r"GFLOP/s at the median; fastest of 20 calls ([\d.]+) ms", row["note"])
         assert m, row["note"]
-        mflop, rate, fastest = float(m[1]), int(m[2]), float(m[3])
-        assert fastest <= row["ours"]
-        assert abs(mflop / row["ours"] - rate) <= max(1, 0.05 * rate)  # MFLOP/ms = GFLOP/s
-    small, large = (float(r["note"].split()[0]) for r in res["rows"])
-    assert 5 < large / small < 20  # about 10x the agents: about 10x the arithmetic
+        assert float(m[1]) == pytest.approx(row["mflop"], abs=0.05)
+        assert float(m[2]) <= row["ours"]
+        # MFLOP / ms = GFLOP/s (the time rounded to 0.01 ms in the row)
+        assert row["gflops"] == pytest.approx(row["mflop"] / row["ours"], rel=0.01)
+        assert row["of_matmul"] == pytest.approx(row["gflops"] / res["matmul_gflops"], rel=1e-4)
+        line = next(x for x in table.splitlines() if x.startswith(row["metric"]))
+        assert line.split()[-2:] == [f"{row['gflops']:.1f}", f"{100 * row['of_matmul']:.3g}%"]
+    by = {name: r for name, r in zip(names, res["rows"], strict=True)}
+    for net in ("paper-size", "default config"):
+        # about 10x the agents: about 10x the arithmetic
+        assert 5 < by[net, 120]["mflop"] / by[net, 12]["mflop"] < 20
+    # the default net (r 60: 4x the GRU products; 2 eval turns) is more arithmetic a call
+    assert by["default config", 12]["mflop"] > 3 * by["paper-size", 12]["mflop"]
+    assert res["nets"]["default config"].startswith(
+        "configs/apolloscape_grip_pp.yaml's net (make train's): trainable_graph false, r 60")
+    assert "default config: configs/apolloscape_grip_pp.yaml's net" in table
+    head = next(x for x in table.splitlines() if x.startswith("metric"))
+    assert head.split()[-3:] == ["GFLOP/s", "of", "matmul"]
+
+
+def test_flop_count_equals_a_hand_count():
+    """``flops.counted`` is FlopCounterMode's count of the matrix products: for two Linear
+    layers the hand count, 2 FLOPs a multiply-add, forward and forward + backward."""
+    import torch
+
+    from grip_lightning.experiments import flops
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(3, 5), torch.nn.ReLU(), torch.nn.Linear(5, 2))
+    x = torch.randn(7, 3)  # 7 "scenes" of 3 features; x needs no gradient
+    forward = 2 * 7 * 3 * 5 + 2 * 7 * 5 * 2  # x W1^T, h W2^T
+    assert flops.counted(lambda: net(x)) == forward == 350
+    # backward: dh = dy W2 and dW2 = dy^T h (layer 2), dW1 = dh^T x (layer 1; no dx)
+    backward = 2 * 7 * 2 * 5 + 2 * 2 * 7 * 5 + 2 * 5 * 7 * 3
+    assert flops.counted(lambda: net(x).sum().backward()) == forward + backward == 840
+    # a row's fields: MFLOP a unit, and GFLOP/s at that many units a second
+    assert flops.rate(840 / 7 / 1e6, 1e6) == {"mflop": 0.0, "gflops": 0.12}
+    assert flops.rate(2.5, 400.0) == {"mflop": 2.5, "gflops": 1.0}
+
+
+def test_fraction_is_the_rate_over_the_matmul_rate():
+    from grip_lightning.experiments import flops
+
+    rows = [{"metric": "a", "ours": 1.0, "authors": None, "speedup": None, "gflops": 30.0},
+            {"metric": "b", "ours": 2.0, "authors": None, "speedup": None}]
+    flops.add_fractions(rows, 120.0)
+    assert rows[0]["of_matmul"] == 0.25 and "of_matmul" not in rows[1]
+    table = bench.format_table({"threads": 1, "repeats": 1, "rows": rows,
+                                "matmul_gflops": 120.0})
+    assert [x.split()[-2:] for x in table.splitlines()[-2:]] == [["30.0", "25%"], ["-", "-"]]
+    assert "1024^2 matmul: 120.0 GFLOP/s in this run" in table
+
+
+def _tiny_config(tmp_path, batch_size=4):
+    """The default config with a small net and batch (the plumbing does not depend on size)."""
+    import yaml
+
+    cfg = yaml.safe_load(bench.DEFAULT_CONFIG.read_text())
+    cfg["model"]["net"]["init_args"].update(r=2, hidden_channels=8, num_blocks=1,
+                                            num_seq2seq=1)
+    cfg["data"]["batch_size"] = batch_size
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def test_config_net_is_linked_as_grip_fit_links_it(synthetic_scenes):
+    """The default config's net: its init_args, hops / max_agents from its data section,
+    history / future from the prepared data's manifest; its DataModule at its batch size."""
+    import yaml
+
+    from grip_lightning.data.contract import read_manifest
+    from grip_lightning.models import GripPP
+
+    cfg = yaml.safe_load(bench.DEFAULT_CONFIG.read_text())
+    c = bench.config_net(bench.DEFAULT_CONFIG, synthetic_scenes)
+    assert c.label == "default config" and isinstance(c.net, GripPP)
+    args = c.net.init_args
+    assert {k: args[k] for k in cfg["model"]["net"]["init_args"]} == \
+        cfg["model"]["net"]["init_args"]
+    assert (args["r"], args["trainable_graph"], args["eval_rotations"]) == (60, False, 2)
+    assert (args["hops"], args["max_agents"]) == (cfg["data"]["hops"], cfg["data"]["max_agents"])
+    manifest = read_manifest(synthetic_scenes)
+    assert (args["history"], args["future"]) == (manifest["history"], manifest["future"])
+    assert c.datamodule.hparams.batch_size == cfg["data"]["batch_size"] == 32
+    assert c.module["loss"] == cfg["model"]["loss"] and "net" not in c.module
+    assert bench.config_changes(bench.DEFAULT_CONFIG) == {
+        "trainable_graph": False, "r": 60, "eval_rotations": 2, "canonical_frame": True,
+        "agent_types": 5}
+    assert bench.config_label("elsewhere/mine.yaml") == "mine.yaml"
+
+
+def test_train_bench_times_the_default_config_beside_the_paper_size_net(synthetic_scenes):
+    """Two rows, one per net, each named (the default config's at its batch size, 32); each
+    with its counted MFLOP a scene and the GFLOP/s they ran at."""
+    import torch
+
+    torch.set_num_threads(1)
+    rows = bench.bench_train("", repeats=1, data=synthetic_scenes, steps=2, warmup=1)
+    assert [r["metric"] for r in rows] == ["train scenes/s (paper-size, batch 64, wsade)",
+                                           "train scenes/s (default config, batch 32, wsade)"]
+    paper, default = rows
+    assert paper["authors"] == bench.AUTHORS["train_scenes_per_s"]
+    assert default["authors"] is None
+    for r in rows:
+        assert r["ours"] > 0 and r["mflop"] > 0
+        assert r["gflops"] == pytest.approx(r["mflop"] * r["ours"] / 1000, rel=0.01)
+        assert r["note"].startswith(f"{r['mflop']:.2f} MFLOP a scene, counted by "
+                                    "FlopCounterMode over one run of the 2 batches every "
+                                    "timed run takes (forward + loss + backward)")
+
+
+def test_train_loop_runs_the_batches_it_counted(synthetic_scenes):
+    """Every run (the counted one too) starts at the same epoch's first batch, augmentation
+    included: the counted FLOPs are those of each timed run."""
+    import torch
+
+    from grip_lightning.data import ScenesDataModule
+    from grip_lightning.experiments import flops
+    from grip_lightning.models import GripPP
+    from grip_lightning.train.module import GripModule
+
+    torch.manual_seed(0)
+    dm = ScenesDataModule(str(synthetic_scenes), batch_size=8, rotate_p=0.5)
+    loop = bench._TrainLoop(GripModule(GripPP(**TINY), loss="wsade"), dm, torch.device("cpu"))
+    loop.count(3)
+    scenes = loop.run(3)[0]
+    assert scenes == loop.counted_scenes > 8  # more than one batch
+    assert flops.counted(lambda: loop._steps(3)) == pytest.approx(loop.mflop * 1e6 * scenes,
+                                                                  rel=1e-12)
+    first = [b.pos.clone() for b, _ in zip(loop._batches(), range(2), strict=False)]
+    second = [b.pos for b, _ in zip(loop._batches(), range(2), strict=False)]
+    assert all(torch.equal(x, y) for x, y in zip(first, second, strict=True))
 
 
 def test_bench_device_cuda_without_a_gpu_is_one_line(apollo_raw, capsys):
@@ -265,9 +397,11 @@ def test_bench_device_cuda_without_a_gpu_is_one_line(apollo_raw, capsys):
     assert err.startswith("grip: error: --device cuda: this torch sees no CUDA GPU")
 
 
-def test_infer_times_a_mixed_precision_in_turns_with_float32(synthetic_scenes, monkeypatch):
-    """``--precision bf16``: both precisions in the same run (a ratio of one sitting), and
-    the check against float32 on the same split."""
+def test_infer_times_a_mixed_precision_in_turns_with_float32(synthetic_scenes, monkeypatch,
+                                                            tmp_path):
+    """``--precision bf16``: both precisions of both nets in the same run (a ratio of one
+    sitting), and the check against float32 on the same split; every timed row with its
+    counted MFLOP a scene and GFLOP/s."""
     import torch
 
     from grip_lightning.deploy.predictor import Predictor
@@ -280,19 +414,59 @@ def test_infer_times_a_mixed_precision_in_turns_with_float32(synthetic_scenes, m
 
     monkeypatch.setattr(bench, "_prepared", lambda raw, tmp: synthetic_scenes)
     monkeypatch.setattr(bench, "_predictor", small)
-    rows = {r["metric"]: r for r in bench.bench_infer("unused", repeats=2, precision="bf16")}
-    assert list(rows) == ["infer s/1000 objects (batch 1)", "infer s/1000 objects (batch 1, bf16)",
-                          "infer s/1000 objects (batch 128)",
-                          "infer s/1000 objects (batch 128, bf16)",
-                          "infer bf16: max |forecast - float32's| m",
+    config = _tiny_config(tmp_path)
+    rows = {r["metric"]: r for r in bench.bench_infer("unused", repeats=2, precision="bf16",
+                                                      config=config)}
+    timed = [f"infer s/1000 objects ({net}, batch {bs}{prec})" for bs in (1, 128)
+             for net in ("paper-size", "tiny.yaml") for prec in ("", ", bf16")]
+    assert list(rows) == [*timed, "infer bf16: max |forecast - float32's| m",
                           "infer bf16: test WSADE - float32's"]
     for bs in (1, 128):
-        full, mixed = rows[f"infer s/1000 objects (batch {bs})"], \
-            rows[f"infer s/1000 objects (batch {bs}, bf16)"]
-        assert full["speedup"] is None and full["authors"] is not None
-        assert mixed["authors"] is None  # the stored reference is float32's
-        # both rounded in the table (to 2 and 4 decimals): compare within that rounding
-        assert mixed["speedup"] == pytest.approx(full["ours"] / mixed["ours"], abs=0.01)
+        for net in ("paper-size", "tiny.yaml"):
+            full, mixed = rows[f"infer s/1000 objects ({net}, batch {bs})"], \
+                rows[f"infer s/1000 objects ({net}, batch {bs}, bf16)"]
+            assert full["speedup"] is None
+            assert (full["authors"] is not None) == (net == "paper-size")
+            assert mixed["authors"] is None  # the stored reference is float32's
+            # both rounded in the table (to 2 and 4 decimals): compare within that rounding
+            assert mixed["speedup"] == pytest.approx(full["ours"] / mixed["ours"], abs=0.01)
+            assert mixed["mflop"] == full["mflop"] > 0  # counted once, in float32
+            assert mixed["note"].startswith("speed-up over float32, in turns in this run; ")
+            assert full["note"] == (f"{full['mflop']:.2f} MFLOP a scene, counted by "
+                                    "FlopCounterMode over one forward of each batch of the "
+                                    "15 test scenes; GFLOP/s = that x scenes/s")
     assert 0 < rows["infer bf16: max |forecast - float32's| m"]["ours"] < 0.5
-    plain = [r["metric"] for r in bench.bench_infer("unused", repeats=1)]
-    assert plain == ["infer s/1000 objects (batch 1)", "infer s/1000 objects (batch 128)"]
+    plain = [r["metric"] for r in bench.bench_infer("unused", repeats=1, config=config)]
+    assert plain == [f"infer s/1000 objects ({net}, batch {bs})" for bs in (1, 128)
+                     for net in ("paper-size", "tiny.yaml")]
+
+
+def test_infer_rates_are_counted_flops_over_the_rows_time(synthetic_scenes, tmp_path,
+                                                          monkeypatch):
+    """GFLOP/s = MFLOP a scene x scenes a second, the scenes a second from the row's own
+    s/1000 objects; at batch 1, past ``B1_FLOP_SCENES`` scenes, the count is of that many
+    spread over the split."""
+    from grip_lightning.data.contract import load_split
+
+    monkeypatch.setattr(bench, "B1_FLOP_SCENES", 5)
+    rows = bench.bench_infer("", repeats=1, data=synthetic_scenes, config=_tiny_config(tmp_path))
+    test = load_split(synthetic_scenes, "test")
+    objects = int(test.scored.sum())
+    for r in rows:
+        scenes_per_s = test.num_scenes / (r["ours"] * objects / 1000)
+        assert r["gflops"] == pytest.approx(r["mflop"] * scenes_per_s / 1000, rel=0.01)
+        how = ("the forwards of 5 test scenes spread over the split" if "batch 1)" in
+               r["metric"] else "one forward of each batch of the 15 test scenes")
+        assert how in r["note"]
+
+
+def test_the_config_is_checked_before_any_part(tmp_path):
+    with pytest.raises(bench.BenchError, match=r"^config: '.*none\.yaml': expected the config "
+                                               r"whose net is timed beside the paper-size"):
+        bench.check_inputs(["train"], str(tmp_path), config=tmp_path / "none.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("model:\n  lr: 0.1\n")
+    with pytest.raises(bench.BenchError, match=r"^config: .*bad\.yaml: no model\.net\.class_path$"):
+        bench.check_inputs(["latency"], str(tmp_path), config=bad)
+    bench.check_inputs(["prepare"], str(tmp_path), config=bad)  # a part that does not read it
+    bench.check_inputs(["infer"], str(tmp_path))  # the default config

@@ -19,9 +19,11 @@ import statistics
 import tempfile
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from grip_lightning.experiments import flops
 from grip_lightning.util.errors import GripError
 
 
@@ -44,6 +46,92 @@ AUTHORS = {
 
 #: The loss of configs/apolloscape_grip_pp.yaml (``make train``); a test keeps them equal.
 TRAIN_LOSS = "wsade"
+
+#: ``make train``'s config (the net users train), timed beside the paper-size net
+DEFAULT_CONFIG = Path(__file__).resolve().parents[3] / "configs" / "apolloscape_grip_pp.yaml"
+#: the rows' names of the two nets: ``GripPP()``'s defaults (the paper's final model) ...
+PAPER = "paper-size"
+#: ... or, with ``--ckpt``, the checkpoint's net in its place (infer, latency)
+CHECKPOINT = "checkpoint"
+#: test scenes (spread over the split) whose batch-1 forwards are counted: counting all of
+#: them one at a time takes ~7x the pass itself (FlopCounterMode's Python per op)
+B1_FLOP_SCENES = 64
+#: model-section keys of the config that change nothing in a step's work: the learning-rate
+#: schedule (stepped per epoch, and needs a Trainer) and the validation figures
+_MODULE_KEYS_UNTIMED = ("net", "lr_schedule", "plot_scenes")
+
+
+def config_label(config: str | Path) -> str:
+    """The rows' name of the net of ``config``: ``default config`` for ``DEFAULT_CONFIG``,
+    else the file's name."""
+    path = Path(config)
+    return "default config" if path.resolve() == DEFAULT_CONFIG else path.name
+
+
+def read_config(config: str | Path) -> dict[str, Any]:
+    """``config`` as YAML (``grip fit --config``'s file), with a ``model.net.class_path``;
+    ``BenchError`` (one line) if it is not one."""
+    import yaml
+
+    path = Path(config)
+    try:
+        cfg = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except OSError as e:
+        raise BenchError(f"config: {path}: cannot be read ({e.strerror or e})") from None
+    except (UnicodeDecodeError, yaml.YAMLError) as e:
+        raise BenchError(f"config: {path}: not a YAML config ({type(e).__name__})") from None
+    net = ((cfg.get("model") or {}) if isinstance(cfg, dict) else {}).get("net")
+    if not isinstance(net, dict) or "class_path" not in net:
+        raise BenchError(f"config: {path}: no model.net.class_path")
+    return cfg
+
+
+def config_changes(config: str | Path) -> dict[str, Any]:
+    """The ``model.net.init_args`` of ``config`` that differ from its class's defaults
+    (what makes it another net than the paper-size one), from the file alone."""
+    import inspect
+
+    from grip_lightning.models.registry import net_class
+
+    net = read_config(config)["model"]["net"]
+    params = inspect.signature(net_class(net["class_path"]).__init__).parameters
+    return {k: v for k, v in (net.get("init_args") or {}).items()
+            if k not in params or params[k].default != v}
+
+
+@dataclass
+class ConfigNet:
+    """What ``grip fit --config`` would train: the net, its DataModule, GripModule's
+    arguments (less those that change nothing in a step: ``_MODULE_KEYS_UNTIMED``)."""
+
+    label: str
+    net: Any
+    datamodule: Any
+    module: dict[str, Any]
+
+
+def config_net(config: str | Path, data_dir: str | Path) -> ConfigNet:
+    """The net, DataModule and module arguments of ``config`` on the prepared ``data_dir``,
+    linked as ``grip fit`` links them (``train.cli``): ``hops`` / ``max_agents`` from the
+    data section (``LINKED_FROM_DATA``), ``history`` / ``future`` from the prepared data's
+    manifest (``LINKED_FROM_MANIFEST``). The net's weights are fresh (the cost does not
+    depend on them)."""
+    from grip_lightning.data import ScenesDataModule
+    from grip_lightning.models.registry import build_net
+    from grip_lightning.train.cli import LINKED_FROM_DATA, LINKED_FROM_MANIFEST
+
+    cfg = read_config(config)
+    data = {k: v for k, v in (cfg.get("data") or {}).items() if k != "data_dir"}
+    try:
+        dm = ScenesDataModule(str(data_dir), **data)
+        init = dict(cfg["model"]["net"].get("init_args") or {})
+        init.update({k: dm.hparams[k] for k in LINKED_FROM_DATA})
+        init.update({k: getattr(dm, k) for k in LINKED_FROM_MANIFEST})
+        net = build_net({"class_path": cfg["model"]["net"]["class_path"], "init_args": init})
+    except (TypeError, ValueError) as e:
+        raise BenchError(f"config: {config}: {e}") from None
+    module = {k: v for k, v in cfg["model"].items() if k not in _MODULE_KEYS_UNTIMED}
+    return ConfigNet(config_label(config), net, dm, module)
 
 
 def _dir_bytes(folder: Path) -> int:
@@ -91,57 +179,119 @@ def bench_prepare(raw: str, repeats: int) -> list[dict[str, Any]]:
     ]
 
 
-def bench_train(raw: str, repeats: int, steps: int = 20, device: Any = None
-                ) -> list[dict[str, Any]]:
-    """Training throughput: batch 64, history 6 / future 6, GRIP++ defaults, forward +
-    loss + backward + Adam step, batches served by the DataModule (collate included; on
-    a GPU each batch is moved there, as Lightning does, and the time waits for the GPU).
+class _TrainLoop:
+    """Training steps of ``module`` (forward + loss + backward + Adam, the optimizer
+    training uses) on batches its DataModule serves (collate included; on a GPU each batch
+    is moved there, as Lightning does, and a run's time waits for the GPU).
 
-    The loss is ``make train``'s (``TRAIN_LOSS``, the config's ``model.loss``): which
-    predictions a step must make depends on it (``GripModule.loss_horizon``)."""
+    Every run starts at the first batch of the same epoch (the sampler's order and each
+    batch's augmentation depend only on the seed and the epoch), so every run, the counted
+    one included, takes the same batches: the counted FLOPs are those of each timed run."""
+
+    def __init__(self, module: Any, dm: Any, device: Any) -> None:
+        self.module = module.to(device)
+        self.opt = module.configure_optimizers()  # fused Adam
+        self.loader, self.device = dm.train_dataloader(), device
+        if len(self.loader) == 0:
+            raise BenchError(f"{dm.data_dir}: no training batch (an empty train split?)")
+        self.batch_size = int(dm.hparams.batch_size)
+        self.mflop = 0.0  # counted MFLOP a scene (``count``), over this many scenes:
+        self.counted_scenes = 0
+
+    def _batches(self) -> Any:
+        while True:  # the epoch from its start, again if a run outlasts it
+            yield from self.loader
+
+    def _steps(self, n: int) -> int:
+        scenes, batches = 0, self._batches()
+        for _ in range(n):
+            batch = next(batches)
+            if self.device.type != "cpu":
+                batch = batch.to(self.device)
+            loss = self.module.training_loss(batch)
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            self.opt.step()
+            scenes += int(batch.pos.shape[0])
+        return scenes
+
+    def run(self, n: int) -> tuple[int, float]:
+        """``n`` steps: (scenes, seconds)."""
+        from grip_lightning.util.device import synchronize
+
+        t0 = time.perf_counter()
+        scenes = self._steps(n)
+        synchronize(self.device)
+        return scenes, time.perf_counter() - t0
+
+    def count(self, n: int) -> None:
+        """``n`` steps under ``FlopCounterMode``: MFLOP a scene of forward + loss +
+        backward (Adam's update counts none)."""
+        scenes = [0]
+
+        def steps() -> None:
+            scenes[0] = self._steps(n)
+
+        self.mflop = flops.counted(steps) / max(scenes[0], 1) / 1e6
+        self.counted_scenes = scenes[0]
+
+
+def bench_train(raw: str, repeats: int, steps: int = 20, device: Any = None,
+                config: str | Path = DEFAULT_CONFIG, data: str | Path | None = None,
+                warmup: int = 3) -> list[dict[str, Any]]:
+    """Training throughput of two nets, taking turns each repeat (one sitting for both):
+    the paper-size GRIP++ (``GripPP()``'s defaults: r 30, trainable graph) at batch 64,
+    ``rotate_p`` 0.5, and the net ``make train`` trains (``config``: its ``model.net``, data
+    section and loss, history / future / hops / max_agents linked in as ``grip fit`` links
+    them, :func:`config_net`) at the config's batch size. Forward + loss + backward + Adam
+    step, batches served by the DataModule (collate included; on a GPU each batch is moved
+    there, as Lightning does, and the time waits for the GPU). ``data``: a prepared folder
+    instead of ``raw``.
+
+    The paper-size net's loss is ``make train``'s (``TRAIN_LOSS``, the config's
+    ``model.loss``): which predictions a step must make depends on it
+    (``GripModule.loss_horizon``). Each row's FLOPs: counted over one extra run of
+    ``steps`` steps after the warm-up (the batches of each timed run, ``_TrainLoop``),
+    per scene; its GFLOP/s is that times its scenes/s."""
     import torch
 
     from grip_lightning.data import ScenesDataModule
     from grip_lightning.models import GripPP
-    from grip_lightning.prep import apolloscape
     from grip_lightning.train.module import GripModule
-    from grip_lightning.util.device import synchronize
 
     device = torch.device(device or "cpu")
     if device.type == "cuda":
         torch.set_float32_matmul_precision("high")  # as grip fit on a GPU (train/cli.py)
     with tempfile.TemporaryDirectory() as tmp:
-        apolloscape.prepare(raw, tmp, progress=False)
-        dm = ScenesDataModule(str(Path(tmp) / "apolloscape"), batch_size=64, rotate_p=0.5)
+        folder = Path(data) if data is not None else _prepared(raw, tmp)
+        dm = ScenesDataModule(str(folder), batch_size=64, rotate_p=0.5)
         torch.manual_seed(0)
-        module = GripModule(GripPP(), loss=TRAIN_LOSS).to(device)
-        opt = module.configure_optimizers()  # the optimizer training uses (fused Adam)
-        loader = iter(dm.train_dataloader())
-
-        def run(n: int) -> tuple[int, float]:
-            nonlocal loader
-            scenes, t0 = 0, time.perf_counter()
-            for _ in range(n):
-                try:
-                    batch = next(loader)
-                except StopIteration:
-                    loader = iter(dm.train_dataloader())
-                    batch = next(loader)
-                if device.type != "cpu":
-                    batch = batch.to(device)
-                loss = module.training_loss(batch)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                scenes += batch.pos.shape[0]
-            synchronize(device)
-            return scenes, time.perf_counter() - t0
-
-        run(3)  # warm-up
-        rates = [s / dt for s, dt in (run(steps) for _ in range(repeats))]
-    med = statistics.median(rates)
-    return [{"metric": f"train scenes/s (batch 64, {TRAIN_LOSS})", "ours": round(med, 1),
-             "authors": AUTHORS["train_scenes_per_s"], "speedup": None}]
+        loops = {PAPER: _TrainLoop(GripModule(GripPP(), loss=TRAIN_LOSS), dm, device)}
+        torch.manual_seed(0)
+        c = config_net(config, folder)
+        loops[c.label] = _TrainLoop(GripModule(c.net, **c.module), c.datamodule, device)
+        losses = {PAPER: TRAIN_LOSS, c.label: loops[c.label].module.hparams.loss}
+        for loop in loops.values():
+            loop.run(warmup)
+        for loop in loops.values():
+            loop.count(steps)
+        rates: dict[str, list[float]] = {name: [] for name in loops}
+        for _ in range(repeats):
+            for name, loop in loops.items():
+                scenes, dt = loop.run(steps)
+                rates[name].append(scenes / dt)
+    rows = []
+    for name, loop in loops.items():
+        med = statistics.median(rates[name])
+        rows.append({"metric": f"train scenes/s ({name}, batch {loop.batch_size}, "
+                               f"{losses[name]})",
+                     "ours": round(med, 1),
+                     "authors": AUTHORS["train_scenes_per_s"] if name == PAPER else None,
+                     "speedup": None, **flops.rate(loop.mflop, med),
+                     "note": f"{loop.mflop:.2f} MFLOP a scene, counted by FlopCounterMode "
+                             f"over one run of the {steps} batches every timed run takes "
+                             "(forward + loss + backward); GFLOP/s = that x scenes/s"})
+    return rows
 
 
 def _prepared(raw: str, tmp: str) -> Path:
@@ -152,8 +302,8 @@ def _prepared(raw: str, tmp: str) -> Path:
 
 
 def _predictor(ckpt: str | None, device: Any = None, precision: str = "32"):  # noqa: ANN202
-    """The trained model when given, else a fresh default GRIP++ (same cost), on
-    ``device`` (default the CPU) in ``precision``."""
+    """The trained model when given, else a fresh paper-size GRIP++ (``GripPP()``; same
+    cost), on ``device`` (default the CPU) in ``precision``."""
     import torch
 
     from grip_lightning.deploy.predictor import Predictor
@@ -168,37 +318,101 @@ def _predictor(ckpt: str | None, device: Any = None, precision: str = "32"):  # 
     return p
 
 
+def _config_predictors(config: str | Path, folder: Path, device: Any = None,
+                       precisions: Sequence[str] = ("32",)) -> dict[str, Any]:
+    """A Predictor of the net of ``config`` (:func:`config_net`, fresh weights: same cost)
+    with the config's graph, for each of ``precisions`` (the same weights)."""
+    import copy
+
+    import torch
+
+    from grip_lightning.deploy.predictor import Predictor
+
+    torch.manual_seed(0)
+    c = config_net(config, folder)
+    return {prec: Predictor(copy.deepcopy(c.net), graph=c.datamodule.graph, name=c.label,
+                            device=device, precision=prec) for prec in precisions}
+
+
+def _nets(ckpt: str | None, config: str | Path, folder: Path, device: Any,
+          precisions: Sequence[str] = ("32",)) -> dict[str, dict[str, Any]]:
+    """net name -> precision -> Predictor: the paper-size net (``--ckpt``'s in its place)
+    and the net of ``config``."""
+    first = {prec: _predictor(ckpt, device, prec) for prec in precisions}
+    return {CHECKPOINT if ckpt else PAPER: first,
+            config_label(config): _config_predictors(config, folder, device, precisions)}
+
+
+def _split_mflop(p: Any, arrays: Any, batch_size: int) -> tuple[float, str]:
+    """MFLOP a scene of ``p`` over the test split at ``batch_size`` (collate + graph +
+    forward, as timed), and how it was counted: every scene at batch > 1 (one forward a
+    batch, as the timed pass), else the ``B1_FLOP_SCENES`` scenes spread over the split."""
+    import numpy as np
+
+    n = arrays.num_scenes
+    if batch_size > 1 or n <= B1_FLOP_SCENES:
+        how = f"one forward of each batch of the {n} test scenes"
+    else:
+        keep = np.zeros(n, dtype=bool)
+        keep[np.linspace(0, n - 1, B1_FLOP_SCENES).round().astype(int)] = True
+        arrays, n = arrays.select_scenes(keep), int(keep.sum())
+        how = f"the forwards of {n} test scenes spread over the split"
+
+    def whole() -> None:
+        for _ in p.iter_split(arrays, batch_size):
+            pass
+
+    return flops.counted(whole) / n / 1e6, how
+
+
 def bench_infer(raw: str, repeats: int, ckpt: str | None = None, device: Any = None,
-                precision: str = "32") -> list[dict[str, Any]]:
+                precision: str = "32", config: str | Path = DEFAULT_CONFIG,
+                data: str | Path | None = None) -> list[dict[str, Any]]:
     """Inference time per 1000 predicted (scored) objects on the test split, at batch 1
     (one scene per call) and batch 128; collate + graph + forward, as ``grip predict``
-    (on a GPU: the forward there, the forecast back in host memory).
+    (on a GPU: the forward there, the forecast back in host memory). Two nets, taking
+    turns each repeat: the paper-size GRIP++ (``--ckpt``'s net in its place) and the net of
+    ``config`` (``make train``'s, fresh weights). ``data``: a prepared folder instead of
+    ``raw``.
 
-    A mixed ``precision`` is timed in turns with float32 (the same weights; every repeat
-    runs each once, so their ratio is of one sitting) and checked against it on the same
-    split: the largest forecast difference and the change of the official WSADE (with
-    ``--ckpt``, a trained model's; a fresh net's forecasts are not meaningful ones)."""
+    Each row's FLOPs (:func:`_split_mflop`, counted in float32) per scene; its GFLOP/s is
+    that times its scenes/s. A mixed ``precision`` is timed in turns with float32 (the same
+    weights; every repeat runs each once, so their ratio is of one sitting) and checked
+    against it on the same split: the largest forecast difference and the change of the
+    official WSADE (with ``--ckpt``, a trained model's; a fresh net's forecasts are not
+    meaningful ones), for the first net."""
     from grip_lightning.data.contract import load_split
 
+    precisions = ("32",) if precision == "32" else ("32", precision)
     with tempfile.TemporaryDirectory() as tmp:
-        arrays = load_split(_prepared(raw, tmp), "test")
-    ref = _predictor(ckpt, device)
-    variants = {"32": ref}
-    if precision != "32":
-        variants[precision] = _predictor(ckpt, device, precision)
+        folder = Path(data) if data is not None else _prepared(raw, tmp)
+        arrays = load_split(folder, "test")
+        nets = _nets(ckpt, config, folder, device, precisions)
+    variants = {(name, prec): p for name, by in nets.items() for prec, p in by.items()}
+    first = next(iter(nets))  # the net the authors' stored figures stand beside
+    objects = int(arrays.scored.sum())
     rows = []
     for bs, key in ((1, "infer_s_per_1000_b1"), (128, "infer_s_per_1000_b128")):
         per = _seconds_per_1000(variants, arrays, bs, repeats)
-        for name in variants:
-            rows.append({"metric": f"infer s/1000 objects (batch {bs}"
-                                   + ("" if name == "32" else f", {name}") + ")",
-                         "ours": round(per[name], 4),
-                         "authors": AUTHORS[key] if name == "32" else None,
-                         "speedup": None if name == "32" else round(per["32"] / per[name], 2),
-                         **({"note": "speed-up over float32, in turns in this run"}
-                            if name != "32" else {})})
+        for name, by in nets.items():
+            mflop, how = _split_mflop(by["32"], arrays, bs)
+            for prec in by:
+                seconds = per[name, prec] * objects / 1000  # the whole split
+                note = (f"{mflop:.2f} MFLOP a scene, counted by FlopCounterMode over {how}"
+                        f"{' (in float32)' if prec != '32' else ''}; GFLOP/s = that x "
+                        "scenes/s")
+                if prec != "32":
+                    note = f"speed-up over float32, in turns in this run; {note}"
+                rows.append({"metric": f"infer s/1000 objects ({name}, batch {bs}"
+                                       + ("" if prec == "32" else f", {prec}") + ")",
+                             "ours": round(per[name, prec], 4),
+                             "authors": AUTHORS[key] if (name, prec) == (first, "32") else None,
+                             "speedup": None if prec == "32" else
+                             round(per[name, "32"] / per[name, prec], 2),
+                             **flops.rate(mflop, arrays.num_scenes / seconds), "note": note})
     if precision != "32":
-        rows.extend(_against_float32(variants[precision], ref, arrays, precision))
+        by = nets[first]
+        rows.extend(_against_float32(by[precision], by["32"], arrays, precision))
     return rows
 
 
@@ -217,8 +431,8 @@ def _against_float32(p: Any, ref: Any, arrays: Any, precision: str) -> list[dict
              "authors": None, "speedup": None}]
 
 
-def _seconds_per_1000(predictors: dict[str, Any], arrays: Any, batch_size: int,
-                      repeats: int) -> dict[str, float]:
+def _seconds_per_1000(predictors: dict[Any, Any], arrays: Any, batch_size: int,
+                      repeats: int) -> dict[Any, float]:
     """Median seconds per 1000 predicted (scored) objects of each predictor over the whole
     split, ``batch_size`` scenes per call (collate + graph + forward): a warm-up pass of
     each, then ``repeats`` rounds in which each runs once in turn (one sitting for all)."""
@@ -228,7 +442,7 @@ def _seconds_per_1000(predictors: dict[str, Any], arrays: Any, batch_size: int,
 
     for p in predictors.values():
         whole(p)
-    times: dict[str, list[float]] = {name: [] for name in predictors}
+    times: dict[Any, list[float]] = {name: [] for name in predictors}
     for _ in range(repeats):
         for name, p in predictors.items():
             times[name].append(_timed(lambda p=p: whole(p)))
@@ -304,39 +518,43 @@ def _scene_of(arrays: Any, agents: int) -> Any:
     return pl.concat(parts)
 
 
-def bench_latency(raw: str, repeats: int, ckpt: str | None = None, device: Any = None
+def bench_latency(raw: str, repeats: int, ckpt: str | None = None, device: Any = None,
+                  config: str | Path = DEFAULT_CONFIG, data: str | Path | None = None
                   ) -> list[dict[str, Any]]:
-    """On-line latency of ``Predictor.predict`` (rows in -> futures out) for one scene.
+    """On-line latency of ``Predictor.predict`` (rows in -> futures out) for one scene of
+    12 and of 120 agents, for the paper-size GRIP++ (``--ckpt``'s net in its place) and the
+    net of ``config`` (``make train``'s, fresh weights). ``data``: a prepared folder
+    instead of ``raw``.
 
-    Each row's note gives the call's counted FLOPs and the rate they ran at, to set
-    beside the run's 1024^2 matmul rate: how much of a latency is arithmetic, and how much
-    is the per-op overhead of small products."""
-    from torch.utils.flop_counter import FlopCounterMode
-
+    Each row gives the call's counted FLOPs (one call under FlopCounterMode) and the rate
+    they ran at at the median, to set beside the run's 1024^2 matmul rate: how much of a
+    latency is arithmetic, and how much is the per-op overhead of small products."""
     from grip_lightning.data.contract import load_split
 
     with tempfile.TemporaryDirectory() as tmp:
-        arrays = load_split(_prepared(raw, tmp), "train")
-    p = _predictor(ckpt, device)
+        folder = Path(data) if data is not None else _prepared(raw, tmp)
+        arrays = load_split(folder, "train")
+        nets = _nets(ckpt, config, folder, device)
     rows = []
-    for agents in (12, 120):
-        scene = _scene_of(arrays, agents)
-        for _ in range(5):
-            p.predict(scene)
-        with FlopCounterMode(display=False) as fc:
-            p.predict(scene)
-        flops = fc.get_total_flops()
-        times = []
-        for _ in range(max(repeats, 5) * 4):
-            t0 = time.perf_counter()
-            p.predict(scene)
-            times.append(time.perf_counter() - t0)
-        med, fastest = statistics.median(times), min(times)
-        rows.append({"metric": f"latency ms (1 scene, {agents} agents)",
-                     "ours": round(med * 1000, 2), "authors": None, "speedup": None,
-                     "note": f"{flops / 1e6:.1f} MFLOP a call, counted: "
-                             f"{flops / med / 1e9:.0f} GFLOP/s at the median; fastest of "
-                             f"{len(times)} calls {fastest * 1000:.2f} ms"})
+    for name, by in nets.items():
+        p = by["32"]
+        for agents in (12, 120):
+            scene = _scene_of(arrays, agents)
+            for _ in range(5):
+                p.predict(scene)
+            mflop = flops.counted(lambda p=p, scene=scene: p.predict(scene)) / 1e6
+            times = []
+            for _ in range(max(repeats, 5) * 4):
+                t0 = time.perf_counter()
+                p.predict(scene)
+                times.append(time.perf_counter() - t0)
+            med, fastest = statistics.median(times), min(times)
+            rows.append({"metric": f"latency ms ({name}, 1 scene, {agents} agents)",
+                         "ours": round(med * 1000, 2), "authors": None, "speedup": None,
+                         **flops.rate(mflop, 1 / med),
+                         "note": f"{mflop:.1f} MFLOP a call, counted by FlopCounterMode over "
+                                 f"one call; GFLOP/s at the median; fastest of {len(times)} "
+                                 f"calls {fastest * 1000:.2f} ms"})
     return rows
 
 
@@ -368,14 +586,23 @@ def bench_startup(raw: str, repeats: int) -> list[dict[str, Any]]:
                  "speedup": None} for name, args in rows]
 
 
-def matmul_peak_gflops(n: int = 1024, repeats: int = 20) -> float:
-    """This CPU's float32 matrix-multiply rate at the current thread count (best of runs)."""
+def matmul_peak_gflops(n: int = 1024, repeats: int = 20, device: Any = None) -> float:
+    """The float32 matrix-multiply rate of ``device`` (default this CPU, at the current
+    thread count; on a GPU under the run's matmul precision), best of runs."""
     import torch
 
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    for _ in range(3):
+    from grip_lightning.util.device import synchronize
+
+    device = torch.device(device or "cpu")
+    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
+
+    def mm() -> None:
         a @ b
-    best = min(_timed(lambda: a @ b) for _ in range(repeats))
+        synchronize(device)
+
+    for _ in range(3):
+        mm()
+    best = min(_timed(mm) for _ in range(repeats))
     return 2 * n**3 / best / 1e9
 
 
@@ -637,12 +864,15 @@ MODEL_PARTS = ("infer", "latency", "flops")
 #: the parts that run on ``--device``; the others time the CPU (flops divides by the CPU's
 #: matmul rate, models and compile are the CPU comparisons of their docs)
 DEVICE_PARTS = ("train", "infer", "latency")
+#: the parts that time the net of the config (``make train``'s) beside the paper-size one
+CONFIG_PARTS = ("train", "infer", "latency")
 
 
 def check_inputs(what: list[str], raw: str, ckpt: str | None = None,
-                 ngsim_raw: str = NGSIM_RAW) -> None:
+                 ngsim_raw: str = NGSIM_RAW, config: str | Path = DEFAULT_CONFIG) -> None:
     """``BenchError`` before any part runs: an unknown part, or an input a requested part
-    reads that is not there (else it would surface only when that part starts, minutes in)."""
+    reads that is not there or not readable (else it would surface only when that part
+    starts, minutes in)."""
     unknown = [w for w in what if w not in PARTS]
     if unknown:
         raise BenchError(f"part: {unknown[0]!r}: expected one of {', '.join(PARTS)}")
@@ -650,10 +880,14 @@ def check_inputs(what: list[str], raw: str, ckpt: str | None = None,
               any(w != "models" for w in what)),
              ("--ngsim-raw", ngsim_raw, "the raw NGSIM file", "models" in what),
              ("--ckpt", ckpt, "a checkpoint or run folder",
-              ckpt is not None and any(w in MODEL_PARTS for w in what))]
+              ckpt is not None and any(w in MODEL_PARTS for w in what)),
+             ("config", config, "the config whose net is timed beside the paper-size one",
+              any(w in CONFIG_PARTS for w in what))]
     for flag, value, what_it_is, needed in needs:
         if needed and not Path(value).exists():
-            raise BenchError(f"{flag}: {value!r}: expected {what_it_is} (not found)")
+            raise BenchError(f"{flag}: {str(value)!r}: expected {what_it_is} (not found)")
+    if any(w in CONFIG_PARTS for w in what):
+        config_changes(config)  # a YAML config naming one of grip's nets
 
 
 def check_json(path: str | None, inputs: Sequence[str | None] = ()) -> None:
@@ -684,70 +918,126 @@ def write_json(path: str | Path, results: dict[str, Any]) -> Path:
         raise BenchError(f"--json: {path}: cannot write ({e.strerror or e})") from None
 
 
+def _shown(config: str | Path) -> str:
+    """``config`` as the table names it: relative to the repository when inside it."""
+    try:
+        return str(Path(config).resolve().relative_to(DEFAULT_CONFIG.parents[1]))
+    except ValueError:
+        return str(config)
+
+
+def describe_nets(ckpt: str | None, config: str | Path) -> dict[str, str]:
+    """The table's line per net of the train / infer / latency rows: row name -> what it is."""
+    changed = ", ".join(f"{k} {str(v).lower() if isinstance(v, bool) else v}"
+                        for k, v in config_changes(config).items())
+    batch = (read_config(config).get("data") or {}).get("batch_size", "the DataModule's")
+    nets = {PAPER: "GripPP()'s defaults, the paper's final model: r 30, trainable graph "
+                   "(train batch 64)"}
+    if ckpt:
+        nets[CHECKPOINT] = f"{ckpt} in the paper-size net's place (infer, latency)"
+    nets[config_label(config)] = (f"{_shown(config)}'s net (make train's): "
+                                  f"{changed or 'its class defaults'} (train batch {batch})")
+    return nets
+
+
 def run(what: list[str], raw: str, repeats: int = 5, threads: int = 2,
         ckpt: str | None = None, ngsim_raw: str = NGSIM_RAW, device: str | None = "cpu",
-        precision: str = "32") -> dict[str, Any]:
+        precision: str = "32", config: str | Path = DEFAULT_CONFIG) -> dict[str, Any]:
     """The parts ``what``, in order; ``device``: where train / infer / latency run
     (``util.device.resolve_device``: ``auto`` is a GPU when torch sees one);
-    ``precision``: the infer part's (``Predictor.precision``)."""
+    ``precision``: the infer part's (``Predictor.precision``); ``config``: whose net
+    train / infer / latency time beside the paper-size one (``make train``'s).
+
+    The train / infer / latency rows' ``of_matmul``: their counted GFLOP/s over the 1024²
+    matmul rate measured at the end of this run where they ran (on a GPU: the GPU's)."""
     import torch
 
     from grip_lightning.util.allocator import keep_freed_memory
     from grip_lightning.util.device import describe, resolve_device
 
-    check_inputs(what, raw, ckpt, ngsim_raw)
+    check_inputs(what, raw, ckpt, ngsim_raw, config)
     dev = resolve_device(device)
     torch.set_num_threads(threads)
     kept = keep_freed_memory()  # as every grip command does: time what training runs with
     rows: list[dict[str, Any]] = []
+    device_rows: list[dict[str, Any]] = []
     for w in what:
-        on = {"device": dev} if w in DEVICE_PARTS else {}
+        on: dict[str, Any] = {"device": dev} if w in DEVICE_PARTS else {}
         if w == "infer":
             on["precision"] = precision
+        if w in CONFIG_PARTS:
+            on["config"] = config
         if w in MODEL_PARTS:
-            rows.extend(PARTS[w](raw, repeats, ckpt, **on))
+            part = PARTS[w](raw, repeats, ckpt, **on)
         elif w == "models":
-            rows.extend(bench_models(raw, repeats, ngsim_raw))
+            part = bench_models(raw, repeats, ngsim_raw)
         else:
-            rows.extend(PARTS[w](raw, repeats, **on))
+            part = PARTS[w](raw, repeats, **on)
+        rows.extend(part)
+        if w in DEVICE_PARTS:
+            device_rows.extend(part)
     from grip_lightning.models import GripPP
 
     on_gpu = dev.type != "cpu" and any(w in DEVICE_PARTS for w in what)
-    return {"threads": torch.get_num_threads(), "repeats": repeats, "rows": rows,
-            "device": describe(dev) + (" (train, infer, latency; the rest and the matmul "
-                                       "rate: the CPU)" if on_gpu else ""),
-            "malloc": "freed memory kept" if kept else "default",
-            "path": "plain torch ops on the GPU (the fused C kernels are CPU-only)" if on_gpu
-            else GripPP().execution_path(),
-            "matmul_gflops": round(matmul_peak_gflops(), 1),
-            "authors_sitting": AUTHORS_SITTING}
+    results: dict[str, Any] = {
+        "threads": torch.get_num_threads(), "repeats": repeats, "rows": rows,
+        "device": describe(dev) + (" (train, infer, latency; the rest and the first matmul "
+                                   "rate: the CPU)" if on_gpu else ""),
+        "malloc": "freed memory kept" if kept else "default",
+        "path": "plain torch ops on the GPU (the fused C kernels are CPU-only)" if on_gpu
+        else GripPP().execution_path(),
+        "matmul_gflops": round(matmul_peak_gflops(), 1),
+        "authors_sitting": AUTHORS_SITTING}
+    if on_gpu:
+        results["device_matmul_gflops"] = round(matmul_peak_gflops(device=dev), 1)
+    flops.add_fractions(device_rows, results["device_matmul_gflops" if on_gpu
+                                             else "matmul_gflops"])
+    if any(w in CONFIG_PARTS for w in what):
+        results["nets"] = describe_nets(ckpt, config)
+    return results
 
 
 def format_table(results: dict[str, Any]) -> str:
     """The table: our figures of this run; the authors' stored reference in its own column
-    (with its sitting's matmul rate beside today's); a ratio only between figures of this
-    run (``models``: CS-LSTM's time / the model's, the paper's speed-up; ``infer --precision``:
-    float32's time / the mixed precision's, timed in turns)."""
+    (with its sitting's matmul rate beside today's); the counted FLOP rate of each timed
+    train / infer / latency row and its fraction of this run's matmul rate; a ratio only
+    between figures of this run (``models``: CS-LSTM's time / the model's, the paper's
+    speed-up; ``infer --precision``: float32's time / the mixed precision's, timed in
+    turns)."""
     sitting = results.get("authors_sitting", AUTHORS_SITTING)
     ref = f"authors {sitting['date']}"
-    ratios = any(r["speedup"] is not None for r in results["rows"])
-    width = max([34, *(len(r["metric"]) for r in results["rows"])])
-    head = f"{'metric':<{width}} {'ours':>10} {ref:>18}" + (f" {'ratio':>8}" if ratios else "")
+    rows = results["rows"]
+    ratios = any(r["speedup"] is not None for r in rows)
+    rates = any(r.get("gflops") is not None for r in rows)
+    width = max([34, *(len(r["metric"]) for r in rows)])
+    head = (f"{'metric':<{width}} {'ours':>10} {ref:>18}"
+            + (f" {'GFLOP/s':>8} {'of matmul':>9}" if rates else "")
+            + (f" {'ratio':>8}" if ratios else ""))
+    device_mm = results.get("device_matmul_gflops")
     lines = [f"torch threads: {results['threads']}   repeats: {results['repeats']} (median)"
              f"   malloc: {results.get('malloc', 'default')}"
              + (f"   device: {results['device']}" if results.get("device") else ""),
              *([f"GRIP++ training path: {results['path']}"] if results.get("path") else []),
-             f"1024^2 matmul: {results.get('matmul_gflops', '?')} GFLOP/s in this run; "
-             f"{sitting['matmul_gflops']:g} GFLOP/s when the authors' code was measured",
+             f"1024^2 matmul: {results.get('matmul_gflops', '?')} GFLOP/s in this run"
+             + (f" (CPU), {device_mm} GFLOP/s on the GPU" if device_mm is not None else "")
+             + f"; {sitting['matmul_gflops']:g} GFLOP/s when the authors' code was measured",
              f"('{ref}': the authors' code measured then, a stored reference; this host's "
              "speed drifts 2-4x between sittings, so no ratio is taken against it)",
+             *(f"{name}: {what}" for name, what in (results.get("nets") or {}).items()),
+             *(["(GFLOP/s: the FLOPs torch's FlopCounterMode counts (matrix products) over "
+                "the row's time; of matmul: that over the 1024^2 matmul rate of this run"
+                + (" on the GPU" if device_mm is not None else "") + ")"] if rates else []),
              head, "-" * len(head)]
-    for r in results["rows"]:
+    for r in rows:
         ours = r["ours"] if isinstance(r["ours"], str) else f"{r['ours']:g}"  # "failed"
         a = "-" if r["authors"] is None else f"{r['authors']:g}"
         s = "-" if r["speedup"] is None else f"{r['speedup']:g}x"
-        lines.append(f"{r['metric']:<{width}} {ours:>10} {a:>18}" + (f" {s:>8}" if ratios
-                                                                       else ""))
+        line = f"{r['metric']:<{width}} {ours:>10} {a:>18}"
+        if rates:
+            g, f = r.get("gflops"), r.get("of_matmul")
+            line += (f" {'-' if g is None else f'{g:.1f}':>8}"
+                     f" {'-' if f is None else f'{100 * f:.3g}%':>9}")
+        lines.append(line + (f" {s:>8}" if ratios else ""))
         if r.get("note"):  # what a figure is made of, or why there is none
             lines.append(f"    ({r['note']})")
     return "\n".join(lines)
