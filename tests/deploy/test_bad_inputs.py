@@ -429,16 +429,16 @@ def test_predict_format_the_readers_cannot_read_back(fmt, out, synthetic_scenes,
 
 # -- bad flag values and paths: one line before any work ----------------------------------------
 @pytest.mark.parametrize("argv, named", [
-    (["predict", "--batch-size", "0", "--out", "p.parquet"],
-     "--batch-size: expected an integer >= 1, got '0'"),
-    (["predict", "--batch-size", "-3", "--out", "p.parquet"],
-     "--batch-size: expected an integer >= 1, got '-3'"),
-    (["evaluate", "--batch-size", "abc"], "--batch-size: expected an integer >= 1, got 'abc'"),
-    (["predict", "--eval-rotations", "1000000", "--out", "p.parquet"],
-     "--eval-rotations: expected an integer from 1 to 360"),
+    (["predict", "--batch_size", "0", "--out", "p.parquet"],
+     "--batch_size: expected an integer >= 1, got '0'"),
+    (["predict", "--batch_size", "-3", "--out", "p.parquet"],
+     "--batch_size: expected an integer >= 1, got '-3'"),
+    (["evaluate", "--batch_size", "abc"], "--batch_size: expected an integer >= 1, got 'abc'"),
+    (["predict", "--eval_rotations", "1000000", "--out", "p.parquet"],
+     "--eval_rotations: expected an integer from 1 to 360"),
     (["plot", "scenes", "--cols", "0", "--out", "ps"], "--cols: expected an integer >= 1"),
     (["plot", "scenes", "--n", "-2", "--out", "ps"], "--n: expected an integer >= 1"),
-    (["plot", "errors", "--batch-size", "0", "--out", "e.png"], "--batch-size: expected"),
+    (["plot", "errors", "--batch_size", "0", "--out", "e.png"], "--batch_size: expected"),
 ])
 def test_counts_below_one_are_refused_in_one_line(argv, named, synthetic_scenes, tmp_path,
                                                  capsys, monkeypatch):

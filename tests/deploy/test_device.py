@@ -206,7 +206,7 @@ def test_cli_precision_bf16_scores_close_to_float32(synthetic_scenes: Path, tmp_
     ckpt = save_ckpt(tmp_path / "m.ckpt", _small_net())
     base = ["evaluate", "--ckpt", ckpt, "--data", synthetic_scenes, "--json"]
     figures = []
-    for precision in ("32", "bf16"):
+    for precision in ("32-true", "bf16-mixed"):
         out = tmp_path / f"{precision}.json"
         rc, _, err = grip_in_process([*base, out, "--precision", precision], capsys)
         assert rc == 0, err

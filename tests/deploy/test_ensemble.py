@@ -105,7 +105,7 @@ def test_several_ckpts_of_other_graphs_are_one_error_line(
 
 def test_eval_mirror_flag(members: list[Path], synthetic_scenes: Path,
                           capsys: pytest.CaptureFixture[str]) -> None:
-    """``--eval-mirror on`` scores the mirror-averaged forecast (of one model or all members
+    """``--eval_mirror true`` scores the mirror-averaged forecast (of one model or all members
     of an ensemble); a baseline has none to switch."""
     base = ["--data", synthetic_scenes, "--split", "test"]
     arrays = load_split(synthetic_scenes, "test")
@@ -115,15 +115,15 @@ def test_eval_mirror_flag(members: list[Path], synthetic_scenes: Path,
         p = loaded[0] if len(loaded) == 1 else ensemble(loaded)
         p.net.eval_mirror = True
         want = evaluate_predictor(p, arrays).metrics["wsade"]
-        rc, out, err = grip_in_process(["evaluate", *flags, *base, "--eval-mirror", "on"], capsys)
+        rc, out, err = grip_in_process(["evaluate", *flags, *base, "--eval_mirror", "true"], capsys)
         assert rc == 0, err
         assert f"WSADE={want:.4f}" in out
-        rc, off, err = grip_in_process(["evaluate", *flags, *base, "--eval-mirror", "off"],
+        rc, off, err = grip_in_process(["evaluate", *flags, *base, "--eval_mirror", "false"],
                                        capsys)
         assert off.splitlines()[0] != out.splitlines()[0]
     rc, out, err = grip_in_process(["evaluate", "--model", "constant_velocity", *base,
-                                    "--eval-mirror", "on"], capsys)
-    assert rc == 2 and "eval-mirror" in err
+                                    "--eval_mirror", "true"], capsys)
+    assert rc == 2 and "eval_mirror" in err
     rc, out, err = grip_in_process(["evaluate", "--ckpt", members[0], "--model",
                                     "constant_velocity", *base], capsys)
     assert rc == 2 and "not both" in err  # never the baseline's score alone

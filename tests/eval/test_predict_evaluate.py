@@ -241,8 +241,8 @@ def test_evaluate_cli_errors_are_one_line(tmp_path, exported, capsys):
 
 @pytest.mark.parametrize("extra, named", [
     (["--device", "cuda"], "--device"),
-    (["--precision", "bf16", "--batch-size", "8"], "--batch-size, --precision"),
-    (["--eval-rotations", "2"], "--eval-rotations"),
+    (["--precision", "bf16-mixed", "--batch_size", "8"], "--batch_size, --precision"),
+    (["--eval_rotations", "2"], "--eval_rotations"),
     (["--split", "val"], "--split"),
 ])
 def test_evaluate_files_refuses_model_only_options(extra, named, tmp_path, test_split,

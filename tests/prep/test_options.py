@@ -34,7 +34,10 @@ def test_every_field_is_a_flag_with_its_default_and_help(verb) -> None:
     for f in dataclasses.fields(cls):
         action = flags[f.name]
         assert action.option_strings == [flag_of(f.name)]
-        assert action.help == f.metadata["help"]
+        want = f.metadata["help"]  # a sibling's flag named in it: in the CLI's spelling
+        for g in dataclasses.fields(cls):
+            want = want.replace(f"--{g.name.replace('_', '-')}", flag_of(g.name))
+        assert action.help == want
         assert action.required is (f.default is dataclasses.MISSING)
         if f.default is not dataclasses.MISSING:
             assert getattr(args, f.name) == f.default
@@ -44,8 +47,8 @@ def test_every_field_is_a_flag_with_its_default_and_help(verb) -> None:
 
 def test_table_flags_are_typed_from_the_fields() -> None:
     args = build_parser().parse_args(["prepare", "table", "--raw", "a.txt", *TABLE_REQUIRED,
-                                      "--frame-step", "10", "--resample-dt", "0.5",
-                                      "--split", "leave-one-out", "--test-source", "s"])
+                                      "--frame_step", "10", "--resample_dt", "0.5",
+                                      "--split", "leave-one-out", "--test_source", "s"])
     opts = options_from_args(table.Options, args)
     assert (opts.frame, opts.dt, opts.history, opts.frame_step, opts.resample_dt) == (
         "0", 0.4, 8, 10, 0.5)

@@ -590,9 +590,9 @@ def test_cli_writes_then_reports_up_to_date(small_raw, tmp_path, capsys):
     ("extra", "expected"),
     [
         (["--stride", "0"], "--stride must be >= 1, got 0"),
-        (["--val-frac", "1.5"], "--val-frac must be in [0, 1), got 1.5"),
-        (["--val-frac", "0.5", "--test-frac", "0.5"], "--val-frac + --test-frac must be < 1"),
-        (["--val-frac", "0.3", "--test-frac", "0.5"], "3 recording(s) are too few"),
+        (["--val_frac", "1.5"], "--val-frac must be in [0, 1), got 1.5"),
+        (["--val_frac", "0.5", "--test_frac", "0.5"], "--val-frac + --test-frac must be < 1"),
+        (["--val_frac", "0.3", "--test_frac", "0.5"], "3 recording(s) are too few"),
     ],
 )
 def test_bad_options_exit_2(extra, expected, small_raw, tmp_path, capsys):

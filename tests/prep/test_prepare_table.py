@@ -535,7 +535,7 @@ def test_cli_prepares_eth_ucy(eth_files, eth_prepared, tmp_path):
         [*cmd, "prepare", "table", "--raw", *map(str, eth_files), "--out", str(tmp_path),
          "--name", "eth_ucy", "--frame", "0", "--agent", "1", "--x", "2", "--y", "3",
          "--units", "m", "--dt", "0.4", "--history", "8", "--future", "12", "--split",
-         "leave-one-out", "--test-source", "biwi_eth", "--quiet"],
+         "leave-one-out", "--test_source", "biwi_eth", "--quiet"],
         capture_output=True, text=True, timeout=120,
     )
     assert r.returncode == 0, r.stderr
@@ -552,7 +552,7 @@ def test_cli_default_type_and_bad_file(eth_files, tmp_path, capsys):
 
     p, _ = _text(tmp_path, eth_files)
     argv = [*ARGV, "--raw", str(p), "--out", str(tmp_path / "out")]
-    assert main([*argv, "--default-type", "3"]) == 0
+    assert main([*argv, "--default_type", "3"]) == 0
     assert "written in" in capsys.readouterr().out
     assert set(load(tmp_path / "out" / "small", "train")["agent_type"]) == {3}
     (tmp_path / "bad").mkdir()
@@ -566,7 +566,7 @@ def test_cli_resample_dt(eth_files, tmp_path, capsys):
     from grip_lightning.cli.main import main
 
     p, _ = _text(tmp_path, eth_files)
-    argv = [*ARGV, "--raw", str(p), "--out", str(tmp_path / "out"), "--resample-dt", "0.5"]
+    argv = [*ARGV, "--raw", str(p), "--out", str(tmp_path / "out"), "--resample_dt", "0.5"]
     assert main(argv) == 0
     m = manifest_of(tmp_path / "out" / "small")
     assert m["dt_seconds"] == 0.5 and m["options"]["dt"] == 0.4

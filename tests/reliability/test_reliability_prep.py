@@ -65,7 +65,7 @@ APOLLO = ("prepare", "apolloscape", "--quiet")
 NGSIM = ("prepare", "ngsim", "--quiet")
 TABLE = ("prepare", "table", "--quiet", "--name", "walk", "--frame", "frame", "--agent",
          "agent", "--x", "x", "--y", "y", "--units", "m", "--dt", "0.1", "--history", "2",
-         "--future", "2", "--val-frac", "0", "--test-frac", "0")
+         "--future", "2", "--val_frac", "0", "--test_frac", "0")
 
 
 def write_lines(path: Path, lines: list[str]) -> Path:
@@ -203,7 +203,7 @@ CASES: list[tuple[Case, Setup]] = [
      lambda w, mp: shutil.copyfile(w / "road.txt", w / "road2.txt")),
     (Case("table: one file and a link to it",
           (*TABLE, "--raw", "{w}/walk.csv", "{w}/link.csv", "--out", "{w}/out",
-           "--split", "leave-one-out", "--test-source", "link"), 2,
+           "--split", "leave-one-out", "--test_source", "link"), 2,
           r"link\.csv: has the same bytes as \S*walk\.csv"),
      lambda w, mp: (w / "link.csv").symlink_to(w / "walk.csv")),
     # 3. another frame rate

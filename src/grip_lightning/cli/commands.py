@@ -1,17 +1,22 @@
 """Handlers of the ``grip`` verbs that work on trained models and their outputs.
 
-predict, export-gt, evaluate, check-submission, plot and compare: each takes the parsed
-arguments, prints what it did, and returns an exit status. Bad input raises the project's
-one-line errors (caught in ``cli.main``).
+predict, export-gt, evaluate, check-submission, plot, compare, export, sweep and ablation:
+each takes the parsed arguments, prints what it did, and returns an exit status. Bad input
+raises the project's one-line errors (caught in ``cli.main``). A verb that prints figures
+takes ``--json FILE`` for the same as a JSON object: :func:`check_json` before the work,
+:func:`write_json` after it (``grip prepare`` and ``grip fit --seeds`` use them too).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from grip_lightning.cli import dialect
 from grip_lightning.data.contract import SceneArrays, load_split, read_manifest
 from grip_lightning.util.atomic import atomic_write
 
@@ -41,21 +46,22 @@ def load_predictor(args: argparse.Namespace, arrays: SceneArrays) -> Predictor:
     k = getattr(args, "eval_rotations", None)
     if k is not None:
         if not hasattr(predictor.net, "eval_rotations"):
-            _usage_error(f"--eval-rotations: {lacking('eval_rotations')} is not a GRIP++ "
+            _usage_error(f"--eval_rotations: {lacking('eval_rotations')} is not a GRIP++ "
                          "checkpoint (an exported file or a baseline has no eval_rotations)")
         predictor.net.eval_rotations = k
     mirror = getattr(args, "eval_mirror", None)
     if mirror is not None:
         if not hasattr(predictor.net, "eval_mirror"):
-            _usage_error(f"--eval-mirror: {lacking('eval_mirror')} is not a GRIP++ "
+            _usage_error(f"--eval_mirror: {lacking('eval_mirror')} is not a GRIP++ "
                          "checkpoint (an exported file or a baseline has no eval_mirror)")
-        predictor.net.eval_mirror = mirror == "on"
+        predictor.net.eval_mirror = bool(mirror)
     return _on_device(predictor, args)
 
 
 def _on_device(predictor: Predictor, args: argparse.Namespace) -> Predictor:
     """``predictor`` moved to ``--device`` (default auto: a GPU when torch sees one, but
-    the CPU for an exported file, which runs there), in ``--precision`` (default 32)."""
+    the CPU for an exported file, which runs there), in ``--precision`` (default 32-true:
+    float32; ``cli.dialect.precision``)."""
     from grip_lightning.util.device import DeviceError, is_auto, resolve_device
 
     spec = getattr(args, "device", None)
@@ -66,7 +72,7 @@ def _on_device(predictor: Predictor, args: argparse.Namespace) -> Predictor:
     if is_auto(spec) and getattr(predictor.net, "cpu_only", False):
         device = "cpu"
     predictor.to(device)
-    predictor.precision = getattr(args, "precision", None) or "32"
+    predictor.precision = dialect.precision(getattr(args, "precision", None))
     return predictor
 
 
@@ -195,6 +201,53 @@ class _write_errors:  # noqa: N801 (used as a context manager, like contextlib's
         return False
 
 
+def check_json(path: str | Path | None, args: argparse.Namespace | None = None,
+               inputs: Sequence[str | Path | None] = (),
+               apart_from: Sequence[str | Path] = (), owner: str = "") -> None:
+    """``--json PATH`` checked before the work, as an ``--out``: it can become a file, lies
+    in no prepared dataset folder and is none of the command's inputs (``_inputs(args)``
+    and ``inputs``); ``apart_from``: folders the command owns (replaced whole, or only
+    grip's files there: ``owner`` says whose), where it must not be either. ``grip:
+    error``, exit 2, nothing written."""
+    import os
+
+    from grip_lightning.deploy.paths import check_out_apart
+
+    if path is None:
+        return
+    _writable(str(path))
+    check_out_apart(path, [*(_inputs(args) if args is not None else []), *inputs])
+    for folder in apart_from:
+        if Path(os.path.abspath(path)).is_relative_to(os.path.abspath(folder)):
+            _usage_error(f"--json: {path}: is inside {folder} ({owner}; write the figures "
+                         "elsewhere)")
+
+
+def finite(value: object) -> object:
+    """``value`` (dicts, lists, numbers) with every nan or inf as None: a figure over no
+    data, printed as ``-``, is JSON's null, never a number."""
+    import math
+
+    if isinstance(value, dict):
+        return {str(k): finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [finite(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def write_json(path: str | Path | None, figures: dict) -> None:
+    """``figures`` as a JSON object at ``path`` (``--json``; checked before by
+    :func:`check_json`), whole or not at all (``util.atomic``), then ``wrote PATH``."""
+    if path is None:
+        return
+    text = json.dumps(figures, indent=2, allow_nan=False) + "\n"  # a nan here is a bug
+    with _write_errors(path):
+        atomic_write(path, lambda tmp: tmp.write_text(text))
+    print(f"wrote {path}")
+
+
 def export_gt(args: argparse.Namespace) -> int:
     from grip_lightning.data.contract import ContractError
     from grip_lightning.eval.submission import export_ground_truth
@@ -219,30 +272,29 @@ def export_gt(args: argparse.Namespace) -> int:
 def evaluate(args: argparse.Namespace) -> int:
     from grip_lightning.eval.evaluate import evaluate_files, evaluate_predictor, format_evaluation
 
-    _writable(args.json)
-    _apart(args.json, args)
+    check_json(args.json, args)
     if args.pred:
         ev = evaluate_files(args.pred, args.gt, args.objects, future=args.future)
     else:
         arrays = _split(args)
         ev = evaluate_predictor(load_predictor(args, arrays), arrays, args.batch_size,
                                 source=_split_file(args))
-    # evaluate_* raise on a figure over no data, so these are numbers (allow_nan: a guard)
-    text = json.dumps(ev.as_dict(), indent=2, allow_nan=False) if args.json else ""
     print(format_evaluation(ev))
-    if args.json:
-        atomic_write(args.json, lambda tmp: tmp.write_text(text))
-        print(f"wrote {args.json}")
+    # evaluate_* raise on a figure over no data, so these are numbers (allow_nan: a guard)
+    write_json(args.json, ev.as_dict())
     return 0
 
 
 def check(args: argparse.Namespace) -> int:
     from grip_lightning.eval.submission import check_submission
 
+    check_json(args.json, args, [args.file])
     arrays = _split(args)
     c = check_submission(args.file, arrays, arrays.steps - arrays.history)
     print(f"{args.file}: format check passed: {c['sequences']} sequences, {c['objects']} "
           f"scored objects, {c['frames']} frames, {c['lines']} lines")
+    write_json(args.json, {"file": str(args.file), "data": str(args.data), "split": args.split,
+                           "passed": True, **c})
     return 0
 
 
@@ -361,11 +413,10 @@ def plot_location(args: argparse.Namespace) -> int:
     )
 
     if args.bins < 1 or not args.extent_ft > 0:
-        _usage_error(f"--bins {args.bins} --extent-ft {args.extent_ft}: expected bins >= 1 "
+        _usage_error(f"--bins {args.bins} --extent_ft {args.extent_ft}: expected bins >= 1 "
                      "and an extent > 0 ft")
     _writable(args.out)
-    if args.json:
-        _writable(args.json)
+    check_json(args.json, args, [args.out])
     arrays = _split(args)
     if arrays.center is None:
         _usage_error(f"{_split_file(args)}: no `center` column (plot location bins agents by "
@@ -381,8 +432,7 @@ def plot_location(args: argparse.Namespace) -> int:
     with _write_errors(args.out):
         out = _save(fig, Path(args.out))
     figures = {"model": predictor.name, "split": args.split, "data": str(args.data),
-               **bins.as_dict()}
-    text = json.dumps(figures, indent=2, allow_nan=False)  # empty bins are left out: no nan
+               **bins.as_dict()}  # empty bins are left out: no nan
     print(f"{out}: RMSE (m) by position relative to the centre vehicle, {predictor.name}, "
           f"{int(bins.agents.sum())} agents in {int((bins.agents > 0).sum())} of "
           f"{len(bins.agents)} bins" + (f" ({bins.outside} outside)" if bins.outside else ""))
@@ -394,10 +444,7 @@ def plot_location(args: argparse.Namespace) -> int:
                         for v, n in zip(bins.rmse[b], bins.count[b], strict=True))
         print(f"  {f'[{lo:g}, {hi:g})':<16}{int(bins.agents[b]):>7}{cells}"
               f"{int(bins.count[b, -1]):>10}")
-    if args.json:
-        with _write_errors(args.json):
-            atomic_write(args.json, lambda tmp: tmp.write_text(text))
-        print(f"wrote {args.json}")
+    write_json(args.json, figures)
     return 0
 
 
@@ -411,6 +458,7 @@ def plot_errors(args: argparse.Namespace) -> int:
     if not specs:
         _usage_error("plot errors: give at least one --ckpt or --model")
     _writable(args.out)
+    check_json(args.json, args, [args.out])
     curves = {}
     for spec in specs:
         p = _on_device(Predictor.load(spec, arrays.history, arrays.steps - arrays.history),
@@ -429,6 +477,8 @@ def plot_errors(args: argparse.Namespace) -> int:
         print(f"  {label}: " + "  ".join(
             f"{c} " + "/".join(f"{v:.2f}" for v in vals) for c, vals in per.items()
         ))
+    write_json(args.json, {"split": args.split, "data": str(args.data), "dt_seconds": dt,
+                           "plot": str(out), "ade_per_step": finite(curves)})
     return 0
 
 
@@ -439,15 +489,62 @@ def compare(args: argparse.Namespace) -> int:
     from grip_lightning.experiments.compare import compare as run_compare
 
     _writable(args.out, folder=True)
-    for name in ("compare.md", "compare.csv", "val_curves.png") if args.out else ():
+    outputs = ("compare.md", "compare.csv", "val_curves.png") if args.out else ()
+    for name in outputs:
         _writable(str(Path(args.out) / name))  # one refused mid-way would leave a mixed set
+    check_json(args.json, None, [*(Path(args.out) / n for n in outputs),
+                                 *(Path(r) / "metrics.csv" for r in args.runs),
+                                 *(Path(r) / "config.yaml" for r in args.runs)])
     try:
         with _write_errors(args.out):
             print(run_compare(args.runs, args.out, args.through_epoch))
+        if args.json:
+            from grip_lightning.experiments.compare import read_run
+
+            runs = [read_run(r, args.through_epoch) for r in args.runs]
+            write_json(args.json, {"through_epoch": args.through_epoch, **runs_figures(runs)})
     except CompareError as e:
         print(f"grip: error: {e}", file=sys.stderr)
         return 2
     return 0
+
+
+def runs_figures(runs: Sequence) -> dict:  # Sequence[compare.RunSummary]
+    """What ``grip compare`` (and ``grip fit --seeds``) print of ``runs``, as data: each run's
+    best val and test metrics, epochs and wall minutes, the config keys that differ
+    between the runs (with each run's value), and each group of runs that differ only in
+    their seeds or folds: the mean and sample std of every metric all of its runs have."""
+    import statistics
+
+    from grip_lightning.experiments.compare import (
+        differing_keys,
+        group_label,
+        run_labels,
+        seed_groups,
+        with_defaults,
+    )
+
+    labels = run_labels(runs)
+    keys = differing_keys(runs)
+    configs = with_defaults(runs)
+    per_run = [{"run": lab, "path": str(r.path), "epochs": r.epochs, "best_epoch": r.best_epoch,
+                "best_val": r.best_val, "test": r.test, "wall_min": r.wall_min,
+                "config": {k: c[k] for k in keys if k in c}}
+               for lab, r, c in zip(labels, runs, configs, strict=True)]
+    groups = []
+    for group in seed_groups(runs):
+        if len(group) < 2:
+            continue
+        stats: dict[str, dict] = {}
+        for where in ("best_val", "test"):
+            shared = set.intersection(*(set(getattr(runs[i], where)) for i in group))
+            for key in sorted(shared):
+                vals = [float(getattr(runs[i], where)[key]) for i in group]
+                stats.setdefault(where, {})[key] = {"mean": statistics.fmean(vals),
+                                                    "std": statistics.stdev(vals)}
+        groups.append({"config": group_label(labels[group[0]]),
+                       "runs": [labels[i] for i in group], **stats})
+    return finite({"runs": per_run, "differing_keys": keys, "groups": groups})  # type: ignore[return-value]
 
 
 def ablation(args: argparse.Namespace) -> int:
@@ -463,19 +560,96 @@ def ablation(args: argparse.Namespace) -> int:
         print(f"grip: error: --seeds {args.seeds!r}: expected integers, e.g. 0,1,2",
               file=sys.stderr)
         return 2
+    check_json(args.json, None, [Path(args.out) / "ablation.md", Path(args.out) / "ablation.png"])
     try:
         ab.run(args.configs, args.schedule, rows, args.runs, args.out, args.epochs, extra,
                args.force, base=args.base, seeds=seeds, jobs=args.jobs)
+        if args.json:
+            write_json(args.json, ablation_figures(args, rows, seeds))
     except ab.AblationError as e:
         print(f"grip: error: {e}", file=sys.stderr)
         return 2
     return 0
 
 
-def sweep(args: argparse.Namespace) -> int:
-    from grip_lightning.experiments.sweep import main_entry
+def ablation_figures(args: argparse.Namespace, keys: list[str] | None, seeds: list[int]
+                     ) -> dict:
+    """What ``ablation.md`` holds, as data: per row its change, the paper's WSADE, and the
+    mean and sample std over the seeds of its test metrics and best validation WSADE."""
+    import statistics
 
-    return main_entry(args)
+    from grip_lightning.experiments import ablation as ab
+    from grip_lightning.experiments.compare import read_run
+
+    epochs = args.epochs or ab.SCHEDULES[args.schedule]
+    rows = []
+    for row in ab.discover(args.configs, args.base):
+        if keys and row.key not in keys:
+            continue
+        scores = []
+        for seed in seeds:
+            run = read_run(Path(args.runs) / ab.run_name(row, args.schedule, seed))
+            scores.append({**run.test, **({"val/wsade": run.best_val["val/wsade"]}
+                                          if "val/wsade" in run.best_val else {})})
+        shared = set.intersection(*(set(s) for s in scores))
+        rows.append({"row": row.key, "label": row.label, "change": row.change,
+                     "paper_wsade": row.paper, "seeds": seeds, "figures": {
+                         m: {"mean": statistics.fmean(v := [float(s[m]) for s in scores]),
+                             "std": statistics.stdev(v) if len(v) > 1 else 0.0}
+                         for m in sorted(shared)}})
+    return finite({"schedule": args.schedule, "epochs": epochs, "rows": rows})  # type: ignore[return-value]
+
+
+def sweep(args: argparse.Namespace) -> int:
+    import sys
+
+    from grip_lightning.experiments import sweep as sw
+
+    if args.json:
+        inputs: list[str | Path | None] = [args.sweep]
+        # the study's SQLite file is an input too; a bad sweep file: main_entry says why
+        with contextlib.suppress(sw.SweepError):
+            inputs.append(sw.sqlite_file(args.storage or sw.load_spec(args.sweep)
+                                         .default_storage()))
+        check_json(args.json, None, inputs)
+    status = sw.main_entry(args)
+    if status == 0 and args.json:
+        try:
+            figures = sweep_figures(sw.load_spec(args.sweep), args.storage, args.study)
+        except sw.SweepError as e:
+            print(f"grip: error: {e}", file=sys.stderr)
+            return 2
+        write_json(args.json, figures)
+    return status
+
+
+def sweep_figures(spec, storage: str | None, study_name: str | None) -> dict:  # noqa: ANN001
+    """What ``grip sweep --report`` prints first, as data: the study, its objective, the
+    trials per state, the best trial (value, parameters, run folder) and every trial
+    (state, value or last reported value, parameters)."""
+    from optuna.trial import TrialState
+
+    from grip_lightning.experiments.sweep import open_study
+
+    study = open_study(spec, storage, study_name, create=False)
+    trials = study.get_trials(deepcopy=False)
+    complete = [t for t in trials if t.state == TrialState.COMPLETE]
+    best = study.best_trial if complete else None
+
+    def value(t) -> float | None:  # noqa: ANN001
+        if t.value is not None:
+            return t.value
+        return list(t.intermediate_values.values())[-1] if t.intermediate_values else None
+
+    return finite({
+        "study": study.study_name, "metric": spec.metric, "direction": spec.direction,
+        "trials": {s.name.lower(): sum(t.state == s for t in trials) for s in TrialState},
+        "best": None if best is None else {
+            "number": best.number, "value": best.value, "params": best.params,
+            "run_dir": best.user_attrs.get("run_dir")},
+        "all_trials": [{"number": t.number, "state": t.state.name.lower(), "value": value(t),
+                        "params": t.params} for t in trials],
+    })  # type: ignore[return-value]
 
 
 def export(args: argparse.Namespace) -> int:
@@ -487,6 +661,7 @@ def export(args: argparse.Namespace) -> int:
 
     _writable(args.out)
     _apart(args.out, args)  # never over the checkpoint it exports
+    check_json(args.json, args, [args.out])
     predictor = Predictor.from_checkpoint(args.ckpt)
     try:
         r = run_export(predictor, args.format, args.out, _split(args),
@@ -496,6 +671,8 @@ def export(args: argparse.Namespace) -> int:
         return 2
     print(f"{r['path']}: {args.format}, {r['bytes'] / 1e6:.2f} MB; checked on real "
           f"{args.split} scenes (1, 7, 32 scenes at once): max |diff| {r['max_abs_diff_m']:.2e} m")
+    write_json(args.json, {"format": args.format, "ckpt": str(args.ckpt), "data": str(args.data),
+                           "split": args.split, **r})
     return 0
 
 

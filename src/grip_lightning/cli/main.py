@@ -3,10 +3,13 @@
 ``grip fit|validate|test`` go to LightningCLI (configs/*.yaml); every other verb is a plain
 argparse command (handlers in ``commands.py``). ``grip predict`` among them: it runs
 ``deploy.Predictor`` on a checkpoint or run folder, not LightningCLI's ``predict`` (no
-``--config``, no Trainer), so a forecast needs no training config. The checkpoint flag is one
-flag in every verb: ``--ckpt``, ``--ckpt_path`` and ``--ckpt-path`` all work (see
-``CKPT_FLAGS``). Expected failures (bad input, missing folders) print one line and exit with
-status 2; nothing else is caught, so real bugs keep their traceback.
+``--config``, no Trainer), so a forecast needs no training config. Both kinds speak one
+dialect, LightningCLI's (``cli.dialect``): snake_case flags (``--batch_size``), booleans
+``true|false``, precisions ``32-true|bf16-mixed|16-mixed``; the kebab-case spellings of the
+release before still work, with a deprecation line. The checkpoint flag is one flag in every
+verb: ``--ckpt`` and ``--ckpt_path`` both work (see ``CKPT_FLAGS``). Expected failures (bad
+input, missing folders) print one line and exit with status 2; nothing else is caught, so
+real bugs keep their traceback.
 """
 
 from __future__ import annotations
@@ -18,16 +21,18 @@ import sys
 from collections.abc import Sequence
 from typing import Any, NoReturn
 
+from grip_lightning.cli import dialect
 from grip_lightning.cli.options import add_dataclass_flags, at_least, options_from_args
 from grip_lightning.util.allocator import keep_freed_memory
-from grip_lightning.util.device import PRECISION_CHOICES
 from grip_lightning.util.errors import GripError
 from grip_lightning.util.processes import die_with_parent
 
 LIGHTNING_VERBS = ("fit", "validate", "test")
 #: Spellings of the checkpoint flag. LightningCLI's is ``--ckpt_path``, the argparse verbs'
-#: ``--ckpt``; a user who just resumed with one tries it on the other verbs, so all take each.
-CKPT_FLAGS = ("--ckpt", "--ckpt_path", "--ckpt-path")
+#: ``--ckpt``; a user who just resumed with one tries it on the other verbs, so all take each
+#: (``--ckpt-path``, the kebab-case one, is an old spelling: ``cli.dialect``).
+CKPT_FLAGS = ("--ckpt", "--ckpt_path")
+OLD_CKPT_FLAG = "--ckpt-path"
 BASELINES = ["constant_velocity"]  # parameter-free models usable without a checkpoint
 
 
@@ -35,21 +40,37 @@ def _prepare(args: argparse.Namespace) -> int:
     from grip_lightning.prep import apolloscape
 
     opts = options_from_args(apolloscape.Options, args)
+    _check_prepare_json(args, "apolloscape")
     m = apolloscape.prepare(
         args.raw, args.out, opts, url=args.url, progress=not args.quiet, force=args.force
     )
-    _print_prepared(m, args.out, ("train", "val", "test", "submit"))
+    _print_prepared(m, args, ("train", "val", "test", "submit"))
     return 0
 
 
-def _print_prepared(m: dict, out: str, splits: Sequence[str] = ("train", "val", "test")
-                    ) -> None:
-    """The summary of a prepare: written or up to date, then one line per split."""
-    folder = os.path.join(out, m["dataset"])
+def _check_prepare_json(args: argparse.Namespace, name: str) -> None:
+    """``--json`` of a prepare: not one of the raw files, not inside the output folder
+    (grip prepare replaces it whole)."""
+    if args.json:
+        from grip_lightning.cli.commands import check_json
+
+        raw = args.raw if isinstance(args.raw, list) else [args.raw]
+        check_json(args.json, None, raw, apart_from=[os.path.join(args.out, name)],
+                   owner="the folder grip prepare writes")
+
+
+def _print_prepared(m: dict, args: argparse.Namespace,
+                    splits: Sequence[str] = ("train", "val", "test")) -> None:
+    """The summary of a prepare: written or up to date, then one line per split; with
+    ``--json``, the same as a JSON object."""
+    folder = os.path.join(args.out, m["dataset"])
     if m["skipped"]:
         print(f"{folder}: up to date (same inputs and options), nothing rebuilt")
     else:
         print(f"{folder}: written in {m['seconds']:.2f} s")
+    figures: dict[str, Any] = {"folder": folder, "dataset": m["dataset"],
+                               "skipped": bool(m["skipped"]),
+                               "seconds": None if m["skipped"] else m["seconds"], "splits": {}}
     for split in splits:
         c = m["splits"][split]
         size = m["files"][f"{split}.parquet"]["bytes"]
@@ -58,14 +79,21 @@ def _print_prepared(m: dict, out: str, splits: Sequence[str] = ("train", "val", 
             f"{c['scored_agents']:>7} scored  max {c['max_agents_per_scene']:>3}/scene  "
             f"{size / 1e6:6.2f} MB"
         )
+        figures["splits"][split] = {k: c[k] for k in ("scenes", "agents", "scored_agents",
+                                                      "max_agents_per_scene")} | {"bytes": size}
+    if args.json:
+        from grip_lightning.cli.commands import write_json
+
+        write_json(args.json, figures)
 
 
 def _prepare_ngsim(args: argparse.Namespace) -> int:
     from grip_lightning.prep import ngsim
 
     opts = options_from_args(ngsim.Options, args)
+    _check_prepare_json(args, "ngsim")
     m = ngsim.prepare(args.raw, args.out, opts, progress=not args.quiet, force=args.force)
-    _print_prepared(m, args.out)
+    _print_prepared(m, args)
     return 0
 
 
@@ -73,8 +101,9 @@ def _prepare_table(args: argparse.Namespace) -> int:
     from grip_lightning.prep import table
 
     opts = options_from_args(table.Options, args)
+    _check_prepare_json(args, opts.name)
     m = table.prepare(args.raw, args.out, opts, progress=not args.quiet, force=args.force)
-    _print_prepared(m, args.out)
+    _print_prepared(m, args)
     return 0
 
 
@@ -84,9 +113,10 @@ def _bench(args: argparse.Namespace) -> int:
     # the request and the --json path checked before the parts run (they take minutes)
     bench.check_json(args.json, [args.raw, args.ngsim_raw, args.ckpt])
     bench.check_inputs(args.what, args.raw, args.ckpt, args.ngsim_raw)
+    # a DeviceError: one line (a GripError)
     results = bench.run(args.what, raw=args.raw, repeats=args.repeats, threads=args.threads,
                         ckpt=args.ckpt, ngsim_raw=args.ngsim_raw, device=args.device,
-                        precision=args.precision)  # a DeviceError: one line (a GripError)
+                        precision=dialect.precision(args.precision))
     print(bench.format_table(results))
     if args.json:
         bench.write_json(args.json, results)
@@ -155,6 +185,12 @@ def _rebuild_args(p: argparse.ArgumentParser) -> None:
     """The options every ``grip prepare`` dataset shares."""
     p.add_argument("--force", action="store_true", help="rebuild even if up to date")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _json_arg(p, "the summary (folder, scenes, agents and bytes per split)")
+
+
+def _json_arg(p: argparse._ActionsContainer, what: str) -> None:
+    """``--json FILE``: what the verb prints, also as a JSON object (``commands.write_json``)."""
+    p.add_argument("--json", metavar="FILE", help=f"also write {what} as JSON here")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -166,6 +202,14 @@ class _Parser(argparse.ArgumentParser):
         verb = self.prog.removeprefix("grip").strip()  # "grip prepare apolloscape" -> ...
         where = f"{verb}: " if verb else ""
         self.exit(2, f"grip: error: {where}{message} (see {self.prog} --help)\n")
+
+    def parse_known_args(self, args: Sequence[str] | None = None,  # type: ignore[override]
+                         namespace: argparse.Namespace | None = None
+                         ) -> tuple[argparse.Namespace, list[str]]:
+        """argparse's, on ``args`` in the new spellings (``dialect.normalise``: the old ones
+        rewritten, one deprecation line each). A subcommand's parser gets its own turn."""
+        args = sys.argv[1:] if args is None else list(args)
+        return super().parse_known_args(dialect.normalise(self, args), namespace)
 
 
 POSITIVE = at_least(1)
@@ -200,7 +244,8 @@ FIT_HELP = """grip fit: train GRIP++ (or another net) with LightningCLI. The pro
   --seeds 0,1,2          one run per seed (runs NAME_seedS), mean +- std at the end
   --folds K              one run per validation fold of the recordings (runs NAME_foldF)
   --jobs N               runs of --seeds / --folds side by side (one thread each on 2 cores)
-  --ckpt_path last|FILE  resume a run (also --ckpt, --ckpt-path)
+  --json FILE            with --seeds / --folds: their summary, also as JSON (all finished)
+  --ckpt_path last|FILE  resume a run (also --ckpt)
   --run.name NAME        the run folder, runs/NAME (--run.dir moves the root)
   --run.overwrite true   train anew over a run of that name (removes only grip's files)
   --run.test_after_fit true   test the best checkpoint at the end (the official rule)
@@ -218,7 +263,10 @@ def build_parser() -> argparse.ArgumentParser:
         "trains one config over several seeds (runs NAME_seedS, mean ± std at the end), "
         "`--folds K` over K validation folds of the recordings (runs NAME_foldF). "
         "The verbs below are not LightningCLI: predict, evaluate, plot and export take a "
-        "checkpoint or run folder (--ckpt, also spelled --ckpt_path), not a --config.",
+        "checkpoint or run folder (--ckpt, also spelled --ckpt_path), not a --config. "
+        "All verbs spell flags and values as LightningCLI does: --batch_size, booleans "
+        "true|false (a switch such as --force also takes --force true|false), precisions "
+        "32-true|bf16-mixed|16-mixed.",
     )
     sub = p.add_subparsers(dest="command", required=True)
     for verb, what in LIGHTNING_HELP.items():  # listed here; LightningCLI parses them
@@ -241,7 +289,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     _ckpt_arg(bench, help="model for infer/latency/flops (default: a fresh "
               "default GRIP++, same cost)")
     bench.add_argument("--raw", default="../shared/data/apolloscape")
-    bench.add_argument("--ngsim-raw", default="../shared/data/ngsim_us101_subset/"
+    bench.add_argument("--ngsim_raw", default="../shared/data/ngsim_us101_subset/"
                        "us101_subset.csv.gz", help="NGSIM raw file for the models part")
     bench.add_argument("--repeats", type=POSITIVE, default=5)
     bench.add_argument("--threads", type=POSITIVE, default=2)
@@ -249,10 +297,11 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
                        help="where train / infer / latency run: cpu (default: the table "
                        "beside the authors' CPU figures), cuda, cuda:N or auto (a CUDA GPU "
                        "when torch sees one); the other parts time the CPU")
-    bench.add_argument("--precision", choices=PRECISION_CHOICES, default="32",
-                       help="the infer part's: float32 (default), or autocast to bfloat16 / "
-                       "float16, checked against float32 on the test split")
-    bench.add_argument("--json", help="also write the results as JSON here")
+    bench.add_argument("--precision", choices=list(dialect.PRECISIONS), default="32-true",
+                       help="the infer part's: float32 (32-true, default), or autocast to "
+                       "bfloat16 / float16 (bf16-mixed / 16-mixed), checked against float32 "
+                       "on the test split")
+    _json_arg(bench, "the results")
     bench.set_defaults(func=_bench)
 
 
@@ -263,13 +312,15 @@ def _ckpt_arg(p: argparse._ActionsContainer, **kwargs: Any) -> None:
 
 def lightning_ckpt_args(args: Sequence[str]) -> list[str]:
     """``args`` of ``grip fit|validate|test`` with every ``CKPT_FLAGS`` spelling (``--ckpt X``,
-    ``--ckpt=X``, ``--ckpt-path X``) as LightningCLI's ``--ckpt_path``. Without this
-    jsonargparse takes ``--ckpt`` only as an abbreviation (lost once any other ``--ckpt...``
-    option exists) and refuses ``--ckpt-path``."""
+    ``--ckpt=X``) as LightningCLI's ``--ckpt_path``. Without this jsonargparse takes
+    ``--ckpt`` only as an abbreviation (lost once any other ``--ckpt...`` option exists).
+    The old ``--ckpt-path`` too, with its deprecation line (``cli.dialect``)."""
     out = []
     for a in args:
         flag, eq, value = a.partition("=")
-        out.append(f"--ckpt_path{eq}{value}" if flag in CKPT_FLAGS else a)
+        if flag == OLD_CKPT_FLAG:
+            dialect.warn(flag, "--ckpt_path")
+        out.append(f"--ckpt_path{eq}{value}" if flag in (*CKPT_FLAGS, OLD_CKPT_FLAG) else a)
     return out
 
 
@@ -282,7 +333,7 @@ def _model_args(p: argparse.ArgumentParser, split: str = "test", many: bool = Fa
     which.add_argument("--model", choices=BASELINES,
                        help="a parameter-free baseline instead of a checkpoint")
     _data_args(p, split)
-    p.add_argument("--batch-size", type=POSITIVE, default=128, help="scenes per forward pass")
+    p.add_argument("--batch_size", type=POSITIVE, default=128, help="scenes per forward pass")
     _rotations_arg(p)
     _device_arg(p)
 
@@ -291,17 +342,17 @@ def _device_arg(p: argparse._ActionsContainer) -> None:
     p.add_argument("--device", default="auto", metavar="DEVICE",
                    help="where the model runs: auto (a CUDA GPU when torch sees one, else "
                    "the CPU), cpu, cuda or cuda:N")
-    p.add_argument("--precision", choices=PRECISION_CHOICES, default="32",
-                   help="the forward in float32 (default), or under autocast to bfloat16 / "
-                   "float16 (forecasts still float32; see docs/performance.md for what it "
-                   "changes)")
+    p.add_argument("--precision", choices=list(dialect.PRECISIONS), default="32-true",
+                   help="the forward in float32 (32-true, default), or under autocast to "
+                   "bfloat16 / float16 (bf16-mixed / 16-mixed; forecasts still float32; see "
+                   "docs/performance.md for what it changes)")
 
 
 def _rotations_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--eval-rotations", type=ROTATIONS, metavar="K",
+    p.add_argument("--eval_rotations", type=ROTATIONS, metavar="K",
                    help="average GRIP++'s forecast over the scene turned K times (360/K "
                    "degrees apart); default: the checkpoint's own eval_rotations")
-    p.add_argument("--eval-mirror", choices=["on", "off"],
+    p.add_argument("--eval_mirror", type=dialect.boolean, metavar="true|false",
                    help="also average over each turn's mirror image (x -> -x), for GRIP++ "
                    "trained with data.mirror_p; default: the checkpoint's own eval_mirror")
 
@@ -361,10 +412,10 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
               "ensemble of several (their forecasts averaged)")
     model.add_argument("--model", choices=BASELINES, help="a baseline instead of --ckpt")
     _data_args(model)
-    model.add_argument("--batch-size", type=POSITIVE, default=128)
+    model.add_argument("--batch_size", type=POSITIVE, default=128)
     _rotations_arg(model)
     _device_arg(model)
-    ev.add_argument("--json", help="also write the figures as JSON here")
+    _json_arg(ev, "the figures")
     ev.set_defaults(func=_evaluate_checked(ev, _Lazy("evaluate"), model))
 
 
@@ -373,6 +424,7 @@ def _add_check_submission(sub: argparse._SubParsersAction) -> None:
     ch = sub.add_parser("check-submission", help="check a submission covers a split exactly")
     ch.add_argument("file")
     _data_args(ch, split="submit")
+    _json_arg(ch, "the counts checked")
     ch.set_defaults(func=_Lazy("check"))
 
 
@@ -406,7 +458,7 @@ def _add_plot_scenes(plot_sub: argparse._SubParsersAction) -> None:
     ps.add_argument("--model", action=_OneOrMany, choices=BASELINES,
                     help="a parameter-free baseline (repeatable; combines with --ckpt)")
     _data_args(ps)
-    ps.add_argument("--batch-size", type=POSITIVE, default=128, help="scenes per forward pass")
+    ps.add_argument("--batch_size", type=POSITIVE, default=128, help="scenes per forward pass")
     _rotations_arg(ps)
     _device_arg(ps)
     ps.add_argument("--n", type=POSITIVE, default=8, help="scenes, spread over the split")
@@ -422,10 +474,10 @@ def _add_plot_location(plot_sub: argparse._SubParsersAction) -> None:
                               "(NGSIM: needs the center column)")
     _model_args(plo)
     plo.add_argument("--bins", type=POSITIVE, default=12, help="bins over -EXTENT .. EXTENT ft")
-    plo.add_argument("--extent-ft", type=float, default=90.0,
+    plo.add_argument("--extent_ft", type=float, default=90.0,
                      help="half-width of the binned range, feet (NGSIM scenes: +-90 ft)")
     plo.add_argument("--out", default="figures/location.png", help="output PNG")
-    plo.add_argument("--json", help="also write the per-bin figures as JSON here")
+    _json_arg(plo, "the per-bin figures")
     plo.set_defaults(func=_Lazy("plot_location"), data="data/processed/ngsim")
 
 
@@ -436,9 +488,10 @@ def _add_plot_errors(plot_sub: argparse._SubParsersAction) -> None:
     pe.add_argument("--model", action="append", choices=BASELINES,
                     help="baseline name (repeatable)")
     _data_args(pe)
-    pe.add_argument("--batch-size", type=POSITIVE, default=128)
+    pe.add_argument("--batch_size", type=POSITIVE, default=128)
     _device_arg(pe)
     pe.add_argument("--out", default="figures/errors_per_step.png", help="output PNG")
+    _json_arg(pe, "the ADE per step of each model and class")
     pe.set_defaults(func=_Lazy("plot_errors"))
 
 
@@ -448,9 +501,10 @@ def _add_compare(sub: argparse._SubParsersAction) -> None:
                           "validation curves of runs")
     cmp_.add_argument("runs", nargs="+", help="run folders (runs/NAME)")
     cmp_.add_argument("--out", help="folder for compare.md, compare.csv, val_curves.png")
-    cmp_.add_argument("--through-epoch", type=int, metavar="N",
+    cmp_.add_argument("--through_epoch", type=int, metavar="N",
                       help="count epochs 0..N only (test figures kept where the run's best "
                       "checkpoint is within them)")
+    _json_arg(cmp_, "the tables (metrics per run, differing keys, mean and std over seeds)")
     cmp_.set_defaults(func=_Lazy("compare"))
 
 
@@ -467,6 +521,7 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
                     "weights: a weights-only .ckpt (no training state) that --ckpt takes")
     ex.add_argument("--out", required=True, help="output file (.onnx / .pt2 / .ts / .ckpt)")
     _data_args(ex)
+    _json_arg(ex, "the file's size and the check's largest difference")
     ex.set_defaults(func=_Lazy("export"))
 
 
@@ -478,12 +533,13 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
     sw.add_argument("--storage", help="SQLAlchemy URL (default: sqlite file in runs/STUDY/); "
                     "postgresql://... lets many workers share one study")
     sw.add_argument("--study", help="study name (default: the file's)")
-    sw.add_argument("--n-trials", type=POSITIVE, help="finished trials the study should reach "
+    sw.add_argument("--n_trials", type=POSITIVE, help="finished trials the study should reach "
                     "(default: the file's n_trials), counted over all workers")
     sw.add_argument("--timeout", type=_seconds, help="stop starting trials after this many s")
     sw.add_argument("--report", action="store_true", help="print best trial, importances, "
                     "per-choice summaries (no training)")
     sw.add_argument("--out", help="with --report: folder for the PNG plots")
+    _json_arg(sw, "the study's trials and its best trial")
     sw.set_defaults(func=_Lazy("sweep"))
 
 
@@ -498,8 +554,8 @@ def _add_dashboard(sub: argparse._SubParsersAction) -> None:
                        "postgresql://...)")
     d.add_argument("--host", default="127.0.0.1", help="address to serve on (default: this "
                    "machine only)")
-    d.add_argument("--tensorboard-port", type=POSITIVE, help="default: a free port")
-    d.add_argument("--optuna-port", type=POSITIVE, help="default: a free port")
+    d.add_argument("--tensorboard_port", type=POSITIVE, help="default: a free port")
+    d.add_argument("--optuna_port", type=POSITIVE, help="default: a free port")
     d.add_argument("--once", action="store_true", help="stop once both answer (a check)")
     d.set_defaults(func=_Lazy("dashboard"))
 
@@ -522,6 +578,7 @@ def _add_ablation(sub: argparse._SubParsersAction) -> None:
     ab.add_argument("--seeds", default="0,1,2", help="seeds per row (mean ± std in the table)")
     ab.add_argument("--jobs", type=POSITIVE, default=1, help="trainings side by side (each on "
                     "cores // jobs threads)")
+    _json_arg(ab, "the table (mean and std over the seeds per row)")
     ab.add_argument("fit_args", nargs=argparse.REMAINDER,
                     help="after --: extra grip fit options for every row")
     ab.set_defaults(func=_Lazy("ablation"))
@@ -613,6 +670,53 @@ def _run_verb(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGTERM, before)
 
 
+#: the options of ``grip fit`` that make it several runs (``experiments.seeds``)
+SEEDS_FLAGS = ("--seeds", "--folds", "--jobs")
+
+
+def _fit_over_seeds(args: list[str]) -> int:
+    """``grip fit ... --seeds S --folds K --jobs N [--json FILE]``: the runs, their summary,
+    and with ``--json`` the summary as a JSON object (``commands.runs_figures``), written
+    once every run has finished (a failed run: exit status 1, no file)."""
+    from pathlib import Path
+
+    from grip_lightning.experiments.seeds import (
+        SeedsError,
+        fit_over_seeds,
+        run_section,
+        split_seed_args,
+        variants,
+    )
+
+    json_path, rest = None, []
+    it = iter(args)
+    for a in it:
+        flag, eq, value = a.partition("=")
+        if flag != "--json":
+            rest.append(a)
+            continue
+        json_path = value if eq else next(it, None)
+        if not json_path:
+            raise SeedsError("--json: expected a file")
+    if json_path and not any(a.split("=")[0] in SEEDS_FLAGS[:2] for a in rest):
+        raise SeedsError("--json needs --seeds or --folds (it writes their summary; one "
+                         "run's metrics are its metrics.csv)")
+    seeds, folds, jobs, rest = split_seed_args(rest)
+    from grip_lightning.cli.commands import check_json, runs_figures, write_json
+
+    run = run_section(rest)
+    folders = [Path(str(run["dir"])) / f"{run['name']}{suffix}"
+               for suffix, _ in variants(seeds, folds)]
+    check_json(json_path, None, apart_from=folders, owner="a run folder of this fit")
+    status = fit_over_seeds(rest, seeds, jobs, folds)
+    if status == 0 and json_path:
+        from grip_lightning.experiments.compare import read_run
+
+        write_json(json_path, {"seeds": seeds, "folds": folds,
+                               **runs_figures([read_run(f) for f in folders])})
+    return status
+
+
 def _main(argv: Sequence[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     keep_freed_memory()  # fewer page faults per training / inference step (allocator.py)
@@ -620,13 +724,10 @@ def _main(argv: Sequence[str] | None) -> int:
         if argv[0] == "fit" and any(a in ("-h", "--help") for a in argv[1:]):
             print(FIT_HELP, flush=True)
         argv = [argv[0], *lightning_ckpt_args(argv[1:])]  # before --seeds hands them on
-        if argv[0] == "fit" and any(a.split("=")[0] in ("--seeds", "--folds", "--jobs")
+        if argv[0] == "fit" and any(a.split("=")[0] in (*SEEDS_FLAGS, "--json")
                                     for a in argv):
-            from grip_lightning.experiments.seeds import fit_over_seeds, split_seed_args
-
             try:
-                seeds, folds, jobs, rest = split_seed_args(argv[1:])
-                return fit_over_seeds(rest, seeds, jobs, folds)
+                return _fit_over_seeds(argv[1:])
             except GripError as e:
                 print(f"grip: error: {e}", file=sys.stderr)
                 return 2

@@ -7,7 +7,10 @@ naming the flag). :func:`add_dataclass_flags` turns the fields into flags and
 :func:`options_from_args` turns the parsed flags back into the dataclass, so a new option
 needs no argparse line and no field-by-field copy in a handler.
 
-The flag of field ``val_frac`` is ``--val-frac`` (kebab-case), its ``dest`` the field name.
+The flag of field ``val_frac`` is ``--val_frac``, its ``dest`` the field name (snake_case,
+as LightningCLI spells its keys; the old ``--val-frac`` is ``cli.dialect``'s). A help text
+that names another field's flag in the old spelling (``default --default-type``) shows it in
+the new one.
 Its argparse type comes from the annotation: ``int`` / ``float`` (also ``int | None``),
 anything else (``str``, ``str | int``: a header name or an index) a string. The choices are
 the ``Literal[...]`` values of the annotation, or the field's ``metadata["choices"]``. A field
@@ -19,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import re
 import types
 import typing
 from typing import Any, Literal, TypeVar
@@ -44,8 +48,15 @@ def at_least(low: int, high: int | None = None):  # noqa: ANN201 (an argparse ty
 
 
 def flag_of(name: str) -> str:
-    """The flag of a field: ``val_frac`` -> ``--val-frac``."""
-    return "--" + name.replace("_", "-")
+    """The flag of a field: ``val_frac`` -> ``--val_frac``."""
+    return "--" + name
+
+
+def _new_spellings(text: str, names: list[str]) -> str:
+    """``text`` with the old (kebab-case) flag of each field in ``names`` as its flag."""
+    for name in sorted((n for n in names if "_" in n), key=len, reverse=True):
+        text = re.sub(rf"--{re.escape(name.replace('_', '-'))}(?![\w-])", flag_of(name), text)
+    return text
 
 
 def _without_none(hint: Any) -> list[Any]:
@@ -69,6 +80,7 @@ def _type_and_choices(hint: Any) -> tuple[Any, list[Any] | None]:
 def add_dataclass_flags(parser: argparse._ActionsContainer, cls: type) -> None:
     """One flag per field of the dataclass ``cls``, in field order."""
     hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
     for f in dataclasses.fields(cls):
         if not f.init:
             continue
@@ -88,7 +100,7 @@ def add_dataclass_flags(parser: argparse._ActionsContainer, cls: type) -> None:
         else:
             kwargs["default"] = f.default_factory()
         if "help" in meta:
-            kwargs["help"] = meta["help"]
+            kwargs["help"] = _new_spellings(meta["help"], names)
         parser.add_argument(flag_of(f.name), **kwargs)
 
 
