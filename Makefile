@@ -70,7 +70,7 @@ bench: install ## speed benchmarks (table; the authors' figures as a stored refe
 
 gpu-check: install ## on a CUDA machine: the GPU tests, then train / infer / latency on the GPU (bf16 checked)
 	$(PY) -m pytest tests/deploy/test_cuda.py -p no:cacheprovider -rs
-	$(GRIP) bench train infer latency --device cuda --precision bf16 --raw $(RAW) $(ARGS)
+	$(GRIP) bench train infer latency --device cuda --precision bf16-mixed --raw $(RAW) $(ARGS)
 
 clean: ## remove the venv, prepared data, runs and caches
 	rm -rf $(VENV) $(OUT) $(RUNS) .pytest_cache .ruff_cache wandb lightning_logs

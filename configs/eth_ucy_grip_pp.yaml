@@ -2,7 +2,7 @@
 # biwi_eth held out:
 #   grip prepare table --name eth_ucy --raw ../shared/data/eth_ucy/*.txt --frame 0 --agent 1 \
 #     --x 2 --y 3 --units m --dt 0.4 --history 8 --future 12 --split leave-one-out \
-#     --test-source biwi_eth --default-type 3 --out data/processed
+#     --test_source biwi_eth --default_type 3 --out data/processed
 #   grip fit --config configs/eth_ucy_grip_pp.yaml     (ADE/FDE = ade_pedestrian/fde_pedestrian)
 seed_everything: 0
 run:
