@@ -27,8 +27,9 @@ LAYERS: list[tuple[str, ...]] = [
     ("models", "data", "prep"),  # nets; the contract and batches; raw formats -> contract
     ("util", "pretrained"),  # atomic writes, errors, devices, processes; released weights
 ]
-#: imports allowed inside one layer (importer, imported): prep writes the contract data reads
-SIDEWAYS = {("prep", "data")}
+#: imports allowed inside one layer (importer, imported): prep writes the contract data reads;
+#: a net's graph settings default to the data's (``GraphConfig``)
+SIDEWAYS = {("prep", "data"), ("models", "data")}
 
 ROOT = Path(grip_lightning.__file__).parent
 LAYER_OF = {pkg: i for i, layer in enumerate(LAYERS) for pkg in layer}
@@ -125,7 +126,7 @@ def test_the_check_sees_lazy_relative_and_type_checking_imports() -> None:
     targets = [_package(d) for _, d in sorted(got)]
     assert [t for t in targets if t and not allowed("data", t)] == ["train", "experiments", "cli"]
     assert allowed("prep", "data") and not allowed("data", "prep")
-    assert not allowed("models", "data") and not allowed("data", "models")
+    assert allowed("models", "data") and not allowed("data", "models")
     assert allowed("eval", "deploy") and not allowed("deploy", "eval")
 
 

@@ -192,9 +192,10 @@ def test_export_keeps_the_operators_in_the_graph() -> None:
 @torch._dynamo.config.patch(allow_rnn=True)  # the nn.GRU modules only hold parameters here
 @torch._inductor.config.patch(fallback_random=True)  # eager's RNG: the same dropout bits
 def test_compile_fullgraph_eval_model_and_training_pieces() -> None:
-    """The whole model in eval under torch.compile(fullgraph=True) (aot_eager: inductor
-    cannot lower a bmm over the data-dependent agent count); in training the stacked
-    ensemble and a block, on inductor: outputs and gradients equal eager."""
+    """The whole model under torch.compile(fullgraph=True), in eval and in training
+    (aot_eager: inductor cannot lower a bmm over the data-dependent agent count), the
+    grip:: operators in its graph; the stacked ensemble and a block in training on
+    inductor: outputs and gradients equal eager."""
     from grip_lightning.models.grip_pp import GraphConvBlock
 
     torch._dynamo.reset()
@@ -202,6 +203,13 @@ def test_compile_fullgraph_eval_model_and_training_pieces() -> None:
     compiled = torch.compile(model, fullgraph=True, backend="aot_eager")
     with torch.no_grad():
         torch.testing.assert_close(compiled.eval()(*batch), model.eval()(*batch))
+    results = []
+    for run in (model.train(), compiled.train()):
+        torch.manual_seed(5)
+        out = run(*batch)
+        results.append([out, *torch.autograd.grad(out.square().sum(), list(model.parameters()))])
+    for a, b in zip(*results, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
     ens = model.seq2seq.train()
     feat = torch.randn(6, 6, 8, requires_grad=True)
     start = torch.randn(6, 2)

@@ -50,10 +50,20 @@ the rest itself: it orders the slots (visible agents first), pads or crops them 
 
 from __future__ import annotations
 
-import math
+from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor, nn
+
+from grip_lightning.data.graph import GraphConfig
+from grip_lightning.models.config import (
+    NetConfig,
+    check_at_least,
+    check_positive,
+    configured_by,
+    setting,
+)
 
 #: the blocks' output channels (their model)
 CHANNELS = (64, 64, 64, 128, 128, 128, 256, 256, 256, 512)
@@ -63,38 +73,38 @@ TEMPORAL_KERNEL = 9
 IN_CHANNELS = 4
 
 
+@dataclass(frozen=True)
+class AuthorsGRIPConfig(NetConfig):
+    """The authors' row-B1 GRIP's settings; the defaults are theirs."""
+
+    history: int = setting(6, "observed steps (nominal: the convs and LSTMs take any Th)")
+    future: int = setting(6, "decoded steps")
+    hops: int = setting(GraphConfig.hops, "K = hops + 1 graph matrices (theirs: 1)")
+    max_agents: int = setting(120, "agent slots (theirs: 120): they size the input "
+                              "BatchNorm, the edge importance and the Seq2Seq")
+    position_scale: float = setting(150.0, "metres positions are divided by (theirs: 150)")
+    dropout: float = setting(0.5, "the decoder's dropout (theirs: 0.5)")
+
+    def __post_init__(self) -> None:
+        check_at_least(self, 1, "history", "future", "max_agents")
+        check_at_least(self, 0, "hops")
+        check_positive(self, "position_scale")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+
+
+@configured_by(AuthorsGRIPConfig)
 class AuthorsGRIP(nn.Module):
     """GRIP as the authors' commit of 2019-05-15 built it (the module docstring lists how).
-
-    ``history`` is nominal (any Th runs: the convs and LSTMs do not depend on it);
-    ``future`` is the number of decoded steps; ``hops`` gives K = hops + 1 graph matrices
-    (theirs: 1); ``max_agents`` the agent slots (theirs: 120), which size the input
-    BatchNorm, the edge importance and the Seq2Seq; ``position_scale`` the metres positions
-    are divided by (theirs: 150); ``dropout`` the decoder's (theirs: 0.5). It reads the
-    batch's heading (``extra_inputs``).
+    It reads the batch's heading (``extra_inputs``).
     """
 
-    def __init__(
-        self,
-        history: int = 6,
-        future: int = 6,
-        hops: int = 1,
-        max_agents: int = 120,
-        position_scale: float = 150.0,
-        dropout: float = 0.5,
-    ) -> None:
-        # constructor arguments as plain data: checkpoints rebuild the net from them
-        self_args = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
+    def __init__(self, config: AuthorsGRIPConfig | None = None, /, **settings: Any) -> None:
         super().__init__()
-        self.init_args = self_args
-        for key, value, low in (("history", history, 1), ("future", future, 1),
-                                ("hops", hops, 0), ("max_agents", max_agents, 1)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise ValueError(f"{key} must be an integer >= {low}, got {value!r}")
-        if not math.isfinite(position_scale) or position_scale <= 0:
-            raise ValueError(f"position_scale must be > 0, got {position_scale}")
-        if not 0.0 <= dropout < 1.0:
-            raise ValueError(f"dropout must be in [0, 1), got {dropout}")
+        cfg = self.config = AuthorsGRIPConfig.build(config, **settings)
+        self.init_args = cfg.as_dict()  # plain data: checkpoints rebuild the net from it
+        history, future, hops = cfg.history, cfg.future, cfg.hops
+        max_agents, position_scale, dropout = cfg.max_agents, cfg.position_scale, cfg.dropout
         self.history = history
         self.future = future
         self.k = hops + 1

@@ -2,12 +2,28 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Any
+
 import torch
 from torch import Tensor, nn
 
+from grip_lightning.models.config import NetConfig, check_at_least, configured_by, setting
 from grip_lightning.models.grip_pp import last_observed_position
 
 
+@dataclass(frozen=True)
+class ConstantVelocityConfig(NetConfig):
+    """The constant-velocity baseline's settings (it has no parameters)."""
+
+    history: int = setting(6, "observed steps (nominal)")
+    future: int = setting(6, "extrapolated steps")
+
+    def __post_init__(self) -> None:
+        check_at_least(self, 1, "history", "future")
+
+
+@configured_by(ConstantVelocityConfig)
 class ConstantVelocity(nn.Module):
     """Extrapolate the last observed velocity from the last observed position.
 
@@ -17,13 +33,13 @@ class ConstantVelocity(nn.Module):
     and Lightning's device bookkeeping treat it like any other model.
     """
 
-    def __init__(self, history: int = 6, future: int = 6) -> None:
-        # constructor arguments as plain data: checkpoints rebuild the net from them
-        self_args = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
+    def __init__(self, config: ConstantVelocityConfig | None = None, /,
+                 **settings: Any) -> None:
         super().__init__()
-        self.init_args = self_args
-        self.history = history
-        self.future = future
+        cfg = self.config = ConstantVelocityConfig.build(config, **settings)
+        self.init_args = cfg.as_dict()  # plain data: checkpoints rebuild the net from it
+        self.history = cfg.history
+        self.future = cfg.future
         self.register_buffer("_device_anchor", torch.zeros(0), persistent=False)
 
     def forward(

@@ -23,13 +23,21 @@ Local_X / Local_Y, ``rotate_p: 0``); a rotated scene would put neighbours in wro
 
 from __future__ import annotations
 
-import math
-from typing import Literal
+from dataclasses import dataclass
+from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from grip_lightning.models.config import (
+    NetConfig,
+    check_at_least,
+    check_choice,
+    check_positive,
+    configured_by,
+    setting,
+)
 from grip_lightning.models.lstm_parts import (
     CELL_LENGTH,
     GRID_LAT,
@@ -86,6 +94,32 @@ def _check_labels(name: str, value: Tensor, classes: int, shape: torch.Size) -> 
     return value.long()
 
 
+@dataclass(frozen=True)
+class CSLSTMConfig(NetConfig):
+    """CS-LSTM's settings; the defaults are the paper's sizes (NGSIM, 5 Hz)."""
+
+    history: int = setting(15, "observed steps (nominal: any Th works)")
+    future: int = setting(25, "decoded steps")
+    maneuvers: bool = setting(False, "CS-LSTM(M): decode per maneuver class")
+    grid_lanes: GridLanes = setting(
+        "offset", "offset: neighbours placed in lanes by lateral offset (12 ft lanes); "
+        "lane_id: by the batch's lane ids, the offset where one is unknown")
+    embedding: int = setting(32, "track embedding width")
+    encoder_hidden: int = setting(64, "encoder LSTM width")
+    dyn_embedding: int = setting(32, "dynamics embedding width")
+    soc_conv: int = setting(64, "channels of the first social convolution")
+    conv_3x1: int = setting(16, "channels of the 3x1 social convolution")
+    decoder_hidden: int = setting(128, "decoder LSTM width")
+    position_scale: float = setting(10.0, "metres: relative positions are divided by it")
+
+    def __post_init__(self) -> None:
+        check_choice(self, "grid_lanes", ("offset", "lane_id"))
+        check_at_least(self, 1, "history", "future", "embedding", "encoder_hidden",
+                       "dyn_embedding", "soc_conv", "conv_3x1", "decoder_hidden")
+        check_positive(self, "position_scale")
+
+
+@configured_by(CSLSTMConfig)
 class CSLSTM(nn.Module):
     """CS-LSTM; ``maneuvers=True`` is CS-LSTM(M). Defaults are the paper's sizes: embedding
     32, encoder 64, dynamics embedding 32, social conv 64 -> 16 channels, decoder 128.
@@ -103,39 +137,19 @@ class CSLSTM(nn.Module):
     classification term and is decoded at its most probable maneuver.
     """
 
-    def __init__(
-        self,
-        history: int = 15,
-        future: int = 25,
-        maneuvers: bool = False,
-        grid_lanes: GridLanes = "offset",
-        embedding: int = 32,
-        encoder_hidden: int = 64,
-        dyn_embedding: int = 32,
-        soc_conv: int = 64,
-        conv_3x1: int = 16,
-        decoder_hidden: int = 128,
-        position_scale: float = 10.0,
-    ) -> None:
-        # constructor arguments as plain data: checkpoints rebuild the net from them
-        self_args = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
+    def __init__(self, config: CSLSTMConfig | None = None, /, **settings: Any) -> None:
         super().__init__()
-        self.init_args = self_args
-        if grid_lanes not in ("offset", "lane_id"):
-            raise ValueError(f"grid_lanes must be 'offset' or 'lane_id', got {grid_lanes!r}")
-        for key, value in (("history", history), ("future", future), ("embedding", embedding),
-                           ("encoder_hidden", encoder_hidden), ("dyn_embedding", dyn_embedding),
-                           ("soc_conv", soc_conv), ("conv_3x1", conv_3x1),
-                           ("decoder_hidden", decoder_hidden)):
-            if value < 1:
-                raise ValueError(f"{key} must be an integer >= 1, got {value}")
-        if not math.isfinite(position_scale) or position_scale <= 0:
-            raise ValueError(f"position_scale must be > 0, got {position_scale}")
-        self.history = history
-        self.future = future
+        cfg = self.config = CSLSTMConfig.build(config, **settings)
+        self.init_args = cfg.as_dict()  # plain data: checkpoints rebuild the net from it
+        maneuvers, grid_lanes = cfg.maneuvers, cfg.grid_lanes
+        embedding, encoder_hidden, dyn_embedding = (cfg.embedding, cfg.encoder_hidden,
+                                                    cfg.dyn_embedding)
+        soc_conv, conv_3x1, decoder_hidden = cfg.soc_conv, cfg.conv_3x1, cfg.decoder_hidden
+        self.history = cfg.history
+        self.future = cfg.future
         self.maneuvers = maneuvers
         self.grid_lanes = grid_lanes
-        self.position_scale = position_scale
+        self.position_scale = cfg.position_scale
         # batch fields forward() reads beyond the shared four / training_loss may read
         self.extra_inputs: tuple[str, ...] = ("lane",) if grid_lanes == "lane_id" else ()
         self.train_inputs: tuple[str, ...] = (

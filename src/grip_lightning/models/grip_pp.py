@@ -45,12 +45,22 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from grip_lightning.data.graph import GraphConfig
+from grip_lightning.models.config import (
+    NetConfig,
+    check_at_least,
+    check_choice,
+    check_positive,
+    configured_by,
+    setting,
+)
 from grip_lightning.models.fast import native, ops
 from grip_lightning.models.fast.block import dropout as bit_dropout
 from grip_lightning.models.fast.block import half_keep_bits, temporal_conv
@@ -326,6 +336,16 @@ class GraphConvBlock(nn.Module):
         return out.view(m, t, c)
 
 
+def _decoded_rows(present: Tensor) -> Tensor:
+    """The rows to decode. Compiled, there is at least one (``torch._check``): without it
+    the graph cannot tell the decoded count from 0, and cumsum's backward guards on it, so
+    a compiled training step would not trace (a batch decoding nobody has no loss)."""
+    sel = present.nonzero().squeeze(1)
+    if torch.compiler.is_compiling():
+        torch._check(sel.shape[0] > 0, lambda: "GripPP compiled: no agent to decode")
+    return sel
+
+
 def _update_running(bn: nn.BatchNorm1d, mean: Tensor, var: Tensor, rows: int) -> None:
     """``nn.BatchNorm1d``'s training-mode update: momentum (or cumulative) average of the
     batch mean and the unbiased batch variance."""
@@ -573,143 +593,150 @@ class Seq2SeqEnsemble(nn.ModuleList):
         return torch.stack(preds, dim=2).mean(dim=0)[:m_real]
 
 
-class GripPP(nn.Module):
-    """GRIP++ trajectory predictor; defaults are the paper's final model.
+@dataclass(frozen=True)
+class GripPPConfig(NetConfig):
+    """GRIP++'s settings; the defaults are the paper's final model.
 
     GRIP (the predecessor) is ``input="position", batchnorm=False, residual=False,
-    num_blocks=10, rnn="lstm", trainable_graph=False, num_seq2seq=1``.
-
-    ``residual`` (skips around GCN blocks) is separate from ``batchnorm`` so the paper's
-    ablation steps (B2 adds BatchNorm) can be reproduced one switch at a time. ``hops``
-    only fixes K = hops + 1, the number of graph matrices (it sizes the trainable graph);
-    the adjacency itself is an input. ``max_agents`` bounds N when the trainable graph is
-    on. ``position_scale`` (metres) normalises positions in ``position`` mode and for
-    ``position_input``. ``history`` is nominal: any Th works (the convs and RNNs do not
-    depend on it), ``future`` is the number of decoded steps. Encoder/decoder hidden size
-    is ``2 * r``.
-
-    The authors' code differs from the paper in places (docs/model.md); each is a switch,
-    off by default: ``relu_after_graph`` (a ReLU inside each block), ``dropout_at``
-    (``blocks``: after each graph op, the paper; ``decoder``: on the decoder output before
-    its head, the authors'), ``input_batchnorm`` (a BatchNorm over the input channels) and
-    ``graph_init`` (``G_train`` starting at ``zeros``, or ``ones`` as theirs), and
-    ``heading_input`` (their heading channel, here as cos/sin turned with the scene). Beyond
-    both: ``agent_types`` > 0 feeds a one-hot of the agent type; ``position_input`` feeds
-    the scene-frame positions / ``position_scale`` beside the velocities (the graph op then
-    sums where the neighbours are, not only how they move; the forecast is no longer
-    translation-equivariant); ``eval_rotations`` = k > 1 averages the prediction (in eval
-    mode only) over the scene turned by 360°/k · 0..k-1 and each forecast turned back: the
-    net is not exactly rotation-equivariant, and averaging over turns cancels part of its
-    error; ``canonical_frame`` turns each scene to its axis of motion (``scene_axis``)
-    before the net and the forecast back after it, in training and eval, so the net sees
-    every scene in one of two orientations (the axis is defined modulo 180°: the rotation
-    augmentation then draws which one, ``eval_rotations: 2`` averages the two) and its
-    forecast is rotation-equivariant by construction; ``eval_mirror`` also averages over
-    the mirrored scene (x -> -x) of each turn, forecast mirrored back (for nets trained
-    with the mirror augmentation, ``data.mirror_p``). ``backend``: ``auto`` calls the
-    ``grip::`` operators (C kernels where they apply), ``torch`` the same code on their
-    plain-torch math (the reference; exports to plain ops); it changes no parameter.
+    num_blocks=10, rnn="lstm", trainable_graph=False, num_seq2seq=1``. Where the authors'
+    code differs from the paper, the difference is a setting, off by default
+    (``relu_after_graph``, ``dropout_at``, ``input_batchnorm``, ``graph_init``,
+    ``heading_input``; docs/model.md); the settings after them go beyond both.
     """
 
-    def __init__(
-        self,
-        history: int = 6,
-        future: int = 6,
-        input: InputMode = "velocity",
-        batchnorm: bool = True,
-        residual: bool = True,
-        rnn: RnnKind = "gru",
-        num_blocks: int = 3,
-        temporal_kernel: int = 3,
-        hidden_channels: int = 64,
-        dropout: float = 0.5,
-        decoder_residual: bool = True,
-        trainable_graph: bool = True,
-        num_seq2seq: int = 3,
-        r: int = 30,
-        rnn_layers: int = 2,
-        hops: int = 1,
-        max_agents: int = 120,
-        position_scale: float = 100.0,
-        relu_after_graph: bool = False,
-        dropout_at: DropoutAt = "blocks",
-        input_batchnorm: bool = False,
-        graph_init: GraphInit = "zeros",
-        heading_input: bool = False,
-        agent_types: int = 0,
-        position_input: bool = False,
-        canonical_frame: bool = False,
-        eval_rotations: int = 1,
-        eval_mirror: bool = False,
-        backend: Backend = "auto",
-    ) -> None:
-        # constructor arguments as plain data: checkpoints rebuild the net from them
-        self_args = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
+    history: int = setting(6, "observed steps Th (nominal: the convs and RNNs take any Th)")
+    future: int = setting(6, "decoded steps Tf")
+    input: InputMode = setting(
+        "velocity", "velocity (GRIP++) or position (GRIP: positions / position_scale)")
+    batchnorm: bool = setting(True, "BatchNorm in each graph-conv block (ablation B2)")
+    residual: bool = setting(True, "skip connections around the graph-conv blocks")
+    rnn: RnnKind = setting("gru", "gru (GRIP++) or lstm (GRIP) encoder-decoders")
+    num_blocks: int = setting(3, "graph-conv blocks")
+    temporal_kernel: int = setting(3, "temporal convolution kernel (the authors' code: 5)")
+    hidden_channels: int = setting(64, "channels of the blocks")
+    dropout: float = setting(0.5, "dropout probability (where: dropout_at)")
+    decoder_residual: bool = setting(
+        True, "the decoder adds its input to its output (velocity residual)")
+    trainable_graph: bool = setting(True, "add a learned G_train (K x max_agents^2) to the "
+                                    "fixed graph (the paper's sum, starts at graph_init)")
+    num_seq2seq: int = setting(3, "encoder-decoders whose predictions are averaged")
+    r: int = setting(30, "encoder / decoder hidden size is 2 * r")
+    rnn_layers: int = setting(2, "layers of each encoder / decoder RNN")
+    hops: int = setting(GraphConfig.hops, "graph hops: K = hops + 1 matrices (the adjacency "
+                        "itself is an input; LightningCLI links it from data.hops)")
+    max_agents: int = setting(GraphConfig.max_agents, "agent slots the trainable graph holds "
+                              "(LightningCLI links it from data.max_agents)")
+    position_scale: float = setting(
+        100.0, "metres: positions are divided by it in position mode and for position_input")
+    relu_after_graph: bool = setting(False, "the authors': a ReLU after each graph op")
+    dropout_at: DropoutAt = setting(
+        "blocks", "blocks: after each graph op (the paper); decoder: on the decoder output "
+        "before its head (the authors')")
+    input_batchnorm: bool = setting(False, "the authors': a BatchNorm over the input channels")
+    graph_init: GraphInit = setting(
+        "zeros", "G_train starts at zeros (an untrained net is the fixed-graph net) or ones "
+        "(the authors')")
+    heading_input: bool = setting(
+        False, "the authors' heading channel, here as cos/sin turned with the scene")
+    agent_types: int = setting(0, "> 0: a one-hot of the agent type (that many classes)")
+    position_input: bool = setting(
+        False, "also feed scene-frame positions / position_scale (the graph op then sums "
+        "where neighbours are; the forecast is no longer translation-equivariant)")
+    canonical_frame: bool = setting(
+        False, "turn each scene to its axis of motion (scene_axis, modulo 180 degrees) before "
+        "the net and the forecast back after it, in training and eval")
+    eval_rotations: int = setting(
+        1, "k > 1: in eval, average the forecast over the scene turned by 360/k degrees "
+        "times 0..k-1, each turned back (cancels part of the net's rotation error)")
+    eval_mirror: bool = setting(
+        False, "in eval, also average over each turn's mirror (x -> -x), mirrored back (for "
+        "nets trained with data.mirror_p)")
+    backend: Backend = setting(
+        "auto", "auto: the grip:: operators (C kernels where they apply); torch: their "
+        "plain-torch math (the reference; exports to plain ops); changes no parameter")
+
+    def __post_init__(self) -> None:
+        check_choice(self, "input", ("velocity", "position"))
+        check_choice(self, "rnn", ("gru", "lstm"))
+        check_choice(self, "backend", ("auto", "torch"))
+        check_choice(self, "dropout_at", ("blocks", "decoder"))
+        check_choice(self, "graph_init", ("zeros", "ones"))
+        check_at_least(self, 1, "history", "future", "num_seq2seq", "r", "rnn_layers",
+                       "temporal_kernel", "hidden_channels", "eval_rotations", "max_agents")
+        check_at_least(self, 0, "num_blocks", "hops", "agent_types")
+        if not 0.0 <= self.dropout <= 1.0:
+            raise ValueError(f"dropout must be in [0, 1], got {self.dropout}")
+        check_positive(self, "position_scale")
+
+    @property
+    def k(self) -> int:
+        """Graph matrices the net reads (A_0 = self, A_1 .. A_hops)."""
+        return self.hops + 1
+
+    @property
+    def in_channels(self) -> int:
+        """Input channels per agent and step: motion (2) + mask, then the optional ones."""
+        return 3 + 2 * self.heading_input + self.agent_types + 2 * self.position_input
+
+
+@configured_by(GripPPConfig)
+class GripPP(nn.Module):
+    """GRIP++ trajectory predictor (Li, Ying, Chuah), built from a :class:`GripPPConfig`.
+
+    ``GripPP()`` is the paper's final model, ``GripPP(r=60)`` or ``GripPP(config, r=60)``
+    one setting changed; ``net.config`` is what it was built from.
+    """
+
+    def __init__(self, config: GripPPConfig | None = None, /, **settings: Any) -> None:
         super().__init__()
-        self.init_args = self_args
-        if input not in ("velocity", "position"):
-            raise ValueError(f"input must be 'velocity' or 'position', got {input!r}")
-        if rnn not in ("gru", "lstm"):
-            raise ValueError(f"rnn must be 'gru' or 'lstm', got {rnn!r}")
-        if backend not in ("auto", "torch"):
-            raise ValueError(f"backend must be 'auto' or 'torch', got {backend!r}")
-        if dropout_at not in ("blocks", "decoder"):
-            raise ValueError(f"dropout_at must be 'blocks' or 'decoder', got {dropout_at!r}")
-        for key, value, low in (("history", history, 1), ("future", future, 1),
-                                ("num_seq2seq", num_seq2seq, 1), ("r", r, 1),
-                                ("rnn_layers", rnn_layers, 1), ("num_blocks", num_blocks, 0),
-                                ("hops", hops, 0)):
-            if value < low:
-                raise ValueError(f"{key} must be an integer >= {low}, got {value}")
-        if agent_types < 0:
-            raise ValueError(f"agent_types must be >= 0, got {agent_types}")
-        if eval_rotations < 1:
-            raise ValueError(f"eval_rotations must be >= 1, got {eval_rotations}")
-        self.eval_rotations = eval_rotations
-        self.eval_mirror = bool(eval_mirror)
-        if not math.isfinite(position_scale) or position_scale <= 0:
-            raise ValueError(f"position_scale must be > 0, got {position_scale}")
-        self.backend = backend
-        self.history = history
-        self.future = future
-        self.input = input
-        self.position_scale = position_scale
-        self.trainable_graph = trainable_graph
-        self.max_agents = max_agents
-        self.k = hops + 1
-        self.agent_types = agent_types
-        self.heading_input = heading_input
-        self.position_input = bool(position_input)
-        self.canonical_frame = bool(canonical_frame)
+        cfg = self.config = GripPPConfig.build(config, **settings)
+        # the settings as plain data: checkpoints rebuild the net from them
+        self.init_args = cfg.as_dict()
+        self.eval_rotations = cfg.eval_rotations
+        self.eval_mirror = bool(cfg.eval_mirror)
+        self.backend = cfg.backend
+        self.history = cfg.history
+        self.future = cfg.future
+        self.input = cfg.input
+        self.position_scale = cfg.position_scale
+        self.trainable_graph = cfg.trainable_graph
+        self.max_agents = cfg.max_agents
+        self.k = cfg.k
+        self.agent_types = cfg.agent_types
+        self.heading_input = cfg.heading_input
+        self.position_input = bool(cfg.position_input)
+        self.canonical_frame = bool(cfg.canonical_frame)
         # the batch fields forward() reads beyond the shared four (callers pass them by name)
-        self.extra_inputs: tuple[str, ...] = (("hist_heading",) if heading_input else ()) + (
-            ("agent_type",) if agent_types else ())
-        self.in_channels = 3 + 2 * heading_input + agent_types + 2 * self.position_input
-        self.input_bn: nn.Module = (ChannelBatchNorm(self.in_channels) if input_batchnorm
+        self.extra_inputs: tuple[str, ...] = (("hist_heading",) if cfg.heading_input else ()) + (
+            ("agent_type",) if cfg.agent_types else ())
+        self.in_channels = cfg.in_channels
+        self.input_bn: nn.Module = (ChannelBatchNorm(self.in_channels) if cfg.input_batchnorm
                                     else nn.Identity())
-        self.lift = nn.Linear(self.in_channels, hidden_channels)  # the paper's 1x1 Conv2D
-        block_p, decoder_p = (dropout, 0.0) if dropout_at == "blocks" else (0.0, dropout)
+        self.lift = nn.Linear(self.in_channels, cfg.hidden_channels)  # the paper's 1x1 Conv2D
+        block_p, decoder_p = (cfg.dropout, 0.0) if cfg.dropout_at == "blocks" else (
+            0.0, cfg.dropout)
         self.blocks = nn.ModuleList(
             GraphConvBlock(
-                hidden_channels,
+                cfg.hidden_channels,
                 self.k,
-                temporal_kernel,
+                cfg.temporal_kernel,
                 block_p,
-                batchnorm,
-                residual,
-                trainable_graph,
-                max_agents,
-                relu_after_graph,
-                graph_init,
+                cfg.batchnorm,
+                cfg.residual,
+                cfg.trainable_graph,
+                cfg.max_agents,
+                cfg.relu_after_graph,
+                cfg.graph_init,
             )
-            for _ in range(num_blocks)
+            for _ in range(cfg.num_blocks)
         )
         self.seq2seq = Seq2SeqEnsemble(
-            Seq2Seq(hidden_channels, 2 * r, rnn_layers, rnn, decoder_residual, decoder_p)
-            for _ in range(num_seq2seq)
+            Seq2Seq(cfg.hidden_channels, 2 * cfg.r, cfg.rnn_layers, cfg.rnn,
+                    cfg.decoder_residual, decoder_p)
+            for _ in range(cfg.num_seq2seq)
         )
         # the operators, or their plain math for the reference (the one place that picks)
-        fused = ops.operators if backend == "auto" else ops.reference
+        fused = ops.operators if cfg.backend == "auto" else ops.reference
         for block in self.blocks:
             block.ops = fused
         self.seq2seq.ops = fused
@@ -820,7 +847,7 @@ class GripPP(nn.Module):
         if not self._decoder_dropout_active():
             sel, pred = self._decode(h, start, present, idx, need)
         else:  # decoder dropout in training: each net on its own, drawing its own
-            sel = present.nonzero().squeeze(1)
+            sel = _decoded_rows(present)
             feat_s, start_s = h.index_select(0, sel), start.index_select(0, sel)
             # (S, Tf, 2) velocities / normalised positions, averaged over the nets
             pred = torch.stack([net(feat_s, start_s, self.future) for net in self.seq2seq])
@@ -870,7 +897,7 @@ class GripPP(nn.Module):
             steps = need.long() * self.future if need.dtype == torch.bool else need.long()
             steps = steps.reshape(-1).index_select(0, idx)
             present = present & (steps > 0)
-        sel = present.nonzero().squeeze(1)
+        sel = _decoded_rows(present)
         if need is not None:
             horizon = steps.index_select(0, sel)
             horizon, order = horizon.clamp(max=self.future).sort(descending=True, stable=True)

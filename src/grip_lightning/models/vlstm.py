@@ -7,10 +7,18 @@ metrics can score (the scene's centre vehicle is slot 0; others are no different
 
 from __future__ import annotations
 
-import math
+from dataclasses import dataclass
+from typing import Any
 
 from torch import Tensor, nn
 
+from grip_lightning.models.config import (
+    NetConfig,
+    check_at_least,
+    check_positive,
+    configured_by,
+    setting,
+)
 from grip_lightning.models.lstm_parts import (
     GaussianDecoder,
     LossKind,
@@ -23,6 +31,25 @@ from grip_lightning.models.lstm_parts import (
 )
 
 
+@dataclass(frozen=True)
+class VLSTMConfig(NetConfig):
+    """V-LSTM's settings; the defaults are the paper's sizes (NGSIM, 5 Hz)."""
+
+    history: int = setting(15, "observed steps (nominal: any Th works)")
+    future: int = setting(25, "decoded steps")
+    embedding: int = setting(32, "track embedding width")
+    encoder_hidden: int = setting(64, "encoder LSTM width")
+    dyn_embedding: int = setting(32, "dynamics embedding width")
+    decoder_hidden: int = setting(128, "decoder LSTM width")
+    position_scale: float = setting(10.0, "metres: relative positions are divided by it")
+
+    def __post_init__(self) -> None:
+        check_at_least(self, 1, "history", "future", "embedding", "encoder_hidden",
+                       "dyn_embedding", "decoder_hidden")
+        check_positive(self, "position_scale")
+
+
+@configured_by(VLSTMConfig)
 class VLSTM(nn.Module):
     """Track -> embedding (32) -> LSTM encoder (64) -> dynamics embedding (32) -> LSTM
     decoder (128) -> a bivariate Gaussian per future step (the paper's sizes).
@@ -31,37 +58,20 @@ class VLSTM(nn.Module):
     ``position_scale`` metres (plus the validity mask, so track gaps are no jumps).
     ``forward`` returns the Gaussian means; ``gaussian`` the full (mu, sigma, rho);
     ``training_loss`` the NLL / MSE ``GripModule`` minimises with ``loss: nll``.
-    ``history`` is nominal (any Th works), ``future`` the number of decoded steps.
     """
 
-    def __init__(
-        self,
-        history: int = 15,
-        future: int = 25,
-        embedding: int = 32,
-        encoder_hidden: int = 64,
-        dyn_embedding: int = 32,
-        decoder_hidden: int = 128,
-        position_scale: float = 10.0,
-    ) -> None:
-        # constructor arguments as plain data: checkpoints rebuild the net from them
-        self_args = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
+    def __init__(self, config: VLSTMConfig | None = None, /, **settings: Any) -> None:
         super().__init__()
-        self.init_args = self_args
-        for key, value in (("history", history), ("future", future), ("embedding", embedding),
-                           ("encoder_hidden", encoder_hidden), ("dyn_embedding", dyn_embedding),
-                           ("decoder_hidden", decoder_hidden)):
-            if value < 1:
-                raise ValueError(f"{key} must be an integer >= 1, got {value}")
-        if not math.isfinite(position_scale) or position_scale <= 0:
-            raise ValueError(f"position_scale must be > 0, got {position_scale}")
-        self.history = history
-        self.future = future
-        self.position_scale = position_scale
+        cfg = self.config = VLSTMConfig.build(config, **settings)
+        self.init_args = cfg.as_dict()  # plain data: checkpoints rebuild the net from it
+        self.history = cfg.history
+        self.future = cfg.future
+        self.position_scale = cfg.position_scale
         self.extra_inputs: tuple[str, ...] = ()
-        self.encoder = TrackEncoder(3, embedding, encoder_hidden)
-        self.dyn = nn.Sequential(nn.Linear(encoder_hidden, dyn_embedding), nn.LeakyReLU(0.1))
-        self.decoder = GaussianDecoder(dyn_embedding, decoder_hidden)
+        self.encoder = TrackEncoder(3, cfg.embedding, cfg.encoder_hidden)
+        self.dyn = nn.Sequential(nn.Linear(cfg.encoder_hidden, cfg.dyn_embedding),
+                                 nn.LeakyReLU(0.1))
+        self.decoder = GaussianDecoder(cfg.dyn_embedding, cfg.decoder_hidden)
 
     def gaussian(self, hist_pos: Tensor, hist_valid: Tensor, adjacency: Tensor,
                  agent_mask: Tensor) -> Tensor:
