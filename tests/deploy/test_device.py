@@ -20,9 +20,9 @@ from torch import nn
 from grip_lightning.data.contract import load_split
 from grip_lightning.deploy.ensemble import ensemble
 from grip_lightning.deploy.errors import ModelError
-from grip_lightning.deploy.lean import LeanGripPP
 from grip_lightning.deploy.predictor import Predictor
 from grip_lightning.models import GripPP
+from grip_lightning.models.fast.lean import LeanGripPP
 from grip_lightning.util.device import DeviceError, resolve_device
 
 NO_CUDA = not torch.cuda.is_available()

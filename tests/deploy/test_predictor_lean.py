@@ -1,4 +1,4 @@
-"""``Predictor.predict``'s one-scene path (``deploy.lean``) against the batch path it stands
+"""``Predictor.predict``'s one-scene path (``models.fast.lean``) against the batch path it stands
 in for (``predict_split``, what ``grip predict`` runs): the same rows, forecasts to 1e-5 m
 (or a few float32 ulps of a large scene's extent)."""
 
@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import copy
 import pickle
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -19,10 +20,11 @@ from grip_lightning.data.contract import load_split
 from grip_lightning.data.graph import GraphConfig, fixed_adjacency
 from grip_lightning.data.online import scene_arrays
 from grip_lightning.deploy.errors import HistoryError
-from grip_lightning.deploy.lean import LeanGripPP, scene_graph
 from grip_lightning.deploy.predictor import Predictor
 from grip_lightning.models import GripPP
 from grip_lightning.models.fast import native
+from grip_lightning.models.fast.lean import COVERS, LeanGripPP, _any, _never, scene_graph
+from grip_lightning.models.grip_pp import GripPPConfig
 
 pytestmark = pytest.mark.skipif(native.library() is None,
                                 reason="the lean path needs the C kernels (a C compiler)")
@@ -219,11 +221,25 @@ def test_kernels_turned_off_take_the_batch_path(default_net, scenes):
     _assert_same(p.predict(scene), off, scene)
 
 
+def test_the_allow_list_names_every_setting_and_only_them() -> None:
+    """A setting GripPPConfig gains is not covered until COVERS says which values are."""
+    assert sorted(COVERS) == sorted(f.name for f in fields(GripPPConfig))
+    assert not COVERS.get("a_new_switch", _never)(True)
+
+
 def test_nets_the_lean_path_does_not_cover_take_the_batch_path(scenes):
     scene = scenes["comings and goings"]
     small = {"hidden_channels": 8, "r": 2, "num_seq2seq": 1, "num_blocks": 1}
+    # every restricted setting of the allow-list, at a value it does not cover
+    restricted = [k for k, ok in COVERS.items() if ok is not _any]
+    uncovered = {"rnn": "lstm", "relu_after_graph": True, "heading_input": True,
+                 "position_input": True, "eval_mirror": True}
+    assert sorted(restricted) == sorted(uncovered)
+    for key, value in uncovered.items():
+        net = _net(3, **small, **{key: value})
+        assert not COVERS[key](value) and net.for_inference() is None, key
     for kw in ({"rnn": "lstm"}, {"relu_after_graph": True}, {"position_input": True},
-               {"agent_types": 5, "position_input": True}):
+               {"agent_types": 5, "position_input": True}, {"eval_mirror": True}):
         p = Predictor(_net(3, **small, **kw), GraphConfig())
         assert p.lean() is None
         _assert_same(p.predict(scene), _batch_path(p).predict(scene), scene)

@@ -966,7 +966,7 @@ def test_eval_mirror_averages_over_the_mirror_image() -> None:
     """``eval_mirror``: the forecast is the mean of the scene's and its mirror image's (x ->
     -x in, mirrored back out), checked by hand, with and without turns; training and the
     lean one-scene path ignore it / refuse it."""
-    from grip_lightning.deploy.lean import LeanGripPP
+    from grip_lightning.models.fast.lean import LeanGripPP
 
     batch = collate([make_scene(6, 1, holes=True), make_scene(1, 2)], 7)
     one = GripPP(**SMALL).eval()

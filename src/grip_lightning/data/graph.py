@@ -19,6 +19,7 @@ import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Literal
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -83,6 +84,12 @@ class GraphConfig:
         return fixed_adjacency(pos, present, self.d_close, self.hops, self.graph_norm,
                                self.alpha, real=real)
 
+    def scene_adjacency(self, pos: np.ndarray, present: np.ndarray,
+                        real: np.ndarray) -> np.ndarray:
+        """``scene_adjacency`` (numpy, (B, K, N, N)) with these settings."""
+        return scene_adjacency(pos, present, real, self.d_close, self.hops, self.graph_norm,
+                               self.alpha)
+
 
 def hop_distance(
     pos: Tensor, present: Tensor, d_close: float, hops: int, real: Tensor | None = None
@@ -91,41 +98,70 @@ def hop_distance(
 
     pos: (B, N, 2) positions at the last observed step; present: (B, N) bool, seen at that
     step (only those get neighbours); real: (B, N) bool, non-padding slots (they keep their
-    self edge); defaults to ``present``.
+    self edge); defaults to ``present``. The hop layers of :func:`adjacency_layers`, counted.
     """
     real = present if real is None else real
+    layers = adjacency_layers(pos.cpu().numpy(), present.cpu().numpy(), real.cpu().numpy(),
+                              d_close, hops)
+    hop = np.full(layers.shape[:1] + layers.shape[2:], hops + 1, dtype=np.int64)
+    for k in range(hops, -1, -1):
+        hop[layers[:, k]] = k
+    return torch.from_numpy(hop).to(pos.device)
+
+
+def adjacency_layers(pos: np.ndarray, present: np.ndarray, real: np.ndarray, d_close: float,
+                     hops: int) -> np.ndarray:
+    """(B, hops + 1, N, N) bool: A_k[v, w] = "w is k hops from v" (A_0: the real slots'
+    self edges), in numpy: a scene is a few dozen agents, where a torch op's dispatch costs
+    more than its arithmetic (the one-scene path builds its graph here too). Distances in
+    float64; a hop beyond the first is a float32 product in torch, not numpy's BLAS (its
+    own thread pool would contend with torch's)."""
     b, n, _ = pos.shape
-    far = hops + 1
-    both = present[:, :, None] & present[:, None, :]
-    dist = torch.cdist(pos.double(), pos.double())
-    direct = (dist < d_close) & both
-    eye = torch.eye(n, dtype=torch.bool, device=pos.device).expand(b, n, n)
-    hop = torch.full((b, n, n), far, dtype=torch.int64, device=pos.device)
-    self_edge = eye & real[:, :, None]
-    hop[self_edge] = 0
-    reach = self_edge  # reachable within k hops (including self)
-    step = direct.to(torch.float32)
+    p = pos.astype(np.float64)
+    dx = p[:, :, None, 0] - p[:, None, :, 0]
+    dy = p[:, :, None, 1] - p[:, None, :, 1]
+    direct = (np.sqrt(dx * dx + dy * dy) < d_close) & present[:, :, None] & present[:, None, :]
+    layers = np.zeros((b, hops + 1, n, n), dtype=bool)
+    diag = np.arange(n)
+    layers[:, 0, diag, diag] = real
+    reach = layers[:, 0]  # reachable within k hops (including self)
+    step = torch.from_numpy(direct.astype(np.float32))
     for k in range(1, hops + 1):
-        reach_next = reach | (torch.bmm(reach.to(torch.float32), step) > 0)
-        hop[reach_next & ~reach] = k
+        more = (torch.from_numpy(reach.astype(np.float32)) @ step).numpy() > 0
+        reach_next = reach | more
+        layers[:, k] = reach_next & ~reach
         reach = reach_next
-    return hop
+    return layers
 
 
-def normalise(adj: Tensor, norm: GraphNorm, alpha: float = 0.001) -> Tensor:
-    """Normalise stacked adjacencies (B, K, N, N)."""
+def normalise(adj: np.ndarray, norm: GraphNorm, alpha: float = 0.001) -> np.ndarray:
+    """Normalise stacked 0/1 adjacencies (B, K, N, N) float32, in float32."""
     if norm == "paper":
-        deg = adj.sum(dim=-1) + alpha  # Λ_ii = Σ_k A_ik + α
-        inv = deg.rsqrt()
+        inv = np.float32(1.0) / np.sqrt(adj.sum(-1) + np.float32(alpha))  # Λ_ii = Σ_k A_ik + α
         return inv[..., :, None] * adj * inv[..., None, :]
     if norm in ("column_per_hop", "column"):
-        col = adj.sum(dim=-2)  # (B, K, N): each hop's own column degrees
+        col = adj.sum(-2)  # (B, K, N): each hop's own column degrees
     elif norm == "authors":
-        col = adj.sum(dim=(-3, -2))[..., None, :]  # (B, 1, N): of I + A_1 + ... + A_hops
+        col = adj.sum((-3, -2))[..., None, :]  # (B, 1, N): of I + A_1 + ... + A_hops
     else:
         raise ValueError(f"graph norm must be one of {', '.join(GRAPH_NORMS)}, got {norm!r}")
-    inv = torch.where(col > 0, 1.0 / col.clamp_min(1e-12), torch.zeros_like(col))
+    inv = np.where(col > 0, np.float32(1.0) / np.maximum(col, np.float32(1e-12)),
+                   np.float32(0.0))
     return adj * inv[..., None, :]
+
+
+def scene_adjacency(pos: np.ndarray, present: np.ndarray, real: np.ndarray, d_close: float,
+                    hops: int = 1, norm: GraphNorm = "paper", alpha: float = 0.001
+                    ) -> np.ndarray:
+    """The normalised fixed graph (B, hops + 1, N, N) float32 of numpy inputs: the one
+    implementation (:func:`fixed_adjacency` is its torch face)."""
+    if hops < 0:
+        raise ValueError(f"hops must be >= 0, got {hops}")
+    if norm not in GRAPH_NORMS:
+        raise ValueError(f"graph norm must be one of {', '.join(GRAPH_NORMS)}, got {norm!r}")
+    layers = adjacency_layers(pos, present, real, d_close, hops)
+    return np.ascontiguousarray(normalise(layers.astype(np.float32), norm, alpha),
+                                dtype=np.float32)
 
 
 def fixed_adjacency(
@@ -141,11 +177,10 @@ def fixed_adjacency(
 
     pos: (B, N, 2); present: (B, N) bool (agent seen at the last observed step); real: (B, N)
     bool non-padding slots, which keep A_0 even when absent at that step (default: present).
-    ``d_close`` in metres; 0 gives the paper's "no neighbours" case (only A_0).
+    ``d_close`` in metres; 0 gives the paper's "no neighbours" case (only A_0). Built on the
+    CPU (:func:`scene_adjacency`), returned on ``pos``'s device.
     """
-    if hops < 0:
-        raise ValueError(f"hops must be >= 0, got {hops}")
-    hop = hop_distance(pos, present, d_close, hops, real)
-    ks = torch.arange(hops + 1, device=pos.device)
-    adj = (hop[:, None, :, :] == ks[None, :, None, None]).to(torch.float32)
-    return normalise(adj, norm, alpha).to(torch.float32)
+    real = present if real is None else real
+    adj = scene_adjacency(pos.detach().cpu().numpy(), present.cpu().numpy(),
+                          real.cpu().numpy(), d_close, hops, norm, alpha)
+    return torch.from_numpy(adj).to(pos.device)

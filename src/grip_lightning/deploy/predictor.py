@@ -26,8 +26,8 @@ from grip_lightning.data.contract import SceneArrays
 from grip_lightning.data.graph import GraphConfig
 from grip_lightning.data.online import scene_arrays
 from grip_lightning.deploy.errors import ModelError, first_line
-from grip_lightning.deploy.lean import LeanGripPP, scene_graph
 from grip_lightning.models import MODELS, build_model, net_from_checkpoint
+from grip_lightning.models.fast.lean import LeanGripPP, scene_graph
 from grip_lightning.models.registry import NETS
 from grip_lightning.pretrained import resolve as resolve_released
 from grip_lightning.util.device import PRECISION_CHOICES, net_device
@@ -247,7 +247,7 @@ class Predictor:
         given raise ``HistoryError`` (see ``data.online.scene_arrays``; ``agent_types``: the types
         accepted, default ApolloScape's 1..5).
 
-        A GRU GripPP runs on the one-scene path (``deploy.lean``: no batch, all turns of
+        A GRU GripPP runs on the one-scene path (``models.fast.lean``: no batch, all turns of
         ``eval_rotations`` in one pass), other nets through :meth:`predict_split`; both give
         the same rows, forecasts to float32 rounding.
         """
@@ -277,14 +277,16 @@ class Predictor:
 
     def lean(self) -> LeanGripPP | None:
         """The one-scene path's constants for the net's current weights (rebuilt when they
-        change), or None for nets it does not cover (``LeanGripPP.covers``)."""
+        change): the net's own ``for_inference()``, or None for nets without one and those
+        it does not cover (``LeanGripPP.covers``)."""
         net = self.net
         if self._lean is not None and self._lean.current(net):
             return self._lean
         self._lean = None
-        if LeanGripPP.covers(net):
+        build = getattr(net, "for_inference", None)
+        if callable(build):
             with torch.inference_mode():
-                self._lean = LeanGripPP(net)
+                self._lean = build()
         return self._lean
 
     def _predict_lean(self, lean: LeanGripPP, arrays: SceneArrays

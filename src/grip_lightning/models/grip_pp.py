@@ -741,6 +741,16 @@ class GripPP(nn.Module):
             block.ops = fused
         self.seq2seq.ops = fused
 
+    def for_inference(self) -> Any:
+        """The one-scene forecast path of this net as its weights are now
+        (``models.fast.lean.LeanGripPP``: BatchNorm folded, the ensemble's GRU weights
+        stacked, once, on the operators' C kernels), or None where it does not cover this
+        net (its allow-list, ``LeanGripPP.covers``): a setting it does not know, training
+        mode, another dtype or device. Its ``current(net)`` tells when to ask again."""
+        from grip_lightning.models.fast.lean import LeanGripPP  # it builds on this module
+
+        return LeanGripPP(self) if LeanGripPP.covers(self) else None
+
     def train(self, mode: bool = True) -> GripPP:
         self.seq2seq.drop_cache()  # the ensemble's inference-time weight stacks
         return super().train(mode)

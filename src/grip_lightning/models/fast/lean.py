@@ -6,7 +6,8 @@ check, a collate and graph built for a batch of one, a forward per turn of
 kernel calls per turn (their argument checks cost more than the GRU steps of a small
 scene). This module computes the same forecast for one scene with:
 
-* the scene's graph in numpy (:func:`scene_graph`), in the layout the graph product reads,
+* the scene's graph from the batch path's own function (:func:`scene_graph`), in the
+  layout the graph product reads,
   and the trainable graphs of all blocks added to it in one op;
 * every turn of ``eval_rotations`` in one pass: turns are rows like agents (the graph is
   the same for each turn, distances do not change), so one GEMM serves them all;
@@ -28,6 +29,7 @@ from __future__ import annotations
 
 import math
 import operator
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -41,39 +43,12 @@ from grip_lightning.models.grip_pp import GripPP, scene_axis
 
 
 def scene_graph(pos: np.ndarray, present: np.ndarray, graph: GraphConfig) -> np.ndarray:
-    """``graph.adjacency`` of one scene whose slots are all real agents, transposed to
-    (N_w, N_v, K) float32 (``GraphOperation.prepare``'s order), in numpy.
-
-    pos: (N, 2) float32 scene-frame positions at the last observed step; present: (N,) bool.
-    Distances in float64 as ``hop_distance``; the normalisations are its float32 ops in
-    the same order (``grip_lightning.data.graph.normalise``).
-    """
-    n = len(pos)
-    p = pos.astype(np.float64)
-    dx, dy = p[:, None, 0] - p[None, :, 0], p[:, None, 1] - p[None, :, 1]
-    direct = (np.sqrt(dx * dx + dy * dy) < graph.d_close) & present[:, None] & present[None, :]
-    eye = np.eye(n, dtype=bool)
-    adj = np.zeros((graph.k, n, n), dtype=np.float32)  # (K, v, w): A_k = "k hops apart"
-    adj[0] = eye
-    reach = eye  # reachable within k hops (including self)
-    for k in range(1, graph.hops + 1):
-        # hop 1 from self is the direct graph; later hops in torch, not numpy's BLAS (its
-        # own thread pool would contend with torch's)
-        more = direct if k == 1 else (torch.from_numpy(reach.astype(np.float32))
-                                      @ torch.from_numpy(direct.astype(np.float32))).numpy() > 0
-        reach_next = reach | more
-        adj[k] = reach_next & ~reach
-        reach = reach_next
-    if graph.graph_norm == "paper":
-        inv = np.float32(1.0) / np.sqrt(adj.sum(-1) + np.float32(graph.alpha))
-        adj = inv[..., :, None] * adj * inv[..., None, :]
-    else:
-        col = adj.sum(-2) if graph.graph_norm in ("column_per_hop", "column") else \
-            adj.sum((-3, -2))[None]
-        inv = np.where(col > 0, np.float32(1.0) / np.maximum(col, np.float32(1e-12)),
-                       np.float32(0.0))
-        adj = adj * inv[..., None, :]
-    return np.ascontiguousarray(adj.transpose(2, 1, 0))
+    """The batch path's graph (``GraphConfig.scene_adjacency``, the one implementation) of
+    one scene whose slots are all real agents, transposed to (N_w, N_v, K)
+    (``GraphOperation.prepare``'s order). pos: (N, 2) float32 scene-frame positions at the
+    last observed step; present: (N,) bool."""
+    adj = graph.scene_adjacency(pos[None], present[None], np.ones((1, len(pos)), dtype=bool))
+    return np.ascontiguousarray(adj[0].transpose(2, 1, 0))
 
 
 def _bn_affine(bn: nn.Module, channels: int) -> tuple[Tensor, Tensor]:
@@ -96,6 +71,37 @@ def _rotate(x: np.ndarray, y: np.ndarray, c: np.float32, s: np.float32
     return c * x - s * y, s * x + c * y
 
 
+def _any(value: Any) -> bool:
+    return True
+
+
+def _never(value: Any) -> bool:
+    return False
+
+
+def _off(value: Any) -> bool:
+    return not value
+
+
+#: every ``GripPPConfig`` setting, and the values this path computes. A new setting is not
+#: covered until it is listed here (tests/deploy/test_predictor_lean.py checks that every
+#: field is, and that each restriction sends the net to the batch path).
+COVERS: dict[str, Callable[[Any], bool]] = {
+    "history": _any, "future": _any, "input": _any, "batchnorm": _any, "residual": _any,
+    "rnn": lambda v: v == "gru",  # the GRU kernel
+    "num_blocks": _any, "temporal_kernel": _any, "hidden_channels": _any,
+    "dropout": _any, "dropout_at": _any,  # eval mode: no dropout anywhere
+    "decoder_residual": _any, "trainable_graph": _any, "graph_init": _any,
+    "num_seq2seq": _any, "r": _any, "rnn_layers": _any, "hops": _any, "max_agents": _any,
+    "position_scale": _any, "input_batchnorm": _any, "agent_types": _any,
+    "relu_after_graph": _off,  # the block kernel fuses BatchNorm straight into the shift
+    "heading_input": _off, "position_input": _off,  # channels this path does not build
+    "canonical_frame": _any, "eval_rotations": _any,
+    "eval_mirror": _off,  # the mirrored passes are not built here
+    "backend": _any,  # the same function either way
+}
+
+
 class LeanGripPP:
     """A GRIP++ net's eval-mode constants, and its forward for one scene.
 
@@ -104,16 +110,16 @@ class LeanGripPP:
 
     @staticmethod
     def covers(net: nn.Module) -> bool:
-        """Whether this path computes ``net``'s forecast: a GRU GripPP in eval mode reading
-        no extra inputs but agent types, nor channels beyond the paper's three and their
-        one-hot, with running BatchNorm statistics and the C kernels built."""
-        if not isinstance(net, GripPP) or net.training or net.eval_mirror:
+        """Whether this path computes ``net``'s forecast: a GripPP whose every setting is
+        in :data:`COVERS` (an allow-list: a setting it does not list is not covered), in
+        eval mode, float32 on the CPU, with running BatchNorm statistics and the C kernels
+        built."""
+        if not isinstance(net, GripPP) or net.training:
             return False
-        if net.extra_inputs not in ((), ("agent_type",)):
-            return False  # e.g. a heading: a channel this path does not build
-        if net.in_channels != 3 + net.agent_types:  # e.g. ``position_input``: the same
-            return False
-        if net.seq2seq[0].lstm or any(b.relu_after_graph for b in net.blocks):
+        # eval_rotations / eval_mirror may be changed on a built net (grip predict's flags)
+        live = {**net.config.as_dict(), "eval_rotations": net.eval_rotations,
+                "eval_mirror": net.eval_mirror}
+        if any(not COVERS.get(key, _never)(value) for key, value in live.items()):
             return False
         tensors = [*net.parameters(), *net.buffers()]
         if any(t.is_floating_point() and (t.dtype != torch.float32 or t.device.type != "cpu")
