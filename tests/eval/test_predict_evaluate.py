@@ -380,3 +380,34 @@ def test_outputs_honour_the_umask_and_zero_scored_scenes_are_refused(tmp_path, t
     scored[lo:hi] = False
     with pytest.raises(ContractError, match="has no scored agent"):
         check_submission(path, replace(test_split, scored=scored))
+
+
+def test_evaluate_on_a_fold_scores_what_the_fold_run_validates_on(prepared_apollo, grip_ckpt,
+                                                                  tmp_path, capsys):
+    """``--folds K --fold F`` scores the recordings ``grip fit --folds K`` run F validates
+    on (the DataModule's own cut), not a prepared split; wrong combinations are refused."""
+    import json
+
+    from grip_lightning.data.datamodule import ScenesDataModule
+    from grip_lightning.deploy.predictor import Predictor
+    from grip_lightning.eval.evaluate import evaluate_predictor
+
+    dm = ScenesDataModule(data_dir=str(prepared_apollo), folds=3, fold=1, d_close=7.5, hops=2)
+    dm.setup("validate")
+    fold = dm.arrays("val")
+    want = evaluate_predictor(Predictor.from_checkpoint(grip_ckpt), fold, 64).as_dict()
+    out = tmp_path / "fold.json"
+    rc, _, err = grip_in_process(["evaluate", "--ckpt", grip_ckpt, "--data", prepared_apollo,
+                                  "--folds", "3", "--fold", "1", "--json", out], capsys)
+    assert rc == 0, err
+    got = json.loads(out.read_text())
+    assert got["counts"] == want["counts"]
+    assert got["metrics"]["wsade"] == pytest.approx(want["metrics"]["wsade"], rel=1e-6)
+    prepared_val = load_split(prepared_apollo, "val")
+    assert fold.num_scenes != prepared_val.num_scenes  # a fold, not the prepared val split
+    for extra, named in ((["--folds", "3", "--fold", "3"], "--fold 3: expected 0..2"),
+                         (["--folds", "3", "--split", "test"], "drop --split test"),
+                         (["--fold", "1"], "--fold needs --folds K")):
+        rc, _, err = grip_in_process(["evaluate", "--ckpt", grip_ckpt, "--data",
+                                      prepared_apollo, *extra], capsys)
+        assert rc == 2 and named in err and err.count("\n") == 1, err

@@ -87,7 +87,10 @@ def _usage_error(message: str) -> None:
 def _split(args: argparse.Namespace) -> SceneArrays:
     """The prepared split; one with no scenes is an error (an empty forecast file, a
     blank plot or a metric over nothing would each look like a result)."""
-    arrays = load_split(args.data, args.split)
+    folds = getattr(args, "folds", None)
+    if args.split is None:  # evaluate's: the test split, or the fold of --folds
+        args.split = "val" if folds else "test"
+    arrays = _fold(args, folds) if folds else load_split(args.data, args.split)
     if arrays.num_scenes == 0:
         from grip_lightning.prep.errors import PrepareError
 
@@ -96,9 +99,29 @@ def _split(args: argparse.Namespace) -> SceneArrays:
     return arrays
 
 
+def _fold(args: argparse.Namespace, folds: int) -> SceneArrays:
+    """Fold ``args.fold`` of ``folds`` over the prepared train + val recordings: what
+    ``grip fit --folds`` run F validates on (``data.folds``' own cut)."""
+    from grip_lightning.data.contract import concat_arrays
+    from grip_lightning.data.folds import check_folds, fold_mask
+
+    if not 0 <= args.fold < folds:
+        _usage_error(f"--fold {args.fold}: expected 0..{folds - 1} (--folds {folds})")
+    if args.split != "val":
+        _usage_error(f"--folds scores a fold of the pooled train + val recordings; drop "
+                     f"--split {args.split} (the test split is never in a fold)")
+    try:
+        check_folds(args.data, ["train", "val"], folds)
+    except ValueError as e:
+        _usage_error(str(e))
+    pool = concat_arrays([load_split(args.data, s) for s in ("train", "val")])
+    return pool.select_scenes(fold_mask(pool.source, folds, args.fold))
+
+
 def _split_file(args: argparse.Namespace) -> Path:
     """The file ``_split`` reads, to name in errors about its content."""
-    return Path(args.data) / f"{args.split}.parquet"
+    split = args.split or ("val" if getattr(args, "folds", None) else "test")
+    return Path(args.data) / f"{split}.parquet"
 
 
 def _inputs(args: argparse.Namespace) -> list[Path]:

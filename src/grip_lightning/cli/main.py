@@ -111,12 +111,13 @@ def _bench(args: argparse.Namespace) -> int:
     from grip_lightning.experiments import bench
 
     # the request and the --json path checked before the parts run (they take minutes)
-    bench.check_json(args.json, [args.raw, args.ngsim_raw, args.ckpt])
-    bench.check_inputs(args.what, args.raw, args.ckpt, args.ngsim_raw)
+    config = args.config or bench.DEFAULT_CONFIG
+    bench.check_json(args.json, [args.raw, args.ngsim_raw, args.ckpt, config])
+    bench.check_inputs(args.what, args.raw, args.ckpt, args.ngsim_raw, config=config)
     # a DeviceError: one line (a GripError)
     results = bench.run(args.what, raw=args.raw, repeats=args.repeats, threads=args.threads,
                         ckpt=args.ckpt, ngsim_raw=args.ngsim_raw, device=args.device,
-                        precision=dialect.precision(args.precision))
+                        precision=dialect.precision(args.precision), config=config)
     print(bench.format_table(results))
     if args.json:
         bench.write_json(args.json, results)
@@ -287,7 +288,10 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
                        "(torch.compile against the fused kernels; ~20 min) (default: "
                        "prepare train)")
     _ckpt_arg(bench, help="model for infer/latency/flops (default: a fresh "
-              "default GRIP++, same cost)")
+              "paper-size GRIP++, same cost)")
+    bench.add_argument("--config", metavar="FILE",
+                       help="the grip fit config whose net is timed beside the paper-size one "
+                       "(default: configs/apolloscape_grip_pp.yaml, make train's)")
     bench.add_argument("--raw", default="../shared/data/apolloscape")
     bench.add_argument("--ngsim_raw", default="../shared/data/ngsim_us101_subset/"
                        "us101_subset.csv.gz", help="NGSIM raw file for the models part")
@@ -412,11 +416,18 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
               "ensemble of several (their forecasts averaged)")
     model.add_argument("--model", choices=BASELINES, help="a baseline instead of --ckpt")
     _data_args(model)
+    model.add_argument("--folds", type=at_least(2), metavar="K",
+                       help="score fold --fold of K instead of --split: the validation "
+                       "recordings of grip fit --folds K's run F (the prepared train + val "
+                       "pooled and cut as data.folds cuts them); the test split is never in it")
+    model.add_argument("--fold", type=at_least(0), default=0, metavar="F",
+                       help="with --folds: which fold (0..K-1; default 0)")
     model.add_argument("--batch_size", type=POSITIVE, default=128)
     _rotations_arg(model)
     _device_arg(model)
     _json_arg(ev, "the figures")
-    ev.set_defaults(func=_evaluate_checked(ev, _Lazy("evaluate"), model))
+    # --split's default: test, or with --folds the fold (commands._split)
+    ev.set_defaults(func=_evaluate_checked(ev, _Lazy("evaluate"), model), split=None)
 
 
 def _add_check_submission(sub: argparse._SubParsersAction) -> None:
@@ -604,6 +615,8 @@ def _evaluate_checked(parser: argparse.ArgumentParser, func,  # noqa: ANN001, AN
                              "--pred files are scored as they are")
         if not any(on_files) and not (args.ckpt or args.model):
             parser.error("give --pred/--gt/--objects, or --ckpt/--model with --data/--split")
+        if args.fold and not args.folds:
+            parser.error("--fold needs --folds K")
         if args.ckpt and args.model:
             parser.error("give either --ckpt (one, or several for an ensemble) or --model, "
                          "not both")
