@@ -142,7 +142,7 @@ def test_through_epoch_counts_only_the_first_epochs(full_run: Path) -> None:
     r0 = read_run(full_run, through_epoch=0)
     assert r0.best_epoch == 0 and r0.best_val["val/wsade"] == pytest.approx(WSADE[0])
     assert r0.test == {} and r0.val_curve == [(0, pytest.approx(WSADE[0]))]
-    with pytest.raises(CompareError, match="through-epoch"):
+    with pytest.raises(CompareError, match="--through_epoch"):
         compare([full_run], through_epoch=-1)
     # a later `grip test` appends its row at epoch 0: still dropped when outside the window
     with open(full_run / "metrics.csv", "a", newline="") as f:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import re
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -70,3 +71,11 @@ def test_dashboard_refusals_are_one_line(tmp_path: Path, capsys) -> None:
     rc, _, err = grip_in_process(["dashboard", "--runs", tmp_path / "runs", "--sweep", sweep],
                                  capsys)
     assert rc == 2 and "has no storage yet" in err, err
+    with socket.socket() as busy:  # a port taken: named by the flag as it is typed
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        rc, _, err = grip_in_process(["dashboard", "--runs", tmp_path / "runs", "--host",
+                                      "127.0.0.1", "--tensorboard_port", str(port)], capsys)
+    assert rc == 2 and f"--tensorboard_port {port}: cannot listen on" in err, err
+    assert err.strip().endswith("choose another --tensorboard_port"), err

@@ -212,6 +212,12 @@ def test_report_on_a_study_that_never_ran_writes_nothing(tmp_path, capsys):
     assert not (tmp_path / "runs").exists()  # no empty optuna.db, no study folder
 
 
+def test_report_names_the_options_it_ignores_as_they_are_typed(tmp_path, capsys):
+    path = write_sweep(tmp_path, tmp_path)
+    rc, out = grip_sweep_here(capsys, str(path), "--report", "--n_trials", "3")
+    assert rc == 2 and "--n_trials: 3: expected no --report (it trains nothing)" in out, out
+
+
 def test_known_paths_include_constructor_arguments(tmp_path):
     path = write_sweep(tmp_path, tmp_path, space={
         "data.alpha": {"type": "float", "low": 0.0001, "high": 0.01, "log": True},  # not in base

@@ -74,11 +74,11 @@ def test_flag_types_and_choices_refuse_while_parsing(argv, expected, capsys) -> 
     (lambda: apolloscape.Options(stride=0), "--stride must be >= 1, got 0"),
     (lambda: apolloscape.Options(seed=-1), "--seed must be >= 0, got -1"),
     (lambda: apolloscape.Options(split="nope"), "--split must be by-file or grip"),
-    (lambda: ngsim.Options(stride_s=0.3), "--stride-s must be a positive multiple of 0.2 s"),
+    (lambda: ngsim.Options(stride_s=0.3), "--stride_s must be a positive multiple of 0.2 s"),
     (lambda: ngsim.Options(units="yd"), "--units must be ft or m, got 'yd'"),
     (lambda: table.Options(name="w", frame="f", agent="a", x="x", y="y", units="m", dt=0.1,
                            history=1, future=1, val_frac=0.5, test_frac=0.5),
-     "--val-frac + --test-frac must be < 1"),
+     "--val_frac + --test_frac must be < 1"),
 ])
 def test_bad_values_are_refused_when_the_options_are_built(make, expected) -> None:
     with pytest.raises(PrepareError, match=re.escape(expected)):

@@ -590,8 +590,8 @@ def test_cli_writes_then_reports_up_to_date(small_raw, tmp_path, capsys):
     ("extra", "expected"),
     [
         (["--stride", "0"], "--stride must be >= 1, got 0"),
-        (["--val_frac", "1.5"], "--val-frac must be in [0, 1), got 1.5"),
-        (["--val_frac", "0.5", "--test_frac", "0.5"], "--val-frac + --test-frac must be < 1"),
+        (["--val_frac", "1.5"], "--val_frac must be in [0, 1), got 1.5"),
+        (["--val_frac", "0.5", "--test_frac", "0.5"], "--val_frac + --test_frac must be < 1"),
         (["--val_frac", "0.3", "--test_frac", "0.5"], "3 recording(s) are too few"),
     ],
 )

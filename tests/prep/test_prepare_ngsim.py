@@ -675,7 +675,7 @@ def test_subset_without_its_unit_suffix_is_refused_until_units_m(subset, prepare
 
 
 def test_bad_options(synth, tmp_path):
-    with pytest.raises(PrepareError, match="--stride-s must be a positive multiple of 0.2"):
+    with pytest.raises(PrepareError, match="--stride_s must be a positive multiple of 0.2"):
         ngsim.prepare(synth, tmp_path, ngsim.Options(stride_s=0.3), progress=False)
     with pytest.raises(PrepareError, match="file not found"):
         ngsim.prepare(tmp_path / "nope.txt", tmp_path, progress=False)

@@ -439,11 +439,14 @@ def test_good_csv_and_options(tmp_path):
     assert c["x"][:, 1].tolist() == [np.float32(1.5 * 0.3048), np.float32(3.5 * 0.3048)]
     assert table.prepare([p], tmp_path, opts, progress=False)["skipped"] is True
     for bad, msg in [
-        ({"split": "leave-one-out"}, "needs --test-source"),
-        ({"split": "leave-one-out", "test_source": "nope"}, "is not one of the sources"),
+        ({"split": "leave-one-out"}, "needs --test_source"),
+        ({"split": "leave-one-out", "test_source": "nope"},
+         "--test_source .nope. is not one of the sources"),
         ({"x": "0"}, "missing required column 0"),
         ({"units": "yd"}, "--units must be m or ft"),
         ({"history": 0}, "--history must be >= 1"),
+        ({"frame_step": 0}, "--frame_step must be >= 1"),
+        ({"default_type": 200}, "--default_type must fit int8"),
         ({"name": "a/b"}, "--name must be a plain folder name"),
     ]:  # a bad value is refused building the options (their __post_init__), or by prepare
         with pytest.raises(PrepareError, match=msg):
@@ -451,9 +454,18 @@ def test_good_csv_and_options(tmp_path):
     with pytest.raises(PrepareError, match="this file has no header"):
         table.prepare([p.rename(tmp_path / "walk.txt")], tmp_path / "x",
                       replace(opts, frame="frame"), progress=False)
+    # a column is named by the flag that gave it (--agent, not its role agent_id)
+    with pytest.raises(PrepareError, match=r"--agent 'agent': this file has no header .*"
+                       r"\(expected e\.g\. --agent 0\)"):
+        table.prepare([tmp_path / "walk.txt"], tmp_path / "x", replace(opts, frame="0"),
+                      progress=False)
+    with pytest.raises(PrepareError, match=r"--type 'kind': this file has no header"):
+        table.prepare([tmp_path / "walk.txt"], tmp_path / "x",
+                      replace(opts, frame="0", agent="1", x="2", y="3", type="kind"),
+                      progress=False)
 
 
-# ------------------------------------------------------------------ --resample-dt
+# ------------------------------------------------------------------ --resample_dt
 def _positions_by_step(c: dict) -> dict[int, dict[int, tuple[float, float]]]:
     """agent -> new step -> (x, y), from every window's valid steps (start_frame = step)."""
     out: dict[int, dict[int, tuple[float, float]]] = defaultdict(dict)
@@ -491,7 +503,7 @@ def test_resample_interpolates_tracks_onto_the_new_step_and_never_across_gaps(tm
     assert got[2][4][0] == pytest.approx(15.0)
     assert got[2][5][0] == pytest.approx(16.25)
     for bad in (0.0, -0.5, float("nan")):
-        with pytest.raises(PrepareError, match="--resample-dt must be > 0 seconds"):
+        with pytest.raises(PrepareError, match="--resample_dt must be > 0 seconds"):
             table.prepare([p], tmp_path / "x", replace(opts, resample_dt=bad), progress=False)
 
 
@@ -573,7 +585,7 @@ def test_cli_resample_dt(eth_files, tmp_path, capsys):
     capsys.readouterr()
     assert main([*argv[:-1], "0"]) == 2
     assert capsys.readouterr().err.strip() == \
-        "grip: error: --resample-dt must be > 0 seconds, got 0.0"
+        "grip: error: --resample_dt must be > 0 seconds, got 0.0"
 
 
 def test_no_window_is_an_error_and_keeps_the_earlier_dataset(tmp_path):

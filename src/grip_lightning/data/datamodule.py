@@ -148,7 +148,7 @@ def _check_extra(spec: str, data_dir: Path) -> None:
             raise ContractError(
                 f"{folder}/manifest.json: extra_train needs {key} {mine.get(key)} as "
                 f"{data_dir} has, got {theirs.get(key)} (grip prepare table --history/"
-                "--future, --resample-dt for another frame rate)")
+                "--future, --resample_dt for another frame rate)")
     for n in names:
         if not (Path(folder) / f"{n}.parquet").is_file():
             raise ContractError(f"{Path(folder) / n}.parquet: not found (extra_train "
@@ -196,7 +196,7 @@ class ScenesDataModule(L.LightningDataModule):
         extra_train: beyond the paper: other prepared folders whose scenes join training
             (``FOLDER`` takes its train split, ``FOLDER:train+val+test`` the splits named),
             e.g. ETH/UCY pedestrians prepared at ApolloScape's 0.5 s (``grip prepare table
-            --resample-dt 0.5``). They need the same history, future and seconds per step;
+            --resample_dt 0.5``). They need the same history, future and seconds per step;
             validation, test and the folds stay on ``data_dir``.
         train_split (and the others): a split name, or several joined by ``+``
             (``train+val+test``: every labelled recording, for a final submission model).

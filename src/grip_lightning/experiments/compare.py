@@ -555,7 +555,7 @@ def compare(paths: Sequence[str | os.PathLike[str]], out: str | None = None,
     if not paths:
         raise CompareError("no run folders given (expected one or more runs/<name> folders)")
     if through_epoch is not None and through_epoch < 0:
-        raise CompareError(f"--through-epoch {through_epoch}: expected an epoch >= 0")
+        raise CompareError(f"--through_epoch {through_epoch}: expected an epoch >= 0")
     runs = [read_run(p, through_epoch) for p in paths]
     text = compare_table(runs)
     if out is None:

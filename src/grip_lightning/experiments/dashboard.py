@@ -115,12 +115,12 @@ def serve(runs: Path, storage: str | None, host: str, tb_port: int | None,
         raise DashboardError(f"{runs}: no such folder (expected the runs folder of grip fit, "
                              "--runs DIR)")
     tb_port = tb_port or free_port(host)
-    _check_port(host, tb_port, "--tensorboard-port")
+    _check_port(host, tb_port, "--tensorboard_port")
     plan = [("TensorBoard", tensorboard_cmd(runs, host, tb_port),
              f"http://{host}:{tb_port}", "/data/runs", runs / ".dashboard" / "tensorboard.log")]
     if storage:
         optuna_port = optuna_port or free_port(host)
-        _check_port(host, optuna_port, "--optuna-port")
+        _check_port(host, optuna_port, "--optuna_port")
         plan.append(("optuna-dashboard", optuna_cmd(storage, host, optuna_port),
                      f"http://{host}:{optuna_port}", "/api/studies",
                      runs / ".dashboard" / "optuna-dashboard.log"))

@@ -1032,7 +1032,7 @@ def check_args(args: Any) -> None:
     if args.study is not None:
         check_study_name(args.study)
     given = {"--out": args.out} if not args.report else \
-        {"--n-trials": args.n_trials, "--timeout": args.timeout}
+        {"--n_trials": args.n_trials, "--timeout": args.timeout}
     for flag, value in given.items():
         if value is not None:
             raise SweepError(f"{flag}: {_show(value)}: expected "

@@ -164,8 +164,8 @@ def assign_splits(names: list[str], opts: Options, where: Path | None = None
     n_test = max(1, round(n * opts.test_frac)) if opts.test_frac > 0 else 0
     n_val = max(1, round(n * opts.val_frac)) if opts.val_frac > 0 else 0
     if n_test + n_val >= n:
-        raise PrepareError(where, f"{n} recording(s) are too few for --val-frac "
-                           f"{opts.val_frac} and --test-frac {opts.test_frac}: by-file splits "
+        raise PrepareError(where, f"{n} recording(s) are too few for --val_frac "
+                           f"{opts.val_frac} and --test_frac {opts.test_frac}: by-file splits "
                            "take whole recordings and train needs one (expected more "
                            "recordings or smaller fractions)")
     out = {name: "test" for name in order[:n_test]}

@@ -125,12 +125,19 @@ def check_files(paths: Sequence[str | Path]) -> list[Path]:
 # ------------------------------------------------------------------ reading columns
 @dataclass(frozen=True)
 class Col:
-    """A column a reader wants: ``spec`` is a header name, or a 0-based index in text files."""
+    """A column a reader wants: ``spec`` is a header name, or a 0-based index in text files;
+    ``flag`` the option that gave ``spec``, as messages name it (default ``--ROLE``)."""
 
     role: str
     spec: str | int
     required: bool = True
     integer: bool = False
+    flag: str | None = None
+
+    @property
+    def option(self) -> str:
+        """The flag that names this column (``--agent`` for role ``agent_id``)."""
+        return self.flag or f"--{self.role}"
 
 
 @dataclass
@@ -182,12 +189,12 @@ def _column_index(c: Col, path: Path) -> int:
     if isinstance(spec, str):
         if not spec.strip().isdigit():
             raise PrepareError(
-                path, f"--{c.role} {spec!r}: this file has no header (whitespace text), so "
-                f"columns are 0-based indices (expected e.g. --{c.role} 0)",
+                path, f"{c.option} {spec!r}: this file has no header (whitespace text), so "
+                f"columns are 0-based indices (expected e.g. {c.option} 0)",
             )
         spec = int(spec)
     if spec < 0:
-        raise PrepareError(path, f"--{c.role} {spec}: column indices start at 0")
+        raise PrepareError(path, f"{c.option} {spec}: column indices start at 0")
     return spec
 
 
@@ -233,7 +240,7 @@ def _lookup(
     missing = []
     for c in cols:
         if isinstance(c.spec, int):
-            raise PrepareError(path, f"--{c.role} {c.spec}: this file has a header; name the "
+            raise PrepareError(path, f"{c.option} {c.spec}: this file has a header; name the "
                                "column instead of giving an index", 1)
         found = find_column(header, c.spec, path)
         if found is not None:

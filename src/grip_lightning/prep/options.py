@@ -21,7 +21,7 @@ from grip_lightning.prep.errors import PrepareError
 ApolloscapeSplit = Literal["by-file", "grip"]
 TableSplit = Literal["time", "leave-one-out"]
 #: NGSIM's time step once resampled from 10 Hz to 5 Hz (``prep.ngsim.DT_SECONDS``; a test
-#: checks that they agree): ``--stride-s`` is a multiple of it.
+#: checks that they agree): ``--stride_s`` is a multiple of it.
 NGSIM_DT_SECONDS = 0.2
 
 
@@ -51,9 +51,9 @@ class ApolloscapeOptions:
         for name in ("val_frac", "test_frac"):
             v = getattr(self, name)
             if not 0.0 <= v < 1.0:
-                raise PrepareError(None, f"--{name.replace('_', '-')} must be in [0, 1), got {v}")
+                raise PrepareError(None, f"--{name} must be in [0, 1), got {v}")
         if self.val_frac + self.test_frac >= 1.0:
-            raise PrepareError(None, "--val-frac + --test-frac must be < 1 (train would be empty)")
+            raise PrepareError(None, "--val_frac + --test_frac must be < 1 (train would be empty)")
         if self.seed < 0:
             raise PrepareError(None, f"--seed must be >= 0, got {self.seed}")
 
@@ -79,7 +79,7 @@ class NgsimOptions:
         steps = self.stride_s / NGSIM_DT_SECONDS
         if not (math.isfinite(steps) and steps >= 1 - 1e-9 and abs(steps - round(steps)) < 1e-6):
             raise PrepareError(
-                None, f"--stride-s must be a positive multiple of {NGSIM_DT_SECONDS} s, got "
+                None, f"--stride_s must be a positive multiple of {NGSIM_DT_SECONDS} s, got "
                 f"{self.stride_s}",
             )
 
@@ -111,17 +111,17 @@ class TableOptions:
     history: int = field(metadata=_help("observed steps"))
     future: int = field(metadata=_help("predicted steps"))
     type: str | int | None = field(default=None, metadata=_help(
-        "agent type column (integers); default --default-type"))
+        "agent type column (integers); default --default_type"))
     frame_step: int | None = field(default=None, metadata=_help(
         "frame-id increment per time step (default: the most common one of each file); "
         "given, rows off that grid are dropped (downsampling)"))
     split: TableSplit = field(default="time", metadata=_help(
-        "time: per source by frame range; leave-one-out: --test-source is the test split"))
+        "time: per source by frame range; leave-one-out: --test_source is the test split"))
     test_source: str | None = field(default=None, metadata=_help(
         "with leave-one-out: the source (file stem) to test on"))
     val_frac: float = field(default=0.1, metadata=_help(
         "the fraction of each source's frame range for val (after train; with "
-        "leave-one-out: the end of every source but --test-source)"))
+        "leave-one-out: the end of every source but --test_source)"))
     test_frac: float = field(default=0.25, metadata=_help(
         "with time: the fraction of each source's frame range for test (its end)"))
     stride: int = field(default=1, metadata=_help("steps between window starts"))
@@ -142,21 +142,21 @@ class TableOptions:
             raise PrepareError(None, f"--dt must be > 0 seconds, got {self.dt}")
         r = self.resample_dt
         if r is not None and not (r > 0 and math.isfinite(r)):
-            raise PrepareError(None, f"--resample-dt must be > 0 seconds, got {r}")
+            raise PrepareError(None, f"--resample_dt must be > 0 seconds, got {r}")
         for opt in ("history", "future", "stride"):
             if getattr(self, opt) < 1:
                 raise PrepareError(None, f"--{opt} must be >= 1, got {getattr(self, opt)}")
         if self.frame_step is not None and self.frame_step < 1:
-            raise PrepareError(None, f"--frame-step must be >= 1, got {self.frame_step}")
+            raise PrepareError(None, f"--frame_step must be >= 1, got {self.frame_step}")
         if not -128 <= self.default_type <= 127:
-            raise PrepareError(None, f"--default-type must fit int8, got {self.default_type}")
+            raise PrepareError(None, f"--default_type must fit int8, got {self.default_type}")
         if self.split not in ("time", "leave-one-out"):
             raise PrepareError(None, f"--split must be time or leave-one-out, got {self.split!r}")
         for opt in ("val_frac", "test_frac"):
             v = getattr(self, opt)
             if not 0.0 <= v < 1.0:
-                raise PrepareError(None, f"--{opt.replace('_', '-')} must be in [0, 1), got {v}")
+                raise PrepareError(None, f"--{opt} must be in [0, 1), got {v}")
         if self.split == "time" and self.val_frac + self.test_frac >= 1.0:
-            raise PrepareError(None, "--val-frac + --test-frac must be < 1 (train would be empty)")
+            raise PrepareError(None, "--val_frac + --test_frac must be < 1 (train would be empty)")
         if self.split == "leave-one-out" and not self.test_source:
-            raise PrepareError(None, "--split leave-one-out needs --test-source NAME")
+            raise PrepareError(None, "--split leave-one-out needs --test_source NAME")

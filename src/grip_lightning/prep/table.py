@@ -82,7 +82,7 @@ def fraction_plan(
         return {n: plan for n in names}
     if opts.test_source not in names:
         raise PrepareError(
-            None, f"--test-source {opts.test_source!r} is not one of the sources {list(names)}"
+            None, f"--test_source {opts.test_source!r} is not one of the sources {list(names)}"
         )
     if len(names) < 2:
         raise PrepareError(None, "--split leave-one-out needs at least two sources")
@@ -93,12 +93,12 @@ def fraction_plan(
 def read_table(path: Path, opts: Options) -> Columns:
     cols = [
         Col("frame", opts.frame, integer=True),
-        Col("agent_id", opts.agent, integer=True),
+        Col("agent_id", opts.agent, integer=True, flag="--agent"),
         Col("x", opts.x),
         Col("y", opts.y),
     ]
     if opts.type is not None:
-        cols.append(Col("agent_type", opts.type, integer=True))
+        cols.append(Col("agent_type", opts.type, integer=True, flag="--type"))
     got = read_columns(path, cols)
     for role in ("x", "y"):
         declared = unit_of(got.names[role])

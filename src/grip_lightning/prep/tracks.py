@@ -41,7 +41,7 @@ def check_speeds(rows: pl.DataFrame, step_s: float, paths: Sequence[Path],
     """Refuse a table whose tracks move implausibly fast for the declared units and dt.
 
     ``rows``: source, agent_id, step, x, y in metres (after the unit factor); ``step_s``:
-    the seconds per ``step`` (``--resample-dt`` once resampled, else ``dt``, the file's
+    the seconds per ``step`` (``--resample_dt`` once resampled, else ``dt``, the file's
     ``--dt``, which the message names: it sets the times either way). Per source,
     the median speed between consecutive steps of each agent, over steps that move at all
     (standing agents would hide a wrong scale), must stay under ``MAX_MEDIAN_SPEED``.
@@ -119,7 +119,7 @@ def infer_frame_step(df: pl.DataFrame, paths: Sequence[Path]) -> dict[str, int]:
     for src, file in d.select("source", "file").unique("source").iter_rows():
         if src not in out:
             raise PrepareError(paths[file], f"source {src!r} has a single frame id (expected "
-                               "several, to infer the frame step; or pass --frame-step)")
+                               "several, to infer the frame step; or pass --frame_step)")
     return out
 
 
@@ -151,7 +151,7 @@ def to_steps(
             raise PrepareError(
                 paths[r["file"]], f"frame {r['frame']} is off the time grid of this file "
                 f"(expected first frame {r['first']} + k * {r['frame_step']}, the most common "
-                "frame step; pass --frame-step to downsample)", r["line"],
+                "frame step; pass --frame_step to downsample)", r["line"],
             )
     dropped = d.filter(off).group_by("source").len()
     counts = {s: 0 for s in grid["source"]}
