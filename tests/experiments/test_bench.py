@@ -461,7 +461,7 @@ def test_infer_rates_are_counted_flops_over_the_rows_time(synthetic_scenes, tmp_
 
 
 def test_the_config_is_checked_before_any_part(tmp_path):
-    with pytest.raises(bench.BenchError, match=r"^config: '.*none\.yaml': expected the config "
+    with pytest.raises(bench.BenchError, match=r"^--config: '.*none\.yaml': expected the config "
                                                r"whose net is timed beside the paper-size"):
         bench.check_inputs(["train"], str(tmp_path), config=tmp_path / "none.yaml")
     bad = tmp_path / "bad.yaml"

@@ -30,7 +30,7 @@ from grip_lightning.models import MODELS, build_model, net_from_checkpoint
 from grip_lightning.models.fast.lean import LeanGripPP, scene_graph
 from grip_lightning.models.registry import NETS
 from grip_lightning.pretrained import resolve as resolve_released
-from grip_lightning.util.device import PRECISION_CHOICES, net_device
+from grip_lightning.util.device import PRECISION_CHOICES, PRECISION_WORDS, net_device
 
 
 @dataclass
@@ -89,7 +89,7 @@ class Predictor:
             raise ValueError(f"precision {value!r}: expected one of {', '.join(PRECISIONS)}")
         if value != "32" and getattr(self.net, "cpu_only", False):
             raise ModelError(f"{self.source}: an exported file runs in its own precision; "
-                             f"use the checkpoint for precision {value}")
+                             f"use the checkpoint for --precision {PRECISION_WORDS[value]}")
         self._precision = value
 
     def to(self, device: torch.device | str) -> Predictor:

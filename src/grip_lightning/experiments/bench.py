@@ -878,10 +878,10 @@ def check_inputs(what: list[str], raw: str, ckpt: str | None = None,
         raise BenchError(f"part: {unknown[0]!r}: expected one of {', '.join(PARTS)}")
     needs = [("--raw", raw, "the raw ApolloScape folder",
               any(w != "models" for w in what)),
-             ("--ngsim-raw", ngsim_raw, "the raw NGSIM file", "models" in what),
+             ("--ngsim_raw", ngsim_raw, "the raw NGSIM file", "models" in what),
              ("--ckpt", ckpt, "a checkpoint or run folder",
               ckpt is not None and any(w in MODEL_PARTS for w in what)),
-             ("config", config, "the config whose net is timed beside the paper-size one",
+             ("--config", config, "the config whose net is timed beside the paper-size one",
               any(w in CONFIG_PARTS for w in what))]
     for flag, value, what_it_is, needed in needs:
         if needed and not Path(value).exists():

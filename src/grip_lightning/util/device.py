@@ -14,6 +14,8 @@ from grip_lightning.util.errors import GripError
 #: ``--precision``: float32, or the forward under autocast to bfloat16 / float16
 #: (``deploy.predictor.PRECISIONS`` maps them to dtypes; here without importing torch)
 PRECISION_CHOICES = ("32", "bf16", "16")
+#: each precision as the command line spells it (Lightning's words)
+PRECISION_WORDS = {"32": "32-true", "bf16": "bf16-mixed", "16": "16-mixed"}
 
 
 class DeviceError(GripError, ValueError):
