@@ -12,12 +12,12 @@ from typing import Any
 
 from torch import nn
 
-from grip_lightning.models.authors_grip import AuthorsGRIP
-from grip_lightning.models.baselines import ConstantVelocity
-from grip_lightning.models.cslstm import CSLSTM
-from grip_lightning.models.grip_pp import GripPP, build_features
+from grip_lightning.models.authors_grip import AuthorsGRIP, AuthorsGRIPConfig
+from grip_lightning.models.baselines import ConstantVelocity, ConstantVelocityConfig
+from grip_lightning.models.cslstm import CSLSTM, CSLSTMConfig
+from grip_lightning.models.grip_pp import GripPP, GripPPConfig, build_features
 from grip_lightning.models.registry import MODELS, build_net, net_config, net_from_checkpoint
-from grip_lightning.models.vlstm import VLSTM
+from grip_lightning.models.vlstm import VLSTM, VLSTMConfig
 
 
 def build_model(name: str, **kwargs: Any) -> nn.Module:
@@ -29,5 +29,7 @@ def build_model(name: str, **kwargs: Any) -> nn.Module:
     return cls(**kwargs)
 
 
-__all__ = ["CSLSTM", "MODELS", "VLSTM", "AuthorsGRIP", "ConstantVelocity", "GripPP",
-           "build_features", "build_model", "build_net", "net_config", "net_from_checkpoint"]
+__all__ = ["CSLSTM", "MODELS", "VLSTM", "AuthorsGRIP", "AuthorsGRIPConfig", "CSLSTMConfig",
+           "ConstantVelocity", "ConstantVelocityConfig", "GripPP", "GripPPConfig",
+           "VLSTMConfig", "build_features", "build_model", "build_net", "net_config",
+           "net_from_checkpoint"]
