@@ -363,6 +363,7 @@ def plot_scenes_models(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
 
+    from grip_lightning.data.batch import rotate
     from grip_lightning.eval.figures import (
         model_colours,
         model_kind,
@@ -398,10 +399,7 @@ def plot_scenes_models(args: argparse.Namespace) -> int:
         batch = p.collator(p.layout(arrays))(idx)
         world = batch.to_world(p.predict_batch(batch))
         local = world - ref.origin[:, None, None, :]
-        c, s = torch.cos(ref.rotation.double()), torch.sin(ref.rotation.double())
-        local = torch.stack([c[:, None, None] * local[..., 0] - s[:, None, None] * local[..., 1],
-                             s[:, None, None] * local[..., 0] + c[:, None, None] * local[..., 1]],
-                            dim=-1)
+        local = rotate(local, ref.rotation)  # into the drawn batch's scene frames
         out = torch.full((*ref.agent_id.shape, world.shape[2], 2), float("nan"),
                          dtype=torch.float64)
         for b in range(len(idx)):

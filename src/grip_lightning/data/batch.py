@@ -24,6 +24,7 @@ from grip_lightning.data.contract import (
     label_steps,
 )
 from grip_lightning.data.graph import GraphConfig
+from grip_lightning.util.rotation import turn_xy
 
 
 def rotate(pos: Tensor, angle: Tensor, inverse: bool = False) -> Tensor:
@@ -37,8 +38,7 @@ def rotate(pos: Tensor, angle: Tensor, inverse: bool = False) -> Tensor:
     s = torch.sin(angle.double()).reshape(shape)
     if inverse:
         s = -s
-    x, y = pos[..., 0], pos[..., 1]
-    return torch.stack([c * x - s * y, s * x + c * y], dim=-1)
+    return torch.stack(turn_xy(pos[..., 0], pos[..., 1], c, s), dim=-1)
 
 
 def maneuver_labels_t(

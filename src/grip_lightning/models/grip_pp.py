@@ -64,6 +64,7 @@ from grip_lightning.models.config import (
 from grip_lightning.models.fast import native, ops
 from grip_lightning.models.fast.block import dropout as bit_dropout
 from grip_lightning.models.fast.block import half_keep_bits, temporal_conv
+from grip_lightning.util.rotation import turn_xy
 
 InputMode = Literal["velocity", "position"]
 RnnKind = Literal["gru", "lstm"]
@@ -132,16 +133,14 @@ def context_features(
 def _turn(pos: Tensor, angle: float) -> Tensor:
     """Positions (..., 2) turned by ``angle`` radians about the origin."""
     c, s = math.cos(angle), math.sin(angle)
-    x, y = pos[..., 0], pos[..., 1]
-    return torch.stack([c * x - s * y, s * x + c * y], dim=-1)
+    return torch.stack(turn_xy(pos[..., 0], pos[..., 1], c, s), dim=-1)
 
 
 def _turn_each(pos: Tensor, angle: Tensor) -> Tensor:
     """Positions (B, ..., 2) of each scene b turned by its own ``angle[b]`` radians."""
     shape = (angle.shape[0],) + (1,) * (pos.dim() - 2)
     c, s = torch.cos(angle).view(shape), torch.sin(angle).view(shape)
-    x, y = pos[..., 0], pos[..., 1]
-    return torch.stack([c * x - s * y, s * x + c * y], dim=-1)
+    return torch.stack(turn_xy(pos[..., 0], pos[..., 1], c, s), dim=-1)
 
 
 def scene_axis(hist_pos: Tensor, hist_valid: Tensor) -> Tensor:

@@ -40,6 +40,7 @@ from torch import Tensor, nn
 from grip_lightning.data.graph import GraphConfig
 from grip_lightning.models.fast import native
 from grip_lightning.models.grip_pp import GripPP, scene_axis
+from grip_lightning.util.rotation import turn_xy
 
 
 def scene_graph(pos: np.ndarray, present: np.ndarray, graph: GraphConfig) -> np.ndarray:
@@ -65,10 +66,7 @@ def _turn(x: np.ndarray, y: np.ndarray, angle: float) -> tuple[np.ndarray, np.nd
     return _rotate(x, y, np.float32(math.cos(angle)), np.float32(math.sin(angle)))
 
 
-def _rotate(x: np.ndarray, y: np.ndarray, c: np.float32, s: np.float32
-            ) -> tuple[np.ndarray, np.ndarray]:
-    """(x, y) turned by the angle whose cosine and sine are ``c``, ``s``."""
-    return c * x - s * y, s * x + c * y
+_rotate = turn_xy  # (x, y) turned by the angle whose cosine and sine are c, s
 
 
 def _any(value: Any) -> bool:
