@@ -200,8 +200,12 @@ def test_b01_is_grip_and_b13_is_the_default_grip_pp():
     assert (net13["canonical_frame"], net["canonical_frame"]) == (False, True)
     assert net13["agent_types"] == 0 < net["agent_types"]
     assert b13["data"]["batch_size"] == 64 > default["data"]["batch_size"]
-    for k in ("loss", "lr", "lr_schedule"):
-        assert b13["model"][k] == default["model"][k]
+    # the paper's recipe: its loss, Adam's defaults without a schedule, no clipping
+    assert (b13["model"]["loss"], b13["model"]["lr_schedule"]) == ("distance", "none")
+    assert (default["model"]["loss"], default["model"]["lr_schedule"]) == ("wsade", "cosine")
+    assert b13["model"]["lr"] == default["model"]["lr"] == 1e-3
+    assert b13["trainer"]["gradient_clip_val"] is None
+    assert default["trainer"]["gradient_clip_val"] == 5.0
     assert b13["data"]["rotate_p"] == default["data"]["rotate_p"]
     assert all(cfg(k)["seed_everything"] == 0 and cfg(k)["data"]["seed"] == 0 for k in ORDER)
 
