@@ -520,3 +520,28 @@ def test_large_seeds_and_null_choices(tmp_path):
     bad = write_sweep(tmp_path, tmp_path, name="b.yaml", sampler={"name": "tpe", "seed": -1})
     with pytest.raises(sw.SweepError, match=r"sampler\.seed: -1: expected an integer from 0 "):
         sw.load_spec(bad)
+
+
+@pytest.mark.parametrize("name", ["random", "tpe"])
+def test_samplers_are_seeded_per_trial_through_the_public_api(name):
+    """Trial n draws what a fresh sampler seeded from (seed, n) draws: a study is
+    reproducible, and workers that start together do not draw the same first values."""
+    import optuna
+
+    from grip_lightning.experiments import sweep
+
+    spec = type("S", (), {"sampler": {"name": name, "seed": 3, "n_startup_trials": 2}})()
+
+    def draws(sampler) -> list[float]:
+        study = optuna.create_study(sampler=sampler)
+        study.optimize(lambda t: t.suggest_float("x", 0.0, 1.0) ** 2, n_trials=4)
+        return [t.params["x"] for t in study.trials]
+
+    a, b = draws(sweep._sampler(spec)), draws(sweep._sampler(spec))
+    assert a == b and len(set(a)) == 4
+    assert type(sweep._sampler(spec)).__name__ == {"random": "RandomSampler",
+                                                  "tpe": "TPESampler"}[name]
+    # trial 0 alone: what RandomSampler / TPESampler(seed=3 * 1_000_003) draws first
+    first = optuna.samplers.RandomSampler(seed=3 * 1_000_003) if name == "random" else \
+        optuna.samplers.TPESampler(seed=3 * 1_000_003, n_startup_trials=2)
+    assert draws(first)[0] == a[0]

@@ -14,6 +14,7 @@ mid-trial leaves a RUNNING trial that the next worker on the same host marks FAI
 
 from __future__ import annotations
 
+import functools
 import inspect
 import json
 import logging
@@ -597,23 +598,43 @@ def _storage_error(url: str, e: Exception) -> SweepError:
     return SweepError(f"storage: {url!r}: {type(e).__name__}: {msg}")
 
 
-def _trial_seeded(cls: type, seed: int) -> type:
-    """``cls`` with its random state reseeded from (seed, trial number) before each trial.
+def _trial_seeded(make: Any, seed: int) -> Any:
+    """A sampler that, before each trial, is ``make(seed=...)`` afresh, seeded from (seed,
+    trial number); every other call goes to it (optuna's public ``BaseSampler`` API only).
 
     One seeded RNG per process would make parallel workers draw the same values for their
-    first trials; seeding by trial number keeps workers apart and a study reproducible.
+    first trials; seeding by trial number keeps workers apart and a study reproducible. A
+    fresh TPE / random sampler holds nothing but its RNGs (the trials are the study's), so
+    this is that sampler with its RNGs reseeded per trial.
     """
-    from optuna.samplers._lazy_random_state import LazyRandomState
+    import optuna
 
-    class TrialSeeded(cls):  # type: ignore[misc, valid-type]
+    class TrialSeeded(optuna.samplers.BaseSampler):
+        def __init__(self) -> None:
+            self.inner = make(seed=seed)
+
         def before_trial(self, study: Any, trial: Any) -> None:
-            for obj in (self, getattr(self, "_random_sampler", None)):
-                if obj is not None and hasattr(obj, "_rng"):
-                    obj._rng = LazyRandomState((seed * 1_000_003 + trial.number) % 2**32)
-            super().before_trial(study, trial)
+            self.inner = make(seed=(seed * 1_000_003 + trial.number) % 2**32)
+            self.inner.before_trial(study, trial)
 
-    TrialSeeded.__name__ = cls.__name__
-    return TrialSeeded
+        def infer_relative_search_space(self, study: Any, trial: Any) -> Any:
+            return self.inner.infer_relative_search_space(study, trial)
+
+        def sample_relative(self, study: Any, trial: Any, search_space: Any) -> Any:
+            return self.inner.sample_relative(study, trial, search_space)
+
+        def sample_independent(self, study: Any, trial: Any, name: str, dist: Any) -> Any:
+            return self.inner.sample_independent(study, trial, name, dist)
+
+        def after_trial(self, study: Any, trial: Any, state: Any, values: Any) -> None:
+            self.inner.after_trial(study, trial, state, values)
+
+        def reseed_rng(self) -> None:
+            self.inner.reseed_rng()
+
+    name = getattr(make, "func", make).__name__  # functools.partial: the sampler it builds
+    TrialSeeded.__name__ = TrialSeeded.__qualname__ = name
+    return TrialSeeded()
 
 
 def _sampler(spec: SweepSpec) -> Any:
@@ -623,10 +644,10 @@ def _sampler(spec: SweepSpec) -> Any:
     if name == "grid":
         return optuna.samplers.GridSampler({p.path: p.choices for p in spec.params}, seed=seed)
     if name == "random":
-        return _trial_seeded(optuna.samplers.RandomSampler, seed)(seed=seed)
-    return _trial_seeded(optuna.samplers.TPESampler, seed)(
-        seed=seed, n_startup_trials=int(spec.sampler.get("n_startup_trials", 5))
-    )
+        return _trial_seeded(optuna.samplers.RandomSampler, seed)
+    startup = int(spec.sampler.get("n_startup_trials", 5))
+    return _trial_seeded(functools.partial(optuna.samplers.TPESampler,
+                                           n_startup_trials=startup), seed)
 
 
 def _pruner(spec: SweepSpec) -> Any:

@@ -11,30 +11,15 @@ from __future__ import annotations
 import csv
 import os
 
-from lightning.fabric.loggers.csv_logs import _ExperimentWriter
 from lightning.pytorch.loggers import CSVLogger
 from lightning.pytorch.loggers.csv_logs import ExperimentWriter
 
 
-class _KeepingWriter(ExperimentWriter):
-    def __init__(self, log_dir: str, keep_through_epoch: int | None) -> None:
-        self._keep_through_epoch = keep_through_epoch
-        super().__init__(log_dir)
-
-    def _check_log_dir_exists(self) -> None:
-        if self._keep_through_epoch is None or not os.path.isfile(self.metrics_file_path):
-            return _ExperimentWriter._check_log_dir_exists(self)
-        with open(self.metrics_file_path, newline="") as f:
-            reader = csv.DictReader(f)
-            fields = list(reader.fieldnames or [])
-            rows = [r for r in reader if _epoch(r) <= self._keep_through_epoch]
-        tmp = self.metrics_file_path + ".tmp"
-        with open(tmp, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=fields)
-            writer.writeheader()
-            writer.writerows(rows)
-        os.replace(tmp, self.metrics_file_path)
-        self.metrics_keys = sorted(fields)
+def _kept_rows(path: str, through_epoch: int) -> tuple[list[str], list[dict[str, str]]]:
+    """The header and the rows of ``path`` up to ``through_epoch`` (the checkpoint's)."""
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        return list(reader.fieldnames or []), [r for r in reader if _epoch(r) <= through_epoch]
 
 
 def _epoch(row: dict[str, str]) -> float:
@@ -45,15 +30,33 @@ def _epoch(row: dict[str, str]) -> float:
 
 
 class ResumableCSVLogger(CSVLogger):
-    """CSVLogger that, given the resumed checkpoint's epoch, continues the same metrics.csv."""
+    """CSVLogger that, given the resumed checkpoint's epoch, continues the same metrics.csv.
+
+    Lightning's writer removes the file when it is made; the rows to keep are read before
+    and written back after (with the writer's public ``metrics_keys``), so its own append
+    and header handling carry on from them.
+    """
 
     def __init__(self, *args, keep_through_epoch: int | None = None, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self._keep_through_epoch = keep_through_epoch
 
     @property
-    def experiment(self) -> _ExperimentWriter:
+    def experiment(self) -> ExperimentWriter:
         if self._experiment is None:
             os.makedirs(self.root_dir, exist_ok=True)
-            self._experiment = _KeepingWriter(self.log_dir, self._keep_through_epoch)
+            path = os.path.join(self.log_dir, ExperimentWriter.NAME_METRICS_FILE)
+            kept = (_kept_rows(path, self._keep_through_epoch)
+                    if self._keep_through_epoch is not None and os.path.isfile(path) else None)
+            writer = ExperimentWriter(self.log_dir)
+            if kept is not None:
+                fields, rows = kept
+                tmp = path + ".tmp"
+                with open(tmp, "w", newline="") as f:
+                    out = csv.DictWriter(f, fieldnames=fields)
+                    out.writeheader()
+                    out.writerows(rows)
+                os.replace(tmp, path)
+                writer.metrics_keys = sorted(fields)
+            self._experiment = writer
         return self._experiment
