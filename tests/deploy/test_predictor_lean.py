@@ -362,3 +362,26 @@ def test_eval_mirror_turned_on_after_a_forecast_leaves_the_lean_path() -> None:
     assert not np.allclose(mirrored["x"].to_numpy(), plain["x"].to_numpy(), atol=1e-4)
     net.eval_mirror = False
     _assert_same(p.predict(rows), plain, rows)
+
+
+def test_batch_size_one_takes_the_one_scene_path(default_net, synthetic_scenes, monkeypatch):
+    """``predict_split`` / ``grip predict`` / ``evaluate`` at batch 1 answer through the
+    one-scene path, scene by scene, with the batch path's rows and forecasts."""
+    test = load_split(synthetic_scenes, "test")
+    test = test.select_scenes(np.arange(test.num_scenes) < 12)
+    p = Predictor(default_net, GraphConfig())
+    calls = []
+    real_call = LeanGripPP.__call__
+    monkeypatch.setattr(LeanGripPP, "__call__",
+                        lambda self, *a, **k: calls.append(1) or real_call(self, *a, **k))
+    one = p.predict_split(test, batch_size=1)
+    assert len(calls) == test.num_scenes
+    ref = _batch_path(p).predict_split(test, batch_size=1)
+    many = p.predict_split(test, batch_size=64)
+    assert len(calls) == test.num_scenes  # batch 64: the batch path
+    for other in (ref, many):
+        assert one.drop("x", "y").equals(other.drop("x", "y"))
+        for c in ("x", "y"):  # float32 in each scene's frame, as _assert_same allows
+            got, want = one[c].to_numpy(), other[c].to_numpy()
+            np.testing.assert_allclose(got, want, rtol=0,
+                                       atol=max(1e-5, 8 * ULP32 * np.abs(want).max()))

@@ -28,6 +28,7 @@ from grip_lightning.data.online import scene_arrays
 from grip_lightning.deploy.errors import ModelError, first_line
 from grip_lightning.models import MODELS, build_model, net_from_checkpoint
 from grip_lightning.models.fast.lean import LeanGripPP, scene_graph
+from grip_lightning.models.grip_pp import last_observed_position
 from grip_lightning.models.registry import NETS
 from grip_lightning.pretrained import resolve as resolve_released
 from grip_lightning.util.device import PRECISION_CHOICES, PRECISION_WORDS, net_device
@@ -198,14 +199,41 @@ class Predictor:
         laid = self.layout(arrays)
         self._check_agent_cap(laid)
         collate = self.collator(laid)
+        lean = self.lean() if batch_size == 1 and self.precision == "32" else None
         for lo in range(0, arrays.num_scenes, batch_size):
             idx = np.arange(lo, min(lo + batch_size, arrays.num_scenes))
             batch = collate(idx)
-            pred = self.predict_batch(batch)
+            pred = None if lean is None or self.device.type != "cpu" else \
+                self._predict_lean_batch(lean, batch)
+            if pred is None:
+                pred = self.predict_batch(batch)
             bad = ~torch.isfinite(pred).all(-1).all(-1) & batch.agent_mask
             if bool(bad.any()):
                 self._not_finite(arrays.scene_id[idx[int(bad.any(1).nonzero()[0])]])
             yield SplitPrediction(idx, batch, pred)
+
+    def _predict_lean_batch(self, lean: LeanGripPP, batch: SceneBatch) -> Tensor | None:
+        """``predict_batch`` of a one-scene batch on the one-scene path: the collated
+        scene's own positions and graph in, (1, N, F, 2) in its frame out, agents not seen
+        at the last step held there as the batch path holds them. None where its slots are
+        not the path's layout (the agents seen at the last step first)."""
+        valid = batch.hist_valid[0].numpy()
+        n = int(batch.agent_mask[0].sum())
+        last = valid[:n, -1]
+        p = int(last.sum())
+        if p == 0 or not last[:p].all() or n != batch.agent_mask.shape[1] or \
+                (lean.max_agents is not None and n > lean.max_agents):
+            return None
+        pos = batch.hist_pos[0].numpy()
+        adj = np.ascontiguousarray(batch.adjacency[0].numpy().transpose(2, 1, 0))
+        agent_type = batch.agent_type[0].numpy() if batch.agent_type is not None else None
+        with torch.inference_mode():
+            fore = lean(np.ascontiguousarray(pos, dtype=np.float32), valid, adj, p,
+                        int(self.net.eval_rotations), agent_type)
+        out = last_observed_position(batch.hist_pos, batch.hist_valid)[:, :, None].expand(
+            -1, -1, lean.future, -1).clone()
+        out[0, :p] = torch.from_numpy(fore)
+        return out
 
     def _not_finite(self, scene: Any) -> None:
         """A NaN / infinite forecast is the model's fault, not the data's (whose loaders
