@@ -40,7 +40,7 @@ model:
       # turn (chosen on validation over 3 seeds, docs/accuracy.md)
       eval_rotations: 2
       # beyond the paper: each scene turned to its axis of motion, the forecast turned back
-      # (better on validation over 3 folds, docs/accuracy.md)
+      # (better on each of 3 folds, but its 95 % interval holds 0: docs/accuracy.md)
       canonical_frame: true
       # beyond the paper: a one-hot of ApolloScape's five agent types as input channels
       # (better on validation over 3 folds and 3 seeds; level on test, docs/accuracy.md)
