@@ -395,9 +395,13 @@ def test_evaluate_on_a_fold_scores_what_the_fold_run_validates_on(prepared_apoll
     dm = ScenesDataModule(data_dir=str(prepared_apollo), folds=3, fold=1, d_close=7.5, hops=2)
     dm.setup("validate")
     fold = dm.arrays("val")
-    want = evaluate_predictor(Predictor.from_checkpoint(grip_ckpt), fold, 64).as_dict()
+    ckpt = torch.load(grip_ckpt, weights_only=True)  # the same model, as fold run 1 of 3
+    ckpt["datamodule_hyper_parameters"].update(folds=3, fold=1)
+    fold_ckpt = tmp_path / "fold1.ckpt"
+    torch.save(ckpt, fold_ckpt)
+    want = evaluate_predictor(Predictor.from_checkpoint(fold_ckpt), fold, 64).as_dict()
     out = tmp_path / "fold.json"
-    rc, _, err = grip_in_process(["evaluate", "--ckpt", grip_ckpt, "--data", prepared_apollo,
+    rc, _, err = grip_in_process(["evaluate", "--ckpt", fold_ckpt, "--data", prepared_apollo,
                                   "--folds", "3", "--fold", "1", "--json", out], capsys)
     assert rc == 0, err
     got = json.loads(out.read_text())
@@ -405,9 +409,16 @@ def test_evaluate_on_a_fold_scores_what_the_fold_run_validates_on(prepared_apoll
     assert got["metrics"]["wsade"] == pytest.approx(want["metrics"]["wsade"], rel=1e-6)
     prepared_val = load_split(prepared_apollo, "val")
     assert fold.num_scenes != prepared_val.num_scenes  # a fold, not the prepared val split
-    for extra, named in ((["--folds", "3", "--fold", "3"], "--fold 3: expected 0..2"),
-                         (["--folds", "3", "--split", "test"], "drop --split test"),
-                         (["--fold", "1"], "--fold needs --folds K")):
-        rc, _, err = grip_in_process(["evaluate", "--ckpt", grip_ckpt, "--data",
-                                      prepared_apollo, *extra], capsys)
+    for ck, extra, named in (
+            (fold_ckpt, ["--folds", "3", "--fold", "3"], "--fold 3: expected 0..2"),
+            (fold_ckpt, ["--folds", "3", "--fold", "1", "--split", "test"], "drop --split test"),
+            (fold_ckpt, ["--fold", "1"], "--fold needs --folds K"),
+            # a run of another fold, or of the prepared split, trained on this fold's windows
+            (fold_ckpt, ["--folds", "3", "--fold", "0"], "validated on fold 1 of 3"),
+            (grip_ckpt, ["--folds", "3", "--fold", "1"], "validated on the prepared train")):
+        rc, _, err = grip_in_process(["evaluate", "--ckpt", ck, "--data", prepared_apollo,
+                                      *extra], capsys)
         assert rc == 2 and named in err and err.count("\n") == 1, err
+    rc, _, err = grip_in_process(["evaluate", "--model", "constant_velocity", "--data",
+                                  prepared_apollo, "--folds", "3", "--fold", "1"], capsys)
+    assert rc == 0, err  # a baseline trains on nothing

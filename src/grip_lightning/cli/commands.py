@@ -14,7 +14,7 @@ import contextlib
 import json
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from grip_lightning.cli import dialect
 from grip_lightning.data.contract import SceneArrays, load_split, read_manifest
@@ -32,6 +32,8 @@ def load_predictor(args: argparse.Namespace, arrays: SceneArrays) -> Predictor:
     spec = getattr(args, "model", None) or args.ckpt
     specs = spec if isinstance(spec, list) else [spec]
     loaded = [Predictor.load(s, arrays.history, arrays.steps - arrays.history) for s in specs]
+    if getattr(args, "folds", None):
+        _check_fold_runs(args, specs, loaded)
     if len(loaded) > 1:
         from grip_lightning.deploy.ensemble import ensemble
 
@@ -116,6 +118,27 @@ def _fold(args: argparse.Namespace, folds: int) -> SceneArrays:
         _usage_error(str(e))
     pool = concat_arrays([load_split(args.data, s) for s in ("train", "val")])
     return pool.select_scenes(fold_mask(pool.source, folds, args.fold))
+
+
+def _check_fold_runs(args: argparse.Namespace, specs: list[Any], loaded: list[Predictor]
+                     ) -> None:
+    """Every checkpoint scored on fold F of K validated on it (``grip fit --folds K`` run
+    F): any other model trained on some of that fold's windows, so its figure would look
+    like a validation figure and be partly a training one."""
+    for spec, p in zip(specs, loaded, strict=True):
+        if getattr(args, "model", None):
+            continue  # a parameter-free baseline trains on nothing
+        was = p.trained_on
+        if was is None:
+            _usage_error(f"--folds: {spec}: not a grip fit checkpoint, so which recordings it "
+                         f"trained on is unknown; fold {args.fold} of {args.folds} may hold "
+                         "them")
+        if (was["folds"], was["fold"]) != (args.folds, args.fold):
+            trained = (f"fold {was['fold']} of {was['folds']}" if was["folds"]
+                       else "the prepared train split")
+            _usage_error(f"--folds {args.folds} --fold {args.fold}: {spec} validated on "
+                         f"{trained}, so it trained on some of fold {args.fold}'s windows; "
+                         f"score a run of grip fit --folds {args.folds} on its own fold")
 
 
 def _split_file(args: argparse.Namespace) -> Path:

@@ -77,6 +77,10 @@ class Predictor:
         if device is not None:
             self.to(device)
 
+    #: a checkpoint's folds / fold (``grip fit --folds``; folds 0: the prepared split);
+    #: None where it is not known (exported files, baselines)
+    trained_on: dict[str, int] | None = None
+
     @property
     def precision(self) -> str:
         """``"32"``, ``"bf16"`` or ``"16"`` (see the class); a mixed precision runs every
@@ -133,7 +137,12 @@ class Predictor:
             raise ModelError(f"{path}: the checkpoint does not rebuild its model "
                              f"({first_line(e)})") from e
         run = path.parent.parent.name if path.parent.name == "checkpoints" else path.stem
-        return cls(net, graph, name=run, source=str(path), device=device)
+        made = cls(net, graph, name=run, source=str(path), device=device)
+        dm = ckpt.get("datamodule_hyper_parameters") or {}
+        # which recordings it validated on: grip evaluate --folds scores a fold run only on
+        # its own fold (any other holds its training windows)
+        made.trained_on = {"folds": int(dm.get("folds") or 0), "fold": int(dm.get("fold") or 0)}
+        return made
 
     @classmethod
     def from_exported(cls, path: str | Path) -> Predictor:
