@@ -415,7 +415,7 @@ def test_evaluate_on_a_fold_scores_what_the_fold_run_validates_on(prepared_apoll
             (fold_ckpt, ["--fold", "1"], "--fold needs --folds K"),
             # a run of another fold, or of the prepared split, trained on this fold's windows
             (fold_ckpt, ["--folds", "3", "--fold", "0"], "validated on fold 1 of 3"),
-            (grip_ckpt, ["--folds", "3", "--fold", "1"], "validated on the prepared train")):
+            (grip_ckpt, ["--folds", "3", "--fold", "1"], "trained on the prepared train split")):
         rc, _, err = grip_in_process(["evaluate", "--ckpt", ck, "--data", prepared_apollo,
                                       *extra], capsys)
         assert rc == 2 and named in err and err.count("\n") == 1, err

@@ -134,10 +134,10 @@ def _check_fold_runs(args: argparse.Namespace, specs: list[Any], loaded: list[Pr
                          f"trained on is unknown; fold {args.fold} of {args.folds} may hold "
                          "them")
         if (was["folds"], was["fold"]) != (args.folds, args.fold):
-            trained = (f"fold {was['fold']} of {was['folds']}" if was["folds"]
-                       else "the prepared train split")
-            _usage_error(f"--folds {args.folds} --fold {args.fold}: {spec} validated on "
-                         f"{trained}, so it trained on some of fold {args.fold}'s windows; "
+            trained = (f"validated on fold {was['fold']} of {was['folds']}" if was["folds"]
+                       else "trained on the prepared train split")
+            _usage_error(f"--folds {args.folds} --fold {args.fold}: {spec} {trained}, so it "
+                         f"trained on some of fold {args.fold}'s windows; "
                          f"score a run of grip fit --folds {args.folds} on its own fold")
 
 
