@@ -51,6 +51,10 @@ def test_submit_overlay_trains_without_selection_and_predict_checks(
     assert rc == 0, out + err
     run = tmp_path / "runs" / "apolloscape_grip_pp_submit"
     assert [p.name for p in (run / "checkpoints").iterdir()] == ["last.ckpt"]
+    import torch  # the submission's forecast is averaged over mirrors too (the overlay's)
+
+    hp = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["hyper_parameters"]
+    assert hp["net"]["init_args"]["eval_mirror"] is True
     assert "test (official rule)" not in out  # the test split was trained on
     sub = tmp_path / "submission.txt"
     rc, out, err = grip_in_process(["predict", "--ckpt", run, "--data", synthetic_scenes,
