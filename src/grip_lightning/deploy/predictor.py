@@ -304,13 +304,13 @@ class Predictor:
         ids, types, world = found  # (P,), (P,), (P, F, 2) world metres
         p, f = world.shape[:2]
         step = np.repeat(np.arange(1, f + 1, dtype=np.int32), p)  # rows: step, then slot
-        xy = world.transpose(1, 0, 2).reshape(f * p, 2)
-        return pl.DataFrame(
-            {"agent_id": np.tile(ids, f), "agent_type": np.tile(types.astype(np.int8), f),
-             "step": step, "frame": last + step.astype(np.int64) * frame_step,
-             "x": xy[:, 0], "y": xy[:, 1]},
-            schema=ONLINE_SCHEMA,
-        )
+        xy = np.ascontiguousarray(world.transpose(2, 1, 0), dtype=np.float64).reshape(2, f * p)
+        columns = {"agent_id": np.tile(ids, f), "agent_type": np.tile(types, f), "step": step,
+                   "frame": last + step.astype(np.int64) * frame_step, "x": xy[0], "y": xy[1]}
+        # Series of numpy arrays already in the schema's dtypes (contiguous x and y): half
+        # the cost of a dict with a schema, which casts and copies every column
+        return pl.DataFrame([pl.Series(name, np.asarray(columns[name], dtype=_NUMPY[name]))
+                             for name in ONLINE_SCHEMA])
 
     def lean(self) -> LeanGripPP | None:
         """The one-scene path's constants for the net's current weights (rebuilt when they
@@ -445,6 +445,8 @@ ONLINE_SCHEMA: dict[str, Any] = {
     "agent_id": pl.Int64, "agent_type": pl.Int8, "step": pl.Int32, "frame": pl.Int64,
     "x": pl.Float64, "y": pl.Float64,
 }
+#: the numpy dtype of each column of ONLINE_SCHEMA (what a Series of it holds)
+_NUMPY = {name: pl.Series(dtype=dtype).to_numpy().dtype for name, dtype in ONLINE_SCHEMA.items()}
 
 
 def empty_predictions() -> pl.DataFrame:
