@@ -8,9 +8,10 @@ run:
 trainer:
   accelerator: auto
   devices: 1
-  # beyond the paper: batch 32 over 28 epochs (the paper's 64 over ~50) keeps the wider
-  # decoder below within make train's time (docs/accuracy.md)
-  max_epochs: 28
+  # beyond the paper: batch 32 over 45 epochs (the paper gives 64 and no epoch count); with
+  # one Seq2Seq net below it trains in 0.8x the time of 3 nets over 28 epochs, and is better
+  # on validation over 3 folds (docs/accuracy.md)
+  max_epochs: 45
   log_every_n_steps: 20
   gradient_clip_val: 5.0
   enable_model_summary: true
@@ -32,7 +33,10 @@ model:
       # nothing from scene to scene; it is worse at 45 epochs (docs/ablation.md) and off
       # here chosen on validation over 3 folds and 3 seeds (docs/accuracy.md)
       trainable_graph: false
-      num_seq2seq: 3
+      # beyond the paper: one Seq2Seq net, the paper's 3 (B8): the nets' GRU products were
+      # 2/3 of the training step; one net over 45 epochs is better on each of 3 folds than 3
+      # over 28 (-0.017 val WSADE, 95 % -0.026 ... -0.008; docs/accuracy.md)
+      num_seq2seq: 1
       # beyond the paper: encoder / decoder GRUs 120 wide (2r), the paper's 60: better on
       # validation over 3 folds and 3 seeds (docs/accuracy.md)
       r: 60

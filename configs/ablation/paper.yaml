@@ -13,6 +13,7 @@ model:
       eval_rotations: 1       # no eval-time rotation averaging (the paper has none)
       trainable_graph: true   # the paper's G_fixed + G_train (B7 onwards)
       r: 30                   # the paper's B12 / B13 (B9-B11 set theirs)
+      num_seq2seq: 3          # the paper's 3 Seq2Seq nets (B8 onwards; B1-B7 set 1)
       canonical_frame: false  # scenes as they come (the paper's)
       agent_types: 0          # no agent-type input (the paper's)
   loss: distance              # the paper's (1/t_f) sum ||Y_pred - Y_gt||, masked

@@ -261,10 +261,12 @@ def test_latency_rows_give_the_counted_flops_and_their_rate(apollo_raw):
     for net in ("paper-size", "default config"):
         # about 10x the agents: about 10x the arithmetic
         assert 5 < by[net, 120]["mflop"] / by[net, 12]["mflop"] < 20
-    # the default net (r 60: 4x the GRU products; 2 eval turns) is more arithmetic a call
-    assert by["default config", 12]["mflop"] > 3 * by["paper-size", 12]["mflop"]
+    # the default net (r 60: 4x each net's GRU products, one net instead of 3; 2 eval turns)
+    # is more arithmetic a call
+    assert by["default config", 12]["mflop"] > 2 * by["paper-size", 12]["mflop"]
     assert res["nets"]["default config"].startswith(
-        "configs/apolloscape_grip_pp.yaml's net (make train's): trainable_graph false, r 60")
+        "configs/apolloscape_grip_pp.yaml's net (make train's): trainable_graph false, "
+        "num_seq2seq 1, r 60")
     assert "default config: configs/apolloscape_grip_pp.yaml's net" in table
     head = next(x for x in table.splitlines() if x.startswith("metric"))
     assert head.split()[-3:] == ["GFLOP/s", "of", "matmul"]
@@ -338,7 +340,7 @@ def test_config_net_is_linked_as_grip_fit_links_it(synthetic_scenes):
     assert c.module["loss"] == cfg["model"]["loss"] and "net" not in c.module
     assert bench.config_changes(bench.DEFAULT_CONFIG) == {
         "trainable_graph": False, "r": 60, "eval_rotations": 2, "canonical_frame": True,
-        "agent_types": 5}
+        "agent_types": 5, "num_seq2seq": 1}
     assert bench.config_label("elsewhere/mine.yaml") == "mine.yaml"
 
 
