@@ -962,6 +962,66 @@ def test_canonical_frame_turns_each_scene_to_its_axis_and_makes_it_equivariant()
     assert (on(*batch)[~mask] == 0).all()
 
 
+def test_scene_direction_is_the_main_direction_of_motion_modulo_a_full_turn() -> None:
+    """Two agents along 30°, one back along 210° more slowly: the direction is 30°, and with
+    the slow one faster it is 210°; turned by α it is 30° + α modulo 360° (not 180°); a
+    still scene's direction is its axis, 0."""
+    from grip_lightning.models.grip_pp import scene_axis, scene_direction
+
+    t = torch.arange(TH, dtype=torch.float32)[:, None]
+    d = torch.tensor([math.cos(math.pi / 6), math.sin(math.pi / 6)])
+    valid = torch.ones(1, 3, TH, dtype=torch.bool)
+
+    def scene(back: float) -> Tensor:
+        return torch.stack([t * d, 3 + t * d, 5 - back * t * d])[None]
+
+    torch.testing.assert_close(scene_direction(scene(0.5), valid), torch.tensor([math.pi / 6]))
+    torch.testing.assert_close(scene_direction(scene(3.0), valid),
+                               torch.tensor([math.pi / 6 + math.pi]))
+    for back in (0.5, 3.0):
+        axis = scene_axis(scene(back), valid)  # the same axis either way
+        torch.testing.assert_close(axis, torch.tensor([math.pi / 6]))
+        want = math.pi / 6 + (math.pi if back > 2 else 0.0)
+        for alpha in (0.5, 1.5, -2.0, 3.0):
+            got = scene_direction(_turned(scene(back), alpha), valid)
+            diff = (got - (want + alpha)) / (2 * math.pi)
+            assert abs(diff - diff.round()).item() < 1e-5, (back, alpha)
+    torch.testing.assert_close(scene_direction(torch.ones(1, 3, TH, 2), valid), torch.zeros(1))
+
+
+def test_frame_sign_turns_each_scene_to_its_direction_and_needs_no_half_turn() -> None:
+    """``frame_sign``: the forecast is the net's forecast of the scene turned by minus its
+    direction of motion, turned back (by hand), so one pass already follows any turn of the
+    input; the axis frame alone (one pass) does not for a turn that flips the axis' sign.
+    It needs ``canonical_frame``; the lean one-scene path gives the same forecast."""
+    from grip_lightning.models.grip_pp import scene_direction
+
+    batch = collate([make_scene(6, 1, holes=True), make_scene(3, 2)], 7)
+    hist_pos, hist_valid, adj, mask = batch
+    off = GripPP(**SMALL).eval()
+    axis_only = GripPP(**SMALL, canonical_frame=True).eval()
+    on = GripPP(**SMALL, canonical_frame=True, frame_sign=True).eval()
+    for net in (axis_only, on):
+        net.load_state_dict(off.state_dict())
+    direction = scene_direction(hist_pos, hist_valid)
+    keep = hist_valid.unsqueeze(-1)
+    with torch.no_grad():
+        by_hand = torch.cat([_turned(off(_turned(hist_pos[i:i + 1], -a) * keep[i:i + 1],
+                                         hist_valid[i:i + 1], adj[i:i + 1], mask[i:i + 1]), a)
+                             for i, a in enumerate(direction.tolist())])
+        torch.testing.assert_close(on(*batch), by_hand, rtol=1e-4, atol=1e-4)
+        for alpha in (0.7, math.pi, -2.5):
+            turn = _turned(hist_pos, alpha) * keep
+            torch.testing.assert_close(on(turn, hist_valid, adj, mask),
+                                       _turned(on(*batch), alpha), rtol=1e-4, atol=1e-4)
+        half = _turned(hist_pos, math.pi) * keep  # the axis frame sees it the other way round
+        assert not torch.allclose(axis_only(half, hist_valid, adj, mask),
+                                  _turned(axis_only(*batch), math.pi), atol=1e-3)
+    assert (on(*batch)[~mask] == 0).all()
+    with pytest.raises(ValueError, match="frame_sign.*canonical_frame"):
+        GripPP(**SMALL, frame_sign=True)
+
+
 def test_eval_mirror_averages_over_the_mirror_image() -> None:
     """``eval_mirror``: the forecast is the mean of the scene's and its mirror image's (x ->
     -x in, mirrored back out), checked by hand, with and without turns; training and the

@@ -2,12 +2,15 @@
 
 1. Input preprocessing (IV-A): per agent, the last Th observed steps as (motion, mask) features:
    velocities for GRIP++, scaled positions for GRIP (``build_features``). Beyond the paper,
-   ``canonical_frame`` first turns each scene to its axis of motion (``scene_axis``).
+   ``canonical_frame`` first turns each scene to its axis of motion (``scene_axis``), or
+   with ``frame_sign`` to its main direction of motion (``scene_direction``).
 2. Graph (IV-B): the fixed graph is built from the last observed positions in the data
    pipeline (``grip_lightning.data.graph``) and arrives as ``adjacency`` (B, K, N, N).
 3. Graph convolutional blocks (IV-B, eq. 4): ``GraphOperation`` computes
    ``Σ_k (G_fixed_k + G_train_k) W_k f``; ``GraphConvBlock`` wraps it with BatchNorm,
    dropout, a temporal convolution, a skip connection and a ReLU.
+   Beyond the paper, ``attention_layers`` Transformer layers over each scene's agents
+   follow the blocks (``models.agent_attention``).
 4. Trajectory prediction (IV-C): ``num_seq2seq`` GRU (or LSTM) encoder-decoders
    (``Seq2Seq``) read the block output; their predictions are averaged; velocities are
    summed back into positions from each agent's last observed position.
@@ -53,6 +56,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from grip_lightning.data.graph import GraphConfig
+from grip_lightning.models.agent_attention import AgentAttention
 from grip_lightning.models.config import (
     NetConfig,
     check_at_least,
@@ -157,6 +161,24 @@ def scene_axis(hist_pos: Tensor, hist_valid: Tensor) -> Tensor:
     d = (hist_pos[..., 1:, :] - hist_pos[..., :-1, :]) * step.unsqueeze(-1)
     dx, dy = d[..., 0].flatten(1), d[..., 1].flatten(1)
     return 0.5 * torch.atan2((2 * dx * dy).sum(1), (dx * dx - dy * dy).sum(1))
+
+
+def scene_direction(hist_pos: Tensor, hist_valid: Tensor) -> Tensor:
+    """Each scene's main direction of motion (B,), radians in (-pi/2, 3pi/2]: its
+    ``scene_axis`` turned by a half turn where the observed steps, summed, point against it.
+
+    The axis is defined modulo 180°; the sign of the summed displacement along it (the
+    traffic's main direction, weighted by distance travelled) makes it unique modulo 360°:
+    turning the scene by α turns the direction by α (modulo 360°), so a scene turned to it
+    looks the same however it was turned, with no half-turn left to average over. The axis
+    itself where the sum is 0 (nothing moves, or both ways alike).
+    """
+    axis = scene_axis(hist_pos, hist_valid)
+    step = (hist_valid[..., 1:] & hist_valid[..., :-1]).to(hist_pos.dtype)
+    d = (hist_pos[..., 1:, :] - hist_pos[..., :-1, :]) * step.unsqueeze(-1)
+    along = (d[..., 0].flatten(1).sum(1) * torch.cos(axis)
+             + d[..., 1].flatten(1).sum(1) * torch.sin(axis))
+    return axis + math.pi * (along < 0).to(axis.dtype)
 
 
 def _mirror(pos: Tensor) -> Tensor:
@@ -644,6 +666,16 @@ class GripPPConfig(NetConfig):
     canonical_frame: bool = setting(
         False, "turn each scene to its axis of motion (scene_axis, modulo 180 degrees) before "
         "the net and the forecast back after it, in training and eval")
+    frame_sign: bool = setting(
+        False, "with canonical_frame: turn to the scene's main direction of motion "
+        "(scene_direction, modulo 360 degrees), so every scene's traffic runs to +x; a net "
+        "trained so never sees the half turn (use eval_rotations 1)")
+    attention_layers: int = setting(
+        0, "> 0: that many Transformer layers over each scene's agents after the graph-conv "
+        "blocks, with a learned bias from relative positions (models.agent_attention; "
+        "S2TNet's idea beside the graph op)")
+    attention_heads: int = setting(4, "heads of each attention layer (divides "
+                                   "hidden_channels)")
     eval_rotations: int = setting(
         1, "k > 1: in eval, average the forecast over the scene turned by 360/k degrees "
         "times 0..k-1, each turned back (cancels part of the net's rotation error)")
@@ -662,10 +694,17 @@ class GripPPConfig(NetConfig):
         check_choice(self, "graph_init", ("zeros", "ones"))
         check_at_least(self, 1, "history", "future", "num_seq2seq", "r", "rnn_layers",
                        "temporal_kernel", "hidden_channels", "eval_rotations", "max_agents")
-        check_at_least(self, 0, "num_blocks", "hops", "agent_types")
+        check_at_least(self, 0, "num_blocks", "hops", "agent_types", "attention_layers")
+        check_at_least(self, 1, "attention_heads")
+        if self.attention_layers and self.hidden_channels % self.attention_heads:
+            raise ValueError(f"attention_heads ({self.attention_heads}) must divide "
+                             f"hidden_channels ({self.hidden_channels})")
         if not 0.0 <= self.dropout <= 1.0:
             raise ValueError(f"dropout must be in [0, 1], got {self.dropout}")
         check_positive(self, "position_scale")
+        if self.frame_sign and not self.canonical_frame:
+            raise ValueError("frame_sign signs the canonical frame's axis: it needs "
+                             "canonical_frame: true")
 
     @property
     def k(self) -> int:
@@ -705,6 +744,7 @@ class GripPP(nn.Module):
         self.heading_input = cfg.heading_input
         self.position_input = bool(cfg.position_input)
         self.canonical_frame = bool(cfg.canonical_frame)
+        self.frame_sign = bool(cfg.frame_sign)
         # the batch fields forward() reads beyond the shared four (callers pass them by name)
         self.extra_inputs: tuple[str, ...] = (("hist_heading",) if cfg.heading_input else ()) + (
             ("agent_type",) if cfg.agent_types else ())
@@ -729,6 +769,9 @@ class GripPP(nn.Module):
             )
             for _ in range(cfg.num_blocks)
         )
+        self.attention = nn.ModuleList(
+            AgentAttention(cfg.hidden_channels, cfg.attention_heads)
+            for _ in range(cfg.attention_layers))
         self.seq2seq = Seq2SeqEnsemble(
             Seq2Seq(cfg.hidden_channels, 2 * cfg.r, cfg.rnn_layers, cfg.rnn,
                     cfg.decoder_residual, decoder_p)
@@ -775,7 +818,7 @@ class GripPP(nn.Module):
         (B, N): read when ``heading_input`` / ``agent_types`` ask for them.
         """
         if self.canonical_frame:  # turn each scene to its axis, the forecast back from it
-            axis = scene_axis(hist_pos, hist_valid)
+            axis = self.frame_angle(hist_pos, hist_valid)
             valid = hist_valid.unsqueeze(-1).to(hist_pos.dtype)
             heading = None if hist_heading is None else (hist_heading - axis.view(-1, 1, 1)
                                                          ) * hist_valid
@@ -784,6 +827,11 @@ class GripPP(nn.Module):
             return _turn_each(out, axis)
         return self._over_turns(hist_pos, hist_valid, adjacency, agent_mask, need,
                                 hist_heading, agent_type)
+
+    def frame_angle(self, hist_pos: Tensor, hist_valid: Tensor) -> Tensor:
+        """The angle (B,) ``canonical_frame`` turns each scene by minus: its axis of motion,
+        or with ``frame_sign`` its main direction of motion."""
+        return (scene_direction if self.frame_sign else scene_axis)(hist_pos, hist_valid)
 
     def _over_turns(
         self, hist_pos: Tensor, hist_valid: Tensor, adjacency: Tensor, agent_mask: Tensor,
@@ -849,6 +897,8 @@ class GripPP(nn.Module):
         h = self.lift(self.input_bn(x))  # (M, Th, C): the paper's 1x1 Conv2D, channels-last
         for block in self.blocks:
             h = block(h, block.graph.prepare(adjacency, pair_mask), idx, b, n)
+        for layer in self.attention:
+            h = layer(h, anchor, hist_valid, agent_mask, idx)
 
         # Decode only agents present at the last observed step (the scored set). The others
         # have no current position to predict from; they are held where last seen.

@@ -39,7 +39,7 @@ from torch import Tensor, nn
 
 from grip_lightning.data.graph import GraphConfig
 from grip_lightning.models.fast import native
-from grip_lightning.models.grip_pp import GripPP, scene_axis
+from grip_lightning.models.grip_pp import GripPP
 from grip_lightning.util.rotation import turn_xy
 
 
@@ -94,8 +94,9 @@ COVERS: dict[str, Callable[[Any], bool]] = {
     "position_scale": _any, "input_batchnorm": _any, "agent_types": _any,
     "relu_after_graph": _off,  # the block kernel fuses BatchNorm straight into the shift
     "heading_input": _off, "position_input": _off,  # channels this path does not build
-    "canonical_frame": _any, "eval_rotations": _any,
+    "canonical_frame": _any, "frame_sign": _any, "eval_rotations": _any,
     "eval_mirror": _off,  # the mirrored passes are not built here
+    "attention_layers": _off, "attention_heads": _any,  # no attention kernel here
     "backend": _any,  # the same function either way
 }
 
@@ -217,7 +218,8 @@ class LeanGripPP:
         n, th, _ = pos.shape
         if self.canonical:  # GripPP.forward's turn to the scene's axis: its function, its
             # float32 cosine and sine
-            axis = scene_axis(torch.from_numpy(pos)[None], torch.from_numpy(valid)[None])
+            axis = self.net.frame_angle(torch.from_numpy(pos)[None],
+                                        torch.from_numpy(valid)[None])
             cos, sin = np.float32(torch.cos(axis)[0]), np.float32(torch.sin(axis)[0])
             pos = np.stack(_rotate(pos[..., 0], pos[..., 1], cos, -sin), -1) \
                 * valid[..., None].astype(np.float32)

@@ -1,0 +1,114 @@
+"""``attention_layers``: self-attention over each scene's agents after the graph-conv blocks
+(models/agent_attention.py). It must see every agent of the scene (not only those within
+d_close), ignore padded slots and their garbage, cope with one agent and with agents that
+appear and vanish, follow a reordering of the agents, and be the identity when its output
+weights are 0."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from test_models import SMALL, TF, TH, collate, make_scene, warm_batchnorm
+
+from grip_lightning.models import GripPP
+from grip_lightning.models.agent_attention import AgentAttention
+from grip_lightning.models.fast.lean import LeanGripPP
+
+ATT = dict(SMALL, trainable_graph=False, attention_layers=2, attention_heads=2)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _single_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _net(**kw) -> GripPP:
+    torch.manual_seed(0)
+    net = GripPP(**{**ATT, **kw})
+    warm_batchnorm(net)
+    return net
+
+
+def test_padding_and_garbage_do_not_change_predictions() -> None:
+    net = _net()
+    a, b = make_scene(6, 3, holes=True), make_scene(10, 4)
+    with torch.no_grad():
+        alone = net(*collate([a], 6))
+        batched = net(*collate([a, b], 17, garbage=True))
+        batched_b = net(*collate([b, a], 25, garbage=True))
+    torch.testing.assert_close(batched[0, :6], alone[0], atol=1e-5, rtol=0)
+    torch.testing.assert_close(batched_b[1, :6], alone[0], atol=1e-5, rtol=0)
+    assert (batched[0, 6:] == 0).all() and (batched_b[1, 6:] == 0).all()
+
+
+def test_one_agent_and_agents_appearing_and_vanishing() -> None:
+    net = _net()
+    with torch.no_grad():
+        one = net(*collate([make_scene(1, 5)], 4))
+        holes = net(*collate([make_scene(7, 1, holes=True), make_scene(2, 2, holes=True)], 9))
+    assert one.shape == (1, 4, TF, 2) and torch.isfinite(one).all() and (one[0, 1:] == 0).all()
+    assert holes.shape == (2, 9, TF, 2) and torch.isfinite(holes).all()
+
+
+def test_a_far_agent_changes_the_forecast_with_attention_only() -> None:
+    """An agent 60 m from everyone is no neighbour in the fixed graph (d_close 10 m): the
+    graph-only net ignores it; attention reads it."""
+    pos, valid = make_scene(5, 7)
+    far = torch.full((1, TH + TF, 2), 60.0) + torch.arange(TH + TF)[None, :, None]
+    pos2 = torch.cat([pos + 100.0, far], 0)
+    valid2 = torch.ones(6, TH + TF, dtype=torch.bool)
+    for layers, changes in ((0, False), (1, True)):
+        net = _net(attention_layers=layers).eval()
+        with torch.no_grad():
+            base = net(*collate([(pos + 100.0, valid)], 8))
+            more = net(*collate([(pos2, valid2)], 8))
+        assert torch.allclose(more[0, :5], base[0, :5], atol=1e-5) is not changes, layers
+
+
+def test_reordering_the_agents_reorders_the_forecast() -> None:
+    net = _net().eval()
+    pos, valid = make_scene(7, 2, holes=True)
+    perm = torch.tensor([3, 0, 6, 1, 5, 2, 4])
+    with torch.no_grad():
+        out = net(*collate([(pos, valid)], 7))
+        shuffled = net(*collate([(pos[perm], valid[perm])], 7))
+    torch.testing.assert_close(shuffled[0], out[0, perm], atol=1e-5, rtol=0)
+
+
+def test_zero_output_weights_are_the_graph_only_net() -> None:
+    net = _net().eval()
+    plain = GripPP(**{**ATT, "attention_layers": 0}).eval()
+    plain.load_state_dict({k: v for k, v in net.state_dict().items()
+                           if not k.startswith("attention.")})
+    with torch.no_grad():
+        for layer in net.attention:
+            for lin in (layer.out, layer.ffn[2]):
+                lin.weight.zero_(), lin.bias.zero_()
+        batch = collate([make_scene(6, 1, holes=True), make_scene(3, 2)], 8)
+        torch.testing.assert_close(net(*batch), plain(*batch))
+    assert sum(p.numel() for p in net.attention.parameters()) > 0
+
+
+def test_trains_with_finite_gradients_through_padding() -> None:
+    net = _net().train()
+    batch = collate([make_scene(6, 1, holes=True), make_scene(2, 2)], 12, garbage=True)
+    out = net(*batch)
+    out[batch[3]].square().mean().backward()
+    grads = [p.grad for p in net.attention.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+    assert any(g.abs().sum() > 0 for g in grads if g is not None)
+
+
+def test_settings_are_checked_and_the_lean_path_leaves_it_to_the_batch_path() -> None:
+    with pytest.raises(ValueError, match="attention_heads"):
+        GripPP(**{**ATT, "attention_heads": 3})
+    with pytest.raises(ValueError, match="attention_heads"):
+        AgentAttention(16, 3)
+    with pytest.raises(ValueError, match="attention_layers"):
+        GripPP(**{**ATT, "attention_layers": -1})
+    assert not LeanGripPP.covers(_net().eval())
+    assert LeanGripPP.covers(_net(attention_layers=0).eval()) is (
+        LeanGripPP.covers(GripPP(**SMALL).eval()))
