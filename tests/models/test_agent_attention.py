@@ -112,3 +112,58 @@ def test_settings_are_checked_and_the_lean_path_leaves_it_to_the_batch_path() ->
     assert not LeanGripPP.covers(_net().eval())
     assert LeanGripPP.covers(_net(attention_layers=0).eval()) is (
         LeanGripPP.covers(GripPP(**SMALL).eval()))
+
+
+def _by_hand(layer: AgentAttention, x, anchor, valid, mask) -> torch.Tensor:
+    """One layer, agent by agent and step by step: softmax over the scene's agents observed
+    at the step (and the agent itself) of q.k / sqrt(d) + the bias MLP of (dx, dy, dist)."""
+    b, n = mask.shape
+    t, c = x.shape[1], x.shape[2]
+    h = layer.heads
+    d = c // h
+    out = torch.zeros_like(x)
+    row = 0
+    for s in range(b):
+        ids = [row + i for i in range(int(mask[s].sum()))]
+        row += len(ids)
+        slots = mask[s].nonzero().squeeze(1).tolist()
+        y = layer.qkv(layer.norm1(x[ids]))  # (n_s, T, 3C)
+        q, k, v = y[..., :c], y[..., c:2 * c], y[..., 2 * c:]
+        for i, qi in enumerate(ids):
+            for step in range(t):
+                keys = [j for j, sj in enumerate(slots) if valid[s, sj, step] or j == i]
+                heads = []
+                for hh in range(h):
+                    sl = slice(hh * d, (hh + 1) * d)
+                    logit = torch.stack([
+                        q[i, step, sl] @ k[j, step, sl] / d ** 0.5 + layer.bias(torch.cat([
+                            (anchor[ids[j]] - anchor[qi]) / layer.position_scale,
+                            ((anchor[ids[j]] - anchor[qi]) / layer.position_scale).norm()[None]
+                        ]))[hh] for j in keys])
+                    w = torch.softmax(logit, 0)
+                    heads.append(sum(w[a] * v[j, step, sl] for a, j in enumerate(keys)))
+                out[qi, step] = torch.cat(heads)
+    y = x + layer.out(out)
+    return y + layer.ffn(layer.norm2(y))
+
+
+def test_one_layer_equals_the_attention_computed_by_hand() -> None:
+    """Three scenes of 4, 1 and 3 agents (with unobserved steps) in 5 slots, grouped two
+    ways and traced: each equals the loop over agents and steps."""
+    torch.manual_seed(3)
+    layer = AgentAttention(8, heads=2, groups=2).eval()
+    mask = torch.zeros(3, 5, dtype=torch.bool)
+    mask[0, :4], mask[1, 0], mask[2, [0, 2, 4]] = True, True, True
+    valid = mask[:, :, None] & (torch.rand(3, 5, TH) > 0.3)
+    idx = mask.reshape(-1).nonzero().squeeze(1)
+    x = torch.randn(idx.numel(), TH, 8)
+    anchor = torch.randn(idx.numel(), 2) * 15
+    with torch.no_grad():
+        want = _by_hand(layer, x, anchor, valid, mask)
+        for groups in (1, 2, 3):
+            layer.groups = groups
+            torch.testing.assert_close(layer(x, anchor, valid, mask, idx), want,
+                                       rtol=1e-5, atol=1e-5)
+        traced = torch.jit.trace(layer, (x, anchor, valid, mask, idx))
+        torch.testing.assert_close(traced(x, anchor, valid, mask, idx), want,
+                                   rtol=1e-5, atol=1e-5)

@@ -8,16 +8,17 @@ within ``d_close`` with fixed weights; attention weighs every agent of the scene
 is doing and where it is. A pre-norm Transformer layer (attention, then a feed-forward
 net, each added to its input), so a layer whose output weights are 0 is the identity.
 
-Layout: the net's compact (M, T, C) rows of real agents are scattered to (B * T, N, C) for
-one batched attention and gathered again, as the graph op does. Keys are the agents
-observed at that step, and the agent itself (so a row never attends to nobody); padded
-slots are neither keys nor read back.
+Layout: the net's compact (M, T, C) rows of real agents are gathered into groups of scenes
+of similar size, (g, T, heads, S, S) each, and put back. Keys are the agents observed at
+that step, and the agent itself (so a row never attends to nobody); padded slots are
+neither keys nor read back.
 """
 
 from __future__ import annotations
 
+import math
+
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 
@@ -25,16 +26,21 @@ class AgentAttention(nn.Module):
     """One pre-norm Transformer layer over each scene's agents, at every step.
 
     channels: the block features' width C; heads: attention heads (C % heads == 0);
-    position_scale: metres the relative positions are divided by before the bias MLP.
+    position_scale: metres the relative positions are divided by before the bias MLP;
+    groups: the batch's scenes are attended in this many groups of similar size (eager mode
+    only; traced, the whole batch at once), since a batch pads every scene to its largest
+    and only ~15 % of ApolloScape's padded pairs at batch 32 are real.
     """
 
     def __init__(self, channels: int, heads: int = 4, position_scale: float = 10.0,
-                 dropout: float = 0.0) -> None:
+                 dropout: float = 0.0, groups: int = 4) -> None:
         super().__init__()
         if channels % heads:
             raise ValueError(f"attention_heads ({heads}) must divide hidden_channels "
                              f"({channels})")
         self.heads = heads
+        self.groups = groups
+        self.scale = 1.0 / math.sqrt(channels // heads)
         self.position_scale = position_scale
         self.norm1 = nn.LayerNorm(channels)
         self.qkv = nn.Linear(channels, 3 * channels)
@@ -50,31 +56,57 @@ class AgentAttention(nn.Module):
                 idx: Tensor) -> Tensor:
         """x: (M, T, C) compact rows; anchor: (M, 2) each agent's last observed position
         (metres, the net's frame); hist_valid: (B, N, T); agent_mask: (B, N); idx: (M,)
-        flat real slots. Returns (M, T, C)."""
+        the flat real slots in ascending order (``nonzero``'s), so each scene's rows are
+        contiguous. Returns (M, T, C)."""
         m, t, c = x.shape
         b, n = agent_mask.shape
-        h = self.heads
-        # pairs: keys observed at the step (or the query itself), both real slots
-        eye = torch.eye(n, dtype=torch.bool, device=x.device)
-        real = agent_mask[:, None, :] & agent_mask[:, :, None]  # (B, N_q, N_k)
-        key_ok = hist_valid.transpose(1, 2)[:, :, None, :]  # (B, T, 1, N_k)
-        # the diagonal always: no row attends to nobody (padded rows would be NaN, and
-        # NaN reaches the bias MLP's gradient even from rows that are not read back)
-        allowed = (key_ok & real[:, None]) | eye
-        pos = anchor.new_zeros(b * n, 2).index_copy(0, idx, anchor).view(b, n, 2)
-        rel = (pos[:, None, :, :] - pos[:, :, None, :]) / self.position_scale  # (B, Nq, Nk, 2)
-        feat = torch.cat([rel, rel.norm(dim=-1, keepdim=True)], dim=-1)
-        bias = self.bias(feat).permute(0, 3, 1, 2)  # (B, H, Nq, Nk)
-        logits_bias = bias[:, None].expand(b, t, h, n, n).reshape(b * t, h, n, n)
-        mask = allowed.reshape(b * t, 1, n, n)
-        attn_mask = logits_bias.masked_fill(~mask, float("-inf"))
-
-        y = self.norm1(x)
-        qkv = self.qkv(y)  # (M, T, 3C)
-        full = qkv.new_zeros(b * n, t, 3 * c).index_copy(0, idx, qkv)
-        full = full.view(b, n, t, 3, h, c // h).permute(3, 0, 2, 4, 1, 5)  # (3, B, T, H, N, d)
-        q, k, v = (z.reshape(b * t, h, n, c // h) for z in full.unbind(0))
-        a = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)  # (B*T, H, N, d)
-        a = a.view(b, t, h, n, c // h).permute(0, 3, 1, 2, 4).reshape(b * n, t, c)
-        x = x + self.dropout(self.out(a.index_select(0, idx)))
+        valid = hist_valid.reshape(b * n, t).index_select(0, idx)  # (M, T)
+        qkv = self.qkv(self.norm1(x))  # (M, T, 3C)
+        counts = agent_mask.sum(1)
+        if torch.jit.is_tracing() or torch.compiler.is_compiling():
+            groups = [torch.arange(b, device=x.device)]  # static shapes: the whole batch
+            sizes: list[int | None] = [None]  # N
+        else:  # scenes by size, each group padded to its own largest: ~5x fewer pairs
+            groups = [g for g in torch.argsort(counts, stable=True).tensor_split(
+                min(self.groups, b)) if g.numel()]
+            sizes = [int(counts.index_select(0, g).max()) for g in groups]
+            groups, sizes = [g for g, k in zip(groups, sizes, strict=True) if k], [
+                k for k in sizes if k]  # a group of empty scenes has nothing to attend
+        # one zero row (index M) stands in for every padded slot
+        qkv_p = torch.cat([qkv, qkv.new_zeros(1, t, 3 * c)])
+        anchor_p = torch.cat([anchor, anchor.new_zeros(1, 2)])
+        valid_p = torch.cat([valid, valid.new_zeros(1, t)])
+        first = torch.cumsum(counts, 0) - counts  # each scene's first compact row
+        out = qkv.new_zeros(m + 1, t, c)
+        for sel, size in zip(groups, sizes, strict=True):
+            size = n if size is None else size
+            cnt = counts.index_select(0, sel)
+            slot = torch.arange(size, device=x.device)
+            real = slot[None, :] < cnt[:, None]  # (g, S)
+            rows = torch.where(real, first.index_select(0, sel)[:, None] + slot, m).reshape(-1)
+            a = self._attend(qkv_p.index_select(0, rows), anchor_p.index_select(0, rows),
+                             valid_p.index_select(0, rows), real)
+            out.index_copy_(0, rows, a)  # a padded entry lands on row M, never read
+        x = x + self.dropout(self.out(out[:m]))
         return x + self.dropout(self.ffn(self.norm2(x)))
+
+    def _attend(self, qkv: Tensor, pos: Tensor, valid: Tensor, real: Tensor) -> Tensor:
+        """Attention within g scenes of S slots: qkv (g * S, T, 3C), pos (g * S, 2), valid
+        (g * S, T), real (g, S). Returns (g * S, T, C)."""
+        g, size = real.shape
+        t, c = valid.shape[1], qkv.shape[-1] // 3
+        h, d = self.heads, c // self.heads
+        q, k, v = qkv.view(g, size, t, 3, h, d).permute(3, 0, 2, 4, 1, 5).unbind(0)
+        p = pos.view(g, size, 2)
+        rel = (p[:, None, :, :] - p[:, :, None, :]) / self.position_scale  # (g, S_q, S_k, 2)
+        bias = self.bias(torch.cat([rel, rel.norm(dim=-1, keepdim=True)], -1))
+        # keys: real agents observed at the step; the diagonal always, so no row attends to
+        # nobody (a padded row would be NaN, and NaN reaches the bias MLP's gradient even
+        # from rows that are not read back)
+        keys = valid.view(g, size, t).transpose(1, 2)[:, :, None, :] & real[:, None, None, :]
+        allowed = keys | torch.eye(size, dtype=torch.bool, device=qkv.device)  # (g, T, Sq, Sk)
+        logits = torch.matmul(q, k.transpose(-1, -2)) * self.scale  # (g, T, H, S_q, S_k)
+        logits = logits + bias.permute(0, 3, 1, 2)[:, None]
+        logits = logits.masked_fill(~allowed[:, :, None], float("-inf"))
+        a = torch.matmul(torch.softmax(logits, dim=-1), v)  # (g, T, H, S, d)
+        return a.permute(0, 3, 1, 2, 4).reshape(g * size, t, c)
