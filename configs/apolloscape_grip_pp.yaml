@@ -49,6 +49,12 @@ model:
       # beyond the paper: a one-hot of ApolloScape's five agent types as input channels
       # (better on validation over 3 folds and 3 seeds; level on test, docs/accuracy.md)
       agent_types: 5
+      # beyond the paper: one Transformer layer over each scene's agents after the graph-conv
+      # blocks, with a learned bias from where they are (models/agent_attention.py; S2TNet's
+      # idea beside the graph op): better on each of 3 folds (-0.041 val WSADE, 95 % -0.077
+      # ... -0.006; docs/accuracy.md)
+      attention_layers: 1
+      attention_heads: 4
   lr: 0.001
   loss: wsade        # the per-class weighting of the official score (docs/training.md: why)
   lr_schedule: cosine

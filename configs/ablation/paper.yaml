@@ -16,6 +16,7 @@ model:
       num_seq2seq: 3          # the paper's 3 Seq2Seq nets (B8 onwards; B1-B7 set 1)
       canonical_frame: false  # scenes as they come (the paper's)
       agent_types: 0          # no agent-type input (the paper's)
+      attention_layers: 0     # no attention over agents (the paper has the graph op only)
   loss: distance              # the paper's (1/t_f) sum ||Y_pred - Y_gt||, masked
   lr_schedule: none           # Adam at its defaults, no schedule (the paper's)
 data:

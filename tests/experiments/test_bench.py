@@ -340,7 +340,7 @@ def test_config_net_is_linked_as_grip_fit_links_it(synthetic_scenes):
     assert c.module["loss"] == cfg["model"]["loss"] and "net" not in c.module
     assert bench.config_changes(bench.DEFAULT_CONFIG) == {
         "trainable_graph": False, "r": 60, "eval_rotations": 2, "canonical_frame": True,
-        "agent_types": 5, "num_seq2seq": 1}
+        "agent_types": 5, "num_seq2seq": 1, "attention_layers": 1}
     assert bench.config_label("elsewhere/mine.yaml") == "mine.yaml"
 
 

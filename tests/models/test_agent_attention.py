@@ -102,16 +102,16 @@ def test_trains_with_finite_gradients_through_padding() -> None:
     assert any(g.abs().sum() > 0 for g in grads if g is not None)
 
 
-def test_settings_are_checked_and_the_lean_path_leaves_it_to_the_batch_path() -> None:
+def test_settings_are_checked_and_the_lean_path_covers_it() -> None:
     with pytest.raises(ValueError, match="attention_heads"):
         GripPP(**{**ATT, "attention_heads": 3})
     with pytest.raises(ValueError, match="attention_heads"):
         AgentAttention(16, 3)
     with pytest.raises(ValueError, match="attention_layers"):
         GripPP(**{**ATT, "attention_layers": -1})
-    assert not LeanGripPP.covers(_net().eval())
-    assert LeanGripPP.covers(_net(attention_layers=0).eval()) is (
-        LeanGripPP.covers(GripPP(**SMALL).eval()))
+    # the one-scene path runs the net's own attention module (tests/deploy/
+    # test_predictor_lean.py checks its forecast against the batch path's)
+    assert LeanGripPP.covers(_net().eval()) is LeanGripPP.covers(GripPP(**SMALL).eval())
 
 
 def _by_hand(layer: AgentAttention, x, anchor, valid, mask) -> torch.Tensor:

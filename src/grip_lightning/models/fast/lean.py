@@ -96,7 +96,7 @@ COVERS: dict[str, Callable[[Any], bool]] = {
     "heading_input": _off, "position_input": _off,  # channels this path does not build
     "canonical_frame": _any, "frame_sign": _any, "eval_rotations": _any,
     "eval_mirror": _off,  # the mirrored passes are not built here
-    "attention_layers": _off, "attention_heads": _any,  # no attention kernel here
+    "attention_layers": _any, "attention_heads": _any,  # the net's own attention module
     "backend": _any,  # the same function either way
 }
 
@@ -234,10 +234,14 @@ class LeanGripPP:
         graphs = (g[None] + self.g_train[:, :n, :n]).reshape(len(self.blocks), n, -1) \
             if self.g_train is not None else g.reshape(1, n, -1).expand(len(self.blocks), -1, -1)
         nb = len(self.blocks)
+        attend = len(self.net.attention) > 0  # attention reads every agent's block output
         for i, (blk, gt) in enumerate(zip(self.blocks, graphs, strict=True)):
             # the last block's output is read for the decoded agents only: their rows
-            h = self._block_forward(blk, h, gt, n, r, th, present if i == nb - 1 else n)
-        if not nb:
+            last = i == nb - 1 and not attend
+            h = self._block_forward(blk, h, gt, n, r, th, present if last else n)
+        if attend:
+            h = self._attention(h, turned, valid, n, r, th)
+        if not nb or attend:
             h = h[: present * r * th]
         m = present * r  # the Seq2Seq rows: agents seen at the last step, every turn
         hid, s = self.hid, self.s
@@ -318,6 +322,25 @@ class LeanGripPP:
         self._bn_relu(u.data_ptr(), blk["s2"].data_ptr(), blk["t2"].data_ptr(),
                       h.data_ptr() if blk["residual"] else None, out.data_ptr(), big, c)
         return out
+
+    def _attention(self, h: Tensor, turned: np.ndarray, valid: np.ndarray, n: int, r: int,
+                   th: int) -> Tensor:
+        """The net's ``AgentAttention`` layers on rows (agent, turn) x Th, each turn a
+        scene of its own (as the batch path's eval-time turns are): the module itself, on
+        the rows reordered turn-major, and back."""
+        c = h.shape[-1]
+        x = h.view(n, r, th, c).transpose(0, 1).reshape(r * n, th, c)
+        seen = torch.from_numpy(valid)  # (N, Th)
+        steps = torch.arange(1, th + 1)
+        last = (seen.long() * steps).argmax(dim=-1)  # latest observed step (0 if never)
+        pos = torch.from_numpy(turned)[torch.arange(n), :, last]  # (N, r, 2)
+        anchor = (pos * seen.any(dim=-1)[:, None, None]).transpose(0, 1).reshape(r * n, 2)
+        mask = torch.ones(r, n, dtype=torch.bool)
+        seen_r = seen.expand(r, n, th)
+        rows = torch.arange(r * n)
+        for layer in self.net.attention:
+            x = layer(x, anchor, seen_r, mask, rows)
+        return x.view(r, n, th, c).transpose(0, 1).reshape(n * r * th, c)
 
     def _gru(self, layer: _GruLayer, gi: int, ss_gi: int, gh: int, ss_gh: int, h: int,
              ss_h: int, out: int, work: tuple[int, int, int, int], m: int) -> None:
