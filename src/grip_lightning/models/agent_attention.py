@@ -28,8 +28,9 @@ class AgentAttention(nn.Module):
     channels: the block features' width C; heads: attention heads (C % heads == 0);
     position_scale: metres the relative positions are divided by before the bias MLP;
     groups: the batch's scenes are attended in this many groups of similar size (eager mode
-    only; traced, the whole batch at once), since a batch pads every scene to its largest
-    and only ~15 % of ApolloScape's padded pairs at batch 32 are real.
+    only; traced, the whole batch at once), since a batch pads every scene to its largest:
+    evaluation batches of 128 are not size-bucketed as training batches are, and a third
+    of their padded pairs are real on ApolloScape's val and test splits.
     """
 
     def __init__(self, channels: int, heads: int = 4, position_scale: float = 10.0,
@@ -66,7 +67,7 @@ class AgentAttention(nn.Module):
         if torch.jit.is_tracing() or torch.compiler.is_compiling():
             groups = [torch.arange(b, device=x.device)]  # static shapes: the whole batch
             sizes: list[int | None] = [None]  # N
-        else:  # scenes by size, each group padded to its own largest: ~5x fewer pairs
+        else:  # scenes by size, each group padded to its own largest: fewer padded pairs
             groups = [g for g in torch.argsort(counts, stable=True).tensor_split(
                 min(self.groups, b)) if g.numel()]
             sizes = [int(counts.index_select(0, g).max()) for g in groups]
