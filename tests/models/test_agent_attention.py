@@ -1,14 +1,22 @@
 """``attention_layers``: self-attention over each scene's agents after the graph-conv blocks
 (models/agent_attention.py). It must see every agent of the scene (not only those within
-d_close), ignore padded slots and their garbage, cope with one agent and with agents that
-appear and vanish, follow a reordering of the agents, and be the identity when its output
-weights are 0."""
+d_close), ignore padded slots and their garbage (test_models.py's padding test, with
+attention), cope with one agent and with agents that appear and vanish, follow a reordering
+of the agents, and be the identity when its output weights are 0."""
 
 from __future__ import annotations
 
 import pytest
 import torch
-from test_models import SMALL, TF, TH, collate, make_scene, warm_batchnorm
+from test_models import (  # noqa: F401 (_single_thread: the autouse fixture)
+    SMALL,
+    TF,
+    TH,
+    _single_thread,
+    collate,
+    make_scene,
+    warm_batchnorm,
+)
 
 from grip_lightning.models import GripPP
 from grip_lightning.models.agent_attention import AgentAttention
@@ -17,31 +25,11 @@ from grip_lightning.models.fast.lean import LeanGripPP
 ATT = dict(SMALL, trainable_graph=False, attention_layers=2, attention_heads=2)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def _net(**kw) -> GripPP:
     torch.manual_seed(0)
     net = GripPP(**{**ATT, **kw})
     warm_batchnorm(net)
     return net
-
-
-def test_padding_and_garbage_do_not_change_predictions() -> None:
-    net = _net()
-    a, b = make_scene(6, 3, holes=True), make_scene(10, 4)
-    with torch.no_grad():
-        alone = net(*collate([a], 6))
-        batched = net(*collate([a, b], 17, garbage=True))
-        batched_b = net(*collate([b, a], 25, garbage=True))
-    torch.testing.assert_close(batched[0, :6], alone[0], atol=1e-5, rtol=0)
-    torch.testing.assert_close(batched_b[1, :6], alone[0], atol=1e-5, rtol=0)
-    assert (batched[0, 6:] == 0).all() and (batched_b[1, 6:] == 0).all()
 
 
 def test_one_agent_and_agents_appearing_and_vanishing() -> None:

@@ -114,11 +114,14 @@ def test_output_shape_with_validity_holes() -> None:
 # ---------------------------------------------------------------- padding invariance
 
 
-@pytest.mark.parametrize("trainable_graph", [True, False])
-def test_extra_padding_and_garbage_do_not_change_predictions(trainable_graph: bool) -> None:
+@pytest.mark.parametrize("kw", [{"trainable_graph": True}, {"trainable_graph": False},
+                                {"trainable_graph": False, "attention_layers": 2,
+                                 "attention_heads": 2}],
+                         ids=["trainable-graph", "fixed-graph", "attention"])
+def test_extra_padding_and_garbage_do_not_change_predictions(kw: dict) -> None:
     torch.manual_seed(0)
-    model = GripPP(**SMALL, trainable_graph=trainable_graph)
-    if trainable_graph:
+    model = GripPP(**SMALL, **kw)
+    if kw["trainable_graph"]:
         perturb_graph(model)
     warm_batchnorm(model)
     a, b = make_scene(6, 3, holes=True), make_scene(10, 4)
@@ -917,6 +920,15 @@ def _turned(pos: Tensor, angle: float) -> Tensor:
                        -1)
 
 
+def _each_turned_by_hand(net: GripPP, batch: tuple[Tensor, ...], angles: Tensor) -> Tensor:
+    """``net``'s forecast of each scene b turned by minus ``angles[b]``, turned back."""
+    hist_pos, hist_valid, adj, mask = batch
+    keep = hist_valid.unsqueeze(-1)
+    return torch.cat([_turned(net(_turned(hist_pos[i:i + 1], -a) * keep[i:i + 1],
+                                  hist_valid[i:i + 1], adj[i:i + 1], mask[i:i + 1]), a)
+                      for i, a in enumerate(angles.tolist())])
+
+
 def test_scene_axis_is_the_axis_of_motion_modulo_a_half_turn() -> None:
     """Agents moving along 30° one way and the other, one standing and a padded slot: the
     axis is 30°; turned by α it is 30° + α modulo 180°; a still scene's axis is 0."""
@@ -950,9 +962,7 @@ def test_canonical_frame_turns_each_scene_to_its_axis_and_makes_it_equivariant()
     assert abs(axis[0] - axis[1]) > 0.1
     keep = hist_valid.unsqueeze(-1)
     with torch.no_grad():
-        by_hand = torch.cat([_turned(off(_turned(hist_pos[i:i + 1], -a) * keep[i:i + 1],
-                                         hist_valid[i:i + 1], adj[i:i + 1], mask[i:i + 1]), a)
-                             for i, a in enumerate(axis.tolist())])
+        by_hand = _each_turned_by_hand(off, batch, axis)
         torch.testing.assert_close(on(*batch), by_hand, rtol=1e-4, atol=1e-4)
         turn = _turned(hist_pos, 0.7) * keep
         want = _turned(on(*batch), 0.7)
@@ -1006,9 +1016,7 @@ def test_frame_sign_turns_each_scene_to_its_direction_and_needs_no_half_turn() -
     direction = scene_direction(hist_pos, hist_valid)
     keep = hist_valid.unsqueeze(-1)
     with torch.no_grad():
-        by_hand = torch.cat([_turned(off(_turned(hist_pos[i:i + 1], -a) * keep[i:i + 1],
-                                         hist_valid[i:i + 1], adj[i:i + 1], mask[i:i + 1]), a)
-                             for i, a in enumerate(direction.tolist())])
+        by_hand = _each_turned_by_hand(off, batch, direction)
         torch.testing.assert_close(on(*batch), by_hand, rtol=1e-4, atol=1e-4)
         for alpha in (0.7, math.pi, -2.5):
             turn = _turned(hist_pos, alpha) * keep
