@@ -71,8 +71,7 @@ class AgentAttention(nn.Module):
             groups = [g for g in torch.argsort(counts, stable=True).tensor_split(
                 min(self.groups, b)) if g.numel()]
             sizes = [int(counts.index_select(0, g).max()) for g in groups]
-            groups, sizes = [g for g, k in zip(groups, sizes, strict=True) if k], [
-                k for k in sizes if k]  # a group of empty scenes has nothing to attend
+            groups, sizes = _merged(groups, sizes)
         # one zero row (index M) stands in for every padded slot
         qkv_p = torch.cat([qkv, qkv.new_zeros(1, t, 3 * c)])
         anchor_p = torch.cat([anchor, anchor.new_zeros(1, 2)])
@@ -111,3 +110,21 @@ class AgentAttention(nn.Module):
         logits = logits.masked_fill(~allowed[:, :, None], float("-inf"))
         a = torch.matmul(torch.softmax(logits, dim=-1), v)  # (g, T, H, S, d)
         return a.permute(0, 3, 1, 2, 4).reshape(g * size, t, c)
+
+
+def _merged(groups: list[Tensor], sizes: list[int]) -> tuple[list[Tensor], list[int]]:
+    """Neighbouring groups of the same padded size as one (one call instead of several:
+    the one-scene path's turns are scenes of one size), empty groups dropped (a group of
+    empty scenes has nothing to attend)."""
+    out_g: list[Tensor] = []
+    out_s: list[int] = []
+    for g, k in zip(groups, sizes, strict=True):
+        if not k:
+            continue
+        if out_s and out_s[-1] == k:
+            out_g[-1] = torch.cat([out_g[-1], g])
+        else:
+            out_g.append(g)
+            out_s.append(k)
+    return out_g, out_s
+
