@@ -218,3 +218,24 @@ def test_pt2_through_the_cli(tmp_path, prepared_apollo, tiny_predictor, capsys):
     want = tiny_predictor.predict_split(load_split(prepared_apollo, "test"))
     np.testing.assert_allclose(got["x"], want["x"], atol=1e-4)
     assert "official rule: " in capsys.readouterr().out
+
+
+def test_export_of_an_attention_net_runs_the_whole_batch_path(prepared_apollo, tmp_path):
+    """The attention layer groups scenes by size in eager mode only: traced, it attends over
+    the whole padded batch, so the exported file answers other batches as PyTorch does."""
+    torch.manual_seed(0)
+    net = GripPP(hidden_channels=16, r=4, num_seq2seq=1, num_blocks=1, rnn_layers=1,
+                 attention_layers=1, attention_heads=2, canonical_frame=True,
+                 frame_sign=True).eval()
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    att = Predictor(net, GraphConfig(d_close=12.0), name="attention")
+    test = load_split(prepared_apollo, "test")
+    r = export(att, "torchscript", tmp_path / "m.ts", test)
+    assert r["max_abs_diff_m"] <= 1e-4
+    loaded = Predictor.from_exported(tmp_path / "m.ts")
+    a = loaded.predict_split(test, batch_size=50)
+    b = att.predict_split(test, batch_size=50)
+    np.testing.assert_allclose(a["x"], b["x"], atol=1e-4)
+    np.testing.assert_allclose(a["y"], b["y"], atol=1e-4)
