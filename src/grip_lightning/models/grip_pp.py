@@ -157,10 +157,16 @@ def scene_axis(hist_pos: Tensor, hist_valid: Tensor) -> Tensor:
     (modulo 180°): a scene turned to its axis looks the same however it was turned. 0 for
     a scene in which nothing moves.
     """
+    dx, dy = _observed_steps(hist_pos, hist_valid)
+    return 0.5 * torch.atan2((2 * dx * dy).sum(1), (dx * dx - dy * dy).sum(1))
+
+
+def _observed_steps(hist_pos: Tensor, hist_valid: Tensor) -> tuple[Tensor, Tensor]:
+    """Each scene's steps between observed positions, (B, N * (Th - 1)) x and y, 0 where
+    either end is unobserved."""
     step = (hist_valid[..., 1:] & hist_valid[..., :-1]).to(hist_pos.dtype)
     d = (hist_pos[..., 1:, :] - hist_pos[..., :-1, :]) * step.unsqueeze(-1)
-    dx, dy = d[..., 0].flatten(1), d[..., 1].flatten(1)
-    return 0.5 * torch.atan2((2 * dx * dy).sum(1), (dx * dx - dy * dy).sum(1))
+    return d[..., 0].flatten(1), d[..., 1].flatten(1)
 
 
 def scene_direction(hist_pos: Tensor, hist_valid: Tensor) -> Tensor:
@@ -173,11 +179,9 @@ def scene_direction(hist_pos: Tensor, hist_valid: Tensor) -> Tensor:
     looks the same however it was turned, with no half-turn left to average over. The axis
     itself where the sum is 0 (nothing moves, or both ways alike).
     """
-    axis = scene_axis(hist_pos, hist_valid)
-    step = (hist_valid[..., 1:] & hist_valid[..., :-1]).to(hist_pos.dtype)
-    d = (hist_pos[..., 1:, :] - hist_pos[..., :-1, :]) * step.unsqueeze(-1)
-    along = (d[..., 0].flatten(1).sum(1) * torch.cos(axis)
-             + d[..., 1].flatten(1).sum(1) * torch.sin(axis))
+    dx, dy = _observed_steps(hist_pos, hist_valid)
+    axis = 0.5 * torch.atan2((2 * dx * dy).sum(1), (dx * dx - dy * dy).sum(1))  # scene_axis
+    along = dx.sum(1) * torch.cos(axis) + dy.sum(1) * torch.sin(axis)
     return axis + math.pi * (along < 0).to(axis.dtype)
 
 

@@ -39,7 +39,7 @@ from torch import Tensor, nn
 
 from grip_lightning.data.graph import GraphConfig
 from grip_lightning.models.fast import native
-from grip_lightning.models.grip_pp import GripPP
+from grip_lightning.models.grip_pp import GripPP, last_observed_position
 from grip_lightning.util.rotation import turn_xy
 
 
@@ -330,13 +330,11 @@ class LeanGripPP:
         the rows reordered turn-major, and back."""
         c = h.shape[-1]
         x = h.view(n, r, th, c).transpose(0, 1).reshape(r * n, th, c)
-        seen = torch.from_numpy(valid)  # (N, Th)
-        steps = torch.arange(1, th + 1)
-        last = (seen.long() * steps).argmax(dim=-1)  # latest observed step (0 if never)
-        pos = torch.from_numpy(turned)[torch.arange(n), :, last]  # (N, r, 2)
-        anchor = (pos * seen.any(dim=-1)[:, None, None]).transpose(0, 1).reshape(r * n, 2)
+        seen_r = torch.from_numpy(valid).expand(r, n, th)
+        # where each agent was last seen, in each turn: the batch path's anchor
+        anchor = last_observed_position(torch.from_numpy(turned).transpose(0, 1), seen_r)
+        anchor = anchor.reshape(r * n, 2)
         mask = torch.ones(r, n, dtype=torch.bool)
-        seen_r = seen.expand(r, n, th)
         rows = torch.arange(r * n)
         for layer in self.net.attention:
             x = layer(x, anchor, seen_r, mask, rows)
