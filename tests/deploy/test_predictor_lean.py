@@ -152,9 +152,13 @@ def test_lean_equals_batch_path(default_net, scenes, scene, rotations, monkeypat
     ({"agent_types": 3, "num_blocks": 0}, GraphConfig()),
     ({"attention_layers": 2, "attention_heads": 2, "eval_rotations": 3}, GraphConfig()),
     ({"attention_layers": 1, "num_blocks": 0, "canonical_frame": True}, GraphConfig()),
+    ({"attention_layers": 1, "time_attention_layers": 2, "attention_heads": 2,
+      "eval_rotations": 2}, GraphConfig()),
+    ({"time_attention_layers": 1, "attention_heads": 2, "num_blocks": 0}, GraphConfig()),
 ], ids=["position-nobn-hops2", "noblocks-3layers-cap", "ones-nographedges", "canonical",
         "canonical-nogtrain-3turns", "signed-frame", "types-canonical", "3types-noblocks",
-        "attention-2layers-3turns", "attention-noblocks"])
+        "attention-2layers-3turns", "attention-noblocks", "time-attention-2turns",
+        "time-attention-only-noblocks"])
 def test_lean_equals_batch_path_other_architectures(net_kw, graph, scenes):
     net = _net(1, hidden_channels=16, r=4, **{"num_seq2seq": 2, **net_kw})
     p = Predictor(net, graph)

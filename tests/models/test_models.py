@@ -116,8 +116,11 @@ def test_output_shape_with_validity_holes() -> None:
 
 @pytest.mark.parametrize("kw", [{"trainable_graph": True}, {"trainable_graph": False},
                                 {"trainable_graph": False, "attention_layers": 2,
-                                 "attention_heads": 2}],
-                         ids=["trainable-graph", "fixed-graph", "attention"])
+                                 "attention_heads": 2},
+                                {"trainable_graph": False, "attention_layers": 1,
+                                 "time_attention_layers": 2, "attention_heads": 2}],
+                         ids=["trainable-graph", "fixed-graph", "attention",
+                              "time-attention"])
 def test_extra_padding_and_garbage_do_not_change_predictions(kw: dict) -> None:
     torch.manual_seed(0)
     model = GripPP(**SMALL, **kw)

@@ -10,7 +10,8 @@
    ``Σ_k (G_fixed_k + G_train_k) W_k f``; ``GraphConvBlock`` wraps it with BatchNorm,
    dropout, a temporal convolution, a skip connection and a ReLU.
    Beyond the paper, ``attention_layers`` Transformer layers over each scene's agents
-   follow the blocks (``models.agent_attention``).
+   follow the blocks (``models.agent_attention``), then ``time_attention_layers`` over
+   each agent's observed steps (``models.time_attention``).
 4. Trajectory prediction (IV-C): ``num_seq2seq`` GRU (or LSTM) encoder-decoders
    (``Seq2Seq``) read the block output; their predictions are averaged; velocities are
    summed back into positions from each agent's last observed position.
@@ -68,6 +69,7 @@ from grip_lightning.models.config import (
 from grip_lightning.models.fast import native, ops
 from grip_lightning.models.fast.block import dropout as bit_dropout
 from grip_lightning.models.fast.block import half_keep_bits, temporal_conv
+from grip_lightning.models.time_attention import TimeAttention
 from grip_lightning.util.rotation import turn_xy
 
 InputMode = Literal["velocity", "position"]
@@ -678,8 +680,12 @@ class GripPPConfig(NetConfig):
         0, "> 0: that many Transformer layers over each scene's agents after the graph-conv "
         "blocks, with a learned bias from relative positions (models.agent_attention; "
         "S2TNet's idea beside the graph op)")
-    attention_heads: int = setting(4, "heads of each attention layer (divides "
-                                   "hidden_channels)")
+    time_attention_layers: int = setting(
+        0, "> 0: that many Transformer layers over each agent's observed steps, after the "
+        "agent attention layers, with a learned bias from the time offset "
+        "(models.time_attention; S2TNet's temporal Transformer beside the temporal convs)")
+    attention_heads: int = setting(4, "heads of each attention layer, over agents and over "
+                                   "time (divides hidden_channels)")
     eval_rotations: int = setting(
         1, "k > 1: in eval, average the forecast over the scene turned by 360/k degrees "
         "times 0..k-1, each turned back (cancels part of the net's rotation error)")
@@ -698,9 +704,11 @@ class GripPPConfig(NetConfig):
         check_choice(self, "graph_init", ("zeros", "ones"))
         check_at_least(self, 1, "history", "future", "num_seq2seq", "r", "rnn_layers",
                        "temporal_kernel", "hidden_channels", "eval_rotations", "max_agents")
-        check_at_least(self, 0, "num_blocks", "hops", "agent_types", "attention_layers")
+        check_at_least(self, 0, "num_blocks", "hops", "agent_types", "attention_layers",
+                       "time_attention_layers")
         check_at_least(self, 1, "attention_heads")
-        if self.attention_layers and self.hidden_channels % self.attention_heads:
+        if (self.attention_layers or self.time_attention_layers) and \
+                self.hidden_channels % self.attention_heads:
             raise ValueError(f"attention_heads ({self.attention_heads}) must divide "
                              f"hidden_channels ({self.hidden_channels})")
         if not 0.0 <= self.dropout <= 1.0:
@@ -776,6 +784,9 @@ class GripPP(nn.Module):
         self.attention = nn.ModuleList(
             AgentAttention(cfg.hidden_channels, cfg.attention_heads)
             for _ in range(cfg.attention_layers))
+        self.time_attention = nn.ModuleList(
+            TimeAttention(cfg.hidden_channels, cfg.attention_heads)
+            for _ in range(cfg.time_attention_layers))
         self.seq2seq = Seq2SeqEnsemble(
             Seq2Seq(cfg.hidden_channels, 2 * cfg.r, cfg.rnn_layers, cfg.rnn,
                     cfg.decoder_residual, decoder_p)
@@ -903,6 +914,10 @@ class GripPP(nn.Module):
             h = block(h, block.graph.prepare(adjacency, pair_mask), idx, b, n)
         for layer in self.attention:
             h = layer(h, anchor, hist_valid, agent_mask, idx)
+        if len(self.time_attention):
+            seen = hist_valid.reshape(b * n, th).index_select(0, idx)  # (M, Th)
+            for layer in self.time_attention:
+                h = layer(h, seen)
 
         # Decode only agents present at the last observed step (the scored set). The others
         # have no current position to predict from; they are held where last seen.

@@ -96,7 +96,8 @@ COVERS: dict[str, Callable[[Any], bool]] = {
     "heading_input": _off, "position_input": _off,  # channels this path does not build
     "canonical_frame": _any, "frame_sign": _any, "eval_rotations": _any,
     "eval_mirror": _off,  # the mirrored passes are not built here
-    "attention_layers": _any, "attention_heads": _any,  # the net's own attention module
+    "attention_layers": _any, "attention_heads": _any,  # the net's own attention modules
+    "time_attention_layers": _any,
     "backend": _any,  # the same function either way
 }
 
@@ -234,7 +235,8 @@ class LeanGripPP:
         graphs = (g[None] + self.g_train[:, :n, :n]).reshape(len(self.blocks), n, -1) \
             if self.g_train is not None else g.reshape(1, n, -1).expand(len(self.blocks), -1, -1)
         nb = len(self.blocks)
-        attend = len(self.net.attention) > 0  # attention reads every agent's block output
+        # attention reads every agent's block output
+        attend = len(self.net.attention) + len(self.net.time_attention) > 0
         for i, (blk, gt) in enumerate(zip(self.blocks, graphs, strict=True)):
             # the last block's output is read for the decoded agents only: their rows
             last = i == nb - 1 and not attend
@@ -326,8 +328,9 @@ class LeanGripPP:
     def _attention(self, h: Tensor, turned: np.ndarray, valid: np.ndarray, n: int, r: int,
                    th: int) -> Tensor:
         """The net's ``AgentAttention`` layers on rows (agent, turn) x Th, each turn a
-        scene of its own (as the batch path's eval-time turns are): the module itself, on
-        the rows reordered turn-major, and back."""
+        scene of its own (as the batch path's eval-time turns are), then its
+        ``TimeAttention`` layers: the modules themselves, on the rows reordered turn-major,
+        and back."""
         c = h.shape[-1]
         x = h.view(n, r, th, c).transpose(0, 1).reshape(r * n, th, c)
         seen_r = torch.from_numpy(valid).expand(r, n, th)
@@ -338,6 +341,8 @@ class LeanGripPP:
         rows = torch.arange(r * n)
         for layer in self.net.attention:
             x = layer(x, anchor, seen_r, mask, rows)
+        for layer in self.net.time_attention:
+            x = layer(x, seen_r.reshape(r * n, th))
         return x.view(r, n, th, c).transpose(0, 1).reshape(n * r * th, c)
 
     def _gru(self, layer: _GruLayer, gi: int, ss_gi: int, gh: int, ss_gh: int, h: int,
