@@ -181,6 +181,45 @@ def test_lean_with_two_threads_splits_rows_and_agrees(default_net, scenes):
     _assert_same(out, _batch_path(p).predict(scenes["many agents"]), scenes["many agents"])
 
 
+@pytest.mark.skipif(native.blas_sgemm() is None, reason="torch without MKL's sgemm_")
+@pytest.mark.parametrize("threads", [1, 2, 3])
+@pytest.mark.parametrize("net_kw, rows", [
+    ({"num_seq2seq": 3, "rnn_layers": 2}, 12), ({"num_seq2seq": 1, "rnn_layers": 1}, 1),
+    ({"num_seq2seq": 2, "rnn_layers": 3, "decoder_residual": False}, 7),
+    ({"num_seq2seq": 3, "input": "position", "r": 2}, 40)],
+    ids=["3nets-2layers", "1net-1layer-1row", "3layers-noresidual", "position-40rows"])
+def test_the_fused_seq2seq_call_equals_the_step_by_step_path(net_kw, rows, threads):
+    """``native.seq2seq_forward`` (one C call: every net, layer and step, rows in one chunk
+    per thread) against the same products as torch calls step by step, on the same inputs:
+    nets, layers, the decoder residual and row counts that do not split evenly."""
+    net = _net(3, hidden_channels=16, **{"r": 5, **net_kw})
+    lean = LeanGripPP(net)
+    th = net.history
+    torch.manual_seed(4)
+    h, start = torch.randn(rows * th, 16), torch.randn(rows, 2)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        fused = lean._seq2seq(h, rows, th, start)
+        steps = lean._seq2seq_in_steps(h, rows, th, start)
+    finally:
+        torch.set_num_threads(before)
+    assert fused.shape == (net.future, rows, 2)
+    torch.testing.assert_close(fused, steps, rtol=1e-5, atol=1e-5)
+    assert fused.abs().max() > 1e-3  # a forecast, not zeros
+
+
+def test_without_a_blas_sgemm_the_step_by_step_path_answers(default_net, scenes, monkeypatch):
+    monkeypatch.setattr(native, "_sgemm", [None])  # as on a torch built without MKL
+    monkeypatch.setattr(LeanGripPP, "_seq2seq", None)  # would fail if it were called
+    default_net.eval_rotations = 2
+    p = Predictor(default_net, GraphConfig())
+    assert p.lean() is not None and p.lean().sgemm is None
+    for name in ("many agents", "comings and goings"):
+        _assert_same(p.predict(scenes[name]), _batch_path(p).predict(scenes[name]),
+                     scenes[name])
+
+
 def test_lean_follows_weight_changes(scenes):
     net = _net(2, hidden_channels=16, r=4, num_seq2seq=2, num_blocks=2)
     p = Predictor(net, GraphConfig())

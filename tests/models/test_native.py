@@ -158,6 +158,25 @@ def test_a_mismatched_kernel_call_is_an_error_not_a_crash() -> None:
     args[2] = torch.randn(s, m, 4 * h)[:, :, : 3 * h]  # rows not packed: wrong rows read
     with pytest.raises(KernelArgumentError, match="packed"):
         call("gru_forward", *args)
+    # the fused Seq2Seq: a weight block one short, and a non-address for the sgemm
+    m, t, c, h, layers, nets, chunks = 3, 4, 8, 6, 2, 2, 2
+    n_w, n_work = native.seq2seq_sizes(m, t, c, h, layers, nets, chunks)
+    s2s = [native.blas_sgemm() or 1, torch.randn(m * t, c), torch.randn(m, 2),
+           torch.randn(n_w), torch.empty(nets * 6 * m * 2), torch.empty(6 * m * 2),
+           torch.empty(n_work), m, t, c, h, layers, nets, 6, 1, chunks, 1]
+    if native.blas_sgemm() is not None:
+        call("seq2seq_forward", *s2s)
+        assert torch.isfinite(s2s[5]).all()
+    for k, value, what in ((3, torch.randn(n_w - 1), r"seq2seq_forward\(w\)"),
+                           (6, torch.empty(n_work - 1), r"seq2seq_forward\(work\)"),
+                           (0, 0, r"seq2seq_forward\(sgemm\)"),
+                           (0, 1.5, r"seq2seq_forward\(sgemm\)")):
+        args = list(s2s)
+        args[k] = value
+        with pytest.raises(KernelArgumentError, match=what):
+            call("seq2seq_forward", *args)
+    with pytest.raises(KernelArgumentError, match=">= 1"):
+        native.seq2seq_sizes(0, t, c, h, layers, nets, chunks)
     assert set(KERNELS) == {"gru_forward", "gru_backward", "bn_stats", "norm_drop_shift",
                             "norm_drop_shift_backward1", "reduce_partials", "bn_backward_apply",
-                            "norm_add_relu", "norm_add_relu_backward1"}
+                            "norm_add_relu", "norm_add_relu_backward1", "seq2seq_forward"}

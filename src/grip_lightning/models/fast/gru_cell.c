@@ -133,3 +133,174 @@ void gru_backward(const float *g, const float *rz, const float *ghn, const float
             for (int64_t j = 0; j < S * 3 * H; ++j) d_bi[j] += pb[S * H + j];
     }
 }
+
+/* ---- the whole eval-mode Seq2Seq ensemble of the one-scene path, in one call ------------
+ *
+ * LeanGripPP's encoder and decoder loops made ~80 small torch calls a forecast (a bmm and
+ * a GRU step per layer and step), each costing more in dispatch than its arithmetic for a
+ * scene of a dozen agents. Here they are one C call: the products through the BLAS sgemm
+ * that torch itself links (its address comes from Python; Fortran interface, column
+ * major, so a row-major C = A B is called as C^T = B^T A^T), the gates as gru_forward's.
+ *
+ * GRU rows never mix, so the S nets x M rows are cut into S x chunks independent tasks,
+ * each running its rows through every encoder step, layer and decoder step with no
+ * barrier in between (a nested BLAS call runs on its own thread).
+ *
+ * x: (M, T, C) the block output, rows (agent, step); start: (M, 2) the decoder's first
+ * input; w: the packed weights, seq2seq_weights_size's layout: per encoder layer, then per
+ * decoder layer: W_ih^T (S, In, 3H) (In = C for the encoder's first layer, 2 for the
+ * decoder's, else H), W_hh^T (S, H, 3H), b_i (S, 3H) (b_ih + b_hh's r, z parts), b_hn
+ * (S, H); then the head's W^T (S, H, 2) and b (S, 2). preds: (S, F, M, 2) each net's
+ * decoder outputs; out: (F, M, 2) their mean over the nets. work: seq2seq_work_size. */
+typedef void (*sgemm_fn)(const char *, const char *, const int *, const int *, const int *,
+                         const float *, const float *, const int *, const float *,
+                         const int *, const float *, float *, const int *);
+
+/* row-major C (m x n) = A (m x k) B (k x n), leading dimensions lda, ldb, ldc */
+static void gemm_rm(sgemm_fn g, int64_t m, int64_t n, int64_t k, const float *a, int64_t lda,
+                    const float *b, int64_t ldb, float *c, int64_t ldc) {
+    const int mi = (int)m, ni = (int)n, ki = (int)k, la = (int)lda, lb = (int)ldb,
+              lc = (int)ldc;
+    const float one = 1.0f, zero = 0.0f;
+    g("N", "N", &ni, &mi, &ki, &one, b, &lb, a, &la, &zero, c, &lc);
+}
+
+/* one GRU step on R rows: gi rows sgi apart, gh rows contiguous (3H), h_in rows shin apart
+ * (0: one shared zero state), h_out rows shout apart (may be h_in: read before written) */
+static void gru_rows(const float *gi, int64_t sgi, const float *gh, const float *bi,
+                     const float *b_hn, const float *h_in, int64_t shin, float *h_out,
+                     int64_t shout, float *rz, int64_t R, int64_t H) {
+    for (int64_t r = 0; r < R; ++r) {
+        const float *gi_r = gi + r * sgi, *gh_r = gh + r * 3 * H, *h_r = h_in + r * shin;
+        float *o = h_out + r * shout;
+#pragma omp simd
+        for (int64_t j = 0; j < 2 * H; ++j) rz[j] = sigmoidf(gi_r[j] + bi[j] + gh_r[j]);
+#pragma omp simd
+        for (int64_t j = 0; j < H; ++j) {
+            const float nn = tanh_f(gi_r[2 * H + j] + bi[2 * H + j] +
+                                    rz[j] * (gh_r[2 * H + j] + b_hn[j]));
+            o[j] = nn + rz[H + j] * (h_r[j] - nn);
+        }
+    }
+}
+
+static int64_t layer_size(int64_t S, int64_t in, int64_t H) {
+    return S * (in * 3 * H + H * 3 * H + 3 * H + H);
+}
+
+int64_t seq2seq_weights_size(int64_t S, int64_t C, int64_t H, int64_t L) {
+    return layer_size(S, C, H) + layer_size(S, 2, H) + 2 * (L - 1) * layer_size(S, H, H) +
+           S * H * 2 + S * 2;
+}
+
+/* floats per task (chunk of at most R rows) */
+static int64_t task_size(int64_t R, int64_t T, int64_t H, int64_t L) {
+    return R * T * 3 * H + R * T * H + L * R * H + 2 * R * 3 * H + 3 * H + R * 2;
+}
+
+int64_t seq2seq_work_size(int64_t M, int64_t T, int64_t H, int64_t L, int64_t S,
+                          int64_t chunks) {
+    return S * chunks * task_size((M + chunks - 1) / chunks, T, H, L);
+}
+
+/* one layer's weights: pointers into the packed block at w, which it advances */
+typedef struct { const float *w_ih, *w_hh, *b_i, *b_hn; } gru_w;
+
+static gru_w layer_at(const float **w, int64_t S, int64_t s, int64_t in, int64_t H) {
+    const float *p = *w;
+    gru_w g = {p + s * in * 3 * H, p + S * in * 3 * H + s * H * 3 * H,
+               p + S * (in + H) * 3 * H + s * 3 * H,
+               p + S * (in + H) * 3 * H + S * 3 * H + s * H};
+    *w = p + layer_size(S, in, H);
+    return g;
+}
+
+static void seq2seq_task(sgemm_fn g, const float *x, const float *start, const float *w,
+                         float *preds, float *work, int64_t s, int64_t r0, int64_t R,
+                         int64_t M, int64_t T, int64_t C, int64_t H, int64_t L, int64_t S,
+                         int64_t F, int64_t residual, int64_t Rmax) {
+    float *GI = work, *outs = GI + Rmax * T * 3 * H, *states = outs + Rmax * T * H;
+    float *gi = states + L * Rmax * H, *gh = gi + Rmax * 3 * H, *rz = gh + Rmax * 3 * H;
+    float *zeros = rz + 2 * H, *prev = zeros + H;
+    for (int64_t j = 0; j < H; ++j) zeros[j] = 0.0f;
+    const float *p = w;
+    /* the encoder: layer by layer, its input product over all T steps one GEMM */
+    for (int64_t l = 0; l < L; ++l) {
+        const int64_t in = l ? H : C;
+        const gru_w lw = layer_at(&p, S, s, in, H);
+        if (l == 0)
+            gemm_rm(g, R * T, 3 * H, C, x + r0 * T * C, C, lw.w_ih, 3 * H, GI, 3 * H);
+        else
+            gemm_rm(g, R * T, 3 * H, H, outs, H, lw.w_ih, 3 * H, GI, 3 * H);
+        for (int64_t t = 0; t < T; ++t) {
+            const float *h_in = zeros;
+            int64_t shin = 0;
+            if (t == 0) {
+                for (int64_t j = 0; j < R * 3 * H; ++j) gh[j] = 0.0f;
+            } else {
+                h_in = outs + (t - 1) * H, shin = T * H;
+                gemm_rm(g, R, 3 * H, H, h_in, T * H, lw.w_hh, 3 * H, gh, 3 * H);
+            }
+            gru_rows(GI + t * 3 * H, T * 3 * H, gh, lw.b_i, lw.b_hn, h_in, shin,
+                     outs + t * H, T * H, rz, R, H);
+        }
+        for (int64_t r = 0; r < R; ++r)
+            memcpy(states + (l * Rmax + r) * H, outs + (r * T + T - 1) * H, H * sizeof(float));
+    }
+    /* the decoder, step by step from the encoder's last states */
+    gru_w dw[L];
+    for (int64_t l = 0; l < L; ++l) dw[l] = layer_at(&p, S, s, l ? H : 2, H);
+    const float *head_w = p + s * H * 2, *head_b = p + S * H * 2 + s * 2;
+    for (int64_t r = 0; r < R; ++r)
+        prev[2 * r] = start[2 * (r0 + r)], prev[2 * r + 1] = start[2 * (r0 + r) + 1];
+    for (int64_t f = 0; f < F; ++f) {
+        float *h0 = states;
+        for (int64_t r = 0; r < R; ++r) { /* two input channels: no GEMM pays */
+            const float a = prev[2 * r], b = prev[2 * r + 1];
+#pragma omp simd
+            for (int64_t j = 0; j < 3 * H; ++j)
+                gi[r * 3 * H + j] = a * dw[0].w_ih[j] + b * dw[0].w_ih[3 * H + j];
+        }
+        gemm_rm(g, R, 3 * H, H, h0, H, dw[0].w_hh, 3 * H, gh, 3 * H);
+        gru_rows(gi, 3 * H, gh, dw[0].b_i, dw[0].b_hn, h0, H, h0, H, rz, R, H);
+        for (int64_t l = 1; l < L; ++l) {
+            float *below = states + (l - 1) * Rmax * H, *mine = states + l * Rmax * H;
+            gemm_rm(g, R, 3 * H, H, below, H, dw[l].w_ih, 3 * H, gi, 3 * H);
+            gemm_rm(g, R, 3 * H, H, mine, H, dw[l].w_hh, 3 * H, gh, 3 * H);
+            gru_rows(gi, 3 * H, gh, dw[l].b_i, dw[l].b_hn, mine, H, mine, H, rz, R, H);
+        }
+        const float *top = states + (L - 1) * Rmax * H;
+        float *dst = preds + ((s * F + f) * M + r0) * 2;
+        for (int64_t r = 0; r < R; ++r) {
+            float o0 = head_b[0], o1 = head_b[1];
+            for (int64_t j = 0; j < H; ++j) {
+                o0 += top[r * H + j] * head_w[2 * j];
+                o1 += top[r * H + j] * head_w[2 * j + 1];
+            }
+            prev[2 * r] = residual ? prev[2 * r] + o0 : o0;
+            prev[2 * r + 1] = residual ? prev[2 * r + 1] + o1 : o1;
+            dst[2 * r] = prev[2 * r], dst[2 * r + 1] = prev[2 * r + 1];
+        }
+    }
+}
+
+void seq2seq_forward(const void *sgemm, const float *x, const float *start, const float *w,
+                     float *preds, float *out, float *work, int64_t M, int64_t T, int64_t C,
+                     int64_t H, int64_t L, int64_t S, int64_t F, int64_t residual,
+                     int64_t chunks, int64_t threads) {
+    sgemm_fn g = (sgemm_fn)sgemm;
+    const int64_t Rmax = (M + chunks - 1) / chunks, per = task_size(Rmax, T, H, L);
+#pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
+    for (int64_t task = 0; task < S * chunks; ++task) {
+        const int64_t s = task / chunks, c = task % chunks;
+        const int64_t r0 = M * c / chunks, r1 = M * (c + 1) / chunks;
+        if (r1 > r0)
+            seq2seq_task(g, x, start, w, preds, work + task * per, s, r0, r1 - r0, M, T, C,
+                         H, L, S, F, residual, Rmax);
+    }
+    for (int64_t i = 0; i < F * M * 2; ++i) {
+        float acc = 0.0f;
+        for (int64_t s = 0; s < S; ++s) acc += preds[s * F * M * 2 + i];
+        out[i] = acc / (float)S;
+    }
+}

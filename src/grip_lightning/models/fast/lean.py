@@ -204,6 +204,12 @@ class LeanGripPP:
         self.dec = [_GruLayer([n.decoder for n in nets], k) for k in range(self.layers)]
         self.head_w = torch.stack([n.head.weight.detach() for n in nets]).mT.contiguous()
         self.head_b = torch.stack([n.head.bias.detach() for n in nets])[:, None].contiguous()
+        # the same weights packed for native.seq2seq_forward (gru_cell.c's layout): each
+        # encoder layer, then each decoder layer, [W_ih^T, W_hh^T, b_i, b_hn]; the head
+        self.sgemm = native.blas_sgemm()
+        self.packed = torch.cat([t.reshape(-1) for layer in [*self.enc, *self.dec]
+                                 for t in (layer.w_ih, layer.w_hh, layer.bias_i, layer.b_hn)]
+                                + [self.head_w.reshape(-1), self.head_b.reshape(-1)])
 
     # -- the forward ------------------------------------------------------------------------
     def __call__(self, pos: np.ndarray, valid: np.ndarray, adj: np.ndarray, present: int,
@@ -246,17 +252,12 @@ class LeanGripPP:
         if not nb or attend:
             h = h[: present * r * th]
         m = present * r  # the Seq2Seq rows: agents seen at the last step, every turn
-        hid, s = self.hid, self.s
-        # the GRU kernel's rz / ghn / n outputs (unused: they are for a backward), and a
-        # zero block: the all-zero initial state and its product with W_hh
-        work = torch.empty(s * m * 4 * hid, dtype=torch.float32)
-        zeros = torch.zeros(m * 3 * hid, dtype=torch.float32)
-        wp = work.data_ptr()
-        ptrs = (wp, wp + s * m * 2 * hid * 4, wp + s * m * 3 * hid * 4, zeros.data_ptr())
-        states = self._encode(h, m, th, ptrs)
         start = torch.from_numpy(feats[:present, :, -1, :2].reshape(m, 2)) if self.velocity \
             else torch.from_numpy(turned[:present, :, -1].reshape(m, 2)) / self.position_scale
-        pred = self._decode(states, m, start, ptrs)
+        if self.sgemm is not None:
+            pred = self._seq2seq(h, m, th, start)
+        else:
+            pred = self._seq2seq_in_steps(h, m, th, start)
         if self.velocity:
             anchor = torch.from_numpy(turned[:present, :, -1].reshape(m, 2))
             dec = (anchor + pred.cumsum(dim=0)).numpy()
@@ -344,6 +345,33 @@ class LeanGripPP:
         for layer in self.net.time_attention:
             x = layer(x, seen_r.reshape(r * n, th))
         return x.view(r, n, th, c).transpose(0, 1).reshape(n * r * th, c)
+
+    def _seq2seq(self, h: Tensor, m: int, th: int, start: Tensor) -> Tensor:
+        """``_encode`` then ``_decode`` as one C call (``native.seq2seq_forward``): the rows
+        cut into one chunk per thread, each net's chunk a task of its own. (F, m, 2)."""
+        threads = torch.get_num_threads()
+        chunks = max(1, min(threads, m))
+        c = h.shape[-1]
+        _, work = native.seq2seq_sizes(m, th, c, self.hid, self.layers, self.s, chunks)
+        buf = torch.empty(work + (self.s + 1) * self.future * m * 2, dtype=torch.float32)
+        preds = buf[work: work + self.s * self.future * m * 2]
+        out = buf[work + self.s * self.future * m * 2:]
+        native.call("seq2seq_forward", self.sgemm, h, start.contiguous(), self.packed, preds,
+                    out, buf[:work], m, th, c, self.hid, self.layers, self.s, self.future,
+                    int(self.residual), chunks, threads)
+        return out.view(self.future, m, 2)
+
+    def _seq2seq_in_steps(self, h: Tensor, m: int, th: int, start: Tensor) -> Tensor:
+        """``_seq2seq`` where no BLAS sgemm is known: its products as torch calls, step by
+        step, the gates on the GRU kernel. (F, m, 2)."""
+        hid, s = self.hid, self.s
+        # the GRU kernel's rz / ghn / n outputs (unused: they are for a backward), and a
+        # zero block: the all-zero initial state and its product with W_hh
+        work = torch.empty(s * m * 4 * hid, dtype=torch.float32)
+        zeros = torch.zeros(m * 3 * hid, dtype=torch.float32)
+        wp = work.data_ptr()
+        ptrs = (wp, wp + s * m * 2 * hid * 4, wp + s * m * 3 * hid * 4, zeros.data_ptr())
+        return self._decode(self._encode(h, m, th, ptrs), m, start, ptrs)
 
     def _gru(self, layer: _GruLayer, gi: int, ss_gi: int, gh: int, ss_gh: int, h: int,
              ss_h: int, out: int, work: tuple[int, int, int, int], m: int) -> None:

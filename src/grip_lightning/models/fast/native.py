@@ -2,7 +2,9 @@
 
 ``gru_cell.c``: the GRU step's pointwise part. A training step of GRIP++ on CPU spent a
 quarter of its time in those ops (~17 tensor passes per step and net layer); one fused C
-pass each way does the same math several times faster. ``gcn_block.c``: the BatchNorm,
+pass each way does the same math several times faster. Beside it, ``seq2seq_forward``: the
+one-scene path's whole eval-mode Seq2Seq ensemble in one call, its products through the
+BLAS ``sgemm_`` torch links (:func:`blas_sgemm`). ``gcn_block.c``: the BatchNorm,
 dropout, shifted-copy, residual and ReLU passes of a graph-conv block (``tail``).
 Plain C (no torch headers) compiles in about a second with the system's C compiler, so
 there is no build step at install time.
@@ -53,7 +55,8 @@ class KernelArgumentError(ValueError):
 @dataclass(frozen=True)
 class Arg:
     """One C parameter. ``kind``: ``f32`` / ``f64`` / ``u8`` (a tensor passed as a pointer),
-    ``i64`` / ``double`` (a number), ``i64_out`` (a ``ctypes.c_int64`` passed by reference).
+    ``i64`` / ``double`` (a number), ``i64_out`` (a ``ctypes.c_int64`` passed by reference),
+    ``fn`` (a function's address, an int).
     ``size``: the elements the kernel touches, from the integer arguments; ``out``: written
     (must be contiguous); ``strided``: read with its own stride between nets (``ss_*``),
     rows contiguous; ``optional``: may be None (NULL)."""
@@ -87,6 +90,15 @@ _SMH, _SM2H, _SM3H = (lambda a, w=w: a["S"] * a["M"] * w * a["H"] for w in (1, 2
 _RC = lambda a: a["R"] * a["C"]  # noqa: E731
 _C = lambda a: a["C"]  # noqa: E731
 _SLOTS = lambda a: a["max_threads"] * 2 * a["C"]  # noqa: E731
+
+
+def _s2s_weights(a: dict[str, int]) -> int:
+    return seq2seq_sizes(a["M"], a["T"], a["C"], a["H"], a["L"], a["S"], a["chunks"])[0]
+
+
+def _s2s_work(a: dict[str, int]) -> int:
+    return seq2seq_sizes(a["M"], a["T"], a["C"], a["H"], a["L"], a["S"], a["chunks"])[1]
+
 
 #: name -> parameters, in the order of the C prototypes (gru_cell.c, gcn_block.c)
 KERNELS: dict[str, list[Arg]] = {
@@ -149,9 +161,20 @@ KERNELS: dict[str, list[Arg]] = {
         _t("g_res", "f32", _RC, out=True, optional=True), _i("R"), _i("C"),
         _t("partial", "f64", _SLOTS, out=True), _i("max_threads"), Arg("used", "i64_out"),
     ],
+    "seq2seq_forward": [
+        Arg("sgemm", "fn"), _t("x", "f32", lambda a: a["M"] * a["T"] * a["C"]),
+        _t("start", "f32", lambda a: a["M"] * 2), _t("w", "f32", _s2s_weights),
+        _t("preds", "f32", lambda a: a["S"] * a["F"] * a["M"] * 2, out=True),
+        _t("out", "f32", lambda a: a["F"] * a["M"] * 2, out=True),
+        _t("work", "f32", _s2s_work, out=True), _i("M"), _i("T"), _i("C"), _i("H"), _i("L"),
+        _i("S"), _i("F"), _i("residual"), _i("chunks"), _i("threads"),
+    ],
 }
 _CTYPES = {"f32": ctypes.c_void_p, "f64": ctypes.c_void_p, "u8": ctypes.c_void_p,
-           "i64": ctypes.c_int64, "double": ctypes.c_double, "i64_out": ctypes.c_void_p}
+           "i64": ctypes.c_int64, "double": ctypes.c_double, "i64_out": ctypes.c_void_p,
+           "fn": ctypes.c_void_p}
+#: the C functions that return a size (int64), not in KERNELS: they take only integers
+SIZE_FUNCTIONS = {"seq2seq_weights_size": 4, "seq2seq_work_size": 6}
 _DTYPES = {"f32": torch.float32, "f64": torch.float64, "u8": torch.uint8}
 
 
@@ -215,6 +238,10 @@ def call(kernel: str, *args: Any) -> None:
         elif kind == "double":
             if type(v) is not float and type(v) is not int:
                 raise _bad(kernel, a, f"expected a float, got {v!r}")
+            c_args.append(v)
+        elif kind == "fn":
+            if type(v) is not int or v <= 0:
+                raise _bad(kernel, a, f"expected a function address (int > 0), got {v!r}")
             c_args.append(v)
         elif kind == "i64_out":
             if type(v) is not ctypes.c_int64:
@@ -285,6 +312,9 @@ def _load() -> ctypes.CDLL | None:
     for name, spec in KERNELS.items():
         fn = getattr(lib, name)
         fn.argtypes, fn.restype = [_CTYPES[a.kind] for a in spec], None
+    for name, count in SIZE_FUNCTIONS.items():
+        fn = getattr(lib, name)
+        fn.argtypes, fn.restype = [ctypes.c_int64] * count, ctypes.c_int64
     return lib
 
 
@@ -295,6 +325,44 @@ def library() -> ctypes.CDLL | None:
         _tried = True
         _lib = _load()
     return _lib
+
+
+def seq2seq_sizes(m: int, t: int, c: int, h: int, layers: int, s: int, chunks: int
+                  ) -> tuple[int, int]:
+    """``seq2seq_forward``'s packed weights and work buffer, in floats (the C code's own
+    count)."""
+    lib = library()
+    if lib is None or min(m, t, c, h, layers, s, chunks) < 1:
+        raise KernelArgumentError(f"seq2seq_forward: sizes need M, T, C, H, L, S, chunks >= 1 "
+                                  f"and the kernels, got {(m, t, c, h, layers, s, chunks)}")
+    return (lib.seq2seq_weights_size(s, c, h, layers),
+            lib.seq2seq_work_size(m, t, h, layers, s, chunks))
+
+
+_sgemm: list[int | None] = []
+
+
+def blas_sgemm() -> int | None:
+    """The address of the BLAS ``sgemm_`` (Fortran interface, 32-bit ints) in torch's own
+    CPU library, or None where it is not known to be that: torch built without MKL (whose
+    LP64 ``sgemm_`` it exports), or no such symbol. Then ``seq2seq_forward`` is not used
+    and the one-scene path runs its products as torch calls."""
+    if not _sgemm:
+        _sgemm.append(_find_sgemm())
+    return _sgemm[0]
+
+
+def _find_sgemm() -> int | None:
+    if not torch.backends.mkl.is_available():
+        return None
+    folder = Path(torch.__file__).parent / "lib"
+    for name in ("libtorch_cpu.so", "libtorch_cpu.dylib"):
+        try:
+            fn = ctypes.CDLL(str(folder / name)).sgemm_
+        except (OSError, AttributeError):
+            continue
+        return ctypes.cast(fn, ctypes.c_void_p).value
+    return None
 
 
 def set_enabled(enabled: bool) -> None:
