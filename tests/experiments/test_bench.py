@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 
 from grip_lightning.experiments import bench
+from grip_lightning.models.fast import native
 
 
 def test_prepare_bench_table(apollo_raw):
@@ -243,21 +244,30 @@ def test_latency_rows_give_the_counted_flops_and_their_rate(apollo_raw):
     table = bench.format_table(res)
     assert table.splitlines()[0].endswith("device: cpu")
     names = [(net, agents) for net in ("paper-size", "default config") for agents in (12, 120)]
+    path = ("the batch path" if native.library() is None else
+            "the one-scene path, its Seq2Seq " + ("in one C call (MKL sgemm_)"
+                                                  if native.blas_sgemm() is not None
+                                                  else "step by step"))
     assert [r["metric"] for r in res["rows"]] == [
         f"latency ms ({net}, 1 scene, {agents} agents)" for net, agents in names]
     for row in res["rows"]:
         assert row["ours"] > 0
         m = re.fullmatch(r"([\d.]+) MFLOP a call, counted by FlopCounterMode over one call; "
-                         r"GFLOP/s at the median; fastest of 20 calls ([\d.]+) ms", row["note"])
+                         r"GFLOP/s at the median; fastest of 20 calls ([\d.]+) ms; (.+)",
+                         row["note"])
         assert m, row["note"]
         assert float(m[1]) == pytest.approx(row["mflop"], abs=0.05)
         assert float(m[2]) <= row["ours"]
+        assert m[3] == path, m[3]
         # MFLOP / ms = GFLOP/s (the time rounded to 0.01 ms in the row)
         assert row["gflops"] == pytest.approx(row["mflop"] / row["ours"], rel=0.01)
         assert row["of_matmul"] == pytest.approx(row["gflops"] / res["matmul_gflops"], rel=1e-4)
         line = next(x for x in table.splitlines() if x.startswith(row["metric"]))
         assert line.split()[-2:] == [f"{row['gflops']:.1f}", f"{100 * row['of_matmul']:.3g}%"]
     by = {name: r for name, r in zip(names, res["rows"], strict=True)}
+    # the Seq2Seq's products are counted although the fused call runs them in C (counted on
+    # the step-by-step path): for 12 agents they are ~33 of the paper-size net's ~36 MFLOP
+    assert by["paper-size", 12]["mflop"] > 15
     for net in ("paper-size", "default config"):
         # about 10x the agents: about 10x the arithmetic
         assert 5 < by[net, 120]["mflop"] / by[net, 12]["mflop"] < 20

@@ -542,7 +542,7 @@ def bench_latency(raw: str, repeats: int, ckpt: str | None = None, device: Any =
             scene = _scene_of(arrays, agents)
             for _ in range(5):
                 p.predict(scene)
-            mflop = flops.counted(lambda p=p, scene=scene: p.predict(scene)) / 1e6
+            mflop = _counted_mflop(p, scene)
             times = []
             for _ in range(max(repeats, 5) * 4):
                 t0 = time.perf_counter()
@@ -554,8 +554,33 @@ def bench_latency(raw: str, repeats: int, ckpt: str | None = None, device: Any =
                          **flops.rate(mflop, 1 / med),
                          "note": f"{mflop:.1f} MFLOP a call, counted by FlopCounterMode over "
                                  f"one call; GFLOP/s at the median; fastest of {len(times)} "
-                                 f"calls {fastest * 1000:.2f} ms"})
+                                 f"calls {fastest * 1000:.2f} ms; {_latency_path(p)}"})
     return rows
+
+
+def _counted_mflop(p: Any, scene: Any) -> float:
+    """MFLOP of one ``p.predict(scene)``, counted by FlopCounterMode. The one-scene path's
+    fused Seq2Seq call runs its products in C, where the counter cannot see them, so the
+    call is counted with that path's step-by-step torch products (the same arithmetic)."""
+    lean = p.lean()
+    fused = lean.sgemm if lean is not None else None
+    if lean is not None:
+        lean.sgemm = None
+    try:
+        return flops.counted(lambda: p.predict(scene)) / 1e6
+    finally:
+        if lean is not None:
+            lean.sgemm = fused
+
+
+def _latency_path(p: Any) -> str:
+    """Which code answered ``p.predict``: the one-scene path (its Seq2Seq as one C call, or
+    step by step where torch has no MKL ``sgemm_``) or the batch path."""
+    lean = p.lean()
+    if lean is None:
+        return "the batch path"
+    return "the one-scene path, its Seq2Seq " + (
+        "in one C call (MKL sgemm_)" if lean.sgemm is not None else "step by step")
 
 
 def bench_startup(raw: str, repeats: int) -> list[dict[str, Any]]:
