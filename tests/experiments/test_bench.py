@@ -444,9 +444,11 @@ def test_infer_times_a_mixed_precision_in_turns_with_float32(synthetic_scenes, m
             assert mixed["speedup"] == pytest.approx(full["ours"] / mixed["ours"], abs=0.01)
             assert mixed["mflop"] == full["mflop"] > 0  # counted once, in float32
             assert mixed["note"].startswith("speed-up over float32, in turns in this run; ")
-            assert full["note"] == (f"{full['mflop']:.2f} MFLOP a scene, counted by "
-                                    "FlopCounterMode over one forward of each batch of the "
-                                    "15 test scenes; GFLOP/s = that x scenes/s")
+            # the note gives the count to 2 decimals, the row to 3: parsed, not re-formatted
+            head, tail = full["note"].split(" MFLOP a scene, ", 1)
+            assert float(head) == pytest.approx(full["mflop"], abs=0.0051)
+            assert tail == ("counted by FlopCounterMode over one forward of each batch of "
+                            "the 15 test scenes; GFLOP/s = that x scenes/s")
     assert 0 < rows["infer bf16: max |forecast - float32's| m"]["ours"] < 0.5
     plain = [r["metric"] for r in bench.bench_infer("unused", repeats=1, config=config)]
     assert plain == [f"infer s/1000 objects ({net}, batch {bs})" for bs in (1, 128)

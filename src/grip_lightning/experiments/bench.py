@@ -12,6 +12,7 @@ ratio was 13x). Ratios come only from figures measured in the same run.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import resource
 import shutil
@@ -362,7 +363,8 @@ def _split_mflop(p: Any, arrays: Any, batch_size: int) -> tuple[float, str]:
         for _ in p.iter_split(arrays, batch_size):
             pass
 
-    return flops.counted(whole) / n / 1e6, how
+    with _products_counted(p):
+        return flops.counted(whole) / n / 1e6, how
 
 
 def bench_infer(raw: str, repeats: int, ckpt: str | None = None, device: Any = None,
@@ -558,19 +560,26 @@ def bench_latency(raw: str, repeats: int, ckpt: str | None = None, device: Any =
     return rows
 
 
-def _counted_mflop(p: Any, scene: Any) -> float:
-    """MFLOP of one ``p.predict(scene)``, counted by FlopCounterMode. The one-scene path's
-    fused Seq2Seq call runs its products in C, where the counter cannot see them, so the
-    call is counted with that path's step-by-step torch products (the same arithmetic)."""
+@contextlib.contextmanager
+def _products_counted(p: Any) -> Any:
+    """While FLOPs are counted: the one-scene path's fused Seq2Seq call runs its products
+    in C, where FlopCounterMode cannot see them, so ``p``'s one-scene path runs them as
+    its step-by-step torch products instead (the same arithmetic)."""
     lean = p.lean()
     fused = lean.sgemm if lean is not None else None
     if lean is not None:
         lean.sgemm = None
     try:
-        return flops.counted(lambda: p.predict(scene)) / 1e6
+        yield
     finally:
         if lean is not None:
             lean.sgemm = fused
+
+
+def _counted_mflop(p: Any, scene: Any) -> float:
+    """MFLOP of one ``p.predict(scene)``, counted by FlopCounterMode."""
+    with _products_counted(p):
+        return flops.counted(lambda: p.predict(scene)) / 1e6
 
 
 def _latency_path(p: Any) -> str:
