@@ -347,10 +347,13 @@ class LeanGripPP:
         return x.view(r, n, th, c).transpose(0, 1).reshape(n * r * th, c)
 
     def _seq2seq(self, h: Tensor, m: int, th: int, start: Tensor) -> Tensor:
-        """``_encode`` then ``_decode`` as one C call (``native.seq2seq_forward``): the rows
-        cut into one chunk per thread, each net's chunk a task of its own. (F, m, 2)."""
+        """``_encode`` then ``_decode`` as one C call (``native.seq2seq_forward``): each
+        net's rows a task, cut into chunks only where there are fewer nets than threads
+        (halving a few rows costs more in small-GEMM efficiency than an idle thread: on 2
+        threads the paper-size net's 3 nets took 0.61 ms uncut against 0.67 cut in two,
+        12 rows, 2026-12-24). (F, m, 2)."""
         threads = torch.get_num_threads()
-        chunks = max(1, min(threads, m))
+        chunks = max(1, min(m, -(-threads // self.s)))
         c = h.shape[-1]
         _, work = native.seq2seq_sizes(m, th, c, self.hid, self.layers, self.s, chunks)
         buf = torch.empty(work + (self.s + 1) * self.future * m * 2, dtype=torch.float32)
