@@ -179,4 +179,5 @@ def test_a_mismatched_kernel_call_is_an_error_not_a_crash() -> None:
         native.seq2seq_sizes(0, t, c, h, layers, nets, chunks)
     assert set(KERNELS) == {"gru_forward", "gru_backward", "bn_stats", "norm_drop_shift",
                             "norm_drop_shift_backward1", "reduce_partials", "bn_backward_apply",
-                            "norm_add_relu", "norm_add_relu_backward1", "seq2seq_forward"}
+                            "norm_add_relu", "norm_add_relu_backward1", "seq2seq_forward",
+                            "block_forward"}

@@ -304,3 +304,57 @@ void seq2seq_forward(const void *sgemm, const float *x, const float *start, cons
         out[i] = acc / (float)S;
     }
 }
+
+/* ---- one eval-mode graph-conv block of the one-scene path, in one call -------------------
+ *
+ * LeanGripPP's block was ~8 torch and kernel calls (the graph conv's 1x1 product, a
+ * permute, the graph product, BatchNorm + the temporal conv's shifted copies, its product,
+ * BatchNorm + residual + ReLU) on a few hundred rows: mostly dispatch. Here: the three
+ * products through sgemm, the two pointwise passes gcn_block.c's kernels.
+ *
+ * h: (n * r * T, Cin) rows (agent, turn, step); w: (K * C, Cin) and b: (K * C) the 1x1
+ * conv (rows of its output (k, c)); gt: (n, n * K) the scene's graph, row w reading
+ * column v * K + k; s1, t1: BatchNorm after the graph op as scale / shift; tw: (C, kt * C)
+ * the temporal conv on the shifted copies, tb: (C); s2, t2: its BatchNorm; res: h itself
+ * (Cin = C) or NULL. out: (out_agents * r * T, C), the rows of the first out_agents agents.
+ * work: block_work_size floats. */
+void norm_drop_shift(const float *y, const float *scale, const float *shift,
+                     const uint8_t *bits, float *cols, int64_t R, int64_t T, int64_t C,
+                     int64_t K);
+void norm_add_relu(const float *u, const float *scale, const float *shift, const float *res,
+                   float *out, int64_t R, int64_t C);
+
+/* row-major C (m x n) = A (m x k) B^T, B (n x k) row-major, plus bias (n) on every row */
+static void gemm_rm_bt_bias(sgemm_fn g, int64_t m, int64_t n, int64_t k, const float *a,
+                            const float *b, const float *bias, float *c) {
+    for (int64_t i = 0; i < m; ++i) memcpy(c + i * n, bias, n * sizeof(float));
+    const int mi = (int)m, ni = (int)n, ki = (int)k;
+    const float one = 1.0f;
+    g("T", "N", &ni, &mi, &ki, &one, b, &ki, a, &ki, &one, c, &ni);
+}
+
+int64_t block_work_size(int64_t n, int64_t r, int64_t T, int64_t C, int64_t K, int64_t kt) {
+    const int64_t rows = n * r * T;
+    return 2 * rows * K * C + rows * C * (2 + kt);
+}
+
+void block_forward(const void *sgemm, const float *h, const float *w, const float *b,
+                   const float *gt, const float *s1, const float *t1, const float *tw,
+                   const float *tb, const float *s2, const float *t2, const float *res,
+                   float *out, float *work, int64_t n, int64_t r, int64_t T, int64_t Cin,
+                   int64_t C, int64_t K, int64_t kt, int64_t out_agents) {
+    sgemm_fn g = (sgemm_fn)sgemm;
+    const int64_t rows = n * r * T, big = out_agents * r * T, rt = r * T;
+    float *y = work, *yp = y + rows * K * C, *z = yp + rows * K * C, *cols = z + rows * C;
+    float *u = cols + rows * kt * C;
+    gemm_rm_bt_bias(g, rows, K * C, Cin, h, w, b, y); /* rows (v, turn, t) x (k, c) */
+    for (int64_t v = 0; v < n; ++v) /* -> rows (v, k) x (turn, t, c) */
+        for (int64_t q = 0; q < rt; ++q)
+            for (int64_t k = 0; k < K; ++k)
+                memcpy(yp + ((v * K + k) * rt + q) * C, y + ((v * rt + q) * K + k) * C,
+                       C * sizeof(float));
+    gemm_rm(g, out_agents, rt * C, n * K, gt, n * K, yp, rt * C, z, rt * C);
+    norm_drop_shift(z, s1, t1, NULL, cols, big, T, C, kt);
+    gemm_rm_bt_bias(g, big, C, kt * C, cols, tw, tb, u);
+    norm_add_relu(u, s2, t2, res, out, big, C);
+}

@@ -139,6 +139,7 @@ class LeanGripPP:
         self._lib = lib  # held: the kernels below are its functions
         self._gru_fn, self._bn_shift, self._bn_relu = (
             lib.gru_forward, lib.norm_drop_shift, lib.norm_add_relu)
+        self._block_fn, self._block_work = lib.block_forward, lib.block_work_size
         self.net = net
         self.future = net.future
         self.velocity = net.input == "velocity"
@@ -309,7 +310,26 @@ class LeanGripPP:
     def _block_forward(self, blk: dict[str, Any], h: Tensor, gt: Tensor, n: int, r: int,
                        th: int, out_agents: int) -> Tensor:
         """``GraphConvBlock`` in eval mode on rows (agent, turn) x Th, channels last; the
-        output for the first ``out_agents`` agents."""
+        output for the first ``out_agents`` agents: one C call (``block_forward``, its
+        products through MKL's sgemm_) where that is known, else op by op."""
+        c, k, kt = blk["c"], self.k, blk["kt"]
+        if self.sgemm is not None:
+            big = out_agents * r * th
+            out = torch.empty(big, c, dtype=torch.float32)
+            work = torch.empty(self._block_work(n, r, th, c, k, kt), dtype=torch.float32)
+            # raw pointers, as the kernels above: every size is this function's own
+            self._block_fn(self.sgemm, h.data_ptr(), blk["w"].data_ptr(), blk["b"].data_ptr(),
+                           gt.data_ptr(), blk["s1"].data_ptr(), blk["t1"].data_ptr(),
+                           blk["tw"].data_ptr(), blk["tb"].data_ptr(), blk["s2"].data_ptr(),
+                           blk["t2"].data_ptr(), h.data_ptr() if blk["residual"] else None,
+                           out.data_ptr(), work.data_ptr(), n, r, th, h.shape[-1], c, k, kt,
+                           out_agents)
+            return out
+        return self._block_in_steps(blk, h, gt, n, r, th, out_agents)
+
+    def _block_in_steps(self, blk: dict[str, Any], h: Tensor, gt: Tensor, n: int, r: int,
+                        th: int, out_agents: int) -> Tensor:
+        """``_block_forward`` as torch calls and the block kernels, op by op."""
         c, k, kt = blk["c"], self.k, blk["kt"]
         y = F.linear(h, blk["w"], blk["b"])  # (rows*Th, K*C), per row (t, k, c)
         # (v, k) x (turn, t, c): one product with the scene's graph serves every turn

@@ -169,12 +169,26 @@ KERNELS: dict[str, list[Arg]] = {
         _t("work", "f32", _s2s_work, out=True), _i("M"), _i("T"), _i("C"), _i("H"), _i("L"),
         _i("S"), _i("F"), _i("residual"), _i("chunks"), _i("threads"),
     ],
+    "block_forward": [
+        Arg("sgemm", "fn"), _t("h", "f32", lambda a: a["n"] * a["r"] * a["T"] * a["Cin"]),
+        _t("w", "f32", lambda a: a["K"] * a["C"] * a["Cin"]),
+        _t("b", "f32", lambda a: a["K"] * a["C"]),
+        _t("gt", "f32", lambda a: a["out_agents"] * a["n"] * a["K"]),
+        *(_t(name, "f32", lambda a: a["C"]) for name in ("s1", "t1")),
+        _t("tw", "f32", lambda a: a["C"] * a["kt"] * a["C"]), _t("tb", "f32", lambda a: a["C"]),
+        *(_t(name, "f32", lambda a: a["C"]) for name in ("s2", "t2")),
+        _t("res", "f32", lambda a: a["out_agents"] * a["r"] * a["T"] * a["C"], optional=True),
+        _t("out", "f32", lambda a: a["out_agents"] * a["r"] * a["T"] * a["C"], out=True),
+        _t("work", "f32", lambda a: block_work_size(a["n"], a["r"], a["T"], a["C"], a["K"],
+                                                     a["kt"]), out=True),
+        _i("n"), _i("r"), _i("T"), _i("Cin"), _i("C"), _i("K"), _i("kt"), _i("out_agents"),
+    ],
 }
 _CTYPES = {"f32": ctypes.c_void_p, "f64": ctypes.c_void_p, "u8": ctypes.c_void_p,
            "i64": ctypes.c_int64, "double": ctypes.c_double, "i64_out": ctypes.c_void_p,
            "fn": ctypes.c_void_p}
 #: the C functions that return a size (int64), not in KERNELS: they take only integers
-SIZE_FUNCTIONS = {"seq2seq_weights_size": 4, "seq2seq_work_size": 6}
+SIZE_FUNCTIONS = {"seq2seq_weights_size": 4, "seq2seq_work_size": 6, "block_work_size": 6}
 _DTYPES = {"f32": torch.float32, "f64": torch.float64, "u8": torch.uint8}
 
 
@@ -337,6 +351,14 @@ def seq2seq_sizes(m: int, t: int, c: int, h: int, layers: int, s: int, chunks: i
                                   f"and the kernels, got {(m, t, c, h, layers, s, chunks)}")
     return (lib.seq2seq_weights_size(s, c, h, layers),
             lib.seq2seq_work_size(m, t, h, layers, s, chunks))
+
+
+def block_work_size(n: int, r: int, t: int, c: int, k: int, kt: int) -> int:
+    """``block_forward``'s work buffer, in floats (the C code's own count)."""
+    lib = library()
+    if lib is None:
+        raise KernelArgumentError("block_forward: the kernels are not available")
+    return lib.block_work_size(n, r, t, c, k, kt)
 
 
 _sgemm: list[int | None] = []
