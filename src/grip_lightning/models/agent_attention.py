@@ -16,13 +16,13 @@ neither keys nor read back.
 
 from __future__ import annotations
 
-import math
-
 import torch
-from torch import Tensor, nn
+from torch import Tensor
+
+from grip_lightning.models.prenorm_attention import PreNormAttention
 
 
-class AgentAttention(nn.Module):
+class AgentAttention(PreNormAttention):
     """One pre-norm Transformer layer over each scene's agents, at every step.
 
     channels: the block features' width C; heads: attention heads (C % heads == 0);
@@ -35,23 +35,10 @@ class AgentAttention(nn.Module):
 
     def __init__(self, channels: int, heads: int = 4, position_scale: float = 10.0,
                  dropout: float = 0.0, groups: int = 4) -> None:
-        super().__init__()
-        if channels % heads:
-            raise ValueError(f"attention_heads ({heads}) must divide hidden_channels "
-                             f"({channels})")
-        self.heads = heads
+        # the bias MLP reads (dx, dy, distance) / position_scale
+        super().__init__(channels, heads, 3, dropout)
         self.groups = groups
-        self.scale = 1.0 / math.sqrt(channels // heads)
         self.position_scale = position_scale
-        self.norm1 = nn.LayerNorm(channels)
-        self.qkv = nn.Linear(channels, 3 * channels)
-        self.out = nn.Linear(channels, channels)
-        # (dx, dy, distance) / scale -> one logit bias per head
-        self.bias = nn.Sequential(nn.Linear(3, 16), nn.ReLU(), nn.Linear(16, heads))
-        self.norm2 = nn.LayerNorm(channels)
-        self.ffn = nn.Sequential(nn.Linear(channels, 2 * channels), nn.ReLU(),
-                                 nn.Linear(2 * channels, channels))
-        self.dropout = nn.Dropout(dropout)
 
     def forward(self, x: Tensor, anchor: Tensor, hist_valid: Tensor, agent_mask: Tensor,
                 idx: Tensor) -> Tensor:
@@ -87,8 +74,7 @@ class AgentAttention(nn.Module):
             a = self._attend(qkv_p.index_select(0, rows), anchor_p.index_select(0, rows),
                              valid_p.index_select(0, rows), real)
             out.index_copy_(0, rows, a)  # a padded entry lands on row M, never read
-        x = x + self.dropout(self.out(out[:m]))
-        return x + self.dropout(self.ffn(self.norm2(x)))
+        return self._added(x, out[:m])
 
     def _attend(self, qkv: Tensor, pos: Tensor, valid: Tensor, real: Tensor) -> Tensor:
         """Attention within g scenes of S slots: qkv (g * S, T, 3C), pos (g * S, 2), valid

@@ -16,13 +16,13 @@ the step itself (so a step never attends to nothing).
 
 from __future__ import annotations
 
-import math
-
 import torch
-from torch import Tensor, nn
+from torch import Tensor
+
+from grip_lightning.models.prenorm_attention import PreNormAttention
 
 
-class TimeAttention(nn.Module):
+class TimeAttention(PreNormAttention):
     """One pre-norm Transformer layer over each agent's steps.
 
     channels: the features' width C; heads: attention heads (C % heads == 0);
@@ -31,22 +31,9 @@ class TimeAttention(nn.Module):
 
     def __init__(self, channels: int, heads: int = 4, offset_scale: float = 10.0,
                  dropout: float = 0.0) -> None:
-        super().__init__()
-        if channels % heads:
-            raise ValueError(f"attention_heads ({heads}) must divide hidden_channels "
-                             f"({channels})")
-        self.heads = heads
-        self.scale = 1.0 / math.sqrt(channels // heads)
+        # the bias MLP reads (key step - query step) / offset_scale
+        super().__init__(channels, heads, 1, dropout)
         self.offset_scale = offset_scale
-        self.norm1 = nn.LayerNorm(channels)
-        self.qkv = nn.Linear(channels, 3 * channels)
-        self.out = nn.Linear(channels, channels)
-        # (key step - query step) / offset_scale -> one logit bias per head
-        self.bias = nn.Sequential(nn.Linear(1, 16), nn.ReLU(), nn.Linear(16, heads))
-        self.norm2 = nn.LayerNorm(channels)
-        self.ffn = nn.Sequential(nn.Linear(channels, 2 * channels), nn.ReLU(),
-                                 nn.Linear(2 * channels, channels))
-        self.dropout = nn.Dropout(dropout)
 
     def forward(self, x: Tensor, valid: Tensor) -> Tensor:
         """x: (M, T, C) rows; valid: (M, T) whether each row was observed at each step.
@@ -62,5 +49,4 @@ class TimeAttention(nn.Module):
         logits = torch.matmul(q, k.transpose(-1, -2)) * self.scale + bias  # (M, H, Tq, Tk)
         logits = logits.masked_fill(~allowed[:, None], float("-inf"))
         a = torch.matmul(torch.softmax(logits, dim=-1), v)  # (M, H, T, d)
-        x = x + self.dropout(self.out(a.transpose(1, 2).reshape(m, t, c)))
-        return x + self.dropout(self.ffn(self.norm2(x)))
+        return self._added(x, a.transpose(1, 2).reshape(m, t, c))
