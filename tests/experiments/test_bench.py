@@ -245,9 +245,8 @@ def test_latency_rows_give_the_counted_flops_and_their_rate(apollo_raw):
     assert table.splitlines()[0].endswith("device: cpu")
     names = [(net, agents) for net in ("paper-size", "default config") for agents in (12, 120)]
     path = ("the batch path" if native.library() is None else
-            "the one-scene path, its Seq2Seq " + ("in one C call (MKL sgemm_)"
-                                                  if native.blas_sgemm() is not None
-                                                  else "step by step"))
+            "the one-scene path, its Seq2Seq and blocks " + (
+                "in C calls (MKL sgemm_)" if native.blas_sgemm() is not None else "op by op"))
     assert [r["metric"] for r in res["rows"]] == [
         f"latency ms ({net}, 1 scene, {agents} agents)" for net, agents in names]
     for row in res["rows"]:

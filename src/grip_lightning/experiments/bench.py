@@ -583,13 +583,13 @@ def _counted_mflop(p: Any, scene: Any) -> float:
 
 
 def _latency_path(p: Any) -> str:
-    """Which code answered ``p.predict``: the one-scene path (its Seq2Seq as one C call, or
-    step by step where torch has no MKL ``sgemm_``) or the batch path."""
+    """Which code answered ``p.predict``: the one-scene path (its Seq2Seq and each block as
+    one C call, or op by op where torch has no MKL ``sgemm_``) or the batch path."""
     lean = p.lean()
     if lean is None:
         return "the batch path"
-    return "the one-scene path, its Seq2Seq " + (
-        "in one C call (MKL sgemm_)" if lean.sgemm is not None else "step by step")
+    return "the one-scene path, its Seq2Seq and blocks " + (
+        "in C calls (MKL sgemm_)" if lean.sgemm is not None else "op by op")
 
 
 def bench_startup(raw: str, repeats: int) -> list[dict[str, Any]]:
