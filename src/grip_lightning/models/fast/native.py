@@ -2,9 +2,10 @@
 
 ``gru_cell.c``: the GRU step's pointwise part. A training step of GRIP++ on CPU spent a
 quarter of its time in those ops (~17 tensor passes per step and net layer); one fused C
-pass each way does the same math several times faster. Beside it, ``seq2seq_forward``: the
-one-scene path's whole eval-mode Seq2Seq ensemble in one call, its products through the
-BLAS ``sgemm_`` torch links (:func:`blas_sgemm`). ``gcn_block.c``: the BatchNorm,
+pass each way does the same math several times faster. Beside it, ``seq2seq_forward`` and
+``block_forward``: the one-scene path's whole eval-mode Seq2Seq ensemble, and one
+graph-conv block, each in one call, their products through the BLAS ``sgemm_`` torch links
+(:func:`blas_sgemm`). ``gcn_block.c``: the BatchNorm,
 dropout, shifted-copy, residual and ReLU passes of a graph-conv block (``tail``).
 Plain C (no torch headers) compiles in about a second with the system's C compiler, so
 there is no build step at install time.
@@ -367,8 +368,9 @@ _sgemm: list[int | None] = []
 def blas_sgemm() -> int | None:
     """The address of the BLAS ``sgemm_`` (Fortran interface, 32-bit ints) in torch's own
     CPU library, or None where it is not known to be that: torch built without MKL (whose
-    LP64 ``sgemm_`` it exports), or no such symbol. Then ``seq2seq_forward`` is not used
-    and the one-scene path runs its products as torch calls."""
+    LP64 ``sgemm_`` it exports), or no such symbol. Then ``seq2seq_forward`` and
+    ``block_forward`` are not used and the one-scene path runs its products as torch
+    calls."""
     if not _sgemm:
         _sgemm.append(_find_sgemm())
     return _sgemm[0]
