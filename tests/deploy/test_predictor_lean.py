@@ -23,7 +23,14 @@ from grip_lightning.deploy.errors import HistoryError
 from grip_lightning.deploy.predictor import Predictor
 from grip_lightning.models import GripPP
 from grip_lightning.models.fast import native
-from grip_lightning.models.fast.lean import COVERS, LeanGripPP, _any, _never, scene_graph
+from grip_lightning.models.fast.lean import (
+    COVERS,
+    LeanGripPP,
+    _any,
+    _never,
+    scene_graph,
+    seq2seq_chunks,
+)
 from grip_lightning.models.grip_pp import GripPPConfig
 
 pytestmark = pytest.mark.skipif(native.library() is None,
@@ -189,9 +196,10 @@ def test_lean_with_two_threads_splits_rows_and_agrees(default_net, scenes):
     ({"num_seq2seq": 3, "input": "position", "r": 2}, 40)],
     ids=["3nets-2layers", "1net-1layer-1row", "3layers-noresidual", "position-40rows"])
 def test_the_fused_seq2seq_call_equals_the_step_by_step_path(net_kw, rows, threads):
-    """``native.seq2seq_forward`` (one C call: every net, layer and step, rows in one chunk
-    per thread) against the same products as torch calls step by step, on the same inputs:
-    nets, layers, the decoder residual and row counts that do not split evenly."""
+    """``native.seq2seq_forward`` (one C call: every net, layer and step, the (net, row)
+    range cut into one part a thread) against the same products as torch calls step by
+    step, on the same inputs: nets, layers, the decoder residual and row counts that do
+    not split evenly."""
     net = _net(3, hidden_channels=16, **{"r": 5, **net_kw})
     lean = LeanGripPP(net)
     th = net.history
@@ -207,6 +215,33 @@ def test_the_fused_seq2seq_call_equals_the_step_by_step_path(net_kw, rows, threa
     assert fused.shape == (net.future, rows, 2)
     torch.testing.assert_close(fused, steps, rtol=1e-5, atol=1e-5)
     assert fused.abs().max() > 1e-3  # a forecast, not zeros
+
+
+@pytest.mark.skipif(native.blas_sgemm() is None, reason="torch without MKL's sgemm_")
+@pytest.mark.parametrize("nets, rows", [(3, 12), (3, 1), (2, 5), (1, 7)])
+def test_every_cut_of_the_seq2seq_gives_the_same_forecast(nets, rows):
+    """``seq2seq_forward`` cuts the (net, row) range into ``chunks`` parts that may span
+    nets and split them anywhere: every cut, 1 part to one per row (and more parts than
+    rows), on 1 and 2 threads, gives the step-by-step path's forecast."""
+    net = _net(3, hidden_channels=16, r=5, num_seq2seq=nets, rnn_layers=2)
+    lean = LeanGripPP(net)
+    th, c = net.history, 16
+    torch.manual_seed(5)
+    h, start = torch.randn(rows * th, c), torch.randn(rows, 2)
+    steps = lean._seq2seq_in_steps(h, rows, th, start)
+    for chunks in range(1, nets * rows + 2):
+        for threads in (1, 2):
+            _, work = native.seq2seq_sizes(rows, th, c, lean.hid, lean.layers, nets, chunks)
+            preds = torch.empty(nets * net.future * rows * 2)
+            out = torch.full((net.future * rows * 2,), float("nan"))
+            native.call("seq2seq_forward", lean.sgemm, lean.threads_local, h, start,
+                        lean.packed, preds, out,
+                        torch.full((work,), float("nan")), rows, th, c, lean.hid,
+                        lean.layers, nets, net.future, int(lean.residual), chunks, threads)
+            torch.testing.assert_close(out.view(net.future, rows, 2), steps, rtol=1e-5,
+                                       atol=1e-5, msg=f"{chunks} parts, {threads} threads")
+    assert seq2seq_chunks(12, 3, 2) == 2 and seq2seq_chunks(1, 1, 4) == 1
+    assert seq2seq_chunks(2, 1, 4) == 2 and seq2seq_chunks(40, 3, 1) == 1
 
 
 @pytest.mark.skipif(native.blas_sgemm() is None, reason="torch without MKL's sgemm_")

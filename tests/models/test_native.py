@@ -161,15 +161,21 @@ def test_a_mismatched_kernel_call_is_an_error_not_a_crash() -> None:
     # the fused Seq2Seq: a weight block one short, and a non-address for the sgemm
     m, t, c, h, layers, nets, chunks = 3, 4, 8, 6, 2, 2, 2
     n_w, n_work = native.seq2seq_sizes(m, t, c, h, layers, nets, chunks)
-    s2s = [native.blas_sgemm() or 1, torch.randn(m * t, c), torch.randn(m, 2),
-           torch.randn(n_w), torch.empty(nets * 6 * m * 2), torch.empty(6 * m * 2),
-           torch.empty(n_work), m, t, c, h, layers, nets, 6, 1, chunks, 1]
+    s2s = [native.blas_sgemm() or 1, native.blas_threads_local(), torch.randn(m * t, c),
+           torch.randn(m, 2), torch.randn(n_w), torch.empty(nets * 6 * m * 2),
+           torch.empty(6 * m * 2), torch.empty(n_work), m, t, c, h, layers, nets, 6, 1,
+           chunks, 1]
     if native.blas_sgemm() is not None:
         call("seq2seq_forward", *s2s)
-        assert torch.isfinite(s2s[5]).all()
-    for k, value, what in ((3, torch.randn(n_w - 1), r"seq2seq_forward\(w\)"),
-                           (6, torch.empty(n_work - 1), r"seq2seq_forward\(work\)"),
+        assert torch.isfinite(s2s[6]).all()
+        s2s[1] = None  # no MKL thread control: the BLAS's own threading, the same sums
+        call("seq2seq_forward", *s2s)
+        assert torch.isfinite(s2s[6]).all()
+    for k, value, what in ((4, torch.randn(n_w - 1), r"seq2seq_forward\(w\)"),
+                           (7, torch.empty(n_work - 1), r"seq2seq_forward\(work\)"),
                            (0, 0, r"seq2seq_forward\(sgemm\)"),
+                           (0, None, r"seq2seq_forward\(sgemm\)"),
+                           (1, 0, r"seq2seq_forward\(threads_local\)"),
                            (0, 1.5, r"seq2seq_forward\(sgemm\)")):
         args = list(s2s)
         args[k] = value

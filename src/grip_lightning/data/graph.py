@@ -125,9 +125,12 @@ def adjacency_layers(pos: np.ndarray, present: np.ndarray, real: np.ndarray, d_c
     diag = np.arange(n)
     layers[:, 0, diag, diag] = real
     reach = layers[:, 0]  # reachable within k hops (including self)
-    step = torch.from_numpy(direct.astype(np.float32))
+    step = torch.from_numpy(direct.astype(np.float32)) if hops > 1 else None
     for k in range(1, hops + 1):
-        more = (torch.from_numpy(reach.astype(np.float32)) @ step).numpy() > 0
+        if k == 1:  # reach is the real slots' identity: its product is direct's real rows
+            more = direct & real[:, :, None]
+        else:
+            more = (torch.from_numpy(reach.astype(np.float32)) @ step).numpy() > 0
         reach_next = reach | more
         layers[:, k] = reach_next & ~reach
         reach = reach_next

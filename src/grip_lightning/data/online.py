@@ -82,7 +82,9 @@ def scene_arrays(history: Any, steps: int, history_len: int, dt_seconds: float =
     keep = (frame >= first) & ((frame - first) % frame_step == 0)
     aid, frame, types, xy = aid[keep], frame[keep], types[keep], xy[keep]
     t = (frame - first) // frame_step
-    _check_frame_rate(first + frame_step * np.flatnonzero(np.bincount(t)), frame_step)
+    counts = np.bincount(t, minlength=history_len)
+    if not counts.all():  # every step seen: consecutive frames, frame_step apart
+        _check_frame_rate(first + frame_step * np.flatnonzero(counts), frame_step)
     uniq, inv = np.unique(aid, return_inverse=True)  # ids in order, and each row's
     seen = np.zeros(len(uniq), dtype=bool)
     seen[inv[frame == last]] = True

@@ -141,10 +141,13 @@ void gru_backward(const float *g, const float *rz, const float *ghn, const float
  * scene of a dozen agents. Here they are one C call: the products through the BLAS sgemm
  * that torch itself links (its address comes from Python; Fortran interface, column
  * major, so a row-major C = A B is called as C^T = B^T A^T), the gates as gru_forward's.
+ * threads_local: MKL's MKL_Set_Num_Threads_Local, or NULL (a BLAS without one).
  *
- * GRU rows never mix, so the S nets x M rows are cut into S x chunks independent tasks,
- * each running its rows through every encoder step, layer and decoder step with no
- * barrier in between (a nested BLAS call runs on its own thread).
+ * GRU rows never mix, so the S nets x M rows, read as one range (net, row), are cut into
+ * `chunks` equal parts, each running its rows (one run per net it spans) through every
+ * encoder step, layer and decoder step with no barrier in between (a nested BLAS call
+ * runs on its own thread). Parts as many as threads keep each thread's load equal: 3 nets
+ * on 2 threads are one and a half nets each, not two and one.
  *
  * x: (M, T, C) the block output, rows (agent, step); start: (M, 2) the decoder's first
  * input; w: the packed weights, seq2seq_weights_size's layout: per encoder layer, then per
@@ -193,14 +196,20 @@ int64_t seq2seq_weights_size(int64_t S, int64_t C, int64_t H, int64_t L) {
            S * H * 2 + S * 2;
 }
 
-/* floats per task (chunk of at most R rows) */
+/* floats per task (a run of at most R rows of one net) */
 static int64_t task_size(int64_t R, int64_t T, int64_t H, int64_t L) {
     return R * T * 3 * H + R * T * H + L * R * H + 2 * R * 3 * H + 3 * H + R * 2;
 }
 
+/* the most rows of one net a part holds */
+static int64_t part_rows(int64_t M, int64_t S, int64_t chunks) {
+    const int64_t most = (S * M + chunks - 1) / chunks;
+    return most < M ? most : M;
+}
+
 int64_t seq2seq_work_size(int64_t M, int64_t T, int64_t H, int64_t L, int64_t S,
                           int64_t chunks) {
-    return S * chunks * task_size((M + chunks - 1) / chunks, T, H, L);
+    return chunks * task_size(part_rows(M, S, chunks), T, H, L);
 }
 
 /* one layer's weights: pointers into the packed block at w, which it advances */
@@ -284,19 +293,33 @@ static void seq2seq_task(sgemm_fn g, const float *x, const float *start, const f
     }
 }
 
-void seq2seq_forward(const void *sgemm, const float *x, const float *start, const float *w,
-                     float *preds, float *out, float *work, int64_t M, int64_t T, int64_t C,
-                     int64_t H, int64_t L, int64_t S, int64_t F, int64_t residual,
-                     int64_t chunks, int64_t threads) {
+typedef int (*threads_local_fn)(int);
+
+void seq2seq_forward(const void *sgemm, const void *threads_local, const float *x,
+                     const float *start, const float *w, float *preds, float *out,
+                     float *work, int64_t M, int64_t T, int64_t C, int64_t H, int64_t L,
+                     int64_t S, int64_t F, int64_t residual, int64_t chunks,
+                     int64_t threads) {
     sgemm_fn g = (sgemm_fn)sgemm;
-    const int64_t Rmax = (M + chunks - 1) / chunks, per = task_size(Rmax, T, H, L);
-#pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
-    for (int64_t task = 0; task < S * chunks; ++task) {
-        const int64_t s = task / chunks, c = task % chunks;
-        const int64_t r0 = M * c / chunks, r1 = M * (c + 1) / chunks;
-        if (r1 > r0)
-            seq2seq_task(g, x, start, w, preds, work + task * per, s, r0, r1 - r0, M, T, C,
-                         H, L, S, F, residual, Rmax);
+    threads_local_fn local = (threads_local_fn)threads_local;
+    const int64_t Rmax = part_rows(M, S, chunks), per = task_size(Rmax, T, H, L);
+#pragma omp parallel num_threads(threads) if (threads > 1)
+    {
+        /* the parts are the parallelism: the BLAS runs on one thread inside each (MKL's
+         * own threading there took a third longer, 2 threads, 12 agents, 2026-12-24) */
+        const int before = local ? local(1) : 0;
+#pragma omp for schedule(static)
+        for (int64_t part = 0; part < chunks; ++part) {
+            const int64_t lo = S * M * part / chunks, hi = S * M * (part + 1) / chunks;
+            for (int64_t s = lo / M; s < S && s * M < hi; ++s) { /* the nets it spans */
+                const int64_t r0 = lo > s * M ? lo - s * M : 0;
+                const int64_t r1 = hi < (s + 1) * M ? hi - s * M : M;
+                if (r1 > r0)
+                    seq2seq_task(g, x, start, w, preds, work + part * per, s, r0, r1 - r0, M,
+                                 T, C, H, L, S, F, residual, Rmax);
+            }
+        }
+        if (local) local(before);
     }
     for (int64_t i = 0; i < F * M * 2; ++i) {
         float acc = 0.0f;

@@ -49,7 +49,11 @@ def scene_graph(pos: np.ndarray, present: np.ndarray, graph: GraphConfig) -> np.
     (``GraphOperation.prepare``'s order). pos: (N, 2) float32 scene-frame positions at the
     last observed step; present: (N,) bool."""
     adj = graph.scene_adjacency(pos[None], present[None], np.ones((1, len(pos)), dtype=bool))
-    return np.ascontiguousarray(adj[0].transpose(2, 1, 0))
+    k, n, _ = adj.shape[1:]
+    out = np.empty((n, n, k), dtype=np.float32)
+    for j in range(k):  # matrix by matrix: 3x faster than one strided copy at 120 agents
+        out[:, :, j] = adj[0, j].T
+    return out
 
 
 def _bn_affine(bn: nn.Module, channels: int) -> tuple[Tensor, Tensor]:
@@ -100,6 +104,15 @@ COVERS: dict[str, Callable[[Any], bool]] = {
     "time_attention_layers": _any,
     "backend": _any,  # the same function either way
 }
+
+
+def seq2seq_chunks(rows: int, nets: int, threads: int) -> int:
+    """How many equal parts the one-scene Seq2Seq cuts its ``nets`` x ``rows`` into: one a
+    thread, so every thread carries the same load (3 nets on 2 threads: a net and a half
+    each). Measured on 2 threads, the paper-size net's 3 nets, the call alone, median ms
+    (2026-12-24): 12 agents 1.02 a net a task against 1.18 with each net halved; 120
+    agents 3.24 against 2.83."""
+    return max(1, min(threads, rows * nets))
 
 
 class LeanGripPP:
@@ -208,6 +221,7 @@ class LeanGripPP:
         # the same weights packed for native.seq2seq_forward (gru_cell.c's layout): each
         # encoder layer, then each decoder layer, [W_ih^T, W_hh^T, b_i, b_hn]; the head
         self.sgemm = native.blas_sgemm()
+        self.threads_local = native.blas_threads_local()  # None: the BLAS's own threading
         self.packed = torch.cat([t.reshape(-1) for layer in [*self.enc, *self.dec]
                                  for t in (layer.w_ih, layer.w_hh, layer.bias_i, layer.b_hn)]
                                 + [self.head_w.reshape(-1), self.head_b.reshape(-1)])
@@ -368,20 +382,18 @@ class LeanGripPP:
 
     def _seq2seq(self, h: Tensor, m: int, th: int, start: Tensor) -> Tensor:
         """``_encode`` then ``_decode`` as one C call (``native.seq2seq_forward``): each
-        net's rows a task, cut into chunks only where there are fewer nets than threads
-        (halving a few rows costs more in small-GEMM efficiency than an idle thread: on 2
-        threads the paper-size net's 3 nets took 0.61 ms uncut against 0.67 cut in two,
-        12 rows, 2026-12-24). (F, m, 2)."""
+        net's rows a task, cut into ``seq2seq_chunks`` parts; the BLAS on one thread in
+        each (``threads_local``). (F, m, 2)."""
         threads = torch.get_num_threads()
-        chunks = max(1, min(m, -(-threads // self.s)))
+        chunks = seq2seq_chunks(m, self.s, threads)
         c = h.shape[-1]
         _, work = native.seq2seq_sizes(m, th, c, self.hid, self.layers, self.s, chunks)
         buf = torch.empty(work + (self.s + 1) * self.future * m * 2, dtype=torch.float32)
         preds = buf[work: work + self.s * self.future * m * 2]
         out = buf[work + self.s * self.future * m * 2:]
-        native.call("seq2seq_forward", self.sgemm, h, start.contiguous(), self.packed, preds,
-                    out, buf[:work], m, th, c, self.hid, self.layers, self.s, self.future,
-                    int(self.residual), chunks, threads)
+        native.call("seq2seq_forward", self.sgemm, self.threads_local, h, start.contiguous(),
+                    self.packed, preds, out, buf[:work], m, th, c, self.hid, self.layers,
+                    self.s, self.future, int(self.residual), chunks, threads)
         return out.view(self.future, m, 2)
 
     def _seq2seq_in_steps(self, h: Tensor, m: int, th: int, start: Tensor) -> Tensor:

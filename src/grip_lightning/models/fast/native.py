@@ -163,7 +163,8 @@ KERNELS: dict[str, list[Arg]] = {
         _t("partial", "f64", _SLOTS, out=True), _i("max_threads"), Arg("used", "i64_out"),
     ],
     "seq2seq_forward": [
-        Arg("sgemm", "fn"), _t("x", "f32", lambda a: a["M"] * a["T"] * a["C"]),
+        Arg("sgemm", "fn"), Arg("threads_local", "fn", optional=True),
+        _t("x", "f32", lambda a: a["M"] * a["T"] * a["C"]),
         _t("start", "f32", lambda a: a["M"] * 2), _t("w", "f32", _s2s_weights),
         _t("preds", "f32", lambda a: a["S"] * a["F"] * a["M"] * 2, out=True),
         _t("out", "f32", lambda a: a["F"] * a["M"] * 2, out=True),
@@ -255,9 +256,12 @@ def call(kernel: str, *args: Any) -> None:
                 raise _bad(kernel, a, f"expected a float, got {v!r}")
             c_args.append(v)
         elif kind == "fn":
-            if type(v) is not int or v <= 0:
+            if v is None and a.optional:
+                c_args.append(None)
+            elif type(v) is not int or v <= 0:
                 raise _bad(kernel, a, f"expected a function address (int > 0), got {v!r}")
-            c_args.append(v)
+            else:
+                c_args.append(v)
         elif kind == "i64_out":
             if type(v) is not ctypes.c_int64:
                 raise _bad(kernel, a, f"expected a ctypes.c_int64, got {v!r}")
@@ -363,6 +367,7 @@ def block_work_size(n: int, r: int, t: int, c: int, k: int, kt: int) -> int:
 
 
 _sgemm: list[int | None] = []
+_threads_local: list[int | None] = []
 
 
 def blas_sgemm() -> int | None:
@@ -376,13 +381,27 @@ def blas_sgemm() -> int | None:
     return _sgemm[0]
 
 
+def blas_threads_local() -> int | None:
+    """The address of MKL's ``MKL_Set_Num_Threads_Local`` (the C interface, an int by
+    value; the lower-case name is Fortran's, by reference) in torch's CPU library, or None:
+    ``seq2seq_forward`` sets its threads' BLAS to one thread with it (the parts are its
+    parallelism), and back after."""
+    if not _threads_local:
+        _threads_local.append(_find_mkl("MKL_Set_Num_Threads_Local"))
+    return _threads_local[0]
+
+
 def _find_sgemm() -> int | None:
+    return _find_mkl("sgemm_")
+
+
+def _find_mkl(symbol: str) -> int | None:
     if not torch.backends.mkl.is_available():
         return None
     folder = Path(torch.__file__).parent / "lib"
     for name in ("libtorch_cpu.so", "libtorch_cpu.dylib"):
         try:
-            fn = ctypes.CDLL(str(folder / name)).sgemm_
+            fn = getattr(ctypes.CDLL(str(folder / name)), symbol)
         except (OSError, AttributeError):
             continue
         return ctypes.cast(fn, ctypes.c_void_p).value
