@@ -250,22 +250,30 @@ def test_every_cut_of_the_seq2seq_gives_the_same_forecast(nets, rows):
     ({"residual": False, "batchnorm": False}, 1, 3, 1), ({"hidden_channels": 24}, 30, 2, 29)],
     ids=["default-block", "hops2-kernel5-2turns-some-decoded", "noresidual-1agent-3turns",
          "24wide"])
-def test_the_fused_block_call_equals_the_op_by_op_block(net_kw, n, r, out_agents):
+@pytest.mark.parametrize("threads", [1, 2, 3])
+def test_the_fused_block_call_equals_the_op_by_op_block(net_kw, n, r, out_agents, threads):
     """``native.block_forward`` (one C call: the 1x1 conv, the graph product, BatchNorm and
-    the temporal conv's shifted copies, its product, BatchNorm + residual + ReLU) against
-    the same block op by op, on every block of a net with random weights and statistics."""
+    the temporal conv's shifted copies, its product, BatchNorm + residual + ReLU; the agents
+    split over the threads) against the same block op by op, on every block of a net with
+    random weights and statistics."""
     net = _net(5, **{"num_blocks": 2, **net_kw})
     lean = LeanGripPP(net)
     th, c, k = net.history, net.config.hidden_channels, lean.k
     torch.manual_seed(6)
     h = torch.randn(n * r * th, c)
     gt = torch.rand(n, n * k)
-    for blk in lean.blocks:
-        fused = lean._block_forward(blk, h, gt, n, r, th, out_agents)
-        steps = lean._block_in_steps(blk, h, gt, n, r, th, out_agents)
-        assert fused.shape == (out_agents * r * th, c)
-        torch.testing.assert_close(fused, steps, rtol=1e-5, atol=1e-5)
-        assert fused.abs().max() > 1e-3
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        assert lean.block_threads(n) == min(threads, n)
+        for blk in lean.blocks:
+            fused = lean._block_forward(blk, h, gt, n, r, th, out_agents)
+            steps = lean._block_in_steps(blk, h, gt, n, r, th, out_agents)
+            assert fused.shape == (out_agents * r * th, c)
+            torch.testing.assert_close(fused, steps, rtol=1e-5, atol=1e-5)
+            assert fused.abs().max() > 1e-3
+    finally:
+        torch.set_num_threads(before)
 
 
 def test_without_a_blas_sgemm_the_step_by_step_path_answers(default_net, scenes, monkeypatch):

@@ -340,7 +340,9 @@ void seq2seq_forward(const void *sgemm, const void *threads_local, const float *
  * column v * K + k; s1, t1: BatchNorm after the graph op as scale / shift; tw: (C, kt * C)
  * the temporal conv on the shifted copies, tb: (C); s2, t2: its BatchNorm; res: h itself
  * (Cin = C) or NULL. out: (out_agents * r * T, C), the rows of the first out_agents agents.
- * work: block_work_size floats. */
+ * work: block_work_size floats. threads > 1: the agents split over that many threads,
+ * threads_local (MKL_Set_Num_Threads_Local, or NULL) keeping the BLAS on one thread in
+ * each; 1: one thread, the BLAS threading as it is. */
 void norm_drop_shift(const float *y, const float *scale, const float *shift,
                      const uint8_t *bits, float *cols, int64_t R, int64_t T, int64_t C,
                      int64_t K);
@@ -361,23 +363,62 @@ int64_t block_work_size(int64_t n, int64_t r, int64_t T, int64_t C, int64_t K, i
     return 2 * rows * K * C + rows * C * (2 + kt);
 }
 
-void block_forward(const void *sgemm, const float *h, const float *w, const float *b,
-                   const float *gt, const float *s1, const float *t1, const float *tw,
-                   const float *tb, const float *s2, const float *t2, const float *res,
-                   float *out, float *work, int64_t n, int64_t r, int64_t T, int64_t Cin,
-                   int64_t C, int64_t K, int64_t kt, int64_t out_agents) {
-    sgemm_fn g = (sgemm_fn)sgemm;
-    const int64_t rows = n * r * T, big = out_agents * r * T, rt = r * T;
+/* the block on agents [v0, v1) of the 1x1 conv and the permute (phase 0), or on decoded
+ * agents [v0, v1) of the graph product and what follows (phase 1) */
+static void block_part(sgemm_fn g, int phase, int64_t v0, int64_t v1, const float *h,
+                       const float *w, const float *b, const float *gt, const float *s1,
+                       const float *t1, const float *tw, const float *tb, const float *s2,
+                       const float *t2, const float *res, float *out, float *work, int64_t n,
+                       int64_t r, int64_t T, int64_t Cin, int64_t C, int64_t K, int64_t kt) {
+    const int64_t rows = n * r * T, rt = r * T, a = v0 * rt, m = (v1 - v0) * rt;
     float *y = work, *yp = y + rows * K * C, *z = yp + rows * K * C, *cols = z + rows * C;
     float *u = cols + rows * kt * C;
-    gemm_rm_bt_bias(g, rows, K * C, Cin, h, w, b, y); /* rows (v, turn, t) x (k, c) */
-    for (int64_t v = 0; v < n; ++v) /* -> rows (v, k) x (turn, t, c) */
-        for (int64_t q = 0; q < rt; ++q)
-            for (int64_t k = 0; k < K; ++k)
-                memcpy(yp + ((v * K + k) * rt + q) * C, y + ((v * rt + q) * K + k) * C,
-                       C * sizeof(float));
-    gemm_rm(g, out_agents, rt * C, n * K, gt, n * K, yp, rt * C, z, rt * C);
-    norm_drop_shift(z, s1, t1, NULL, cols, big, T, C, kt);
-    gemm_rm_bt_bias(g, big, C, kt * C, cols, tw, tb, u);
-    norm_add_relu(u, s2, t2, res, out, big, C);
+    if (m <= 0)
+        return;
+    if (phase == 0) {
+        /* rows (v, turn, t) x (k, c) */
+        gemm_rm_bt_bias(g, m, K * C, Cin, h + a * Cin, w, b, y + a * K * C);
+        for (int64_t v = v0; v < v1; ++v) /* -> rows (v, k) x (turn, t, c) */
+            for (int64_t q = 0; q < rt; ++q)
+                for (int64_t k = 0; k < K; ++k)
+                    memcpy(yp + ((v * K + k) * rt + q) * C, y + ((v * rt + q) * K + k) * C,
+                           C * sizeof(float));
+        return;
+    }
+    gemm_rm(g, v1 - v0, rt * C, n * K, gt + v0 * n * K, n * K, yp, rt * C, z + a * C, rt * C);
+    /* rows (w, turn, t) from an agent's first: each T-row group is one (agent, turn) */
+    norm_drop_shift(z + a * C, s1, t1, NULL, cols + a * kt * C, m, T, C, kt);
+    gemm_rm_bt_bias(g, m, C, kt * C, cols + a * kt * C, tw, tb, u + a * C);
+    norm_add_relu(u + a * C, s2, t2, res ? res + a * C : NULL, out + a * C, m, C);
+}
+
+void block_forward(const void *sgemm, const void *threads_local, const float *h,
+                   const float *w, const float *b, const float *gt, const float *s1,
+                   const float *t1, const float *tw, const float *tb, const float *s2,
+                   const float *t2, const float *res, float *out, float *work, int64_t n,
+                   int64_t r, int64_t T, int64_t Cin, int64_t C, int64_t K, int64_t kt,
+                   int64_t out_agents, int64_t threads) {
+    sgemm_fn g = (sgemm_fn)sgemm;
+    threads_local_fn local = (threads_local_fn)threads_local;
+    if (threads <= 1) {
+        block_part(g, 0, 0, n, h, w, b, gt, s1, t1, tw, tb, s2, t2, res, out, work, n, r, T,
+                   Cin, C, K, kt);
+        block_part(g, 1, 0, out_agents, h, w, b, gt, s1, t1, tw, tb, s2, t2, res, out, work,
+                   n, r, T, Cin, C, K, kt);
+        return;
+    }
+    /* agents split over the threads, the BLAS on one thread in each (as seq2seq_forward);
+     * one barrier: the graph product reads every agent's 1x1 conv output. The pointwise
+     * kernels run on the calling thread inside (a nested region is one thread). */
+#pragma omp parallel num_threads(threads)
+    {
+        const int before = local ? local(1) : 0;
+        const int64_t id = omp_get_thread_num(), nt = omp_get_num_threads();
+        block_part(g, 0, n * id / nt, n * (id + 1) / nt, h, w, b, gt, s1, t1, tw, tb, s2, t2,
+                   res, out, work, n, r, T, Cin, C, K, kt);
+#pragma omp barrier
+        block_part(g, 1, out_agents * id / nt, out_agents * (id + 1) / nt, h, w, b, gt, s1,
+                   t1, tw, tb, s2, t2, res, out, work, n, r, T, Cin, C, K, kt);
+        if (local) local(before);
+    }
 }

@@ -325,21 +325,28 @@ class LeanGripPP:
                        th: int, out_agents: int) -> Tensor:
         """``GraphConvBlock`` in eval mode on rows (agent, turn) x Th, channels last; the
         output for the first ``out_agents`` agents: one C call (``block_forward``, its
-        products through MKL's sgemm_) where that is known, else op by op."""
+        products through MKL's sgemm_, the agents split over the threads) where that is
+        known, else op by op."""
         c, k, kt = blk["c"], self.k, blk["kt"]
         if self.sgemm is not None:
             big = out_agents * r * th
             out = torch.empty(big, c, dtype=torch.float32)
             work = torch.empty(self._block_work(n, r, th, c, k, kt), dtype=torch.float32)
             # raw pointers, as the kernels above: every size is this function's own
-            self._block_fn(self.sgemm, h.data_ptr(), blk["w"].data_ptr(), blk["b"].data_ptr(),
-                           gt.data_ptr(), blk["s1"].data_ptr(), blk["t1"].data_ptr(),
-                           blk["tw"].data_ptr(), blk["tb"].data_ptr(), blk["s2"].data_ptr(),
-                           blk["t2"].data_ptr(), h.data_ptr() if blk["residual"] else None,
-                           out.data_ptr(), work.data_ptr(), n, r, th, h.shape[-1], c, k, kt,
-                           out_agents)
+            self._block_fn(self.sgemm, self.threads_local, h.data_ptr(), blk["w"].data_ptr(),
+                           blk["b"].data_ptr(), gt.data_ptr(), blk["s1"].data_ptr(),
+                           blk["t1"].data_ptr(), blk["tw"].data_ptr(), blk["tb"].data_ptr(),
+                           blk["s2"].data_ptr(), blk["t2"].data_ptr(),
+                           h.data_ptr() if blk["residual"] else None, out.data_ptr(),
+                           work.data_ptr(), n, r, th, h.shape[-1], c, k, kt, out_agents,
+                           self.block_threads(n))
             return out
         return self._block_in_steps(blk, h, gt, n, r, th, out_agents)
+
+    def block_threads(self, agents: int) -> int:
+        """Threads ``block_forward`` splits a block's agents over: torch's, at most one
+        per agent."""
+        return max(1, min(torch.get_num_threads(), agents))
 
     def _block_in_steps(self, blk: dict[str, Any], h: Tensor, gt: Tensor, n: int, r: int,
                         th: int, out_agents: int) -> Tensor:

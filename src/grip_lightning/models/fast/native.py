@@ -172,7 +172,8 @@ KERNELS: dict[str, list[Arg]] = {
         _i("S"), _i("F"), _i("residual"), _i("chunks"), _i("threads"),
     ],
     "block_forward": [
-        Arg("sgemm", "fn"), _t("h", "f32", lambda a: a["n"] * a["r"] * a["T"] * a["Cin"]),
+        Arg("sgemm", "fn"), Arg("threads_local", "fn", optional=True),
+        _t("h", "f32", lambda a: a["n"] * a["r"] * a["T"] * a["Cin"]),
         _t("w", "f32", lambda a: a["K"] * a["C"] * a["Cin"]),
         _t("b", "f32", lambda a: a["K"] * a["C"]),
         _t("gt", "f32", lambda a: a["out_agents"] * a["n"] * a["K"]),
@@ -184,6 +185,7 @@ KERNELS: dict[str, list[Arg]] = {
         _t("work", "f32", lambda a: block_work_size(a["n"], a["r"], a["T"], a["C"], a["K"],
                                                      a["kt"]), out=True),
         _i("n"), _i("r"), _i("T"), _i("Cin"), _i("C"), _i("K"), _i("kt"), _i("out_agents"),
+        _i("threads"),
     ],
 }
 _CTYPES = {"f32": ctypes.c_void_p, "f64": ctypes.c_void_p, "u8": ctypes.c_void_p,
