@@ -252,12 +252,13 @@ def test_latency_rows_give_the_counted_flops_and_their_rate(apollo_raw):
     for row in res["rows"]:
         assert row["ours"] > 0
         m = re.fullmatch(r"([\d.]+) MFLOP a call, counted by FlopCounterMode over one call; "
-                         r"GFLOP/s at the median; fastest of 20 calls ([\d.]+) ms; (.+)",
+                         r"GFLOP/s at the median; fastest of (\d+) calls ([\d.]+) ms; (.+)",
                          row["note"])
         assert m, row["note"]
         assert float(m[1]) == pytest.approx(row["mflop"], abs=0.05)
-        assert float(m[2]) <= row["ours"]
-        assert m[3] == path, m[3]
+        assert int(m[2]) == 100  # 20 per repeat, at least 5 repeats' worth
+        assert float(m[3]) <= row["ours"]
+        assert m[4] == path, m[4]
         # MFLOP / ms = GFLOP/s (the time rounded to 0.01 ms in the row)
         assert row["gflops"] == pytest.approx(row["mflop"] / row["ours"], rel=0.01)
         assert row["of_matmul"] == pytest.approx(row["gflops"] / res["matmul_gflops"], rel=1e-4)

@@ -542,11 +542,11 @@ def bench_latency(raw: str, repeats: int, ckpt: str | None = None, device: Any =
         p = by["32"]
         for agents in (12, 120):
             scene = _scene_of(arrays, agents)
-            for _ in range(5):
+            mflop = _counted_mflop(p, scene)  # (its calls run the op-by-op products)
+            for _ in range(20):  # then warm again: the C calls' threads, caches, buffers
                 p.predict(scene)
-            mflop = _counted_mflop(p, scene)
             times = []
-            for _ in range(max(repeats, 5) * 4):
+            for _ in range(max(repeats, 5) * 20):
                 t0 = time.perf_counter()
                 p.predict(scene)
                 times.append(time.perf_counter() - t0)
