@@ -110,8 +110,8 @@ def seq2seq_chunks(rows: int, nets: int, threads: int) -> int:
     """How many equal parts the one-scene Seq2Seq cuts its ``nets`` x ``rows`` into: one a
     thread, so every thread carries the same load (3 nets on 2 threads: a net and a half
     each). Measured on 2 threads, the paper-size net's 3 nets, the call alone, median ms
-    (2026-12-24): 12 agents 1.02 a net a task against 1.18 with each net halved; 120
-    agents 3.24 against 2.83."""
+    (2026-12-24): 12 agents 0.54 against 0.58 a net a part and 0.69 each net halved; 120
+    agents 2.57 against 3.25 and 2.74."""
     return max(1, min(threads, rows * nets))
 
 
@@ -388,9 +388,9 @@ class LeanGripPP:
         return x.view(r, n, th, c).transpose(0, 1).reshape(n * r * th, c)
 
     def _seq2seq(self, h: Tensor, m: int, th: int, start: Tensor) -> Tensor:
-        """``_encode`` then ``_decode`` as one C call (``native.seq2seq_forward``): each
-        net's rows a task, cut into ``seq2seq_chunks`` parts; the BLAS on one thread in
-        each (``threads_local``). (F, m, 2)."""
+        """``_encode`` then ``_decode`` as one C call (``native.seq2seq_forward``): the
+        nets' rows cut into ``seq2seq_chunks`` parts, the BLAS on one thread in each
+        (``threads_local``). (F, m, 2)."""
         threads = torch.get_num_threads()
         chunks = seq2seq_chunks(m, self.s, threads)
         c = h.shape[-1]
