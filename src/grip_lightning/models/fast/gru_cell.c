@@ -305,8 +305,9 @@ void seq2seq_forward(const void *sgemm, const void *threads_local, const float *
     const int64_t Rmax = part_rows(M, S, chunks), per = task_size(Rmax, T, H, L);
 #pragma omp parallel num_threads(threads) if (threads > 1)
     {
-        /* the parts are the parallelism: the BLAS runs on one thread inside each (MKL's
-         * own threading there took a third longer, 2 threads, 12 agents, 2026-12-24) */
+        /* the parts are the parallelism: the BLAS runs on one thread inside each (with
+         * MKL's own threading there the call took 0.556 ms against 0.367, 2 threads, 12
+         * agents, 2026-12-24) */
         const int before = local ? local(1) : 0;
 #pragma omp for schedule(static)
         for (int64_t part = 0; part < chunks; ++part) {
@@ -363,33 +364,48 @@ int64_t block_work_size(int64_t n, int64_t r, int64_t T, int64_t C, int64_t K, i
     return 2 * rows * K * C + rows * C * (2 + kt);
 }
 
-/* the block on agents [v0, v1) of the 1x1 conv and the permute (phase 0), or on decoded
- * agents [v0, v1) of the graph product and what follows (phase 1) */
-static void block_part(sgemm_fn g, int phase, int64_t v0, int64_t v1, const float *h,
-                       const float *w, const float *b, const float *gt, const float *s1,
-                       const float *t1, const float *tw, const float *tb, const float *s2,
-                       const float *t2, const float *res, float *out, float *work, int64_t n,
-                       int64_t r, int64_t T, int64_t Cin, int64_t C, int64_t K, int64_t kt) {
-    const int64_t rows = n * r * T, rt = r * T, a = v0 * rt, m = (v1 - v0) * rt;
-    float *y = work, *yp = y + rows * K * C, *z = yp + rows * K * C, *cols = z + rows * C;
-    float *u = cols + rows * kt * C;
+/* a block's buffers in its work block (block_work_size's layout) */
+typedef struct { float *y, *yp, *z, *cols, *u; } block_bufs;
+
+static block_bufs block_at(float *work, int64_t rows, int64_t C, int64_t K, int64_t kt) {
+    block_bufs w = {work, work + rows * K * C, work + 2 * rows * K * C, 0, 0};
+    w.cols = w.z + rows * C;
+    w.u = w.cols + rows * kt * C;
+    return w;
+}
+
+/* agents [v0, v1): the 1x1 conv, rows (v, turn, t) x (k, c), then permuted to rows
+ * (v, k) x (turn, t, c), what the graph product reads */
+static void block_conv_part(sgemm_fn g, int64_t v0, int64_t v1, const float *h,
+                            const float *w, const float *b, block_bufs bf, int64_t rt,
+                            int64_t Cin, int64_t C, int64_t K) {
+    const int64_t a = v0 * rt, m = (v1 - v0) * rt;
     if (m <= 0)
         return;
-    if (phase == 0) {
-        /* rows (v, turn, t) x (k, c) */
-        gemm_rm_bt_bias(g, m, K * C, Cin, h + a * Cin, w, b, y + a * K * C);
-        for (int64_t v = v0; v < v1; ++v) /* -> rows (v, k) x (turn, t, c) */
-            for (int64_t q = 0; q < rt; ++q)
-                for (int64_t k = 0; k < K; ++k)
-                    memcpy(yp + ((v * K + k) * rt + q) * C, y + ((v * rt + q) * K + k) * C,
-                           C * sizeof(float));
+    gemm_rm_bt_bias(g, m, K * C, Cin, h + a * Cin, w, b, bf.y + a * K * C);
+    for (int64_t v = v0; v < v1; ++v)
+        for (int64_t q = 0; q < rt; ++q)
+            for (int64_t k = 0; k < K; ++k)
+                memcpy(bf.yp + ((v * K + k) * rt + q) * C, bf.y + ((v * rt + q) * K + k) * C,
+                       C * sizeof(float));
+}
+
+/* decoded agents [v0, v1): the graph product (it reads every agent's conv output), then
+ * BatchNorm, the temporal conv and BatchNorm + residual + ReLU on their own rows (w, turn,
+ * t), from an agent's first: each T-row group is one (agent, turn) */
+static void block_graph_part(sgemm_fn g, int64_t v0, int64_t v1, const float *gt,
+                             const float *s1, const float *t1, const float *tw,
+                             const float *tb, const float *s2, const float *t2,
+                             const float *res, float *out, block_bufs bf, int64_t n,
+                             int64_t rt, int64_t T, int64_t C, int64_t K, int64_t kt) {
+    const int64_t a = v0 * rt, m = (v1 - v0) * rt;
+    if (m <= 0)
         return;
-    }
-    gemm_rm(g, v1 - v0, rt * C, n * K, gt + v0 * n * K, n * K, yp, rt * C, z + a * C, rt * C);
-    /* rows (w, turn, t) from an agent's first: each T-row group is one (agent, turn) */
-    norm_drop_shift(z + a * C, s1, t1, NULL, cols + a * kt * C, m, T, C, kt);
-    gemm_rm_bt_bias(g, m, C, kt * C, cols + a * kt * C, tw, tb, u + a * C);
-    norm_add_relu(u + a * C, s2, t2, res ? res + a * C : NULL, out + a * C, m, C);
+    gemm_rm(g, v1 - v0, rt * C, n * K, gt + v0 * n * K, n * K, bf.yp, rt * C, bf.z + a * C,
+            rt * C);
+    norm_drop_shift(bf.z + a * C, s1, t1, NULL, bf.cols + a * kt * C, m, T, C, kt);
+    gemm_rm_bt_bias(g, m, C, kt * C, bf.cols + a * kt * C, tw, tb, bf.u + a * C);
+    norm_add_relu(bf.u + a * C, s2, t2, res ? res + a * C : NULL, out + a * C, m, C);
 }
 
 void block_forward(const void *sgemm, const void *threads_local, const float *h,
@@ -400,11 +416,12 @@ void block_forward(const void *sgemm, const void *threads_local, const float *h,
                    int64_t out_agents, int64_t threads) {
     sgemm_fn g = (sgemm_fn)sgemm;
     threads_local_fn local = (threads_local_fn)threads_local;
+    const int64_t rt = r * T;
+    const block_bufs bf = block_at(work, n * rt, C, K, kt);
     if (threads <= 1) {
-        block_part(g, 0, 0, n, h, w, b, gt, s1, t1, tw, tb, s2, t2, res, out, work, n, r, T,
-                   Cin, C, K, kt);
-        block_part(g, 1, 0, out_agents, h, w, b, gt, s1, t1, tw, tb, s2, t2, res, out, work,
-                   n, r, T, Cin, C, K, kt);
+        block_conv_part(g, 0, n, h, w, b, bf, rt, Cin, C, K);
+        block_graph_part(g, 0, out_agents, gt, s1, t1, tw, tb, s2, t2, res, out, bf, n, rt, T,
+                         C, K, kt);
         return;
     }
     /* agents split over the threads, the BLAS on one thread in each (as seq2seq_forward);
@@ -414,11 +431,10 @@ void block_forward(const void *sgemm, const void *threads_local, const float *h,
     {
         const int before = local ? local(1) : 0;
         const int64_t id = omp_get_thread_num(), nt = omp_get_num_threads();
-        block_part(g, 0, n * id / nt, n * (id + 1) / nt, h, w, b, gt, s1, t1, tw, tb, s2, t2,
-                   res, out, work, n, r, T, Cin, C, K, kt);
+        block_conv_part(g, n * id / nt, n * (id + 1) / nt, h, w, b, bf, rt, Cin, C, K);
 #pragma omp barrier
-        block_part(g, 1, out_agents * id / nt, out_agents * (id + 1) / nt, h, w, b, gt, s1,
-                   t1, tw, tb, s2, t2, res, out, work, n, r, T, Cin, C, K, kt);
+        block_graph_part(g, out_agents * id / nt, out_agents * (id + 1) / nt, gt, s1, t1, tw,
+                         tb, s2, t2, res, out, bf, n, rt, T, C, K, kt);
         if (local) local(before);
     }
 }
