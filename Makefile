@@ -19,6 +19,7 @@ PYTEST_ARGS ?= -n 2
 SWEEP ?= sweeps/apolloscape_grip_pp.yaml
 SCHEDULE ?= short
 
+# submit-member-NAME: one member of make submit's ensemble (a pattern rule: always run)
 .PHONY: help install prepare train submit test lint bench sweep sweep-report ablation dashboard gpu-check clean
 
 help: ## list the targets
@@ -40,12 +41,28 @@ prepare: install ## ApolloScape raw -> Parquet scenes in $(OUT)/apolloscape (ski
 train: prepare ## fit GRIP++ with $(CONFIG), then test the best checkpoint on the held-out split
 	$(GRIP) fit --config $(CONFIG) --run.overwrite true --run.test_after_fit true $(ARGS)
 
+# make submit's model: the ensemble of $(CONFIG) and these study overlays on it, each trained
+# as configs/submit.yaml says, their forecasts averaged (docs/evaluation.md#make-submit; on
+# the folds -2.1 % WSADE against the default alone, docs/accuracy.md). SUBMIT_MEMBERS=default
+# is the one-model recipe. The mirror helps one model and not the ensemble (3 of 4 folds).
+SUBMIT_MEMBERS ?= default agent_attention_2 time_attention epochs_70 authors_heading
+SUBMIT_MIRROR ?= $(if $(word 2,$(SUBMIT_MEMBERS)),false,true)
 SUBMIT_RUN := $(RUNS)/apolloscape_grip_pp_submit
-submit: prepare ## train $(CONFIG) on all labelled splits + the test input (fixed epochs); write + check the submission
-	$(GRIP) fit --config $(CONFIG) --config configs/submit.yaml --run.dir $(RUNS) --run.overwrite true $(ARGS)
-	$(GRIP) predict --ckpt $(SUBMIT_RUN)/checkpoints/last.ckpt --data $(OUT)/apolloscape --split submit \
-		--out $(SUBMIT_RUN)/submission.txt
+submit_run = $(SUBMIT_RUN)$(if $(filter default,$(1)),,_$(1))
+# make -j2 submit: two members side by side, one thread each (faster on 2 cores than one
+# 2-thread run after the other), each logging to $(RUNS)/<its run>.log
+PARALLEL = $(filter -j%,$(MAKEFLAGS))
+submit: $(addprefix submit-member-,$(SUBMIT_MEMBERS)) ## train the SUBMIT_MEMBERS ensemble on all labelled splits + the test input (fixed epochs); write + check the submission (-j2: two at once)
+	$(GRIP) predict $(foreach m,$(SUBMIT_MEMBERS),--ckpt $(call submit_run,$(m))/checkpoints/last.ckpt) \
+		--eval_mirror $(SUBMIT_MIRROR) --data $(OUT)/apolloscape --split submit --out $(SUBMIT_RUN)/submission.txt
 	@echo "upload $(SUBMIT_RUN)/submission.txt to the ApolloScape trajectory leaderboard"
+
+submit-member-%: prepare
+	@mkdir -p $(RUNS)$(if $(PARALLEL),; echo "training $(call submit_run,$*): log in $(call submit_run,$*).log")
+	$(if $(PARALLEL),OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 )$(GRIP) fit --config $(CONFIG) \
+		$(if $(filter default,$*),,--config configs/study/$*.yaml )--config configs/submit.yaml --run.dir $(RUNS) \
+		--run.name $(notdir $(call submit_run,$*)) --run.overwrite true \
+		$(if $(PARALLEL),--trainer.enable_progress_bar false )$(ARGS)$(if $(PARALLEL), > $(call submit_run,$*).log 2>&1)
 
 sweep: prepare ## Optuna sweep $(SWEEP) (resumable; run it in several shells to parallelise)
 	$(GRIP) sweep $(SWEEP) $(ARGS)

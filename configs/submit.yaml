@@ -2,14 +2,8 @@
 # labelled recording (train + val + test) plus the official test input's observed frames
 # re-split at histories 1..5, as the authors train theirs. No split is left to select a
 # checkpoint on, so the schedule is fixed (the config's max_epochs) and the final weights
-# (last.ckpt) are the model.
-model:
-  net:
-    init_args:
-      # the forecast also averaged over each orientation's mirror image: better on all 9
-      # (fold, seed) pairs, -0.0055 val WSADE, 95 % interval -0.0074 ... -0.0036
-      # (docs/accuracy.md, fold study 2026-12-24); 2x the inference
-      eval_mirror: true
+# (last.ckpt) are the model. The eval-time mirror is make submit's --eval_mirror
+# (SUBMIT_MIRROR in the Makefile): it helps one model and not the ensemble of five.
 run:
   name: apolloscape_grip_pp_submit
   test_after_fit: false

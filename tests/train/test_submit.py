@@ -51,10 +51,6 @@ def test_submit_overlay_trains_without_selection_and_predict_checks(
     assert rc == 0, out + err
     run = tmp_path / "runs" / "apolloscape_grip_pp_submit"
     assert [p.name for p in (run / "checkpoints").iterdir()] == ["last.ckpt"]
-    import torch  # the submission's forecast is averaged over mirrors too (the overlay's)
-
-    hp = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["hyper_parameters"]
-    assert hp["net"]["init_args"]["eval_mirror"] is True
     assert "test (official rule)" not in out  # the test split was trained on
     sub = tmp_path / "submission.txt"
     rc, out, err = grip_in_process(["predict", "--ckpt", run, "--data", synthetic_scenes,
@@ -62,3 +58,46 @@ def test_submit_overlay_trains_without_selection_and_predict_checks(
     assert rc == 0, out + err
     n = load_split(synthetic_scenes, "submit").num_scenes
     assert f"{n} sequences" in out and "format check passed" in out
+
+
+def _make_n(*args: str) -> str:
+    import shutil
+    import subprocess
+
+    if shutil.which("make") is None:
+        pytest.skip("no make here")
+    return subprocess.run(["make", "-n", *args], cwd=REPO, capture_output=True, text=True,
+                          check=True).stdout.replace("\\\n", " ")
+
+
+def test_make_submit_trains_each_member_and_predicts_their_ensemble() -> None:
+    """``make submit``: one fit per member (the study overlay between the config and
+    configs/submit.yaml, its own run), then one predict over every member's last.ckpt,
+    without the mirror; one member is the one-model recipe, with it."""
+    import shlex
+
+    recipe = _make_n("submit")
+    fits = [shlex.split(line) for line in recipe.splitlines() if " fit " in line]
+    members = ["agent_attention_2", "time_attention", "epochs_70", "authors_heading"]
+    assert len(fits) == 5
+    for argv, name in zip(fits, ["default", *members], strict=True):
+        configs = [argv[i + 1] for i, a in enumerate(argv) if a == "--config"]
+        middle = [] if name == "default" else [f"configs/study/{name}.yaml"]
+        assert configs == ["configs/apolloscape_grip_pp.yaml", *middle, "configs/submit.yaml"]
+        assert all((REPO / c).is_file() for c in configs)
+        run = "apolloscape_grip_pp_submit" + ("" if name == "default" else f"_{name}")
+        assert argv[argv.index("--run.name") + 1] == run
+        assert not any(a.startswith("OMP_NUM_THREADS") for a in argv)
+    (predict,) = [shlex.split(line) for line in recipe.splitlines() if " predict " in line]
+    ckpts = [predict[i + 1] for i, a in enumerate(predict) if a == "--ckpt"]
+    assert ckpts == [f"runs/apolloscape_grip_pp_submit{s}/checkpoints/last.ckpt"
+                     for s in ["", *(f"_{m}" for m in members)]]
+    assert predict[predict.index("--eval_mirror") + 1] == "false"
+
+    one = _make_n("submit", "SUBMIT_MEMBERS=default")
+    assert one.count(" fit ") == 1 and "--eval_mirror true" in one
+    # two at a time: one thread each, each to its own log
+    two = _make_n("-j2", "submit", "SUBMIT_MEMBERS=default epochs_70")
+    fits = [line for line in two.splitlines() if " fit " in line]
+    assert len(fits) == 2 and all(line.startswith("OMP_NUM_THREADS=1 ") for line in fits)
+    assert "> runs/apolloscape_grip_pp_submit_epochs_70.log 2>&1" in two

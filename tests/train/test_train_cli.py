@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from conftest import grip_in_process
+from conftest import grip_in_process, tiny_fit_config
 
 TINY = {
     "seed_everything": 0,
@@ -103,6 +103,26 @@ def test_fit_writes_run_folder_and_tests_best(tmp_path, prepared_apollo, capsys)
     # a fresh fit into the same run folder is refused (no earlier run is lost silently)
     rc, out, err = _grip_here(capsys, "fit", "--config", str(cfg), check=False)
     assert rc != 0 and "already holds a run" in (err + out)
+
+
+def test_last_ckpt_is_the_last_epoch_not_the_best(tmp_path, synthetic_scenes, capsys):
+    """last.ckpt holds the final epoch's weights even when an earlier epoch was the best
+    (Lightning 2.6's save_last alone rewrites it only with a new best)."""
+    import torch
+
+    cfg = tiny_fit_config(synthetic_scenes, tmp_path / "runs", max_epochs=5,
+                          limit_train_batches=2)
+    cfg["model"]["lr"] = 0.5  # a step too large: validation gets worse after the first epochs
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    _grip_here(capsys, "fit", "--config", str(path))
+    ckpts = tmp_path / "runs" / "tiny" / "checkpoints"
+    (best,) = ckpts.glob("best-epoch*.ckpt")
+    best_epoch = torch.load(best, weights_only=True)["epoch"]
+    assert best_epoch < 4, "the run's best is its last epoch: the test shows nothing"
+    last = torch.load(ckpts / "last.ckpt", weights_only=True)
+    assert last["epoch"] == 4
+    assert last["loops"]["fit_loop"]["epoch_progress"]["current"]["completed"] == 4
 
 
 def test_resume_after_sigkill_ends_like_uninterrupted(tmp_path, prepared_apollo, capsys):

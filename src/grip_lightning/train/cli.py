@@ -292,19 +292,24 @@ class GripCLI(LightningCLI):
             more = configured_logger if isinstance(configured_logger, list) else [
                 configured_logger]
             loggers = [*loggers, *more]
-        if trainer_cfg.get("limit_val_batches") in (0, 0.0):
-            # no validation (a final model trained on every labelled split): nothing to
-            # select on, so only last.ckpt, never a "best" that was not chosen
-            checkpoint = ModelCheckpoint(dirpath=run_dir / "checkpoints", save_top_k=0,
-                                         save_last=True, save_on_train_epoch_end=True)
-        else:
-            checkpoint = ModelCheckpoint(
+        validating = trainer_cfg.get("limit_val_batches") not in (0, 0.0)
+        # last.ckpt is every epoch's weights, its own callback: Lightning 2.6's save_last
+        # writes it only when a top-k file is written, so it was the best epoch, not the last
+        # (a resume repeated every epoch since the best). Without validation (a final model
+        # trained on every labelled split) there is nothing to select on: only last.ckpt,
+        # never a "best" that was not chosen. With it, saved after validation, so the best
+        # callback's state in it has seen that epoch.
+        checkpoints = [ModelCheckpoint(
+            dirpath=run_dir / "checkpoints", filename="last", save_top_k=1, monitor=None,
+            enable_version_counter=False, save_on_train_epoch_end=not validating)]
+        if validating:
+            checkpoints.insert(0, ModelCheckpoint(  # first: trainer.checkpoint_callback, "best"
                 dirpath=run_dir / "checkpoints", filename="best-epoch{epoch:03d}",
-                monitor="val/wsade", mode="min", save_last=True, auto_insert_metric_name=False,
-            )
+                monitor="val/wsade", mode="min", auto_insert_metric_name=False,
+            ))
         full = plain_tree(cfg)
         full.pop("config", None)  # the config files' paths: the values are what counts
-        callbacks = [checkpoint, RunInfo(run_dir), DashboardSummary(full, run_dir)]
+        callbacks = [*checkpoints, RunInfo(run_dir), DashboardSummary(full, run_dir)]
         configured = trainer_cfg.get("callbacks") or []
         if not isinstance(configured, list):
             configured = [configured]
