@@ -60,8 +60,8 @@ submit: $(addprefix submit-member-,$(SUBMIT_MEMBERS)) ## train the SUBMIT_MEMBER
 submit-member-%: prepare
 	@mkdir -p $(RUNS)$(if $(PARALLEL),; echo "training $(call submit_run,$*): log in $(call submit_run,$*).log")
 	$(if $(PARALLEL),OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 )$(GRIP) fit --config $(CONFIG) \
-		$(if $(filter default,$*),,--config configs/study/$*.yaml )--config configs/submit.yaml --run.dir $(RUNS) \
-		--run.name $(notdir $(call submit_run,$*)) --run.overwrite true \
+		$(if $(filter default,$*),,--config configs/study/$*.yaml )--config configs/submit.yaml --data.data_dir $(OUT)/apolloscape \
+		--run.dir $(RUNS) --run.name $(notdir $(call submit_run,$*)) --run.overwrite true \
 		$(if $(PARALLEL),--trainer.enable_progress_bar false )$(ARGS)$(if $(PARALLEL), > $(call submit_run,$*).log 2>&1)
 
 sweep: prepare ## Optuna sweep $(SWEEP) (resumable; run it in several shells to parallelise)
