@@ -110,6 +110,8 @@ SYNTH_SUBMIT_SEQUENCES = 8
 SYNTH_SPEED = {1: (4.0, 12.0), 2: (3.0, 9.0), 3: (0.6, 1.8), 4: (2.0, 6.0), 5: (0.0, 1.0)}
 SYNTH_TURN = {1: 0.03, 2: 0.02, 3: 0.25, 4: 0.08, 5: 0.3}
 SYNTH_TYPE_P = (0.35, 0.1, 0.3, 0.15, 0.1)
+#: length, width (m) of each type (ApolloScape's means, rounded)
+SYNTH_SIZE = {1: (3.5, 1.6), 2: (9.6, 2.6), 3: (0.5, 0.5), 4: (1.3, 0.6), 5: (1.7, 1.0)}
 
 
 def _synth_track(rng, agent_type: int, n: int, xy0) -> tuple:
@@ -126,7 +128,14 @@ def _synth_rows(frames, ids, types, xs, ys, hs, file: int):
     """Raw-reader-shaped frame table (the columns long_table/recording_windows read)."""
     import polars as pl
 
+    types_a, ids_a = np.asarray(types, dtype=np.int64), np.asarray(ids, dtype=np.int64)
+    # each agent's size from its type, a few per cent apart by id (no draw from the rng,
+    # so the tracks stay what they were before the size columns)
+    base = np.array([[0, 0], *SYNTH_SIZE.values()], dtype=float)[types_a]
+    size = base * (1 + 0.05 * ((ids_a * 37) % 7 - 3))[:, None]
     df = pl.DataFrame({
+        "length": size[:, 0],
+        "width": size[:, 1],
         "file": np.full(len(frames), file, dtype=np.int32),
         "frame_id": np.asarray(frames, dtype=np.int64),
         "object_id": np.asarray(ids, dtype=np.int64),

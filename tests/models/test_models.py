@@ -855,6 +855,44 @@ def test_heading_input_is_cos_sin_so_a_full_turn_changes_nothing() -> None:
         model(*batch)
 
 
+def test_size_input_is_log1p_of_length_and_width_on_observed_steps() -> None:
+    """``size_input``: two channels, log(1 + length) and log(1 + width) of each agent on its
+    observed steps, 0 elsewhere (checked against a by-hand tensor); the forecast depends on
+    the sizes only when on; a size does not turn with the scene, so with eval-time turns it
+    is fed unchanged to every turn."""
+    from grip_lightning.models.grip_pp import context_features
+
+    batch = collate([make_scene(6, 1, holes=True), make_scene(1, 2)], 8)
+    hist_pos, hist_valid, adj, mask = batch
+    g = torch.Generator().manual_seed(3)
+    size = torch.rand(*mask.shape, 2, generator=g) * 10 * mask[..., None]
+    feats = context_features(hist_valid, agent_size=size)
+    want = torch.zeros(*hist_valid.shape, 2)
+    for b, n, t in hist_valid.nonzero().tolist():
+        want[b, n, t] = torch.tensor([math.log(1 + size[b, n, 0]), math.log(1 + size[b, n, 1])])
+    torch.testing.assert_close(feats, want)
+    on = GripPP(**SMALL, size_input=True).eval()
+    off = GripPP(**SMALL).eval()
+    assert on.extra_inputs == ("agent_size",) and on.lift.in_features == 5
+    with torch.no_grad():
+        a = on(*batch, agent_size=size)
+        b = on(*batch, agent_size=size.flip(-1))
+        torch.testing.assert_close(off(*batch, agent_size=size), off(*batch))  # ignored
+    assert not torch.allclose(a, b)
+    with pytest.raises(ValueError, match="agent_size"):
+        on(*batch)
+    turns = GripPP(**SMALL, size_input=True, eval_rotations=2).eval()
+    turns.load_state_dict(on.state_dict())
+    with torch.no_grad():
+        got = turns(*batch, agent_size=size)
+        c, sn = math.cos(math.pi), math.sin(math.pi)
+        rot = torch.tensor([[c, -sn], [sn, c]])
+        turned = (hist_pos @ rot.T) * hist_valid[..., None]
+        by_hand = (on(*batch, agent_size=size)
+                   + on(turned, hist_valid, adj, mask, agent_size=size) @ rot) / 2
+    torch.testing.assert_close(got, by_hand, rtol=1e-4, atol=1e-4)
+
+
 def test_position_input_breaks_translation_equivariance_only_when_on() -> None:
     """Velocities do not see where a scene is: moving every agent by c moves the forecast
     by c. With ``position_input`` the scene-frame positions are two more channels, so the
@@ -877,7 +915,8 @@ def test_position_input_breaks_translation_equivariance_only_when_on() -> None:
 
 @pytest.mark.parametrize("kwargs", [{"agent_types": 5}, {"heading_input": True,
                                     "agent_types": 3, "input_batchnorm": True},
-                                    {"position_input": True, "input_batchnorm": True}])
+                                    {"position_input": True, "input_batchnorm": True},
+                                    {"size_input": True, "agent_types": 5}])
 def test_backends_agree_with_extra_inputs(kwargs: dict) -> None:
     auto, plain = _backend_pair(**kwargs)
     batch = collate([make_scene(7, 1, holes=True), make_scene(1, 2), make_scene(4, 3)], 9)
@@ -885,6 +924,8 @@ def test_backends_agree_with_extra_inputs(kwargs: dict) -> None:
     extra = {"agent_type": types}
     if kwargs.get("heading_input"):
         extra["hist_heading"] = heading
+    if kwargs.get("size_input"):
+        extra["agent_size"] = types[..., None].float() * torch.tensor([0.7, 0.3])
     auto.train()
     with torch.no_grad():
         for _ in range(3):

@@ -199,6 +199,31 @@ def test_every_stored_position_is_its_raw_row(prepared_apollo, raw_train):
 
 
 # ------------------------------------------------------------------ 3. splits
+def test_each_agents_size_is_its_raw_row_at_its_latest_observed_step(prepared_apollo,
+                                                                    apollo_raw):
+    """length / width: the raw object_length / object_width of the agent's row at its
+    latest observed step (else its first step seen), read from the text independently."""
+    sizes: dict[tuple[str, int, int], tuple[float, float]] = {}
+    for path in sorted((apollo_raw / "prediction_train").glob("*.txt")):
+        with open(path) as f:
+            for line in f:
+                p = line.split()
+                if p:
+                    sizes[(path.name, int(p[0]), int(p[1]))] = (float(p[6]), float(p[7]))
+    for split in SPLITS:
+        table = pq.read_table(prepared_apollo / f"{split}.parquet")
+        assert table.schema.field("length").type == pa.float32()
+        c = columns(table)
+        got = np.stack([table.column(n).to_numpy() for n in ("length", "width")], axis=1)
+        for i, (src, sf, aid) in enumerate(zip(c["source"], c["start_frame"], c["agent_id"],
+                                               strict=True)):
+            seen = np.flatnonzero(c["valid"][i])
+            observed = seen[seen <= LAST_OBS]
+            t = observed[-1] if len(observed) else seen[0]
+            want = np.float32(sizes[(src, sf + int(t), aid)])
+            assert (got[i] == want).all(), (split, src, sf, aid, got[i], want)
+
+
 def test_by_file_split_is_disjoint_and_seeded(prepared_apollo, raw_train, apollo_raw, tmp_path):
     rec = manifest_of(prepared_apollo)["recordings"]
     names = sorted(raw_train)
@@ -472,6 +497,8 @@ BAD_INPUTS = {
                      "is not UTF-8 text"),
     "separator-like byte in line 1": (_replace_bytes(1, lambda b: b.replace(b" ", b"\x1f", 1)),
                                       "expected 10 whitespace-separated fields"),
+    "negative length": (_edit_field(BAD, LINE, 6, "-4.2"),
+                        "object_length -4.2, object_width"),
     "object id 1e30": (_edit_field(BAD, LINE, 1, "1e30"),
                        "column object_id is out of range: '1e30' (expected an integer within"),
     "no prediction_train": (_no_train_folder, "prediction_train/result_*_frame.txt (from "

@@ -93,6 +93,9 @@ def test_make_submit_trains_each_member_and_predicts_their_ensemble() -> None:
     assert ckpts == [f"runs/apolloscape_grip_pp_submit{s}/checkpoints/last.ckpt"
                      for s in ["", *(f"_{m}" for m in members)]]
     assert predict[predict.index("--eval_mirror") + 1] == "false"
+    # each fit trains on the folder prepare wrote and predict reads, not the config's
+    assert {argv[argv.index("--data.data_dir") + 1] for argv in fits} == {
+        predict[predict.index("--data") + 1]}
 
     one = _make_n("submit", "SUBMIT_MEMBERS=default")
     assert one.count(" fit ") == 1 and "--eval_mirror true" in one

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -123,6 +124,22 @@ def test_last_ckpt_is_the_last_epoch_not_the_best(tmp_path, synthetic_scenes, ca
     last = torch.load(ckpts / "last.ckpt", weights_only=True)
     assert last["epoch"] == 4
     assert last["loops"]["fit_loop"]["epoch_progress"]["current"]["completed"] == 4
+
+
+def test_without_the_progress_bar_each_epoch_prints_a_line(tmp_path, synthetic_scenes, capsys):
+    """A fit logging to a file (the bar off) says where it is, an epoch a line."""
+    cfg = tiny_fit_config(synthetic_scenes, tmp_path / "runs", max_epochs=2,
+                          limit_train_batches=2)
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    _, out, _ = _grip_here(capsys, "fit", "--config", str(path))
+    lines = [line for line in out.splitlines() if line.startswith("epoch ")]
+    assert [line.split(":")[0] for line in lines] == ["epoch 1/2", "epoch 2/2"]
+    assert all(re.search(r"train/loss \d+\.\d{4}  val/wsade \d+\.\d{4}  val/wsfde "
+                         r"\d+\.\d{4}  \d+\.\d s$", line) for line in lines), lines
+    _, out, _ = _grip_here(capsys, "fit", "--config", str(path), "--run.name", "bar",
+                           "--trainer.enable_progress_bar", "true")
+    assert not [line for line in out.splitlines() if line.startswith("epoch 1/2:")]
 
 
 def test_resume_after_sigkill_ends_like_uninterrupted(tmp_path, prepared_apollo, capsys):

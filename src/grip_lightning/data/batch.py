@@ -112,6 +112,8 @@ class SceneBatch:
     graph:      the settings ``adjacency`` was built with (re-splits rebuild it the same way)
     heading:    (B, N, T) float32 radians in the scene frame (rotation added), 0 where
                 invalid; None when the data has no heading
+    agent_size: (B, N, 2) float32 length and width in metres (ApolloScape's object sizes),
+                0 where unknown and in padding; None when the data has no sizes
     lane:       (B, N, T) int64 lane index (1 = leftmost), -1 where invalid, unknown or
                 padding; None when the data has no lanes (only NGSIM has them)
     lat_maneuver: (B, N) int64 at each agent's last observed step: 0 keep lane, 1 left,
@@ -135,6 +137,7 @@ class SceneBatch:
     history: int
     graph: GraphConfig | None = None
     heading: Tensor | None = None
+    agent_size: Tensor | None = None
     lane: Tensor | None = None
     lat_maneuver: Tensor | None = None
     lon_maneuver: Tensor | None = None
@@ -165,7 +168,8 @@ class SceneBatch:
             if value is None:
                 raise ValueError(
                     f"the model reads {name!r} but this data has none "
-                    "(a heading input needs a `heading` column in the prepared data; lane "
+                    "(a heading input needs a `heading` column in the prepared data, a size "
+                    "input the `length` and `width` columns (`grip prepare apolloscape`); lane "
                     "and maneuver inputs need NGSIM's labels from `grip prepare ngsim`)"
                 )
             out[name] = value

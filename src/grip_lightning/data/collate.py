@@ -98,6 +98,8 @@ class SceneCollator:
             history=h,
             graph=self.graph,
             heading=heading,
+            agent_size=None if a.agent_size is None else torch.from_numpy(
+                np.where(s.mask[..., None], a.agent_size[s.src], 0.0).astype(np.float32)),
             lane=s.lane,
             lat_maneuver=s.lat,
             lon_maneuver=s.lon,

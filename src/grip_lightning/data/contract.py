@@ -147,6 +147,8 @@ class SceneArrays:
     dt_seconds: float
     center: np.ndarray | None = None  # (A,) bool: the scene's centre agent (NGSIM), if known
     heading: np.ndarray | None = None  # (A, T) float32 world radians, 0 where invalid; if given
+    #: (A, 2) float32 length and width in metres, 0 where unknown; if the data give sizes
+    agent_size: np.ndarray | None = None
     #: NGSIM's labels (None elsewhere): lane index per step, 1 = leftmost, -1 where invalid
     #: or unknown; maneuver classes per agent at its last observed step (see maneuver_labels)
     lane: np.ndarray | None = None  # (A, T) int16
@@ -201,6 +203,7 @@ class SceneArrays:
             source=[s for s, k in zip(self.source, scenes, strict=True) if k],
             history=self.history, dt_seconds=self.dt_seconds,
             center=pick(self.center), heading=pick(self.heading),
+            agent_size=pick(self.agent_size),
             **{k: pick(v) for k, v in self.labels().items()},
         )
 
@@ -357,6 +360,7 @@ def load_split(folder: str | Path, split: str) -> SceneArrays:
                                 "give it at every valid step or at none")
         else:
             heading[~valid] = 0.0
+    agent_size = _agent_size(table, path)
     labels = _labels(table, valid, path)
     scene = table.column("scene_id").to_numpy()
     if len(scene) and (np.diff(scene) < 0).any():
@@ -380,8 +384,32 @@ def load_split(folder: str | Path, split: str) -> SceneArrays:
         center=(table.column("center").to_numpy(zero_copy_only=False).astype(bool)
                 if "center" in table.column_names else None),
         heading=heading,
+        agent_size=agent_size,
         **labels,
     )
+
+
+def _agent_size(table: Any, path: Path) -> np.ndarray | None:
+    """The optional length and width columns as (A, 2) float32 metres, NaN -> 0 (unknown);
+    both or neither, of a float type, never negative."""
+    have = [c for c in ("length", "width") if c in table.column_names]
+    if not have:
+        return None
+    if len(have) == 1:
+        raise ContractError(f"{path}: has {have[0]} but not "
+                            f"{'width' if have[0] == 'length' else 'length'} (expected both "
+                            "size columns or neither)")
+    cols = []
+    for name in ("length", "width"):
+        typ = table.schema.field(name).type
+        if not pa.types.is_floating(typ):
+            raise ContractError(f"{path}: column {name} has type {typ}; {_PARQUET}")
+        v = table.column(name).to_numpy(zero_copy_only=False).astype(np.float32)
+        if (v < 0).any() or np.isinf(v).any():
+            raise ContractError(f"{path}: column {name} holds negative or infinite sizes "
+                                "(expected metres >= 0, NaN where unknown)")
+        cols.append(np.nan_to_num(v, nan=0.0))
+    return np.stack(cols, axis=1)
 
 
 #: label column -> the values it may hold
@@ -421,6 +449,7 @@ def concat_arrays(parts: list[SceneArrays]) -> SceneArrays:
     sizes = np.concatenate([p.sizes for p in parts])
     centers = [p.center for p in parts]
     headings = [p.heading for p in parts]
+    sizes_m = [p.agent_size for p in parts]
     labels = {k: [p.labels()[k] for p in parts] for k in first.labels()}
     return SceneArrays(
         pos=np.concatenate([p.pos for p in parts]),
@@ -436,6 +465,7 @@ def concat_arrays(parts: list[SceneArrays]) -> SceneArrays:
         dt_seconds=first.dt_seconds,
         center=None if any(c is None for c in centers) else np.concatenate(centers),
         heading=None if any(h is None for h in headings) else np.concatenate(headings),
+        agent_size=None if any(z is None for z in sizes_m) else np.concatenate(sizes_m),
         # a label missing from one part is missing from the whole (like heading)
         **{k: None if any(v is None for v in vs) else np.concatenate(vs)
            for k, vs in labels.items()},
@@ -473,5 +503,5 @@ def observed_as_windows(arrays: SceneArrays, history: int) -> SceneArrays:
         scored=valid[:, h - 1].copy(), offsets=arrays.offsets, scene_id=arrays.scene_id,
         start_frame=arrays.start_frame - shift, source=arrays.source, history=h,
         dt_seconds=arrays.dt_seconds, center=arrays.center, heading=heading,
-        lane=lane, lat_maneuver=lat, lon_maneuver=lon,
+        agent_size=arrays.agent_size, lane=lane, lat_maneuver=lat, lon_maneuver=lon,
     )

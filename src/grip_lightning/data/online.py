@@ -21,8 +21,9 @@ def scene_arrays(history: Any, steps: int, history_len: int, dt_seconds: float =
     """One scene's observed rows -> SceneArrays (future steps empty).
 
     ``history``: a Polars/pandas frame or a dict of arrays with columns ``agent_id``,
-    ``frame``, ``x``, ``y`` and optionally ``agent_type`` (default 1) and ``heading``
-    (radians, for models with a heading input). The last
+    ``frame``, ``x``, ``y`` and optionally ``agent_type`` (default 1), ``heading``
+    (radians, for models with a heading input) and ``length`` and ``width`` (metres, for
+    models with a size input: each agent's latest row counts). The last
     ``history_len`` frames (by frame id, ``frame_step`` apart) are used; agents seen at the
     last frame come first (they are the ones predicted), then by id.
 
@@ -55,6 +56,7 @@ def scene_arrays(history: Any, steps: int, history_len: int, dt_seconds: float =
         np.ones(df.height, np.int64)
     xy = np.column_stack([_numpy(df[c], pl.Float64) for c in ("x", "y")])
     heading = _numpy(df["heading"], pl.Float64) if "heading" in df.columns else None
+    size = _sizes(df)
     if not np.isfinite(xy).all():
         raise HistoryError("history has NaN or infinite positions")
     if heading is not None and not np.isfinite(heading).all():
@@ -105,6 +107,11 @@ def scene_arrays(history: Any, steps: int, history_len: int, dt_seconds: float =
     if heading is not None:
         head = np.zeros((len(uniq), steps), dtype=np.float32)
         head[rows, t] = heading[kept].astype(np.float32)
+    agent_size = None
+    if size is not None:  # each agent's latest row: the last of its run, rows by (id, frame)
+        last_of_id = np.append(first_of_id[1:], True)
+        agent_size = np.zeros((len(uniq), 2), dtype=np.float32)
+        agent_size[rows[last_of_id]] = size[kept][last_of_id]
     agent_type = np.empty(len(uniq), dtype=np.int64)
     agent_type[rows] = types
     if (agent_type[rows] != types).any():  # a type that changes: its last row's counts
@@ -116,13 +123,30 @@ def scene_arrays(history: Any, steps: int, history_len: int, dt_seconds: float =
         agent_id=uniq[by_slot], scored=valid[:, history_len - 1].copy(),
         offsets=np.array([0, len(uniq)], dtype=np.int64), scene_id=np.zeros(1, np.int64),
         start_frame=np.array([first], np.int64), source=["online"], history=history_len,
-        dt_seconds=dt_seconds, heading=head,
+        dt_seconds=dt_seconds, heading=head, agent_size=agent_size,
     )
+
+
+def _sizes(df: pl.DataFrame) -> np.ndarray | None:
+    """The optional ``length`` and ``width`` columns as (rows, 2) float32 metres (both or
+    neither; finite, >= 0), else None."""
+    have = [c for c in ("length", "width") if c in df.columns]
+    if not have:
+        return None
+    if len(have) == 1:
+        raise HistoryError(f"history has {have[0]} but not "
+                           f"{'width' if have[0] == 'length' else 'length'} (expected both "
+                           "size columns or neither)")
+    size = np.column_stack([_numpy(df[c], pl.Float64) for c in have])
+    if not (np.isfinite(size) & (size >= 0)).all():
+        raise HistoryError("history has NaN, infinite or negative sizes (expected length "
+                           "and width in metres >= 0)")
+    return size.astype(np.float32)
 
 
 #: columns read as integers (ids, frame numbers, types) and as numbers (metres, radians)
 _INTEGER_COLUMNS = ("agent_id", "frame", "agent_type")
-_NUMBER_COLUMNS = ("x", "y", "heading")
+_NUMBER_COLUMNS = ("x", "y", "heading", "length", "width")
 
 
 def _check_dtypes(df: pl.DataFrame) -> None:
@@ -160,10 +184,13 @@ def _scene_arrays_polars(df: pl.DataFrame, steps: int, history_len: int, dt_seco
     if "agent_type" not in df.columns:
         df = df.with_columns(pl.lit(1).alias("agent_type"))
     has_heading = "heading" in df.columns
+    sized = _sizes(df) is not None  # checks them
     df = df.select(pl.col("agent_id").cast(pl.Int64), pl.col("frame").cast(pl.Int64),
                    pl.col("agent_type").cast(pl.Int64), pl.col("x").cast(pl.Float64),
                    pl.col("y").cast(pl.Float64),
-                   *([pl.col("heading").cast(pl.Float64)] if has_heading else []))
+                   *([pl.col("heading").cast(pl.Float64)] if has_heading else []),
+                   *([pl.col("length").cast(pl.Float32), pl.col("width").cast(pl.Float32)]
+                     if sized else []))
     df = df.filter(pl.col("frame").is_not_null())  # a row without a frame says nothing
     if df.height == 0:
         raise HistoryError("history has no row with a frame")
@@ -192,12 +219,18 @@ def _scene_arrays_polars(df: pl.DataFrame, steps: int, history_len: int, dt_seco
         heading = np.zeros((len(ids), steps), dtype=np.float32)
         heading[rows, t] = df["heading"].to_numpy().astype(np.float32)
     types = dict(zip(df["agent_id"].to_list(), df["agent_type"].to_list(), strict=True))
+    agent_size = None
+    if sized:  # each agent's latest row
+        latest = df.sort("frame").group_by("agent_id").last()
+        by_id = dict(zip(latest["agent_id"].to_list(),
+                         latest.select("length", "width").to_numpy(), strict=True))
+        agent_size = np.array([by_id[a] for a in ids], dtype=np.float32).reshape(-1, 2)
     return SceneArrays(
         pos=pos, valid=valid, agent_type=np.array([types[a] for a in ids], dtype=np.int64),
         agent_id=np.array(ids, dtype=np.int64), scored=valid[:, history_len - 1].copy(),
         offsets=np.array([0, len(ids)], dtype=np.int64), scene_id=np.zeros(1, np.int64),
         start_frame=np.array([first], np.int64), source=["online"], history=history_len,
-        dt_seconds=dt_seconds, heading=heading,
+        dt_seconds=dt_seconds, heading=heading, agent_size=agent_size,
     )
 
 

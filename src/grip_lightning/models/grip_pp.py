@@ -111,6 +111,7 @@ def context_features(
     agent_types: int = 0,
     hist_heading: Tensor | None = None,
     scene_pos: Tensor | None = None,
+    agent_size: Tensor | None = None,
 ) -> Tensor | None:
     """Extra input channels (B, N, Th, C) beyond the paper's three, or None.
 
@@ -120,6 +121,8 @@ def context_features(
     parked car from a standing pedestrian, which velocity alone cannot. ``scene_pos``
     (B, N, Th, 2, already scaled): scene-frame positions, 0 where unobserved, so the graph
     op's neighbour sums carry where the neighbours are, not only how they move.
+    ``agent_size`` (B, N, 2 metres): log(1 + length), log(1 + width) on every observed step
+    (S2TNet's shape input): a bus from a car, a cyclist from a pedestrian within one type.
     """
     parts = []
     mask = hist_valid.float().unsqueeze(-1)
@@ -133,6 +136,8 @@ def context_features(
         parts.append(onehot.unsqueeze(2) * mask)
     if scene_pos is not None:
         parts.append(scene_pos.float() * mask)
+    if agent_size is not None:
+        parts.append(torch.log1p(agent_size.float().clamp_min(0)).unsqueeze(2) * mask)
     return torch.cat(parts, dim=-1) if parts else None
 
 
@@ -666,6 +671,9 @@ class GripPPConfig(NetConfig):
     heading_input: bool = setting(
         False, "the authors' heading channel, here as cos/sin turned with the scene")
     agent_types: int = setting(0, "> 0: a one-hot of the agent type (that many classes)")
+    size_input: bool = setting(
+        False, "also feed each agent's length and width, log(1 + metres) (S2TNet's shape "
+        "input; needs the prepared data's length / width columns)")
     position_input: bool = setting(
         False, "also feed scene-frame positions / position_scale (the graph op then sums "
         "where neighbours are; the forecast is no longer translation-equivariant)")
@@ -726,7 +734,8 @@ class GripPPConfig(NetConfig):
     @property
     def in_channels(self) -> int:
         """Input channels per agent and step: motion (2) + mask, then the optional ones."""
-        return 3 + 2 * self.heading_input + self.agent_types + 2 * self.position_input
+        return (3 + 2 * self.heading_input + self.agent_types + 2 * self.position_input
+                + 2 * self.size_input)
 
 
 @configured_by(GripPPConfig)
@@ -758,8 +767,10 @@ class GripPP(nn.Module):
         self.canonical_frame = bool(cfg.canonical_frame)
         self.frame_sign = bool(cfg.frame_sign)
         # the batch fields forward() reads beyond the shared four (callers pass them by name)
+        self.size_input = bool(cfg.size_input)
         self.extra_inputs: tuple[str, ...] = (("hist_heading",) if cfg.heading_input else ()) + (
-            ("agent_type",) if cfg.agent_types else ())
+            ("agent_type",) if cfg.agent_types else ()) + (
+            ("agent_size",) if cfg.size_input else ())
         self.in_channels = cfg.in_channels
         self.input_bn: nn.Module = (ChannelBatchNorm(self.in_channels) if cfg.input_batchnorm
                                     else nn.Identity())
@@ -815,7 +826,7 @@ class GripPP(nn.Module):
     def forward(
         self, hist_pos: Tensor, hist_valid: Tensor, adjacency: Tensor, agent_mask: Tensor,
         need: Tensor | None = None, hist_heading: Tensor | None = None,
-        agent_type: Tensor | None = None,
+        agent_type: Tensor | None = None, agent_size: Tensor | None = None,
     ) -> Tensor:
         """Predict future positions.
 
@@ -829,8 +840,9 @@ class GripPP(nn.Module):
         decoders then skip agents needing none (they are held where last seen) and stop
         early for agents needing fewer steps (their later steps are filler, not a
         forecast). Decoder rows are independent, so every used prediction and every
-        gradient is the same as without it. ``hist_heading`` (B, N, Th) and ``agent_type``
-        (B, N): read when ``heading_input`` / ``agent_types`` ask for them.
+        gradient is the same as without it. ``hist_heading`` (B, N, Th), ``agent_type``
+        (B, N) and ``agent_size`` (B, N, 2): read when ``heading_input`` / ``agent_types`` /
+        ``size_input`` ask for them (a size does not turn with the scene).
         """
         if self.canonical_frame:  # turn each scene to its axis, the forecast back from it
             axis = self.frame_angle(hist_pos, hist_valid)
@@ -838,10 +850,11 @@ class GripPP(nn.Module):
             heading = None if hist_heading is None else (hist_heading - axis.view(-1, 1, 1)
                                                          ) * hist_valid
             out = self._over_turns(_turn_each(hist_pos, -axis) * valid, hist_valid,
-                                   adjacency, agent_mask, need, heading, agent_type)
+                                   adjacency, agent_mask, need, heading, agent_type,
+                                   agent_size)
             return _turn_each(out, axis)
         return self._over_turns(hist_pos, hist_valid, adjacency, agent_mask, need,
-                                hist_heading, agent_type)
+                                hist_heading, agent_type, agent_size)
 
     def frame_angle(self, hist_pos: Tensor, hist_valid: Tensor) -> Tensor:
         """The angle (B,) ``canonical_frame`` turns each scene by minus: its axis of motion,
@@ -851,6 +864,7 @@ class GripPP(nn.Module):
     def _over_turns(
         self, hist_pos: Tensor, hist_valid: Tensor, adjacency: Tensor, agent_mask: Tensor,
         need: Tensor | None, hist_heading: Tensor | None, agent_type: Tensor | None,
+        agent_size: Tensor | None = None,
     ) -> Tensor:
         """``forward`` in the scene's frame: one pass in training, the average over the
         eval-time turns (and mirrors) in eval."""
@@ -858,7 +872,7 @@ class GripPP(nn.Module):
         mirrors = (False, True) if self.eval_mirror and not self.training else (False,)
         if k == 1 and len(mirrors) == 1:
             return self._predict(hist_pos, hist_valid, adjacency, agent_mask, need,
-                                 hist_heading, agent_type)
+                                 hist_heading, agent_type, agent_size)
         out = 0
         valid = hist_valid.unsqueeze(-1).to(hist_pos.dtype)
         for j in range(k):  # distances do not change: the adjacency holds for every turn
@@ -871,13 +885,14 @@ class GripPP(nn.Module):
                     pos = _mirror(turned)
                     head = None if heading is None else (math.pi - heading) * hist_valid
                 pred = self._predict(pos, hist_valid, adjacency, agent_mask, need, head,
-                                     agent_type)
+                                     agent_type, agent_size)
                 out = out + _turn(_mirror(pred) if mirror else pred, -angle)
         return out / (k * len(mirrors))
 
     def _predict(
         self, hist_pos: Tensor, hist_valid: Tensor, adjacency: Tensor, agent_mask: Tensor,
         need: Tensor | None, hist_heading: Tensor | None, agent_type: Tensor | None,
+        agent_size: Tensor | None = None,
     ) -> Tensor:
         """One forward pass (``forward`` without the eval-time rotations)."""
         b, n, th, _ = hist_pos.shape
@@ -891,10 +906,13 @@ class GripPP(nn.Module):
         feats = build_features(hist_pos, hist_valid, self.input, self.position_scale)
         if self.heading_input and hist_heading is None:
             raise ValueError("heading_input is on: forward needs hist_heading")
+        if self.size_input and agent_size is None:
+            raise ValueError("size_input is on: forward needs agent_size")
         extra = context_features(
             hist_valid, agent_type, self.agent_types,
             hist_heading if self.heading_input else None,
-            hist_pos / self.position_scale if self.position_input else None)
+            hist_pos / self.position_scale if self.position_input else None,
+            agent_size if self.size_input else None)
         if extra is not None:
             feats = torch.cat([feats, extra.to(feats.dtype)], dim=-1)
         idx = agent_mask.reshape(-1).nonzero().squeeze(1)  # (M,) flat indices of real slots

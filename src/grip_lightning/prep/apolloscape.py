@@ -63,6 +63,11 @@ def read_raw(paths: list[Path], on_file: Callable[[Path], None] | None = None) -
         raise PrepareError(
             paths[r["file"]], f"unknown object_type {r['object_type']} (expected 1..5)", r["line"]
         )
+    r = first_bad(~((pl.col("length") >= 0) & (pl.col("width") >= 0)))
+    if r:
+        raise PrepareError(
+            paths[r["file"]], f"object_length {r['length']}, object_width {r['width']} "
+            "(expected sizes >= 0 m)", r["line"])
     r = first_bad(pl.col("frame_id") < pl.col("frame_id").shift(1).over("file"))
     if r:
         raise PrepareError(
@@ -133,6 +138,7 @@ def long_table(df: pl.DataFrame, names: list[str]) -> pl.DataFrame:
         pl.col("object_id").alias("agent_id"),
         pl.col("object_type").alias("agent_type"),
         "x", "y", "heading",
+        pl.col("length").cast(pl.Float32), pl.col("width").cast(pl.Float32),
     )
 
 

@@ -6,6 +6,8 @@ scene_id int64, source string, start_frame int64, agent_id int64, agent_type int
 scored bool (present at the last observed step), x, y: fixed-size float64 lists of
 history + future steps, heading: the same in float32 (NaN where absent), valid: fixed-size
 bool list. Metres (radians), world frame.
+Optional: length, width float32 (metres, NaN where unknown): each agent's size at its latest
+observed step, else its first step seen; written when the long table has them (ApolloScape).
 Optional: center bool (the scene's centre agent, e.g. NGSIM's one vehicle per scene; written
 only by datasets that have one, which then put it in slot 0: it is always scored).
 Optional labels (NGSIM only, :func:`with_labels`): lane, a fixed-size int8 list of history +
@@ -35,8 +37,11 @@ import polars as pl
 import pyarrow as pa
 
 #: 2: the optional lane / lat_maneuver / lon_maneuver columns (older folders are rebuilt);
-#: 3: x and y in float64 (were float32: UTM-sized coordinates lost up to 0.25 m).
-SCHEMA_VERSION = 3
+#: 3: x and y in float64 (were float32: UTM-sized coordinates lost up to 0.25 m);
+#: 4: the optional length / width columns (ApolloScape's object sizes).
+SCHEMA_VERSION = 4
+#: The optional per-agent size columns (metres), read when a long table has them.
+SIZE_COLUMNS = ("length", "width")
 #: The optional label columns, in the manifest's ``labels``.
 LABELS = ("lane", "lat_maneuver", "lon_maneuver")
 #: Class names of the maneuver columns by value (the manifest's per-split counts).
@@ -86,14 +91,14 @@ def segment(
             .join(rows, on=["source", "frame", "agent_id"], how="inner")
         )
     last_obs = history - 1
+    sized = [c for c in SIZE_COLUMNS if c in rows.columns]
     agents = hits.group_by("scene_id", "agent_id").agg(
         pl.col("source").first(),
         pl.col("start_frame").first(),
         (pl.col("t") == last_obs).any().alias("scored"),
-        # type at the latest observed step if any, else at the first step seen
-        pl.col("agent_type")
-        .sort_by(pl.when(pl.col("t") <= last_obs).then(-pl.col("t")).otherwise(pl.col("t")))
-        .first(),
+        # type (and size) at the latest observed step if any, else at the first step seen
+        *(pl.col(c).sort_by(pl.when(pl.col("t") <= last_obs).then(-pl.col("t"))
+                            .otherwise(pl.col("t"))).first() for c in ("agent_type", *sized)),
     )
     with_center = members is not None and "center" in members.columns
     if with_center:
@@ -128,6 +133,8 @@ def segment(
         heading=arrays["heading"],
         valid=valid,
         center=agents["center"].to_numpy() if with_center else None,
+        size=(np.stack([agents[c].to_numpy() for c in SIZE_COLUMNS], axis=1)
+              if len(sized) == len(SIZE_COLUMNS) else None),
     )
 
 
@@ -148,10 +155,12 @@ def contract_table(
     heading: np.ndarray,
     valid: np.ndarray,
     center: np.ndarray | None = None,
+    size: np.ndarray | None = None,
 ) -> pa.Table:
     """Assemble the contract's Arrow table (types fixed here, in one place).
 
     ``center`` (optional): the scene's centre agent; the column is written only when given.
+    ``size`` (optional, (A, 2) metres): the length and width columns, likewise.
     """
     columns = {
         "scene_id": pa.array(np.asarray(scene_id, dtype=np.int64)),
@@ -167,6 +176,9 @@ def contract_table(
     }
     if center is not None:
         columns["center"] = pa.array(np.asarray(center, dtype=bool))
+    if size is not None:
+        for j, name in enumerate(SIZE_COLUMNS):
+            columns[name] = pa.array(np.asarray(size, dtype=np.float32)[:, j])
     return pa.table(columns)
 
 

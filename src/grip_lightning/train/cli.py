@@ -39,6 +39,7 @@ from grip_lightning.train import run_folder
 from grip_lightning.train.checkpoint_io import AtomicCheckpointIO
 from grip_lightning.train.csvlog import ResumableCSVLogger
 from grip_lightning.train.dashboards import DashboardSummary, plain_tree
+from grip_lightning.train.epoch_line import EpochLine
 from grip_lightning.train.module import GripModule
 from grip_lightning.util.atomic import atomic_write
 from grip_lightning.util.errors import GripError
@@ -310,6 +311,8 @@ class GripCLI(LightningCLI):
         full = plain_tree(cfg)
         full.pop("config", None)  # the config files' paths: the values are what counts
         callbacks = [*checkpoints, RunInfo(run_dir), DashboardSummary(full, run_dir)]
+        if trainer_cfg.get("enable_progress_bar") is False:  # a log file: a line an epoch
+            callbacks.append(EpochLine())
         configured = trainer_cfg.get("callbacks") or []
         if not isinstance(configured, list):
             configured = [configured]

@@ -98,6 +98,7 @@ COVERS: dict[str, Callable[[Any], bool]] = {
     "position_scale": _any, "input_batchnorm": _any, "agent_types": _any,
     "relu_after_graph": _off,  # the block kernel fuses BatchNorm straight into the shift
     "heading_input": _off, "position_input": _off,  # channels this path does not build
+    "size_input": _off,
     "canonical_frame": _any, "frame_sign": _any, "eval_rotations": _any,
     "eval_mirror": _off,  # the mirrored passes are not built here
     "attention_layers": _any, "attention_heads": _any,  # the net's own attention modules
