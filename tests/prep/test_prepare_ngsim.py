@@ -23,6 +23,7 @@ from contract_rows import load_contract_rows
 
 from grip_lightning.prep import ngsim
 from grip_lightning.prep.errors import PrepareError
+from grip_lightning.prep.scenes import SCHEMA_VERSION
 
 SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 SUBSET = SHARED_DATA / "ngsim_us101_subset" / "us101_subset.csv.gz"
@@ -878,7 +879,7 @@ def test_an_older_prepared_folder_is_rebuilt_with_labels(tmp_path, monkeypatch):
     monkeypatch.undo()
     new = ngsim.prepare(path, tmp_path / "out", progress=False)
     assert new["skipped"] is False and new["fingerprint"] != old["fingerprint"]
-    assert new["schema_version"] == 3
+    assert new["schema_version"] == SCHEMA_VERSION
 
 
 def test_real_subset_has_labels_matching_the_rule(prepared, tables):
