@@ -389,18 +389,31 @@ def load_split(folder: str | Path, split: str) -> SceneArrays:
     )
 
 
+#: The optional per-agent size columns (metres): both or neither
+SIZE_COLUMNS = ("length", "width")
+
+
+def size_columns(names: Any) -> bool:
+    """Whether ``names`` hold the size columns; ``ValueError`` naming the one missing when
+    only one of them is there."""
+    have = [c for c in SIZE_COLUMNS if c in names]
+    if len(have) == 1:
+        other = SIZE_COLUMNS[1 - SIZE_COLUMNS.index(have[0])]
+        raise ValueError(f"has {have[0]} but not {other} (expected both size columns or "
+                         "neither)")
+    return bool(have)
+
+
 def _agent_size(table: Any, path: Path) -> np.ndarray | None:
     """The optional length and width columns as (A, 2) float32 metres, NaN -> 0 (unknown);
     both or neither, of a float type, never negative."""
-    have = [c for c in ("length", "width") if c in table.column_names]
-    if not have:
-        return None
-    if len(have) == 1:
-        raise ContractError(f"{path}: has {have[0]} but not "
-                            f"{'width' if have[0] == 'length' else 'length'} (expected both "
-                            "size columns or neither)")
+    try:
+        if not size_columns(table.column_names):
+            return None
+    except ValueError as e:
+        raise ContractError(f"{path}: {e}") from None
     cols = []
-    for name in ("length", "width"):
+    for name in SIZE_COLUMNS:
         typ = table.schema.field(name).type
         if not pa.types.is_floating(typ):
             raise ContractError(f"{path}: column {name} has type {typ}; {_PARQUET}")

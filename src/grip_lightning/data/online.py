@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from grip_lightning.data.contract import AGENT_TYPES, SceneArrays
+from grip_lightning.data.contract import AGENT_TYPES, SIZE_COLUMNS, SceneArrays, size_columns
 from grip_lightning.data.errors import HistoryError
 
 
@@ -130,14 +130,12 @@ def scene_arrays(history: Any, steps: int, history_len: int, dt_seconds: float =
 def _sizes(df: pl.DataFrame) -> np.ndarray | None:
     """The optional ``length`` and ``width`` columns as (rows, 2) float32 metres (both or
     neither; finite, >= 0), else None."""
-    have = [c for c in ("length", "width") if c in df.columns]
-    if not have:
-        return None
-    if len(have) == 1:
-        raise HistoryError(f"history has {have[0]} but not "
-                           f"{'width' if have[0] == 'length' else 'length'} (expected both "
-                           "size columns or neither)")
-    size = np.column_stack([_numpy(df[c], pl.Float64) for c in have])
+    try:
+        if not size_columns(df.columns):
+            return None
+    except ValueError as e:
+        raise HistoryError(f"history {e}") from None
+    size = np.column_stack([_numpy(df[c], pl.Float64) for c in SIZE_COLUMNS])
     if not (np.isfinite(size) & (size >= 0)).all():
         raise HistoryError("history has NaN, infinite or negative sizes (expected length "
                            "and width in metres >= 0)")

@@ -36,12 +36,12 @@ import numpy as np
 import polars as pl
 import pyarrow as pa
 
+from grip_lightning.data.contract import SIZE_COLUMNS
+
 #: 2: the optional lane / lat_maneuver / lon_maneuver columns (older folders are rebuilt);
 #: 3: x and y in float64 (were float32: UTM-sized coordinates lost up to 0.25 m);
 #: 4: the optional length / width columns (ApolloScape's object sizes).
 SCHEMA_VERSION = 4
-#: The optional per-agent size columns (metres), read when a long table has them.
-SIZE_COLUMNS = ("length", "width")
 #: The optional label columns, in the manifest's ``labels``.
 LABELS = ("lane", "lat_maneuver", "lon_maneuver")
 #: Class names of the maneuver columns by value (the manifest's per-split counts).
