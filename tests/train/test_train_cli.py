@@ -135,8 +135,8 @@ def test_without_the_progress_bar_each_epoch_prints_a_line(tmp_path, synthetic_s
     _, out, _ = _grip_here(capsys, "fit", "--config", str(path))
     lines = [line for line in out.splitlines() if line.startswith("epoch ")]
     assert [line.split(":")[0] for line in lines] == ["epoch 1/2", "epoch 2/2"]
-    assert all(re.search(r"train/loss \d+\.\d{4}  val/wsade \d+\.\d{4}  val/wsfde "
-                         r"\d+\.\d{4}  \d+\.\d s$", line) for line in lines), lines
+    assert all(re.fullmatch(r"epoch \d/2: train/loss \d+\.\d{4}  val/wsade \d+\.\d{4}  val/wsfde "
+                         r"\d+\.\d{4}  \d+\.\d s", line) for line in lines), lines
     _, out, _ = _grip_here(capsys, "fit", "--config", str(path), "--run.name", "bar",
                            "--trainer.enable_progress_bar", "true")
     assert not [line for line in out.splitlines() if line.startswith("epoch 1/2:")]

@@ -19,12 +19,9 @@ KEYS = ("train/loss_epoch", "val/wsade", "val/wsfde")
 
 def epoch_line(epoch: int, max_epochs: int, metrics: dict[str, float], seconds: float) -> str:
     """``epoch 3/45: train/loss 1.2345  val/wsade 1.3456  27.1 s`` (epoch counted from 1)."""
-    parts = [f"epoch {epoch + 1}/{max_epochs}:"]
-    for key in KEYS:
-        if key in metrics:
-            parts.append(f"{key.removesuffix('_epoch')} {metrics[key]:.4f}")
-    parts.append(f"{seconds:.1f} s")
-    return "  ".join(parts)
+    parts = [f"{key.removesuffix('_epoch')} {metrics[key]:.4f}" for key in KEYS
+             if key in metrics]
+    return f"epoch {epoch + 1}/{max_epochs}: " + "  ".join([*parts, f"{seconds:.1f} s"])
 
 
 class EpochLine(Callback):
