@@ -101,12 +101,12 @@ def test_export_matches_pytorch_with_dynamic_agents(fmt, suffix, small_predictor
 @pytest.mark.parametrize("fmt, suffix", [("torchscript", ".ts"), ("onnx", ".onnx"),
                                          ("pt2", ".pt2")])
 def test_export_passes_the_extra_inputs(fmt, suffix, prepared_apollo, tmp_path):
-    """A net reading agent types and headings (and averaging two turns; positions as input
-    channels too, turned to the scene's axis) exports with those inputs after the shared
-    four, and the loaded file is fed them by name."""
+    """A net reading agent types, headings and sizes (and averaging two turns; positions as
+    input channels too, turned to the scene's axis) exports with those inputs after the
+    shared four, and the loaded file is fed them by name."""
     torch.manual_seed(0)  # one GRU layer: the extra inputs' plumbing, at half the export time
     net = GripPP(hidden_channels=16, r=4, num_seq2seq=1, num_blocks=1, rnn_layers=1,
-                 agent_types=5, heading_input=True, eval_rotations=2,
+                 agent_types=5, heading_input=True, size_input=True, eval_rotations=2,
                  position_input=True, position_scale=10.0, canonical_frame=True).eval()
     with torch.no_grad():
         for p in net.parameters():
@@ -116,7 +116,7 @@ def test_export_passes_the_extra_inputs(fmt, suffix, prepared_apollo, tmp_path):
     r = export(rich, fmt, tmp_path / f"m{suffix}", test)
     assert r["max_abs_diff_m"] <= 1e-4
     loaded = Predictor.from_exported(tmp_path / f"m{suffix}")
-    assert loaded.net.extra_inputs == ("hist_heading", "agent_type")
+    assert loaded.net.extra_inputs == ("hist_heading", "agent_type", "agent_size")
     a = loaded.predict_split(test, batch_size=50)
     b = rich.predict_split(test, batch_size=50)
     np.testing.assert_allclose(a["x"], b["x"], atol=1e-4)

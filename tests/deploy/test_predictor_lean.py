@@ -175,6 +175,51 @@ def test_lean_equals_batch_path_other_architectures(net_kw, graph, scenes):
                      scenes[name])
 
 
+def _with_sizes(history: pl.DataFrame, seed: int) -> pl.DataFrame:
+    """``history`` with length and width columns: a size per agent (0.4-12 m), and for some
+    agents an earlier row that says otherwise (each agent's latest row counts)."""
+    rng = np.random.default_rng(seed)
+    ids = history["agent_id"].unique().sort()
+    size = pl.DataFrame({"agent_id": ids, "length": rng.uniform(0.4, 12.0, len(ids)),
+                         "width": rng.uniform(0.4, 3.0, len(ids))})
+    out = history.join(size, on="agent_id", how="left")
+    first = pl.col("frame") == pl.col("frame").min().over("agent_id")
+    latest = pl.col("frame") == pl.col("frame").max().over("agent_id")
+    return out.with_columns(pl.when(first & ~latest).then(pl.col("length") * 3)
+                            .otherwise(pl.col("length")).alias("length"))
+
+
+@pytest.mark.parametrize("net_kw", [
+    {"size_input": True, "eval_rotations": 2, "canonical_frame": True},
+    {"size_input": True, "agent_types": 5, "attention_layers": 1, "attention_heads": 2},
+], ids=["size-canonical-2turns", "size-types-attention"])
+def test_lean_equals_batch_path_with_the_size_input(net_kw, scenes):
+    """The one-scene path builds the size channels as the batch path does (after the type
+    one-hot), from each agent's latest row; and the sizes move its forecast."""
+    net = _net(2, hidden_channels=16, r=4, num_seq2seq=2, **net_kw)
+    p = Predictor(net, GraphConfig())
+    assert p.lean() is not None
+    calls: list[str] = []
+    real_call = LeanGripPP.__call__
+
+    def counted(self, *a, **k):  # noqa: ANN001, ANN002, ANN003, ANN202
+        calls.append("lean")
+        return real_call(self, *a, **k)
+
+    for name in ("one agent", "many agents", "comings and goings"):
+        scene = _with_sizes(scenes[name], seed=len(name))
+        calls.clear()
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(LeanGripPP, "__call__", counted)
+            got = p.predict(scene)
+        assert calls, name  # the one-scene path answered
+        _assert_same(got, _batch_path(p).predict(scene), scene)
+        other = p.predict(scene.with_columns(pl.col("length") * 0.2))
+        assert not np.allclose(other["x"].to_numpy(), got["x"].to_numpy(), atol=1e-4), name
+    with pytest.raises(HistoryError, match="length"):
+        p.predict(scenes["one agent"])  # no size columns: one line naming them
+
+
 def test_lean_with_two_threads_splits_rows_and_agrees(default_net, scenes):
     """On two threads the recurrent products run on row halves (``LeanGripPP._bmm``)."""
     default_net.eval_rotations = 2
@@ -347,7 +392,7 @@ def test_nets_the_lean_path_does_not_cover_take_the_batch_path(scenes):
     # every restricted setting of the allow-list, at a value it does not cover
     restricted = [k for k, ok in COVERS.items() if ok is not _any]
     uncovered = {"rnn": "lstm", "relu_after_graph": True, "heading_input": True,
-                 "position_input": True, "eval_mirror": True, "size_input": True}
+                 "position_input": True, "eval_mirror": True}
     assert sorted(restricted) == sorted(uncovered)
     for key, value in uncovered.items():
         net = _net(3, **small, **{key: value})

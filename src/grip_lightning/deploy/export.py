@@ -49,7 +49,7 @@ class ExportError(GripError):
 
 
 #: extra net inputs export can pass (each with dynamic scenes (dim 0) and agents (dim 1))
-EXPORTABLE_EXTRA = ("agent_type", "hist_heading")
+EXPORTABLE_EXTRA = ("agent_type", "hist_heading", "agent_size")
 
 
 class _Positional(nn.Module):

@@ -25,7 +25,7 @@ from grip_lightning.data.collate import SceneCollator
 from grip_lightning.data.contract import SceneArrays
 from grip_lightning.data.graph import GraphConfig
 from grip_lightning.data.online import scene_arrays
-from grip_lightning.deploy.errors import ModelError, first_line
+from grip_lightning.deploy.errors import HistoryError, ModelError, first_line
 from grip_lightning.models import MODELS, build_model, net_from_checkpoint
 from grip_lightning.models.fast.lean import LeanGripPP, scene_graph
 from grip_lightning.models.grip_pp import last_observed_position
@@ -236,9 +236,12 @@ class Predictor:
         pos = batch.hist_pos[0].numpy()
         adj = np.ascontiguousarray(batch.adjacency[0].numpy().transpose(2, 1, 0))
         agent_type = batch.agent_type[0].numpy() if batch.agent_type is not None else None
+        size = batch.agent_size[0].numpy() if batch.agent_size is not None else None
+        if lean.size_input and size is None:
+            return None  # the batch path says what is missing
         with torch.inference_mode():
             fore = lean(np.ascontiguousarray(pos, dtype=np.float32), valid, adj, p,
-                        int(self.net.eval_rotations), agent_type)
+                        int(self.net.eval_rotations), agent_type, size)
         out = last_observed_position(batch.hist_pos, batch.hist_valid)[:, :, None].expand(
             -1, -1, lean.future, -1).clone()
         out[0, :p] = torch.from_numpy(fore)
@@ -292,6 +295,12 @@ class Predictor:
         fut = int(self.future or 6)
         arrays = scene_arrays(history, hist + fut, hist, frame_step=frame_step,
                               agent_types=agent_types)
+        needs = getattr(self.net, "extra_inputs", ())
+        for name, column, have in (("hist_heading", "a `heading` column (radians)",
+                                    arrays.heading), ("agent_size", "`length` and `width` "
+                                    "columns (metres)", arrays.agent_size)):
+            if name in needs and have is None:
+                raise HistoryError(f"the model reads {name}: history needs {column}")
         last = int(arrays.start_frame[0]) + (hist - 1) * frame_step
         lean = self.lean() if self.precision == "32" else None
         found = None if lean is None else self._predict_lean(lean, arrays)
@@ -340,7 +349,8 @@ class Predictor:
         last = valid[:, h - 1]
         p = int(last.sum())
         if (p == 0 or not last[:p].all() or (laid.scored[:n] != last).any()
-                or (lean.max_agents is not None and n > lean.max_agents)):
+                or (lean.max_agents is not None and n > lean.max_agents)
+                or (lean.size_input and laid.agent_size is None)):
             return None
         pos = laid.pos[:n, :h].astype(np.float64)  # world metres (float64: exact)
         origin = pos[:p, h - 1].sum(0) / p  # mean of the agents seen at the last step
@@ -348,7 +358,8 @@ class Predictor:
         rel = ((pos - origin) * valid[..., None]).astype(np.float32)
         adj = scene_graph(rel[:, h - 1], last, self.graph)
         with torch.inference_mode():
-            pred = lean(rel, valid, adj, p, int(self.net.eval_rotations), laid.agent_type[:n])
+            pred = lean(rel, valid, adj, p, int(self.net.eval_rotations), laid.agent_type[:n],
+                        None if laid.agent_size is None else laid.agent_size[:n])
         if not np.isfinite(pred).all():
             self._not_finite(laid.scene_id[0])
         return laid.agent_id[:p], laid.agent_type[:p], pred.astype(np.float64) + origin

@@ -98,7 +98,7 @@ COVERS: dict[str, Callable[[Any], bool]] = {
     "position_scale": _any, "input_batchnorm": _any, "agent_types": _any,
     "relu_after_graph": _off,  # the block kernel fuses BatchNorm straight into the shift
     "heading_input": _off, "position_input": _off,  # channels this path does not build
-    "size_input": _off,
+    "size_input": _any,
     "canonical_frame": _any, "frame_sign": _any, "eval_rotations": _any,
     "eval_mirror": _off,  # the mirrored passes are not built here
     "attention_layers": _any, "attention_heads": _any,  # the net's own attention modules
@@ -161,6 +161,7 @@ class LeanGripPP:
         self.k = net.k
         self.canonical = net.canonical_frame
         self.agent_types = net.agent_types
+        self.size_input = net.size_input
         with torch.no_grad():
             self.lift_w = net.lift.weight.detach().contiguous()
             self.lift_b = net.lift.bias.detach().contiguous()
@@ -229,14 +230,16 @@ class LeanGripPP:
 
     # -- the forward ------------------------------------------------------------------------
     def __call__(self, pos: np.ndarray, valid: np.ndarray, adj: np.ndarray, present: int,
-                 rotations: int, agent_type: np.ndarray | None = None) -> np.ndarray:
+                 rotations: int, agent_type: np.ndarray | None = None,
+                 agent_size: np.ndarray | None = None) -> np.ndarray:
         """Forecast (present, F, 2) float32 in the scene frame, averaged over ``rotations``
         turns as ``GripPP.forward`` (in the scene's axis frame with ``canonical_frame``).
 
         pos: (N, Th, 2) float32 scene-frame history, 0 where invalid; valid: (N, Th) bool;
         adj: :func:`scene_graph`'s (N, N, K); the first ``present`` agents are those seen at
         the last observed step (the only ones decoded); agent_type: (N,) ids, read by a net
-        with ``agent_types``.
+        with ``agent_types``; agent_size: (N, 2) length and width in metres, read by a net
+        with ``size_input``.
         """
         n, th, _ = pos.shape
         if self.canonical:  # GripPP.forward's turn to the scene's axis: its function, its
@@ -248,7 +251,7 @@ class LeanGripPP:
                 * valid[..., None].astype(np.float32)
         r = rotations
         rows = n * r  # agent-major: row i * r + j is agent i turned by turn j
-        turned, feats = self._features(pos, valid, r, agent_type)
+        turned, feats = self._features(pos, valid, r, agent_type, agent_size)
         x = torch.from_numpy(feats.reshape(rows * th, -1))
         if not isinstance(self.net.input_bn, nn.Identity):
             x = self.net.input_bn(x.view(rows, th, -1)).view(rows * th, -1)
@@ -293,9 +296,11 @@ class LeanGripPP:
         return np.ascontiguousarray(out.transpose(1, 0, 2))
 
     def _features(self, pos: np.ndarray, valid: np.ndarray, r: int,
-                  agent_type: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+                  agent_type: np.ndarray | None, agent_size: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
         """The turned history (N, r, Th, 2) and ``build_features`` of it (N, r, Th, 3),
-        with ``context_features``' one-hot of the agent types after it."""
+        with ``context_features``' one-hot of the agent types and log(1 + size) after it
+        (a size does not turn with the scene)."""
         n, th, _ = pos.shape
         mask = valid.astype(np.float32)[:, None, :, None]
         if r == 1:
@@ -306,13 +311,21 @@ class LeanGripPP:
                 tx, ty = _turn(pos[..., 0], pos[..., 1], 2 * math.pi * j / r)
                 turned[:, j, :, 0], turned[:, j, :, 1] = tx, ty
             turned *= mask
-        feats = np.empty((n, r, th, 3 + self.agent_types), np.float32)
-        if self.agent_types:
+        at = self.agent_types
+        feats = np.empty((n, r, th, 3 + at + 2 * self.size_input), np.float32)
+        if at:
             if agent_type is None:
                 raise ValueError("agent_types > 0 needs the agent_type input")
-            ids = np.arange(1, self.agent_types + 1)
+            ids = np.arange(1, at + 1)
             onehot = (np.asarray(agent_type)[:, None] == ids).astype(np.float32)
-            feats[..., 3:] = onehot[:, None, None, :] * mask
+            feats[..., 3:3 + at] = onehot[:, None, None, :] * mask
+        if self.size_input:
+            if agent_size is None:
+                raise ValueError("size_input is on: the forward needs agent_size")
+            # torch's float32 log1p: the batch path's very values
+            size = torch.log1p(torch.from_numpy(np.asarray(agent_size, np.float32))
+                               .clamp_min(0)).numpy()
+            feats[..., 3 + at:] = size[:, None, None, :] * mask
         if self.velocity:
             both = (valid[:, 1:] & valid[:, :-1]).astype(np.float32)[:, None, :, None]
             feats[:, :, 0, :2] = 0.0
