@@ -544,3 +544,13 @@ def test_batch_size_one_takes_the_one_scene_path(default_net, synthetic_scenes, 
             got, want = one[c].to_numpy(), other[c].to_numpy()
             np.testing.assert_allclose(got, want, rtol=0,
                                        atol=max(1e-5, 8 * ULP32 * np.abs(want).max()))
+
+
+def test_a_history_without_the_columns_the_net_reads_is_one_history_error(scenes):
+    """A heading net on rows without `heading`, a size net on rows without `length` /
+    `width`: ``HistoryError`` naming the columns, before either path runs."""
+    small = {"hidden_channels": 8, "r": 2, "num_seq2seq": 1, "num_blocks": 1}
+    for kw, column in (({"heading_input": True}, "heading"), ({"size_input": True}, "width")):
+        p = Predictor(_net(4, **small, **kw), GraphConfig())
+        with pytest.raises(HistoryError, match=column):
+            p.predict(scenes["comings and goings"])
