@@ -106,21 +106,30 @@ def test_fit_writes_run_folder_and_tests_best(tmp_path, prepared_apollo, capsys)
     assert rc != 0 and "already holds a run" in (err + out)
 
 
-def test_last_ckpt_is_the_last_epoch_not_the_best(tmp_path, synthetic_scenes, capsys):
+def test_last_ckpt_is_the_last_epoch_not_the_best(tmp_path, synthetic_scenes, capsys,
+                                                  monkeypatch):
     """last.ckpt holds the final epoch's weights even when an earlier epoch was the best
     (Lightning 2.6's save_last alone rewrites it only with a new best)."""
+    import itertools
+
     import torch
 
+    from grip_lightning.eval.metrics import ApolloMetrics
+
+    # every evaluation scores worse than the one before, so the first epoch is the best
+    # whatever the training does (a large step made that depend on the thread count)
+    real, calls = ApolloMetrics.compute, itertools.count()
+    monkeypatch.setattr(ApolloMetrics, "compute",
+                        lambda self: {**real(self), "wsade": real(self)["wsade"] + next(calls)})
     cfg = tiny_fit_config(synthetic_scenes, tmp_path / "runs", max_epochs=5,
                           limit_train_batches=2)
-    cfg["model"]["lr"] = 0.5  # a step too large: validation gets worse after the first epochs
     path = tmp_path / "tiny.yaml"
     path.write_text(yaml.safe_dump(cfg))
     _grip_here(capsys, "fit", "--config", str(path))
     ckpts = tmp_path / "runs" / "tiny" / "checkpoints"
     (best,) = ckpts.glob("best-epoch*.ckpt")
     best_epoch = torch.load(best, weights_only=True)["epoch"]
-    assert best_epoch < 4, "the run's best is its last epoch: the test shows nothing"
+    assert best_epoch == 0, "the first epoch is not the best: the test shows nothing"
     last = torch.load(ckpts / "last.ckpt", weights_only=True)
     assert last["epoch"] == 4
     assert last["loops"]["fit_loop"]["epoch_progress"]["current"]["completed"] == 4
