@@ -50,6 +50,12 @@ PRECISIONS = dict(zip(PRECISION_CHOICES, (None, torch.bfloat16, torch.float16), 
 EXPORTED_SUFFIXES = (".onnx", ".pt2", ".ts", ".pt")
 
 
+#: a net's extra input -> the SceneArrays field it comes from and the history columns
+#: that give it (``Predictor.predict`` names them when they are missing)
+_HISTORY_COLUMNS = {"hist_heading": ("heading", "a `heading` column (radians)"),
+                    "agent_size": ("agent_size", "`length` and `width` columns (metres)")}
+
+
 class Predictor:
     """Runs a trajectory network on scenes: eval mode, no gradients, the training graph.
 
@@ -295,12 +301,10 @@ class Predictor:
         fut = int(self.future or 6)
         arrays = scene_arrays(history, hist + fut, hist, frame_step=frame_step,
                               agent_types=agent_types)
-        needs = getattr(self.net, "extra_inputs", ())
-        for name, column, have in (("hist_heading", "a `heading` column (radians)",
-                                    arrays.heading), ("agent_size", "`length` and `width` "
-                                    "columns (metres)", arrays.agent_size)):
-            if name in needs and have is None:
-                raise HistoryError(f"the model reads {name}: history needs {column}")
+        for name in getattr(self.net, "extra_inputs", ()):
+            attr, columns = _HISTORY_COLUMNS.get(name, (name, None))
+            if columns is not None and getattr(arrays, attr) is None:
+                raise HistoryError(f"the model reads {name}: history needs {columns}")
         last = int(arrays.start_frame[0]) + (hist - 1) * frame_step
         lean = self.lean() if self.precision == "32" else None
         found = None if lean is None else self._predict_lean(lean, arrays)
@@ -349,8 +353,7 @@ class Predictor:
         last = valid[:, h - 1]
         p = int(last.sum())
         if (p == 0 or not last[:p].all() or (laid.scored[:n] != last).any()
-                or (lean.max_agents is not None and n > lean.max_agents)
-                or (lean.size_input and laid.agent_size is None)):
+                or (lean.max_agents is not None and n > lean.max_agents)):
             return None
         pos = laid.pos[:n, :h].astype(np.float64)  # world metres (float64: exact)
         origin = pos[:p, h - 1].sum(0) / p  # mean of the agents seen at the last step
