@@ -118,9 +118,10 @@ def test_output_shape_with_validity_holes() -> None:
                                 {"trainable_graph": False, "attention_layers": 2,
                                  "attention_heads": 2},
                                 {"trainable_graph": False, "attention_layers": 1,
-                                 "time_attention_layers": 2, "attention_heads": 2}],
+                                 "time_attention_layers": 2, "attention_heads": 2},
+                                {"trainable_graph": False, "agent_frame": "agent"}],
                          ids=["trainable-graph", "fixed-graph", "attention",
-                              "time-attention"])
+                              "time-attention", "agent-frame"])
 def test_extra_padding_and_garbage_do_not_change_predictions(kw: dict) -> None:
     torch.manual_seed(0)
     model = GripPP(**SMALL, **kw)
@@ -610,6 +611,7 @@ BACKEND_CASES = [
     {"temporal_kernel": 5, "hops": 2},
     {"relu_after_graph": True, "input_batchnorm": True, "graph_init": "ones",
      "dropout_at": "decoder"},
+    {"agent_frame": "agent", "attention_layers": 1, "attention_heads": 2},
 ]
 
 
@@ -1072,6 +1074,90 @@ def test_frame_sign_turns_each_scene_to_its_direction_and_needs_no_half_turn() -
     assert (on(*batch)[~mask] == 0).all()
     with pytest.raises(ValueError, match="frame_sign.*canonical_frame"):
         GripPP(**SMALL, frame_sign=True)
+
+
+def test_agent_direction_is_the_history_displacement_or_the_frame_when_standing() -> None:
+    """Each agent's (cos, sin): its summed observed steps' direction; (1, 0) where it moved
+    less than AGENT_FRAME_MIN_TRAVEL metres (standing, jitter) or was never observed."""
+    from grip_lightning.models.grip_pp import AGENT_FRAME_MIN_TRAVEL, agent_direction
+
+    steps = torch.zeros(4, TH, 2)
+    steps[0, 1:] = torch.tensor([0.6, 0.8])  # 5 steps of 1 m along (0.6, 0.8)
+    steps[1, 1:] = torch.tensor([-2.0, 0.0])
+    steps[2, 1:3] = torch.tensor([0.0, AGENT_FRAME_MIN_TRAVEL * 0.49])  # 0.98 of the limit
+    cos, sin = agent_direction(steps)  # row 3: never observed, all zeros
+    torch.testing.assert_close(cos, torch.tensor([0.6, -1.0, 1.0, 1.0]))
+    torch.testing.assert_close(sin, torch.tensor([0.8, 0.0, 0.0, 0.0]))
+
+
+def _constant_turn_head(net: GripPP, push: float) -> None:
+    """Every decoder step adds (push, 0) to the velocity, whatever its state: the head's
+    weights 0, its bias (push, 0)."""
+    with torch.no_grad():
+        for s2s in net.seq2seq:
+            s2s.head.weight.zero_()
+            s2s.head.bias.copy_(torch.tensor([push, 0.0]))
+
+
+@pytest.mark.parametrize("frame", ["decoder", "agent"])
+def test_agent_frame_decodes_along_each_agents_direction(frame: str) -> None:
+    """``agent_frame``: the decoder's velocities are in each agent's own frame. With a head
+    that adds (0.3, 0) a step, the forecast is checked by hand: each step's velocity is the
+    last observed one plus 0.3 m per step along the agent's direction of travel (the scene's
+    x axis for the standing one); in the scene frame, along x for every agent."""
+    from grip_lightning.models.grip_pp import agent_direction
+
+    pos, valid = make_scene(4, 7)
+    pos[3] = pos[3, :1].expand_as(pos[3])  # a standing agent
+    batch = collate([(pos, valid)], 4)
+    hist_pos, hist_valid = batch[:2]
+    nets = {f: GripPP(**SMALL, agent_frame=f).eval() for f in ("scene", frame)}
+    for net in nets.values():
+        _constant_turn_head(net, 0.3)
+    motion = build_features(hist_pos, hist_valid)[..., :2]
+    v0, last = motion[0, :, -1], hist_pos[0, :, -1]
+    k = torch.arange(1, TF + 1, dtype=torch.float32)[:, None]  # (Tf, 1)
+    cos, sin = agent_direction(motion[0])
+    along = {"scene": torch.tensor([[1.0, 0.0]]).expand(4, 2), frame: torch.stack([cos, sin], -1)}
+    assert cos[3] == 1 and sin[3] == 0 and (cos[:3] != 1).all()
+    with torch.no_grad():
+        for f, net in nets.items():
+            vel = v0[:, None] + 0.3 * k[None] * along[f][:, None]  # (N, Tf, 2)
+            torch.testing.assert_close(net(*batch)[0], last[:, None] + vel.cumsum(1),
+                                       rtol=1e-5, atol=1e-4)
+
+
+def test_agent_frame_agent_makes_a_lone_agents_forecast_turn_with_it() -> None:
+    """``agent_frame: agent`` feeds the encoder each agent's velocities in its own frame:
+    with the weights of its two direction channels at 0, a lone agent's forecast follows any
+    turn of its track exactly; the same weights in the scene frame do not. It needs velocity
+    input, and refuses heading_input (whose channels it does not turn)."""
+    torch.manual_seed(0)
+    on = GripPP(**SMALL, agent_frame="agent")
+    with torch.no_grad():
+        on.lift.weight[:, -2:] = 0  # the direction channels, last
+    warm_batchnorm(on)
+    on.eval()
+    off = GripPP(**SMALL).eval()
+    state = on.state_dict()
+    state["lift.weight"] = state["lift.weight"][:, :-2]
+    off.load_state_dict(state)
+    batch = collate([make_scene(1, 5)], 1)
+    hist_pos, hist_valid, adj, mask = batch
+    with torch.no_grad():
+        for alpha in (0.7, math.pi, -2.5):
+            turn = _turned(hist_pos, alpha) * hist_valid.unsqueeze(-1)
+            torch.testing.assert_close(on(turn, hist_valid, adj, mask),
+                                       _turned(on(*batch), alpha), rtol=1e-4, atol=1e-4)
+        turn = _turned(hist_pos, 0.7) * hist_valid.unsqueeze(-1)
+        assert not torch.allclose(off(turn, hist_valid, adj, mask), _turned(off(*batch), 0.7),
+                                  atol=1e-3)
+    with pytest.raises(ValueError, match="agent_frame.*input: velocity"):
+        GripPP(**SMALL, agent_frame="decoder", input="position")
+    with pytest.raises(ValueError, match="heading"):
+        GripPP(**SMALL, agent_frame="agent", heading_input=True)
+    with pytest.raises(ValueError, match="agent_frame"):
+        GripPP(**SMALL, agent_frame="own")
 
 
 def test_eval_mirror_averages_over_the_mirror_image() -> None:

@@ -77,6 +77,11 @@ RnnKind = Literal["gru", "lstm"]
 Backend = Literal["auto", "torch"]
 DropoutAt = Literal["blocks", "decoder"]
 GraphInit = Literal["zeros", "ones"]
+AgentFrame = Literal["scene", "decoder", "agent"]
+
+#: metres an agent must travel over its history for ``agent_frame`` to turn to its
+#: direction: below it (standing, or position noise), the agent keeps the scene's frame
+AGENT_FRAME_MIN_TRAVEL = 1.0
 
 
 # -- 1. input ---------------------------------------------------------------------------------
@@ -190,6 +195,21 @@ def scene_direction(hist_pos: Tensor, hist_valid: Tensor) -> Tensor:
     axis = 0.5 * torch.atan2((2 * dx * dy).sum(1), (dx * dx - dy * dy).sum(1))  # scene_axis
     along = dx.sum(1) * torch.cos(axis) + dy.sum(1) * torch.sin(axis)
     return axis + math.pi * (along < 0).to(axis.dtype)
+
+
+def agent_direction(motion: Tensor) -> tuple[Tensor, Tensor]:
+    """Each agent's direction of travel as (cos, sin), each (...,), from its velocity
+    channels ``motion`` (..., Th, 2): the sum of its observed steps (the history's
+    displacement, 0 where a step is unobserved). (1, 0), the frame it is in, where it
+    travelled less than ``AGENT_FRAME_MIN_TRAVEL`` metres: a standing agent's direction
+    is noise."""
+    disp = motion.sum(dim=-2)
+    norm = disp.norm(dim=-1)
+    moving = norm >= AGENT_FRAME_MIN_TRAVEL
+    safe = torch.where(moving, norm, torch.ones_like(norm))
+    cos = torch.where(moving, disp[..., 0] / safe, torch.ones_like(norm))
+    sin = torch.where(moving, disp[..., 1] / safe, torch.zeros_like(norm))
+    return cos, sin
 
 
 def _mirror(pos: Tensor) -> Tensor:
@@ -694,6 +714,11 @@ class GripPPConfig(NetConfig):
         "(models.time_attention; S2TNet's temporal Transformer beside the temporal convs)")
     attention_heads: int = setting(4, "heads of each attention layer, over agents and over "
                                    "time (divides hidden_channels)")
+    agent_frame: AgentFrame = setting(
+        "scene", "scene: every agent's velocities in the scene's frame; decoder: the "
+        "decoder's in each agent's own (its direction of travel over the history), the "
+        "forecast turned back; agent: the encoder's velocity channels too, with the "
+        "direction as (cos, sin) input channels (velocity input only)")
     eval_rotations: int = setting(
         1, "k > 1: in eval, average the forecast over the scene turned by 360/k degrees "
         "times 0..k-1, each turned back (cancels part of the net's rotation error)")
@@ -710,6 +735,7 @@ class GripPPConfig(NetConfig):
         check_choice(self, "backend", ("auto", "torch"))
         check_choice(self, "dropout_at", ("blocks", "decoder"))
         check_choice(self, "graph_init", ("zeros", "ones"))
+        check_choice(self, "agent_frame", ("scene", "decoder", "agent"))
         check_at_least(self, 1, "history", "future", "num_seq2seq", "r", "rnn_layers",
                        "temporal_kernel", "hidden_channels", "eval_rotations", "max_agents")
         check_at_least(self, 0, "num_blocks", "hops", "agent_types", "attention_layers",
@@ -725,6 +751,12 @@ class GripPPConfig(NetConfig):
         if self.frame_sign and not self.canonical_frame:
             raise ValueError("frame_sign signs the canonical frame's axis: it needs "
                              "canonical_frame: true")
+        if self.agent_frame != "scene" and self.input != "velocity":
+            raise ValueError(f"agent_frame {self.agent_frame!r} turns velocities: it needs "
+                             "input: velocity")
+        if self.agent_frame == "agent" and self.heading_input:
+            raise ValueError("agent_frame 'agent' does not turn the heading channels: use "
+                             "heading_input: false or agent_frame 'scene' / 'decoder'")
 
     @property
     def k(self) -> int:
@@ -735,7 +767,7 @@ class GripPPConfig(NetConfig):
     def in_channels(self) -> int:
         """Input channels per agent and step: motion (2) + mask, then the optional ones."""
         return (3 + 2 * self.heading_input + self.agent_types + 2 * self.position_input
-                + 2 * self.size_input)
+                + 2 * self.size_input + 2 * (self.agent_frame == "agent"))
 
 
 @configured_by(GripPPConfig)
@@ -766,6 +798,7 @@ class GripPP(nn.Module):
         self.position_input = bool(cfg.position_input)
         self.canonical_frame = bool(cfg.canonical_frame)
         self.frame_sign = bool(cfg.frame_sign)
+        self.agent_frame = cfg.agent_frame
         # the batch fields forward() reads beyond the shared four (callers pass them by name)
         self.size_input = bool(cfg.size_input)
         self.extra_inputs: tuple[str, ...] = (("hist_heading",) if cfg.heading_input else ()) + (
@@ -915,6 +948,15 @@ class GripPP(nn.Module):
             agent_size if self.size_input else None)
         if extra is not None:
             feats = torch.cat([feats, extra.to(feats.dtype)], dim=-1)
+        turn = None
+        if self.agent_frame != "scene":  # each agent's direction of travel, (B, N) each
+            turn = agent_direction(feats[..., :2])
+            if self.agent_frame == "agent":  # its velocities in its own frame, + (cos, sin)
+                c, s = (t[:, :, None] for t in turn)  # turned by minus the direction
+                vx, vy = turn_xy(feats[..., 0], feats[..., 1], c, -s)
+                mask = hist_valid.to(feats.dtype).unsqueeze(-1)
+                direction = torch.stack(turn, -1).unsqueeze(2).to(feats.dtype) * mask
+                feats = torch.cat([torch.stack([vx, vy], -1), feats[..., 2:], direction], -1)
         idx = agent_mask.reshape(-1).nonzero().squeeze(1)  # (M,) flat indices of real slots
         m = idx.shape[0]
         if not torch.jit.is_tracing():  # also tells torch.export the data-dependent M is > 0
@@ -924,6 +966,10 @@ class GripPP(nn.Module):
         anchor = anchor.index_select(0, idx)  # (M, 2) metres
         # decoder start: last observed velocity (0 if either end missing) / norm. position
         start = x[:, -1, :2] if self.input == "velocity" else anchor / self.position_scale
+        if turn is not None:  # (M,) cos, sin of each real agent's direction
+            turn = tuple(t.reshape(b * n).index_select(0, idx) for t in turn)
+            if self.agent_frame == "decoder":  # the encoder's stay in the scene frame
+                start = torch.stack(turn_xy(start[:, 0], start[:, 1], turn[0], -turn[1]), -1)
 
         maskf = agent_mask.to(adjacency.dtype)
         pair_mask = (maskf[:, :, None] * maskf[:, None, :]).unsqueeze(1)  # (B, 1, N, N)
@@ -948,6 +994,9 @@ class GripPP(nn.Module):
             # (S, Tf, 2) velocities / normalised positions, averaged over the nets
             pred = torch.stack([net(feat_s, start_s, self.future) for net in self.seq2seq])
             pred = pred.mean(dim=0)
+        if turn is not None:  # the decoded velocities back from each agent's frame
+            c, s = (t.index_select(0, sel)[:, None].to(pred.dtype) for t in turn)
+            pred = torch.stack(turn_xy(pred[..., 0], pred[..., 1], c, s), -1)
         pos = anchor.unsqueeze(1).expand(m, self.future, 2)
         if self.input == "velocity":
             dec = anchor.index_select(0, sel).unsqueeze(1) + pred.cumsum(dim=1)

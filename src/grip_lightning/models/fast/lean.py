@@ -100,6 +100,7 @@ COVERS: dict[str, Callable[[Any], bool]] = {
     "heading_input": _off, "position_input": _off,  # channels this path does not build
     "size_input": _any,
     "canonical_frame": _any, "frame_sign": _any, "eval_rotations": _any,
+    "agent_frame": lambda v: v == "scene",  # the per-agent turns are not built here
     "eval_mirror": _off,  # the mirrored passes are not built here
     "attention_layers": _any, "attention_heads": _any,  # the net's own attention modules
     "time_attention_layers": _any,
