@@ -392,7 +392,8 @@ def test_nets_the_lean_path_does_not_cover_take_the_batch_path(scenes):
     # every restricted setting of the allow-list, at a value it does not cover
     restricted = [k for k, ok in COVERS.items() if ok is not _any]
     uncovered = {"rnn": "lstm", "relu_after_graph": True, "heading_input": True,
-                 "position_input": True, "eval_mirror": True, "agent_frame": "agent"}
+                 "position_input": True, "eval_mirror": True, "agent_frame": "agent",
+                 "decoder_attention_layers": 1}
     assert sorted(restricted) == sorted(uncovered)
     for key, value in uncovered.items():
         net = _net(3, **small, **{key: value})

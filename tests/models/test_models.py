@@ -119,9 +119,11 @@ def test_output_shape_with_validity_holes() -> None:
                                  "attention_heads": 2},
                                 {"trainable_graph": False, "attention_layers": 1,
                                  "time_attention_layers": 2, "attention_heads": 2},
-                                {"trainable_graph": False, "agent_frame": "agent"}],
+                                {"trainable_graph": False, "agent_frame": "agent"},
+                                {"trainable_graph": False, "decoder_attention_layers": 1,
+                                 "attention_heads": 2}],
                          ids=["trainable-graph", "fixed-graph", "attention",
-                              "time-attention", "agent-frame"])
+                              "time-attention", "agent-frame", "decoder-attention"])
 def test_extra_padding_and_garbage_do_not_change_predictions(kw: dict) -> None:
     torch.manual_seed(0)
     model = GripPP(**SMALL, **kw)
@@ -612,6 +614,7 @@ BACKEND_CASES = [
     {"relu_after_graph": True, "input_batchnorm": True, "graph_init": "ones",
      "dropout_at": "decoder"},
     {"agent_frame": "agent", "attention_layers": 1, "attention_heads": 2},
+    {"decoder_attention_layers": 1, "attention_heads": 2, "num_seq2seq": 3},
 ]
 
 

@@ -579,25 +579,19 @@ class Seq2SeqEnsemble(nn.ModuleList):
         runs on the prefix of rows still needed); later outputs are 0. Under compile /
         export (M symbolic) every row runs every step.
         """
-        s = len(self)
         m_real = feat.shape[0]
-        eager = not ops.capturing()
-        if eager and m_real % 2:  # an even row count lets every matmul split evenly
+        if not ops.capturing() and m_real % 2:  # an even row count: matmuls split evenly
             feat = torch.cat([feat, feat.new_zeros(1, *feat.shape[1:])])
             start = torch.cat([start, start.new_zeros(1, 2)])
-        m = feat.shape[0]
-        rows = [m] * future
-        if horizon is not None and eager:
-            if horizon.numel() > 1 and bool((horizon[1:] > horizon[:-1]).any()):
-                raise ValueError("Seq2SeqEnsemble: horizon must be non-increasing (sort the "
-                                 "rows)")
-            needed = (horizon[:, None] > torch.arange(future, device=horizon.device)).sum(0)
-            rows = [min(m, k + k % 2) for k in needed.tolist()]  # even, for ``_bmm``'s halves
-        first = self[0]
-        lstm, residual = first.lstm, first.decoder_residual
-        hid = first.encoder.hidden_size
-        enc, dec, head_w, head_b = self.stacked_weights()
+        hs, cs = self.encode(feat)
+        return self.decode(hs, cs, start, future, horizon)[:m_real]
 
+    def encode(self, feat: Tensor) -> tuple[list[Tensor], list[Tensor]]:
+        """The encoders' final states of every net, per RNN layer: (S, M, H) each, hidden
+        and (LSTM) cell; for a GRU the cells are the hidden states."""
+        s, m = len(self), feat.shape[0]
+        lstm, hid = self[0].lstm, self[0].encoder.hidden_size
+        enc = self.stacked_weights()[0]
         hs: list[Tensor] = []
         cs: list[Tensor] = []
         # encoder, layer by layer, each step's input projection its own (b)mm: one GEMM over
@@ -620,9 +614,26 @@ class Seq2SeqEnsemble(nn.ModuleList):
             xs = outs
             hs.append(h)
             cs.append(c)
+        return hs, cs
+
+    def decode(self, hs: list[Tensor], cs: list[Tensor], start: Tensor, future: int,
+               horizon: Tensor | None = None) -> Tensor:
+        """The decoders from the states ``encode`` gave (rows M), averaged over the nets:
+        (M, future, 2). ``horizon``: as in ``forward``."""
+        m = start.shape[0]
+        rows = [m] * future
+        if horizon is not None and not ops.capturing():
+            if horizon.numel() > 1 and bool((horizon[1:] > horizon[:-1]).any()):
+                raise ValueError("Seq2SeqEnsemble: horizon must be non-increasing (sort the "
+                                 "rows)")
+            needed = (horizon[:, None] > torch.arange(future, device=horizon.device)).sum(0)
+            rows = [min(m, k + k % 2) for k in needed.tolist()]  # even, for ``_bmm``'s halves
+        residual = self[0].decoder_residual
+        _, dec, head_w, head_b = self.stacked_weights()
+        hs, cs = list(hs), list(cs)
 
         # decoder, autoregressive, all layers per step
-        prev = start.unsqueeze(0).expand(s, m, 2)
+        prev = start.unsqueeze(0).expand(len(self), m, 2)
         preds = []
         for step in range(future):
             if rows[step] < prev.shape[1]:  # rows past their horizon drop out (a prefix)
@@ -641,8 +652,8 @@ class Seq2SeqEnsemble(nn.ModuleList):
                 out = prev + out
             preds.append(out if out.shape[1] == m else F.pad(out, (0, 0, 0, m - out.shape[1])))
             prev = out
-        preds += [prev.new_zeros(s, m, 2)] * (future - len(preds))
-        return torch.stack(preds, dim=2).mean(dim=0)[:m_real]
+        preds += [prev.new_zeros(len(self), m, 2)] * (future - len(preds))
+        return torch.stack(preds, dim=2).mean(dim=0)
 
 
 @dataclass(frozen=True)
@@ -712,8 +723,14 @@ class GripPPConfig(NetConfig):
         0, "> 0: that many Transformer layers over each agent's observed steps, after the "
         "agent attention layers, with a learned bias from the time offset "
         "(models.time_attention; S2TNet's temporal Transformer beside the temporal convs)")
+    decoder_attention_layers: int = setting(
+        0, "> 0: that many Transformer layers over each scene's agents on the encoders' final "
+        "states (every RNN layer's, side by side), before the decoders start from them: the "
+        "agents' summaries of their histories see each other (models.agent_attention; GRU "
+        "or LSTM hidden states; not with dropout_at: decoder)")
     attention_heads: int = setting(4, "heads of each attention layer, over agents and over "
-                                   "time (divides hidden_channels)")
+                                   "time (divides hidden_channels, and 2r x rnn_layers for "
+                                   "decoder_attention_layers)")
     agent_frame: AgentFrame = setting(
         "scene", "scene: every agent's velocities in the scene's frame; decoder: the "
         "decoder's in each agent's own (its direction of travel over the history), the "
@@ -739,12 +756,20 @@ class GripPPConfig(NetConfig):
         check_at_least(self, 1, "history", "future", "num_seq2seq", "r", "rnn_layers",
                        "temporal_kernel", "hidden_channels", "eval_rotations", "max_agents")
         check_at_least(self, 0, "num_blocks", "hops", "agent_types", "attention_layers",
-                       "time_attention_layers")
+                       "time_attention_layers", "decoder_attention_layers")
         check_at_least(self, 1, "attention_heads")
         if (self.attention_layers or self.time_attention_layers) and \
                 self.hidden_channels % self.attention_heads:
             raise ValueError(f"attention_heads ({self.attention_heads}) must divide "
                              f"hidden_channels ({self.hidden_channels})")
+        if self.decoder_attention_layers:
+            if (2 * self.r * self.rnn_layers) % self.attention_heads:
+                raise ValueError(f"attention_heads ({self.attention_heads}) must divide the "
+                                 f"encoder states' width 2r x rnn_layers "
+                                 f"({2 * self.r * self.rnn_layers})")
+            if self.dropout_at == "decoder" and self.dropout > 0:
+                raise ValueError("decoder_attention_layers does not run the net-by-net "
+                                 "decoders of dropout_at: decoder")
         if not 0.0 <= self.dropout <= 1.0:
             raise ValueError(f"dropout must be in [0, 1], got {self.dropout}")
         check_positive(self, "position_scale")
@@ -831,6 +856,9 @@ class GripPP(nn.Module):
         self.time_attention = nn.ModuleList(
             TimeAttention(cfg.hidden_channels, cfg.attention_heads)
             for _ in range(cfg.time_attention_layers))
+        self.decoder_attention = nn.ModuleList(
+            AgentAttention(2 * cfg.r * cfg.rnn_layers, cfg.attention_heads)
+            for _ in range(cfg.decoder_attention_layers))
         self.seq2seq = Seq2SeqEnsemble(
             Seq2Seq(cfg.hidden_channels, 2 * cfg.r, cfg.rnn_layers, cfg.rnn,
                     cfg.decoder_residual, decoder_p)
@@ -986,7 +1014,9 @@ class GripPP(nn.Module):
         # Decode only agents present at the last observed step (the scored set). The others
         # have no current position to predict from; they are held where last seen.
         present = hist_valid[:, :, -1].reshape(b * n).index_select(0, idx)
-        if not self._decoder_dropout_active():
+        if len(self.decoder_attention):
+            sel, pred = self._decode_mixed(h, start, present, idx, need, anchor, agent_mask)
+        elif not self._decoder_dropout_active():
             sel, pred = self._decode(h, start, present, idx, need)
         else:  # decoder dropout in training: each net on its own, drawing its own
             sel = _decoded_rows(present)
@@ -1032,11 +1062,10 @@ class GripPP(nn.Module):
             "seq2seq: stacked ensemble (LSTM, torch ops)"
         return f"{blocks}, {seq}"
 
-    def _decode(self, h: Tensor, start: Tensor, present: Tensor, idx: Tensor,
-                need: Tensor | None) -> tuple[Tensor, Tensor]:
-        """The rows to decode and their averaged predictions: only rows with ``need`` > 0,
-        sorted by steps needed (most first) so every decoder step runs on a prefix of the
-        rows."""
+    def _decoded(self, present: Tensor, idx: Tensor, need: Tensor | None
+                 ) -> tuple[Tensor, Tensor | None]:
+        """The rows to decode and their horizons: only rows with ``need`` > 0, sorted by
+        steps needed (most first) so every decoder step runs on a prefix of the rows."""
         horizon = None
         if need is not None:
             steps = need.long() * self.future if need.dtype == torch.bool else need.long()
@@ -1047,6 +1076,31 @@ class GripPP(nn.Module):
             horizon = steps.index_select(0, sel)
             horizon, order = horizon.clamp(max=self.future).sort(descending=True, stable=True)
             sel = sel.index_select(0, order)
+        return sel, horizon
+
+    def _decode(self, h: Tensor, start: Tensor, present: Tensor, idx: Tensor,
+                need: Tensor | None) -> tuple[Tensor, Tensor]:
+        """The rows to decode (``_decoded``) and their averaged predictions."""
+        sel, horizon = self._decoded(present, idx, need)
         pred = self.seq2seq(h.index_select(0, sel), start.index_select(0, sel), self.future,
                             horizon)
         return sel, pred
+
+    def _decode_mixed(self, h: Tensor, start: Tensor, present: Tensor, idx: Tensor,
+                      need: Tensor | None, anchor: Tensor, agent_mask: Tensor
+                      ) -> tuple[Tensor, Tensor]:
+        """``_decode`` with ``decoder_attention``: every real agent encoded (also those not
+        decoded: they are part of the scene), its RNN layers' final states side by side
+        attended over its scene's agents, each net's states as one step of the layer (so
+        the nets stay apart), then the decoded rows' states split back and decoded."""
+        hs, cs = self.seq2seq.encode(h)  # per RNN layer (S, M, H)
+        s, hid = hs[0].shape[0], hs[0].shape[2]
+        x = torch.cat(hs, dim=-1).transpose(0, 1)  # (M, S, L*H): the nets as "steps"
+        every = agent_mask[:, :, None].expand(*agent_mask.shape, s)  # each a key at each
+        for layer in self.decoder_attention:
+            x = layer(x, anchor, every, agent_mask, idx)
+        sel, horizon = self._decoded(present, idx, need)
+        mixed = x.transpose(0, 1).index_select(1, sel).split(hid, dim=-1)
+        cells = [c.index_select(1, sel) for c in cs] if self.seq2seq[0].lstm else list(mixed)
+        return sel, self.seq2seq.decode(list(mixed), cells, start.index_select(0, sel),
+                                        self.future, horizon)

@@ -104,6 +104,7 @@ COVERS: dict[str, Callable[[Any], bool]] = {
     "eval_mirror": _off,  # the mirrored passes are not built here
     "attention_layers": _any, "attention_heads": _any,  # the net's own attention modules
     "time_attention_layers": _any,
+    "decoder_attention_layers": _off,  # the states' attention is not built here
     "backend": _any,  # the same function either way
 }
 
