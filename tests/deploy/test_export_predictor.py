@@ -220,13 +220,16 @@ def test_pt2_through_the_cli(tmp_path, prepared_apollo, tiny_predictor, capsys):
     assert "official rule: " in capsys.readouterr().out
 
 
-def test_export_of_an_attention_net_runs_the_whole_batch_path(prepared_apollo, tmp_path):
-    """The attention layer groups scenes by size in eager mode only: traced, it attends over
-    the whole padded batch, so the exported file answers other batches as PyTorch does."""
+@pytest.mark.parametrize("kw", [{"attention_layers": 1},
+                                {"decoder_attention_layers": 1, "agent_frame": "agent"}],
+                         ids=["attention", "decoder-attention-agent-frame"])
+def test_export_of_an_attention_net_runs_the_whole_batch_path(prepared_apollo, tmp_path, kw):
+    """The attention layers group scenes by size in eager mode only: traced, they attend
+    over the whole padded batch, so the exported file answers other batches as PyTorch
+    does (over the agents' steps, and over their encoder states)."""
     torch.manual_seed(0)
     net = GripPP(hidden_channels=16, r=4, num_seq2seq=1, num_blocks=1, rnn_layers=1,
-                 attention_layers=1, attention_heads=2, canonical_frame=True,
-                 frame_sign=True).eval()
+                 attention_heads=2, canonical_frame=True, frame_sign=True, **kw).eval()
     with torch.no_grad():
         for p in net.parameters():
             p.add_(torch.randn_like(p) * 0.05)
