@@ -155,3 +155,25 @@ def test_one_layer_equals_the_attention_computed_by_hand() -> None:
         traced = torch.jit.trace(layer, (x, anchor, valid, mask, idx))
         torch.testing.assert_close(traced(x, anchor, valid, mask, idx), want,
                                    rtol=1e-5, atol=1e-5)
+
+
+def test_attention_dropout_acts_in_training_only_on_every_attention_layer() -> None:
+    """``attention_dropout`` drops on the residual branches of the agent, time and decoder
+    attention layers in training; in eval the net is the one without it."""
+    batch = collate([make_scene(6, 1, holes=True), make_scene(3, 2)], 8)
+    layers = {"attention_layers": 1, "time_attention_layers": 1, "decoder_attention_layers": 1}
+    for on in layers:
+        kw = {k: int(k == on) for k in layers} | {"dropout": 0.0}
+        plain, drop = _net(**kw), _net(**kw, attention_dropout=0.5)
+        drop.load_state_dict(plain.state_dict())
+        mods = {"attention_layers": drop.attention, "time_attention_layers":
+                drop.time_attention, "decoder_attention_layers": drop.decoder_attention}[on]
+        assert [m.dropout.p for m in mods] == [0.5]
+        with torch.no_grad():
+            torch.manual_seed(1)
+            a = plain.train()(*batch)
+            torch.manual_seed(1)
+            assert not torch.allclose(drop.train()(*batch), a, atol=1e-4), on
+            torch.testing.assert_close(drop.eval()(*batch), plain.eval()(*batch))
+    with pytest.raises(ValueError, match="attention_dropout"):
+        GripPP(**{**ATT, "attention_dropout": 1.5})

@@ -728,6 +728,9 @@ class GripPPConfig(NetConfig):
         "states (every RNN layer's, side by side), before the decoders start from them: the "
         "agents' summaries of their histories see each other (models.agent_attention; GRU "
         "or LSTM hidden states; not with dropout_at: decoder)")
+    attention_dropout: float = setting(
+        0.0, "dropout on each attention layer's two residual branches (its attention's and "
+        "its feed-forward net's output), in training only")
     attention_heads: int = setting(4, "heads of each attention layer, over agents and over "
                                    "time (divides hidden_channels, and 2r x rnn_layers for "
                                    "decoder_attention_layers)")
@@ -770,8 +773,9 @@ class GripPPConfig(NetConfig):
             if self.dropout_at == "decoder" and self.dropout > 0:
                 raise ValueError("decoder_attention_layers does not run the net-by-net "
                                  "decoders of dropout_at: decoder")
-        if not 0.0 <= self.dropout <= 1.0:
-            raise ValueError(f"dropout must be in [0, 1], got {self.dropout}")
+        for name in ("dropout", "attention_dropout"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         check_positive(self, "position_scale")
         if self.frame_sign and not self.canonical_frame:
             raise ValueError("frame_sign signs the canonical frame's axis: it needs "
@@ -850,14 +854,15 @@ class GripPP(nn.Module):
             )
             for _ in range(cfg.num_blocks)
         )
+        heads, att_p = cfg.attention_heads, cfg.attention_dropout
         self.attention = nn.ModuleList(
-            AgentAttention(cfg.hidden_channels, cfg.attention_heads)
+            AgentAttention(cfg.hidden_channels, heads, dropout=att_p)
             for _ in range(cfg.attention_layers))
         self.time_attention = nn.ModuleList(
-            TimeAttention(cfg.hidden_channels, cfg.attention_heads)
+            TimeAttention(cfg.hidden_channels, heads, dropout=att_p)
             for _ in range(cfg.time_attention_layers))
         self.decoder_attention = nn.ModuleList(
-            AgentAttention(2 * cfg.r * cfg.rnn_layers, cfg.attention_heads)
+            AgentAttention(2 * cfg.r * cfg.rnn_layers, heads, dropout=att_p)
             for _ in range(cfg.decoder_attention_layers))
         self.seq2seq = Seq2SeqEnsemble(
             Seq2Seq(cfg.hidden_channels, 2 * cfg.r, cfg.rnn_layers, cfg.rnn,

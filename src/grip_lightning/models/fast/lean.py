@@ -103,6 +103,7 @@ COVERS: dict[str, Callable[[Any], bool]] = {
     "agent_frame": lambda v: v == "scene",  # the per-agent turns are not built here
     "eval_mirror": _off,  # the mirrored passes are not built here
     "attention_layers": _any, "attention_heads": _any,  # the net's own attention modules
+    "attention_dropout": _any,  # eval mode: no dropout
     "time_attention_layers": _any,
     "decoder_attention_layers": _off,  # the states' attention is not built here
     "backend": _any,  # the same function either way
