@@ -165,6 +165,9 @@ def test_attention_dropout_acts_in_training_only_on_every_attention_layer() -> N
     for on in layers:
         kw = {k: int(k == on) for k in layers} | {"dropout": 0.0}
         plain, drop = _net(**kw), _net(**kw, attention_dropout=0.5)
+        with torch.no_grad():  # the decoder's layer is built as the identity: give it weights
+            for p in plain.decoder_attention.parameters():
+                p.add_(torch.randn(p.shape, generator=torch.Generator().manual_seed(2)) * 0.1)
         drop.load_state_dict(plain.state_dict())
         mods = {"attention_layers": drop.attention, "time_attention_layers":
                 drop.time_attention, "decoder_attention_layers": drop.decoder_attention}[on]

@@ -25,35 +25,37 @@ DEC = dict(SMALL, trainable_graph=False, decoder_attention_layers=1, attention_h
            dropout=0.0)
 
 
+def _trained(net: GripPP) -> GripPP:
+    """The layers' output weights as training would leave them (not 0, as built)."""
+    g = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        for layer in net.decoder_attention:
+            for lin in (layer.out, layer.ffn[2]):
+                lin.weight.copy_(torch.randn(lin.weight.shape, generator=g) * 0.1)
+    return net
+
+
 def _net(**kw) -> GripPP:
     torch.manual_seed(0)
-    net = GripPP(**{**DEC, **kw})
+    net = _trained(GripPP(**{**DEC, **kw}))
     warm_batchnorm(net)
     return net
 
 
-def _identity(net: GripPP) -> None:
-    with torch.no_grad():
-        for layer in net.decoder_attention:
-            for lin in (layer.out, layer.ffn[2]):
-                lin.weight.zero_(), lin.bias.zero_()
-
-
 @pytest.mark.parametrize("rnn", ["gru", "lstm"])
-def test_zero_output_weights_are_the_net_without_it(rnn: str) -> None:
-    """A layer whose output weights are 0 hands the decoders the encoders' states as they
-    were: the forecast of the net without the layer (same weights otherwise), with agents
-    appearing and vanishing and a scene of one."""
-    net = _net(rnn=rnn).eval()
+def test_a_new_layer_is_the_identity_and_a_trained_one_is_not(rnn: str) -> None:
+    """As built, the layer's output weights are 0: it hands the decoders the encoders'
+    states as they were, the forecast of the net without it (same weights otherwise), with
+    agents appearing and vanishing and a scene of one; with weights, it changes it."""
+    torch.manual_seed(0)
+    net = GripPP(**{**DEC, "rnn": rnn}).eval()
     plain = GripPP(**{**DEC, "rnn": rnn, "decoder_attention_layers": 0}).eval()
     plain.load_state_dict({k: v for k, v in net.state_dict().items()
                            if not k.startswith("decoder_attention.")})
     batch = collate([make_scene(6, 1, holes=True), make_scene(1, 2), make_scene(3, 3)], 8)
     with torch.no_grad():
-        before = net(*batch)
-        _identity(net)
         torch.testing.assert_close(net(*batch), plain(*batch), rtol=1e-5, atol=1e-5)
-    assert not torch.allclose(before, plain(*batch), atol=1e-4)
+        assert not torch.allclose(_trained(net)(*batch), plain(*batch), atol=1e-4)
     assert sum(p.numel() for p in net.decoder_attention.parameters()) > 0
 
 

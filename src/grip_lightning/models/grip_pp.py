@@ -727,7 +727,8 @@ class GripPPConfig(NetConfig):
         0, "> 0: that many Transformer layers over each scene's agents on the encoders' final "
         "states (every RNN layer's, side by side), before the decoders start from them: the "
         "agents' summaries of their histories see each other (models.agent_attention; GRU "
-        "or LSTM hidden states; not with dropout_at: decoder)")
+        "or LSTM hidden states; not with dropout_at: decoder). Each starts as the identity "
+        "(its output weights 0)")
     attention_dropout: float = setting(
         0.0, "dropout on each attention layer's two residual branches (its attention's and "
         "its feed-forward net's output), in training only")
@@ -864,6 +865,11 @@ class GripPP(nn.Module):
         self.decoder_attention = nn.ModuleList(
             AgentAttention(2 * cfg.r * cfg.rnn_layers, heads, dropout=att_p)
             for _ in range(cfg.decoder_attention_layers))
+        with torch.no_grad():  # each starts as the identity: the decoders get the states as
+            for layer in self.decoder_attention:  # the encoders left them until it learns
+                for lin in (layer.out, layer.ffn[2]):
+                    lin.weight.zero_()
+                    lin.bias.zero_()
         self.seq2seq = Seq2SeqEnsemble(
             Seq2Seq(cfg.hidden_channels, 2 * cfg.r, cfg.rnn_layers, cfg.rnn,
                     cfg.decoder_residual, decoder_p)
