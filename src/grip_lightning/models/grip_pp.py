@@ -583,15 +583,18 @@ class Seq2SeqEnsemble(nn.ModuleList):
         if not ops.capturing() and m_real % 2:  # an even row count: matmuls split evenly
             feat = torch.cat([feat, feat.new_zeros(1, *feat.shape[1:])])
             start = torch.cat([start, start.new_zeros(1, 2)])
-        hs, cs = self.encode(feat)
-        return self.decode(hs, cs, start, future, horizon)[:m_real]
+        weights = self.stacked_weights()  # once: with gradients on, the stacks are rebuilt
+        hs, cs = self.encode(feat, weights)
+        return self.decode(hs, cs, start, future, horizon, weights)[:m_real]
 
-    def encode(self, feat: Tensor) -> tuple[list[Tensor], list[Tensor]]:
+    def encode(self, feat: Tensor, weights: tuple[Any, ...] | None = None
+               ) -> tuple[list[Tensor], list[Tensor]]:
         """The encoders' final states of every net, per RNN layer: (S, M, H) each, hidden
-        and (LSTM) cell; for a GRU the cells are the hidden states."""
+        and (LSTM) cell; for a GRU the cells are the hidden states. ``weights``:
+        ``stacked_weights()``, where the caller has them already."""
         s, m = len(self), feat.shape[0]
         lstm, hid = self[0].lstm, self[0].encoder.hidden_size
-        enc = self.stacked_weights()[0]
+        enc = (weights or self.stacked_weights())[0]
         hs: list[Tensor] = []
         cs: list[Tensor] = []
         # encoder, layer by layer, each step's input projection its own (b)mm: one GEMM over
@@ -617,9 +620,10 @@ class Seq2SeqEnsemble(nn.ModuleList):
         return hs, cs
 
     def decode(self, hs: list[Tensor], cs: list[Tensor], start: Tensor, future: int,
-               horizon: Tensor | None = None) -> Tensor:
+               horizon: Tensor | None = None, weights: tuple[Any, ...] | None = None
+               ) -> Tensor:
         """The decoders from the states ``encode`` gave (rows M), averaged over the nets:
-        (M, future, 2). ``horizon``: as in ``forward``."""
+        (M, future, 2). ``horizon``: as in ``forward``; ``weights``: as in ``encode``."""
         m = start.shape[0]
         rows = [m] * future
         if horizon is not None and not ops.capturing():
@@ -629,7 +633,7 @@ class Seq2SeqEnsemble(nn.ModuleList):
             needed = (horizon[:, None] > torch.arange(future, device=horizon.device)).sum(0)
             rows = [min(m, k + k % 2) for k in needed.tolist()]  # even, for ``_bmm``'s halves
         residual = self[0].decoder_residual
-        _, dec, head_w, head_b = self.stacked_weights()
+        _, dec, head_w, head_b = weights or self.stacked_weights()
         hs, cs = list(hs), list(cs)
 
         # decoder, autoregressive, all layers per step
@@ -1104,7 +1108,8 @@ class GripPP(nn.Module):
         decoded: they are part of the scene), its RNN layers' final states side by side
         attended over its scene's agents, each net's states as one step of the layer (so
         the nets stay apart), then the decoded rows' states split back and decoded."""
-        hs, cs = self.seq2seq.encode(h)  # per RNN layer (S, M, H)
+        weights = self.seq2seq.stacked_weights()
+        hs, cs = self.seq2seq.encode(h, weights)  # per RNN layer (S, M, H)
         s, hid = hs[0].shape[0], hs[0].shape[2]
         x = torch.cat(hs, dim=-1).transpose(0, 1)  # (M, S, L*H): the nets as "steps"
         every = agent_mask[:, :, None].expand(*agent_mask.shape, s)  # each a key at each
@@ -1114,4 +1119,4 @@ class GripPP(nn.Module):
         mixed = x.transpose(0, 1).index_select(1, sel).split(hid, dim=-1)
         cells = [c.index_select(1, sel) for c in cs] if self.seq2seq[0].lstm else list(mixed)
         return sel, self.seq2seq.decode(list(mixed), cells, start.index_select(0, sel),
-                                        self.future, horizon)
+                                        self.future, horizon, weights)
