@@ -83,7 +83,7 @@ lint: install ## ruff
 	$(VENV)/bin/ruff check .
 
 bench: install ## speed benchmarks (table; the authors' figures as a stored reference)
-	$(GRIP) bench startup prepare train infer latency flops models --raw $(RAW) $(ARGS)
+	$(GRIP) bench startup prepare train profile infer latency flops models --raw $(RAW) $(ARGS)
 
 gpu-check: install ## on a CUDA machine: the GPU tests, then train / infer / latency on the GPU (bf16 checked)
 	$(PY) -m pytest tests/deploy/test_cuda.py -p no:cacheprovider -rs

@@ -484,3 +484,81 @@ def test_the_config_is_checked_before_any_part(tmp_path):
         bench.check_inputs(["latency"], str(tmp_path), config=bad)
     bench.check_inputs(["prepare"], str(tmp_path), config=bad)  # a part that does not read it
     bench.check_inputs(["infer"], str(tmp_path))  # the default config
+
+
+def test_op_profile_groups_self_times_and_names_the_largest_others():
+    """Each event in one group; the groups add up to the total; the shares and the step
+    time follow from the sums (an independent sum here)."""
+    from grip_lightning.experiments import op_profile
+
+    events = [("aten::bmm", 500.0), ("aten::mm", 100.0), ("grip::gru_cell", 80.0),
+              ("grip::gru_cellBackward", 70.0), ("Optimizer.step#Adam.step", 10.0),
+              ("aten::_fused_adam_", 5.0), ("enumerate(DataLoader)#_SingleProcess", 15.0),
+              ("aten::copy_", 120.0), ("aten::fill_", 60.0), ("aten::copy_", 40.0)]
+    prof = op_profile.group_self_times(events, steps=2)
+    assert prof.total_us == pytest.approx(sum(us for _, us in events))
+    assert prof.group_us == {"matrix products": 600.0, "grip's C kernels": 150.0,
+                             "optimizer": 15.0, "data loading": 15.0,
+                             "other torch operators": 220.0}
+    assert prof.share("matrix products") == pytest.approx(0.6)
+    assert prof.step_ms() == pytest.approx(1000.0 / 2 / 1e3)
+    assert prof.other_us == {"aten::copy_": 160.0, "aten::fill_": 60.0}
+    text = prof.describe(top=1)
+    assert text.startswith("matrix products 60.0 %; grip's C kernels 15.0 %; optimizer 1.5 %")
+    assert text.endswith("largest others: aten::copy_ 16.0 %")
+    with pytest.raises(ValueError, match="steps must be at least 1"):
+        op_profile.group_self_times(events, steps=0)
+
+
+def test_fused_kernels_show_by_name_in_a_profile():
+    """The eager twins of grip's operators are autograd Functions named after them, so a
+    profile (and ``op_profile``) finds the C kernels' time by name, forward and backward."""
+    import torch
+    from torch.profiler import profile
+
+    from grip_lightning.experiments import op_profile
+    from grip_lightning.models.fast import ops
+
+    if native.library() is None:
+        pytest.skip("no C compiler: the operators run their torch fallback")
+    s, m, h = 1, 5, 4
+    gi, gh = (torch.randn(s, m, 3 * h, requires_grad=True) for _ in range(2))
+    hidden = torch.randn(s, m, h, requires_grad=True)
+    with profile() as prof:
+        out = ops._GRU_EAGER(gi, gh, torch.randn(s, 1, h), hidden, None)
+        out[0].sum().backward()
+    names = {e.key for e in prof.key_averages()}
+    assert {"grip::gru_cell", "grip::gru_cellBackward"} <= names
+    assert op_profile.group_of("grip::gru_cellBackward") == "grip's C kernels"
+
+
+def test_profile_part_splits_each_nets_step_and_rates_its_products(synthetic_scenes):
+    """Two rows a net: the profiled step (its groups' shares in the note) and the products'
+    share, with their counted FLOPs over their own time (``run`` adds that rate's fraction
+    of the CPU's matmul rate, as for the train rows)."""
+    import itertools
+
+    import torch
+
+    from grip_lightning.data import ScenesDataModule
+
+    torch.set_num_threads(1)
+    rows = bench.bench_profile("", repeats=1, data=synthetic_scenes, steps=2, warmup=1)
+    assert [r["metric"] for r in rows] == [
+        "train step ms (paper-size, batch 64, profiled)",
+        "train products, % of the step (paper-size, batch 64)",
+        "train step ms (default config, batch 32, profiled)",
+        "train products, % of the step (default config, batch 32)"]
+    for step, products in (rows[:2], rows[2:]):
+        assert step["ours"] > 0 and step["note"].startswith("self time over 2 steps: "
+                                                            "matrix products ")
+        assert "grip's C kernels" in step["note"] and "largest others: " in step["note"]
+        assert 0 < products["ours"] < 100
+        assert products["mflop"] > 0 and products["gflops"] > 0
+        # the products' time implied by the rate is their share of the profiled step
+        dm = ScenesDataModule(str(synthetic_scenes), batch_size=64 if "paper" in step["metric"]
+                              else 32)
+        scenes = sum(b.pos.shape[0] for b in itertools.islice(
+            itertools.cycle(dm.train_dataloader()), 2))
+        implied_ms = products["mflop"] * scenes / products["gflops"] / 2
+        assert implied_ms == pytest.approx(step["ours"] * products["ours"] / 100, rel=0.05)

@@ -295,6 +295,58 @@ def bench_train(raw: str, repeats: int, steps: int = 20, device: Any = None,
     return rows
 
 
+def bench_profile(raw: str, repeats: int, steps: int = 10,
+                  config: str | Path = DEFAULT_CONFIG, data: str | Path | None = None,
+                  warmup: int = 3) -> list[dict[str, Any]]:
+    """Where each ``train`` net's step goes: ``steps`` training steps of the paper-size net
+    and of ``config``'s (the ``train`` part's loops, the same batches) under
+    ``torch.profiler``, their operators' self time sorted into groups
+    (``experiments.op_profile``). Two rows a net: the profiled step's time with the groups'
+    shares, and its matrix products' own rate (their counted FLOPs over their own time: what
+    the ``train`` row would reach if nothing else took time). ``repeats`` is not used: one
+    profiled run a net, after ``warmup`` steps (a profile's shares, not a median). On the
+    CPU whatever ``--device`` says: the groups are CPU operators."""
+    import torch
+    from torch.profiler import ProfilerActivity, profile
+
+    from grip_lightning.data import ScenesDataModule
+    from grip_lightning.experiments import op_profile
+    from grip_lightning.models import GripPP
+    from grip_lightning.train.module import GripModule
+
+    device = torch.device("cpu")
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(data) if data is not None else _prepared(raw, tmp)
+        dm = ScenesDataModule(str(folder), batch_size=64, rotate_p=0.5)
+        torch.manual_seed(0)
+        loops = {PAPER: _TrainLoop(GripModule(GripPP(), loss=TRAIN_LOSS), dm, device)}
+        torch.manual_seed(0)
+        c = config_net(config, folder)
+        loops[c.label] = _TrainLoop(GripModule(c.net, **c.module), c.datamodule, device)
+        rows = []
+        for name, loop in loops.items():
+            loop.run(warmup)
+            loop.count(steps)
+            with profile(activities=[ProfilerActivity.CPU]) as prof:
+                scenes, _ = loop.run(steps)
+            prof_steps = op_profile.group_self_times(
+                ((e.key, e.self_cpu_time_total) for e in prof.key_averages()), steps)
+            products_s = prof_steps.group_us["matrix products"] / 1e6
+            label = f"{name}, batch {loop.batch_size}"
+            rows.append({"metric": f"train step ms ({label}, profiled)",
+                         "ours": round(prof_steps.step_ms(), 2), "authors": None,
+                         "speedup": None,
+                         "note": f"self time over {steps} steps: {prof_steps.describe()}"})
+            rows.append({"metric": f"train products, % of the step ({label})",
+                         "ours": round(100 * prof_steps.share("matrix products"), 1),
+                         "authors": None, "speedup": None,
+                         **flops.rate(loop.mflop, scenes / products_s if products_s else 0.0),
+                         "note": "ours: their % of the step; GFLOP/s: the step's counted "
+                                 "FLOPs over the products' own time, the train row's "
+                                 "ceiling if nothing else took time"})
+    return rows
+
+
 def _prepared(raw: str, tmp: str) -> Path:
     from grip_lightning.prep import apolloscape
 
@@ -892,14 +944,14 @@ def _compile_rows(name: str, count: int, first: dict[str, float], steady: dict[s
 
 
 PARTS = {"startup": bench_startup, "prepare": bench_prepare, "train": bench_train,
-         "infer": bench_infer, "latency": bench_latency, "flops": bench_flops,
-         "models": bench_models, "compile": bench_compile}
+         "profile": bench_profile, "infer": bench_infer, "latency": bench_latency,
+         "flops": bench_flops, "models": bench_models, "compile": bench_compile}
 MODEL_PARTS = ("infer", "latency", "flops")
 #: the parts that run on ``--device``; the others time the CPU (flops divides by the CPU's
 #: matmul rate, models and compile are the CPU comparisons of their docs)
 DEVICE_PARTS = ("train", "infer", "latency")
 #: the parts that time the net of the config (``make train``'s) beside the paper-size one
-CONFIG_PARTS = ("train", "infer", "latency")
+CONFIG_PARTS = ("train", "profile", "infer", "latency")
 
 
 def check_inputs(what: list[str], raw: str, ckpt: str | None = None,
@@ -995,6 +1047,7 @@ def run(what: list[str], raw: str, repeats: int = 5, threads: int = 2,
     kept = keep_freed_memory()  # as every grip command does: time what training runs with
     rows: list[dict[str, Any]] = []
     device_rows: list[dict[str, Any]] = []
+    cpu_rows: list[dict[str, Any]] = []  # profile's products: the CPU's matmul rate
     for w in what:
         on: dict[str, Any] = {"device": dev} if w in DEVICE_PARTS else {}
         if w == "infer":
@@ -1008,8 +1061,7 @@ def run(what: list[str], raw: str, repeats: int = 5, threads: int = 2,
         else:
             part = PARTS[w](raw, repeats, **on)
         rows.extend(part)
-        if w in DEVICE_PARTS:
-            device_rows.extend(part)
+        (device_rows if w in DEVICE_PARTS else cpu_rows).extend(part)
     from grip_lightning.models import GripPP
 
     on_gpu = dev.type != "cpu" and any(w in DEVICE_PARTS for w in what)
@@ -1024,6 +1076,7 @@ def run(what: list[str], raw: str, repeats: int = 5, threads: int = 2,
         "authors_sitting": AUTHORS_SITTING}
     if on_gpu:
         results["device_matmul_gflops"] = round(matmul_peak_gflops(device=dev), 1)
+    flops.add_fractions(cpu_rows, results["matmul_gflops"])
     flops.add_fractions(device_rows, results["device_matmul_gflops" if on_gpu
                                              else "matmul_gflops"])
     if any(w in CONFIG_PARTS for w in what):

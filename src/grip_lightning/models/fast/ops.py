@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import ctypes
 import functools
+import types
 from typing import Any, NamedTuple
 
 import torch
@@ -170,20 +171,24 @@ def _eager(forward: Any, setup_context: Any, backward: Any, backward_op: Any) ->
     dispatcher (~50 µs a call, 60 calls a training step: measured 25 % of a paper-size
     step) and compute the same numbers with the same code. Under compile / export the
     registered operator runs instead; which one is the operator's business, not the
-    model's."""
+    model's. The Function is named after the operator (``grip::gru_cell``, its backward
+    node ``grip::gru_cellBackward``), so a profile shows the kernels by name
+    (``experiments.op_profile``)."""
     # looked up at each call, as the forward's: one definition, whatever wraps it
     backward = functools.partial(backward, bwd=lambda *a: backward_op._init_fn(*a))
 
-    class Eager(torch.autograd.Function):
-        @staticmethod
-        def forward(ctx: Any, *inputs: Any) -> Any:  # type: ignore[override]
-            out = forward._init_fn(*inputs)
-            setup_context(ctx, inputs, out)
-            return out
+    def fwd(ctx: Any, *inputs: Any) -> Any:
+        out = forward._init_fn(*inputs)
+        setup_context(ctx, inputs, out)
+        return out
 
-        @staticmethod
-        def backward(ctx: Any, *grads: Any) -> Any:  # type: ignore[override]
-            return backward(ctx, *grads)
+    def bwd(ctx: Any, *grads: Any) -> Any:
+        return backward(ctx, *grads)
+
+    body = {"forward": staticmethod(fwd), "backward": staticmethod(bwd)}
+    # types.new_class runs autograd's metaclass, which makes the backward node's class
+    Eager = types.new_class(forward._qualname, (torch.autograd.Function,),
+                            exec_body=lambda ns: ns.update(body))
 
     def call(*inputs: Any) -> Any:
         # no autograd at inference (no_grad): the implementation itself, no Function either

@@ -1,0 +1,89 @@
+"""Where a training step's time goes, by operator group (``grip bench profile``,
+docs/performance.md).
+
+The counted FLOP rate of a ``train`` row is of its matrix products only, over the whole
+step's time; a row below the matmul rate says little about why. This module sorts the
+self time ``torch.profiler`` records for each operator into a few groups, so the rest of the
+step has names: the products themselves (and the rate they run at, their counted FLOPs
+over their own time: the row's ceiling if nothing else took time), grip's fused C
+kernels, the optimizer, the data loader, and every other torch operator (the largest by
+name). Self time is the time an operator spends outside the operators it calls, so the
+groups add up to the profiled steps' time on the calling thread.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+#: the operators FlopCounterMode counts FLOPs for (experiments/flops.py), as the profiler
+#: names them; ``aten::matmul`` / ``aten::linear`` dispatch to them and keep only their
+#: own reshapes as self time
+PRODUCTS = frozenset({
+    "aten::mm", "aten::bmm", "aten::addmm", "aten::baddbmm", "aten::addbmm", "aten::matmul",
+    "aten::linear", "aten::convolution", "aten::_convolution", "aten::mkldnn_convolution",
+    "aten::_scaled_dot_product_flash_attention_for_cpu",
+    "aten::_scaled_dot_product_flash_attention_for_cpu_backward",
+})
+#: grip's fused C kernels (``models.fast.ops``): their operators, and the eager twins'
+#: autograd Functions (named after them: ``grip::gru_cell``, ``grip::gru_cellBackward``)
+KERNEL_PREFIX = "grip::"
+GROUPS = ("matrix products", "grip's C kernels", "optimizer", "data loading",
+          "other torch operators")
+
+
+@dataclass
+class StepProfile:
+    """Self time (µs) by group over the profiled steps, and the largest other operators."""
+
+    steps: int
+    group_us: dict[str, float]
+    other_us: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def total_us(self) -> float:
+        return sum(self.group_us.values())
+
+    def share(self, group: str) -> float:
+        """``group``'s fraction of the steps' time."""
+        return self.group_us[group] / self.total_us if self.total_us > 0 else 0.0
+
+    def step_ms(self) -> float:
+        return self.total_us / self.steps / 1e3
+
+    def describe(self, top: int = 4) -> str:
+        """The groups' shares, then the largest other operators' (one line)."""
+        parts = [f"{g} {100 * self.share(g):.1f} %" for g in GROUPS]
+        largest = sorted(self.other_us.items(), key=lambda kv: -kv[1])[:top]
+        if largest and self.total_us > 0:
+            parts.append("largest others: " + ", ".join(
+                f"{name} {100 * us / self.total_us:.1f} %" for name, us in largest))
+        return "; ".join(parts)
+
+
+def group_of(name: str) -> str:
+    """The group of one profiler event name."""
+    if name in PRODUCTS:
+        return "matrix products"
+    if name.startswith(KERNEL_PREFIX):
+        return "grip's C kernels"
+    if name.startswith("Optimizer.") or name.startswith("aten::_fused_adam"):
+        return "optimizer"
+    if name.startswith("enumerate(DataLoader)"):
+        return "data loading"
+    return "other torch operators"
+
+
+def group_self_times(events: Iterable[tuple[str, float]], steps: int) -> StepProfile:
+    """``events``: (name, self time in µs) per operator, as ``key_averages()`` gives them
+    (``key``, ``self_cpu_time_total``), over ``steps`` training steps."""
+    if steps < 1:
+        raise ValueError(f"steps must be at least 1, got {steps}")
+    group_us = dict.fromkeys(GROUPS, 0.0)
+    other_us: dict[str, float] = {}
+    for name, us in events:
+        g = group_of(name)
+        group_us[g] += us
+        if g == "other torch operators":
+            other_us[name] = other_us.get(name, 0.0) + us
+    return StepProfile(steps, group_us, other_us)
