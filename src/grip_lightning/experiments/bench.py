@@ -237,6 +237,25 @@ class _TrainLoop:
         self.counted_scenes = scenes[0]
 
 
+def _train_loops(folder: Path, config: str | Path, device: Any) -> dict[str, _TrainLoop]:
+    """The ``train`` part's two nets on the prepared ``folder``, each seeded alike: the
+    paper-size GRIP++ at batch 64 (``rotate_p`` 0.5, ``make train``'s loss) and
+    ``config``'s net with its own DataModule and loss (:func:`config_net`)."""
+    import torch
+
+    from grip_lightning.data import ScenesDataModule
+    from grip_lightning.models import GripPP
+    from grip_lightning.train.module import GripModule
+
+    dm = ScenesDataModule(str(folder), batch_size=64, rotate_p=0.5)
+    torch.manual_seed(0)
+    loops = {PAPER: _TrainLoop(GripModule(GripPP(), loss=TRAIN_LOSS), dm, device)}
+    torch.manual_seed(0)
+    c = config_net(config, folder)
+    loops[c.label] = _TrainLoop(GripModule(c.net, **c.module), c.datamodule, device)
+    return loops
+
+
 def bench_train(raw: str, repeats: int, steps: int = 20, device: Any = None,
                 config: str | Path = DEFAULT_CONFIG, data: str | Path | None = None,
                 warmup: int = 3) -> list[dict[str, Any]]:
@@ -256,22 +275,13 @@ def bench_train(raw: str, repeats: int, steps: int = 20, device: Any = None,
     per scene; its GFLOP/s is that times its scenes/s."""
     import torch
 
-    from grip_lightning.data import ScenesDataModule
-    from grip_lightning.models import GripPP
-    from grip_lightning.train.module import GripModule
-
     device = torch.device(device or "cpu")
     if device.type == "cuda":
         torch.set_float32_matmul_precision("high")  # as grip fit on a GPU (train/cli.py)
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(data) if data is not None else _prepared(raw, tmp)
-        dm = ScenesDataModule(str(folder), batch_size=64, rotate_p=0.5)
-        torch.manual_seed(0)
-        loops = {PAPER: _TrainLoop(GripModule(GripPP(), loss=TRAIN_LOSS), dm, device)}
-        torch.manual_seed(0)
-        c = config_net(config, folder)
-        loops[c.label] = _TrainLoop(GripModule(c.net, **c.module), c.datamodule, device)
-        losses = {PAPER: TRAIN_LOSS, c.label: loops[c.label].module.hparams.loss}
+        loops = _train_loops(folder, config, device)
+        losses = {name: loop.module.hparams.loss for name, loop in loops.items()}
         for loop in loops.values():
             loop.run(warmup)
         for loop in loops.values():
@@ -309,20 +319,11 @@ def bench_profile(raw: str, repeats: int, steps: int = 10,
     import torch
     from torch.profiler import ProfilerActivity, profile
 
-    from grip_lightning.data import ScenesDataModule
     from grip_lightning.experiments import op_profile
-    from grip_lightning.models import GripPP
-    from grip_lightning.train.module import GripModule
 
-    device = torch.device("cpu")
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(data) if data is not None else _prepared(raw, tmp)
-        dm = ScenesDataModule(str(folder), batch_size=64, rotate_p=0.5)
-        torch.manual_seed(0)
-        loops = {PAPER: _TrainLoop(GripModule(GripPP(), loss=TRAIN_LOSS), dm, device)}
-        torch.manual_seed(0)
-        c = config_net(config, folder)
-        loops[c.label] = _TrainLoop(GripModule(c.net, **c.module), c.datamodule, device)
+        loops = _train_loops(folder, config, torch.device("cpu"))
         rows = []
         for name, loop in loops.items():
             loop.run(warmup)
