@@ -8,7 +8,9 @@ step has names: the products themselves (and the rate they run at, their counted
 over their own time: the row's ceiling if nothing else took time), grip's fused C
 kernels, the optimizer, the data loader, and every other torch operator (the largest by
 name). Self time is the time an operator spends outside the operators it calls, so the
-groups add up to the profiled steps' time on the calling thread.
+groups add up to the profiled steps' time on the calling thread; "data loading" is the
+DataLoader's own (Python) time, the torch operators its collate calls count under their
+names.
 """
 
 from __future__ import annotations

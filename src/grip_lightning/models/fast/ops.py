@@ -187,7 +187,8 @@ def _eager(forward: Any, setup_context: Any, backward: Any, backward_op: Any) ->
 
     body = {"forward": staticmethod(fwd), "backward": staticmethod(bwd)}
     # types.new_class runs autograd's metaclass, which makes the backward node's class
-    Eager = types.new_class(forward._qualname, (torch.autograd.Function,),
+    # (``_qualname``: CustomOpDef's "grip::name", private like ``_init_fn``; torch < 3)
+    Eager = types.new_class(getattr(forward, "_qualname", "Eager"), (torch.autograd.Function,),
                             exec_body=lambda ns: ns.update(body))
 
     def call(*inputs: Any) -> Any:
