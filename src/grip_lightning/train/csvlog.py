@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import os
+import warnings
 
 from lightning.pytorch.loggers import CSVLogger
 from lightning.pytorch.loggers.csv_logs import ExperimentWriter
@@ -48,7 +49,14 @@ class ResumableCSVLogger(CSVLogger):
             path = os.path.join(self.log_dir, ExperimentWriter.NAME_METRICS_FILE)
             kept = (_kept_rows(path, self._keep_through_epoch)
                     if self._keep_through_epoch is not None and os.path.isfile(path) else None)
-            writer = ExperimentWriter(self.log_dir)
+            with warnings.catch_warnings():
+                # Lightning warns, on any non-empty folder, that "previous log files in
+                # this directory will be deleted": grip's run folder holds config.yaml
+                # before the logger starts, and the writer removes metrics.csv only (its
+                # rows kept above on a resume), so the warning would tell every fresh run
+                # that files are being deleted when none of the user's are
+                warnings.filterwarnings("ignore", message=".*exists and is not empty")
+                writer = ExperimentWriter(self.log_dir)
             if kept is not None:
                 fields, rows = kept
                 tmp = path + ".tmp"
