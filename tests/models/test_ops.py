@@ -143,6 +143,45 @@ def test_block_operators_kernel_equals_fallback_equals_autograd(r: int, t: int, 
             torch.testing.assert_close(b, c_, rtol=1e-4, atol=1e-5 * scale)
 
 
+class _Allocations(torch.utils._python_dispatch.TorchDispatchMode):
+    """The zero-filled tensors made while it is on (``zeros``, ``zeros_like``, ...)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.zero_filled: list[str] = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):  # noqa: ANN001, ANN204
+        name = func._overloadpacket.__name__
+        if name in ("zeros", "zeros_like", "new_zeros", "zero_", "fill_"):
+            self.zero_filled.append(name)
+        return func(*args, **(kwargs or {}))
+
+
+@pytest.mark.parametrize("kernels", [True, False])
+def test_backward_makes_no_zero_gradients_for_the_saved_state(kernels: bool) -> None:
+    """The operators' outputs beyond the first (the GRU's gates, the blocks' batch
+    statistics) are state for the backward, not results: autograd must not fill a zero
+    gradient for each of them before every backward call (in a training step of the
+    default net that was 72 tensors, 3.7 M floats)."""
+    if kernels and native.library() is None:
+        pytest.skip("native kernels unavailable")
+    y, gamma, beta, bits, res = _block_inputs(24, 8)
+    calls = [
+        lambda: ops.gru_cell(*_gru_inputs(1, 6, 4, True)),
+        lambda: ops.norm_drop_shift(y, gamma, beta, bits, 3, 6, 1e-5)[0],
+        lambda: ops.norm_add_relu(y, gamma, beta, res, 1e-5)[0],
+    ]
+    native.set_enabled(kernels)
+    try:
+        for call in calls:
+            out = call()
+            with _Allocations() as seen:
+                out.backward(torch.ones_like(out))
+            assert seen.zero_filled == [], seen.zero_filled
+    finally:
+        native.set_enabled(True)
+
+
 def test_kernel_arguments_of_other_layouts_fall_back() -> None:
     """A strided (transposed) input, or float64, goes to the fallback or is made
     contiguous inside the operator: the same values either way."""

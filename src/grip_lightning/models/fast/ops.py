@@ -246,9 +246,19 @@ def _gru_setup(ctx, inputs, output) -> None:  # noqa: ANN001
     ctx.save_for_backward(rz, ghn, n, h if h.dtype == gh.dtype else h.to(gh.dtype))
     ctx.with_b_i = b_i is not None
     ctx.mark_non_differentiable(rz, ghn, n)
+    _no_zero_grads(ctx)
+
+
+def _no_zero_grads(ctx) -> None:  # noqa: ANN001
+    """The outputs beyond the first are saved state (non-differentiable): no zero tensor is
+    made for each one's gradient (autograd's default; in a training step of the default
+    net, 72 tensors of 3.7 M floats in all), the backward gets None for them."""
+    ctx.set_materialize_grads(False)
 
 
 def _gru_backward(ctx, g, *_, bwd=None):  # noqa: ANN001, ANN202
+    if g is None:  # h' took no part in what is differentiated
+        return None, None, None, None, None
     rz, ghn, n, h = ctx.saved_tensors
     bwd = bwd or torch.ops.grip.gru_cell_backward
     d_gi, d_gh, d_bhn, d_h, d_bi = bwd(g, rz, ghn, n, h, ctx.with_b_i)
@@ -328,9 +338,12 @@ def _nds_setup(ctx, inputs, output) -> None:  # noqa: ANN001
     ctx.save_for_backward(y, gamma, mean, rstd, bits)
     ctx.k, ctx.t = k, t
     ctx.mark_non_differentiable(mean, var, rstd)
+    _no_zero_grads(ctx)
 
 
 def _nds_backward(ctx, d_cols, *_, bwd=None):  # noqa: ANN001, ANN202
+    if d_cols is None:
+        return None, None, None, None, None, None, None
     y, gamma, mean, rstd, bits = ctx.saved_tensors
     bwd = bwd or torch.ops.grip.norm_drop_shift_backward
     g_y, d_gamma, d_beta = bwd(d_cols, y, gamma, mean, rstd, bits, ctx.k, ctx.t)
@@ -374,7 +387,7 @@ def _norm_add_relu_backward_op(g_out, out, u, gamma, mean, rstd, has_res):  # no
     """(d_u, d_gamma, d_beta, d_res) of ``grip::norm_add_relu`` (d_res empty without res)."""
     r, c = u.shape
     if not _block_kernel_usable(g_out, out, u, gamma, mean, rstd):
-        g_v = torch.where(out > 0, g_out, torch.zeros_like(g_out))
+        g_v = torch.where(out > 0, g_out, 0.0)
         g_u, d_gamma, d_beta = _bn_backward_math(g_v, u, gamma, mean, rstd)
         g_res = g_v.clone() if has_res else g_out.new_empty(0)
         return g_u.contiguous(), d_gamma, d_beta, g_res.contiguous()
@@ -401,9 +414,12 @@ def _nar_setup(ctx, inputs, output) -> None:  # noqa: ANN001
     ctx.save_for_backward(u, out, gamma, mean, rstd)
     ctx.has_res = res is not None
     ctx.mark_non_differentiable(mean, var, rstd)
+    _no_zero_grads(ctx)
 
 
 def _nar_backward(ctx, g_out, *_, bwd=None):  # noqa: ANN001, ANN202
+    if g_out is None:
+        return None, None, None, None, None
     u, out, gamma, mean, rstd = ctx.saved_tensors
     bwd = bwd or torch.ops.grip.norm_add_relu_backward
     g_u, d_gamma, d_beta, g_res = bwd(g_out, out, u, gamma, mean, rstd, ctx.has_res)
