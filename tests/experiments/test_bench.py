@@ -530,6 +530,15 @@ def test_fused_kernels_show_by_name_in_a_profile():
     names = {e.key for e in prof.key_averages()}
     assert {"grip::gru_cell", "grip::gru_cellBackward"} <= names
     assert op_profile.group_of("grip::gru_cellBackward") == "grip's C kernels"
+    # the attention's kernel: products (FlopCounterMode counts its FLOPs as matmuls')
+    qkv = torch.randn(2, 3, 2, 48, requires_grad=True)
+    bias = torch.randn(2, 3, 3, 1, requires_grad=True)
+    with profile() as prof:
+        ops.attend(qkv, bias, torch.ones(2, 2, 3, dtype=torch.bool), 1, 0.25).sum().backward()
+    names = {e.key for e in prof.key_averages()}
+    assert {"grip::attend", "grip::attendBackward"} <= names
+    assert {op_profile.group_of(n) for n in ("grip::attend", "grip::attendBackward")} == {
+        "matrix products"}
 
 
 def test_profile_part_splits_each_nets_step_and_rates_its_products(synthetic_scenes):

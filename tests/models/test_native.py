@@ -183,7 +183,20 @@ def test_a_mismatched_kernel_call_is_an_error_not_a_crash() -> None:
             call("seq2seq_forward", *args)
     with pytest.raises(KernelArgumentError, match=">= 1"):
         native.seq2seq_sizes(0, t, c, h, layers, nets, chunks)
+    # the attention: probs one scene short, and qkv rows narrower than 3 x 16 per head
+    g, size, t, heads = 2, 5, 3, 2
+    att = [torch.randn(g, size, t, 96), torch.randn(g, size, size, heads),
+           torch.ones(g, t, size, dtype=torch.uint8), torch.empty(g, size, t, 32),
+           torch.empty(g, heads, t, size, size), g, size, t, heads, 0.25, 1]
+    call("attend_forward", *att)
+    short = torch.empty(g - 1, heads, t, size, size)
+    for k, value, what in ((4, short, r"attend_forward\(probs\)"),
+                           (0, torch.randn(g, size, t, 60), r"attend_forward\(qkv\)")):
+        args = list(att)
+        args[k] = value
+        with pytest.raises(KernelArgumentError, match=what):
+            call("attend_forward", *args)
     assert set(KERNELS) == {"gru_forward", "gru_backward", "bn_stats", "norm_drop_shift",
                             "norm_drop_shift_backward1", "reduce_partials", "bn_backward_apply",
                             "norm_add_relu", "norm_add_relu_backward1", "seq2seq_forward",
-                            "block_forward"}
+                            "block_forward", "attend_forward", "attend_backward"}

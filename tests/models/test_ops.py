@@ -12,6 +12,7 @@ from grip_lightning.models.fast import native, ops
 GRU = torch.ops.grip.gru_cell.default
 NDS = torch.ops.grip.norm_drop_shift.default
 NAR = torch.ops.grip.norm_add_relu.default
+ATT = torch.ops.grip.attend.default
 
 
 def _gru_inputs(s: int, m: int, h: int, b_i: bool, dtype: torch.dtype = torch.float32,
@@ -23,6 +24,19 @@ def _gru_inputs(s: int, m: int, h: int, b_i: bool, dtype: torch.dtype = torch.fl
 
     return rnd(s, m, 3 * h), rnd(s, m, 3 * h), rnd(s, 1, h), rnd(s, m, h), \
         (rnd(s, 1, 3 * h) if b_i else None)
+
+
+def _attend_inputs(g: int, s: int, t: int, heads: int, d: int, dtype: torch.dtype = torch.float32,
+                   seed: int = 0) -> tuple:
+    """qkv, bias, keys and the scale of ``grip::attend``: keys at random, one slot that is
+    never a key and one step with no key at all (only the diagonal)."""
+    gen = torch.Generator().manual_seed(seed)
+    qkv = torch.randn(g, s, t, 3 * heads * d, generator=gen, dtype=dtype).requires_grad_()
+    bias = torch.randn(g, s, s, heads, generator=gen, dtype=dtype).requires_grad_()
+    keys = torch.rand(g, t, s, generator=gen) > 0.3
+    keys[:, :, -1] = False
+    keys[:, -1] = False
+    return qkv, bias, keys, heads, 1.0 / d ** 0.5
 
 
 def _detached(inputs: tuple) -> tuple:
@@ -66,6 +80,8 @@ def test_opcheck_every_operator(kernels: bool) -> None:
             torch.library.opcheck(NDS, (y, gamma, beta, b, 3, 6, 1e-5))
         for r in (res, None):
             torch.library.opcheck(NAR, (y, gamma, beta, r, 1e-5))
+        for d in (16, 5):  # heads of 16 (the C kernel where it loads), other widths
+            torch.library.opcheck(ATT, _attend_inputs(2, 5, 3, 2, d))
         # the backward operators on their own (what the registered backwards call)
         gi, gh, b_hn, h, _ = _detached(_gru_inputs(2, 4, 3, True))
         _, rz, ghn, n = GRU(gi, gh, b_hn, h, None)
@@ -80,6 +96,10 @@ def test_opcheck_every_operator(kernels: bool) -> None:
         for has_res in (True, False):
             torch.library.opcheck(torch.ops.grip.norm_add_relu_backward.default,
                                   (torch.randn(12, 8), out, y, gamma, mean, rstd, has_res))
+        qkv, bias, keys, heads, scale = _detached(_attend_inputs(2, 5, 3, 2, 16))
+        att_out, probs = ATT(qkv, bias, keys, heads, scale)
+        torch.library.opcheck(torch.ops.grip.attend_backward.default,
+                              (torch.randn_like(att_out), qkv, probs, heads, scale))
     finally:
         native.set_enabled(True)
 
@@ -170,6 +190,7 @@ def test_backward_makes_no_zero_gradients_for_the_saved_state(kernels: bool) -> 
         lambda: ops.gru_cell(*_gru_inputs(1, 6, 4, True)),
         lambda: ops.norm_drop_shift(y, gamma, beta, bits, 3, 6, 1e-5)[0],
         lambda: ops.norm_add_relu(y, gamma, beta, res, 1e-5)[0],
+        lambda: ops.attend(*_attend_inputs(2, 5, 3, 2, 16)),
     ]
     native.set_enabled(kernels)
     try:
@@ -180,6 +201,49 @@ def test_backward_makes_no_zero_gradients_for_the_saved_state(kernels: bool) -> 
             assert seen.zero_filled == [], seen.zero_filled
     finally:
         native.set_enabled(True)
+
+
+@pytest.mark.parametrize(("g", "s", "t", "heads", "d"),
+                         [(8, 30, 6, 4, 16), (1, 1, 6, 4, 16), (3, 7, 2, 2, 16), (2, 17, 6, 1, 16),
+                          (2, 44, 6, 4, 16), (2, 9, 3, 3, 12)])
+def test_attend_kernel_equals_fallback_equals_autograd(g: int, s: int, t: int, heads: int,
+                                                       d: int) -> None:
+    """The output and both gradients of ``grip::attend``: the C kernel (heads of 16), the
+    torch fallback and autograd over ``attend_math`` agree, over slots that are never keys,
+    steps with none, one agent and more than one block of 16 keys; heads of another width
+    take the fallback; float64 is exact against autograd up to float64 rounding."""
+    inputs = _attend_inputs(g, s, t, heads, d)
+    w = (torch.randn(g, s, t, heads * d, generator=torch.Generator().manual_seed(1)),)
+    on, off = _both_ways(lambda: _grads(lambda *a: ATT(*a)[0], inputs, w))
+    ref = _grads(lambda *a: ops.attend_math(*a)[0], inputs, w)
+    for a, b, c in zip(on, off, ref, strict=True):
+        torch.testing.assert_close(a, b, atol=2e-6, rtol=1e-5)
+        torch.testing.assert_close(b, c, atol=2e-6, rtol=1e-5)
+    inputs = _attend_inputs(g, s, t, heads, d, torch.float64)
+    got = _grads(lambda *a: ATT(*a)[0], inputs, (w[0].double(),))
+    want = _grads(lambda *a: ops.attend_math(*a)[0], inputs, (w[0].double(),))
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b)
+
+
+def test_attend_passes_nan_through_and_counts_the_products_flops() -> None:
+    """A NaN in one agent's query reaches that head's output (a diverging run stops on its
+    loss), and FlopCounterMode counts the operator's products as the torch ops' matmuls,
+    forward and backward (the FLOP rates of ``grip bench`` do not move with the kernel)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    qkv, bias, keys, heads, scale = _attend_inputs(2, 7, 3, 2, 16)
+    bad = qkv.detach().clone()
+    bad[1, 2, 0, 0] = float("nan")
+    out = ops.attend(bad, bias.detach(), keys, heads, scale)
+    assert out[1, 2, 0, :16].isnan().all() and not out[1, 2, 0, 16:].isnan().any()
+    assert not out[0].isnan().any()
+    counts = []
+    for attend in (ops.attend, lambda *a: ops.attend_math(*a)[0]):
+        with FlopCounterMode(display=False) as fc:
+            attend(qkv, bias, keys, heads, scale).sum().backward()
+        counts.append(fc.get_total_flops())
+    assert counts[0] == counts[1] == 12 * 2 * 3 * 7 * 7 * 32
 
 
 def test_kernel_arguments_of_other_layouts_fall_back() -> None:

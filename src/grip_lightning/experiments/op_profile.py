@@ -26,6 +26,9 @@ PRODUCTS = frozenset({
     "aten::linear", "aten::convolution", "aten::_convolution", "aten::mkldnn_convolution",
     "aten::_scaled_dot_product_flash_attention_for_cpu",
     "aten::_scaled_dot_product_flash_attention_for_cpu_backward",
+    # the agent attention's C kernel: FlopCounterMode counts its products as the torch ops'
+    # two matmuls (models.fast.ops), so its time is the products' time too
+    "grip::attend", "grip::attendBackward", "grip::attend_backward",
 })
 #: grip's fused C kernels (``models.fast.ops``): their operators, and the eager twins'
 #: autograd Functions (named after them: ``grip::gru_cell``, ``grip::gru_cellBackward``)

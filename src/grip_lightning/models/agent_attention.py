@@ -19,6 +19,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from grip_lightning.models.fast import ops
 from grip_lightning.models.prenorm_attention import PreNormAttention
 
 
@@ -32,6 +33,9 @@ class AgentAttention(PreNormAttention):
     evaluation batches of 128 are not size-bucketed as training batches are, and a third
     of their padded pairs are real on ApolloScape's val and test splits.
     """
+
+    #: ``grip::attend`` (C on CPU float32, heads of 16 channels) or the reference's torch ops
+    ops: ops.Ops = ops.operators
 
     def __init__(self, channels: int, heads: int = 4, position_scale: float = 10.0,
                  dropout: float = 0.0, groups: int = 4) -> None:
@@ -80,22 +84,16 @@ class AgentAttention(PreNormAttention):
         """Attention within g scenes of S slots: qkv (g * S, T, 3C), pos (g * S, 2), valid
         (g * S, T), real (g, S). Returns (g * S, T, C)."""
         g, size = real.shape
-        t, c = valid.shape[1], qkv.shape[-1] // 3
-        h, d = self.heads, c // self.heads
-        q, k, v = qkv.view(g, size, t, 3, h, d).permute(3, 0, 2, 4, 1, 5).unbind(0)
+        t = valid.shape[1]
         p = pos.view(g, size, 2)
         rel = (p[:, None, :, :] - p[:, :, None, :]) / self.position_scale  # (g, S_q, S_k, 2)
-        bias = self.bias(torch.cat([rel, rel.norm(dim=-1, keepdim=True)], -1))
-        # keys: real agents observed at the step; the diagonal always, so no row attends to
-        # nobody (a padded row would be NaN, and NaN reaches the bias MLP's gradient even
-        # from rows that are not read back)
-        keys = valid.view(g, size, t).transpose(1, 2)[:, :, None, :] & real[:, None, None, :]
-        allowed = keys | torch.eye(size, dtype=torch.bool, device=qkv.device)  # (g, T, Sq, Sk)
-        logits = torch.matmul(q, k.transpose(-1, -2)) * self.scale  # (g, T, H, S_q, S_k)
-        logits = logits + bias.permute(0, 3, 1, 2)[:, None]
-        logits = logits.masked_fill(~allowed[:, :, None], float("-inf"))
-        a = torch.matmul(torch.softmax(logits, dim=-1), v)  # (g, T, H, S, d)
-        return a.permute(0, 3, 1, 2, 4).reshape(g * size, t, c)
+        bias = self.bias(torch.cat([rel, rel.norm(dim=-1, keepdim=True)], -1))  # (g, S, S, H)
+        # keys: real agents observed at the step (the operator adds the diagonal, so no row
+        # attends to nobody: a padded row would be NaN, and NaN reaches the bias MLP's
+        # gradient even from rows that are not read back)
+        keys = valid.view(g, size, t).transpose(1, 2) & real[:, None, :]  # (g, T, S)
+        a = self.ops.attend(qkv.view(g, size, t, -1), bias, keys, self.heads, self.scale)
+        return a.reshape(g * size, t, -1)
 
 
 def _merged(groups: list[Tensor], sizes: list[int]) -> tuple[list[Tensor], list[int]]:

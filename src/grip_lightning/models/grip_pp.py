@@ -883,6 +883,8 @@ class GripPP(nn.Module):
         fused = ops.operators if cfg.backend == "auto" else ops.reference
         for block in self.blocks:
             block.ops = fused
+        for layer in (*self.attention, *self.decoder_attention):
+            layer.ops = fused
         self.seq2seq.ops = fused
 
     def for_inference(self) -> Any:

@@ -34,14 +34,14 @@ from typing import Any
 import torch
 from torch import Tensor
 
-SOURCES = [Path(__file__).with_name(n) for n in ("gru_cell.c", "gcn_block.c")]
+SOURCES = [Path(__file__).with_name(n) for n in ("gru_cell.c", "gcn_block.c", "attention.c")]
 # -ffast-math lets gcc vectorise the gate loops (and the bias sums) freely. It is given to
 # the compile step only: linking a shared library with it would pull in crtfastmath.o,
 # which turns on flush-to-zero for the whole process.
 CFLAGS = ["-O3", "-march=native", "-ffast-math", "-fopenmp", "-fPIC", "-std=c11"]
-# the block kernels pass NaN/inf through (ReLU, BatchNorm) as torch does, so that a
+# the block and attention kernels pass NaN/inf through (ReLU, BatchNorm) as torch does, so that a
 # diverging run still stops on its non-finite loss: no finite-math assumptions there
-EXTRA_CFLAGS = {"gcn_block.c": ["-fno-finite-math-only"]}
+EXTRA_CFLAGS = {name: ["-fno-finite-math-only"] for name in ("gcn_block.c", "attention.c")}
 
 _lib: ctypes.CDLL | None = None
 _tried = False
@@ -93,6 +93,10 @@ _C = lambda a: a["C"]  # noqa: E731
 _SLOTS = lambda a: a["max_threads"] * 2 * a["C"]  # noqa: E731
 
 
+def _att_probs(a: dict[str, int]) -> int:
+    return a["G"] * a["H"] * a["T"] * a["S"] * a["S"]
+
+
 def _s2s_weights(a: dict[str, int]) -> int:
     return seq2seq_sizes(a["M"], a["T"], a["C"], a["H"], a["L"], a["S"], a["chunks"])[0]
 
@@ -101,7 +105,8 @@ def _s2s_work(a: dict[str, int]) -> int:
     return seq2seq_sizes(a["M"], a["T"], a["C"], a["H"], a["L"], a["S"], a["chunks"])[1]
 
 
-#: name -> parameters, in the order of the C prototypes (gru_cell.c, gcn_block.c)
+#: name -> parameters, in the order of the C prototypes (gru_cell.c, gcn_block.c,
+#: attention.c; attention's heads are 16 channels wide: qkv rows of 3 x 16 H)
 KERNELS: dict[str, list[Arg]] = {
     "gru_forward": [
         _t("gi", "f32", _net_rows(3, "ss_gi"), strided=True), _i("ss_gi"),
@@ -161,6 +166,22 @@ KERNELS: dict[str, list[Arg]] = {
         _t("mean", "f32", _C), _t("rstd", "f32", _C), _t("g_u", "f32", _RC, out=True),
         _t("g_res", "f32", _RC, out=True, optional=True), _i("R"), _i("C"),
         _t("partial", "f64", _SLOTS, out=True), _i("max_threads"), Arg("used", "i64_out"),
+    ],
+    "attend_forward": [
+        _t("qkv", "f32", lambda a: a["G"] * a["S"] * a["T"] * 48 * a["H"]),
+        _t("bias", "f32", lambda a: a["G"] * a["S"] * a["S"] * a["H"]),
+        _t("keys", "u8", lambda a: a["G"] * a["T"] * a["S"]),
+        _t("out", "f32", lambda a: a["G"] * a["S"] * a["T"] * 16 * a["H"], out=True),
+        _t("probs", "f32", _att_probs, out=True),
+        _i("G"), _i("S"), _i("T"), _i("H"), Arg("scale", "double"), _i("threads"),
+    ],
+    "attend_backward": [
+        _t("g_out", "f32", lambda a: a["G"] * a["S"] * a["T"] * 16 * a["H"]),
+        _t("qkv", "f32", lambda a: a["G"] * a["S"] * a["T"] * 48 * a["H"]),
+        _t("probs", "f32", _att_probs),
+        _t("d_qkv", "f32", lambda a: a["G"] * a["S"] * a["T"] * 48 * a["H"], out=True),
+        _t("d_bias", "f32", lambda a: a["G"] * a["S"] * a["S"] * a["H"], out=True),
+        _i("G"), _i("S"), _i("T"), _i("H"), Arg("scale", "double"), _i("threads"),
     ],
     "seq2seq_forward": [
         Arg("sgemm", "fn"), Arg("threads_local", "fn", optional=True),

@@ -1,7 +1,8 @@
 """The fused C kernels of GRIP++ as torch custom operators (namespace ``grip``).
 
 Why operators: GripPP has one forward. Its modules call ``grip::gru_cell``,
-``grip::norm_drop_shift`` and ``grip::norm_add_relu`` like any torch op, and which kernel
+``grip::norm_drop_shift``, ``grip::norm_add_relu`` and ``grip::attend`` (the agent
+attention's logits, softmax and weighted sum) like any torch op, and which kernel
 runs is the operator's business: the C kernel of ``native`` (CPU float32, the layouts it
 takes), else the same math in torch ops (CUDA, other dtypes, no C compiler,
 ``GRIP_NATIVE=0``). Each operator has a fake (meta) implementation and a registered
@@ -9,7 +10,7 @@ backward (itself an operator, ``*_backward``), so ``torch.compile`` and ``torch.
 see one opaque node per call instead of failing on a ctypes call or an
 ``autograd.Function``; the tests run ``torch.library.opcheck`` on each.
 
-``reference`` holds the same three functions in plain torch ops (autograd differentiates
+``reference`` holds the same functions in plain torch ops (autograd differentiates
 them): ``GripPP(backend="torch")`` calls those, the contract the equivalence tests check.
 Traces for other runtimes (``torch.jit.trace``, the ONNX exporter) also get the plain ops,
 since TorchScript and ONNX readers know no ``grip::`` operators.
@@ -25,6 +26,7 @@ from typing import Any, NamedTuple
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+from torch.utils.flop_counter import register_flop_formula
 
 from grip_lightning.models.fast import native
 
@@ -129,6 +131,44 @@ def _bn_backward_math(g: Tensor, x: Tensor, gamma: Tensor, mean: Tensor, rstd: T
     xhat = (x - mean) * rstd
     d_beta, d_gamma = g.sum(0), (g * xhat).sum(0)
     return gamma * rstd * (g - d_beta / r - xhat * (d_gamma / r)), d_gamma, d_beta
+
+
+def attend_math(qkv: Tensor, bias: Tensor, keys: Tensor, heads: int, scale: float
+                ) -> tuple[Tensor, Tensor]:
+    """Attention within G groups of S slots at each of T steps (``AgentAttention``):
+    qkv (G, S, T, 3C) q | k | v, bias (G, S, S, H) a logit bias per (query, key, head),
+    keys (G, T, S) bool: the slots that are keys at each step, the diagonal always ->
+    (out (G, S, T, C), probs (G, H, T, S, S))."""
+    g, size, t, c3 = qkv.shape
+    c = c3 // 3
+    d = c // heads
+    q, k, v = qkv.view(g, size, t, 3, heads, d).permute(3, 0, 2, 4, 1, 5).unbind(0)
+    allowed = keys[:, :, None, :] | torch.eye(size, dtype=torch.bool, device=qkv.device)
+    logits = torch.matmul(q, k.transpose(-1, -2)) * scale  # (G, T, H, S_q, S_k)
+    logits = logits + bias.permute(0, 3, 1, 2)[:, None]
+    logits = logits.masked_fill(~allowed[:, :, None], float("-inf"))
+    p = torch.softmax(logits, dim=-1)
+    out = torch.matmul(p, v).permute(0, 3, 1, 2, 4).reshape(g, size, t, c)
+    return out, p.transpose(1, 2)
+
+
+def _attend_backward_math(g_out: Tensor, qkv: Tensor, probs: Tensor, heads: int, scale: float
+                          ) -> tuple[Tensor, Tensor]:
+    """(d_qkv, d_bias) of ``attend_math`` from its probs (attention.c's formulas)."""
+    g, size, t, c3 = qkv.shape
+    c = c3 // 3
+    d = c // heads
+    q, k, v = qkv.view(g, size, t, 3, heads, d).permute(3, 0, 2, 4, 1, 5).unbind(0)
+    p = probs.transpose(1, 2)  # (G, T, H, S, S)
+    go = g_out.view(g, size, t, heads, d).permute(0, 2, 3, 1, 4)  # (G, T, H, S, D)
+    dp = torch.matmul(go, v.transpose(-1, -2))
+    ds = p * (dp - (p * dp).sum(-1, keepdim=True))
+    dq = torch.matmul(ds, k) * scale
+    dk = torch.matmul(ds.transpose(-1, -2), q) * scale
+    dv = torch.matmul(p.transpose(-1, -2), go)
+    d_qkv = torch.stack([dq, dk, dv], 3)  # (G, T, H, 3, S, D)
+    d_qkv = d_qkv.permute(0, 4, 1, 3, 2, 5).reshape(g, size, t, c3)
+    return d_qkv, ds.sum(1).permute(0, 2, 3, 1).contiguous()
 
 
 # -- the kernels' calls (ctypes) -------------------------------------------------------------
@@ -429,6 +469,96 @@ def _nar_backward(ctx, g_out, *_, bwd=None):  # noqa: ANN001, ANN202
 _norm_add_relu_op.register_autograd(_nar_backward, setup_context=_nar_setup)
 
 
+# -- grip::attend ----------------------------------------------------------------------------
+def _attend_kernel_usable(qkv: Tensor, heads: int, *tensors: Tensor) -> bool:
+    """attention.c takes float32 CPU tensors and heads of 16 channels."""
+    return (native.library() is not None and qkv.shape[-1] == 48 * heads
+            and all(x.device.type == "cpu" and x.dtype == torch.float32
+                    for x in (qkv, *tensors)))
+
+
+@torch.library.custom_op("grip::attend", mutates_args=(),
+                         schema="(Tensor qkv, Tensor bias, Tensor keys, int heads, float scale)"
+                                " -> (Tensor, Tensor)")
+def _attend_op(qkv, bias, keys, heads, scale):  # noqa: ANN001, ANN202
+    """(out, probs) of ``attend_math``: one C call."""
+    if not _attend_kernel_usable(qkv, heads, bias):
+        return tuple(x.contiguous() for x in attend_math(qkv, bias, keys, heads, scale))
+    g, size, t, c3 = qkv.shape
+    qkv, bias = qkv.contiguous(), bias.contiguous()
+    out = qkv.new_empty(g, size, t, c3 // 3)
+    probs = qkv.new_empty(g, heads, t, size, size)
+    native.call("attend_forward", qkv, bias, keys.contiguous().view(torch.uint8), out, probs,
+                g, size, t, heads, float(scale), torch.get_num_threads())
+    return out, probs
+
+
+@_attend_op.register_fake
+def _(qkv, bias, keys, heads, scale):  # noqa: ANN001, ANN202
+    g, size, t, c3 = qkv.shape
+    return qkv.new_empty(g, size, t, c3 // 3), qkv.new_empty(g, heads, t, size, size)
+
+
+@torch.library.custom_op("grip::attend_backward", mutates_args=(),
+                         schema="(Tensor g_out, Tensor qkv, Tensor probs, int heads, "
+                                "float scale) -> (Tensor, Tensor)")
+def _attend_backward_op(g_out, qkv, probs, heads, scale):  # noqa: ANN001, ANN202
+    """(d_qkv, d_bias) of ``grip::attend``."""
+    if not _attend_kernel_usable(qkv, heads, g_out, probs):
+        return tuple(x.contiguous() for x in _attend_backward_math(g_out, qkv, probs, heads,
+                                                                   scale))
+    g, size, t, _ = qkv.shape
+    d_qkv, d_bias = torch.empty_like(qkv), qkv.new_empty(g, size, size, heads)
+    native.call("attend_backward", g_out.contiguous(), qkv.contiguous(), probs.contiguous(),
+                d_qkv, d_bias, g, size, t, heads, float(scale), torch.get_num_threads())
+    return d_qkv, d_bias
+
+
+@_attend_backward_op.register_fake
+def _(g_out, qkv, probs, heads, scale):  # noqa: ANN001, ANN202
+    g, size, _, _ = qkv.shape
+    return (torch.empty_like(qkv, memory_format=torch.contiguous_format),
+            qkv.new_empty(g, size, size, heads))
+
+
+def _attend_setup(ctx, inputs, output) -> None:  # noqa: ANN001
+    qkv, _, _, heads, scale = inputs
+    _, probs = output
+    ctx.save_for_backward(qkv, probs)
+    ctx.heads, ctx.scale = heads, scale
+    ctx.mark_non_differentiable(probs)
+    _no_zero_grads(ctx)
+
+
+def _attend_backward(ctx, g_out, *_, bwd=None):  # noqa: ANN001, ANN202
+    if g_out is None:
+        return None, None, None, None, None
+    qkv, probs = ctx.saved_tensors
+    bwd = bwd or torch.ops.grip.attend_backward
+    d_qkv, d_bias = bwd(g_out, qkv, probs, ctx.heads, ctx.scale)
+    return d_qkv, d_bias, None, None, None
+
+
+_attend_op.register_autograd(_attend_backward, setup_context=_attend_setup)
+
+
+def _attend_flops(qkv_shape, bias_shape, keys_shape, heads, scale, *_, **__) -> int:  # noqa: ANN001
+    """The products ``attend_math`` runs, as FlopCounterMode counts its two matmuls:
+    2 x (2 G T H S^2 D)."""
+    g, size, t, c3 = qkv_shape
+    return 4 * g * t * size * size * (c3 // 3)
+
+
+def _attend_backward_flops(g_shape, qkv_shape, probs_shape, heads, scale, *_, **__  # noqa: ANN001
+                           ) -> int:
+    """Their gradients: two products each."""
+    return 2 * _attend_flops(qkv_shape, None, None, heads, scale)
+
+
+register_flop_formula(torch.ops.grip.attend)(_attend_flops)
+register_flop_formula(torch.ops.grip.attend_backward)(_attend_backward_flops)
+
+
 # -- what the model calls --------------------------------------------------------------------
 _GRU = torch.ops.grip.gru_cell.default
 _NDS = torch.ops.grip.norm_drop_shift.default
@@ -437,6 +567,8 @@ _GRU_EAGER = _eager(_gru_cell_op, _gru_setup, _gru_backward, _gru_cell_backward_
 _NDS_EAGER = _eager(_norm_drop_shift_op, _nds_setup, _nds_backward,
                     _norm_drop_shift_backward_op)
 _NAR_EAGER = _eager(_norm_add_relu_op, _nar_setup, _nar_backward, _norm_add_relu_backward_op)
+_ATT = torch.ops.grip.attend.default
+_ATT_EAGER = _eager(_attend_op, _attend_setup, _attend_backward, _attend_backward_op)
 
 
 def gru_cell(gi: Tensor, gh: Tensor, b_hn: Tensor, h: Tensor, b_i: Tensor | None = None
@@ -469,17 +601,30 @@ def norm_add_relu(u: Tensor, gamma: Tensor, beta: Tensor, res: Tensor | None, ep
     return _NAR(u, gamma, beta, res, eps)[:3]
 
 
+def attend(qkv: Tensor, bias: Tensor, keys: Tensor, heads: int, scale: float) -> Tensor:
+    """The output of ``attend_math``, through ``grip::attend``. Under a dispatch mode
+    (``FlopCounterMode`` in ``grip bench``) through the registered operator, whose FLOP
+    formula counts the products the torch ops would."""
+    if not capturing() and not torch._C._len_torch_dispatch_stack():
+        return _ATT_EAGER(qkv, bias, keys, heads, scale)[0]
+    if _foreign_trace():
+        return attend_math(qkv, bias, keys, heads, scale)[0]
+    return _ATT(qkv, bias, keys, heads, scale)[0]
+
+
 class Ops(NamedTuple):
-    """The three fused steps a GripPP calls: the operators, or their plain-torch math."""
+    """The fused steps a GripPP calls: the operators, or their plain-torch math."""
 
     gru_cell: object
     norm_drop_shift: object
     norm_add_relu: object
+    attend: object
 
 
 #: the operators (``GripPP(backend="auto")``)
-operators = Ops(gru_cell, norm_drop_shift, norm_add_relu)
+operators = Ops(gru_cell, norm_drop_shift, norm_add_relu, attend)
 #: the same math in plain torch ops, differentiated by autograd (``backend="torch"``)
 reference = Ops(lambda gi, gh, b_hn, h, b_i=None: gru_math(gi, gh, b_hn, h, b_i)[0],
                 lambda *a: norm_drop_shift_math(*a)[:3],
-                lambda *a: norm_add_relu_math(*a)[:3])
+                lambda *a: norm_add_relu_math(*a)[:3],
+                lambda *a: attend_math(*a)[0])
