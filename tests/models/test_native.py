@@ -187,11 +187,13 @@ def test_a_mismatched_kernel_call_is_an_error_not_a_crash() -> None:
     g, size, t, heads = 2, 5, 3, 2
     att = [torch.randn(g, size, t, 96), torch.randn(g, size, size, heads),
            torch.ones(g, t, size, dtype=torch.uint8), torch.empty(g, size, t, 32),
-           torch.empty(g, heads, t, size, size), g, size, t, heads, 0.25, 1]
+           torch.empty(g, heads, t, size, size),
+           torch.empty(native.attend_work_size(size, 1, False)), g, size, t, heads, 0.25, 1]
     call("attend_forward", *att)
     short = torch.empty(g - 1, heads, t, size, size)
     for k, value, what in ((4, short, r"attend_forward\(probs\)"),
-                           (0, torch.randn(g, size, t, 60), r"attend_forward\(qkv\)")):
+                           (0, torch.randn(g, size, t, 60), r"attend_forward\(qkv\)"),
+                           (5, torch.empty(20), r"attend_forward\(work\)")):
         args = list(att)
         args[k] = value
         with pytest.raises(KernelArgumentError, match=what):

@@ -27,7 +27,6 @@
 #include <math.h>
 #include <omp.h>
 #include <stdint.h>
-#include <stdlib.h>
 #include <string.h>
 
 #define D 16
@@ -109,14 +108,21 @@ static inline void weights_times_rows(const float *w, int64_t nb, int64_t SP, co
     if (nb > 3) st(o[3], a3);
 }
 
+/* slots padded to whole vectors of keys */
+static inline int64_t padded(int64_t S) { return (S + 15) / 16 * 16; }
+
+/* threads only where there is work for them (one scene of a dozen agents has none) */
+#define WORTH_THREADS (threads > 1 && G * H > 1 && G * T * S * S > 2048)
+
+/* work: threads x (21 x padded(S)) floats, each thread's scratch (attend_work_size) */
 void attend_forward(const float *qkv, const float *bias, const uint8_t *keys, float *out,
-                    float *probs, int64_t G, int64_t S, int64_t T, int64_t H, double scale_d,
-                    int64_t threads) {
-    const int64_t C = H * D, C3 = 3 * C, SP = (S + 15) / 16 * 16;
+                    float *probs, float *work, int64_t G, int64_t S, int64_t T, int64_t H,
+                    double scale_d, int64_t threads) {
+    const int64_t C = H * D, C3 = 3 * C, SP = padded(S);
     const float scale = (float)scale_d;
-#pragma omp parallel num_threads(threads) if (threads > 1 && G * H > 1 && G * T * S * S > 2048)
+#pragma omp parallel num_threads(threads) if (WORTH_THREADS)
     {
-        float *kt = malloc(sizeof(float) * (size_t)(D * SP + RB * SP + SP));
+        float *kt = work + omp_get_thread_num() * (D + RB + 1) * SP;
         float *l = kt + D * SP, *mk = l + RB * SP;
 #pragma omp for schedule(static)
         for (int64_t task = 0; task < G * H; ++task) {
@@ -166,18 +172,18 @@ void attend_forward(const float *qkv, const float *bias, const uint8_t *keys, fl
                 }
             }
         }
-        free(kt);
     }
 }
 
+/* work: threads x (24 x padded(S)) floats */
 void attend_backward(const float *g_out, const float *qkv, const float *probs, float *d_qkv,
-                     float *d_bias, int64_t G, int64_t S, int64_t T, int64_t H, double scale_d,
-                     int64_t threads) {
-    const int64_t C = H * D, C3 = 3 * C, SP = (S + 15) / 16 * 16;
+                     float *d_bias, float *work, int64_t G, int64_t S, int64_t T, int64_t H,
+                     double scale_d, int64_t threads) {
+    const int64_t C = H * D, C3 = 3 * C, SP = padded(S);
     const float scale = (float)scale_d;
-#pragma omp parallel num_threads(threads) if (threads > 1 && G * H > 1 && G * T * S * S > 2048)
+#pragma omp parallel num_threads(threads) if (WORTH_THREADS)
     {
-        float *vt = malloc(sizeof(float) * (size_t)(D * SP + 2 * RB * SP));
+        float *vt = work + omp_get_thread_num() * (D + 2 * RB) * SP;
         float *ds = vt + D * SP, *pp = ds + RB * SP;
 #pragma omp for schedule(static)
         for (int64_t task = 0; task < G * H; ++task) {
@@ -238,6 +244,5 @@ void attend_backward(const float *g_out, const float *qkv, const float *probs, f
                 }
             }
         }
-        free(vt);
     }
 }

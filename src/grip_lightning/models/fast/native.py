@@ -173,6 +173,7 @@ KERNELS: dict[str, list[Arg]] = {
         _t("keys", "u8", lambda a: a["G"] * a["T"] * a["S"]),
         _t("out", "f32", lambda a: a["G"] * a["S"] * a["T"] * 16 * a["H"], out=True),
         _t("probs", "f32", _att_probs, out=True),
+        _t("work", "f32", lambda a: attend_work_size(a["S"], a["threads"], False), out=True),
         _i("G"), _i("S"), _i("T"), _i("H"), Arg("scale", "double"), _i("threads"),
     ],
     "attend_backward": [
@@ -181,6 +182,7 @@ KERNELS: dict[str, list[Arg]] = {
         _t("probs", "f32", _att_probs),
         _t("d_qkv", "f32", lambda a: a["G"] * a["S"] * a["T"] * 48 * a["H"], out=True),
         _t("d_bias", "f32", lambda a: a["G"] * a["S"] * a["S"] * a["H"], out=True),
+        _t("work", "f32", lambda a: attend_work_size(a["S"], a["threads"], True), out=True),
         _i("G"), _i("S"), _i("T"), _i("H"), Arg("scale", "double"), _i("threads"),
     ],
     "seq2seq_forward": [
@@ -379,6 +381,13 @@ def seq2seq_sizes(m: int, t: int, c: int, h: int, layers: int, s: int, chunks: i
                                   f"and the kernels, got {(m, t, c, h, layers, s, chunks)}")
     return (lib.seq2seq_weights_size(s, c, h, layers),
             lib.seq2seq_work_size(m, t, h, layers, s, chunks))
+
+
+def attend_work_size(s: int, threads: int, backward: bool) -> int:
+    """Floats of scratch ``attend_forward`` / ``attend_backward`` take for ``s`` slots on
+    ``threads`` threads: per thread the keys (or values) transposed, 16 rows of
+    ``s`` padded to whole vectors, and 5 (8 backward) rows of logits, mask, gradients."""
+    return threads * (24 if backward else 21) * ((s + 15) // 16 * 16)
 
 
 def block_work_size(n: int, r: int, t: int, c: int, k: int, kt: int) -> int:

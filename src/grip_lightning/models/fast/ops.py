@@ -488,8 +488,10 @@ def _attend_op(qkv, bias, keys, heads, scale):  # noqa: ANN001, ANN202
     qkv, bias = qkv.contiguous(), bias.contiguous()
     out = qkv.new_empty(g, size, t, c3 // 3)
     probs = qkv.new_empty(g, heads, t, size, size)
+    threads = torch.get_num_threads()
+    work = qkv.new_empty(native.attend_work_size(size, threads, False))
     native.call("attend_forward", qkv, bias, keys.contiguous().view(torch.uint8), out, probs,
-                g, size, t, heads, float(scale), torch.get_num_threads())
+                work, g, size, t, heads, float(scale), threads)
     return out, probs
 
 
@@ -509,8 +511,10 @@ def _attend_backward_op(g_out, qkv, probs, heads, scale):  # noqa: ANN001, ANN20
                                                                    scale))
     g, size, t, _ = qkv.shape
     d_qkv, d_bias = torch.empty_like(qkv), qkv.new_empty(g, size, size, heads)
+    threads = torch.get_num_threads()
+    work = qkv.new_empty(native.attend_work_size(size, threads, True))
     native.call("attend_backward", g_out.contiguous(), qkv.contiguous(), probs.contiguous(),
-                d_qkv, d_bias, g, size, t, heads, float(scale), torch.get_num_threads())
+                d_qkv, d_bias, work, g, size, t, heads, float(scale), threads)
     return d_qkv, d_bias
 
 
