@@ -138,13 +138,18 @@ def _by_hand(layer: AgentAttention, x, anchor, valid, mask) -> torch.Tensor:
 def test_one_layer_equals_the_attention_computed_by_hand() -> None:
     """Three scenes of 4, 1 and 3 agents (with unobserved steps) in 5 slots, grouped two
     ways and traced: each equals the loop over agents and steps."""
+    for channels, heads in ((8, 2), (32, 2)):  # heads of 4 and of 16 (grip::attend's C)
+        torch.manual_seed(3)
+        _check_by_hand(AgentAttention(channels, heads=heads, groups=2).eval(), channels)
+
+
+def _check_by_hand(layer: AgentAttention, c: int) -> None:
     torch.manual_seed(3)
-    layer = AgentAttention(8, heads=2, groups=2).eval()
     mask = torch.zeros(3, 5, dtype=torch.bool)
     mask[0, :4], mask[1, 0], mask[2, [0, 2, 4]] = True, True, True
     valid = mask[:, :, None] & (torch.rand(3, 5, TH) > 0.3)
     idx = mask.reshape(-1).nonzero().squeeze(1)
-    x = torch.randn(idx.numel(), TH, 8)
+    x = torch.randn(idx.numel(), TH, c)
     anchor = torch.randn(idx.numel(), 2) * 15
     with torch.no_grad():
         want = _by_hand(layer, x, anchor, valid, mask)

@@ -614,6 +614,8 @@ BACKEND_CASES = [
     {"relu_after_graph": True, "input_batchnorm": True, "graph_init": "ones",
      "dropout_at": "decoder"},
     {"agent_frame": "agent", "attention_layers": 1, "attention_heads": 2},
+    # heads of 16 channels: grip::attend's C kernel against its torch math
+    {"attention_layers": 2, "attention_heads": 1},
     {"decoder_attention_layers": 1, "attention_heads": 2, "num_seq2seq": 3},
 ]
 
