@@ -63,22 +63,35 @@ class AgentAttention(PreNormAttention):
                 min(self.groups, b)) if g.numel()]
             sizes = [int(counts.index_select(0, g).max()) for g in groups]
             groups, sizes = _merged(groups, sizes)
-        # one zero row (index M) stands in for every padded slot
-        qkv_p = torch.cat([qkv, qkv.new_zeros(1, t, 3 * c)])
-        anchor_p = torch.cat([anchor, anchor.new_zeros(1, 2)])
-        valid_p = torch.cat([valid, valid.new_zeros(1, t)])
+        static = torch.jit.is_tracing() or torch.compiler.is_compiling()
+        src, pad = (qkv, anchor, valid), 0  # eager: a padded slot reads row 0 (below)
+        if static or not m:  # one zero row (index M) stands in for every padded slot
+            src = tuple(torch.cat([s, s.new_zeros(1, *s.shape[1:])]) for s in src)
+            pad = m
         first = torch.cumsum(counts, 0) - counts  # each scene's first compact row
-        out = qkv.new_zeros(m + 1, t, c)
+        rows, reals = [], []
         for sel, size in zip(groups, sizes, strict=True):
             size = n if size is None else size
             cnt = counts.index_select(0, sel)
             slot = torch.arange(size, device=x.device)
             real = slot[None, :] < cnt[:, None]  # (g, S)
-            rows = torch.where(real, first.index_select(0, sel)[:, None] + slot, m).reshape(-1)
-            a = self._attend(qkv_p.index_select(0, rows), anchor_p.index_select(0, rows),
-                             valid_p.index_select(0, rows), real)
-            out.index_copy_(0, rows, a)  # a padded entry lands on row M, never read
-        return self._added(x, out[:m])
+            rows.append(torch.where(real, first.index_select(0, sel)[:, None] + slot, pad
+                                    ).reshape(-1))
+            reals.append(real)
+        if not rows:  # no agent in any scene
+            return self._added(x, qkv.new_zeros(m, t, c))
+        # every group's rows in one gather and one scatter back: per group, each would
+        # fill and add a gradient of the whole (M, T, 3C) in the backward. A padded slot
+        # reading a real row costs nothing: it is never a key of a real row, and its own
+        # output is not read back, so every gradient through it is exactly 0.
+        at = torch.cat(rows)
+        parts = [r.numel() for r in reals]
+        a = torch.cat([self._attend(*args, real) for *args, real in zip(
+            *(s.index_select(0, at).split(parts) for s in src), reals, strict=True)])
+        real_at = torch.cat([r.reshape(-1) for r in reals])
+        back = torch.empty(m, dtype=torch.long, device=x.device).index_put_(
+            (at[real_at],), torch.arange(at.numel(), device=x.device)[real_at])
+        return self._added(x, a.index_select(0, back))  # each real row's place in ``a``
 
     def _attend(self, qkv: Tensor, pos: Tensor, valid: Tensor, real: Tensor) -> Tensor:
         """Attention within g scenes of S slots: qkv (g * S, T, 3C), pos (g * S, 2), valid
