@@ -136,8 +136,8 @@ def _by_hand(layer: AgentAttention, x, anchor, valid, mask) -> torch.Tensor:
 
 
 def test_one_layer_equals_the_attention_computed_by_hand() -> None:
-    """Three scenes of 4, 1 and 3 agents (with unobserved steps) in 5 slots, grouped two
-    ways and traced: each equals the loop over agents and steps."""
+    """Three scenes of 4, 1 and 3 agents (with unobserved steps) in 5 slots, grouped three
+    ways and traced: each equals the loop over agents and steps, gradients included."""
     for channels, heads in ((8, 2), (32, 2)):  # heads of 4 and of 16 (grip::attend's C)
         torch.manual_seed(3)
         _check_by_hand(AgentAttention(channels, heads=heads, groups=2).eval(), channels)
@@ -160,6 +160,16 @@ def _check_by_hand(layer: AgentAttention, c: int) -> None:
         traced = torch.jit.trace(layer, (x, anchor, valid, mask, idx))
         torch.testing.assert_close(traced(x, anchor, valid, mask, idx), want,
                                    rtol=1e-5, atol=1e-5)
+    # and every gradient: padded slots (which read a real row) and unobserved keys add
+    # nothing to any of them
+    w = torch.randn_like(x)
+    leaves = [x.requires_grad_(), *layer.parameters()]
+    want = torch.autograd.grad((_by_hand(layer, x, anchor, valid, mask) * w).sum(), leaves)
+    for groups in (1, 2, 3):
+        layer.groups = groups
+        got = torch.autograd.grad((layer(x, anchor, valid, mask, idx) * w).sum(), leaves)
+        for a, b in zip(got, want, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
 
 
 def test_attention_dropout_acts_in_training_only_on_every_attention_layer() -> None:
