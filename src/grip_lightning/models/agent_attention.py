@@ -65,7 +65,7 @@ class AgentAttention(PreNormAttention):
             groups, sizes = _merged(groups, sizes)
         static = torch.jit.is_tracing() or torch.compiler.is_compiling()
         src, pad = (qkv, anchor, valid), 0  # eager: a padded slot reads row 0 (below)
-        if static or not m:  # one zero row (index M) stands in for every padded slot
+        if static:  # one zero row (index M) stands in for every padded slot
             src = tuple(torch.cat([s, s.new_zeros(1, *s.shape[1:])]) for s in src)
             pad = m
         first = torch.cumsum(counts, 0) - counts  # each scene's first compact row
