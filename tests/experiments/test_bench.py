@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from grip_lightning.experiments import bench
@@ -499,7 +501,7 @@ def test_op_profile_groups_self_times_and_names_the_largest_others():
     assert prof.total_us == pytest.approx(sum(us for _, us in events))
     assert prof.group_us == {"matrix products": 600.0, "grip's C kernels": 150.0,
                              "optimizer": 15.0, "data loading": 15.0,
-                             "other torch operators": 220.0}
+                             "other torch operators": 220.0, "outside torch operators": 0.0}
     assert prof.share("matrix products") == pytest.approx(0.6)
     assert prof.step_ms() == pytest.approx(1000.0 / 2 / 1e3)
     assert prof.other_us == {"aten::copy_": 160.0, "aten::fill_": 60.0}
@@ -508,6 +510,15 @@ def test_op_profile_groups_self_times_and_names_the_largest_others():
     assert text.endswith("largest others: aten::copy_ 16.0 %")
     with pytest.raises(ValueError, match="steps must be at least 1"):
         op_profile.group_self_times(events, steps=0)
+    # given the wall time, what the operators leave of it is its own group, in the shares
+    timed = op_profile.group_self_times(events, steps=2, wall_us=1250.0)
+    assert timed.group_us["outside torch operators"] == pytest.approx(250.0)
+    assert timed.share("matrix products") == pytest.approx(600 / 1250)
+    assert "outside torch operators 20.0 %" in timed.describe()
+    assert "outside" not in prof.describe()  # no wall time: no such group printed
+    # operators adding up to more than the wall (the profiler's rounding): none outside
+    assert op_profile.group_self_times(events, 2, wall_us=900.0).group_us[
+        "outside torch operators"] == 0.0
 
 
 def test_fused_kernels_show_by_name_in_a_profile():
@@ -542,14 +553,16 @@ def test_fused_kernels_show_by_name_in_a_profile():
 
 
 def test_profile_part_splits_each_nets_step_and_rates_its_products(synthetic_scenes):
-    """Two rows a net: the profiled step (its groups' shares in the note) and the products'
-    share, with their counted FLOPs over their own time (``run`` adds that rate's fraction
-    of the CPU's matmul rate, as for the train rows)."""
+    """Two rows a net for its training step and two for its batch-128 inference: the
+    profiled step / batch (its groups' shares in the note, what ran outside any operator
+    among them) and the products' share, with their counted FLOPs over their own time
+    (``run`` adds that rate's fraction of the CPU's matmul rate, as for the train rows)."""
     import itertools
 
     import torch
 
     from grip_lightning.data import ScenesDataModule
+    from grip_lightning.data.contract import load_split
 
     torch.set_num_threads(1)
     rows = bench.bench_profile("", repeats=1, data=synthetic_scenes, steps=2, warmup=1)
@@ -557,17 +570,32 @@ def test_profile_part_splits_each_nets_step_and_rates_its_products(synthetic_sce
         "train step ms (paper-size, batch 64, profiled)",
         "train products, % of the step (paper-size, batch 64)",
         "train step ms (default config, batch 32, profiled)",
-        "train products, % of the step (default config, batch 32)"]
-    for step, products in (rows[:2], rows[2:]):
-        assert step["ours"] > 0 and step["note"].startswith("self time over 2 steps: "
-                                                            "matrix products ")
-        assert "grip's C kernels" in step["note"] and "largest others: " in step["note"]
+        "train products, % of the step (default config, batch 32)",
+        "infer batch ms (paper-size, batch 128, profiled)",
+        "infer products, % of the batch (paper-size, batch 128)",
+        "infer batch ms (default config, batch 128, profiled)",
+        "infer products, % of the batch (default config, batch 128)"]
+    test_scenes = load_split(synthetic_scenes, "test").num_scenes
+    batches = -(-test_scenes // 128)
+    for i, (step, products) in enumerate(zip(rows[::2], rows[1::2], strict=True)):
+        unit = "steps" if i < 2 else "batch" + ("es" if batches > 1 else "") + \
+            " of the test split"
+        assert step["ours"] > 0 and step["note"].startswith(
+            f"time over {2 if i < 2 else batches} {unit}: matrix products ")
+        assert "largest others: " in step["note"] and "outside torch operators" in step["note"]
+        # the C kernels are timed as theirs, also where inference calls them straight
+        # (through ctypes, no torch operator around them)
+        kernels = re.search(r"grip's C kernels ([0-9.]+) %", step["note"])
+        assert kernels and float(kernels.group(1)) > 0, step["note"]
         assert 0 < products["ours"] < 100
         assert products["mflop"] > 0 and products["gflops"] > 0
         # the products' time implied by the rate is their share of the profiled step
-        dm = ScenesDataModule(str(synthetic_scenes), batch_size=64 if "paper" in step["metric"]
-                              else 32)
-        scenes = sum(b.pos.shape[0] for b in itertools.islice(
-            itertools.cycle(dm.train_dataloader()), 2))
-        implied_ms = products["mflop"] * scenes / products["gflops"] / 2
+        if i < 2:
+            dm = ScenesDataModule(str(synthetic_scenes),
+                                  batch_size=64 if "paper" in step["metric"] else 32)
+            scenes, per = sum(b.pos.shape[0] for b in itertools.islice(
+                itertools.cycle(dm.train_dataloader()), 2)), 2
+        else:
+            scenes, per = test_scenes, batches
+        implied_ms = products["mflop"] * scenes / products["gflops"] / per
         assert implied_ms == pytest.approx(step["ours"] * products["ours"] / 100, rel=0.05)

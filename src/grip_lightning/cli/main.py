@@ -284,7 +284,8 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     bench = sub.add_parser("bench", help="speed benchmarks (prints a table)")
     bench.add_argument("what", nargs="*", default=["prepare", "train"],
                        help="parts: startup, prepare, train, profile (where a training "
-                       "step's time goes, by operator group), infer, latency, flops, "
+                       "step's and a batch-128 inference batch's time goes, by operator "
+                       "group), infer, latency, flops, "
                        "models (the paper's CS-LSTM / GRIP / GRIP++ time table), compile "
                        "(torch.compile against the fused kernels; ~20 min) (default: "
                        "prepare train)")

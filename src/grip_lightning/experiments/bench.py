@@ -19,13 +19,15 @@ import shutil
 import statistics
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from grip_lightning.experiments import flops
 from grip_lightning.util.errors import GripError
+
+T = TypeVar("T")
 
 
 class BenchError(GripError):
@@ -307,45 +309,105 @@ def bench_train(raw: str, repeats: int, steps: int = 20, device: Any = None,
 
 def bench_profile(raw: str, repeats: int, steps: int = 10,
                   config: str | Path = DEFAULT_CONFIG, data: str | Path | None = None,
-                  warmup: int = 3) -> list[dict[str, Any]]:
-    """Where each ``train`` net's step goes: ``steps`` training steps of the paper-size net
-    and of ``config``'s (the ``train`` part's loops, the same batches) under
-    ``torch.profiler``, their operators' self time sorted into groups
-    (``experiments.op_profile``). Two rows a net: the profiled step's time with the groups'
-    shares, and its matrix products' own rate (their counted FLOPs over their own time: what
-    the ``train`` row would reach if nothing else took time). ``repeats`` is not used: one
-    profiled run a net, after ``warmup`` steps (a profile's shares, not a median). On the
-    CPU whatever ``--device`` says: the groups are CPU operators."""
+                  warmup: int = 3, infer_batch: int = 128) -> list[dict[str, Any]]:
+    """Where each net's time goes: ``steps`` training steps of the paper-size net and of
+    ``config``'s (the ``train`` part's loops, the same batches), then one inference pass of
+    each over the test split at ``infer_batch`` (the ``infer`` part's batch-128 row: collate,
+    graph and forward), under ``torch.profiler``, their operators' self time sorted into
+    groups (``experiments.op_profile``), what ran outside any operator the rest of the wall
+    time. Two rows a net and kind: the profiled step's (or batch's) time with the groups'
+    shares, and its matrix products' own rate (their counted FLOPs over their own time:
+    what the ``train`` / ``infer`` row would reach if nothing else took time). ``repeats``
+    is not used: one profiled run each, after ``warmup`` steps (a warm-up pass for
+    inference; a profile's shares, not a median). On the CPU whatever ``--device`` says: the
+    groups are CPU operators."""
     import torch
-    from torch.profiler import ProfilerActivity, profile
 
+    from grip_lightning.data.contract import load_split
     from grip_lightning.experiments import op_profile
 
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(data) if data is not None else _prepared(raw, tmp)
         loops = _train_loops(folder, config, torch.device("cpu"))
-        rows = []
-        for name, loop in loops.items():
-            loop.run(warmup)
-            loop.count(steps)
-            with profile(activities=[ProfilerActivity.CPU]) as prof:
-                scenes, _ = loop.run(steps)
-            prof_steps = op_profile.group_self_times(
-                ((e.key, e.self_cpu_time_total) for e in prof.key_averages()), steps)
-            products_s = prof_steps.group_us["matrix products"] / 1e6
-            label = f"{name}, batch {loop.batch_size}"
-            rows.append({"metric": f"train step ms ({label}, profiled)",
-                         "ours": round(prof_steps.step_ms(), 2), "authors": None,
-                         "speedup": None,
-                         "note": f"self time over {steps} steps: {prof_steps.describe()}"})
-            rows.append({"metric": f"train products, % of the step ({label})",
-                         "ours": round(100 * prof_steps.share("matrix products"), 1),
-                         "authors": None, "speedup": None,
-                         **flops.rate(loop.mflop, scenes / products_s if products_s else 0.0),
-                         "note": "ours: their % of the step; GFLOP/s: the step's counted "
-                                 "FLOPs over the products' own time, the train row's "
-                                 "ceiling if nothing else took time"})
+        arrays = load_split(folder, "test")
+        nets = _nets(None, config, folder, None)
+    rows = []
+    for name, loop in loops.items():
+        loop.run(warmup)
+        loop.count(steps)
+        events, (scenes, wall) = _profiled(lambda loop=loop: loop.run(steps))
+        rows.extend(_profile_rows("train", "step", f"{name}, batch {loop.batch_size}",
+                                  op_profile.group_self_times(events, steps, wall * 1e6),
+                                  loop.mflop, scenes))
+    for name, by in nets.items():
+        p = by["32"]
+
+        def whole(p: Any = p) -> None:
+            for _ in p.iter_split(arrays, infer_batch):
+                pass
+
+        whole()
+        mflop, _ = _split_mflop(p, arrays, infer_batch)
+        batches = -(-arrays.num_scenes // infer_batch)
+        with _kernels_recorded():
+            events, wall = _profiled(lambda whole=whole: _timed(whole))
+        rows.extend(_profile_rows("infer", "batch", f"{name}, batch {infer_batch}",
+                                  op_profile.group_self_times(events, batches, wall * 1e6),
+                                  mflop, arrays.num_scenes))
     return rows
+
+
+def _profiled(run: Callable[[], T]) -> tuple[list[tuple[str, float]], T]:
+    """``run()`` under ``torch.profiler`` (CPU): each operator's (name, self time in µs)
+    and what ``run`` returned."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        out = run()
+    return [(e.key, e.self_cpu_time_total) for e in prof.key_averages()], out
+
+
+@contextlib.contextmanager
+def _kernels_recorded() -> Any:
+    """While an inference pass is profiled: grip's C kernels, which inference calls
+    straight through ctypes (``native.call``; no torch operator around them without
+    autograd), as profiler events named ``grip::KERNEL``, so that their time counts as
+    theirs and not as outside any operator."""
+    from torch.profiler import record_function
+
+    from grip_lightning.models.fast import native
+
+    plain = native.call
+
+    def recorded(kernel: str, *args: Any) -> None:
+        with record_function(f"grip::{kernel}"):
+            plain(kernel, *args)
+
+    native.call = recorded
+    try:
+        yield
+    finally:
+        native.call = plain
+
+
+def _profile_rows(kind: str, unit: str, label: str, prof: Any, mflop: float,
+                  scenes: int) -> list[dict[str, Any]]:
+    """The profile part's two rows of one net: the profiled ``unit``'s time with its
+    groups' shares, and the products' share of it with their own rate (``mflop`` a scene,
+    over ``scenes``)."""
+    products_s = prof.group_us["matrix products"] / 1e6
+    what = ("batches of the test split" if kind == "infer" else "steps") if prof.steps > 1 \
+        else ("batch of the test split" if kind == "infer" else "step")
+    return [{"metric": f"{kind} {unit} ms ({label}, profiled)",
+             "ours": round(prof.step_ms(), 2), "authors": None, "speedup": None,
+             "note": f"time over {prof.steps} {what}: {prof.describe()}"},
+            {"metric": f"{kind} products, % of the {unit} ({label})",
+             "ours": round(100 * prof.share("matrix products"), 1), "authors": None,
+             "speedup": None,
+             **flops.rate(mflop, scenes / products_s if products_s else 0.0),
+             "note": f"ours: their % of the {unit}; GFLOP/s: the counted FLOPs over the "
+                     f"products' own time, the {kind} row's ceiling if nothing else took "
+                     "time"}]
 
 
 def _prepared(raw: str, tmp: str) -> Path:
