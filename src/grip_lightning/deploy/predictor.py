@@ -206,7 +206,9 @@ class Predictor:
         return out.to("cpu", torch.float32, copy=True)
 
     def iter_split(self, arrays: SceneArrays, batch_size: int = 128) -> Iterator[SplitPrediction]:
-        """Every scene of ``arrays`` in order, ``batch_size`` scenes at a time."""
+        """Every scene of ``arrays`` once, ``batch_size`` scenes at a time: batches of
+        scenes of similar size (see :func:`batches_by_size`; ``SplitPrediction.indices``
+        says which, ascending within a batch), one scene at a time in order."""
         if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) \
                 or batch_size < 1:
             raise ValueError(f"batch size {batch_size!r}: expected an integer >= 1")
@@ -215,8 +217,7 @@ class Predictor:
         self._check_agent_cap(laid)
         collate = self.collator(laid)
         lean = self.lean() if batch_size == 1 and self.precision == "32" else None
-        for lo in range(0, arrays.num_scenes, batch_size):
-            idx = np.arange(lo, min(lo + batch_size, arrays.num_scenes))
+        for idx in batches_by_size(np.diff(laid.offsets), batch_size):
             batch = collate(idx)
             pred = None if lean is None or self.device.type != "cpu" else \
                 self._predict_lean_batch(lean, batch)
@@ -374,10 +375,32 @@ class Predictor:
         agent_id, agent_type, x, y (float64, metres). Rows are ordered by scene, then step,
         then agent slot: the order of an ApolloScape submission.
         """
-        parts = [prediction_rows(arrays, p) for p in self.iter_split(arrays, batch_size)]
+        parts, scenes = [], []
+        for p in self.iter_split(arrays, batch_size):
+            parts.append(prediction_rows(arrays, p))
+            scenes.append(np.repeat(p.indices, _rows_per_scene(p)))
         if not parts:
             return empty_predictions()
-        return pl.concat(parts)
+        # the batches hold scenes of similar size, not neighbours: rows back in scene order
+        # (stable, so each scene's rows keep their step-then-slot order)
+        return pl.concat(parts)[np.argsort(np.concatenate(scenes), kind="stable")]
+
+
+def batches_by_size(agents: np.ndarray, batch_size: int) -> Iterator[np.ndarray]:
+    """Scene indices in batches of ``batch_size`` by agent count (``agents``: each
+    scene's), each batch's ascending: a batch pads every scene to its largest, and the
+    graph op's product and buffers grow with that size squared, so splits in file order
+    (the test split's 789 scenes of 1-44 agents, 128 a batch) padded 3.2x the pairs that
+    are real, by size 1.4x. Batch size 1: every scene in order."""
+    n = len(agents)
+    order = np.arange(n) if batch_size == 1 else np.argsort(agents, kind="stable")
+    for lo in range(0, n, batch_size):
+        yield np.sort(order[lo:lo + batch_size])
+
+
+def _rows_per_scene(p: SplitPrediction) -> np.ndarray:
+    """``prediction_rows``' rows of each scene of ``p``: its scored agents x the steps."""
+    return p.batch.scored.sum(1).cpu().numpy() * p.pred.shape[2]
 
 
 def _read_checkpoint(path: Path, map_location: str) -> dict[str, Any]:
