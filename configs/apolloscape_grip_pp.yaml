@@ -27,7 +27,9 @@ model:
       num_blocks: 3
       temporal_kernel: 3
       hidden_channels: 64
-      dropout: 0.5
+      # beyond the paper: dropout 0.3 after each graph op (the paper's 0.5), with the size
+      # input below: better on 8 of 9 (fold, seed) pairs (docs/accuracy.md)
+      dropout: 0.3
       decoder_residual: true
       # beyond the paper: no trainable graph. G_train is indexed by agent slot, which means
       # nothing from scene to scene; it is worse at 45 epochs (docs/ablation.md) and off
@@ -55,6 +57,11 @@ model:
       # ... -0.006; docs/accuracy.md)
       attention_layers: 1
       attention_heads: 4
+      # beyond the paper: each agent's length and width, log(1 + metres), as two more input
+      # channels (S2TNet feeds the shape); with dropout 0.3 above: -0.021 val WSADE over 3
+      # folds x 3 seeds, 95 % -0.033 ... -0.010 (docs/accuracy.md). On-line input then needs
+      # `length` and `width` columns
+      size_input: true
   lr: 0.001
   loss: wsade        # the per-class weighting of the official score (docs/training.md: why)
   lr_schedule: cosine

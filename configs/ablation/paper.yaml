@@ -17,6 +17,8 @@ model:
       canonical_frame: false  # scenes as they come (the paper's)
       agent_types: 0          # no agent-type input (the paper's)
       attention_layers: 0     # no attention over agents (the paper has the graph op only)
+      size_input: false       # no agent size input (the paper's)
+      dropout: 0.5            # the paper's, after each graph op
   loss: distance              # the paper's (1/t_f) sum ||Y_pred - Y_gt||, masked
   lr_schedule: none           # Adam at its defaults, no schedule (the paper's)
 data:

@@ -62,7 +62,8 @@ def _batch_path(p: Predictor) -> Predictor:
 
 
 def _history(arrays, scene: int) -> pl.DataFrame:
-    """The observed rows of one prepared scene, as on-line input (frame = window step)."""
+    """The observed rows of one prepared scene, as on-line input (frame = window step), with
+    each agent's length and width (the default net reads them)."""
     lo, hi = arrays.offsets[scene], arrays.offsets[scene + 1]
     parts = []
     for a in range(lo, hi):
@@ -71,7 +72,9 @@ def _history(arrays, scene: int) -> pl.DataFrame:
             "agent_id": np.full(len(t), arrays.agent_id[a], np.int64), "frame": 100 + t,
             "agent_type": np.full(len(t), arrays.agent_type[a], np.int64),
             "x": arrays.pos[a, t, 0].astype(np.float64),
-            "y": arrays.pos[a, t, 1].astype(np.float64)}))
+            "y": arrays.pos[a, t, 1].astype(np.float64),
+            "length": np.full(len(t), float(arrays.agent_size[a, 0])),
+            "width": np.full(len(t), float(arrays.agent_size[a, 1]))}))
     return pl.concat(parts)
 
 
@@ -115,7 +118,8 @@ def scenes(synthetic_scenes) -> dict[str, pl.DataFrame]:
     assert sizes[big] > 40
     one = _history(test, big).filter(pl.col("agent_id") == test.agent_id[test.offsets[big]])
     return {"one agent": one, "one row": one.filter(pl.col("frame") == one["frame"].max()),
-            "many agents": _history(test, big), "comings and goings": _comings_and_goings()}
+            "many agents": _history(test, big),
+            "comings and goings": _with_sizes(_comings_and_goings(), seed=0)}
 
 
 @pytest.fixture(scope="module")
@@ -179,6 +183,7 @@ def _with_sizes(history: pl.DataFrame, seed: int) -> pl.DataFrame:
     """``history`` with length and width columns: a size per agent (0.4-12 m), and for some
     agents an earlier row that says otherwise (each agent's latest row counts)."""
     rng = np.random.default_rng(seed)
+    history = history.drop("length", "width", strict=False)
     ids = history["agent_id"].unique().sort()
     size = pl.DataFrame({"agent_id": ids, "length": rng.uniform(0.4, 12.0, len(ids)),
                          "width": rng.uniform(0.4, 3.0, len(ids))})
@@ -216,8 +221,8 @@ def test_lean_equals_batch_path_with_the_size_input(net_kw, scenes):
         _assert_same(got, _batch_path(p).predict(scene), scene)
         other = p.predict(scene.with_columns(pl.col("length") * 0.2))
         assert not np.allclose(other["x"].to_numpy(), got["x"].to_numpy(), atol=1e-4), name
-    with pytest.raises(HistoryError, match="length"):
-        p.predict(scenes["one agent"])  # no size columns: one line naming them
+    with pytest.raises(HistoryError, match="length"):  # no size columns: one line naming them
+        p.predict(scenes["one agent"].drop("length", "width"))
 
 
 def test_lean_with_two_threads_splits_rows_and_agrees(default_net, scenes):
@@ -554,4 +559,4 @@ def test_a_history_without_the_columns_the_net_reads_is_one_history_error(scenes
     for kw, column in (({"heading_input": True}, "heading"), ({"size_input": True}, "width")):
         p = Predictor(_net(4, **small, **kw), GraphConfig())
         with pytest.raises(HistoryError, match=column):
-            p.predict(scenes["comings and goings"])
+            p.predict(scenes["comings and goings"].drop("length", "width"))

@@ -189,7 +189,7 @@ def test_b01_is_grip_and_b13_is_the_default_grip_pp():
     b13 = cfg("b13")
     # the default's net but for what goes beyond the paper (paper.yaml puts it back)
     beyond = {"eval_rotations", "trainable_graph", "r", "canonical_frame", "agent_types",
-              "num_seq2seq", "attention_layers"}
+              "num_seq2seq", "attention_layers", "size_input", "dropout"}
     assert {k: v for k, v in b13["model"]["net"]["init_args"].items() if k not in beyond} == \
         {k: v for k, v in default["model"]["net"]["init_args"].items() if k not in beyond}
     assert b13["model"]["net"]["init_args"]["eval_rotations"] == 1
@@ -202,6 +202,8 @@ def test_b01_is_grip_and_b13_is_the_default_grip_pp():
     assert net13["agent_types"] == 0 < net["agent_types"]
     assert (net13["num_seq2seq"], net["num_seq2seq"]) == (3, 1)  # the paper's 3 nets (B8 on)
     assert net13["attention_layers"] == 0 < net["attention_layers"]
+    assert (net13["size_input"], net["size_input"]) == (False, True)
+    assert net13["dropout"] == 0.5 > net["dropout"]  # the paper's, after each graph op
     assert b13["data"]["batch_size"] == 64 > default["data"]["batch_size"]
     # the paper's recipe: its loss, Adam's defaults without a schedule, no clipping
     assert (b13["model"]["loss"], b13["model"]["lr_schedule"]) == ("distance", "none")

@@ -277,8 +277,9 @@ def test_latency_rows_give_the_counted_flops_and_their_rate(apollo_raw):
     # is more arithmetic a call
     assert by["default config", 12]["mflop"] > 2 * by["paper-size", 12]["mflop"]
     assert res["nets"]["default config"].startswith(
-        "configs/apolloscape_grip_pp.yaml's net (make train's): trainable_graph false, "
-        "num_seq2seq 1, r 60")
+        "configs/apolloscape_grip_pp.yaml's net (make train's): dropout 0.3, trainable_graph "
+        "false, num_seq2seq 1, r 60")
+    assert "size_input true" in res["nets"]["default config"]  # its latency scenes carry sizes
     assert "default config: configs/apolloscape_grip_pp.yaml's net" in table
     head = next(x for x in table.splitlines() if x.startswith("metric"))
     assert head.split()[-3:] == ["GFLOP/s", "of", "matmul"]
@@ -352,7 +353,8 @@ def test_config_net_is_linked_as_grip_fit_links_it(synthetic_scenes):
     assert c.module["loss"] == cfg["model"]["loss"] and "net" not in c.module
     assert bench.config_changes(bench.DEFAULT_CONFIG) == {
         "trainable_graph": False, "r": 60, "eval_rotations": 2, "canonical_frame": True,
-        "agent_types": 5, "num_seq2seq": 1, "attention_layers": 1}
+        "agent_types": 5, "num_seq2seq": 1, "attention_layers": 1, "dropout": 0.3,
+        "size_input": True}
     assert bench.config_label("elsewhere/mine.yaml") == "mine.yaml"
 
 

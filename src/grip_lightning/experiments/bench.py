@@ -609,7 +609,8 @@ def bench_models(raw: str, repeats: int, ngsim_raw: str = NGSIM_RAW) -> list[dic
 
 def _scene_of(arrays: Any, agents: int) -> Any:
     """A Polars history frame of one real scene with exactly ``agents`` agents: a real scene of
-    that size if there is one, else real scenes side by side (200 m apart) cut to size."""
+    that size if there is one, else real scenes side by side (200 m apart) cut to size; with
+    each agent's ``length`` and ``width`` where the data has them (a size net reads them)."""
     import numpy as np
     import polars as pl
 
@@ -624,11 +625,14 @@ def _scene_of(arrays: Any, agents: int) -> Any:
         h = arrays.history
         for a in range(lo, lo + take):
             t = np.flatnonzero(arrays.valid[a, :h])
-            parts.append(pl.DataFrame({
-                "agent_id": np.full(len(t), total + a - lo, np.int64), "frame": t,
-                "agent_type": np.full(len(t), arrays.agent_type[a]),
-                "x": arrays.pos[a, t, 0].astype(np.float64) + 200.0 * k,
-                "y": arrays.pos[a, t, 1].astype(np.float64)}))
+            rows = {"agent_id": np.full(len(t), total + a - lo, np.int64), "frame": t,
+                    "agent_type": np.full(len(t), arrays.agent_type[a]),
+                    "x": arrays.pos[a, t, 0].astype(np.float64) + 200.0 * k,
+                    "y": arrays.pos[a, t, 1].astype(np.float64)}
+            if arrays.agent_size is not None:
+                rows["length"] = np.full(len(t), float(arrays.agent_size[a, 0]))
+                rows["width"] = np.full(len(t), float(arrays.agent_size[a, 1]))
+            parts.append(pl.DataFrame(rows))
         total += take
         if total >= agents:
             break
