@@ -206,9 +206,9 @@ class Predictor:
         return out.to("cpu", torch.float32, copy=True)
 
     def iter_split(self, arrays: SceneArrays, batch_size: int = 128) -> Iterator[SplitPrediction]:
-        """Every scene of ``arrays`` once, ``batch_size`` scenes at a time: batches of
-        scenes of similar size (see :func:`batches_by_size`; ``SplitPrediction.indices``
-        says which, ascending within a batch), one scene at a time in order."""
+        """Every scene of ``arrays`` once, ``batch_size`` scenes at a time, in batches of
+        scenes of similar size (:func:`batches_by_size`; ``SplitPrediction.indices`` says
+        which, ascending within a batch); at batch size 1, one scene at a time in order."""
         if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) \
                 or batch_size < 1:
             raise ValueError(f"batch size {batch_size!r}: expected an integer >= 1")
