@@ -377,8 +377,9 @@ class Predictor:
         """
         parts, scenes = [], []
         for p in self.iter_split(arrays, batch_size):
-            parts.append(prediction_rows(arrays, p))
-            scenes.append(np.repeat(p.indices, _rows_per_scene(p)))
+            rows, of = _rows_and_scenes(arrays, p)
+            parts.append(rows)
+            scenes.append(of)
         if not parts:
             return empty_predictions()
         # the batches hold scenes of similar size, not neighbours: rows back in scene order
@@ -396,11 +397,6 @@ def batches_by_size(agents: np.ndarray, batch_size: int) -> Iterator[np.ndarray]
     order = np.arange(n) if batch_size == 1 else np.argsort(agents, kind="stable")
     for lo in range(0, n, batch_size):
         yield np.sort(order[lo:lo + batch_size])
-
-
-def _rows_per_scene(p: SplitPrediction) -> np.ndarray:
-    """``prediction_rows``' rows of each scene of ``p``: its scored agents x the steps."""
-    return p.batch.scored.sum(1).cpu().numpy() * p.pred.shape[2]
 
 
 def _read_checkpoint(path: Path, map_location: str) -> dict[str, Any]:
@@ -492,6 +488,12 @@ def empty_predictions() -> pl.DataFrame:
 
 def prediction_rows(arrays: SceneArrays, p: SplitPrediction) -> pl.DataFrame:
     """One batch of predictions as long rows (see :meth:`Predictor.predict_split`)."""
+    return _rows_and_scenes(arrays, p)[0]
+
+
+def _rows_and_scenes(arrays: SceneArrays, p: SplitPrediction
+                     ) -> tuple[pl.DataFrame, np.ndarray]:
+    """``prediction_rows`` and each row's scene index into ``arrays``."""
     batch = p.batch
     world = batch.to_world(p.pred).cpu().numpy()  # (B, N, F, 2)
     scored = batch.scored.cpu().numpy()
@@ -505,7 +507,7 @@ def prediction_rows(arrays: SceneArrays, p: SplitPrediction) -> pl.DataFrame:
     scenes = p.indices[scene_rep]
     last_frame = arrays.start_frame[scenes] + arrays.history - 1
     xy = world[scene_rep, slot_rep, step_rep]
-    return pl.DataFrame(
+    rows = pl.DataFrame(
         {
             "scene_id": arrays.scene_id[scenes],
             "source": [arrays.source[s] for s in scenes],
@@ -518,3 +520,4 @@ def prediction_rows(arrays: SceneArrays, p: SplitPrediction) -> pl.DataFrame:
         },
         schema=PREDICTION_SCHEMA,
     )
+    return rows, scenes

@@ -396,8 +396,8 @@ def _profile_rows(kind: str, unit: str, label: str, prof: Any, mflop: float,
     groups' shares, and the products' share of it with their own rate (``mflop`` a scene,
     over ``scenes``)."""
     products_s = prof.group_us["matrix products"] / 1e6
-    what = ("batches of the test split" if kind == "infer" else "steps") if prof.steps > 1 \
-        else ("batch of the test split" if kind == "infer" else "step")
+    one, many = ("batch", "batches") if kind == "infer" else ("step", "steps")
+    what = (many if prof.steps > 1 else one) + (" of the test split" if kind == "infer" else "")
     return [{"metric": f"{kind} {unit} ms ({label}, profiled)",
              "ours": round(prof.step_ms(), 2), "authors": None, "speedup": None,
              "note": f"time over {prof.steps} {what}: {prof.describe()}"},
