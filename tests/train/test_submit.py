@@ -106,18 +106,19 @@ def test_make_submit_trains_each_member_and_predicts_their_ensemble() -> None:
     assert "> runs/apolloscape_grip_pp_submit_epochs_70.log 2>&1" in two
 
 
-def test_submit_members_keep_the_settings_they_were_measured_with() -> None:
-    """The five members were measured on the default of 2026-12-24 (dropout 0.5, no size
-    input); configs/submit.yaml keeps them there while the default moved on (step 14)."""
+def test_submit_members_are_the_configs_nets_with_their_overlays() -> None:
+    """configs/submit.yaml changes what the members train on, never their nets: each member
+    is the default's net with its study overlay, as measured on the folds (step 14's size
+    input and dropout 0.3 included)."""
     from grip_lightning.experiments.ablation import compose
 
     def read(name: str) -> dict:
         return yaml.safe_load((REPO / "configs" / name).read_text())
 
     default = read("apolloscape_grip_pp.yaml")
-    assert default["model"]["net"]["init_args"]["size_input"] is True
-    assert default["model"]["net"]["init_args"]["dropout"] == 0.3
+    assert "model" not in read("submit.yaml")
     for member in ("", "agent_attention_2", "time_attention", "epochs_70", "authors_heading"):
         cfg = default if not member else compose(default, read(f"study/{member}.yaml"))
         net = compose(cfg, read("submit.yaml"))["model"]["net"]["init_args"]
-        assert (net["size_input"], net["dropout"]) == (False, 0.5), member
+        assert net == cfg["model"]["net"]["init_args"], member
+        assert (net["size_input"], net["dropout"]) == (True, 0.3), member
