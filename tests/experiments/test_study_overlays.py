@@ -65,3 +65,16 @@ def test_split_points_overlay_matches_the_defaults_steps(fit_parser, base):
     ratio = (got["trainer.max_epochs"] * steps_per_batch / got["data.batch_size"]) / (
         base["trainer.max_epochs"] / base["data.batch_size"])
     assert 0.95 <= ratio <= 1.05
+
+
+def test_combined_member_is_its_two_overlays_composed(fit_parser):
+    """agent_attention_2_epochs_70.yaml is the fold runs' `--config agent_attention_2.yaml
+    --config epochs_70.yaml` in one file (make submit names a member by one overlay)."""
+    study = ROOT / "configs" / "study"
+    one = parsed_fit_config(fit_parser, BASE, study / "agent_attention_2_epochs_70.yaml")
+    two = parsed_fit_config(fit_parser, BASE, study / "agent_attention_2.yaml",
+                            study / "epochs_70.yaml")
+    differ = {k for k in one.keys() | two.keys() if one.get(k) != two.get(k)}
+    assert differ <= {"config", "run.name"}, differ
+    assert one["trainer.max_epochs"] == 70
+    assert one["model.net.init_args.attention_layers"] == 2
