@@ -264,8 +264,13 @@ def test_latency_rows_give_the_counted_flops_and_their_rate(apollo_raw):
         # MFLOP / ms = GFLOP/s (the time rounded to 0.01 ms in the row)
         assert row["gflops"] == pytest.approx(row["mflop"] / row["ours"], rel=0.01)
         assert row["of_matmul"] == pytest.approx(row["gflops"] / res["matmul_gflops"], rel=1e-4)
+        # and of the matmul rate sampled among the row's own calls (one sample per 20)
+        assert row["matmul_during"] > 0
+        assert row["of_matmul_during"] == pytest.approx(row["gflops"] / row["matmul_during"],
+                                                        rel=1e-4)
         line = next(x for x in table.splitlines() if x.startswith(row["metric"]))
-        assert line.split()[-2:] == [f"{row['gflops']:.1f}", f"{100 * row['of_matmul']:.3g}%"]
+        assert line.split()[-3:] == [f"{row['gflops']:.1f}", f"{100 * row['of_matmul']:.3g}%",
+                                     f"{100 * row['of_matmul_during']:.3g}%"]
     by = {name: r for name, r in zip(names, res["rows"], strict=True)}
     # the Seq2Seq's products are counted although the fused call runs them in C (counted on
     # the step-by-step path): for 12 agents they are ~33 of the paper-size net's ~36 MFLOP
@@ -282,7 +287,7 @@ def test_latency_rows_give_the_counted_flops_and_their_rate(apollo_raw):
     assert "size_input true" in res["nets"]["default config"]  # its latency scenes carry sizes
     assert "default config: configs/apolloscape_grip_pp.yaml's net" in table
     head = next(x for x in table.splitlines() if x.startswith("metric"))
-    assert head.split()[-3:] == ["GFLOP/s", "of", "matmul"]
+    assert head.split()[-4:] == ["GFLOP/s", "of", "matmul", "while"]
 
 
 def test_flop_count_equals_a_hand_count():
@@ -308,13 +313,19 @@ def test_flop_count_equals_a_hand_count():
 def test_fraction_is_the_rate_over_the_matmul_rate():
     from grip_lightning.experiments import flops
 
-    rows = [{"metric": "a", "ours": 1.0, "authors": None, "speedup": None, "gflops": 30.0},
-            {"metric": "b", "ours": 2.0, "authors": None, "speedup": None}]
+    rows = [{"metric": "a", "ours": 1.0, "authors": None, "speedup": None, "gflops": 30.0,
+             "matmul_during": 60.0},
+            {"metric": "b", "ours": 2.0, "authors": None, "speedup": None},
+            {"metric": "c", "ours": 3.0, "authors": None, "speedup": None, "gflops": 12.0,
+             "matmul_during": None}]
     flops.add_fractions(rows, 120.0)
-    assert rows[0]["of_matmul"] == 0.25 and "of_matmul" not in rows[1]
+    assert rows[0]["of_matmul"] == 0.25 and rows[0]["of_matmul_during"] == 0.5
+    assert "of_matmul" not in rows[1] and "of_matmul_during" not in rows[1]
+    assert rows[2]["of_matmul"] == 0.1 and "of_matmul_during" not in rows[2]
     table = bench.format_table({"threads": 1, "repeats": 1, "rows": rows,
                                 "matmul_gflops": 120.0})
-    assert [x.split()[-2:] for x in table.splitlines()[-2:]] == [["30.0", "25%"], ["-", "-"]]
+    assert [x.split()[-3:] for x in table.splitlines()[-3:]] == [
+        ["30.0", "25%", "50%"], ["-", "-", "-"], ["12.0", "10%", "-"]]
     assert "1024^2 matmul: 120.0 GFLOP/s in this run" in table
 
 
@@ -601,3 +612,18 @@ def test_profile_part_splits_each_nets_step_and_rates_its_products(synthetic_sce
             scenes, per = test_scenes, batches
         implied_ms = products["mflop"] * scenes / products["gflops"] / per
         assert implied_ms == pytest.approx(step["ours"] * products["ours"] / 100, rel=0.05)
+
+
+def test_matmul_probe_is_the_median_of_its_samples(monkeypatch):
+    """A row's "while" rate: the median of the 1024^2 rates sampled between its runs, each
+    sample the best (shortest) of its burst; none before the first sample."""
+    probe = bench.MatmulProbe(n=8, burst=3)
+    assert probe.gflops() is None
+    times = iter([4e-6, 1e-6, 2e-6,  8e-6, 9e-6, 8e-6,  2e-6, 2e-6, 4e-6])
+    monkeypatch.setattr(bench, "_timed", lambda fn: (fn(), next(times))[1])
+    for _ in range(3):
+        probe.sample()
+    flop = 2 * 8**3
+    assert probe.samples == pytest.approx([flop / 1e-6 / 1e9, flop / 8e-6 / 1e9,
+                                           flop / 2e-6 / 1e9])
+    assert probe.gflops() == round(flop / 2e-6 / 1e9, 1)

@@ -289,10 +289,12 @@ def bench_train(raw: str, repeats: int, steps: int = 20, device: Any = None,
         for loop in loops.values():
             loop.count(steps)
         rates: dict[str, list[float]] = {name: [] for name in loops}
+        probes = {name: MatmulProbe(device) for name in loops}
         for _ in range(repeats):
             for name, loop in loops.items():
                 scenes, dt = loop.run(steps)
                 rates[name].append(scenes / dt)
+                probes[name].sample()
     rows = []
     for name, loop in loops.items():
         med = statistics.median(rates[name])
@@ -301,6 +303,7 @@ def bench_train(raw: str, repeats: int, steps: int = 20, device: Any = None,
                      "ours": round(med, 1),
                      "authors": AUTHORS["train_scenes_per_s"] if name == PAPER else None,
                      "speedup": None, **flops.rate(loop.mflop, med),
+                     "matmul_during": probes[name].gflops(),
                      "note": f"{loop.mflop:.2f} MFLOP a scene, counted by FlopCounterMode "
                              f"over one run of the {steps} batches every timed run takes "
                              "(forward + loss + backward); GFLOP/s = that x scenes/s"})
@@ -510,7 +513,8 @@ def bench_infer(raw: str, repeats: int, ckpt: str | None = None, device: Any = N
     objects = int(arrays.scored.sum())
     rows = []
     for bs, key in ((1, "infer_s_per_1000_b1"), (128, "infer_s_per_1000_b128")):
-        per = _seconds_per_1000(variants, arrays, bs, repeats)
+        probes = {key: MatmulProbe(device) for key in variants}
+        per = _seconds_per_1000(variants, arrays, bs, repeats, probes)
         for name, by in nets.items():
             mflop, how = _split_mflop(by["32"], arrays, bs)
             for prec in by:
@@ -526,7 +530,8 @@ def bench_infer(raw: str, repeats: int, ckpt: str | None = None, device: Any = N
                              "authors": AUTHORS[key] if (name, prec) == (first, "32") else None,
                              "speedup": None if prec == "32" else
                              round(per[name, "32"] / per[name, prec], 2),
-                             **flops.rate(mflop, arrays.num_scenes / seconds), "note": note})
+                             **flops.rate(mflop, arrays.num_scenes / seconds),
+                             "matmul_during": probes[name, prec].gflops(), "note": note})
     if precision != "32":
         by = nets[first]
         rows.extend(_against_float32(by[precision], by["32"], arrays, precision))
@@ -549,10 +554,12 @@ def _against_float32(p: Any, ref: Any, arrays: Any, precision: str) -> list[dict
 
 
 def _seconds_per_1000(predictors: dict[Any, Any], arrays: Any, batch_size: int,
-                      repeats: int) -> dict[Any, float]:
+                      repeats: int, probes: dict[Any, MatmulProbe] | None = None
+                      ) -> dict[Any, float]:
     """Median seconds per 1000 predicted (scored) objects of each predictor over the whole
     split, ``batch_size`` scenes per call (collate + graph + forward): a warm-up pass of
-    each, then ``repeats`` rounds in which each runs once in turn (one sitting for all)."""
+    each, then ``repeats`` rounds in which each runs once in turn (one sitting for all).
+    ``probes``: a predictor's probe is sampled after each of its passes."""
     def whole(p: Any) -> None:
         for _ in p.iter_split(arrays, batch_size):
             pass
@@ -563,6 +570,8 @@ def _seconds_per_1000(predictors: dict[Any, Any], arrays: Any, batch_size: int,
     for _ in range(repeats):
         for name, p in predictors.items():
             times[name].append(_timed(lambda p=p: whole(p)))
+            if probes is not None and name in probes:
+                probes[name].sample()
     objects = int(arrays.scored.sum())
     return {n: statistics.median(t) / objects * 1000 for n, t in times.items()}
 
@@ -664,15 +673,18 @@ def bench_latency(raw: str, repeats: int, ckpt: str | None = None, device: Any =
             mflop = _counted_mflop(p, scene)  # (its calls run the op-by-op products)
             for _ in range(20):  # then warm again: the C calls' threads, caches, buffers
                 p.predict(scene)
-            times = []
-            for _ in range(max(repeats, 5) * 20):
+            times, probe = [], MatmulProbe(device)
+            for i in range(max(repeats, 5) * 20):
                 t0 = time.perf_counter()
                 p.predict(scene)
                 times.append(time.perf_counter() - t0)
+                if i % 20 == 19:  # then one call untimed: the product left the caches cold
+                    probe.sample()
+                    p.predict(scene)
             med, fastest = statistics.median(times), min(times)
             rows.append({"metric": f"latency ms ({name}, 1 scene, {agents} agents)",
                          "ours": round(med * 1000, 2), "authors": None, "speedup": None,
-                         **flops.rate(mflop, 1 / med),
+                         **flops.rate(mflop, 1 / med), "matmul_during": probe.gflops(),
                          "note": f"{mflop:.1f} MFLOP a call, counted by FlopCounterMode over "
                                  f"one call; GFLOP/s at the median; fastest of {len(times)} "
                                  f"calls {fastest * 1000:.2f} ms; {_latency_path(p)}"})
@@ -757,6 +769,37 @@ def matmul_peak_gflops(n: int = 1024, repeats: int = 20, device: Any = None) -> 
         mm()
     best = min(_timed(mm) for _ in range(repeats))
     return 2 * n**3 / best / 1e9
+
+
+class MatmulProbe:
+    """The 1024² matmul rate sampled between a row's own timed runs (``sample``: the best of
+    ``burst`` products, about 15 ms each on 2 threads of this CPU), so that the row's
+    fraction of it is of the same minutes: this host's speed drifts up to 2x within
+    minutes, and a run's single matmul figure is taken after its rows, minutes later
+    (docs/performance.md). ``gflops``: the median of the samples, as a row is the median of
+    its runs."""
+
+    def __init__(self, device: Any = None, n: int = 1024, burst: int = 3) -> None:
+        import torch
+
+        self.device = torch.device(device or "cpu")
+        self.n, self.burst = n, burst
+        self.a = torch.randn(n, n, device=self.device)
+        self.b = torch.randn(n, n, device=self.device)
+        self.samples: list[float] = []
+
+    def sample(self) -> None:
+        from grip_lightning.util.device import synchronize
+
+        def mm() -> None:
+            self.a @ self.b
+            synchronize(self.device)
+
+        best = min(_timed(mm) for _ in range(self.burst))
+        self.samples.append(2 * self.n**3 / best / 1e9)
+
+    def gflops(self) -> float | None:
+        return round(statistics.median(self.samples), 1) if self.samples else None
 
 
 def _timed(fn) -> float:  # noqa: ANN001
@@ -1165,7 +1208,7 @@ def format_table(results: dict[str, Any]) -> str:
     rates = any(r.get("gflops") is not None for r in rows)
     width = max([34, *(len(r["metric"]) for r in rows)])
     head = (f"{'metric':<{width}} {'ours':>10} {ref:>18}"
-            + (f" {'GFLOP/s':>8} {'of matmul':>9}" if rates else "")
+            + (f" {'GFLOP/s':>8} {'of matmul':>9} {'while':>6}" if rates else "")
             + (f" {'ratio':>8}" if ratios else ""))
     device_mm = results.get("device_matmul_gflops")
     lines = [f"torch threads: {results['threads']}   repeats: {results['repeats']} (median)"
@@ -1180,7 +1223,9 @@ def format_table(results: dict[str, Any]) -> str:
              *(f"{name}: {what}" for name, what in (results.get("nets") or {}).items()),
              *(["(GFLOP/s: the FLOPs torch's FlopCounterMode counts (matrix products) over "
                 "the row's time; of matmul: that over the 1024^2 matmul rate of this run"
-                + (" on the GPU" if device_mm is not None else "") + ")"] if rates else []),
+                + (" on the GPU" if device_mm is not None else "") + ", taken after the "
+                "rows; while: over the 1024^2 rate sampled between the row's own timed runs "
+                "(the median of those samples))"] if rates else []),
              head, "-" * len(head)]
     for r in rows:
         ours = r["ours"] if isinstance(r["ours"], str) else f"{r['ours']:g}"  # "failed"
@@ -1188,9 +1233,10 @@ def format_table(results: dict[str, Any]) -> str:
         s = "-" if r["speedup"] is None else f"{r['speedup']:g}x"
         line = f"{r['metric']:<{width}} {ours:>10} {a:>18}"
         if rates:
-            g, f = r.get("gflops"), r.get("of_matmul")
+            g, f, w = r.get("gflops"), r.get("of_matmul"), r.get("of_matmul_during")
             line += (f" {'-' if g is None else f'{g:.1f}':>8}"
-                     f" {'-' if f is None else f'{100 * f:.3g}%':>9}")
+                     f" {'-' if f is None else f'{100 * f:.3g}%':>9}"
+                     f" {'-' if w is None else f'{100 * w:.3g}%':>6}")
         lines.append(line + (f" {s:>8}" if ratios else ""))
         if r.get("note"):  # what a figure is made of, or why there is none
             lines.append(f"    ({r['note']})")

@@ -31,7 +31,14 @@ def rate(mflop: float, per_second: float) -> dict[str, float]:
 
 def add_fractions(rows: Iterable[dict[str, Any]], matmul_gflops: float) -> None:
     """Each row with a counted rate gets ``of_matmul``: its GFLOP/s over ``matmul_gflops``
-    (the 1024² matmul rate of the same run, where the row ran)."""
+    (the 1024² matmul rate of the same run, where the row ran), and, where the row carries
+    ``matmul_during`` (the rate sampled between its own timed runs, ``bench.MatmulProbe``),
+    ``of_matmul_during``: its GFLOP/s over that."""
     for r in rows:
-        if isinstance(r.get("gflops"), (int, float)) and matmul_gflops > 0:
+        if not isinstance(r.get("gflops"), (int, float)):
+            continue
+        if matmul_gflops > 0:
             r["of_matmul"] = round(r["gflops"] / matmul_gflops, 5)
+        during = r.get("matmul_during")
+        if isinstance(during, (int, float)) and during > 0:
+            r["of_matmul_during"] = round(r["gflops"] / during, 5)
