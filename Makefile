@@ -45,7 +45,7 @@ train: prepare ## fit GRIP++ with $(CONFIG), then test the best checkpoint on th
 # as configs/submit.yaml says, their forecasts averaged (docs/evaluation.md#make-submit; on
 # the folds -1.9 % WSADE against the default alone, docs/accuracy.md). SUBMIT_MEMBERS=default
 # is the one-model recipe. The mirror helps one model and not the ensemble (3 of 4 folds).
-SUBMIT_MEMBERS ?= default agent_attention_2 time_attention epochs_70 authors_heading
+SUBMIT_MEMBERS ?= default agent_attention_2 time_attention epochs_70 authors_heading agent_attention_2_epochs_70
 SUBMIT_MIRROR ?= $(if $(word 2,$(SUBMIT_MEMBERS)),false,true)
 SUBMIT_RUN := $(RUNS)/apolloscape_grip_pp_submit
 submit_run = $(SUBMIT_RUN)$(if $(filter default,$(1)),,_$(1))

@@ -78,8 +78,9 @@ def test_make_submit_trains_each_member_and_predicts_their_ensemble() -> None:
 
     recipe = _make_n("submit")
     fits = [shlex.split(line) for line in recipe.splitlines() if " fit " in line]
-    members = ["agent_attention_2", "time_attention", "epochs_70", "authors_heading"]
-    assert len(fits) == 5
+    members = ["agent_attention_2", "time_attention", "epochs_70", "authors_heading",
+               "agent_attention_2_epochs_70"]
+    assert len(fits) == 6
     for argv, name in zip(fits, ["default", *members], strict=True):
         configs = [argv[i + 1] for i, a in enumerate(argv) if a == "--config"]
         middle = [] if name == "default" else [f"configs/study/{name}.yaml"]
@@ -117,7 +118,8 @@ def test_submit_members_are_the_configs_nets_with_their_overlays() -> None:
 
     default = read("apolloscape_grip_pp.yaml")
     assert "model" not in read("submit.yaml")
-    for member in ("", "agent_attention_2", "time_attention", "epochs_70", "authors_heading"):
+    for member in ("", "agent_attention_2", "time_attention", "epochs_70", "authors_heading",
+                   "agent_attention_2_epochs_70"):
         cfg = default if not member else compose(default, read(f"study/{member}.yaml"))
         net = compose(cfg, read("submit.yaml"))["model"]["net"]["init_args"]
         assert net == cfg["model"]["net"]["init_args"], member
