@@ -43,7 +43,7 @@ train: prepare ## fit GRIP++ with $(CONFIG), then test the best checkpoint on th
 
 # make submit's model: the ensemble of $(CONFIG) and these study overlays on it, each trained
 # as configs/submit.yaml says, their forecasts averaged (docs/evaluation.md#make-submit; on
-# the folds -1.9 % WSADE against the default alone, docs/accuracy.md). SUBMIT_MEMBERS=default
+# the folds -2.2 % WSADE against the default alone, 6 pairs, docs/accuracy.md). SUBMIT_MEMBERS=default
 # is the one-model recipe. The mirror helps one model and not the ensemble (3 of 4 folds).
 SUBMIT_MEMBERS ?= default agent_attention_2 time_attention epochs_70 authors_heading agent_attention_2_epochs_70
 SUBMIT_MIRROR ?= $(if $(word 2,$(SUBMIT_MEMBERS)),false,true)
