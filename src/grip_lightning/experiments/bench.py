@@ -754,21 +754,9 @@ def bench_startup(raw: str, repeats: int) -> list[dict[str, Any]]:
 def matmul_peak_gflops(n: int = 1024, repeats: int = 20, device: Any = None) -> float:
     """The float32 matrix-multiply rate of ``device`` (default this CPU, at the current
     thread count; on a GPU under the run's matmul precision), best of runs."""
-    import torch
-
-    from grip_lightning.util.device import synchronize
-
-    device = torch.device(device or "cpu")
-    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
-
-    def mm() -> None:
-        a @ b
-        synchronize(device)
-
-    for _ in range(3):
-        mm()
-    best = min(_timed(mm) for _ in range(repeats))
-    return 2 * n**3 / best / 1e9
+    probe = MatmulProbe(device, n)
+    probe.rate(3)  # warm-up
+    return probe.rate(repeats)
 
 
 class MatmulProbe:
@@ -788,15 +776,18 @@ class MatmulProbe:
         self.b = torch.randn(n, n, device=self.device)
         self.samples: list[float] = []
 
-    def sample(self) -> None:
+    def rate(self, burst: int) -> float:
+        """GFLOP/s of the fastest of ``burst`` products, not recorded."""
         from grip_lightning.util.device import synchronize
 
         def mm() -> None:
             self.a @ self.b
             synchronize(self.device)
 
-        best = min(_timed(mm) for _ in range(self.burst))
-        self.samples.append(2 * self.n**3 / best / 1e9)
+        return 2 * self.n**3 / min(_timed(mm) for _ in range(burst)) / 1e9
+
+    def sample(self) -> None:
+        self.samples.append(self.rate(self.burst))
 
     def gflops(self) -> float | None:
         return round(statistics.median(self.samples), 1) if self.samples else None
