@@ -11,6 +11,7 @@ from torch import Tensor, nn
 
 from grip_lightning.data.graph import fixed_adjacency
 from grip_lightning.models import ConstantVelocity, GripPP, build_features, build_model
+from grip_lightning.models.fast import ensemble, native
 from grip_lightning.models.fast.block import _TemporalConvFn, dropout, temporal_conv
 from grip_lightning.models.grip_pp import Seq2Seq, Seq2SeqEnsemble, TemporalConv
 
@@ -701,11 +702,18 @@ def test_backend_switch_changes_the_path_not_the_parameters() -> None:
         model.train()(*batch).square().sum().backward()
 
     assert _grip_ops_called(lambda: step(plain)) == set()
+    # the GRU steps run in the fused ensemble where it applies (models.fast.ensemble)
+    gru = () if ensemble.usable(list(auto.seq2seq), batch[0]) else ("gru_cell",)
     assert _grip_ops_called(lambda: step(auto)) == {
-        f"grip::{name}{part}" for name in ("gru_cell", "norm_drop_shift", "norm_add_relu")
+        f"grip::{name}{part}" for name in (*gru, "norm_drop_shift", "norm_add_relu")
         for part in ("", "_backward")}
     with torch.no_grad():
-        assert _grip_ops_called(lambda: auto.eval()(*batch)) == {"grip::gru_cell"}
+        assert _grip_ops_called(lambda: auto.eval()(*batch)) == {f"grip::{n}" for n in gru}
+    ensemble.enabled = False
+    try:
+        assert "grip::gru_cell_backward" in _grip_ops_called(lambda: step(auto))
+    finally:
+        ensemble.enabled = True
     with pytest.raises(ValueError, match="backend"):
         GripPP(backend="cuda")  # type: ignore[arg-type]
 
@@ -801,7 +809,10 @@ def test_graph_init_ones_starts_the_trainable_graph_at_ones() -> None:
 def test_execution_path_says_which_code_runs() -> None:
     assert GripPP(backend="torch").execution_path().startswith("reference: plain torch ops")
     assert "blocks: grip:: operators" in GripPP().execution_path()
-    assert "stacked ensemble, grip::gru_cell" in GripPP().execution_path()
+    fused = native.library() is not None and native.blas_sgemm() is not None
+    assert ("grip::seq2seq_gru" if fused else "stacked ensemble, grip::gru_cell") in \
+        GripPP().execution_path()
+    assert "stacked ensemble (LSTM" in GripPP(rnn="lstm").execution_path()
     assert "blocks: op by op" in GripPP(relu_after_graph=True).execution_path()
     assert "net by net (decoder dropout)" in GripPP(dropout_at="decoder").execution_path()
 

@@ -198,7 +198,28 @@ def test_a_mismatched_kernel_call_is_an_error_not_a_crash() -> None:
         args[k] = value
         with pytest.raises(KernelArgumentError, match=what):
             call("attend_forward", *args)
+    # the training-mode ensemble: saved states one short, rows not int64, work too small
+    lib = native.library()
+    n_p = nets * lib.s2s_net_size(c, h, layers)
+    n_saved, n_work = lib.s2s_saved_size(m, t, h, layers, nets, 6), lib.s2s_work_size(
+        m, t, c, h, layers, nets, chunks)
+    train = [native.blas_sgemm() or 1, native.blas_threads_local(), torch.randn(m * t, c),
+             torch.randn(m, 2), torch.randn(n_p), torch.full((6,), m), torch.empty(m * 6 * 2),
+             torch.empty(n_saved), torch.empty(n_work), m, t, c, h, layers, nets, 6, 1, chunks,
+             1]
+    if native.blas_sgemm() is not None:
+        call("s2s_train_forward", *train)
+        assert torch.isfinite(train[6]).all()
+    for k, value, what in ((7, torch.empty(n_saved - 1), r"s2s_train_forward\(saved\)"),
+                           (5, torch.full((6,), float(m)), r"s2s_train_forward\(rows\)"),
+                           (5, torch.full((5,), m), r"s2s_train_forward\(rows\)"),
+                           (8, torch.empty(n_work - 1), r"s2s_train_forward\(work\)")):
+        args = list(train)
+        args[k] = value
+        with pytest.raises(KernelArgumentError, match=what):
+            call("s2s_train_forward", *args)
     assert set(KERNELS) == {"gru_forward", "gru_backward", "bn_stats", "norm_drop_shift",
                             "norm_drop_shift_backward1", "reduce_partials", "bn_backward_apply",
                             "norm_add_relu", "norm_add_relu_backward1", "seq2seq_forward",
-                            "block_forward", "attend_forward", "attend_backward"}
+                            "block_forward", "attend_forward", "attend_backward",
+                            "s2s_train_forward", "s2s_train_backward"}

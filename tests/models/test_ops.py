@@ -311,8 +311,12 @@ def test_compile_fullgraph_eval_model_and_training_pieces() -> None:
         torch.manual_seed(5)
         out = run(*batch)
         results.append([out, *torch.autograd.grad(out.square().sum(), list(model.parameters()))])
+    # eager runs the fused Seq2Seq (models.fast.ensemble), compiled the step path: the same
+    # math summed in another order, so a gradient that is 0 but for rounding (a bias right
+    # before BatchNorm) differs by float32 noise of the step's largest gradients
+    noise = 1e-6 * max(g.abs().max() for g in results[1][1:])
     for a, b in zip(*results, strict=True):
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=max(1e-5, float(noise)))
     ens = model.seq2seq.train()
     feat = torch.randn(6, 6, 8, requires_grad=True)
     start = torch.randn(6, 2)

@@ -32,6 +32,10 @@ PRODUCTS = frozenset({
     "grip::attend", "grip::attendBackward", "grip::attend_backward",
     # its kernel called straight (inference), as ``grip bench profile`` records it
     "grip::attend_forward",
+    # the fused GRU Seq2Seq ensemble (models.fast.ensemble): FlopCounterMode counts the
+    # step path's products, the same ones; its time is mostly theirs, the gates' passes
+    # (about a tenth, perf 2026-12-25) count here too
+    "grip::seq2seq_gru", "grip::seq2seq_gruBackward",
 })
 #: grip's fused C kernels (``models.fast.ops``): their operators, and the eager twins'
 #: autograd Functions (named after them: ``grip::gru_cell``, ``grip::gru_cellBackward``)

@@ -66,7 +66,7 @@ from grip_lightning.models.config import (
     configured_by,
     setting,
 )
-from grip_lightning.models.fast import native, ops
+from grip_lightning.models.fast import ensemble, native, ops
 from grip_lightning.models.fast.block import dropout as bit_dropout
 from grip_lightning.models.fast.block import half_keep_bits, temporal_conv
 from grip_lightning.models.time_attention import TimeAttention
@@ -475,6 +475,18 @@ def _bmm(x: Tensor, w: Tensor, w2: Tensor) -> Tensor:
     return torch.bmm(x.reshape(2 * s, r // 2, x.shape[-1]), w2).view(s, r, w.shape[-1])
 
 
+def _step_rows(m: int, future: int, horizon: Tensor | None) -> list[int]:
+    """The rows each decoder step runs: all m, or with ``horizon`` (non-increasing) the
+    prefix still needed, rounded up to even (for ``_bmm``'s halves). Under compile /
+    export (m symbolic) every row runs every step."""
+    if horizon is None or ops.capturing():
+        return [m] * future
+    if horizon.numel() > 1 and bool((horizon[1:] > horizon[:-1]).any()):
+        raise ValueError("Seq2SeqEnsemble: horizon must be non-increasing (sort the rows)")
+    needed = (horizon[:, None] > torch.arange(future, device=horizon.device)).sum(0)
+    return [min(m, k + k % 2) for k in needed.tolist()]
+
+
 class _StackedRNN:
     """One RNN layer's weights stacked over S nets, in the layout the ensemble's loop needs.
 
@@ -579,6 +591,10 @@ class Seq2SeqEnsemble(nn.ModuleList):
         runs on the prefix of rows still needed); later outputs are 0. Under compile /
         export (M symbolic) every row runs every step.
         """
+        nets = list(self)
+        if self.ops is ops.operators and not ops.capturing() and ensemble.usable(nets, feat):
+            return ensemble.seq2seq_gru(nets, feat, start, future,
+                                        _step_rows(feat.shape[0], future, horizon))
         m_real = feat.shape[0]
         if not ops.capturing() and m_real % 2:  # an even row count: matmuls split evenly
             feat = torch.cat([feat, feat.new_zeros(1, *feat.shape[1:])])
@@ -625,13 +641,7 @@ class Seq2SeqEnsemble(nn.ModuleList):
         """The decoders from the states ``encode`` gave (rows M), averaged over the nets:
         (M, future, 2). ``horizon``: as in ``forward``; ``weights``: as in ``encode``."""
         m = start.shape[0]
-        rows = [m] * future
-        if horizon is not None and not ops.capturing():
-            if horizon.numel() > 1 and bool((horizon[1:] > horizon[:-1]).any()):
-                raise ValueError("Seq2SeqEnsemble: horizon must be non-increasing (sort the "
-                                 "rows)")
-            needed = (horizon[:, None] > torch.arange(future, device=horizon.device)).sum(0)
-            rows = [min(m, k + k % 2) for k in needed.tolist()]  # even, for ``_bmm``'s halves
+        rows = _step_rows(m, future, horizon)
         residual = self[0].decoder_residual
         _, dec, head_w, head_b = weights or self.stacked_weights()
         hs, cs = list(hs), list(cs)
@@ -1074,7 +1084,9 @@ class GripPP(nn.Module):
         else:
             blocks = f"blocks: grip:: operators ({kernels})"
         net = self.seq2seq[0]
+        fused = ensemble.usable(list(self.seq2seq), next(net.parameters()).new_empty(1))
         seq = "seq2seq: net by net (decoder dropout)" if net.dropout.p > 0 else \
+            "seq2seq: grip::seq2seq_gru (the ensemble in one C call each way)" if fused else \
             f"seq2seq: stacked ensemble, grip::gru_cell ({kernels})" if not net.lstm else \
             "seq2seq: stacked ensemble (LSTM, torch ops)"
         return f"{blocks}, {seq}"

@@ -438,3 +438,388 @@ void block_forward(const void *sgemm, const void *threads_local, const float *h,
         if (local) local(before);
     }
 }
+
+/* ---- the training-mode Seq2Seq ensemble (GRU), forward and backward, one call each -------
+ *
+ * In a training step the stacked ensemble's encoder and decoder loops were ~500 of the
+ * step's ~1000 forward torch calls and about as many in the backward (a bmm, a GRU step,
+ * slices and views per layer and step), each a few microseconds of dispatch and autograd
+ * bookkeeping. Here the whole ensemble is one call each way: the products through sgemm
+ * (the BLAS on one thread inside each part, as seq2seq_forward), the gates as gru_forward
+ * and gru_backward's math, every state the backward needs kept in `saved`.
+ *
+ * w: each net's parameters in nn.Module order, flat: per encoder layer, then per decoder
+ * layer, weight_ih (3H, In), weight_hh (3H, H), bias_ih (3H), bias_hh (3H) (In = C for the
+ * encoder's first layer, 2 for the decoder's, else H); then the head's weight (2, H) and
+ * bias (2); net after net (s2s_net_size floats each). d_w has the same layout.
+ * x: (M, T, C); start: (M, 2); rows: (F) the rows decoded at each step, non-increasing (the
+ * rows are sorted by horizon, so each step runs on a prefix). out: (M, F, 2) the nets' mean,
+ * 0 past a row's horizon. */
+static void gemm_t(sgemm_fn g, int ta, int tb, int64_t m, int64_t n, int64_t k,
+                   const float *a, int64_t lda, const float *b, int64_t ldb, float beta,
+                   float *c, int64_t ldc) {
+    /* row-major C (m x n) = beta C + op(A) op(B); op(A) is m x k (A stored k x m if ta) */
+    if (m <= 0 || n <= 0 || k <= 0)
+        return;
+    const int mi = (int)m, ni = (int)n, ki = (int)k, la = (int)lda, lb = (int)ldb,
+              lc = (int)ldc;
+    const float one = 1.0f;
+    g(tb ? "T" : "N", ta ? "T" : "N", &ni, &mi, &ki, &one, b, &lb, a, &la, &beta, c, &lc);
+}
+
+static int64_t nn_layer_size(int64_t in, int64_t H) { return 3 * H * (in + H) + 6 * H; }
+
+int64_t s2s_net_size(int64_t C, int64_t H, int64_t L) {
+    return nn_layer_size(C, H) + nn_layer_size(2, H) + 2 * (L - 1) * nn_layer_size(H, H) +
+           2 * H + 2;
+}
+
+/* offset of layer l of the encoder (dec = 0) or decoder (dec = 1) inside one net */
+static int64_t nn_layer_offset(int64_t dec, int64_t l, int64_t C, int64_t H, int64_t L) {
+    int64_t off = 0;
+    if (dec)
+        off = nn_layer_size(C, H) + (L - 1) * nn_layer_size(H, H);
+    if (l > 0)
+        off += nn_layer_size(dec ? 2 : C, H) + (l - 1) * nn_layer_size(H, H);
+    return off;
+}
+
+typedef struct { float *w_ih, *w_hh, *b_ih, *b_hh; int64_t in; } nn_gru;
+
+static nn_gru nn_layer(float *net, int64_t dec, int64_t l, int64_t C, int64_t H, int64_t L) {
+    const int64_t in = l ? H : (dec ? 2 : C);
+    float *p = net + nn_layer_offset(dec, l, C, H, L);
+    nn_gru r = {p, p + 3 * H * in, p + 3 * H * (in + H), p + 3 * H * (in + H) + 3 * H, in};
+    return r;
+}
+
+/* the saved states: where each array of (net s, layer l) starts */
+typedef struct { float *eh, *erz, *eghn, *en, *dh, *drz, *dghn, *dn, *p; } s2s_saved;
+
+static s2s_saved saved_at(float *sv, int64_t M, int64_t T, int64_t H, int64_t L, int64_t S,
+                          int64_t F) {
+    const int64_t e = S * L * M * T * H, d = S * L * F * M * H;
+    s2s_saved a;
+    a.eh = sv, a.erz = a.eh + e, a.eghn = a.erz + 2 * e, a.en = a.eghn + e;
+    a.dh = a.en + e, a.drz = a.dh + S * L * (F + 1) * M * H;
+    a.dghn = a.drz + 2 * d, a.dn = a.dghn + d, a.p = a.dn + d;
+    return a;
+}
+
+int64_t s2s_saved_size(int64_t M, int64_t T, int64_t H, int64_t L, int64_t S, int64_t F) {
+    return S * L * M * H * (5 * T + (F + 1) + 4 * F) + S * (F + 1) * M * 2;
+}
+
+/* floats of one part's scratch (a run of at most R rows of one net); the backward's, the
+ * larger of the two */
+static int64_t s2s_task_size(int64_t R, int64_t T, int64_t H, int64_t L) {
+    return R * T * 3 * H + R * 3 * H + R * T * H + L * R * H + R * H + 6 * R + 3 * H;
+}
+
+int64_t s2s_work_size(int64_t M, int64_t T, int64_t C, int64_t H, int64_t L, int64_t S,
+                      int64_t chunks) {
+    return chunks * (s2s_task_size(part_rows(M, S, chunks), T, H, L) +
+                     S * s2s_net_size(C, H, L)) +
+           S * M * 2 + S * M * T * C;
+}
+
+/* one GRU step on R rows, nn.GRU's biases apart, keeping (rz, ghn, n); gh rows sgh apart
+ * (0: the zero state's shared row) */
+static void gru_rows_keep(const float *gi, int64_t sgi, const float *gh, int64_t sgh,
+                          const float *b_ih, const float *b_hh, const float *h_in,
+                          int64_t shin, float *h_out, int64_t shout, float *rz, int64_t srz,
+                          float *ghn, int64_t sghn, float *n, int64_t sn, int64_t R,
+                          int64_t H) {
+    for (int64_t r = 0; r < R; ++r) {
+        const float *gi_r = gi + r * sgi, *gh_r = gh + r * sgh, *h_r = h_in + r * shin;
+        float *o = h_out + r * shout, *rz_r = rz + r * srz, *g_r = ghn + r * sghn,
+              *n_r = n + r * sn;
+#pragma omp simd
+        for (int64_t j = 0; j < 2 * H; ++j)
+            rz_r[j] = sigmoidf(gi_r[j] + b_ih[j] + gh_r[j] + b_hh[j]);
+#pragma omp simd
+        for (int64_t j = 0; j < H; ++j) {
+            const float gg = gh_r[2 * H + j] + b_hh[2 * H + j];
+            const float nn = tanh_f(gi_r[2 * H + j] + b_ih[2 * H + j] + rz_r[j] * gg);
+            g_r[j] = gg;
+            n_r[j] = nn;
+            o[j] = nn + rz_r[H + j] * (h_r[j] - nn);
+        }
+    }
+}
+
+/* the step's backward on R rows: g = g1 + g2 (g2 NULL: none) at h'; writes d_gi (rows sdgi
+ * apart), d_gh (contiguous 3H), g * z into gz (may be g1: read first), and adds the bias
+ * gradients to db_ih, db_hh */
+static void gru_rows_grad(const float *g1, const float *g2, int64_t sg2, const float *rz,
+                          int64_t srz, const float *ghn, int64_t sghn, const float *n,
+                          int64_t sn, const float *h, int64_t sh, float *dgi, int64_t sdgi,
+                          float *dgh, float *gz, float *db_ih, float *db_hh, int64_t R,
+                          int64_t H) {
+    for (int64_t r = 0; r < R; ++r) {
+        const float *g1_r = g1 + r * H, *g2_r = g2 ? g2 + r * sg2 : NULL;
+        const float *rz_r = rz + r * srz, *gn_r = ghn + r * sghn, *n_r = n + r * sn,
+                    *h_r = h + r * sh;
+        float *di = dgi + r * sdgi, *dh = dgh + r * 3 * H, *gz_r = gz + r * H;
+#pragma omp simd
+        for (int64_t j = 0; j < H; ++j) {
+            const float gg = g1_r[j] + (g2_r ? g2_r[j] : 0.0f);
+            const float rr = rz_r[j], z = rz_r[H + j], nn = n_r[j];
+            const float gzj = gg * z;
+            const float d_an = (gg - gzj) * (1.0f - nn * nn);
+            const float d_az = gg * (h_r[j] - nn) * z * (1.0f - z);
+            const float d_ar = d_an * gn_r[j] * rr * (1.0f - rr);
+            di[j] = d_ar, di[H + j] = d_az, di[2 * H + j] = d_an;
+            dh[j] = d_ar, dh[H + j] = d_az, dh[2 * H + j] = d_an * rr;
+            gz_r[j] = gzj;
+            db_ih[j] += d_ar, db_ih[H + j] += d_az, db_ih[2 * H + j] += d_an;
+            db_hh[j] += d_ar, db_hh[H + j] += d_az, db_hh[2 * H + j] += d_an * rr;
+        }
+    }
+}
+
+typedef struct { int64_t M, T, C, H, L, S, F, residual; } s2s_dims;
+
+#define EH(s, l, m, t) (sv.eh + ((((s) * d.L + (l)) * d.M + (m)) * d.T + (t)) * d.H)
+#define ERZ(s, l, m, t) (sv.erz + ((((s) * d.L + (l)) * d.M + (m)) * d.T + (t)) * 2 * d.H)
+#define EGHN(s, l, m, t) (sv.eghn + ((((s) * d.L + (l)) * d.M + (m)) * d.T + (t)) * d.H)
+#define EN(s, l, m, t) (sv.en + ((((s) * d.L + (l)) * d.M + (m)) * d.T + (t)) * d.H)
+#define DH(s, l, f, m) (sv.dh + ((((s) * d.L + (l)) * (d.F + 1) + (f)) * d.M + (m)) * d.H)
+#define DRZ(s, l, f, m) (sv.drz + ((((s) * d.L + (l)) * d.F + (f)) * d.M + (m)) * 2 * d.H)
+#define DGHN(s, l, f, m) (sv.dghn + ((((s) * d.L + (l)) * d.F + (f)) * d.M + (m)) * d.H)
+#define DN(s, l, f, m) (sv.dn + ((((s) * d.L + (l)) * d.F + (f)) * d.M + (m)) * d.H)
+#define PP(s, f, m) (sv.p + (((s) * (d.F + 1) + (f)) * d.M + (m)) * 2)
+
+/* the rows of [r0, r0 + R) that decoder step f runs */
+static int64_t step_rows(const int64_t *rows, int64_t f, int64_t r0, int64_t R) {
+    const int64_t k = rows[f] - r0;
+    return k < 0 ? 0 : (k > R ? R : k);
+}
+
+static void s2s_train_task(sgemm_fn g, const float *x, const float *start, float *w,
+                           const int64_t *rows, s2s_saved sv, float *work, int64_t s,
+                           int64_t r0, int64_t R, s2s_dims d, int64_t Rmax) {
+    const int64_t T = d.T, C = d.C, H = d.H, L = d.L;
+    float *GI = work, *gh = GI + Rmax * T * 3 * H, *gi = gh + Rmax * 3 * H;
+    float *zeros = gi + Rmax * 3 * H;
+    for (int64_t j = 0; j < 3 * H; ++j) zeros[j] = 0.0f;
+    float *net = w + s * s2s_net_size(C, H, L);
+    for (int64_t l = 0; l < L; ++l) { /* the encoder, its input product over all T steps */
+        const nn_gru lw = nn_layer(net, 0, l, C, H, L);
+        const float *X = l ? EH(s, l - 1, r0, 0) : x + r0 * T * C;
+        gemm_t(g, 0, 1, R * T, 3 * H, lw.in, X, lw.in, lw.w_ih, lw.in, 0.0f, GI, 3 * H);
+        for (int64_t t = 0; t < T; ++t) {
+            const float *h_in = zeros, *ghp = zeros;
+            int64_t shin = 0, sgh = 0;
+            if (t > 0) {
+                h_in = EH(s, l, r0, t - 1), shin = T * H, ghp = gh, sgh = 3 * H;
+                gemm_t(g, 0, 1, R, 3 * H, H, h_in, T * H, lw.w_hh, H, 0.0f, gh, 3 * H);
+            }
+            gru_rows_keep(GI + t * 3 * H, T * 3 * H, ghp, sgh, lw.b_ih, lw.b_hh, h_in, shin,
+                          EH(s, l, r0, t), T * H, ERZ(s, l, r0, t), T * 2 * H,
+                          EGHN(s, l, r0, t), T * H, EN(s, l, r0, t), T * H, R, H);
+        }
+        for (int64_t r = 0; r < R; ++r)
+            memcpy(DH(s, l, 0, r0 + r), EH(s, l, r0 + r, T - 1), H * sizeof(float));
+    }
+    memcpy(PP(s, 0, r0), start + r0 * 2, R * 2 * sizeof(float));
+    const float *head_w = net + s2s_net_size(C, H, L) - 2 * H - 2, *head_b = head_w + 2 * H;
+    for (int64_t f = 0; f < d.F; ++f) { /* the decoder, each output its next input */
+        const int64_t Rf = step_rows(rows, f, r0, R);
+        if (Rf == 0)
+            break;
+        for (int64_t l = 0; l < L; ++l) {
+            const nn_gru lw = nn_layer(net, 1, l, C, H, L);
+            const float *X = l ? DH(s, l - 1, f + 1, r0) : PP(s, f, r0);
+            gemm_t(g, 0, 1, Rf, 3 * H, lw.in, X, lw.in, lw.w_ih, lw.in, 0.0f, gi, 3 * H);
+            gemm_t(g, 0, 1, Rf, 3 * H, H, DH(s, l, f, r0), H, lw.w_hh, H, 0.0f, gh, 3 * H);
+            gru_rows_keep(gi, 3 * H, gh, 3 * H, lw.b_ih, lw.b_hh, DH(s, l, f, r0), H,
+                          DH(s, l, f + 1, r0), H, DRZ(s, l, f, r0), 2 * H, DGHN(s, l, f, r0),
+                          H, DN(s, l, f, r0), H, Rf, H);
+        }
+        const float *top = DH(s, L - 1, f + 1, r0), *prev = PP(s, f, r0);
+        float *o = PP(s, f + 1, r0);
+        for (int64_t r = 0; r < Rf; ++r) {
+            float o0 = head_b[0], o1 = head_b[1];
+            for (int64_t j = 0; j < H; ++j) {
+                o0 += top[r * H + j] * head_w[j];
+                o1 += top[r * H + j] * head_w[H + j];
+            }
+            o[2 * r] = d.residual ? prev[2 * r] + o0 : o0;
+            o[2 * r + 1] = d.residual ? prev[2 * r + 1] + o1 : o1;
+        }
+    }
+}
+
+void s2s_train_forward(const void *sgemm, const void *threads_local, const float *x,
+                       const float *start, const float *w, const int64_t *rows, float *out,
+                       float *saved, float *work, int64_t M, int64_t T, int64_t C, int64_t H,
+                       int64_t L, int64_t S, int64_t F, int64_t residual, int64_t chunks,
+                       int64_t threads) {
+    sgemm_fn g = (sgemm_fn)sgemm;
+    threads_local_fn local = (threads_local_fn)threads_local;
+    const s2s_dims d = {M, T, C, H, L, S, F, residual};
+    const s2s_saved sv = saved_at(saved, M, T, H, L, S, F);
+    const int64_t Rmax = part_rows(M, S, chunks), per = s2s_task_size(Rmax, T, H, L);
+#pragma omp parallel num_threads(threads) if (threads > 1)
+    {
+        const int before = local ? local(1) : 0;
+#pragma omp for schedule(static)
+        for (int64_t part = 0; part < chunks; ++part) {
+            const int64_t lo = S * M * part / chunks, hi = S * M * (part + 1) / chunks;
+            for (int64_t s = lo / M; s < S && s * M < hi; ++s) {
+                const int64_t r0 = lo > s * M ? lo - s * M : 0;
+                const int64_t r1 = hi < (s + 1) * M ? hi - s * M : M;
+                if (r1 > r0)
+                    s2s_train_task(g, x, start, (float *)w, rows, sv, work + part * per, s, r0,
+                                   r1 - r0, d, Rmax);
+            }
+        }
+        if (local) local(before);
+#pragma omp for schedule(static)
+        for (int64_t m = 0; m < M; ++m)
+            for (int64_t f = 0; f < F; ++f) {
+                float a0 = 0.0f, a1 = 0.0f;
+                if (m < rows[f])
+                    for (int64_t s = 0; s < S; ++s) a0 += PP(s, f + 1, m)[0], a1 += PP(s, f + 1, m)[1];
+                out[(m * F + f) * 2] = a0 / (float)S;
+                out[(m * F + f) * 2 + 1] = a1 / (float)S;
+            }
+    }
+}
+
+static void s2s_backward_task(sgemm_fn g, const float *x, const float *w, const int64_t *rows,
+                              const float *d_out, s2s_saved sv, float *work, float *d_w,
+                              float *d_feat, float *d_start, int64_t s, int64_t r0, int64_t R,
+                              s2s_dims d, int64_t Rmax) {
+    const int64_t T = d.T, C = d.C, H = d.H, L = d.L, F = d.F;
+    float *DGI = work, *dgh = DGI + Rmax * T * 3 * H, *dX = dgh + Rmax * 3 * H;
+    float *carry = dX + Rmax * T * H, *dxd = carry + L * Rmax * H, *g_o = dxd + Rmax * H;
+    float *g_p = g_o + 2 * Rmax, *g_next = g_p + 2 * Rmax, *zeros = g_next + 2 * Rmax;
+    for (int64_t j = 0; j < 3 * H; ++j) zeros[j] = 0.0f;
+    memset(carry, 0, L * Rmax * H * sizeof(float));
+    memset(g_next, 0, 2 * Rmax * sizeof(float));
+    const int64_t size = s2s_net_size(C, H, L);
+    float *net = (float *)w + s * size, *dnet = d_w + s * size;
+    const float *head_w = net + size - 2 * H - 2;
+    float *d_head_w = dnet + size - 2 * H - 2, *d_head_b = d_head_w + 2 * H;
+    const float inv_s = 1.0f / (float)d.S;
+    for (int64_t f = F - 1; f >= 0; --f) { /* the decoder, last step first */
+        const int64_t Rf = step_rows(rows, f, r0, R);
+        if (Rf == 0)
+            continue;
+        const float *top = DH(s, L - 1, f + 1, r0);
+        for (int64_t r = 0; r < Rf; ++r)
+            for (int64_t c = 0; c < 2; ++c) {
+                const float gg = d_out[((r0 + r) * F + f) * 2 + c] * inv_s + g_next[2 * r + c];
+                g_o[2 * r + c] = gg;
+                g_p[2 * r + c] = d.residual ? gg : 0.0f;
+                d_head_b[c] += gg;
+            }
+        gemm_t(g, 1, 0, 2, H, Rf, g_o, 2, top, H, 1.0f, d_head_w, H);
+        gemm_t(g, 0, 0, Rf, H, 2, g_o, 2, head_w, H, 0.0f, dxd, H);
+        for (int64_t l = L - 1; l >= 0; --l) {
+            const nn_gru lw = nn_layer(net, 1, l, C, H, L), dl = nn_layer(dnet, 1, l, C, H, L);
+            float *cl = carry + l * Rmax * H;
+            const float *h_prev = DH(s, l, f, r0);
+            gru_rows_grad(cl, dxd, H, DRZ(s, l, f, r0), 2 * H, DGHN(s, l, f, r0), H,
+                          DN(s, l, f, r0), H, h_prev, H, DGI, 3 * H, dgh, cl, dl.b_ih, dl.b_hh,
+                          Rf, H);
+            gemm_t(g, 0, 0, Rf, H, 3 * H, dgh, 3 * H, lw.w_hh, H, 1.0f, cl, H);
+            gemm_t(g, 1, 0, 3 * H, H, Rf, dgh, 3 * H, h_prev, H, 1.0f, dl.w_hh, H);
+            const float *X = l ? DH(s, l - 1, f + 1, r0) : PP(s, f, r0);
+            gemm_t(g, 1, 0, 3 * H, lw.in, Rf, DGI, 3 * H, X, lw.in, 1.0f, dl.w_ih, lw.in);
+            if (l)
+                gemm_t(g, 0, 0, Rf, H, 3 * H, DGI, 3 * H, lw.w_ih, H, 0.0f, dxd, H);
+            else
+                gemm_t(g, 0, 0, Rf, 2, 3 * H, DGI, 3 * H, lw.w_ih, 2, 1.0f, g_p, 2);
+        }
+        memcpy(g_next, g_p, 2 * Rf * sizeof(float));
+    }
+    memcpy(d_start + (s * d.M + r0) * 2, g_next, 2 * R * sizeof(float));
+    for (int64_t l = L - 1; l >= 0; --l) { /* the encoder, top layer first, last step first */
+        const nn_gru lw = nn_layer(net, 0, l, C, H, L), dl = nn_layer(dnet, 0, l, C, H, L);
+        float *cl = carry + l * Rmax * H;
+        for (int64_t t = T - 1; t >= 0; --t) {
+            const float *h_prev = t ? EH(s, l, r0, t - 1) : zeros;
+            gru_rows_grad(cl, l < L - 1 ? dX + t * H : NULL, T * H, ERZ(s, l, r0, t), T * 2 * H,
+                          EGHN(s, l, r0, t), T * H, EN(s, l, r0, t), T * H, h_prev,
+                          t ? T * H : 0, DGI + t * 3 * H, T * 3 * H, dgh, cl, dl.b_ih, dl.b_hh,
+                          R, H);
+            if (t > 0) {
+                gemm_t(g, 0, 0, R, H, 3 * H, dgh, 3 * H, lw.w_hh, H, 1.0f, cl, H);
+                gemm_t(g, 1, 0, 3 * H, H, R, dgh, 3 * H, h_prev, T * H, 1.0f, dl.w_hh, H);
+            }
+        }
+        const float *X = l ? EH(s, l - 1, r0, 0) : x + r0 * T * C;
+        gemm_t(g, 1, 0, 3 * H, lw.in, R * T, DGI, 3 * H, X, lw.in, 1.0f, dl.w_ih, lw.in);
+        float *dst = l ? dX : d_feat + (s * d.M + r0) * T * C;
+        gemm_t(g, 0, 0, R * T, lw.in, 3 * H, DGI, 3 * H, lw.w_ih, lw.in, 0.0f, dst, lw.in);
+    }
+}
+
+void s2s_train_backward(const void *sgemm, const void *threads_local, const float *d_out,
+                        const float *x, const float *w, const int64_t *rows, float *saved,
+                        float *d_x, float *d_start, float *d_w, float *work, int64_t M,
+                        int64_t T, int64_t C, int64_t H, int64_t L, int64_t S, int64_t F,
+                        int64_t residual, int64_t chunks, int64_t threads) {
+    sgemm_fn g = (sgemm_fn)sgemm;
+    threads_local_fn local = (threads_local_fn)threads_local;
+    const s2s_dims d = {M, T, C, H, L, S, F, residual};
+    const s2s_saved sv = saved_at(saved, M, T, H, L, S, F);
+    const int64_t Rmax = part_rows(M, S, chunks), per = s2s_task_size(Rmax, T, H, L);
+    const int64_t size = s2s_net_size(C, H, L);
+    float *partial = work + chunks * per, *ds = partial + chunks * S * size;
+    float *df = ds + S * M * 2;
+#pragma omp parallel num_threads(threads) if (threads > 1)
+    {
+        const int before = local ? local(1) : 0;
+#pragma omp for schedule(static)
+        for (int64_t part = 0; part < chunks; ++part) {
+            const int64_t lo = S * M * part / chunks, hi = S * M * (part + 1) / chunks;
+            float *mine = partial + part * S * size;
+            for (int64_t s = lo / M; s < S && s * M < hi; ++s) {
+                const int64_t r0 = lo > s * M ? lo - s * M : 0;
+                const int64_t r1 = hi < (s + 1) * M ? hi - s * M : M;
+                memset(mine + s * size, 0, size * sizeof(float));
+                if (r1 > r0)
+                    s2s_backward_task(g, x, w, rows, d_out, sv, work + part * per, mine, df, ds,
+                                      s, r0, r1 - r0, d, Rmax);
+            }
+        }
+        if (local) local(before);
+        /* the parts' sums, in part order (the same result on every run) */
+#pragma omp for schedule(static)
+        for (int64_t i = 0; i < S * size; ++i) {
+            const int64_t s = i / size;
+            float acc = 0.0f;
+            for (int64_t part = 0; part < chunks; ++part) {
+                const int64_t lo = S * M * part / chunks, hi = S * M * (part + 1) / chunks;
+                if (hi > lo && lo / M <= s && s <= (hi - 1) / M)
+                    acc += partial[part * S * size + i];
+            }
+            d_w[i] = acc;
+        }
+#pragma omp for schedule(static)
+        for (int64_t i = 0; i < M * T * C; ++i) {
+            float acc = 0.0f;
+            for (int64_t s = 0; s < S; ++s) acc += df[s * M * T * C + i];
+            d_x[i] = acc;
+        }
+#pragma omp for schedule(static)
+        for (int64_t i = 0; i < M * 2; ++i) {
+            float acc = 0.0f;
+            for (int64_t s = 0; s < S; ++s) acc += ds[s * M * 2 + i];
+            d_start[i] = acc;
+        }
+    }
+}
+#undef EH
+#undef ERZ
+#undef EGHN
+#undef EN
+#undef DH
+#undef DRZ
+#undef DGHN
+#undef DN
+#undef PP

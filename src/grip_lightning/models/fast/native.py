@@ -55,7 +55,8 @@ class KernelArgumentError(ValueError):
 
 @dataclass(frozen=True)
 class Arg:
-    """One C parameter. ``kind``: ``f32`` / ``f64`` / ``u8`` (a tensor passed as a pointer),
+    """One C parameter. ``kind``: ``f32`` / ``f64`` / ``u8`` / ``s64`` (a tensor passed as a
+    pointer; ``s64``: int64),
     ``i64`` / ``double`` (a number), ``i64_out`` (a ``ctypes.c_int64`` passed by reference),
     ``fn`` (a function's address, an int).
     ``size``: the elements the kernel touches, from the integer arguments; ``out``: written
@@ -103,6 +104,18 @@ def _s2s_weights(a: dict[str, int]) -> int:
 
 def _s2s_work(a: dict[str, int]) -> int:
     return seq2seq_sizes(a["M"], a["T"], a["C"], a["H"], a["L"], a["S"], a["chunks"])[1]
+
+
+def _s2s_params(a: dict[str, int]) -> int:
+    return a["S"] * library().s2s_net_size(a["C"], a["H"], a["L"])
+
+
+def _s2s_saved(a: dict[str, int]) -> int:
+    return library().s2s_saved_size(a["M"], a["T"], a["H"], a["L"], a["S"], a["F"])
+
+
+def _s2s_train_work(a: dict[str, int]) -> int:
+    return library().s2s_work_size(a["M"], a["T"], a["C"], a["H"], a["L"], a["S"], a["chunks"])
 
 
 #: name -> parameters, in the order of the C prototypes (gru_cell.c, gcn_block.c,
@@ -210,13 +223,36 @@ KERNELS: dict[str, list[Arg]] = {
         _i("n"), _i("r"), _i("T"), _i("Cin"), _i("C"), _i("K"), _i("kt"), _i("out_agents"),
         _i("threads"),
     ],
+    "s2s_train_forward": [
+        Arg("sgemm", "fn"), Arg("threads_local", "fn", optional=True),
+        _t("x", "f32", lambda a: a["M"] * a["T"] * a["C"]),
+        _t("start", "f32", lambda a: a["M"] * 2), _t("w", "f32", _s2s_params),
+        _t("rows", "s64", lambda a: a["F"]),
+        _t("out", "f32", lambda a: a["M"] * a["F"] * 2, out=True),
+        _t("saved", "f32", _s2s_saved, out=True), _t("work", "f32", _s2s_train_work, out=True),
+        _i("M"), _i("T"), _i("C"), _i("H"), _i("L"), _i("S"), _i("F"), _i("residual"),
+        _i("chunks"), _i("threads"),
+    ],
+    "s2s_train_backward": [
+        Arg("sgemm", "fn"), Arg("threads_local", "fn", optional=True),
+        _t("d_out", "f32", lambda a: a["M"] * a["F"] * 2),
+        _t("x", "f32", lambda a: a["M"] * a["T"] * a["C"]), _t("w", "f32", _s2s_params),
+        _t("rows", "s64", lambda a: a["F"]), _t("saved", "f32", _s2s_saved),
+        _t("d_x", "f32", lambda a: a["M"] * a["T"] * a["C"], out=True),
+        _t("d_start", "f32", lambda a: a["M"] * 2, out=True),
+        _t("d_w", "f32", _s2s_params, out=True), _t("work", "f32", _s2s_train_work, out=True),
+        _i("M"), _i("T"), _i("C"), _i("H"), _i("L"), _i("S"), _i("F"), _i("residual"),
+        _i("chunks"), _i("threads"),
+    ],
 }
 _CTYPES = {"f32": ctypes.c_void_p, "f64": ctypes.c_void_p, "u8": ctypes.c_void_p,
+           "s64": ctypes.c_void_p,
            "i64": ctypes.c_int64, "double": ctypes.c_double, "i64_out": ctypes.c_void_p,
            "fn": ctypes.c_void_p}
 #: the C functions that return a size (int64), not in KERNELS: they take only integers
-SIZE_FUNCTIONS = {"seq2seq_weights_size": 4, "seq2seq_work_size": 6, "block_work_size": 6}
-_DTYPES = {"f32": torch.float32, "f64": torch.float64, "u8": torch.uint8}
+SIZE_FUNCTIONS = {"seq2seq_weights_size": 4, "seq2seq_work_size": 6, "block_work_size": 6,
+                  "s2s_net_size": 3, "s2s_saved_size": 6, "s2s_work_size": 7}
+_DTYPES = {"f32": torch.float32, "f64": torch.float64, "u8": torch.uint8, "s64": torch.int64}
 
 
 def _bad(kernel: str, arg: Arg, what: str) -> KernelArgumentError:
