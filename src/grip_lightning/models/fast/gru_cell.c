@@ -513,7 +513,7 @@ int64_t s2s_saved_size(int64_t M, int64_t T, int64_t H, int64_t L, int64_t S, in
 /* floats of one part's scratch (a run of at most R rows of one net); the backward's, the
  * larger of the two */
 static int64_t s2s_task_size(int64_t R, int64_t T, int64_t H, int64_t L) {
-    return R * T * 3 * H + R * 3 * H + R * T * H + L * R * H + R * H + 6 * R + 3 * H;
+    return 2 * R * T * 3 * H + R * T * H + L * R * H + R * H + 6 * R + 3 * H;
 }
 
 int64_t s2s_work_size(int64_t M, int64_t T, int64_t C, int64_t H, int64_t L, int64_t S,
@@ -548,19 +548,19 @@ static void gru_rows_keep(const float *gi, int64_t sgi, const float *gh, int64_t
     }
 }
 
-/* the step's backward on R rows: g = g1 + g2 (g2 NULL: none) at h'; writes d_gi (rows sdgi
- * apart), d_gh (contiguous 3H), g * z into gz (may be g1: read first), and adds the bias
+/* the step's backward on R rows: g = g1 + g2 (g2 NULL: none) at h'; writes d_gi and d_gh
+ * (rows sdgi, sdgh apart), g * z into gz (may be g1: read first), and adds the bias
  * gradients to db_ih, db_hh */
 static void gru_rows_grad(const float *g1, const float *g2, int64_t sg2, const float *rz,
                           int64_t srz, const float *ghn, int64_t sghn, const float *n,
                           int64_t sn, const float *h, int64_t sh, float *dgi, int64_t sdgi,
-                          float *dgh, float *gz, float *db_ih, float *db_hh, int64_t R,
-                          int64_t H) {
+                          float *dgh, int64_t sdgh, float *gz, float *db_ih, float *db_hh,
+                          int64_t R, int64_t H) {
     for (int64_t r = 0; r < R; ++r) {
         const float *g1_r = g1 + r * H, *g2_r = g2 ? g2 + r * sg2 : NULL;
         const float *rz_r = rz + r * srz, *gn_r = ghn + r * sghn, *n_r = n + r * sn,
                     *h_r = h + r * sh;
-        float *di = dgi + r * sdgi, *dh = dgh + r * 3 * H, *gz_r = gz + r * H;
+        float *di = dgi + r * sdgi, *dh = dgh + r * sdgh, *gz_r = gz + r * H;
 #pragma omp simd
         for (int64_t j = 0; j < H; ++j) {
             const float gg = g1_r[j] + (g2_r ? g2_r[j] : 0.0f);
@@ -693,7 +693,7 @@ static void s2s_backward_task(sgemm_fn g, const float *x, const float *w, const 
                               float *d_feat, float *d_start, int64_t s, int64_t r0, int64_t R,
                               s2s_dims d, int64_t Rmax) {
     const int64_t T = d.T, C = d.C, H = d.H, L = d.L, F = d.F;
-    float *DGI = work, *dgh = DGI + Rmax * T * 3 * H, *dX = dgh + Rmax * 3 * H;
+    float *DGI = work, *dgh = DGI + Rmax * T * 3 * H, *dX = dgh + Rmax * T * 3 * H;
     float *carry = dX + Rmax * T * H, *dxd = carry + L * Rmax * H, *g_o = dxd + Rmax * H;
     float *g_p = g_o + 2 * Rmax, *g_next = g_p + 2 * Rmax, *zeros = g_next + 2 * Rmax;
     for (int64_t j = 0; j < 3 * H; ++j) zeros[j] = 0.0f;
@@ -723,8 +723,8 @@ static void s2s_backward_task(sgemm_fn g, const float *x, const float *w, const 
             float *cl = carry + l * Rmax * H;
             const float *h_prev = DH(s, l, f, r0);
             gru_rows_grad(cl, dxd, H, DRZ(s, l, f, r0), 2 * H, DGHN(s, l, f, r0), H,
-                          DN(s, l, f, r0), H, h_prev, H, DGI, 3 * H, dgh, cl, dl.b_ih, dl.b_hh,
-                          Rf, H);
+                          DN(s, l, f, r0), H, h_prev, H, DGI, 3 * H, dgh, 3 * H, cl, dl.b_ih,
+                          dl.b_hh, Rf, H);
             gemm_t(g, 0, 0, Rf, H, 3 * H, dgh, 3 * H, lw.w_hh, H, 1.0f, cl, H);
             gemm_t(g, 1, 0, 3 * H, H, Rf, dgh, 3 * H, h_prev, H, 1.0f, dl.w_hh, H);
             const float *X = l ? DH(s, l - 1, f + 1, r0) : PP(s, f, r0);
@@ -740,17 +740,24 @@ static void s2s_backward_task(sgemm_fn g, const float *x, const float *w, const 
     for (int64_t l = L - 1; l >= 0; --l) { /* the encoder, top layer first, last step first */
         const nn_gru lw = nn_layer(net, 0, l, C, H, L), dl = nn_layer(dnet, 0, l, C, H, L);
         float *cl = carry + l * Rmax * H;
+        /* d_gh of every step in DGH (R, T, 3H); step 0's zeroed once its bias sums are
+         * in (its state was 0), so W_hh's gradient is one product: rows (r, t) of DGH
+         * from the second on against rows (r, t - 1) of the outputs, a row (r + 1, 0)
+         * meeting (r, T - 1) adding 0 */
+        float *DGH = dgh;
         for (int64_t t = T - 1; t >= 0; --t) {
             const float *h_prev = t ? EH(s, l, r0, t - 1) : zeros;
             gru_rows_grad(cl, l < L - 1 ? dX + t * H : NULL, T * H, ERZ(s, l, r0, t), T * 2 * H,
                           EGHN(s, l, r0, t), T * H, EN(s, l, r0, t), T * H, h_prev,
-                          t ? T * H : 0, DGI + t * 3 * H, T * 3 * H, dgh, cl, dl.b_ih, dl.b_hh,
-                          R, H);
-            if (t > 0) {
-                gemm_t(g, 0, 0, R, H, 3 * H, dgh, 3 * H, lw.w_hh, H, 1.0f, cl, H);
-                gemm_t(g, 1, 0, 3 * H, H, R, dgh, 3 * H, h_prev, T * H, 1.0f, dl.w_hh, H);
-            }
+                          t ? T * H : 0, DGI + t * 3 * H, T * 3 * H, DGH + t * 3 * H, T * 3 * H,
+                          cl, dl.b_ih, dl.b_hh, R, H);
+            if (t > 0)
+                gemm_t(g, 0, 0, R, H, 3 * H, DGH + t * 3 * H, T * 3 * H, lw.w_hh, H, 1.0f, cl,
+                       H);
         }
+        for (int64_t r = 0; r < R; ++r) memset(DGH + r * T * 3 * H, 0, 3 * H * sizeof(float));
+        gemm_t(g, 1, 0, 3 * H, H, R * T - 1, DGH + 3 * H, 3 * H, EH(s, l, r0, 0), H, 1.0f,
+               dl.w_hh, H);
         const float *X = l ? EH(s, l - 1, r0, 0) : x + r0 * T * C;
         gemm_t(g, 1, 0, 3 * H, lw.in, R * T, DGI, 3 * H, X, lw.in, 1.0f, dl.w_ih, lw.in);
         float *dst = l ? dX : d_feat + (s * d.M + r0) * T * C;
