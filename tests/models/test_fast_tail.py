@@ -43,14 +43,16 @@ def make_block(k: int, p: float, residual: bool, momentum: float | None = 0.1, c
     ("m", "t", "k", "p", "residual", "c"),
     [(40, 6, 3, 0.5, True, C), (7, 6, 3, 0.5, False, C), (13, 6, 5, 0.0, True, C),
      (5, 2, 3, 0.5, True, C), (3, 6, 1, 0.5, True, C), (1, 6, 5, 0.5, True, C),
-     (400, 6, 3, 0.5, True, C), (9, 6, 3, 0.5, True, 12), (400, 6, 3, 0.5, True, 12)],
+     (400, 6, 3, 0.5, True, C), (9, 6, 3, 0.5, True, 12), (400, 6, 3, 0.5, True, 12),
+     (40, 6, 3, 0.3, True, C), (9, 6, 3, 0.3, False, 12), (400, 6, 3, 0.3, True, C),
+     (40, 6, 3, 0.9, True, C)],
 )
 def test_fused_tail_equals_module_path(m: int, t: int, k: int, p: float, residual: bool,
                                        c: int) -> None:
     """Output, every gradient and the BatchNorm running statistics agree (float32
-    rounding); short histories (T < k), one agent, no skip, no dropout, channels that
-    are not whole bytes of dropout bits, and a size large enough for the kernels' threaded
-    branches."""
+    rounding); short histories (T < k), one agent, no skip, no dropout, dropout other than
+    1/2 (its 1 / (1 - p) folded into BatchNorm's affine map), channels that are not whole
+    bytes of dropout bits, and a size large enough for the kernels' threaded branches."""
     fused = make_block(k, p, residual, c=c)
     plain = copy.deepcopy(fused)
     g = torch.Generator().manual_seed(1)
@@ -92,8 +94,8 @@ def test_cumulative_running_average_when_momentum_is_none() -> None:
 
 
 def test_block_uses_the_fused_tail_in_training_only(monkeypatch) -> None:
-    """Training mode with BatchNorm and p in {0, 1/2} takes the fused tail; eval mode, other
-    dropout rates, no BatchNorm, or autocast run op by op."""
+    """Training mode with BatchNorm and p < 1 takes the fused tail; eval mode, p = 1, no
+    BatchNorm, or autocast run op by op."""
     calls = []
     orig = GraphConvBlock._fused_tail
     monkeypatch.setattr(GraphConvBlock, "_fused_tail",
@@ -113,7 +115,8 @@ def test_block_uses_the_fused_tail_in_training_only(monkeypatch) -> None:
         block = make_block(3, 0.5, True)
         getattr(block, frozen).eval()
         assert run(block) == 0, frozen
-    assert run(make_block(3, 0.3, True)) == 0
+    assert run(make_block(3, 0.3, True)) == 1
+    assert run(make_block(3, 1.0, True)) == 0
     assert run(GraphConvBlock(C, 2, 3, 0.5, False, True, True, 8).train()) == 0
     with torch.autocast("cpu", dtype=torch.bfloat16):
         assert run(make_block(3, 0.5, True)) == 0
@@ -139,3 +142,23 @@ def test_single_row_is_refused_as_batchnorm_does() -> None:
     x = torch.randn(1, 1, C)
     with pytest.raises(ValueError, match="more than 1 value"):
         block(x, torch.ones(1, 1, 2), torch.arange(1), 1, 1)
+
+
+@pytest.mark.parametrize("p", [0.3, 0.5])
+def test_keep_bits_are_the_op_by_op_mask(p: float) -> None:
+    """``keep_bits`` packs the mask ``dropout`` draws op by op (the same draws), and the
+    torch packing (compile, CUDA) equals numpy's; about 1 - p of the bits are set."""
+    from grip_lightning.models.fast.ops import unpack_bits
+
+    n = 10_003
+    torch.manual_seed(4)
+    bits = fast_block.keep_bits(n, p)
+    torch.manual_seed(4)
+    kept = fast_block.dropout(torch.ones(n), p, True) > 0
+    assert torch.equal(unpack_bits(bits, n).bool(), kept)
+    assert abs(kept.float().mean().item() - (1 - p)) < 0.02
+    if p != 0.5:
+        torch.manual_seed(4)
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(fast_block, "capturing", lambda: True)
+            assert torch.equal(fast_block.keep_bits(n, p), bits)

@@ -68,7 +68,7 @@ from grip_lightning.models.config import (
 )
 from grip_lightning.models.fast import ensemble, native, ops
 from grip_lightning.models.fast.block import dropout as bit_dropout
-from grip_lightning.models.fast.block import half_keep_bits, temporal_conv
+from grip_lightning.models.fast.block import keep_bits, temporal_conv
 from grip_lightning.models.time_attention import TimeAttention
 from grip_lightning.util.rotation import turn_xy
 
@@ -313,10 +313,10 @@ class GraphConvBlock(nn.Module):
     ReLU between the graph op and the temporal conv (without it the block is one linear
     spatio-temporal map and one nonlinearity, as the paper's text reads).
 
-    In training (BatchNorm on batch statistics, dropout 0 or 1/2) everything after the graph
+    In training (BatchNorm on batch statistics, dropout below 1) everything after the graph
     op but the conv's GEMM is two operators, ``ops.norm_drop_shift`` and
     ``ops.norm_add_relu`` (~26 passes over the block's tensors become 8 in C). Otherwise it
-    runs op by op; dropout draws one random bit per element either way (the same bits).
+    runs op by op; dropout draws the same mask either way (``fast.block.keep_bits``).
     ``ops``: the operators, or their plain math (``GripPP(backend="torch")``).
     """
 
@@ -350,7 +350,7 @@ class GraphConvBlock(nn.Module):
         operators (``forward`` also needs training mode and more than one row)."""
         return (all(isinstance(bn, nn.BatchNorm1d) and bn.affine
                     for bn in (self.bn_graph, self.bn_temporal))
-                and self.dropout.p in (0.0, 0.5) and not self.relu_after_graph)
+                and self.dropout.p < 1.0 and not self.relu_after_graph)
 
     def forward(self, x: Tensor, graph_t: Tensor, idx: Tensor, b: int, n: int) -> Tensor:
         y = self.graph(x, graph_t, idx, b, n)
@@ -375,9 +375,15 @@ class GraphConvBlock(nn.Module):
         m, t, c = y.shape
         conv, bn1, bn2 = self.temporal, self.bn_graph, self.bn_temporal
         k = conv.kernel_size[0]
-        bits = half_keep_bits(y.numel(), y.device) if self.dropout.p else None
-        cols, mean, var = self.ops.norm_drop_shift(y.reshape(m * t, c).contiguous(),
-                                                   bn1.weight, bn1.bias, bits, k, t, bn1.eps)
+        p = self.dropout.p
+        bits = keep_bits(y.numel(), p, y.device) if p else None
+        # the operator scales what it keeps by 2; 1 / (1 - p) is that times c, and BatchNorm's
+        # affine map before it is linear in (gamma, beta): c goes there (autograd follows)
+        c_keep = 0.5 / (1.0 - p) if p else 1.0
+        gamma, beta = (bn1.weight, bn1.bias) if c_keep == 1.0 else (bn1.weight * c_keep,
+                                                                     bn1.bias * c_keep)
+        cols, mean, var = self.ops.norm_drop_shift(y.reshape(m * t, c).contiguous(), gamma,
+                                                   beta, bits, k, t, bn1.eps)
         _update_running(bn1, mean, var, m * t)
         w = conv.weight.permute(0, 2, 1).reshape(c, k * c)  # cols' order: block j, channel
         u = torch.addmm(conv.bias, cols, w.t())

@@ -1,8 +1,9 @@
 """Op-by-op pieces of a graph-conv block (``grip_pp.GraphConvBlock``) where its fused
 operators do not apply (eval mode, ``relu_after_graph``, frozen BatchNorm, autocast):
 
-* ``dropout``: the mask drawn from one random bit per element (``half_keep_bits``, the
-  bits ``grip::norm_drop_shift`` reads too, so both paths draw alike),
+* ``dropout``: the mask drawn from one random bit per element at p = 1/2
+  (``half_keep_bits``), one ``torch.rand`` draw otherwise; ``keep_bits`` packs the same
+  mask for ``grip::norm_drop_shift``, so both paths draw alike,
 * ``temporal_conv``: the temporal conv as one GEMM on time-shifted columns with a
   hand-written backward.
 """
@@ -27,6 +28,21 @@ def half_keep_bits(n: int, device: torch.device | str = "cpu") -> Tensor:
         words = torch.empty(size, dtype=torch.int64, device=device)
         words.random_(-(2**63), 2**63 - 1)  # full 64-bit range: every bit is a fair coin
     return words.view(torch.uint8)
+
+
+def keep_bits(n: int, p: float, device: torch.device | str = "cpu") -> Tensor:
+    """Dropout's keep mask for n elements as bits (uint8 bytes, numpy's ``packbits`` order,
+    the one ``grip::norm_drop_shift`` reads): ``half_keep_bits`` for p = 1/2, else the
+    elements whose ``torch.rand`` draw is at least p, the same draws and comparison as
+    ``dropout`` makes op by op, so both paths drop alike."""
+    if p == 0.5:
+        return half_keep_bits(n, device)
+    keep = torch.rand(n, device=device) >= p
+    if capturing() or keep.device.type != "cpu":
+        k = F.pad(keep.to(torch.uint8), (0, (-n) % 8)).view(-1, 8)
+        shifts = torch.arange(7, -1, -1, dtype=torch.uint8, device=keep.device)
+        return (k << shifts).sum(-1, dtype=torch.uint8)
+    return torch.from_numpy(np.packbits(keep.numpy()))
 
 
 def _half_keep_mask(x: Tensor) -> Tensor:
