@@ -596,13 +596,12 @@ def test_profile_part_splits_each_nets_step_and_rates_its_products(synthetic_sce
         assert step["ours"] > 0 and step["note"].startswith(
             f"time over {2 if i < 2 else batches} {unit}: matrix products ")
         assert "largest others: " in step["note"] and "outside torch operators" in step["note"]
-        # the C kernels are timed as theirs, also where inference calls them straight
-        # (through ctypes, no torch operator around them); the default config's blocks
-        # run op by op (dropout 0.3) and its fused Seq2Seq counts as products, so only the
-        # paper-size net is sure to show some
+        # the C kernels are timed as theirs; the fused Seq2Seq's (grip::seq2seq_gru, and its
+        # kernels called straight at inference, no torch operator around them) count as
+        # products, so only the paper-size training step (its blocks' grip:: operators) is
+        # sure to show some
         kernels = re.search(r"grip's C kernels ([0-9.]+) %", step["note"])
-        assert kernels and (float(kernels.group(1)) > 0 or "default" in step["metric"]), \
-            step["note"]
+        assert kernels and (float(kernels.group(1)) > 0 or i > 0), step["note"]
         assert 0 < products["ours"] < 100
         assert products["mflop"] > 0 and products["gflops"] > 0
         # the products' time implied by the rate is their share of the profiled step

@@ -36,6 +36,9 @@ PRODUCTS = frozenset({
     # step path's products, the same ones; its time is mostly theirs, the gates' passes
     # (about a tenth, perf 2026-12-25) count here too
     "grip::seq2seq_gru", "grip::seq2seq_gruBackward",
+    # its kernels as ``grip bench profile`` records the ctypes calls (inference's no-grad
+    # forward has no autograd node around them)
+    "grip::s2s_train_forward", "grip::s2s_train_backward",
 })
 #: grip's fused C kernels (``models.fast.ops``): their operators, and the eager twins'
 #: autograd Functions (named after them: ``grip::gru_cell``, ``grip::gru_cellBackward``)

@@ -6,8 +6,9 @@ Why: in a training step the ensemble's encoder and decoder loops (``Seq2SeqEnsem
 step's torch calls each way, each a few microseconds of dispatch and autograd bookkeeping on
 matrices of a few hundred rows. Here the same math is one ``autograd.Function``: every
 product through the BLAS sgemm torch links (one thread inside each of ``chunks`` parts of
-the nets' rows, as the one-scene path's ``seq2seq_forward``), every state the backward needs
-kept by the forward, the gradients of all nets' parameters in one flat buffer.
+the nets' rows, cut at equal work: rows sorted by horizon decode fewer steps towards the
+end), every state the backward needs kept by the forward, the gradients of all nets'
+parameters in one flat buffer.
 
 It applies where :func:`usable` says so (eager, CPU float32, GRU, the kernels and sgemm
 present, no dispatch mode or autocast); elsewhere ``Seq2SeqEnsemble`` runs its step-by-step
@@ -31,8 +32,8 @@ enabled = True
 
 
 def _chunks(rows: int, nets: int, threads: int) -> int:
-    """One part a thread, each the same share of the nets' rows (``lean.seq2seq_chunks``'s
-    rule, the one the one-scene path measured)."""
+    """One part a thread (``lean.seq2seq_chunks``'s rule, the one the one-scene path
+    measured); the C code cuts them at equal shares of the work."""
     return max(1, min(threads, rows * nets))
 
 

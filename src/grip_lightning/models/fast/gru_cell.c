@@ -516,11 +516,40 @@ static int64_t s2s_task_size(int64_t R, int64_t T, int64_t H, int64_t L) {
     return 2 * R * T * 3 * H + R * T * H + L * R * H + R * H + 6 * R + 3 * H;
 }
 
+/* a part may hold up to all M rows of a net (s2s_parts cuts by work, not rows) */
 int64_t s2s_work_size(int64_t M, int64_t T, int64_t C, int64_t H, int64_t L, int64_t S,
                       int64_t chunks) {
-    return chunks * (s2s_task_size(part_rows(M, S, chunks), T, H, L) +
-                     S * s2s_net_size(C, H, L)) +
-           S * M * 2 + S * M * T * C;
+    return chunks * (s2s_task_size(M, T, H, L) + S * s2s_net_size(C, H, L)) + S * M * 2 +
+           S * M * T * C;
+}
+
+/* Where the parts cut the S x M (net, row) range: at equal shares of the work, counted in
+ * products' FLOPs a row (the encoder's, and the decoder's for each step the row runs).
+ * The rows are sorted by horizon, so the last rows of a net run the fewest decoder steps:
+ * cut by rows, the part holding them would idle while the other decodes (the default
+ * net's one net on 2 threads). bounds: chunks + 1 indices. */
+static void s2s_parts(const int64_t *rows, int64_t M, int64_t T, int64_t C, int64_t H,
+                      int64_t L, int64_t S, int64_t F, int64_t chunks, int64_t *bounds) {
+    const double enc = (double)T * (3 * H * (C + H) + (L - 1) * 3 * H * 2 * H);
+    const double dec = 3.0 * H * (2 + H) + (L - 1) * 3.0 * H * 2 * H + 2.0 * H;
+    double total = 0.0;
+    for (int64_t m = 0; m < M; ++m) {
+        int64_t active = 0;
+        for (int64_t f = 0; f < F; ++f) active += m < rows[f];
+        total += enc + dec * (double)active;
+    }
+    total *= (double)S;
+    bounds[0] = 0;
+    double cum = 0.0;
+    int64_t part = 1;
+    for (int64_t i = 0; i < S * M && part < chunks; ++i) {
+        int64_t active = 0;
+        for (int64_t f = 0; f < F; ++f) active += i % M < rows[f];
+        cum += enc + dec * (double)active;
+        while (part < chunks && cum >= total * (double)part / (double)chunks)
+            bounds[part++] = i + 1;
+    }
+    while (part <= chunks) bounds[part++] = S * M;
 }
 
 /* one GRU step on R rows, nn.GRU's biases apart, keeping (rz, ghn, n); gh rows sgh apart
@@ -660,13 +689,15 @@ void s2s_train_forward(const void *sgemm, const void *threads_local, const float
     threads_local_fn local = (threads_local_fn)threads_local;
     const s2s_dims d = {M, T, C, H, L, S, F, residual};
     const s2s_saved sv = saved_at(saved, M, T, H, L, S, F);
-    const int64_t Rmax = part_rows(M, S, chunks), per = s2s_task_size(Rmax, T, H, L);
+    const int64_t Rmax = M, per = s2s_task_size(Rmax, T, H, L);
+    int64_t bounds[chunks + 1];
+    s2s_parts(rows, M, T, C, H, L, S, F, chunks, bounds);
 #pragma omp parallel num_threads(threads) if (threads > 1)
     {
         const int before = local ? local(1) : 0;
 #pragma omp for schedule(static)
         for (int64_t part = 0; part < chunks; ++part) {
-            const int64_t lo = S * M * part / chunks, hi = S * M * (part + 1) / chunks;
+            const int64_t lo = bounds[part], hi = bounds[part + 1];
             for (int64_t s = lo / M; s < S && s * M < hi; ++s) {
                 const int64_t r0 = lo > s * M ? lo - s * M : 0;
                 const int64_t r1 = hi < (s + 1) * M ? hi - s * M : M;
@@ -774,16 +805,18 @@ void s2s_train_backward(const void *sgemm, const void *threads_local, const floa
     threads_local_fn local = (threads_local_fn)threads_local;
     const s2s_dims d = {M, T, C, H, L, S, F, residual};
     const s2s_saved sv = saved_at(saved, M, T, H, L, S, F);
-    const int64_t Rmax = part_rows(M, S, chunks), per = s2s_task_size(Rmax, T, H, L);
+    const int64_t Rmax = M, per = s2s_task_size(Rmax, T, H, L);
     const int64_t size = s2s_net_size(C, H, L);
     float *partial = work + chunks * per, *ds = partial + chunks * S * size;
     float *df = ds + S * M * 2;
+    int64_t bounds[chunks + 1];
+    s2s_parts(rows, M, T, C, H, L, S, F, chunks, bounds);
 #pragma omp parallel num_threads(threads) if (threads > 1)
     {
         const int before = local ? local(1) : 0;
 #pragma omp for schedule(static)
         for (int64_t part = 0; part < chunks; ++part) {
-            const int64_t lo = S * M * part / chunks, hi = S * M * (part + 1) / chunks;
+            const int64_t lo = bounds[part], hi = bounds[part + 1];
             float *mine = partial + part * S * size;
             for (int64_t s = lo / M; s < S && s * M < hi; ++s) {
                 const int64_t r0 = lo > s * M ? lo - s * M : 0;
@@ -801,7 +834,7 @@ void s2s_train_backward(const void *sgemm, const void *threads_local, const floa
             const int64_t s = i / size;
             float acc = 0.0f;
             for (int64_t part = 0; part < chunks; ++part) {
-                const int64_t lo = S * M * part / chunks, hi = S * M * (part + 1) / chunks;
+                const int64_t lo = bounds[part], hi = bounds[part + 1];
                 if (hi > lo && lo / M <= s && s <= (hi - 1) / M)
                     acc += partial[part * S * size + i];
             }
