@@ -80,17 +80,22 @@ def test_rows_that_stop_early_and_a_horizon_of_one() -> None:
 
 
 def test_the_result_does_not_depend_on_the_thread_count() -> None:
-    """1 and 2 threads cut the rows into different parts: the same numbers up to float32
-    rounding, and bit for bit again on a rerun with the same count."""
-    ens = _ensemble(3, 12, 2, True)
+    """1 and 2 threads cut the rows into different parts (at equal work: with horizons not
+    at equal rows), one net or three: the same numbers up to float32 rounding, and bit for
+    bit again on a rerun with the same count."""
+    for nets, horizon in ((3, None), (3, _horizon(40, 5, 4)), (1, _horizon(40, 5, 5))):
+        _same_across_threads(_ensemble(nets, 12, 2, True), horizon)
+
+
+def _same_across_threads(ens: Seq2SeqEnsemble, horizon: torch.Tensor | None) -> None:
     feat, start = torch.randn(40, 4, 6), torch.randn(40, 2)
     threads = torch.get_num_threads()
     try:
         torch.set_num_threads(1)
-        one = _run(ens, feat, start, 5, None, fused=True)
+        one = _run(ens, feat, start, 5, horizon, fused=True)
         torch.set_num_threads(2)
-        two = _run(ens, feat, start, 5, None, fused=True)
-        again = _run(ens, feat, start, 5, None, fused=True)
+        two = _run(ens, feat, start, 5, horizon, fused=True)
+        again = _run(ens, feat, start, 5, horizon, fused=True)
     finally:
         torch.set_num_threads(threads)
     _close(two, one)
