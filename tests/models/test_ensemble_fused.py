@@ -176,3 +176,24 @@ def test_a_training_step_takes_the_fused_path() -> None:
         seen.add(node)
         todo.extend(n for n, _ in node.next_functions)
     assert "grip::seq2seq_gruBackward" in {type(n).__name__ for n in seen}
+
+
+def test_inference_in_slices_equals_one_call(monkeypatch) -> None:  # noqa: ANN001
+    """Without gradients the rows run in slices of ``SLICE_ROWS`` (the states a call keeps
+    stay bounded): the same forecast as one call and as the step path, horizons included;
+    the pool keeps at most ``keep`` buffers."""
+    ens = _ensemble(3, 10, 2, True)
+    feat, start = torch.randn(23, 4, 6), torch.randn(23, 2)
+    horizon = _horizon(23, 5, 6)
+    with torch.no_grad():
+        whole = ens(feat, start, 5, horizon)
+        monkeypatch.setattr(ensemble, "SLICE_ROWS", 4)
+        sliced = ens(feat, start, 5, horizon)
+        ensemble.enabled = False
+        try:
+            steps = ens(feat, start, 5, horizon)
+        finally:
+            ensemble.enabled = True
+    torch.testing.assert_close(sliced, whole, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(sliced, steps, rtol=1e-5, atol=1e-6)
+    assert len(ensemble._pool.free) <= ensemble._Pool.keep

@@ -29,6 +29,8 @@ from grip_lightning.models.fast import native
 
 #: the fused path on (tests and ``grip bench`` turn it off to compare with the step path)
 enabled = True
+#: the most rows one call runs without gradients (inference); more are cut into slices
+SLICE_ROWS = 512
 
 
 def _chunks(rows: int, nets: int, threads: int) -> int:
@@ -59,7 +61,7 @@ class _Pool(threading.local):
     the page faults of a new mapping (glibc maps anything over 32 MB anew each time; the
     fused forward ran at 0.5x the step path that way, 2026-12-25)."""
 
-    keep = 3
+    keep = 2  # a training step's and the one before it, whose graph goes after the next forward
 
     def __init__(self) -> None:
         self.free: list[Tensor] = []
@@ -152,6 +154,18 @@ def seq2seq_gru(nets: Sequence[nn.Module], feat: Tensor, start: Tensor, future: 
     first = nets[0]
     dims = (first.encoder.hidden_size, first.encoder.num_layers, len(nets), future,
             int(first.decoder_residual))
-    rows_t = torch.tensor(list(rows), dtype=torch.int64)
     params = [p for net in nets for p in net.parameters()]
-    return _Fused.apply(feat, start, rows_t, dims, *params)
+    m = feat.shape[0]
+    tracked = torch.is_grad_enabled() and (feat.requires_grad or start.requires_grad
+                                           or any(p.requires_grad for p in params))
+    if tracked or m <= SLICE_ROWS:
+        return _Fused.apply(feat, start, torch.tensor(list(rows), dtype=torch.int64), dims,
+                            *params)
+    # no gradient (inference): slices of rows, so the states a call keeps stay bounded
+    # (a batch of 128 test scenes is ~2000 rows: 176 MB of states for the paper-size net)
+    outs = []
+    for a in range(0, m, SLICE_ROWS):
+        b = min(m, a + SLICE_ROWS)
+        part = torch.tensor([min(max(k - a, 0), b - a) for k in rows], dtype=torch.int64)
+        outs.append(_Fused.apply(feat[a:b], start[a:b], part, dims, *params))
+    return torch.cat(outs)
