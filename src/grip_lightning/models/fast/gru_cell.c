@@ -201,6 +201,13 @@ static int64_t task_size(int64_t R, int64_t T, int64_t H, int64_t L) {
     return R * T * 3 * H + R * T * H + L * R * H + 2 * R * 3 * H + 3 * H + R * 2;
 }
 
+/* the rows [r0, r1) of net s inside the part [lo, hi) of the (net, row) range */
+static void net_rows_of_part(int64_t lo, int64_t hi, int64_t s, int64_t M, int64_t *r0,
+                             int64_t *r1) {
+    *r0 = lo > s * M ? lo - s * M : 0;
+    *r1 = hi < (s + 1) * M ? hi - s * M : M;
+}
+
 /* the most rows of one net a part holds */
 static int64_t part_rows(int64_t M, int64_t S, int64_t chunks) {
     const int64_t most = (S * M + chunks - 1) / chunks;
@@ -313,8 +320,8 @@ void seq2seq_forward(const void *sgemm, const void *threads_local, const float *
         for (int64_t part = 0; part < chunks; ++part) {
             const int64_t lo = S * M * part / chunks, hi = S * M * (part + 1) / chunks;
             for (int64_t s = lo / M; s < S && s * M < hi; ++s) { /* the nets it spans */
-                const int64_t r0 = lo > s * M ? lo - s * M : 0;
-                const int64_t r1 = hi < (s + 1) * M ? hi - s * M : M;
+                int64_t r0, r1;
+                net_rows_of_part(lo, hi, s, M, &r0, &r1);
                 if (r1 > r0)
                     seq2seq_task(g, x, start, w, preds, work + part * per, s, r0, r1 - r0, M,
                                  T, C, H, L, S, F, residual, Rmax);
@@ -699,8 +706,8 @@ void s2s_train_forward(const void *sgemm, const void *threads_local, const float
         for (int64_t part = 0; part < chunks; ++part) {
             const int64_t lo = bounds[part], hi = bounds[part + 1];
             for (int64_t s = lo / M; s < S && s * M < hi; ++s) {
-                const int64_t r0 = lo > s * M ? lo - s * M : 0;
-                const int64_t r1 = hi < (s + 1) * M ? hi - s * M : M;
+                int64_t r0, r1;
+                net_rows_of_part(lo, hi, s, M, &r0, &r1);
                 if (r1 > r0)
                     s2s_train_task(g, x, start, (float *)w, rows, sv, work + part * per, s, r0,
                                    r1 - r0, d, Rmax);
@@ -819,8 +826,8 @@ void s2s_train_backward(const void *sgemm, const void *threads_local, const floa
             const int64_t lo = bounds[part], hi = bounds[part + 1];
             float *mine = partial + part * S * size;
             for (int64_t s = lo / M; s < S && s * M < hi; ++s) {
-                const int64_t r0 = lo > s * M ? lo - s * M : 0;
-                const int64_t r1 = hi < (s + 1) * M ? hi - s * M : M;
+                int64_t r0, r1;
+                net_rows_of_part(lo, hi, s, M, &r0, &r1);
                 memset(mine + s * size, 0, size * sizeof(float));
                 if (r1 > r0)
                     s2s_backward_task(g, x, w, rows, d_out, sv, work + part * per, mine, df, ds,
