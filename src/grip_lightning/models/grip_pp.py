@@ -377,8 +377,9 @@ class GraphConvBlock(nn.Module):
         k = conv.kernel_size[0]
         p = self.dropout.p
         bits = keep_bits(y.numel(), p, y.device) if p else None
-        # the operator scales what it keeps by 2; 1 / (1 - p) is that times c, and BatchNorm's
-        # affine map before it is linear in (gamma, beta): c goes there (autograd follows)
+        # the operator scales what it keeps by 2; 1 / (1 - p) is 2 c_keep, and BatchNorm's
+        # affine map before it is linear in (gamma, beta): c_keep goes there (autograd
+        # follows)
         c_keep = 0.5 / (1.0 - p) if p else 1.0
         gamma, beta = (bn1.weight, bn1.bias) if c_keep == 1.0 else (bn1.weight * c_keep,
                                                                      bn1.bias * c_keep)
