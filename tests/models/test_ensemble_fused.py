@@ -84,21 +84,27 @@ def test_the_result_does_not_depend_on_the_thread_count() -> None:
     at equal rows), one net or three: the same numbers up to float32 rounding, and bit for
     bit again on a rerun with the same count."""
     for nets, horizon in ((3, None), (3, _horizon(40, 5, 4)), (1, _horizon(40, 5, 5))):
-        _same_across_threads(_ensemble(nets, 12, 2, True), horizon)
+        _same_across_threads(_ensemble(nets, 12, 2, True), horizon, 2)
+    # many parts, most rows decoding one step: parts of cheap rows hold more rows than
+    # S M / parts (the work buffer's bound, s2s_rmax)
+    few = torch.tensor([5] * 4 + [1] * 36)
+    _same_across_threads(_ensemble(1, 12, 2, True), few, 7)
 
 
-def _same_across_threads(ens: Seq2SeqEnsemble, horizon: torch.Tensor | None) -> None:
+def _same_across_threads(ens: Seq2SeqEnsemble, horizon: torch.Tensor | None, many: int
+                         ) -> None:
     feat, start = torch.randn(40, 4, 6), torch.randn(40, 2)
     threads = torch.get_num_threads()
     try:
         torch.set_num_threads(1)
         one = _run(ens, feat, start, 5, horizon, fused=True)
-        torch.set_num_threads(2)
+        torch.set_num_threads(many)
         two = _run(ens, feat, start, 5, horizon, fused=True)
         again = _run(ens, feat, start, 5, horizon, fused=True)
     finally:
         torch.set_num_threads(threads)
     _close(two, one)
+    _close(two, _run(ens, feat, start, 5, horizon, fused=False))
     for a, b in zip(two, again, strict=True):
         assert torch.equal(a, b)
 

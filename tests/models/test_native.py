@@ -202,7 +202,7 @@ def test_a_mismatched_kernel_call_is_an_error_not_a_crash() -> None:
     lib = native.library()
     n_p = nets * lib.s2s_net_size(c, h, layers)
     n_saved, n_work = lib.s2s_saved_size(m, t, h, layers, nets, 6), lib.s2s_work_size(
-        m, t, c, h, layers, nets, chunks)
+        m, t, c, h, layers, nets, 6, chunks)
     train = [native.blas_sgemm() or 1, native.blas_threads_local(), torch.randn(m * t, c),
              torch.randn(m, 2), torch.randn(n_p), torch.full((6,), m), torch.empty(m * 6 * 2),
              torch.empty(n_saved), torch.empty(n_work), m, t, c, h, layers, nets, 6, 1, chunks,

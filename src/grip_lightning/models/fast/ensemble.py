@@ -110,7 +110,7 @@ class _Seq2SeqGRU(torch.autograd.Function):
         n_saved = lib.s2s_saved_size(m, t, hid, layers, s, future)
         lease = _Lease(n_saved)
         saved = lease.buf[:n_saved]
-        work = _Lease(lib.s2s_work_size(m, t, c, hid, layers, s, chunks))
+        work = _Lease(lib.s2s_work_size(m, t, c, hid, layers, s, future, chunks))
         out = feat.new_empty(m, future, 2)
         feat = feat.detach().contiguous()
         native.call("s2s_train_forward", native.blas_sgemm(), native.blas_threads_local(),
@@ -132,7 +132,7 @@ class _Seq2SeqGRU(torch.autograd.Function):
         chunks, threads = ctx.chunks, torch.get_num_threads()
         lib = native.library()
         d_x, d_start, d_w = torch.empty_like(feat), feat.new_empty(m, 2), torch.empty_like(w)
-        work = _Lease(lib.s2s_work_size(m, t, c, hid, layers, s, chunks))
+        work = _Lease(lib.s2s_work_size(m, t, c, hid, layers, s, future, chunks))
         native.call("s2s_train_backward", native.blas_sgemm(), native.blas_threads_local(),
                     d_out.contiguous(), feat, w, rows, saved, d_x, d_start, d_w, work.buf, m, t,
                     c, hid, layers, s, future, residual, chunks, threads)

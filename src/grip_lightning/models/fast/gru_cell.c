@@ -523,11 +523,30 @@ static int64_t s2s_task_size(int64_t R, int64_t T, int64_t H, int64_t L) {
     return 2 * R * T * 3 * H + R * T * H + L * R * H + R * H + 6 * R + 3 * H;
 }
 
-/* a part may hold up to all M rows of a net (s2s_parts cuts by work, not rows) */
+/* products' FLOPs of one row: the encoder's, and the decoder's for one step it runs */
+static double row_encoder_cost(int64_t T, int64_t C, int64_t H, int64_t L) {
+    return (double)T * (3 * H * (C + H) + (L - 1) * 3 * H * 2 * H);
+}
+
+static double row_decoder_cost(int64_t H, int64_t L) {
+    return 3.0 * H * (2 + H) + (L - 1) * 3.0 * H * 2 * H + 2.0 * H;
+}
+
+/* The most rows of one net a part holds. s2s_parts cuts at equal work, so a part of cheap
+ * rows holds more than S M / chunks of them, but at most the ratio of the dearest row's
+ * cost (every decoder step) to the cheapest's (none) times that, plus one row. */
+static int64_t s2s_rmax(int64_t M, int64_t T, int64_t C, int64_t H, int64_t L, int64_t S,
+                        int64_t F, int64_t chunks) {
+    const double enc = row_encoder_cost(T, C, H, L), dec = row_decoder_cost(H, L);
+    const double most = (enc + (double)F * dec) / enc * ((double)(S * M) / (double)chunks + 1.0);
+    return most >= (double)M ? M : (int64_t)most + 1;
+}
+
 int64_t s2s_work_size(int64_t M, int64_t T, int64_t C, int64_t H, int64_t L, int64_t S,
-                      int64_t chunks) {
-    return chunks * (s2s_task_size(M, T, H, L) + S * s2s_net_size(C, H, L)) + S * M * 2 +
-           S * M * T * C;
+                      int64_t F, int64_t chunks) {
+    return chunks * (s2s_task_size(s2s_rmax(M, T, C, H, L, S, F, chunks), T, H, L) +
+                     S * s2s_net_size(C, H, L)) +
+           S * M * 2 + S * M * T * C;
 }
 
 /* Where the parts cut the S x M (net, row) range: at equal shares of the work, counted in
@@ -537,8 +556,7 @@ int64_t s2s_work_size(int64_t M, int64_t T, int64_t C, int64_t H, int64_t L, int
  * net's one net on 2 threads). bounds: chunks + 1 indices. */
 static void s2s_parts(const int64_t *rows, int64_t M, int64_t T, int64_t C, int64_t H,
                       int64_t L, int64_t S, int64_t F, int64_t chunks, int64_t *bounds) {
-    const double enc = (double)T * (3 * H * (C + H) + (L - 1) * 3 * H * 2 * H);
-    const double dec = 3.0 * H * (2 + H) + (L - 1) * 3.0 * H * 2 * H + 2.0 * H;
+    const double enc = row_encoder_cost(T, C, H, L), dec = row_decoder_cost(H, L);
     double total = 0.0;
     for (int64_t m = 0; m < M; ++m) {
         int64_t active = 0;
@@ -557,6 +575,18 @@ static void s2s_parts(const int64_t *rows, int64_t M, int64_t T, int64_t C, int6
             bounds[part++] = i + 1;
     }
     while (part <= chunks) bounds[part++] = S * M;
+    /* the work buffer holds s2s_rmax rows of a net a part: should rounding ever put more
+     * in one, the cut by rows (never more) */
+    const int64_t rmax = s2s_rmax(M, T, C, H, L, S, F, chunks);
+    for (int64_t p = 0; p < chunks; ++p)
+        for (int64_t s = bounds[p] / M; s < S && s * M < bounds[p + 1]; ++s) {
+            int64_t r0, r1;
+            net_rows_of_part(bounds[p], bounds[p + 1], s, M, &r0, &r1);
+            if (r1 - r0 > rmax) {
+                for (int64_t q = 0; q <= chunks; ++q) bounds[q] = S * M * q / chunks;
+                return;
+            }
+        }
 }
 
 /* one GRU step on R rows, nn.GRU's biases apart, keeping (rz, ghn, n); gh rows sgh apart
@@ -696,7 +726,8 @@ void s2s_train_forward(const void *sgemm, const void *threads_local, const float
     threads_local_fn local = (threads_local_fn)threads_local;
     const s2s_dims d = {M, T, C, H, L, S, F, residual};
     const s2s_saved sv = saved_at(saved, M, T, H, L, S, F);
-    const int64_t Rmax = M, per = s2s_task_size(Rmax, T, H, L);
+    const int64_t Rmax = s2s_rmax(M, T, C, H, L, S, F, chunks);
+    const int64_t per = s2s_task_size(Rmax, T, H, L);
     int64_t bounds[chunks + 1];
     s2s_parts(rows, M, T, C, H, L, S, F, chunks, bounds);
 #pragma omp parallel num_threads(threads) if (threads > 1)
@@ -812,7 +843,8 @@ void s2s_train_backward(const void *sgemm, const void *threads_local, const floa
     threads_local_fn local = (threads_local_fn)threads_local;
     const s2s_dims d = {M, T, C, H, L, S, F, residual};
     const s2s_saved sv = saved_at(saved, M, T, H, L, S, F);
-    const int64_t Rmax = M, per = s2s_task_size(Rmax, T, H, L);
+    const int64_t Rmax = s2s_rmax(M, T, C, H, L, S, F, chunks);
+    const int64_t per = s2s_task_size(Rmax, T, H, L);
     const int64_t size = s2s_net_size(C, H, L);
     float *partial = work + chunks * per, *ds = partial + chunks * S * size;
     float *df = ds + S * M * 2;

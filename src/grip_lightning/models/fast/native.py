@@ -115,7 +115,8 @@ def _s2s_saved(a: dict[str, int]) -> int:
 
 
 def _s2s_train_work(a: dict[str, int]) -> int:
-    return library().s2s_work_size(a["M"], a["T"], a["C"], a["H"], a["L"], a["S"], a["chunks"])
+    return library().s2s_work_size(a["M"], a["T"], a["C"], a["H"], a["L"], a["S"], a["F"],
+                                   a["chunks"])
 
 
 #: name -> parameters, in the order of the C prototypes (gru_cell.c, gcn_block.c,
@@ -251,7 +252,7 @@ _CTYPES = {"f32": ctypes.c_void_p, "f64": ctypes.c_void_p, "u8": ctypes.c_void_p
            "fn": ctypes.c_void_p}
 #: the C functions that return a size (int64), not in KERNELS: they take only integers
 SIZE_FUNCTIONS = {"seq2seq_weights_size": 4, "seq2seq_work_size": 6, "block_work_size": 6,
-                  "s2s_net_size": 3, "s2s_saved_size": 6, "s2s_work_size": 7}
+                  "s2s_net_size": 3, "s2s_saved_size": 6, "s2s_work_size": 8}
 _DTYPES = {"f32": torch.float32, "f64": torch.float64, "u8": torch.uint8, "s64": torch.int64}
 
 
