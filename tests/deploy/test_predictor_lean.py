@@ -23,13 +23,13 @@ from grip_lightning.deploy.errors import HistoryError
 from grip_lightning.deploy.predictor import Predictor
 from grip_lightning.models import GripPP
 from grip_lightning.models.fast import native
+from grip_lightning.models.fast.ensemble import seq2seq_chunks
 from grip_lightning.models.fast.lean import (
     COVERS,
     LeanGripPP,
     _any,
     _never,
     scene_graph,
-    seq2seq_chunks,
 )
 from grip_lightning.models.grip_pp import GripPPConfig
 

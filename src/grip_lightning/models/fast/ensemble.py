@@ -33,9 +33,13 @@ enabled = True
 SLICE_ROWS = 512
 
 
-def _chunks(rows: int, nets: int, threads: int) -> int:
-    """One part a thread (``lean.seq2seq_chunks``'s rule, the one the one-scene path
-    measured); the C code cuts them at equal shares of the work."""
+def seq2seq_chunks(rows: int, nets: int, threads: int) -> int:
+    """How many equal parts the one-scene Seq2Seq cuts its ``nets`` x ``rows`` into: one a
+    thread, so every thread carries the same load (3 nets on 2 threads: a net and a half
+    each). Measured on 2 threads, the paper-size net's 3 nets, the call alone, median ms
+    (2026-12-24): 12 agents 0.54 against 0.58 a net a part and 0.69 each net halved; 120
+    agents 2.57 against 3.25 and 2.74. The training kernels (this module) take as many, cut
+    at equal shares of the work rather than of the rows."""
     return max(1, min(threads, rows * nets))
 
 
@@ -104,7 +108,7 @@ class _Seq2SeqGRU(torch.autograd.Function):
         m, t, c = feat.shape
         hid, layers, s, future, residual = dims
         threads = torch.get_num_threads()
-        chunks = _chunks(m, s, threads)
+        chunks = seq2seq_chunks(m, s, threads)
         lib = native.library()
         w = torch.cat([p.detach().reshape(-1) for p in params])
         n_saved = lib.s2s_saved_size(m, t, hid, layers, s, future)

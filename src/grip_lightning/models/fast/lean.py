@@ -39,6 +39,7 @@ from torch import Tensor, nn
 
 from grip_lightning.data.graph import GraphConfig
 from grip_lightning.models.fast import native
+from grip_lightning.models.fast.ensemble import seq2seq_chunks
 from grip_lightning.models.grip_pp import GripPP, last_observed_position
 from grip_lightning.util.rotation import turn_xy
 
@@ -108,15 +109,6 @@ COVERS: dict[str, Callable[[Any], bool]] = {
     "decoder_attention_layers": _off,  # the states' attention is not built here
     "backend": _any,  # the same function either way
 }
-
-
-def seq2seq_chunks(rows: int, nets: int, threads: int) -> int:
-    """How many equal parts the one-scene Seq2Seq cuts its ``nets`` x ``rows`` into: one a
-    thread, so every thread carries the same load (3 nets on 2 threads: a net and a half
-    each). Measured on 2 threads, the paper-size net's 3 nets, the call alone, median ms
-    (2026-12-24): 12 agents 0.54 against 0.58 a net a part and 0.69 each net halved; 120
-    agents 2.57 against 3.25 and 2.74."""
-    return max(1, min(threads, rows * nets))
 
 
 class LeanGripPP:
