@@ -159,13 +159,23 @@ typedef void (*sgemm_fn)(const char *, const char *, const int *, const int *, c
                          const float *, const float *, const int *, const float *,
                          const int *, const float *, float *, const int *);
 
+/* row-major C (m x n) = beta C + op(A) op(B), op(A) m x k (A stored k x m if ta), op(B)
+ * k x n (B stored n x k if tb); lda, ldb, ldc the stored rows' strides */
+static void gemm_t(sgemm_fn g, int ta, int tb, int64_t m, int64_t n, int64_t k,
+                   const float *a, int64_t lda, const float *b, int64_t ldb, float beta,
+                   float *c, int64_t ldc) {
+    if (m <= 0 || n <= 0 || (k <= 0 && beta == 1.0f))
+        return; /* nothing to add (k = 0 and beta 0: the BLAS zeroes C) */
+    const int mi = (int)m, ni = (int)n, ki = (int)k, la = (int)lda, lb = (int)ldb,
+              lc = (int)ldc;
+    const float one = 1.0f;
+    g(tb ? "T" : "N", ta ? "T" : "N", &ni, &mi, &ki, &one, b, &lb, a, &la, &beta, c, &lc);
+}
+
 /* row-major C (m x n) = A (m x k) B (k x n), leading dimensions lda, ldb, ldc */
 static void gemm_rm(sgemm_fn g, int64_t m, int64_t n, int64_t k, const float *a, int64_t lda,
                     const float *b, int64_t ldb, float *c, int64_t ldc) {
-    const int mi = (int)m, ni = (int)n, ki = (int)k, la = (int)lda, lb = (int)ldb,
-              lc = (int)ldc;
-    const float one = 1.0f, zero = 0.0f;
-    g("N", "N", &ni, &mi, &ki, &one, b, &lb, a, &la, &zero, c, &lc);
+    gemm_t(g, 0, 0, m, n, k, a, lda, b, ldb, 0.0f, c, ldc);
 }
 
 /* one GRU step on R rows: gi rows sgi apart, gh rows contiguous (3H), h_in rows shin apart
@@ -361,9 +371,7 @@ void norm_add_relu(const float *u, const float *scale, const float *shift, const
 static void gemm_rm_bt_bias(sgemm_fn g, int64_t m, int64_t n, int64_t k, const float *a,
                             const float *b, const float *bias, float *c) {
     for (int64_t i = 0; i < m; ++i) memcpy(c + i * n, bias, n * sizeof(float));
-    const int mi = (int)m, ni = (int)n, ki = (int)k;
-    const float one = 1.0f;
-    g("T", "N", &ni, &mi, &ki, &one, b, &ki, a, &ki, &one, c, &ni);
+    gemm_t(g, 0, 1, m, n, k, a, k, b, k, 1.0f, c, n);
 }
 
 int64_t block_work_size(int64_t n, int64_t r, int64_t T, int64_t C, int64_t K, int64_t kt) {
@@ -462,18 +470,6 @@ void block_forward(const void *sgemm, const void *threads_local, const float *h,
  * x: (M, T, C); start: (M, 2); rows: (F) the rows decoded at each step, non-increasing (the
  * rows are sorted by horizon, so each step runs on a prefix). out: (M, F, 2) the nets' mean,
  * 0 past a row's horizon. */
-static void gemm_t(sgemm_fn g, int ta, int tb, int64_t m, int64_t n, int64_t k,
-                   const float *a, int64_t lda, const float *b, int64_t ldb, float beta,
-                   float *c, int64_t ldc) {
-    /* row-major C (m x n) = beta C + op(A) op(B); op(A) is m x k (A stored k x m if ta) */
-    if (m <= 0 || n <= 0 || k <= 0)
-        return;
-    const int mi = (int)m, ni = (int)n, ki = (int)k, la = (int)lda, lb = (int)ldb,
-              lc = (int)ldc;
-    const float one = 1.0f;
-    g(tb ? "T" : "N", ta ? "T" : "N", &ni, &mi, &ki, &one, b, &lb, a, &la, &beta, c, &lc);
-}
-
 static int64_t nn_layer_size(int64_t in, int64_t H) { return 3 * H * (in + H) + 6 * H; }
 
 int64_t s2s_net_size(int64_t C, int64_t H, int64_t L) {
@@ -554,23 +550,24 @@ int64_t s2s_work_size(int64_t M, int64_t T, int64_t C, int64_t H, int64_t L, int
  * The rows are sorted by horizon, so the last rows of a net run the fewest decoder steps:
  * cut by rows, the part holding them would idle while the other decodes (the default
  * net's one net on 2 threads). bounds: chunks + 1 indices. */
+/* the decoder steps row m runs */
+static int64_t steps_run(const int64_t *rows, int64_t F, int64_t m) {
+    int64_t n = 0;
+    for (int64_t f = 0; f < F; ++f) n += m < rows[f];
+    return n;
+}
+
 static void s2s_parts(const int64_t *rows, int64_t M, int64_t T, int64_t C, int64_t H,
                       int64_t L, int64_t S, int64_t F, int64_t chunks, int64_t *bounds) {
     const double enc = row_encoder_cost(T, C, H, L), dec = row_decoder_cost(H, L);
     double total = 0.0;
-    for (int64_t m = 0; m < M; ++m) {
-        int64_t active = 0;
-        for (int64_t f = 0; f < F; ++f) active += m < rows[f];
-        total += enc + dec * (double)active;
-    }
+    for (int64_t m = 0; m < M; ++m) total += enc + dec * (double)steps_run(rows, F, m);
     total *= (double)S;
     bounds[0] = 0;
     double cum = 0.0;
     int64_t part = 1;
     for (int64_t i = 0; i < S * M && part < chunks; ++i) {
-        int64_t active = 0;
-        for (int64_t f = 0; f < F; ++f) active += i % M < rows[f];
-        cum += enc + dec * (double)active;
+        cum += enc + dec * (double)steps_run(rows, F, i % M);
         while (part < chunks && cum >= total * (double)part / (double)chunks)
             bounds[part++] = i + 1;
     }
